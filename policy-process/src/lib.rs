@@ -1,0 +1,1 @@
+//! Policies, observation normalizer, action filter and parameter blobs.

@@ -1,0 +1,4 @@
+fn main() {
+    eprintln!("rally: not implemented yet");
+    std::process::exit(2);
+}

@@ -1,0 +1,1 @@
+//! Frames and clocks: pacing, pinning, latency accounting, iceoryx2 plumbing.

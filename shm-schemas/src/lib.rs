@@ -1,0 +1,4 @@
+//! Frames and the robot contract shared by the simulator and the policy.
+//!
+//! This crate depends on nothing of ours: it is the only place where the
+//! simulator and the policy meet.

@@ -1,0 +1,1 @@
+//! Evolution strategies, rewards, curricula and evaluation.
