@@ -5,7 +5,9 @@
 
 pub mod es;
 pub mod obs_stats;
+pub mod rewards;
 pub mod seeds;
+pub mod smoothness;
+pub mod trace;
 
-/// Observation length: 8 joint positions and the ball position.
-pub const OBS_LEN: usize = 11;
+pub use shm_schemas::robot::OBS_LEN;
