@@ -1,0 +1,691 @@
+//! Parameter blobs: safetensors files a PyTorch user can load into the
+//! equivalent module, validated strictly on the way in.
+//!
+//! Tensors (f32, little-endian): the network's state_dict (`Architecture::layout`)
+//! plus `obs_norm.mean` [11] and `obs_norm.std` [11]. Metadata: `format`,
+//! `format_version`, `arch`, `channels`, `gating` (CNN only), and optionally
+//! `action_filter_hz`, `obs_clip`, `training_step`, `parent`.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensorError, SafeTensors, TensorView};
+use sha2::{Digest, Sha256};
+
+use crate::arch::{Architecture, CnnSpec, MlpSpec, join};
+use crate::normalizer::{Normalizer, NormalizerError};
+use crate::params::{PolicyParams, Provenance};
+use crate::robot::OBS_LEN;
+
+/// Value of the `format` metadata key.
+pub const FORMAT_NAME: &str = "rally-policy";
+/// Value of the `format_version` metadata key this library reads and writes.
+pub const FORMAT_VERSION: &str = "1";
+/// Largest blob accepted: the size of the shared-memory slice blobs travel in.
+pub const MAX_BLOB_BYTES: usize = 1 << 20;
+pub const NORMALIZER_MEAN: &str = "obs_norm.mean";
+pub const NORMALIZER_STD: &str = "obs_norm.std";
+
+const KEY_FORMAT: &str = "format";
+const KEY_VERSION: &str = "format_version";
+const KEY_ARCH: &str = "arch";
+const KEY_CHANNELS: &str = "channels";
+const KEY_GATING: &str = "gating";
+const KEY_FILTER: &str = "action_filter_hz";
+const KEY_CLIP: &str = "obs_clip";
+const KEY_STEP: &str = "training_step";
+const KEY_PARENT: &str = "parent";
+const KNOWN_KEYS: [&str; 9] = [
+    KEY_FORMAT,
+    KEY_VERSION,
+    KEY_ARCH,
+    KEY_CHANNELS,
+    KEY_GATING,
+    KEY_FILTER,
+    KEY_CLIP,
+    KEY_STEP,
+    KEY_PARENT,
+];
+
+/// SHA-256 over the tensors in canonical order: the network's layout order,
+/// then `obs_norm.mean`, `obs_norm.std`; for each, the name, the shape and the
+/// little-endian f32 bytes, each preceded by its length as a u64 LE. Metadata
+/// is not hashed, so the same weights always have the same hash.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ContentHash([u8; 32]);
+
+impl ContentHash {
+    pub fn from_bytes(bytes: [u8; 32]) -> Self {
+        Self(bytes)
+    }
+
+    pub fn as_bytes(&self) -> &[u8; 32] {
+        &self.0
+    }
+
+    /// First 8 bytes, big-endian, so `{:016x}` of it is the hex form's prefix.
+    /// This is the identifier carried in frames.
+    pub fn as_u64(&self) -> u64 {
+        let mut prefix = [0; 8];
+        prefix.copy_from_slice(&self.0[..8]);
+        u64::from_be_bytes(prefix)
+    }
+
+    /// 64 lowercase or uppercase hex digits.
+    pub fn from_hex(text: &str) -> Option<Self> {
+        if text.len() != 64 || !text.is_ascii() {
+            return None;
+        }
+        let mut bytes = [0; 32];
+        for (byte, pair) in bytes.iter_mut().zip(text.as_bytes().chunks_exact(2)) {
+            let pair = std::str::from_utf8(pair).ok()?;
+            *byte = u8::from_str_radix(pair, 16).ok()?;
+        }
+        Some(Self(bytes))
+    }
+}
+
+impl fmt::Display for ContentHash {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for byte in self.0 {
+            write!(f, "{byte:02x}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Why a blob was refused.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BlobError {
+    Io {
+        path: PathBuf,
+        message: String,
+    },
+    TooLarge {
+        size: u64,
+        limit: usize,
+    },
+    /// The file ends before the data its header declares.
+    Truncated {
+        expected: u64,
+        found: usize,
+    },
+    /// The file goes on after the data its header declares.
+    TrailingBytes {
+        expected: u64,
+        found: usize,
+    },
+    /// Not a safetensors file (bad header length, JSON, offsets).
+    Malformed {
+        reason: String,
+    },
+    MissingMetadataKey {
+        key: &'static str,
+    },
+    UnknownMetadataKey {
+        key: String,
+    },
+    UnknownFormat {
+        found: String,
+    },
+    UnsupportedVersion {
+        found: String,
+    },
+    UnknownArchitecture {
+        found: String,
+    },
+    InvalidMetadata {
+        key: &'static str,
+        value: String,
+        reason: String,
+    },
+    MissingTensor {
+        name: String,
+    },
+    UnexpectedTensor {
+        name: String,
+    },
+    WrongDtype {
+        name: String,
+        found: String,
+    },
+    WrongShape {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    NonFinite {
+        name: String,
+        index: usize,
+        value: f32,
+    },
+    /// `obs_norm.std` has a value <= 0.
+    NonPositiveStd {
+        feature: usize,
+        value: f32,
+    },
+}
+
+impl fmt::Display for BlobError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Io { path, message } => write!(f, "cannot read {}: {message}", path.display()),
+            Self::TooLarge { size, limit } => {
+                write!(f, "blob is {size} bytes, the limit is {limit}")
+            }
+            Self::Truncated { expected, found } => write!(
+                f,
+                "blob is truncated: {found} bytes, its header declares {expected}"
+            ),
+            Self::TrailingBytes { expected, found } => write!(
+                f,
+                "blob has trailing bytes: {found} bytes, its header declares {expected}"
+            ),
+            Self::Malformed { reason } => write!(f, "not a safetensors blob: {reason}"),
+            Self::MissingMetadataKey { key } => write!(f, "metadata key `{key}` is missing"),
+            Self::UnknownMetadataKey { key } => write!(f, "unknown metadata key `{key}`"),
+            Self::UnknownFormat { found } => {
+                write!(f, "metadata format is `{found}`, expected `{FORMAT_NAME}`")
+            }
+            Self::UnsupportedVersion { found } => write!(
+                f,
+                "format version `{found}` is not supported (this build reads {FORMAT_VERSION})"
+            ),
+            Self::UnknownArchitecture { found } => {
+                write!(f, "unknown architecture `{found}`, expected cnn or mlp")
+            }
+            Self::InvalidMetadata { key, value, reason } => {
+                write!(f, "metadata `{key}` = `{value}`: {reason}")
+            }
+            Self::MissingTensor { name } => write!(f, "tensor `{name}` is missing"),
+            Self::UnexpectedTensor { name } => {
+                write!(f, "tensor `{name}` does not belong to this architecture")
+            }
+            Self::WrongDtype { name, found } => {
+                write!(f, "tensor `{name}` has dtype {found}, expected F32")
+            }
+            Self::WrongShape {
+                name,
+                expected,
+                found,
+            } => write!(
+                f,
+                "tensor `{name}` has shape {found:?}, expected {expected:?}"
+            ),
+            Self::NonFinite { name, index, value } => {
+                write!(f, "tensor `{name}` element {index} is {value}")
+            }
+            Self::NonPositiveStd { feature, value } => {
+                write!(
+                    f,
+                    "`{NORMALIZER_STD}` element {feature} is {value}, expected > 0"
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for BlobError {}
+
+/// Why a blob could not be written.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SaveError {
+    Serialize { reason: String },
+    Io { path: PathBuf, message: String },
+}
+
+impl fmt::Display for SaveError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Serialize { reason } => write!(f, "cannot serialize blob: {reason}"),
+            Self::Io { path, message } => write!(f, "cannot write {}: {message}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for SaveError {}
+
+/// Tells a truncated file from one with trailing bytes, which safetensors
+/// reports alike, by reading the largest data offset its header declares.
+fn size_mismatch(bytes: &[u8]) -> BlobError {
+    let declared = || -> Option<u64> {
+        let header_len = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
+        let header = bytes.get(8..8 + usize::try_from(header_len).ok()?)?;
+        let header: HashMap<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
+        let data_end = header
+            .iter()
+            .filter(|(name, _)| name.as_str() != "__metadata__")
+            .filter_map(|(_, info)| info.get("data_offsets")?.get(1)?.as_u64())
+            .max()
+            .unwrap_or(0);
+        Some(8 + header_len + data_end)
+    };
+    match declared() {
+        Some(expected) if expected > bytes.len() as u64 => BlobError::Truncated {
+            expected,
+            found: bytes.len(),
+        },
+        Some(expected) => BlobError::TrailingBytes {
+            expected,
+            found: bytes.len(),
+        },
+        None => BlobError::Malformed {
+            reason: "header does not cover the file".into(),
+        },
+    }
+}
+
+fn map_safetensors_error(error: SafeTensorError, bytes: &[u8]) -> BlobError {
+    match error {
+        SafeTensorError::MetadataIncompleteBuffer => size_mismatch(bytes),
+        SafeTensorError::HeaderTooSmall => BlobError::Truncated {
+            expected: 8,
+            found: bytes.len(),
+        },
+        SafeTensorError::InvalidHeaderLength => {
+            let declared = u64::from_le_bytes(bytes[..8].try_into().unwrap_or([0; 8]));
+            BlobError::Truncated {
+                expected: declared.saturating_add(8),
+                found: bytes.len(),
+            }
+        }
+        other => BlobError::Malformed {
+            reason: other.to_string(),
+        },
+    }
+}
+
+fn invalid(key: &'static str, value: &str, reason: impl fmt::Display) -> BlobError {
+    BlobError::InvalidMetadata {
+        key,
+        value: value.to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+fn parse_list<T: std::str::FromStr>(key: &'static str, value: &str) -> Result<Vec<T>, BlobError> {
+    value
+        .split(',')
+        .map(|item| {
+            item.trim()
+                .parse()
+                .map_err(|_| invalid(key, value, format!("`{item}` is not a valid entry")))
+        })
+        .collect()
+}
+
+fn parse_gating(value: &str) -> Result<Vec<bool>, BlobError> {
+    value
+        .split(',')
+        .map(|item| match item.trim() {
+            "1" => Ok(true),
+            "0" => Ok(false),
+            other => Err(invalid(
+                KEY_GATING,
+                value,
+                format!("`{other}` is not 0 or 1"),
+            )),
+        })
+        .collect()
+}
+
+fn parse_architecture(metadata: &HashMap<String, String>) -> Result<Architecture, BlobError> {
+    let required = |key: &'static str| {
+        metadata
+            .get(key)
+            .ok_or(BlobError::MissingMetadataKey { key })
+    };
+    let kind = required(KEY_ARCH)?;
+    let channels_text = required(KEY_CHANNELS)?;
+    let channels: Vec<usize> = parse_list(KEY_CHANNELS, channels_text)?;
+    match kind.as_str() {
+        "cnn" => {
+            let gating = parse_gating(required(KEY_GATING)?)?;
+            CnnSpec::new(&channels, &gating)
+                .map(Architecture::Cnn)
+                .map_err(|e| invalid(KEY_CHANNELS, channels_text, e))
+        }
+        "mlp" => {
+            if let Some(gating) = metadata.get(KEY_GATING) {
+                return Err(invalid(KEY_GATING, gating, "an MLP has no gating"));
+            }
+            MlpSpec::new(&channels)
+                .map(Architecture::Mlp)
+                .map_err(|e| invalid(KEY_CHANNELS, channels_text, e))
+        }
+        other => Err(BlobError::UnknownArchitecture {
+            found: other.to_string(),
+        }),
+    }
+}
+
+struct Options {
+    action_filter_hz: Option<f64>,
+    obs_clip: Option<f32>,
+    provenance: Provenance,
+}
+
+fn parse_options(metadata: &HashMap<String, String>) -> Result<Options, BlobError> {
+    let action_filter_hz = match metadata.get(KEY_FILTER) {
+        None => None,
+        Some(text) => {
+            let hz: f64 = text
+                .parse()
+                .map_err(|_| invalid(KEY_FILTER, text, "not a number"))?;
+            crate::filter::ActionFilter::new(hz).map_err(|e| invalid(KEY_FILTER, text, e))?;
+            Some(hz)
+        }
+    };
+    let obs_clip = match metadata.get(KEY_CLIP) {
+        None => None,
+        Some(text) => {
+            let clip: f32 = text
+                .parse()
+                .map_err(|_| invalid(KEY_CLIP, text, "not a number"))?;
+            if !(clip.is_finite() && clip > 0.0) {
+                return Err(invalid(KEY_CLIP, text, "expected finite and > 0"));
+            }
+            Some(clip)
+        }
+    };
+    let training_step = metadata
+        .get(KEY_STEP)
+        .map(|text| {
+            text.parse::<u64>()
+                .map_err(|_| invalid(KEY_STEP, text, "not an unsigned integer"))
+        })
+        .transpose()?;
+    let parent = metadata
+        .get(KEY_PARENT)
+        .map(|text| {
+            ContentHash::from_hex(text)
+                .ok_or_else(|| invalid(KEY_PARENT, text, "not a 64-digit hex content hash"))
+        })
+        .transpose()?;
+    Ok(Options {
+        action_filter_hz,
+        obs_clip,
+        provenance: Provenance {
+            training_step,
+            parent,
+        },
+    })
+}
+
+/// Reads one tensor: exact dtype and shape, finite values.
+fn read_tensor(
+    tensors: &SafeTensors<'_>,
+    name: &str,
+    shape: &[usize],
+    out: &mut [f32],
+) -> Result<(), BlobError> {
+    let view = tensors
+        .tensor(name)
+        .map_err(|_| BlobError::MissingTensor { name: name.into() })?;
+    if view.dtype() != Dtype::F32 {
+        return Err(BlobError::WrongDtype {
+            name: name.into(),
+            found: view.dtype().to_string(),
+        });
+    }
+    if view.shape() != shape {
+        return Err(BlobError::WrongShape {
+            name: name.into(),
+            expected: shape.to_vec(),
+            found: view.shape().to_vec(),
+        });
+    }
+    for (index, (value, bytes)) in out.iter_mut().zip(view.data().chunks_exact(4)).enumerate() {
+        *value = f32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+        if !value.is_finite() {
+            return Err(BlobError::NonFinite {
+                name: name.into(),
+                index,
+                value: *value,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Parses and validates a blob held in memory (e.g. received over shared memory).
+pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
+    if bytes.len() > MAX_BLOB_BYTES {
+        return Err(BlobError::TooLarge {
+            size: bytes.len() as u64,
+            limit: MAX_BLOB_BYTES,
+        });
+    }
+    let (_, header) =
+        SafeTensors::read_metadata(bytes).map_err(|e| map_safetensors_error(e, bytes))?;
+    let tensors = SafeTensors::deserialize(bytes).map_err(|e| map_safetensors_error(e, bytes))?;
+    let empty = HashMap::new();
+    let metadata = header.metadata().as_ref().unwrap_or(&empty);
+
+    let mut keys: Vec<&String> = metadata.keys().collect();
+    keys.sort();
+    if let Some(key) = keys.iter().find(|key| !KNOWN_KEYS.contains(&key.as_str())) {
+        return Err(BlobError::UnknownMetadataKey {
+            key: key.to_string(),
+        });
+    }
+    let format = metadata
+        .get(KEY_FORMAT)
+        .ok_or(BlobError::MissingMetadataKey { key: KEY_FORMAT })?;
+    if format != FORMAT_NAME {
+        return Err(BlobError::UnknownFormat {
+            found: format.clone(),
+        });
+    }
+    let version = metadata
+        .get(KEY_VERSION)
+        .ok_or(BlobError::MissingMetadataKey { key: KEY_VERSION })?;
+    if version != FORMAT_VERSION {
+        return Err(BlobError::UnsupportedVersion {
+            found: version.clone(),
+        });
+    }
+    let architecture = parse_architecture(metadata)?;
+    let options = parse_options(metadata)?;
+
+    let layout = architecture.layout();
+    let mut weights = vec![0.0; architecture.num_params()];
+    for tensor in &layout {
+        read_tensor(
+            &tensors,
+            &tensor.name,
+            &tensor.shape,
+            &mut weights[tensor.offset..tensor.offset + tensor.len()],
+        )?;
+    }
+    let mut mean = [0.0; OBS_LEN];
+    read_tensor(&tensors, NORMALIZER_MEAN, &[OBS_LEN], &mut mean)?;
+    let mut std = [0.0; OBS_LEN];
+    read_tensor(&tensors, NORMALIZER_STD, &[OBS_LEN], &mut std)?;
+
+    let mut names = tensors.names();
+    names.sort();
+    if let Some(name) = names.iter().find(|name| {
+        **name != NORMALIZER_MEAN
+            && **name != NORMALIZER_STD
+            && !layout.iter().any(|t| t.name == **name)
+    }) {
+        return Err(BlobError::UnexpectedTensor {
+            name: name.to_string(),
+        });
+    }
+
+    let normalizer = Normalizer::new(mean, std, options.obs_clip).map_err(|e| match e {
+        NormalizerError::InvalidStd { feature, value } => {
+            BlobError::NonPositiveStd { feature, value }
+        }
+        other => BlobError::Malformed {
+            reason: other.to_string(),
+        },
+    })?;
+    let mut params =
+        PolicyParams::new(architecture, weights, normalizer).map_err(|e| BlobError::Malformed {
+            reason: e.to_string(),
+        })?;
+    params
+        .set_action_filter_hz(options.action_filter_hz)
+        .map_err(|e| BlobError::Malformed {
+            reason: e.to_string(),
+        })?;
+    params.set_provenance(options.provenance);
+    Ok(params)
+}
+
+/// Reads and parses a blob file, refusing one over MAX_BLOB_BYTES before reading it.
+pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
+    let path = path.as_ref();
+    let io_error = |e: std::io::Error| BlobError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let file = File::open(path).map_err(io_error)?;
+    let size = file.metadata().map_err(io_error)?.len();
+    if size > MAX_BLOB_BYTES as u64 {
+        return Err(BlobError::TooLarge {
+            size,
+            limit: MAX_BLOB_BYTES,
+        });
+    }
+    // The file may grow between the size check and the read: read one byte
+    // past the limit so parse_blob still refuses it.
+    let mut bytes = Vec::with_capacity(size as usize);
+    file.take(MAX_BLOB_BYTES as u64 + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io_error)?;
+    parse_blob(&bytes)
+}
+
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+impl PolicyParams {
+    /// Every tensor of the blob in canonical order: (name, shape, values).
+    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        let mut tensors: Vec<(String, Vec<usize>, &[f32])> = self
+            .architecture()
+            .layout()
+            .into_iter()
+            .map(|t| {
+                let values = &self.flat()[t.offset..t.offset + t.len()];
+                (t.name, t.shape, values)
+            })
+            .collect();
+        tensors.push((
+            NORMALIZER_MEAN.into(),
+            vec![OBS_LEN],
+            self.normalizer().mean(),
+        ));
+        tensors.push((
+            NORMALIZER_STD.into(),
+            vec![OBS_LEN],
+            self.normalizer().std(),
+        ));
+        tensors
+    }
+
+    pub fn content_hash(&self) -> ContentHash {
+        let mut hasher = Sha256::new();
+        for (name, shape, values) in self.tensors() {
+            hasher.update((name.len() as u64).to_le_bytes());
+            hasher.update(name.as_bytes());
+            hasher.update((shape.len() as u64).to_le_bytes());
+            for dim in shape {
+                hasher.update((dim as u64).to_le_bytes());
+            }
+            hasher.update(((values.len() * 4) as u64).to_le_bytes());
+            hasher.update(f32_bytes(values));
+        }
+        ContentHash(hasher.finalize().into())
+    }
+
+    /// `content_hash().as_u64()`: the blob's identifier in frames.
+    pub fn hash_u64(&self) -> u64 {
+        self.content_hash().as_u64()
+    }
+
+    /// The blob's metadata map as written.
+    pub fn metadata(&self) -> Vec<(&'static str, String)> {
+        let mut metadata = vec![
+            (KEY_FORMAT, FORMAT_NAME.to_string()),
+            (KEY_VERSION, FORMAT_VERSION.to_string()),
+            (KEY_ARCH, self.architecture().kind().to_string()),
+        ];
+        match self.architecture() {
+            Architecture::Cnn(spec) => {
+                metadata.push((KEY_CHANNELS, join(&spec.channels())));
+                metadata.push((KEY_GATING, join(&spec.gated().map(u8::from))));
+            }
+            Architecture::Mlp(spec) => metadata.push((KEY_CHANNELS, join(spec.hidden()))),
+        }
+        if let Some(hz) = self.action_filter_hz() {
+            metadata.push((KEY_FILTER, hz.to_string()));
+        }
+        if let Some(clip) = self.normalizer().clip() {
+            metadata.push((KEY_CLIP, clip.to_string()));
+        }
+        if let Some(step) = self.provenance().training_step {
+            metadata.push((KEY_STEP, step.to_string()));
+        }
+        if let Some(parent) = self.provenance().parent {
+            metadata.push((KEY_PARENT, parent.to_string()));
+        }
+        metadata
+    }
+
+    /// The blob as safetensors bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, SaveError> {
+        let tensors = self.tensors();
+        let data: Vec<Vec<u8>> = tensors.iter().map(|(_, _, v)| f32_bytes(v)).collect();
+        let views = tensors
+            .iter()
+            .zip(&data)
+            .map(|((name, shape, _), bytes)| {
+                TensorView::new(Dtype::F32, shape.clone(), bytes).map(|view| (name.clone(), view))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| SaveError::Serialize {
+                reason: e.to_string(),
+            })?;
+        let metadata = self
+            .metadata()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        safetensors::serialize(views, Some(metadata)).map_err(|e| SaveError::Serialize {
+            reason: e.to_string(),
+        })
+    }
+
+    /// Writes the blob next to `path` then renames it into place, so a reader
+    /// never sees a half-written file.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
+        let path = path.as_ref();
+        let bytes = self.to_bytes()?;
+        let io_error = |e: std::io::Error| SaveError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        let file_name = path.file_name().ok_or_else(|| SaveError::Io {
+            path: path.to_path_buf(),
+            message: "not a file path".into(),
+        })?;
+        let mut temporary_name = std::ffi::OsString::from(".");
+        temporary_name.push(file_name);
+        temporary_name.push(format!(".{}.tmp", std::process::id()));
+        let temporary = path.with_file_name(temporary_name);
+        std::fs::write(&temporary, bytes).map_err(io_error)?;
+        std::fs::rename(&temporary, path).map_err(|e| {
+            let _ = std::fs::remove_file(&temporary);
+            io_error(e)
+        })
+    }
+}

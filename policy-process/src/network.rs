@@ -1,0 +1,463 @@
+//! Inference engines: the network's layers, re-laid out for the hot path, and
+//! the per-layer column caches that make a step cost one new column per layer.
+//!
+//! Weights are stored transposed relative to PyTorch (input-major, output
+//! innermost) so that each input value is multiplied into every output with one
+//! contiguous, vectorizable loop. Every output's sum still runs in one fixed
+//! order (bias, then inputs in order), shared by the incremental and the
+//! full-window evaluation, which is why the two give bit-identical results.
+
+use crate::arch::{Architecture, DILATIONS, HISTORY_LEN, KERNEL_SIZE};
+use crate::robot::{JOINT_COUNT, OBS_LEN};
+
+/// How the CNN evaluates a step. Both give bit-identical actions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Evaluation {
+    /// Computes only the newest column of each layer from cached older columns.
+    #[default]
+    Incremental,
+    /// Recomputes every column over the whole 8-step window, as the PyTorch module does.
+    FullWindow,
+}
+
+/// Fixed number of equally wide columns, oldest first, in one buffer.
+#[derive(Clone, Debug)]
+struct ColumnHistory {
+    width: usize,
+    data: Vec<f32>,
+}
+
+impl ColumnHistory {
+    fn new(width: usize, columns: usize) -> Self {
+        Self {
+            width,
+            data: vec![0.0; width * columns],
+        }
+    }
+
+    /// Column `index`, counted from the oldest.
+    fn at(&self, index: usize) -> &[f32] {
+        &self.data[index * self.width..(index + 1) * self.width]
+    }
+
+    fn at_mut(&mut self, index: usize) -> &mut [f32] {
+        &mut self.data[index * self.width..(index + 1) * self.width]
+    }
+
+    /// Column `lag` steps before the newest.
+    fn newest_minus(&self, lag: usize) -> &[f32] {
+        self.at(self.data.len() / self.width - 1 - lag)
+    }
+
+    /// Drops the oldest column and returns the (stale) slot of the newest.
+    fn advance(&mut self) -> &mut [f32] {
+        let width = self.width;
+        self.data.copy_within(width.., 0);
+        let start = self.data.len() - width;
+        &mut self.data[start..]
+    }
+
+    /// Copies the newest column into every older one: at an episode's start
+    /// the history is the first observation repeated.
+    fn fill_with_newest(&mut self) {
+        let split = self.data.len() - self.width;
+        let (older, newest) = self.data.split_at_mut(split);
+        for column in older.chunks_exact_mut(self.width) {
+            column.copy_from_slice(newest);
+        }
+    }
+
+    fn as_slice(&self) -> &[f32] {
+        &self.data
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Adds `weights[row] * x` into `accumulators` for each input value, rows in input order.
+fn accumulate<'a>(
+    accumulators: &mut [f32],
+    weights: &[f32],
+    inputs: impl Iterator<Item = &'a f32>,
+) {
+    for (row, &x) in weights.chunks_exact(accumulators.len()).zip(inputs) {
+        for (accumulator, &w) in accumulators.iter_mut().zip(row) {
+            *accumulator += w * x;
+        }
+    }
+}
+
+/// One Conv1d of kernel 2 evaluated at one output position: it sees the input
+/// column `dilation` steps older (tap 0) and the current one (tap 1).
+#[derive(Clone, Debug)]
+struct ConvLayer {
+    in_channels: usize,
+    out_channels: usize,
+    gated: bool,
+    /// [tap][input channel][accumulator]; the accumulators are the filter
+    /// outputs followed, when gated, by the gate outputs.
+    weights: Vec<f32>,
+    bias: Vec<f32>,
+    accumulators: Vec<f32>,
+}
+
+impl ConvLayer {
+    fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
+        let accumulators = out_channels * if gated { 2 } else { 1 };
+        Self {
+            in_channels,
+            out_channels,
+            gated,
+            weights: vec![0.0; KERNEL_SIZE * in_channels * accumulators],
+            bias: vec![0.0; accumulators],
+            accumulators: vec![0.0; accumulators],
+        }
+    }
+
+    /// Reads `filter.weight [out, in, 2]`, `filter.bias`, then the gate pair,
+    /// from the front of `flat`; returns how many values it consumed.
+    fn load(&mut self, flat: &[f32]) -> usize {
+        let (cin, cout) = (self.in_channels, self.out_channels);
+        let stride = self.accumulators.len();
+        let weight_len = cout * cin * KERNEL_SIZE;
+        let mut cursor = 0;
+        let parts = if self.gated { 2 } else { 1 };
+        for part in 0..parts {
+            let torch_weight = &flat[cursor..cursor + weight_len];
+            cursor += weight_len;
+            for o in 0..cout {
+                for i in 0..cin {
+                    for tap in 0..KERNEL_SIZE {
+                        self.weights[(tap * cin + i) * stride + part * cout + o] =
+                            torch_weight[(o * cin + i) * KERNEL_SIZE + tap];
+                    }
+                }
+            }
+            self.bias[part * cout..(part + 1) * cout].copy_from_slice(&flat[cursor..cursor + cout]);
+            cursor += cout;
+        }
+        cursor
+    }
+
+    /// y = tanh(filter) * sigmoid(gate) when gated, else tanh(filter).
+    fn column(&mut self, older: &[f32], newer: &[f32], out: &mut [f32]) {
+        self.accumulators.copy_from_slice(&self.bias);
+        accumulate(
+            &mut self.accumulators,
+            &self.weights,
+            older.iter().chain(newer),
+        );
+        let (filter, gate) = self.accumulators.split_at(self.out_channels);
+        if self.gated {
+            for ((y, &f), &g) in out.iter_mut().zip(filter).zip(gate) {
+                *y = f.tanh() * sigmoid(g);
+            }
+        } else {
+            for (y, &f) in out.iter_mut().zip(filter) {
+                *y = f.tanh();
+            }
+        }
+    }
+}
+
+/// nn.Linear followed by tanh.
+#[derive(Clone, Debug)]
+struct DenseLayer {
+    in_features: usize,
+    out_features: usize,
+    /// [input][output].
+    weights: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl DenseLayer {
+    fn new(in_features: usize, out_features: usize) -> Self {
+        Self {
+            in_features,
+            out_features,
+            weights: vec![0.0; in_features * out_features],
+            bias: vec![0.0; out_features],
+        }
+    }
+
+    /// Reads `weight [out, in]` then `bias` from the front of `flat`.
+    fn load(&mut self, flat: &[f32]) -> usize {
+        let (inputs, outputs) = (self.in_features, self.out_features);
+        for o in 0..outputs {
+            for i in 0..inputs {
+                self.weights[i * outputs + o] = flat[o * inputs + i];
+            }
+        }
+        let weight_len = inputs * outputs;
+        self.bias
+            .copy_from_slice(&flat[weight_len..weight_len + outputs]);
+        weight_len + outputs
+    }
+
+    fn forward(&self, input: &[f32], out: &mut [f32]) {
+        out.copy_from_slice(&self.bias);
+        accumulate(out, &self.weights, input.iter());
+        for y in out.iter_mut() {
+            *y = y.tanh();
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct CnnNet {
+    layers: [ConvLayer; 3],
+    head: Option<DenseLayer>,
+    evaluation: Evaluation,
+    /// Incremental evaluation: layer i's input keeps its last dilation_i + 1
+    /// columns, exactly what the newest output column needs.
+    recent_inputs: ColumnHistory,
+    recent_layer1: ColumnHistory,
+    recent_layer2: ColumnHistory,
+    /// Full-window evaluation: the whole window and every column of layers 1, 2.
+    window: ColumnHistory,
+    layer1: ColumnHistory,
+    layer2: ColumnHistory,
+    /// Layer 3's single output column.
+    features: Vec<f32>,
+}
+
+impl CnnNet {
+    fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
+        match self.evaluation {
+            Evaluation::Incremental => self.step_incremental(x, first),
+            Evaluation::FullWindow => self.step_full(x, first),
+        }
+        let mut actions = [0.0; JOINT_COUNT];
+        match &self.head {
+            Some(head) => head.forward(&self.features, &mut actions),
+            None => actions.copy_from_slice(&self.features),
+        }
+        actions
+    }
+
+    fn step_incremental(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        self.recent_inputs.advance().copy_from_slice(x);
+        if first {
+            self.recent_inputs.fill_with_newest();
+        }
+        self.layers[0].column(
+            self.recent_inputs.newest_minus(DILATIONS[0]),
+            self.recent_inputs.newest_minus(0),
+            self.recent_layer1.advance(),
+        );
+        if first {
+            self.recent_layer1.fill_with_newest();
+        }
+        self.layers[1].column(
+            self.recent_layer1.newest_minus(DILATIONS[1]),
+            self.recent_layer1.newest_minus(0),
+            self.recent_layer2.advance(),
+        );
+        if first {
+            self.recent_layer2.fill_with_newest();
+        }
+        self.layers[2].column(
+            self.recent_layer2.newest_minus(DILATIONS[2]),
+            self.recent_layer2.newest_minus(0),
+            &mut self.features,
+        );
+    }
+
+    fn step_full(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        self.window.advance().copy_from_slice(x);
+        if first {
+            self.window.fill_with_newest();
+        }
+        for t in 0..HISTORY_LEN - DILATIONS[0] {
+            self.layers[0].column(
+                self.window.at(t),
+                self.window.at(t + DILATIONS[0]),
+                self.layer1.at_mut(t),
+            );
+        }
+        for t in 0..HISTORY_LEN - DILATIONS[0] - DILATIONS[1] {
+            self.layers[1].column(
+                self.layer1.at(t),
+                self.layer1.at(t + DILATIONS[1]),
+                self.layer2.at_mut(t),
+            );
+        }
+        self.layers[2].column(
+            self.layer2.at(0),
+            self.layer2.at(DILATIONS[2]),
+            &mut self.features,
+        );
+    }
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct MlpNet {
+    layers: Vec<DenseLayer>,
+    window: ColumnHistory,
+    activations: Vec<Vec<f32>>,
+}
+
+impl MlpNet {
+    fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
+        self.window.advance().copy_from_slice(x);
+        if first {
+            self.window.fill_with_newest();
+        }
+        // Oldest observation first, features within each: PyTorch's flatten of [T, 11].
+        let mut input: &[f32] = self.window.as_slice();
+        for (layer, out) in self.layers.iter().zip(self.activations.iter_mut()) {
+            layer.forward(input, out);
+            input = out;
+        }
+        let mut actions = [0.0; JOINT_COUNT];
+        actions.copy_from_slice(input);
+        actions
+    }
+}
+
+/// A network ready to act: weights in hot-path layout plus every buffer a step needs.
+#[derive(Clone, Debug)]
+pub(crate) enum Network {
+    Cnn(Box<CnnNet>),
+    Mlp(MlpNet),
+}
+
+impl Network {
+    /// Zero weights; `load` fills them.
+    pub(crate) fn new(architecture: &Architecture, evaluation: Evaluation) -> Self {
+        match architecture {
+            Architecture::Cnn(spec) => {
+                let channels = spec.channels();
+                let in_channels = spec.in_channels();
+                let gated = spec.gated();
+                let layer1_columns = HISTORY_LEN - DILATIONS[0];
+                Network::Cnn(Box::new(CnnNet {
+                    layers: std::array::from_fn(|l| {
+                        ConvLayer::new(in_channels[l], channels[l], gated[l])
+                    }),
+                    head: spec
+                        .has_head()
+                        .then(|| DenseLayer::new(channels[2], JOINT_COUNT)),
+                    evaluation,
+                    recent_inputs: ColumnHistory::new(OBS_LEN, DILATIONS[0] + 1),
+                    recent_layer1: ColumnHistory::new(channels[0], DILATIONS[1] + 1),
+                    recent_layer2: ColumnHistory::new(channels[1], DILATIONS[2] + 1),
+                    window: ColumnHistory::new(OBS_LEN, HISTORY_LEN),
+                    layer1: ColumnHistory::new(channels[0], layer1_columns),
+                    layer2: ColumnHistory::new(channels[1], layer1_columns - DILATIONS[1]),
+                    features: vec![0.0; channels[2]],
+                }))
+            }
+            Architecture::Mlp(spec) => {
+                let sizes = spec.layer_sizes();
+                Network::Mlp(MlpNet {
+                    layers: sizes
+                        .iter()
+                        .map(|&(inputs, outputs)| DenseLayer::new(inputs, outputs))
+                        .collect(),
+                    window: ColumnHistory::new(OBS_LEN, HISTORY_LEN),
+                    activations: sizes
+                        .iter()
+                        .map(|&(_, outputs)| vec![0.0; outputs])
+                        .collect(),
+                })
+            }
+        }
+    }
+
+    /// Copies a flat vector in the architecture's layout (its length already checked).
+    pub(crate) fn load(&mut self, flat: &[f32]) {
+        let mut cursor = 0;
+        match self {
+            Network::Cnn(net) => {
+                for layer in &mut net.layers {
+                    cursor += layer.load(&flat[cursor..]);
+                }
+                if let Some(head) = &mut net.head {
+                    cursor += head.load(&flat[cursor..]);
+                }
+            }
+            Network::Mlp(net) => {
+                for layer in &mut net.layers {
+                    cursor += layer.load(&flat[cursor..]);
+                }
+            }
+        }
+        debug_assert_eq!(cursor, flat.len());
+    }
+
+    /// One control step on a normalized observation; `first` starts an episode.
+    pub(crate) fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
+        match self {
+            Network::Cnn(net) => net.step(x, first),
+            Network::Mlp(net) => net.step(x, first),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ungated_column_is_tanh_of_the_cross_correlation() {
+        // Two inputs, one output: weight [out=1, in=2, k=2] = [[0.5, -0.25], [1.0, 2.0]], bias 0.1.
+        let mut layer = ConvLayer::new(2, 1, false);
+        assert_eq!(layer.load(&[0.5, -0.25, 1.0, 2.0, 0.1]), 5);
+        let mut out = [0.0];
+        // Tap 0 sees the older column, tap 1 the newer:
+        // 0.1 + 0.5*2 + 1.0*(-1) + (-0.25)*4 + 2.0*0.5 = 0.1
+        layer.column(&[2.0, -1.0], &[4.0, 0.5], &mut out);
+        assert!((out[0] - 0.1f32.tanh()).abs() < 1e-6, "{}", out[0]);
+    }
+
+    #[test]
+    fn gated_column_multiplies_tanh_by_sigmoid() {
+        // One input, two outputs; filter weights [[1, 0], [0, 1]] bias [0, 0.5],
+        // gate weights [[0, 1], [-1, 0]] bias [0.25, 0].
+        let mut layer = ConvLayer::new(1, 2, true);
+        let flat = [1.0, 0.0, 0.0, 1.0, 0.0, 0.5, 0.0, 1.0, -1.0, 0.0, 0.25, 0.0];
+        assert_eq!(layer.load(&flat), 12);
+        let mut out = [0.0; 2];
+        layer.column(&[0.3], &[-0.7], &mut out);
+        // filter: [0.3, 0.5 - 0.7] ; gate: [0.25 - 0.7, -0.3]
+        let expected_0 = 0.3f32.tanh() * (1.0 / (1.0 + (0.45f32).exp()));
+        let expected_1 = (-0.2f32).tanh() * (1.0 / (1.0 + (0.3f32).exp()));
+        assert!(
+            (out[0] - expected_0).abs() < 1e-7,
+            "{} vs {expected_0}",
+            out[0]
+        );
+        assert!(
+            (out[1] - expected_1).abs() < 1e-7,
+            "{} vs {expected_1}",
+            out[1]
+        );
+    }
+
+    #[test]
+    fn dense_layer_is_tanh_of_affine_map() {
+        // weight [out=2, in=3] = [[1, 2, 3], [-1, 0, 0.5]], bias [0.5, -0.5]
+        let mut layer = DenseLayer::new(3, 2);
+        assert_eq!(layer.load(&[1.0, 2.0, 3.0, -1.0, 0.0, 0.5, 0.5, -0.5]), 8);
+        let mut out = [0.0; 2];
+        layer.forward(&[0.1, -0.2, 0.3], &mut out);
+        // 0.5 + 0.1 - 0.4 + 0.9 = 1.1 ; -0.5 - 0.1 + 0.15 = -0.45
+        assert!((out[0] - 1.1f32.tanh()).abs() < 1e-7);
+        assert!((out[1] - (-0.45f32).tanh()).abs() < 1e-7);
+    }
+
+    #[test]
+    fn column_history_fills_and_shifts() {
+        let mut history = ColumnHistory::new(2, 3);
+        history.advance().copy_from_slice(&[1.0, 2.0]);
+        history.fill_with_newest();
+        assert_eq!(history.as_slice(), [1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
+        history.advance().copy_from_slice(&[3.0, 4.0]);
+        assert_eq!(history.newest_minus(0), [3.0, 4.0]);
+        assert_eq!(history.newest_minus(2), [1.0, 2.0]);
+        assert_eq!(history.at(1), [1.0, 2.0]);
+    }
+}

@@ -1,0 +1,361 @@
+//! Observation normalization: running statistics gathered by workers, merged,
+//! then frozen into a `Normalizer` that the policy applies while acting.
+
+use std::fmt;
+
+use crate::robot::OBS_LEN;
+
+/// Frozen per-feature normalization x' = (x - mean) / std, then optionally
+/// clipped to [-clip, clip]. `std` already includes its floor, so it is > 0.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Normalizer {
+    mean: [f32; OBS_LEN],
+    std: [f32; OBS_LEN],
+    clip: Option<f32>,
+}
+
+/// Why a normalizer cannot be built.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NormalizerError {
+    NonFiniteMean {
+        feature: usize,
+        value: f32,
+    },
+    /// std must be finite and strictly positive.
+    InvalidStd {
+        feature: usize,
+        value: f32,
+    },
+    /// The clip must be finite and strictly positive.
+    InvalidClip {
+        value: f32,
+    },
+    /// The std floor must be finite and strictly positive.
+    InvalidStdFloor {
+        value: f32,
+    },
+    /// Statistics of zero observations describe nothing.
+    NoSamples,
+}
+
+impl fmt::Display for NormalizerError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NonFiniteMean { feature, value } => {
+                write!(f, "normalizer mean of feature {feature} is {value}")
+            }
+            Self::InvalidStd { feature, value } => write!(
+                f,
+                "normalizer std of feature {feature} is {value}, expected finite and > 0"
+            ),
+            Self::InvalidClip { value } => {
+                write!(f, "observation clip is {value}, expected finite and > 0")
+            }
+            Self::InvalidStdFloor { value } => {
+                write!(f, "std floor is {value}, expected finite and > 0")
+            }
+            Self::NoSamples => write!(f, "observation statistics hold no samples"),
+        }
+    }
+}
+
+impl std::error::Error for NormalizerError {}
+
+impl Normalizer {
+    pub fn new(
+        mean: [f32; OBS_LEN],
+        std: [f32; OBS_LEN],
+        clip: Option<f32>,
+    ) -> Result<Self, NormalizerError> {
+        for (feature, &value) in mean.iter().enumerate() {
+            if !value.is_finite() {
+                return Err(NormalizerError::NonFiniteMean { feature, value });
+            }
+        }
+        for (feature, &value) in std.iter().enumerate() {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(NormalizerError::InvalidStd { feature, value });
+            }
+        }
+        if let Some(value) = clip
+            && !(value.is_finite() && value > 0.0)
+        {
+            return Err(NormalizerError::InvalidClip { value });
+        }
+        Ok(Self { mean, std, clip })
+    }
+
+    /// Mean 0, std 1, no clip: observations pass through unchanged.
+    pub fn identity() -> Self {
+        Self {
+            mean: [0.0; OBS_LEN],
+            std: [1.0; OBS_LEN],
+            clip: None,
+        }
+    }
+
+    pub fn mean(&self) -> &[f32; OBS_LEN] {
+        &self.mean
+    }
+
+    pub fn std(&self) -> &[f32; OBS_LEN] {
+        &self.std
+    }
+
+    pub fn clip(&self) -> Option<f32> {
+        self.clip
+    }
+
+    /// Same statistics, another clip.
+    pub fn with_clip(self, clip: Option<f32>) -> Result<Self, NormalizerError> {
+        Self::new(self.mean, self.std, clip)
+    }
+
+    /// Division (not multiplication by a reciprocal) so the result is the one
+    /// PyTorch's `(x - mean) / std` gives.
+    pub fn apply(&self, observation: &[f32; OBS_LEN]) -> [f32; OBS_LEN] {
+        std::array::from_fn(|i| {
+            let scaled = (observation[i] - self.mean[i]) / self.std[i];
+            match self.clip {
+                Some(clip) => scaled.clamp(-clip, clip),
+                None => scaled,
+            }
+        })
+    }
+}
+
+/// Running per-feature mean and variance (Welford), in f64 so that millions of
+/// samples do not lose precision. Workers each keep one and the trainer merges them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObsStats {
+    count: u64,
+    mean: [f64; OBS_LEN],
+    /// Sum of squared deviations from the mean.
+    m2: [f64; OBS_LEN],
+}
+
+/// Why an observation was not added to the statistics.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ObsStatsError {
+    NonFiniteObservation { feature: usize, value: f32 },
+}
+
+impl fmt::Display for ObsStatsError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NonFiniteObservation { feature, value } => {
+                write!(f, "observation feature {feature} is {value}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for ObsStatsError {}
+
+impl Default for ObsStats {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ObsStats {
+    pub fn new() -> Self {
+        Self {
+            count: 0,
+            mean: [0.0; OBS_LEN],
+            m2: [0.0; OBS_LEN],
+        }
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    pub fn mean(&self) -> &[f64; OBS_LEN] {
+        &self.mean
+    }
+
+    /// Sample variance (divides by n - 1); 0 with fewer than two samples.
+    pub fn variance(&self) -> [f64; OBS_LEN] {
+        if self.count < 2 {
+            return [0.0; OBS_LEN];
+        }
+        let denominator = (self.count - 1) as f64;
+        self.m2.map(|m2| m2 / denominator)
+    }
+
+    /// Adds one observation; a non-finite one is refused so it cannot poison the statistics.
+    pub fn push(&mut self, observation: &[f32; OBS_LEN]) -> Result<(), ObsStatsError> {
+        if let Some(feature) = observation.iter().position(|v| !v.is_finite()) {
+            return Err(ObsStatsError::NonFiniteObservation {
+                feature,
+                value: observation[feature],
+            });
+        }
+        self.count += 1;
+        let count = self.count as f64;
+        for (i, &value) in observation.iter().enumerate() {
+            let value = f64::from(value);
+            let delta = value - self.mean[i];
+            self.mean[i] += delta / count;
+            self.m2[i] += delta * (value - self.mean[i]);
+        }
+        Ok(())
+    }
+
+    /// Combines two workers' statistics (Chan et al.'s parallel variance):
+    /// the result equals one pass over both sample sets, up to rounding.
+    pub fn merge(&mut self, other: &ObsStats) {
+        if other.count == 0 {
+            return;
+        }
+        if self.count == 0 {
+            *self = *other;
+            return;
+        }
+        let (na, nb) = (self.count as f64, other.count as f64);
+        let total = na + nb;
+        for i in 0..OBS_LEN {
+            let delta = other.mean[i] - self.mean[i];
+            self.mean[i] += delta * nb / total;
+            self.m2[i] += other.m2[i] + delta * delta * na * nb / total;
+        }
+        self.count += other.count;
+    }
+
+    /// Freezes the statistics: std = max(sqrt(variance), std_floor) per feature.
+    pub fn to_normalizer(
+        &self,
+        std_floor: f32,
+        clip: Option<f32>,
+    ) -> Result<Normalizer, NormalizerError> {
+        if !(std_floor.is_finite() && std_floor > 0.0) {
+            return Err(NormalizerError::InvalidStdFloor { value: std_floor });
+        }
+        if self.count == 0 {
+            return Err(NormalizerError::NoSamples);
+        }
+        let variance = self.variance();
+        let std = std::array::from_fn(|i| (variance[i].sqrt() as f32).max(std_floor));
+        Normalizer::new(self.mean.map(|m| m as f32), std, clip)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_observations(seed: u64, count: usize) -> Vec<[f32; OBS_LEN]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..count)
+            .map(|_| {
+                std::array::from_fn(|i| rng.random_range(-1.0f32..1.0) * (i as f32 + 1.0) + 3.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn welford_matches_the_two_pass_formula() {
+        let samples = random_observations(1, 500);
+        let mut stats = ObsStats::new();
+        for sample in &samples {
+            stats.push(sample).unwrap();
+        }
+        for i in 0..OBS_LEN {
+            let n = samples.len() as f64;
+            let mean = samples.iter().map(|s| f64::from(s[i])).sum::<f64>() / n;
+            let var = samples
+                .iter()
+                .map(|s| (f64::from(s[i]) - mean).powi(2))
+                .sum::<f64>()
+                / (n - 1.0);
+            assert!((stats.mean()[i] - mean).abs() < 1e-12);
+            assert!((stats.variance()[i] - var).abs() < 1e-12 * var.max(1.0));
+        }
+    }
+
+    #[test]
+    fn merging_workers_equals_a_single_pass() {
+        let samples = random_observations(2, 1000);
+        let mut single = ObsStats::new();
+        for sample in &samples {
+            single.push(sample).unwrap();
+        }
+        // Three workers of unequal sizes, one of them empty.
+        let mut merged = ObsStats::new();
+        for chunk in [&samples[..123], &samples[123..123], &samples[123..]] {
+            let mut worker = ObsStats::new();
+            for sample in chunk {
+                worker.push(sample).unwrap();
+            }
+            merged.merge(&worker);
+        }
+        assert_eq!(merged.count(), single.count());
+        for i in 0..OBS_LEN {
+            assert!((merged.mean()[i] - single.mean()[i]).abs() < 1e-12);
+            let var = single.variance()[i];
+            assert!((merged.variance()[i] - var).abs() < 1e-12 * var.max(1.0));
+        }
+    }
+
+    #[test]
+    fn frozen_normalizer_applies_the_floor_and_clip() {
+        let mut stats = ObsStats::new();
+        let mut a = [5.0; OBS_LEN];
+        let mut b = [5.0; OBS_LEN];
+        a[0] = 1.0;
+        b[0] = 3.0;
+        stats.push(&a).unwrap();
+        stats.push(&b).unwrap();
+        let normalizer = stats.to_normalizer(0.01, Some(4.0)).unwrap();
+        // Feature 0: mean 2, sample std sqrt(2); the constant features get the floor.
+        assert_eq!(normalizer.mean()[0], 2.0);
+        assert_eq!(normalizer.std()[0], 2f64.sqrt() as f32);
+        assert_eq!(normalizer.std()[1], 0.01);
+        let mut observation = [5.0; OBS_LEN];
+        observation[0] = 2.0 + 2f64.sqrt() as f32;
+        observation[1] = 5.02;
+        observation[2] = 4.0;
+        let normalized = normalizer.apply(&observation);
+        assert!((normalized[0] - 1.0).abs() < 1e-6);
+        assert!((normalized[1] - 2.0).abs() < 1e-3);
+        // (4 - 5) / 0.01 = -100, clipped.
+        assert_eq!(normalized[2], -4.0);
+    }
+
+    #[test]
+    fn bad_statistics_are_typed_errors() {
+        let mut stats = ObsStats::new();
+        assert_eq!(
+            stats.to_normalizer(0.01, None),
+            Err(NormalizerError::NoSamples)
+        );
+        let mut bad = [0.0; OBS_LEN];
+        bad[9] = f32::NAN;
+        assert!(matches!(
+            stats.push(&bad),
+            Err(ObsStatsError::NonFiniteObservation { feature: 9, .. })
+        ));
+        assert_eq!(stats.count(), 0);
+        stats.push(&[0.0; OBS_LEN]).unwrap();
+        assert_eq!(
+            stats.to_normalizer(0.0, None),
+            Err(NormalizerError::InvalidStdFloor { value: 0.0 })
+        );
+        assert_eq!(
+            stats.to_normalizer(0.1, Some(-1.0)),
+            Err(NormalizerError::InvalidClip { value: -1.0 })
+        );
+        let mut std = [1.0; OBS_LEN];
+        std[4] = 0.0;
+        assert_eq!(
+            Normalizer::new([0.0; OBS_LEN], std, None),
+            Err(NormalizerError::InvalidStd {
+                feature: 4,
+                value: 0.0
+            })
+        );
+    }
+}
