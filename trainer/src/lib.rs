@@ -3,6 +3,7 @@
 //! The data flows world -> episode record -> rewards -> returns -> ES update -> policy
 //! parameters; modules follow that order.
 
+pub mod config;
 pub mod es;
 pub mod obs_stats;
 pub mod rewards;

@@ -1,0 +1,571 @@
+//! Experiment files: TOML with every table closed to unknown fields, then value checks.
+//! Every refusal names the file and the field, on one line.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::es::{EsConfig, OptimizerConfig};
+use crate::rewards::{RewardThresholds, RewardWeights};
+
+/// One experiment: policy architecture, ES settings, simulator disturbances, reward
+/// thresholds and the curriculum.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Experiment {
+    pub name: String,
+    /// The run seed every random stream derives from.
+    pub seed: u64,
+    pub policy: PolicyConfig,
+    pub es: EsConfig,
+    pub training: TrainingConfig,
+    /// Passed to the simulator's `SimConfig` (disturbances, noise, delays); absent = defaults.
+    #[serde(default)]
+    pub simulator: toml::Table,
+    #[serde(default)]
+    pub rewards: RewardThresholds,
+    pub stages: Vec<Stage>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ArchitectureConfig {
+    /// Gated dilated CNN: 3 layers' channels and gating flags.
+    Cnn {
+        channels: Vec<usize>,
+        gated: Vec<bool>,
+    },
+    /// MLP over the flattened 8-step window.
+    Mlp { hidden: Vec<usize> },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    pub architecture: ArchitectureConfig,
+    /// Standard deviation of the initial weights relative to 1/sqrt(fan-in) (0 = all zero).
+    pub init_scale: f64,
+    /// Clip of normalized observations (absent = no clip).
+    #[serde(default)]
+    pub observation_clip: Option<f32>,
+    /// Butterworth low-pass cutoff on the actions in Hz (absent = no filter).
+    #[serde(default)]
+    pub action_filter_hz: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingConfig {
+    /// Total updates of the run over all stages.
+    pub updates: u64,
+    /// Worker threads (0 = one per core).
+    #[serde(default)]
+    pub threads: usize,
+    /// Write a checkpoint every this many updates.
+    pub checkpoint_every: u64,
+    /// Evaluate the unperturbed policy every this many updates (best policy, stage ends).
+    pub check_every: u64,
+    /// Episodes of that periodic check.
+    pub check_episodes: u32,
+}
+
+/// Which throws a stage trains on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BallSpec {
+    /// x1 in [-0.2, 0.7].
+    Forehand,
+    /// x1 in [-0.7, 0.7].
+    Full,
+    /// x1 in [-b, -a] U [a, b].
+    Range(f64, f64),
+}
+
+impl std::str::FromStr for BallSpec {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "forehand" => Ok(BallSpec::Forehand),
+            "full" => Ok(BallSpec::Full),
+            _ => {
+                let bad =
+                    || format!("expected forehand, full or range:A,B with 0 <= A < B, got {s:?}");
+                let bounds = s.strip_prefix("range:").ok_or_else(bad)?;
+                let (a, b) = bounds.split_once(',').ok_or_else(bad)?;
+                let a: f64 = a.trim().parse().map_err(|_| bad())?;
+                let b: f64 = b.trim().parse().map_err(|_| bad())?;
+                if !(a >= 0.0 && a < b && b.is_finite()) {
+                    return Err(bad());
+                }
+                Ok(BallSpec::Range(a, b))
+            }
+        }
+    }
+}
+
+impl fmt::Display for BallSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            BallSpec::Forehand => write!(f, "forehand"),
+            BallSpec::Full => write!(f, "full"),
+            BallSpec::Range(a, b) => write!(f, "range:{a},{b}"),
+        }
+    }
+}
+
+/// When a curriculum stage ends (whichever comes first); the last stage runs to the end.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EndCondition {
+    /// After this many updates in the stage.
+    #[serde(default)]
+    pub updates: Option<u64>,
+    /// As soon as a periodic check of the unperturbed policy reaches this success rate.
+    #[serde(default)]
+    pub success_at_least: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage {
+    pub name: String,
+    /// forehand | full | range:A,B
+    pub ball: String,
+    #[serde(default)]
+    pub end: EndCondition,
+    pub rewards: RewardWeights,
+}
+
+impl Stage {
+    pub fn ball_spec(&self) -> BallSpec {
+        self.ball
+            .parse()
+            .expect("validated when the experiment was loaded")
+    }
+}
+
+/// Why an experiment file was refused.
+#[derive(Debug)]
+pub enum ExperimentError {
+    Read {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    Parse {
+        path: PathBuf,
+        location: String,
+        message: String,
+    },
+    Invalid {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
+}
+
+impl fmt::Display for ExperimentError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ExperimentError::Read { path, error } => {
+                write!(f, "{}: cannot read: {error}", path.display())
+            }
+            ExperimentError::Parse {
+                path,
+                location,
+                message,
+            } => write!(f, "{}: {location}: {message}", path.display()),
+            ExperimentError::Invalid {
+                path,
+                field,
+                message,
+            } => write!(f, "{}: {field}: {message}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for ExperimentError {}
+
+/// Where a TOML error is: its line and the table it sits in, so the message names the field.
+fn locate(source: &str, offset: usize) -> String {
+    let before = &source[..offset.min(source.len())];
+    let line = before.matches('\n').count() + 1;
+    let table = before
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('['))
+        .map(|l| format!(" in {l}"))
+        .unwrap_or_default();
+    let line_start = before.rfind('\n').map_or(0, |i| i + 1);
+    let key = source[line_start..]
+        .lines()
+        .next()
+        .and_then(|l| l.split_once('=').map(|(k, _)| k))
+        .map(str::trim)
+        .filter(|k| !k.is_empty() && !k.starts_with('['))
+        .map(|k| format!(" at `{k}`"))
+        .unwrap_or_default();
+    format!("line {line}{table}{key}")
+}
+
+impl Experiment {
+    pub fn load(path: &Path) -> Result<Experiment, ExperimentError> {
+        let source = std::fs::read_to_string(path).map_err(|error| ExperimentError::Read {
+            path: path.to_owned(),
+            error,
+        })?;
+        Experiment::parse(&source, path)
+    }
+
+    pub fn parse(source: &str, path: &Path) -> Result<Experiment, ExperimentError> {
+        let experiment: Experiment =
+            toml::from_str(source).map_err(|e: toml::de::Error| ExperimentError::Parse {
+                path: path.to_owned(),
+                location: e
+                    .span()
+                    .map(|s| locate(source, s.start))
+                    .unwrap_or_else(|| "top level".into()),
+                message: e.message().trim().replace('\n', " "),
+            })?;
+        experiment
+            .validate()
+            .map_err(|(field, message)| ExperimentError::Invalid {
+                path: path.to_owned(),
+                field,
+                message,
+            })?;
+        Ok(experiment)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("an experiment always serializes")
+    }
+
+    /// Value checks that the types cannot express, as (field path, message).
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let fail = |field: &str, message: String| Err((field.to_string(), message));
+        let es = &self.es;
+        if es.directions == 0 {
+            return fail("es.directions", "must be >= 1, got 0".into());
+        }
+        if !(es.sigma > 0.0 && es.sigma.is_finite()) {
+            return fail("es.sigma", format!("must be > 0, got {}", es.sigma));
+        }
+        if es.repeats == 0 {
+            return fail("es.repeats", "must be >= 1, got 0".into());
+        }
+        if es.top_directions == 0 || es.top_directions > es.directions {
+            return fail(
+                "es.top_directions",
+                format!(
+                    "must be in 1..=es.directions ({}), got {}",
+                    es.directions, es.top_directions
+                ),
+            );
+        }
+        if !(es.weight_decay >= 0.0 && es.weight_decay.is_finite()) {
+            return fail(
+                "es.weight_decay",
+                format!("must be >= 0, got {}", es.weight_decay),
+            );
+        }
+        let lr = es.optimizer.learning_rate();
+        if !(lr > 0.0 && lr.is_finite()) {
+            return fail(
+                "es.optimizer.learning_rate",
+                format!("must be > 0, got {lr}"),
+            );
+        }
+        if let OptimizerConfig::Adam {
+            beta1,
+            beta2,
+            epsilon,
+            ..
+        } = es.optimizer
+        {
+            for (name, beta) in [("beta1", beta1), ("beta2", beta2)] {
+                if !(0.0..1.0).contains(&beta) {
+                    return fail(
+                        &format!("es.optimizer.{name}"),
+                        format!("must be in [0, 1), got {beta}"),
+                    );
+                }
+            }
+            if !(epsilon > 0.0) {
+                return fail(
+                    "es.optimizer.epsilon",
+                    format!("must be > 0, got {epsilon}"),
+                );
+            }
+        }
+
+        let p = &self.policy;
+        if !(p.init_scale >= 0.0 && p.init_scale.is_finite()) {
+            return fail(
+                "policy.init_scale",
+                format!("must be >= 0, got {}", p.init_scale),
+            );
+        }
+        if let Some(clip) = p.observation_clip
+            && !(clip > 0.0 && clip.is_finite())
+        {
+            return fail(
+                "policy.observation_clip",
+                format!("must be > 0, got {clip}"),
+            );
+        }
+        if let Some(hz) = p.action_filter_hz
+            && !(hz > 0.0 && hz < 50.0)
+        {
+            return fail(
+                "policy.action_filter_hz",
+                format!("must be in (0, 50) Hz (below Nyquist at 100 Hz), got {hz}"),
+            );
+        }
+
+        let t = &self.training;
+        if t.updates == 0 {
+            return fail("training.updates", "must be >= 1, got 0".into());
+        }
+        if t.checkpoint_every == 0 {
+            return fail("training.checkpoint_every", "must be >= 1, got 0".into());
+        }
+        if t.check_every == 0 {
+            return fail("training.check_every", "must be >= 1, got 0".into());
+        }
+        if t.check_episodes == 0 {
+            return fail("training.check_episodes", "must be >= 1, got 0".into());
+        }
+
+        let r = &self.rewards;
+        for (name, value) in [
+            ("base_rotation_limit", r.base_rotation_limit),
+            ("paddle_table_min_distance", r.paddle_table_min_distance),
+            ("joint_limit_margin", r.joint_limit_margin),
+            ("velocity_fraction", r.velocity_fraction),
+            ("acceleration_fraction", r.acceleration_fraction),
+            ("jerk_per_acceleration", r.jerk_per_acceleration),
+            ("pose_centre_width", r.pose_centre_width),
+        ] {
+            if !(value > 0.0 && value.is_finite()) {
+                return fail(
+                    &format!("rewards.{name}"),
+                    format!("must be > 0, got {value}"),
+                );
+            }
+        }
+        if r.joint_limit_margin >= 0.5 {
+            return fail(
+                "rewards.joint_limit_margin",
+                format!("must be < 0.5 of the range, got {}", r.joint_limit_margin),
+            );
+        }
+        // CPT tells the halves apart by the signs of J1 and J4 in the two reference poses.
+        for (name, index) in [("J1", 0), ("J4", 3)] {
+            if r.forehand_pose[index] * r.backhand_pose[index] >= 0.0 {
+                return fail(
+                    "rewards.backhand_pose",
+                    format!(
+                        "{name} must have the opposite sign of rewards.forehand_pose's (nonzero) {name}"
+                    ),
+                );
+            }
+        }
+        for (name, pose) in [
+            ("forehand_pose", &r.forehand_pose),
+            ("backhand_pose", &r.backhand_pose),
+        ] {
+            if let Some(j) = pose.iter().position(|v| !v.is_finite()) {
+                return fail(&format!("rewards.{name}[{j}]"), "must be finite".into());
+            }
+        }
+
+        if self.stages.is_empty() {
+            return fail("stages", "at least one [[stages]] is needed".into());
+        }
+        let last = self.stages.len() - 1;
+        for (i, stage) in self.stages.iter().enumerate() {
+            let at = |field: &str| format!("stages[{i}].{field}");
+            if let Err(message) = stage.ball.parse::<BallSpec>() {
+                return fail(&at("ball"), message);
+            }
+            if let Some(0) = stage.end.updates {
+                return fail(&at("end.updates"), "must be >= 1, got 0".into());
+            }
+            if let Some(s) = stage.end.success_at_least
+                && !(0.0..=1.0).contains(&s)
+            {
+                return fail(
+                    &at("end.success_at_least"),
+                    format!("must be in [0, 1], got {s}"),
+                );
+            }
+            if i < last && stage.end.updates.is_none() && stage.end.success_at_least.is_none() {
+                return fail(
+                    &at("end"),
+                    "every stage but the last needs updates or success_at_least".into(),
+                );
+            }
+            let w = &stage.rewards;
+            for (name, value) in [
+                ("st", w.st),
+                ("ic", w.ic),
+                ("bbr", w.bbr),
+                ("ph", w.ph),
+                ("ja", w.ja),
+                ("v", w.v),
+                ("a", w.a),
+                ("j", w.j),
+                ("cps", w.cps),
+                ("dcps", w.dcps),
+                ("cpt", w.cpt),
+                ("dtr", w.dtr),
+                ("landing_bonus", w.landing_bonus),
+            ] {
+                if !(value >= 0.0 && value.is_finite()) {
+                    return fail(
+                        &at(&format!("rewards.{name}")),
+                        format!("weights are sizes, must be >= 0, got {value}"),
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t"
+seed = 3
+
+[policy]
+init_scale = 0.1
+architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
+
+[es]
+directions = 8
+sigma = 0.02
+repeats = 2
+top_directions = 4
+shaping = "standardize"
+state_normalization = true
+optimizer = { kind = "adam", learning_rate = 0.01 }
+
+[training]
+updates = 10
+checkpoint_every = 5
+check_every = 5
+check_episodes = 20
+
+[rewards]
+paddle_table_min_distance = 0.04
+
+[[stages]]
+name = "one"
+ball = "range:0.3,0.7"
+end = { updates = 5 }
+rewards = { st = 1.0, dcps = 0.5 }
+
+[[stages]]
+name = "two"
+ball = "forehand"
+rewards = { st = 1.0 }
+"#;
+
+    fn parse(source: &str) -> Result<Experiment, String> {
+        Experiment::parse(source, Path::new("e.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_good_file_parses_with_defaults_and_round_trips() {
+        let e = parse(GOOD).unwrap();
+        assert_eq!(e.es.directions, 8);
+        assert_eq!(e.rewards.paddle_table_min_distance, 0.04);
+        assert_eq!(e.rewards.joint_limit_margin, 0.05);
+        assert_eq!(e.stages[0].ball_spec(), BallSpec::Range(0.3, 0.7));
+        assert_eq!(e.stages[0].rewards.dcps, 0.5);
+        assert_eq!(e.stages[1].rewards.cpt, 0.0);
+        assert_eq!(parse(&e.to_toml()).unwrap(), e);
+    }
+
+    #[test]
+    fn unknown_fields_are_refused_naming_the_field() {
+        let bad = GOOD.replace("sigma = 0.02", "sigma = 0.02\nsigmaa = 1");
+        let message = parse(&bad).unwrap_err();
+        assert!(message.contains("sigmaa"), "{message}");
+        assert!(message.contains("[es]"), "{message}");
+        assert!(!message.contains('\n'));
+        let bad = GOOD.replace("st = 1.0, dcps", "stt = 1.0, dcps");
+        assert!(parse(&bad).unwrap_err().contains("stt"));
+    }
+
+    #[test]
+    fn bad_values_are_refused_naming_the_field() {
+        for (from, to, expected) in [
+            (
+                "sigma = 0.02",
+                "sigma = -0.1",
+                "e.toml: es.sigma: must be > 0, got -0.1",
+            ),
+            ("directions = 8", "directions = 0", "es.directions"),
+            (
+                "top_directions = 4",
+                "top_directions = 9",
+                "es.top_directions",
+            ),
+            ("repeats = 2", "repeats = 0", "es.repeats"),
+            (
+                "learning_rate = 0.01",
+                "learning_rate = 0.0",
+                "es.optimizer.learning_rate",
+            ),
+            ("updates = 10", "updates = 0", "training.updates"),
+            ("ball = \"forehand\"", "ball = \"left\"", "stages[1].ball"),
+            ("range:0.3,0.7", "range:0.7,0.3", "stages[0].ball"),
+            ("end = { updates = 5 }\n", "", "stages[0].end"),
+            ("dcps = 0.5", "dcps = -0.5", "stages[0].rewards.dcps"),
+            (
+                "paddle_table_min_distance = 0.04",
+                "joint_limit_margin = 0.7",
+                "rewards.joint_limit_margin",
+            ),
+            ("init_scale = 0.1", "init_scale = -1.0", "policy.init_scale"),
+        ] {
+            assert!(GOOD.contains(from), "{from}");
+            let message = parse(&GOOD.replace(from, to)).unwrap_err();
+            assert!(message.contains(expected), "{from} -> {to}: {message}");
+        }
+        let no_stages = GOOD.split("[[stages]]").next().unwrap();
+        assert!(parse(no_stages).unwrap_err().contains("stages"));
+    }
+
+    #[test]
+    fn type_errors_name_the_line_and_table() {
+        let message = parse(&GOOD.replace("repeats = 2", "repeats = \"two\"")).unwrap_err();
+        assert!(
+            message.contains("[es]") && message.contains("repeats"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn ball_specs_parse_and_print() {
+        for s in ["forehand", "full", "range:0.1,0.7"] {
+            assert_eq!(s.parse::<BallSpec>().unwrap().to_string(), s);
+        }
+        for s in [
+            "",
+            "range:",
+            "range:1",
+            "range:-0.1,0.5",
+            "range:0.5,0.5",
+            "range:a,b",
+        ] {
+            assert!(s.parse::<BallSpec>().is_err(), "{s}");
+        }
+    }
+}
