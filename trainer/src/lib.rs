@@ -5,7 +5,9 @@
 
 pub mod config;
 pub mod es;
+pub mod metrics_log;
 pub mod obs_stats;
+pub mod plot;
 pub mod rewards;
 pub mod seeds;
 pub mod smoothness;

@@ -1,0 +1,153 @@
+//! `trainer plot RUN`: training curves from metrics.jsonl to SVG.
+
+use std::path::Path;
+
+use plotters::prelude::*;
+
+use crate::metrics_log::UpdateMetrics;
+
+#[derive(Debug)]
+pub enum PlotError {
+    Empty,
+    UnsupportedFormat(String),
+    Draw(String),
+}
+
+impl std::fmt::Display for PlotError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlotError::Empty => write!(f, "the metrics log has no updates to plot"),
+            PlotError::UnsupportedFormat(ext) => {
+                write!(f, "cannot write {ext:?} plots: use an .svg output path")
+            }
+            PlotError::Draw(message) => write!(f, "drawing failed: {message}"),
+        }
+    }
+}
+
+impl std::error::Error for PlotError {}
+
+/// Two panels: mean training return, and success/hit rates (training rollouts and, where
+/// present, the periodic unperturbed check) against updates.
+pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotError> {
+    let extension = output
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    if extension != "svg" {
+        return Err(PlotError::UnsupportedFormat(extension));
+    }
+    if metrics.is_empty() {
+        return Err(PlotError::Empty);
+    }
+    let draw = |e: &dyn std::fmt::Display| PlotError::Draw(e.to_string());
+    let root = SVGBackend::new(output, (1000, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw(&e))?;
+    let (top, bottom) = root.split_vertically(400);
+    let last = metrics.last().map_or(1, |m| m.update).max(1);
+    let first = metrics.first().map_or(0, |m| m.update.saturating_sub(1));
+
+    let (low, high) = metrics
+        .iter()
+        .map(|m| m.mean_return)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), r| {
+            (l.min(r), h.max(r))
+        });
+    let pad = ((high - low) * 0.05).max(1e-3);
+    let mut chart = ChartBuilder::on(&top)
+        .caption("mean training return", ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(first..last, (low - pad)..(high + pad))
+        .map_err(|e| draw(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("update")
+        .draw()
+        .map_err(|e| draw(&e))?;
+    chart
+        .draw_series(LineSeries::new(
+            metrics.iter().map(|m| (m.update, m.mean_return)),
+            &BLUE,
+        ))
+        .map_err(|e| draw(&e))?;
+
+    let mut chart = ChartBuilder::on(&bottom)
+        .caption("success and hit rate", ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(first..last, 0.0..1.0)
+        .map_err(|e| draw(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("update")
+        .draw()
+        .map_err(|e| draw(&e))?;
+    let series: [(&str, RGBColor, fn(&UpdateMetrics) -> Option<f64>); 4] = [
+        ("success (training)", RED, |m| Some(m.success)),
+        ("hit (training)", GREEN, |m| Some(m.hit)),
+        ("success (check)", BLACK, |m| m.check_success),
+        ("hit (check)", MAGENTA, |m| m.check_hit),
+    ];
+    for (label, color, value) in series {
+        let points: Vec<(u64, f64)> = metrics
+            .iter()
+            .filter_map(|m| value(m).map(|v| (m.update, v)))
+            .collect();
+        if points.is_empty() {
+            continue;
+        }
+        chart
+            .draw_series(LineSeries::new(points, &color))
+            .map_err(|e| draw(&e))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(|e| draw(&e))?;
+    root.present().map_err(|e| draw(&e))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curves_are_written_as_svg_and_other_formats_are_refused() {
+        let metrics: Vec<_> = (1..=20)
+            .map(|u| UpdateMetrics {
+                update: u,
+                stage: 0,
+                episodes: u * 100,
+                wall_s: u as f64,
+                episodes_per_s: 100.0,
+                mean_return: u as f64 * 0.1,
+                success: u as f64 / 40.0,
+                hit: u as f64 / 20.0,
+                check_success: (u % 5 == 0).then_some(u as f64 / 30.0),
+                check_hit: (u % 5 == 0).then_some(u as f64 / 25.0),
+                best_hash: None,
+            })
+            .collect();
+        let path = std::env::temp_dir().join(format!("rally-plot-{}.svg", std::process::id()));
+        plot_curves(&metrics, &path).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        assert!(svg.starts_with("<svg"));
+        assert!(svg.contains("success (check)"));
+        assert!(svg.matches("<polyline").count() >= 5, "one line per series");
+        std::fs::remove_file(&path).unwrap();
+        assert!(matches!(
+            plot_curves(&metrics, Path::new("x.gif")),
+            Err(PlotError::UnsupportedFormat(_))
+        ));
+        assert!(matches!(plot_curves(&[], &path), Err(PlotError::Empty)));
+    }
+}
