@@ -1,1 +1,289 @@
-fn main() {}
+//! `policy-process`: create, inspect and run policy parameter blobs offline.
+//!
+//! Every failure prints one line, `policy-process: <problem>`, and exits with code 2.
+
+mod episode_csv;
+
+use std::fmt;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use rally_policy::{
+    ActionFilter, Architecture, BlobError, CnnSpec, MlpSpec, Policy, PolicyParams, load,
+};
+
+use crate::episode_csv::{CsvError, read_observations, write_actions};
+
+#[derive(Parser)]
+#[command(name = "policy-process", version, about = "Rally's table-tennis policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a freshly initialized parameter blob.
+    New(NewArgs),
+    /// Show a blob's architecture, parameter count, metadata and content hash.
+    Inspect(InspectArgs),
+    /// Run a blob over one episode of observations (CSV) and write its actions (CSV).
+    Infer(InferArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ArchKind {
+    /// Gated dilated CNN (the paper's ES policy).
+    Cnn,
+    /// MLP over the flattened 8-step window.
+    Mlp,
+}
+
+#[derive(clap::Args)]
+struct NewArgs {
+    #[arg(long, value_enum)]
+    arch: ArchKind,
+    /// CNN: channels of the 3 layers (default 8,12,8). MLP: hidden widths (default 50,10).
+    #[arg(long, value_delimiter = ',')]
+    channels: Option<Vec<usize>>,
+    /// CNN only: 1 (gated) or 0 per layer (default 1,1,0).
+    #[arg(long, value_delimiter = ',', value_parser = parse_gate_flag)]
+    gating: Option<Vec<bool>>,
+    /// Seed of the ChaCha8 generator drawing the initial weights.
+    #[arg(long)]
+    seed: u64,
+    /// Default action-filter cutoff stored in the blob, in Hz.
+    #[arg(long)]
+    action_filter_hz: Option<f64>,
+    /// Observation clip stored in the blob (applied after normalization).
+    #[arg(long)]
+    obs_clip: Option<f32>,
+    #[arg(long)]
+    output: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct InspectArgs {
+    /// Blob to inspect.
+    path: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct InferArgs {
+    #[arg(long)]
+    params: PathBuf,
+    /// One episode: rows of 11 numbers (8 joint positions, ball x y z), optional header line.
+    #[arg(long)]
+    input: PathBuf,
+    /// Overrides the blob's action-filter cutoff, in Hz.
+    #[arg(long)]
+    action_filter_hz: Option<f64>,
+    /// Where to write the actions (default: standard output).
+    #[arg(long)]
+    output: Option<PathBuf>,
+}
+
+fn parse_gate_flag(text: &str) -> Result<bool, String> {
+    match text.trim() {
+        "1" => Ok(true),
+        "0" => Ok(false),
+        other => Err(format!("`{other}` is not 0 or 1")),
+    }
+}
+
+/// Failures of `new`.
+#[derive(Debug)]
+enum NewError {
+    Architecture(rally_policy::ArchError),
+    GatingForMlp,
+    Filter(rally_policy::FilterError),
+    Clip(rally_policy::NormalizerError),
+    Save(rally_policy::SaveError),
+}
+
+impl fmt::Display for NewError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Architecture(e) => write!(f, "bad architecture: {e}"),
+            Self::GatingForMlp => write!(f, "--gating applies to --arch cnn only"),
+            Self::Filter(e) => write!(f, "{e}"),
+            Self::Clip(e) => write!(f, "{e}"),
+            Self::Save(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+fn run_new(args: NewArgs) -> Result<(), NewError> {
+    let architecture = match args.arch {
+        ArchKind::Cnn => {
+            let spec = CnnSpec::new(
+                args.channels.as_deref().unwrap_or(&CnnSpec::ES.channels()),
+                args.gating.as_deref().unwrap_or(&CnnSpec::ES.gated()),
+            )
+            .map_err(NewError::Architecture)?;
+            Architecture::Cnn(spec)
+        }
+        ArchKind::Mlp => {
+            if args.gating.is_some() {
+                return Err(NewError::GatingForMlp);
+            }
+            let spec = match &args.channels {
+                Some(hidden) => MlpSpec::new(hidden).map_err(NewError::Architecture)?,
+                None => MlpSpec::baseline(),
+            };
+            Architecture::Mlp(spec)
+        }
+    };
+    let mut params = PolicyParams::initialize(architecture, args.seed);
+    params
+        .set_action_filter_hz(args.action_filter_hz)
+        .map_err(NewError::Filter)?;
+    let normalizer = params
+        .normalizer()
+        .with_clip(args.obs_clip)
+        .map_err(NewError::Clip)?;
+    params.set_normalizer(normalizer);
+    params.save(&args.output).map_err(NewError::Save)?;
+    println!(
+        "{} {} parameters {} -> {}",
+        params.content_hash(),
+        params.architecture().describe(),
+        params.num_params(),
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// Failures of `inspect`.
+#[derive(Debug)]
+enum InspectError {
+    Load(BlobError),
+}
+
+impl fmt::Display for InspectError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Load(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
+    let params = load(&args.path).map_err(InspectError::Load)?;
+    let normalizer_params = 2 * params.normalizer().mean().len();
+    println!("blob: {}", args.path.display());
+    println!("hash: {}", params.content_hash());
+    println!("hash_u64: {:016x}", params.hash_u64());
+    println!("architecture: {}", params.architecture().describe());
+    println!(
+        "parameters: {} (network) + {normalizer_params} (normalizer)",
+        params.num_params()
+    );
+    println!("metadata:");
+    for (key, value) in params.metadata() {
+        println!("  {key} = {value}");
+    }
+    println!("tensors:");
+    for tensor in params.architecture().layout() {
+        println!("  {} {:?}", tensor.name, tensor.shape);
+    }
+    println!("  obs_norm.mean [11]");
+    println!("  obs_norm.std [11]");
+    Ok(())
+}
+
+/// Failures of `infer`.
+#[derive(Debug)]
+enum InferError {
+    Load(BlobError),
+    Filter(rally_policy::FilterError),
+    Input(CsvError),
+    Act { line: usize, error: rally_policy::ActError },
+    Output { path: String, message: String },
+}
+
+impl fmt::Display for InferError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Load(e) => write!(f, "{e}"),
+            Self::Filter(e) => write!(f, "{e}"),
+            Self::Input(e) => write!(f, "{e}"),
+            Self::Act { line, error } => write!(f, "input line {line}: {error}"),
+            Self::Output { path, message } => write!(f, "cannot write {path}: {message}"),
+        }
+    }
+}
+
+fn run_infer(args: InferArgs) -> Result<(), InferError> {
+    let params = load(&args.params).map_err(InferError::Load)?;
+    let episode = read_observations(&args.input).map_err(InferError::Input)?;
+    let mut policy = Policy::new(&params);
+    if let Some(hz) = args.action_filter_hz {
+        policy.set_action_filter(Some(ActionFilter::new(hz).map_err(InferError::Filter)?));
+    }
+    policy.reset();
+    let mut actions = Vec::with_capacity(episode.len());
+    for (line, observation) in &episode {
+        let action = policy.act(observation).map_err(|error| InferError::Act {
+            line: *line,
+            error,
+        })?;
+        actions.push(action);
+    }
+    let (path, result) = match &args.output {
+        Some(path) => (
+            path.display().to_string(),
+            std::fs::File::create(path).and_then(|file| {
+                let mut writer = std::io::BufWriter::new(file);
+                write_actions(&mut writer, &actions)?;
+                writer.flush()
+            }),
+        ),
+        None => {
+            let mut stdout = std::io::stdout().lock();
+            (
+                "standard output".to_string(),
+                write_actions(&mut stdout, &actions).and_then(|()| stdout.flush()),
+            )
+        }
+    };
+    result.map_err(|e| InferError::Output {
+        path,
+        message: e.to_string(),
+    })
+}
+
+fn fail(message: impl fmt::Display) -> ExitCode {
+    eprintln!("policy-process: {message}");
+    ExitCode::from(2)
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(error) if error.use_stderr() => {
+            // clap's message spans several lines (usage, hints): keep the one naming the problem.
+            let rendered = error.to_string();
+            let first = rendered
+                .lines()
+                .find(|line| !line.trim().is_empty())
+                .unwrap_or("invalid arguments");
+            return fail(first.trim_start_matches("error: "));
+        }
+        Err(help_or_version) => {
+            let _ = help_or_version.print();
+            return ExitCode::SUCCESS;
+        }
+    };
+    let result = match cli.command {
+        Command::New(args) => run_new(args).map_err(|e| e.to_string()),
+        Command::Inspect(args) => run_inspect(args).map_err(|e| e.to_string()),
+        Command::Infer(args) => run_infer(args).map_err(|e| e.to_string()),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(message) => fail(message),
+    }
+}

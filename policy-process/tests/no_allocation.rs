@@ -1,0 +1,85 @@
+//! The hot path allocates nothing: a counting global allocator wrapped around
+//! act(), reset() and set_flat() for every architecture and evaluation mode.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use rally_policy::robot::OBS_LEN;
+use rally_policy::{
+    ActionFilter, Architecture, CnnSpec, Evaluation, MlpSpec, ObsStats, Policy, PolicyParams,
+};
+
+struct CountingAllocator;
+
+thread_local! {
+    // Per thread, so that other tests running in parallel are not counted.
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|count| count.set(count.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|count| count.set(count.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations_during(work: impl FnOnce()) -> usize {
+    let before = ALLOCATIONS.with(Cell::get);
+    work();
+    ALLOCATIONS.with(Cell::get) - before
+}
+
+#[test]
+fn act_reset_and_set_flat_never_allocate() {
+    // The counter sees allocations at all.
+    assert!(allocations_during(|| drop(std::hint::black_box(vec![0u8; 16]))) > 0);
+    let architectures = [
+        Architecture::Cnn(CnnSpec::ES),
+        Architecture::Cnn(CnnSpec::new(&[32, 64, 32], &[true; 3]).unwrap()),
+        Architecture::Mlp(MlpSpec::baseline()),
+    ];
+    for architecture in architectures {
+        let mut params = PolicyParams::initialize(architecture.clone(), 3);
+        params.set_action_filter_hz(Some(5.0)).unwrap();
+        let other = PolicyParams::initialize(architecture.clone(), 4);
+        for evaluation in [Evaluation::Incremental, Evaluation::FullWindow] {
+            let mut policy = Policy::with_evaluation(&params, evaluation);
+            let mut stats = ObsStats::new();
+            let mut checksum = 0.0f32;
+            let count = allocations_during(|| {
+                for step in 0..500 {
+                    if step % 100 == 0 {
+                        policy.reset();
+                    }
+                    if step == 250 {
+                        policy.set_flat(other.flat()).unwrap();
+                        policy.set_action_filter(Some(ActionFilter::new(2.0).unwrap()));
+                    }
+                    let observation: [f32; OBS_LEN] =
+                        std::array::from_fn(|i| (step as f32 * 0.01 + i as f32).sin());
+                    stats.push(&observation).unwrap();
+                    checksum += policy.act(&observation).unwrap().iter().sum::<f32>();
+                }
+            });
+            assert_eq!(
+                count,
+                0,
+                "{} {evaluation:?} allocated",
+                architecture.describe()
+            );
+            assert!(checksum.is_finite());
+        }
+    }
+}
