@@ -12,7 +12,7 @@ use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use safetensors::tensor::{Dtype, SafeTensorError, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensorError, SafeTensors};
 use sha2::{Digest, Sha256};
 
 use crate::arch::{Architecture, CnnSpec, MlpSpec, join};
@@ -233,14 +233,12 @@ impl std::error::Error for BlobError {}
 /// Why a blob could not be written.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SaveError {
-    Serialize { reason: String },
     Io { path: PathBuf, message: String },
 }
 
 impl fmt::Display for SaveError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Self::Serialize { reason } => write!(f, "cannot serialize blob: {reason}"),
             Self::Io { path, message } => write!(f, "cannot write {}: {message}", path.display()),
         }
     }
@@ -641,35 +639,49 @@ impl PolicyParams {
         metadata
     }
 
-    /// The blob as safetensors bytes.
-    pub fn to_bytes(&self) -> Result<Vec<u8>, SaveError> {
-        let tensors = self.tensors();
-        let data: Vec<Vec<u8>> = tensors.iter().map(|(_, _, v)| f32_bytes(v)).collect();
-        let views = tensors
+    /// The blob as safetensors bytes, deterministic: the same parameters
+    /// always give the same bytes (metadata keys sorted, tensors in canonical
+    /// order). Written here rather than by `safetensors::serialize`, whose
+    /// metadata HashMap would order the header differently on every run.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let json = |text: &str| serde_json::Value::String(text.to_string()).to_string();
+        let mut metadata = self.metadata();
+        metadata.sort();
+        let entries: Vec<String> = metadata
             .iter()
-            .zip(&data)
-            .map(|((name, shape, _), bytes)| {
-                TensorView::new(Dtype::F32, shape.clone(), bytes).map(|view| (name.clone(), view))
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| SaveError::Serialize {
-                reason: e.to_string(),
-            })?;
-        let metadata = self
-            .metadata()
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v))
+            .map(|(key, value)| format!("{}:{}", json(key), json(value)))
             .collect();
-        safetensors::serialize(views, Some(metadata)).map_err(|e| SaveError::Serialize {
-            reason: e.to_string(),
-        })
+        let mut header = format!("{{\"__metadata__\":{{{}}}", entries.join(","));
+        let tensors = self.tensors();
+        let mut offset = 0;
+        for (name, shape, values) in &tensors {
+            let end = offset + values.len() * 4;
+            header.push_str(&format!(
+                ",{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{offset},{end}]}}",
+                json(name),
+                join(shape)
+            ));
+            offset = end;
+        }
+        header.push('}');
+        // safetensors pads the header with spaces so the data starts 8-byte aligned.
+        while header.len() % 8 != 0 {
+            header.push(' ');
+        }
+        let mut bytes = Vec::with_capacity(8 + header.len() + offset);
+        bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        for (_, _, values) in &tensors {
+            bytes.extend(f32_bytes(values));
+        }
+        bytes
     }
 
     /// Writes the blob next to `path` then renames it into place, so a reader
     /// never sees a half-written file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
         let path = path.as_ref();
-        let bytes = self.to_bytes()?;
+        let bytes = self.to_bytes();
         let io_error = |e: std::io::Error| SaveError::Io {
             path: path.to_path_buf(),
             message: e.to_string(),

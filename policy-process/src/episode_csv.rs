@@ -10,11 +10,26 @@ use rally_policy::robot::{JOINT_COUNT, OBS_LEN};
 /// Why the observation file was refused.
 #[derive(Debug, PartialEq)]
 pub enum CsvError {
-    Io { path: String, message: String },
-    Empty { path: String },
-    WrongFieldCount { line: usize, found: usize },
-    NotANumber { line: usize, field: usize, text: String },
-    NonFinite { line: usize, field: usize },
+    Io {
+        path: String,
+        message: String,
+    },
+    Empty {
+        path: String,
+    },
+    WrongFieldCount {
+        line: usize,
+        found: usize,
+    },
+    NotANumber {
+        line: usize,
+        field: usize,
+        text: String,
+    },
+    NonFinite {
+        line: usize,
+        field: usize,
+    },
 }
 
 impl fmt::Display for CsvError {
@@ -27,7 +42,10 @@ impl fmt::Display for CsvError {
                 "input line {line} has {found} fields, expected {OBS_LEN} (8 joints, ball x y z)"
             ),
             Self::NotANumber { line, field, text } => {
-                write!(f, "input line {line} field {field}: `{text}` is not a number")
+                write!(
+                    f,
+                    "input line {line} field {field}: `{text}` is not a number"
+                )
             }
             Self::NonFinite { line, field } => {
                 write!(f, "input line {line} field {field} is not finite")

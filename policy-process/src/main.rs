@@ -17,7 +17,11 @@ use rally_policy::{
 use crate::episode_csv::{CsvError, read_observations, write_actions};
 
 #[derive(Parser)]
-#[command(name = "policy-process", version, about = "Rally's table-tennis policies")]
+#[command(
+    name = "policy-process",
+    version,
+    about = "Rally's table-tennis policies"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -200,8 +204,14 @@ enum InferError {
     Load(BlobError),
     Filter(rally_policy::FilterError),
     Input(CsvError),
-    Act { line: usize, error: rally_policy::ActError },
-    Output { path: String, message: String },
+    Act {
+        line: usize,
+        error: rally_policy::ActError,
+    },
+    Output {
+        path: String,
+        message: String,
+    },
 }
 
 impl fmt::Display for InferError {
@@ -226,10 +236,9 @@ fn run_infer(args: InferArgs) -> Result<(), InferError> {
     policy.reset();
     let mut actions = Vec::with_capacity(episode.len());
     for (line, observation) in &episode {
-        let action = policy.act(observation).map_err(|error| InferError::Act {
-            line: *line,
-            error,
-        })?;
+        let action = policy
+            .act(observation)
+            .map_err(|error| InferError::Act { line: *line, error })?;
         actions.push(action);
     }
     let (path, result) = match &args.output {

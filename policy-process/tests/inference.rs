@@ -82,7 +82,12 @@ fn reference_forward(params: &PolicyParams, window: &Window) -> [f32; JOINT_COUN
                     filter
                         .iter()
                         .zip(&gate)
-                        .map(|(f, g)| f.iter().zip(g).map(|(f, g)| f.tanh() * sigmoid(*g)).collect())
+                        .map(|(f, g)| {
+                            f.iter()
+                                .zip(g)
+                                .map(|(f, g)| f.tanh() * sigmoid(*g))
+                                .collect()
+                        })
                         .collect()
                 } else {
                     filter
@@ -353,7 +358,8 @@ fn non_finite_observations_are_reported_not_propagated() {
 
 #[test]
 fn actions_scale_to_velocity_limits() {
-    let velocities = rally_policy::actions_to_velocities(&[1.0, -1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    let velocities =
+        rally_policy::actions_to_velocities(&[1.0, -1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 1.0]);
     let limits = rally_policy::robot::VELOCITY_LIMITS;
     assert_eq!(velocities[0], limits[0]);
     assert_eq!(velocities[1], -limits[1]);

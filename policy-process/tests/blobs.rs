@@ -1,0 +1,379 @@
+//! Blob round trips and every way a blob is refused.
+
+use std::collections::{BTreeMap, HashMap};
+
+use rally_policy::robot::OBS_LEN;
+use rally_policy::{
+    Architecture, BlobError, CnnSpec, ContentHash, MAX_BLOB_BYTES, MlpSpec, Normalizer,
+    PolicyParams, Provenance, load, parse_blob,
+};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+type Tensors = BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>;
+type Metadata = HashMap<String, String>;
+
+fn sample_params() -> PolicyParams {
+    let mut params = PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 21);
+    let mean = std::array::from_fn(|i| i as f32 * 0.1);
+    let std = std::array::from_fn(|i| 1.0 + i as f32);
+    params.set_normalizer(Normalizer::new(mean, std, Some(5.0)).unwrap());
+    params.set_action_filter_hz(Some(2.5)).unwrap();
+    params.set_provenance(Provenance {
+        training_step: Some(15_000),
+        parent: Some(ContentHash::from_bytes([0xab; 32])),
+    });
+    params
+}
+
+fn decompose(bytes: &[u8]) -> (Tensors, Metadata) {
+    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+    let tensors = SafeTensors::deserialize(bytes).unwrap();
+    let map = tensors
+        .iter()
+        .map(|(name, view)| {
+            (
+                name.to_string(),
+                (view.dtype(), view.shape().to_vec(), view.data().to_vec()),
+            )
+        })
+        .collect();
+    (map, header.metadata().clone().unwrap_or_default())
+}
+
+fn compose(tensors: &Tensors, metadata: Metadata) -> Vec<u8> {
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .map(|(name, (dtype, shape, data))| {
+            (
+                name.clone(),
+                TensorView::new(*dtype, shape.clone(), data).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize(views, Some(metadata)).unwrap()
+}
+
+/// A valid blob changed by `edit`, then parsed.
+fn parse_edited(edit: impl FnOnce(&mut Tensors, &mut Metadata)) -> Result<PolicyParams, BlobError> {
+    let (mut tensors, mut metadata) = decompose(&sample_params().to_bytes());
+    edit(&mut tensors, &mut metadata);
+    parse_blob(&compose(&tensors, metadata))
+}
+
+fn set_f32(tensors: &mut Tensors, name: &str, index: usize, value: f32) {
+    let data = &mut tensors.get_mut(name).unwrap().2;
+    data[index * 4..index * 4 + 4].copy_from_slice(&value.to_le_bytes());
+}
+
+#[test]
+fn bytes_round_trip_exactly() {
+    let params = sample_params();
+    let bytes = params.to_bytes();
+    let parsed = parse_blob(&bytes).unwrap();
+    assert_eq!(parsed, params);
+    assert_eq!(parsed.content_hash(), params.content_hash());
+    assert_eq!(parsed.to_bytes(), bytes);
+    assert_eq!(parsed.action_filter_hz(), Some(2.5));
+    assert_eq!(parsed.normalizer().clip(), Some(5.0));
+    assert_eq!(parsed.provenance().training_step, Some(15_000));
+}
+
+#[test]
+fn files_round_trip_for_every_architecture() {
+    let dir = std::env::temp_dir().join(format!("rally-policy-blobs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let architectures = [
+        Architecture::Cnn(CnnSpec::ES),
+        Architecture::Cnn(CnnSpec::new(&[16, 32, 16], &[true; 3]).unwrap()),
+        Architecture::Cnn(CnnSpec::new(&[32, 64, 32], &[true; 3]).unwrap()),
+        Architecture::Mlp(MlpSpec::baseline()),
+        Architecture::Mlp(MlpSpec::new(&[64]).unwrap()),
+    ];
+    for (index, architecture) in architectures.into_iter().enumerate() {
+        let params = PolicyParams::initialize(architecture, index as u64);
+        let path = dir.join(format!("blob{index}.safetensors"));
+        params.save(&path).unwrap();
+        assert_eq!(load(&path).unwrap(), params);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn content_hash_follows_tensors_not_metadata() {
+    let params = sample_params();
+    let mut relabelled = params.clone();
+    relabelled.set_action_filter_hz(None).unwrap();
+    relabelled.set_provenance(Provenance::default());
+    assert_eq!(relabelled.content_hash(), params.content_hash());
+    let mut changed = params.clone();
+    let mut flat = changed.flat().to_vec();
+    flat[100] += 1e-3;
+    changed.set_flat(&flat).unwrap();
+    assert_ne!(changed.content_hash(), params.content_hash());
+    let hash = params.content_hash();
+    assert_eq!(
+        format!("{:016x}", params.hash_u64()),
+        hash.to_string()[..16]
+    );
+    assert_eq!(ContentHash::from_hex(&hash.to_string()), Some(hash));
+}
+
+#[test]
+fn tensor_layout_is_the_torch_state_dict() {
+    let params = sample_params();
+    let (tensors, metadata) = decompose(&params.to_bytes());
+    assert_eq!(tensors["conv1.filter.weight"].1, [8, 11, 2]);
+    assert_eq!(tensors["conv3.filter.bias"].1, [8]);
+    assert_eq!(tensors["obs_norm.std"].1, [OBS_LEN]);
+    assert!(!tensors.contains_key("conv3.gate.weight"));
+    // Row-major [out, in, k]: element (o=1, i=2, k=1) is index (1*11 + 2)*2 + 1.
+    let weight = &tensors["conv1.filter.weight"].2;
+    let index = (11 + 2) * 2 + 1;
+    let stored = f32::from_le_bytes(weight[index * 4..index * 4 + 4].try_into().unwrap());
+    assert_eq!(stored, params.flat()[index]);
+    assert_eq!(metadata["format"], "rally-policy");
+    assert_eq!(metadata["format_version"], "1");
+    assert_eq!(metadata["arch"], "cnn");
+    assert_eq!(metadata["channels"], "8,12,8");
+    assert_eq!(metadata["gating"], "1,1,0");
+    assert_eq!(metadata["action_filter_hz"], "2.5");
+    assert_eq!(metadata["obs_clip"], "5");
+    assert_eq!(metadata["training_step"], "15000");
+    assert_eq!(metadata["parent"], "ab".repeat(32));
+}
+
+#[test]
+fn missing_tensor_is_refused() {
+    let result = parse_edited(|tensors, _| {
+        tensors.remove("conv2.gate.bias");
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::MissingTensor {
+            name: "conv2.gate.bias".into()
+        })
+    );
+    let result = parse_edited(|tensors, _| {
+        tensors.remove("obs_norm.mean");
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::MissingTensor {
+            name: "obs_norm.mean".into()
+        })
+    );
+}
+
+#[test]
+fn extra_tensor_is_refused() {
+    let result = parse_edited(|tensors, _| {
+        tensors.insert("conv3.gate.bias".into(), (Dtype::F32, vec![8], vec![0; 32]));
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::UnexpectedTensor {
+            name: "conv3.gate.bias".into()
+        })
+    );
+}
+
+#[test]
+fn wrong_shape_is_refused() {
+    let result = parse_edited(|tensors, _| {
+        tensors.get_mut("conv1.filter.weight").unwrap().1 = vec![8, 22];
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::WrongShape {
+            name: "conv1.filter.weight".into(),
+            expected: vec![8, 11, 2],
+            found: vec![8, 22]
+        })
+    );
+}
+
+#[test]
+fn wrong_dtype_is_refused() {
+    let result = parse_edited(|tensors, _| {
+        let entry = tensors.get_mut("conv2.filter.bias").unwrap();
+        entry.0 = Dtype::F64;
+        entry.2 = vec![0; 12 * 8];
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::WrongDtype {
+            name: "conv2.filter.bias".into(),
+            found: "F64".into()
+        })
+    );
+}
+
+#[test]
+fn nan_and_inf_are_refused() {
+    let result = parse_edited(|tensors, _| set_f32(tensors, "conv1.filter.weight", 3, f32::NAN));
+    assert!(matches!(
+        result,
+        Err(BlobError::NonFinite { ref name, index: 3, .. }) if name == "conv1.filter.weight"
+    ));
+    let result = parse_edited(|tensors, _| set_f32(tensors, "obs_norm.mean", 10, f32::INFINITY));
+    assert_eq!(
+        result,
+        Err(BlobError::NonFinite {
+            name: "obs_norm.mean".into(),
+            index: 10,
+            value: f32::INFINITY
+        })
+    );
+}
+
+#[test]
+fn non_positive_std_is_refused() {
+    for value in [0.0, -1.0] {
+        let result = parse_edited(|tensors, _| set_f32(tensors, "obs_norm.std", 2, value));
+        assert_eq!(result, Err(BlobError::NonPositiveStd { feature: 2, value }));
+    }
+}
+
+#[test]
+fn unknown_architecture_and_format_are_refused() {
+    let result = parse_edited(|_, metadata| {
+        metadata.insert("arch".into(), "transformer".into());
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::UnknownArchitecture {
+            found: "transformer".into()
+        })
+    );
+    let result = parse_edited(|_, metadata| {
+        metadata.insert("format_version".into(), "2".into());
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::UnsupportedVersion { found: "2".into() })
+    );
+    let result = parse_edited(|_, metadata| {
+        metadata.insert("format".into(), "other".into());
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::UnknownFormat {
+            found: "other".into()
+        })
+    );
+}
+
+#[test]
+fn bad_metadata_is_refused() {
+    let result = parse_edited(|_, metadata| {
+        metadata.remove("gating");
+    });
+    assert_eq!(result, Err(BlobError::MissingMetadataKey { key: "gating" }));
+    let result = parse_edited(|_, metadata| {
+        metadata.insert("learning_rate".into(), "0.1".into());
+    });
+    assert_eq!(
+        result,
+        Err(BlobError::UnknownMetadataKey {
+            key: "learning_rate".into()
+        })
+    );
+    let cases = [
+        ("channels", "8,twelve,8"),
+        ("channels", "8,12"),
+        ("gating", "1,1,2"),
+        ("action_filter_hz", "60"),
+        ("action_filter_hz", "NaN"),
+        ("obs_clip", "0"),
+        ("obs_clip", "-3"),
+        ("training_step", "-1"),
+        ("parent", "abc"),
+    ];
+    for (key, value) in cases {
+        let result = parse_edited(|_, metadata| {
+            metadata.insert(key.into(), value.into());
+        });
+        assert!(
+            matches!(&result, Err(BlobError::InvalidMetadata { key: k, value: v, .. }) if *k == key && v == value),
+            "{key}={value}: {result:?}"
+        );
+    }
+    // Channels that disagree with the tensors: the tensors are then wrong.
+    let result = parse_edited(|_, metadata| {
+        metadata.insert("channels".into(), "8,12,16".into());
+    });
+    assert!(matches!(
+        result,
+        Err(BlobError::MissingTensor { .. } | BlobError::WrongShape { .. })
+    ));
+}
+
+#[test]
+fn truncated_and_padded_files_are_refused() {
+    let bytes = sample_params().to_bytes();
+    let n = bytes.len();
+    assert_eq!(
+        parse_blob(&bytes[..n - 10]),
+        Err(BlobError::Truncated {
+            expected: n as u64,
+            found: n - 10
+        })
+    );
+    // Cut inside the header.
+    assert!(matches!(
+        parse_blob(&bytes[..40]),
+        Err(BlobError::Truncated { found: 40, .. })
+    ));
+    assert!(matches!(
+        parse_blob(&bytes[..5]),
+        Err(BlobError::Truncated {
+            expected: 8,
+            found: 5
+        })
+    ));
+    let mut padded = bytes.clone();
+    padded.extend_from_slice(&[0; 4]);
+    assert_eq!(
+        parse_blob(&padded),
+        Err(BlobError::TrailingBytes {
+            expected: n as u64,
+            found: n + 4
+        })
+    );
+    assert!(matches!(
+        parse_blob(b"definitely not a safetensors file"),
+        Err(BlobError::Malformed { .. } | BlobError::Truncated { .. })
+    ));
+}
+
+#[test]
+fn oversized_blobs_are_refused_in_memory_and_on_disk() {
+    let mut oversized = sample_params().to_bytes();
+    oversized.resize(MAX_BLOB_BYTES + 1, 0);
+    assert_eq!(
+        parse_blob(&oversized),
+        Err(BlobError::TooLarge {
+            size: MAX_BLOB_BYTES as u64 + 1,
+            limit: MAX_BLOB_BYTES
+        })
+    );
+    let path = std::env::temp_dir().join(format!("rally-policy-oversized-{}", std::process::id()));
+    std::fs::write(&path, &oversized).unwrap();
+    let result = load(&path);
+    std::fs::remove_file(&path).unwrap();
+    assert!(matches!(result, Err(BlobError::TooLarge { .. })));
+    assert!(matches!(
+        load("/nonexistent/rally/blob.safetensors"),
+        Err(BlobError::Io { .. })
+    ));
+}
+
+#[test]
+fn every_error_is_one_line_naming_the_problem() {
+    let result = parse_edited(|tensors, _| {
+        tensors.remove("conv2.gate.bias");
+    });
+    let message = result.unwrap_err().to_string();
+    assert!(message.contains("conv2.gate.bias"), "{message}");
+    assert!(!message.contains('\n'));
+}
