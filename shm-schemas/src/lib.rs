@@ -3,3 +3,4 @@
 //! This crate depends on nothing of ours: it is the only place where the
 //! simulator and the policy meet.
 pub mod frames;
+pub mod robot;

@@ -1,1 +1,260 @@
-fn main() {}
+//! `sim-process`: the simulator's command line.
+//!
+//! Every subcommand is one variant of [`Command`] and one function; bad
+//! input of any kind ends in a one-line `error: ...` on stderr and exit
+//! code 2.
+
+use std::fmt::Write as _;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use glam::DVec3;
+use rally_sim::command::held_still;
+use rally_sim::config::PosePerturbation;
+use rally_sim::{BallDistribution, SimConfig, Throw, ThrowSampler, World, bench};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use shm_schemas::robot::CONTROL_DT;
+
+#[derive(Parser)]
+#[command(
+    name = "sim-process",
+    version,
+    about = "Rally's table-tennis simulator"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Ball trajectory of one throw with the robot held still.
+    Trajectory(TrajectoryArgs),
+    /// Accepted throws sampled from a ball distribution.
+    Throws(ThrowsArgs),
+    /// Full-episode throughput with a fixed joint-velocity pattern.
+    Bench(BenchArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Csv,
+    Json,
+}
+
+#[derive(Args)]
+struct TrajectoryArgs {
+    /// Initial ball state X0,Y0,Z0,VX,VY,VZ (m, m/s).
+    #[arg(long, value_parser = parse_throw, allow_hyphen_values = true)]
+    throw: [f64; 6],
+    /// Control steps to simulate (at most; the episode may end earlier).
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    steps: u32,
+    #[arg(long, value_enum, default_value_t = Format::Csv)]
+    format: Format,
+}
+
+#[derive(Args)]
+struct ThrowsArgs {
+    /// forehand, full or range:A,B
+    #[arg(long, value_parser = parse_distribution)]
+    dist: BallDistribution,
+    /// Number of throws.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    n: u64,
+    #[arg(long)]
+    seed: u64,
+    #[arg(long, value_enum, default_value_t = Format::Csv)]
+    format: Format,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, default_value_t = 3.0, value_parser = parse_seconds)]
+    seconds: f64,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    threads: u32,
+}
+
+fn parse_throw(text: &str) -> Result<[f64; 6], String> {
+    let parts: Vec<&str> = text.split(',').collect();
+    if parts.len() != 6 {
+        return Err(format!(
+            "expected 6 comma-separated numbers X0,Y0,Z0,VX,VY,VZ, got {}",
+            parts.len()
+        ));
+    }
+    let mut values = [0.0; 6];
+    for (value, part) in values.iter_mut().zip(&parts) {
+        *value = part
+            .trim()
+            .parse::<f64>()
+            .map_err(|_| format!("{part:?} is not a number"))?;
+        if !value.is_finite() {
+            return Err(format!("{part:?} is not a finite number"));
+        }
+    }
+    Ok(values)
+}
+
+fn parse_distribution(text: &str) -> Result<BallDistribution, String> {
+    text.parse()
+        .map_err(|error: rally_sim::DistributionError| error.to_string())
+}
+
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(seconds) if seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0 => Ok(seconds),
+        Ok(_) => Err(format!("{text:?} must be a number of seconds in (0, 3600]")),
+        Err(_) => Err(format!("{text:?} is not a number")),
+    }
+}
+
+/// Failure of a subcommand: a one-line message.
+struct Failure(String);
+
+impl<E: std::fmt::Display> From<E> for Failure {
+    fn from(error: E) -> Self {
+        Failure(error.to_string())
+    }
+}
+
+fn trajectory(args: &TrajectoryArgs) -> Result<String, Failure> {
+    let config = SimConfig {
+        time_limit_steps: args.steps as usize,
+        pose_perturbation: PosePerturbation {
+            linear: 0.0,
+            angular: 0.0,
+        },
+        ..SimConfig::default()
+    };
+    let [x0, y0, z0, vx, vy, vz] = args.throw;
+    let throw = Throw::from_state(&config, DVec3::new(x0, y0, z0), DVec3::new(vx, vy, vz))?;
+    let mut world = World::new(config.clone())?;
+    world.reset_with_throw(0, throw);
+    let mut rows = vec![(0usize, world.ball(), "none")];
+    for step in 1..=args.steps as usize {
+        let result = world.step(&held_still());
+        rows.push((step, result.ball, result.events.name()));
+        if result.done {
+            break;
+        }
+    }
+    let mut out = String::new();
+    match args.format {
+        Format::Csv => {
+            out.push_str("step,t,x,y,z,vx,vy,vz,event\n");
+            for (step, ball, event) in &rows {
+                let (p, v) = (ball.position, ball.velocity);
+                let t = *step as f64 * CONTROL_DT;
+                writeln!(
+                    out,
+                    "{step},{t},{},{},{},{},{},{},{event}",
+                    p.x, p.y, p.z, v.x, v.y, v.z
+                )
+                .expect("writing to a String cannot fail");
+            }
+        }
+        Format::Json => {
+            let rows: Vec<_> = rows
+                .iter()
+                .map(|(step, ball, event)| {
+                    let (p, v) = (ball.position, ball.velocity);
+                    serde_json::json!({
+                        "step": step, "t": *step as f64 * CONTROL_DT,
+                        "x": p.x, "y": p.y, "z": p.z, "vx": v.x, "vy": v.y, "vz": v.z,
+                        "event": event,
+                    })
+                })
+                .collect();
+            let document = serde_json::json!({
+                "params": {
+                    "dt": CONTROL_DT,
+                    "gravity": config.gravity,
+                    "ball_radius": config.ball_radius,
+                    "table_restitution": config.table_restitution,
+                    "table_tangential": config.table_tangential,
+                    "paddle_restitution": config.paddle_restitution,
+                    "paddle_tangential": config.paddle_tangential,
+                    "net_restitution": config.net_restitution,
+                    "drag": config.drag.enabled,
+                },
+                "rows": rows,
+            });
+            out = document.to_string();
+            out.push('\n');
+        }
+    }
+    Ok(out)
+}
+
+fn throws(args: &ThrowsArgs) -> Result<String, Failure> {
+    let config = SimConfig::default();
+    let sampler = ThrowSampler::new(&config, args.dist)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    let mut out = String::new();
+    let mut rows = Vec::new();
+    if let Format::Csv = args.format {
+        out.push_str("x0,y0,z0,vx,vy,vz,x1,y1\n");
+    }
+    for _ in 0..args.n {
+        let throw = sampler.sample(&mut rng)?;
+        let (p, v, t) = (throw.position, throw.velocity, throw.target);
+        match args.format {
+            Format::Csv => writeln!(out, "{},{},{},{},{},{},{},{}", p.x, p.y, p.z, v.x, v.y, v.z, t.x, t.y)
+                .expect("writing to a String cannot fail"),
+            Format::Json => rows.push(serde_json::json!({
+                "x0": p.x, "y0": p.y, "z0": p.z, "vx": v.x, "vy": v.y, "vz": v.z, "x1": t.x, "y1": t.y,
+            })),
+        }
+    }
+    if let Format::Json = args.format {
+        out = serde_json::json!({ "distribution": args.dist.to_string(), "seed": args.seed, "throws": rows })
+            .to_string();
+        out.push('\n');
+    }
+    Ok(out)
+}
+
+fn bench(args: &BenchArgs) -> Result<String, Failure> {
+    let report = bench::run(&SimConfig::default(), args.seconds, args.threads as usize)?;
+    Ok(format!("{}\n", serde_json::to_string(&report)?))
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(error) if !error.use_stderr() => {
+            // --help and --version.
+            print!("{error}");
+            return ExitCode::SUCCESS;
+        }
+        Err(error) => {
+            let rendered = error.render().to_string();
+            let line = rendered
+                .lines()
+                .next()
+                .unwrap_or("error: invalid arguments");
+            eprintln!("{line}");
+            return ExitCode::from(2);
+        }
+    };
+    let result = match &cli.command {
+        Command::Trajectory(args) => trajectory(args),
+        Command::Throws(args) => throws(args),
+        Command::Bench(args) => bench(args),
+    };
+    match result {
+        Ok(text) => {
+            use std::io::Write;
+            // A closed pipe (e.g. `| head`) is not an error of ours.
+            let _ = std::io::stdout().lock().write_all(text.as_bytes());
+            ExitCode::SUCCESS
+        }
+        Err(Failure(message)) => {
+            eprintln!("error: {message}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,290 @@
+//! Forward kinematics of the 8-DoF robot: linear axis x, linear axis y, then
+//! the IRB120 chain J1..J6 (robot.md), with the paddle on the flange.
+//!
+//! Mount (Rally's choice, docs/SIMULATOR.md): the linear axes carry the
+//! IRB120 base frame; its origin (J1) sits at (axis_x, axis_y, MOUNT_HEIGHT)
+//! and it is yawed +90 degrees so that the arm's zero pose reaches toward
+//! the table (+y). The paddle is a disc whose centre is PADDLE_OFFSET along
+//! the flange x axis (the J6 axis) and whose face normal is the flange y axis.
+
+use glam::{DMat3, DVec3};
+use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
+
+/// Height of the IRB120 base (J1 origin) above the playing surface.
+pub const MOUNT_HEIGHT: f64 = -0.15;
+/// Yaw of the IRB120 base frame relative to the table frame.
+pub const MOUNT_YAW: f64 = std::f64::consts::FRAC_PI_2;
+/// Link offsets from robot.md: J1->J2, J2->J3, J3->J4 (z), J4->J5, J5->J6 (x).
+pub const SHOULDER_HEIGHT: f64 = 0.29;
+pub const UPPER_ARM: f64 = 0.27;
+pub const ELBOW_OFFSET: f64 = 0.07;
+pub const FOREARM: f64 = 0.302;
+pub const WRIST: f64 = 0.072;
+/// Distance from the flange to the paddle centre along the flange x axis
+/// (a 10 cm handle plus most of the blade radius).
+pub const PADDLE_OFFSET: f64 = 0.17;
+/// Paddle blade radius (Koc et al.'s 0.076 m disc).
+pub const PADDLE_RADIUS: f64 = 0.076;
+/// Paddle thickness: blade plus two rubbers.
+pub const PADDLE_THICKNESS: f64 = 0.015;
+
+/// Central pose (the paper's figure 2): carriage centred, arm reaching over
+/// the table end with the paddle about 0.25 m above the surface.
+pub const CENTRAL_POSE: [f64; JOINT_COUNT] = [0.0, -1.85, 0.0, 0.4, 0.3, 0.0, -0.7, 0.0];
+/// Forehand pose: the arm turned toward +x (the robot's right).
+pub const FOREHAND_POSE: [f64; JOINT_COUNT] = [0.0, -1.85, -1.2, 0.4, 0.3, 0.0, -0.7, 0.0];
+
+/// Radius of the sphere around the paddle centre that contains the paddle.
+pub fn paddle_bounding_radius() -> f64 {
+    (PADDLE_RADIUS * PADDLE_RADIUS + 0.25 * PADDLE_THICKNESS * PADDLE_THICKNESS).sqrt()
+}
+
+/// For each joint, an upper bound of the distance from its axis to any point
+/// of the paddle, whatever the configuration: the sum of the link lengths
+/// beyond it plus the paddle's bounding radius. Linear axes: 1 (their
+/// contribution to point speed is the axis speed itself).
+pub fn lever_arms() -> [f64; JOINT_COUNT] {
+    let tip = PADDLE_OFFSET + paddle_bounding_radius();
+    let j6 = paddle_bounding_radius();
+    let j5 = WRIST + tip;
+    let j4 = FOREARM + j5;
+    let j3 = ELBOW_OFFSET + j4;
+    let j2 = UPPER_ARM + j3;
+    let j1 = SHOULDER_HEIGHT + j2;
+    [1.0, 1.0, j1, j2, j3, j4, j5, j6]
+}
+
+/// Where every joint and the paddle are for one configuration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArmPose {
+    /// World origins of J1..J6.
+    pub joint_origins: [DVec3; 6],
+    /// World directions of the J1..J6 axes.
+    pub joint_axes: [DVec3; 6],
+    /// Flange position (J6 origin) and orientation.
+    pub flange_position: DVec3,
+    pub flange_rotation: DMat3,
+    /// Paddle centre; the paddle frame has the flange's orientation, so its
+    /// local y (parry's cylinder axis) is the face normal.
+    pub paddle_centre: DVec3,
+}
+
+impl ArmPose {
+    /// Forward kinematics.
+    pub fn new(joints: &[f64; JOINT_COUNT]) -> ArmPose {
+        let mut rotation = DMat3::from_rotation_z(MOUNT_YAW);
+        let base = DVec3::new(joints[0], joints[1], MOUNT_HEIGHT);
+        let mut origins = [DVec3::ZERO; 6];
+        let mut axes = [DVec3::ZERO; 6];
+
+        origins[0] = base;
+        axes[0] = rotation.z_axis;
+        rotation *= DMat3::from_rotation_z(joints[2]);
+
+        origins[1] = origins[0] + rotation * DVec3::new(0.0, 0.0, SHOULDER_HEIGHT);
+        axes[1] = rotation.y_axis;
+        rotation *= DMat3::from_rotation_y(joints[3]);
+
+        origins[2] = origins[1] + rotation * DVec3::new(0.0, 0.0, UPPER_ARM);
+        axes[2] = rotation.y_axis;
+        rotation *= DMat3::from_rotation_y(joints[4]);
+
+        origins[3] = origins[2] + rotation * DVec3::new(0.0, 0.0, ELBOW_OFFSET);
+        axes[3] = rotation.x_axis;
+        rotation *= DMat3::from_rotation_x(joints[5]);
+
+        origins[4] = origins[3] + rotation * DVec3::new(FOREARM, 0.0, 0.0);
+        axes[4] = rotation.y_axis;
+        rotation *= DMat3::from_rotation_y(joints[6]);
+
+        origins[5] = origins[4] + rotation * DVec3::new(WRIST, 0.0, 0.0);
+        axes[5] = rotation.x_axis;
+        rotation *= DMat3::from_rotation_x(joints[7]);
+
+        let flange_position = origins[5];
+        ArmPose {
+            joint_origins: origins,
+            joint_axes: axes,
+            flange_position,
+            flange_rotation: rotation,
+            paddle_centre: flange_position + rotation.x_axis * PADDLE_OFFSET,
+        }
+    }
+
+    /// Paddle face normal (one of its two faces).
+    pub fn paddle_normal(&self) -> DVec3 {
+        self.flange_rotation.y_axis
+    }
+
+    /// Velocity of a point rigidly attached to the paddle, for joint
+    /// velocities `rates`.
+    pub fn point_velocity(&self, point: DVec3, rates: &[f64; JOINT_COUNT]) -> DVec3 {
+        let mut velocity = DVec3::new(rates[0], rates[1], 0.0);
+        for joint in 0..6 {
+            let lever = point - self.joint_origins[joint];
+            velocity += rates[joint + 2] * self.joint_axes[joint].cross(lever);
+        }
+        velocity
+    }
+
+    /// Angular velocity of the paddle.
+    pub fn angular_velocity(&self, rates: &[f64; JOINT_COUNT]) -> DVec3 {
+        (0..6).fold(DVec3::ZERO, |sum, joint| {
+            sum + rates[joint + 2] * self.joint_axes[joint]
+        })
+    }
+}
+
+/// Configuration whose paddle centre is within `tolerance` of `target`,
+/// found by damped least squares from each seed in turn (joint limits
+/// enforced by clamping). Position only: the paddle orientation is free.
+pub fn solve_paddle_position(
+    target: DVec3,
+    seeds: &[[f64; JOINT_COUNT]],
+    tolerance: f64,
+) -> Option<[f64; JOINT_COUNT]> {
+    const ITERATIONS: usize = 200;
+    const DAMPING_SQUARED: f64 = 1e-3;
+    let zero_rates = [0.0; JOINT_COUNT];
+    for seed in seeds {
+        let mut joints = *seed;
+        for _ in 0..ITERATIONS {
+            let pose = ArmPose::new(&joints);
+            let error = target - pose.paddle_centre;
+            if error.length() < tolerance {
+                return Some(joints);
+            }
+            // Columns of the 3x8 position Jacobian.
+            let mut columns = [DVec3::ZERO; JOINT_COUNT];
+            for (joint, column) in columns.iter_mut().enumerate() {
+                let mut unit = zero_rates;
+                unit[joint] = 1.0;
+                *column = pose.point_velocity(pose.paddle_centre, &unit);
+            }
+            let jjt = columns.iter().fold(DMat3::ZERO, |sum, c| {
+                sum + DMat3::from_cols(*c * c.x, *c * c.y, *c * c.z)
+            }) + DMat3::from_diagonal(DVec3::splat(DAMPING_SQUARED));
+            let solved = jjt.inverse() * error;
+            for (joint, column) in columns.iter().enumerate() {
+                joints[joint] = (joints[joint] + column.dot(solved))
+                    .clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
+            }
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: DVec3, b: DVec3) -> bool {
+        (a - b).length() < 1e-12
+    }
+
+    #[test]
+    fn zero_pose_reaches_straight_toward_the_table() {
+        let pose = ArmPose::new(&[0.1, -1.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let up = SHOULDER_HEIGHT + UPPER_ARM + ELBOW_OFFSET;
+        let forward = FOREARM + WRIST;
+        assert!(close(
+            pose.flange_position,
+            DVec3::new(0.1, -1.8 + forward, MOUNT_HEIGHT + up)
+        ));
+        assert!(close(
+            pose.paddle_centre,
+            DVec3::new(0.1, -1.8 + forward + PADDLE_OFFSET, MOUNT_HEIGHT + up)
+        ));
+        // Base y axis is world -x after the +90 degree yaw.
+        assert!(close(pose.paddle_normal(), DVec3::new(-1.0, 0.0, 0.0)));
+    }
+
+    #[test]
+    fn shoulder_at_quarter_turn_lays_the_upper_arm_forward() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let pose = ArmPose::new(&[0.0, -2.0, 0.0, half_pi, 0.0, 0.0, 0.0, 0.0]);
+        let shoulder_z = MOUNT_HEIGHT + SHOULDER_HEIGHT;
+        // Ry(90deg) maps local z to local x (= world +y) and local x to -z.
+        assert!(close(
+            pose.joint_origins[2],
+            DVec3::new(0.0, -2.0 + UPPER_ARM, shoulder_z)
+        ));
+        let j5 = DVec3::new(0.0, -2.0 + UPPER_ARM + ELBOW_OFFSET, shoulder_z - FOREARM);
+        assert!(close(pose.joint_origins[4], j5));
+        assert!(close(
+            pose.flange_position,
+            j5 - DVec3::new(0.0, 0.0, WRIST)
+        ));
+    }
+
+    #[test]
+    fn base_quarter_turn_points_the_arm_to_minus_x() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let pose = ArmPose::new(&[0.0, -2.0, half_pi, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let up = SHOULDER_HEIGHT + UPPER_ARM + ELBOW_OFFSET;
+        assert!(close(
+            pose.flange_position,
+            DVec3::new(-(FOREARM + WRIST), -2.0, MOUNT_HEIGHT + up)
+        ));
+        // Normal: base y rotated by 90 degrees about z = world -y.
+        assert!(close(pose.paddle_normal(), DVec3::new(0.0, -1.0, 0.0)));
+    }
+
+    #[test]
+    fn wrist_roll_turns_the_face_about_the_handle() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let pose = ArmPose::new(&[0.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0, half_pi]);
+        // Rx(90deg) maps local y to local z: the face now points up.
+        assert!(close(pose.paddle_normal(), DVec3::Z));
+        let still = ArmPose::new(&[0.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!(close(pose.paddle_centre, still.paddle_centre));
+    }
+
+    #[test]
+    fn point_velocity_matches_finite_differences() {
+        let joints = [0.2, -1.9, 0.4, 0.3, -0.2, 0.5, -0.6, 1.1];
+        let rates = [0.5, -0.3, 1.0, -2.0, 1.5, 3.0, -2.5, 4.0];
+        let h = 1e-6;
+        let mut ahead = joints;
+        let mut behind = joints;
+        for i in 0..JOINT_COUNT {
+            ahead[i] += rates[i] * h;
+            behind[i] -= rates[i] * h;
+        }
+        let numeric =
+            (ArmPose::new(&ahead).paddle_centre - ArmPose::new(&behind).paddle_centre) / (2.0 * h);
+        let pose = ArmPose::new(&joints);
+        let analytic = pose.point_velocity(pose.paddle_centre, &rates);
+        assert!(
+            (numeric - analytic).length() < 1e-6,
+            "{numeric} vs {analytic}"
+        );
+    }
+
+    #[test]
+    fn lever_arms_bound_the_paddle_speed() {
+        let levers = lever_arms();
+        let joints = [0.0, -1.9, 0.3, 0.5, 0.2, 0.1, 0.4, 0.0];
+        let pose = ArmPose::new(&joints);
+        for joint in 2..JOINT_COUNT {
+            let mut unit = [0.0; JOINT_COUNT];
+            unit[joint] = 1.0;
+            let rim = pose.paddle_centre + pose.flange_rotation.z_axis * PADDLE_RADIUS;
+            assert!(pose.point_velocity(rim, &unit).length() <= levers[joint] + 1e-12);
+        }
+    }
+
+    #[test]
+    fn inverse_kinematics_reaches_a_point_in_front_of_the_robot() {
+        let target = DVec3::new(0.4, -1.5, 0.2);
+        let seed = [0.0, -1.85, 0.0, 0.4, 0.3, 0.0, -0.7, 0.0];
+        let joints = solve_paddle_position(target, &[seed], 1e-4).expect("reachable");
+        assert!((ArmPose::new(&joints).paddle_centre - target).length() < 1e-4);
+        for joint in 0..JOINT_COUNT {
+            assert!(
+                joints[joint] >= POSITION_LOWER[joint] && joints[joint] <= POSITION_UPPER[joint]
+            );
+        }
+        assert!(solve_paddle_position(DVec3::new(0.0, 2.0, 0.2), &[seed], 1e-4).is_none());
+    }
+}
