@@ -273,13 +273,16 @@ fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(error) if error.use_stderr() => {
-            // clap's message spans several lines (usage, hints): keep the one naming the problem.
+            // clap's message spans several lines (problem, usage, hints): keep
+            // the paragraph naming the problem, joined into one line.
             let rendered = error.to_string();
-            let first = rendered
+            let problem: Vec<&str> = rendered
                 .lines()
-                .find(|line| !line.trim().is_empty())
-                .unwrap_or("invalid arguments");
-            return fail(first.trim_start_matches("error: "));
+                .map(str::trim)
+                .skip_while(|line| line.is_empty())
+                .take_while(|line| !line.is_empty())
+                .collect();
+            return fail(problem.join(" ").trim_start_matches("error: "));
         }
         Err(help_or_version) => {
             let _ = help_or_version.print();

@@ -1,0 +1,386 @@
+//! The `policy-process` binary end to end: new -> inspect -> infer, and the
+//! one-line, exit-code-2 failures.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use rally_policy::robot::OBS_LEN;
+use rally_policy::{ActionFilter, Policy, load};
+
+fn binary() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_policy-process"))
+}
+
+fn run(args: &[&str]) -> Output {
+    binary().args(args).output().unwrap()
+}
+
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(name: &str) -> Self {
+        let dir =
+            std::env::temp_dir().join(format!("rally-policy-cli-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+
+    fn path(&self, file: &str) -> PathBuf {
+        self.0.join(file)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn text(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Exit code 2 and exactly one stderr line containing `needle`.
+fn assert_bad_input(output: &Output, needle: &str) {
+    let message = stderr(output);
+    assert_eq!(output.status.code(), Some(2), "stderr: {message}");
+    assert_eq!(message.lines().count(), 1, "stderr: {message}");
+    assert!(message.starts_with("policy-process: "), "{message}");
+    assert!(
+        message.contains(needle),
+        "expected `{needle}` in: {message}"
+    );
+}
+
+fn episode_rows(steps: usize) -> Vec<[f32; OBS_LEN]> {
+    (0..steps)
+        .map(|t| std::array::from_fn(|i| ((t * 7 + i * 3) as f32 * 0.037).sin() * 1.5))
+        .collect()
+}
+
+fn write_episode(path: &Path, rows: &[[f32; OBS_LEN]], header: bool) {
+    let mut csv = String::new();
+    if header {
+        csv.push_str("x,y,j1,j2,j3,j4,j5,j6,ball_x,ball_y,ball_z\n");
+    }
+    for row in rows {
+        let fields: Vec<String> = row.iter().map(f32::to_string).collect();
+        csv.push_str(&fields.join(", "));
+        csv.push('\n');
+    }
+    std::fs::write(path, csv).unwrap();
+}
+
+fn parse_actions(csv: &str) -> Vec<Vec<f32>> {
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("a_x,a_y,a_j1,a_j2,a_j3,a_j4,a_j5,a_j6"));
+    lines
+        .map(|line| line.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect()
+}
+
+#[test]
+fn new_inspect_infer_end_to_end() {
+    let scratch = Scratch::new("e2e");
+    let blob = scratch.path("policy.safetensors");
+    let created = run(&[
+        "new",
+        "--arch",
+        "cnn",
+        "--seed",
+        "42",
+        "--output",
+        text(&blob),
+    ]);
+    assert!(created.status.success(), "{}", stderr(&created));
+    let params = load(&blob).unwrap();
+    let hash = params.content_hash().to_string();
+    assert!(String::from_utf8_lossy(&created.stdout).contains(&hash));
+
+    let inspected = run(&["inspect", text(&blob)]);
+    assert!(inspected.status.success());
+    let report = String::from_utf8_lossy(&inspected.stdout);
+    assert!(report.contains(&format!("hash: {hash}")), "{report}");
+    assert!(
+        report.contains("parameters: 976 (network) + 22 (normalizer)"),
+        "{report}"
+    );
+    assert!(
+        report.contains("architecture: cnn channels 8,12,8 gating 1,1,0"),
+        "{report}"
+    );
+    assert!(report.contains("conv2.gate.weight [12, 8, 2]"), "{report}");
+
+    let rows = episode_rows(60);
+    let input = scratch.path("episode.csv");
+    write_episode(&input, &rows, true);
+    let output = scratch.path("actions.csv");
+    let inferred = run(&[
+        "infer",
+        "--params",
+        text(&blob),
+        "--input",
+        text(&input),
+        "--output",
+        text(&output),
+    ]);
+    assert!(inferred.status.success(), "{}", stderr(&inferred));
+    let actions = parse_actions(&std::fs::read_to_string(&output).unwrap());
+    assert_eq!(actions.len(), rows.len());
+    let mut policy = Policy::new(&params);
+    for (row, written) in rows.iter().zip(&actions) {
+        assert_eq!(policy.act(row).unwrap().as_slice(), written.as_slice());
+    }
+
+    // Same seed, same blob.
+    let again = scratch.path("again.safetensors");
+    run(&[
+        "new",
+        "--arch",
+        "cnn",
+        "--seed",
+        "42",
+        "--output",
+        text(&again),
+    ]);
+    assert_eq!(
+        std::fs::read(&blob).unwrap(),
+        std::fs::read(&again).unwrap()
+    );
+}
+
+#[test]
+fn infer_applies_the_blob_filter_and_the_override() {
+    let scratch = Scratch::new("filter");
+    let blob = scratch.path("mlp.safetensors");
+    let created = run(&[
+        "new",
+        "--arch",
+        "mlp",
+        "--seed",
+        "3",
+        "--action-filter-hz",
+        "10",
+        "--output",
+        text(&blob),
+    ]);
+    assert!(created.status.success(), "{}", stderr(&created));
+    let params = load(&blob).unwrap();
+    assert_eq!(params.num_params(), 5048);
+    assert_eq!(params.action_filter_hz(), Some(10.0));
+    let rows = episode_rows(40);
+    let input = scratch.path("episode.csv");
+    write_episode(&input, &rows, false);
+
+    let expect = |cutoff: f64| {
+        let mut policy = Policy::new(&params);
+        policy.set_action_filter(Some(ActionFilter::new(cutoff).unwrap()));
+        rows.iter()
+            .map(|row| policy.act(row).unwrap().to_vec())
+            .collect::<Vec<_>>()
+    };
+    // Without --output the actions go to standard output; the blob's 10 Hz applies.
+    let default = run(&["infer", "--params", text(&blob), "--input", text(&input)]);
+    assert!(default.status.success(), "{}", stderr(&default));
+    assert_eq!(
+        parse_actions(&String::from_utf8_lossy(&default.stdout)),
+        expect(10.0)
+    );
+
+    let overridden = run(&[
+        "infer",
+        "--params",
+        text(&blob),
+        "--input",
+        text(&input),
+        "--action-filter-hz",
+        "2",
+    ]);
+    assert!(overridden.status.success(), "{}", stderr(&overridden));
+    let actions = parse_actions(&String::from_utf8_lossy(&overridden.stdout));
+    assert_eq!(actions, expect(2.0));
+    assert_ne!(actions, expect(10.0));
+}
+
+#[test]
+fn new_builds_the_ppo_sizes_and_custom_gating() {
+    let scratch = Scratch::new("ppo");
+    let blob = scratch.path("ppo.safetensors");
+    let created = run(&[
+        "new",
+        "--arch",
+        "cnn",
+        "--channels",
+        "32,64,32",
+        "--gating",
+        "1,1,1",
+        "--seed",
+        "1",
+        "--output",
+        text(&blob),
+    ]);
+    assert!(created.status.success(), "{}", stderr(&created));
+    let params = load(&blob).unwrap();
+    assert_eq!(params.num_params(), 1472 + 8320 + 8256 + 264);
+    assert!(params.tensor("conv3.gate.weight").is_some());
+    assert!(params.tensor("head.weight").is_some());
+}
+
+#[test]
+fn bad_input_is_one_line_and_exit_code_2() {
+    let scratch = Scratch::new("bad");
+    let blob = scratch.path("policy.safetensors");
+    assert!(
+        run(&[
+            "new",
+            "--arch",
+            "cnn",
+            "--seed",
+            "1",
+            "--output",
+            text(&blob)
+        ])
+        .status
+        .success()
+    );
+    let csv = |name: &str, body: &str| {
+        let path = scratch.path(name);
+        std::fs::write(&path, body).unwrap();
+        path
+    };
+    let row = "0,0,0,0,0,0,0,0,1,2,3";
+    let infer = |input: &Path| run(&["infer", "--params", text(&blob), "--input", text(input)]);
+
+    assert_bad_input(
+        &infer(&csv("short.csv", &format!("{row}\n1,2,3\n"))),
+        "line 2 has 3 fields",
+    );
+    assert_bad_input(
+        &infer(&csv(
+            "word.csv",
+            &format!("{row}\n0,0,0,zero,0,0,0,0,1,2,3\n"),
+        )),
+        "line 2 field 4: `zero` is not a number",
+    );
+    assert_bad_input(
+        &infer(&csv(
+            "nan.csv",
+            &format!("h\n{row}\n0,0,0,0,0,0,0,0,NaN,2,3\n"),
+        )),
+        "line 3 field 9 is not finite",
+    );
+    assert_bad_input(
+        &infer(&csv("empty.csv", "a,b,c\n\n")),
+        "no observation rows",
+    );
+    assert_bad_input(&infer(&scratch.path("missing.csv")), "cannot read");
+    assert_bad_input(
+        &run(&[
+            "infer",
+            "--params",
+            text(&blob),
+            "--input",
+            text(&csv("ok.csv", row)),
+            "--action-filter-hz",
+            "75",
+        ]),
+        "outside (0, 50) Hz",
+    );
+
+    let garbage = csv("garbage.safetensors", "not a blob at all, just text");
+    assert_bad_input(&run(&["inspect", text(&garbage)]), "blob");
+    assert_bad_input(
+        &run(&["inspect", text(&scratch.path("nope"))]),
+        "cannot read",
+    );
+
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "cnn",
+            "--channels",
+            "8,12",
+            "--seed",
+            "1",
+            "--output",
+            text(&blob),
+        ]),
+        "3 layers",
+    );
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "mlp",
+            "--gating",
+            "1,1",
+            "--seed",
+            "1",
+            "--output",
+            text(&blob),
+        ]),
+        "--gating",
+    );
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "cnn",
+            "--gating",
+            "1,2,0",
+            "--seed",
+            "1",
+            "--output",
+            text(&blob),
+        ]),
+        "not 0 or 1",
+    );
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "rnn",
+            "--seed",
+            "1",
+            "--output",
+            text(&blob),
+        ]),
+        "rnn",
+    );
+    assert_bad_input(
+        &run(&["new", "--arch", "cnn", "--output", text(&blob)]),
+        "--seed",
+    );
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "cnn",
+            "--seed",
+            "1",
+            "--obs-clip",
+            "0",
+            "--output",
+            text(&blob),
+        ]),
+        "clip",
+    );
+    assert_bad_input(
+        &run(&[
+            "new",
+            "--arch",
+            "cnn",
+            "--seed",
+            "1",
+            "--output",
+            "/nonexistent-dir/x.safetensors",
+        ]),
+        "cannot write",
+    );
+    assert_bad_input(&run(&["frobnicate"]), "frobnicate");
+}
