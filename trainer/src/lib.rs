@@ -3,14 +3,17 @@
 //! The data flows world -> episode record -> rewards -> returns -> ES update -> policy
 //! parameters; modules follow that order.
 
+pub mod checkpoint;
 pub mod config;
 pub mod es;
 pub mod metrics_log;
 pub mod obs_stats;
 pub mod plot;
 pub mod rewards;
+pub mod rollout;
 pub mod seeds;
 pub mod smoothness;
 pub mod trace;
+pub mod train;
 
 pub use shm_schemas::robot::OBS_LEN;

@@ -1,0 +1,162 @@
+//! A run directory's checkpoint: the ES state and the curriculum position as JSON (exact:
+//! floats round-trip bit for bit), plus the policy blob for anything that wants to play it.
+//!
+//! No random generator state is stored because none persists: every stream is derived
+//! from (run seed, update, ...) when it is needed, so the update counter is the RNG state.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::es::EsState;
+
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
+/// The best unperturbed policy of the current stage so far, by the periodic check.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BestPolicy {
+    pub update: u64,
+    pub stage: usize,
+    pub check_success: f64,
+    pub check_hit: f64,
+    /// Content hash (hex) of RUN/best.safetensors.
+    pub hash: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Checkpoint {
+    pub format: u32,
+    pub experiment_name: String,
+    pub seed: u64,
+    pub es: EsState,
+    /// Current curriculum stage and the update at which it started.
+    pub stage: usize,
+    pub stage_start_update: u64,
+    /// Training episodes so far.
+    pub episodes: u64,
+    /// Wall time so far over all sessions, seconds.
+    pub wall_s: f64,
+    pub best: Option<BestPolicy>,
+}
+
+#[derive(Debug)]
+pub enum CheckpointError {
+    Io {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    Format {
+        path: PathBuf,
+        message: String,
+    },
+}
+
+impl std::fmt::Display for CheckpointError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CheckpointError::Io { path, error } => write!(f, "{}: {error}", path.display()),
+            CheckpointError::Format { path, message } => {
+                write!(f, "{}: not a usable checkpoint: {message}", path.display())
+            }
+        }
+    }
+}
+
+impl std::error::Error for CheckpointError {}
+
+/// Writes `bytes` next to `path` and renames into place, so a crash mid-write never
+/// leaves a torn checkpoint.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let io = |error| CheckpointError::Io {
+        path: path.to_owned(),
+        error,
+    };
+    let temporary = path.with_extension("tmp");
+    std::fs::write(&temporary, bytes).map_err(io)?;
+    std::fs::rename(&temporary, path).map_err(io)
+}
+
+impl Checkpoint {
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let text = serde_json::to_string(self).expect("a checkpoint always serializes");
+        write_atomically(path, text.as_bytes())
+    }
+
+    pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
+        let text = std::fs::read_to_string(path).map_err(|error| CheckpointError::Io {
+            path: path.to_owned(),
+            error,
+        })?;
+        let checkpoint: Checkpoint =
+            serde_json::from_str(&text).map_err(|e| CheckpointError::Format {
+                path: path.to_owned(),
+                message: e.to_string(),
+            })?;
+        if checkpoint.format != CHECKPOINT_FORMAT {
+            return Err(CheckpointError::Format {
+                path: path.to_owned(),
+                message: format!(
+                    "format {} (this trainer reads {CHECKPOINT_FORMAT})",
+                    checkpoint.format
+                ),
+            });
+        }
+        Ok(checkpoint)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::es::OptimizerState;
+    use crate::obs_stats::ObsStats;
+
+    #[test]
+    fn checkpoints_round_trip_bit_exactly() {
+        let mut obs_stats = ObsStats::default();
+        obs_stats.push(&std::array::from_fn(|i| (i as f64).sin() / 3.0));
+        obs_stats.push(&std::array::from_fn(|i| (i as f64).cos() * 1e-7));
+        let checkpoint = Checkpoint {
+            format: CHECKPOINT_FORMAT,
+            experiment_name: "x".into(),
+            seed: u64::MAX,
+            es: EsState {
+                theta: vec![0.1, -1.0 / 3.0, f32::MIN_POSITIVE, 1e-38],
+                optimizer: OptimizerState::Adam {
+                    steps: 7,
+                    first_moment: vec![1.0 / 7.0, -2.0f64.sqrt(), 5e-324, 0.0],
+                    second_moment: vec![std::f64::consts::PI, 1e300, 1e-300, 3.0],
+                },
+                update: 7,
+                obs_stats,
+            },
+            stage: 1,
+            stage_start_update: 3,
+            episodes: 1234,
+            wall_s: 12.345678901234567,
+            best: Some(BestPolicy {
+                update: 5,
+                stage: 1,
+                check_success: 0.123456789,
+                check_hit: 0.9,
+                hash: "ab".into(),
+            }),
+        };
+        let path = std::env::temp_dir().join(format!("rally-ckpt-{}.json", std::process::id()));
+        checkpoint.save(&path).unwrap();
+        let loaded = Checkpoint::load(&path).unwrap();
+        assert_eq!(loaded, checkpoint);
+        let bits = |s: &EsState| match &s.optimizer {
+            OptimizerState::Adam { first_moment, .. } => {
+                first_moment.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            }
+            OptimizerState::Sgd => vec![],
+        };
+        assert_eq!(bits(&loaded.es), bits(&checkpoint.es));
+        std::fs::write(&path, "{\"format\": 99}").unwrap();
+        assert!(Checkpoint::load(&path).is_err());
+        std::fs::remove_file(&path).unwrap();
+    }
+}
