@@ -1,1 +1,19 @@
-//! Frames and clocks: pacing, pinning, latency accounting, iceoryx2 plumbing.
+//! Frames and clocks: pacing, pinning, latency accounting, iceoryx2 plumbing, and the serve
+//! loops of the simulator and the policy process, generic over their backends.
+//!
+//! Data flow of a tick: [`sim_loop`] (world -> observation) -> iceoryx2 -> [`policy_loop`]
+//! (observation -> command) -> iceoryx2 -> [`sim_loop`] (command -> world).
+
+pub mod clock;
+pub mod interval_log;
+pub mod ipc;
+pub mod latency;
+pub mod pacer;
+pub mod params;
+pub mod pingpong;
+pub mod policy_loop;
+pub mod realtime;
+pub mod report;
+pub mod shutdown;
+pub mod sim_loop;
+pub mod swap_slot;

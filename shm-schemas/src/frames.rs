@@ -36,13 +36,8 @@ pub const SAFE_VELOCITIES: [f64; FRAME_JOINT_COUNT] = [0.0; FRAME_JOINT_COUNT];
 pub mod observation_flags {
     /// First observation of an episode: the policy resets its history before acting.
     pub const EPISODE_START: u32 = 1 << 0;
-    /// The simulator found a non-finite value in its state; the values are sent unchanged so
-    /// that the receiver sees what happened.
-    pub const STATE_NAN: u32 = 1 << 1;
-    /// The simulator is finishing: no answer is expected and the policy may exit.
-    pub const SHUTDOWN: u32 = 1 << 2;
-    /// All bits defined by this schema version.
-    pub const ALL: u32 = EPISODE_START | STATE_NAN | SHUTDOWN;
+    /// The simulator is finishing: no answer is expected and the policy exits.
+    pub const SHUTDOWN: u32 = 1 << 1;
 }
 
 /// Bits of [`CommandFrame::flags`].
@@ -55,8 +50,6 @@ pub mod command_flags {
     pub const OUTPUT_NAN: u32 = 1 << 2;
     /// First command computed with newly swapped parameters.
     pub const PARAMS_SWAPPED: u32 = 1 << 3;
-    /// All bits defined by this schema version.
-    pub const ALL: u32 = SAFE_COMMAND | INPUT_REJECTED_NAN | OUTPUT_NAN | PARAMS_SWAPPED;
 }
 
 /// What the simulator tells the policy each tick.

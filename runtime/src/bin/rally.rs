@@ -1,4 +1,538 @@
-fn main() {
-    eprintln!("rally: not implemented yet");
-    std::process::exit(2);
+//! `rally`: starts the simulator and the policy process on their cores and collects the run
+//! report. It links neither: it finds `sim-process` and `policy-process` next to itself.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, ExitStatus};
+use std::time::{Duration, Instant};
+
+use clap::{Args, Parser, Subcommand};
+use rally_runtime::latency::{Percentiles, format_table, micros};
+use rally_runtime::params::publish_params;
+use rally_runtime::pingpong;
+use rally_runtime::policy_loop::WaitMode;
+use rally_runtime::realtime::{self, RealtimeRequest};
+use rally_runtime::report::RunReport;
+use rally_runtime::shutdown;
+use rally_runtime::sim_loop::{Mode, parse_duration};
+use shm_schemas::frames::InstanceName;
+
+#[derive(Parser)]
+#[command(
+    name = "rally",
+    about = "Run Rally's simulator and policy process together"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run N throws and print a summary (and a JSON report with --report).
+    Play(PlayArgs),
+    /// Run for a duration with a status line every few seconds.
+    Soak(SoakArgs),
+    /// Measure the iceoryx2 ping-pong floor and the full loop in the same run.
+    Bench(BenchArgs),
+    /// Send a parameter blob to a running policy process.
+    Publish(PublishArgs),
+    /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
+    #[command(hide = true)]
+    PingpongEcho(EchoArgs),
+}
+
+#[derive(Args, Clone)]
+struct SetupArgs {
+    /// Instance name (default: unique per run).
+    #[arg(long)]
+    instance: Option<InstanceName>,
+    /// Parameter blob (default: the repository's policies/default.safetensors).
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// How the policy waits for observations.
+    #[arg(long, value_enum, default_value_t = WaitMode::Spin)]
+    wait: WaitMode,
+    /// Run seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Core of the simulator.
+    #[arg(long, default_value_t = 0)]
+    sim_core: usize,
+    /// Core of the policy process.
+    #[arg(long, default_value_t = 1)]
+    policy_core: usize,
+    /// Keep both processes under the normal scheduler (no SCHED_FIFO).
+    #[arg(long)]
+    no_fifo: bool,
+    /// Command deadline after each tick deadline, microseconds.
+    #[arg(long, default_value_t = 2_000)]
+    command_deadline_us: u64,
+    /// Write an HdrHistogram interval log here.
+    #[arg(long)]
+    interval_log: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct PlayArgs {
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Throws (episodes) to run.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    throws: u64,
+    /// Pacing mode.
+    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
+    mode: Mode,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SoakArgs {
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// How long to run (e.g. 10m).
+    #[arg(long, value_parser = parse_duration)]
+    duration: Duration,
+    /// Seconds between status lines.
+    #[arg(long, default_value_t = 5.0)]
+    status_every_s: f64,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Recorded ping-pong round trips.
+    #[arg(long, default_value_t = 200_000)]
+    rounds: u64,
+    /// Unrecorded warm-up round trips.
+    #[arg(long, default_value_t = 20_000)]
+    warmup: u64,
+    /// How long to run the full loop.
+    #[arg(long, value_parser = parse_duration, default_value = "30s")]
+    loop_duration: Duration,
+    /// Write the full loop's JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct PublishArgs {
+    /// Instance of the running policy process.
+    #[arg(long)]
+    instance: InstanceName,
+    /// The blob to send.
+    #[arg(long)]
+    params: PathBuf,
+    /// How long to wait for the policy process and its answer.
+    #[arg(long, default_value_t = 10.0)]
+    timeout_s: f64,
+}
+
+#[derive(Args)]
+struct EchoArgs {
+    #[arg(long)]
+    instance: InstanceName,
+    #[arg(long)]
+    core: Option<usize>,
+    #[arg(long)]
+    no_fifo: bool,
+}
+
+/// A failure with its exit code: 2 for bad input, 1 for a failed run.
+struct Failure {
+    code: u8,
+    message: String,
+}
+
+fn bad_input(message: impl Into<String>) -> Failure {
+    Failure {
+        code: 2,
+        message: message.into(),
+    }
+}
+
+fn failed(message: impl Into<String>) -> Failure {
+    Failure {
+        code: 1,
+        message: message.into(),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Cmd::Play(args) => play(args),
+        Cmd::Soak(args) => soak(args),
+        Cmd::Bench(args) => bench(args),
+        Cmd::Publish(args) => publish(args),
+        Cmd::PingpongEcho(args) => echo(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            eprintln!("rally: {}", failure.message);
+            ExitCode::from(failure.code)
+        }
+    }
+}
+
+fn sibling_binary(name: &str) -> Result<PathBuf, Failure> {
+    let exe = std::env::current_exe().map_err(|e| failed(format!("cannot locate rally: {e}")))?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| failed("rally has no parent directory"))?;
+    let path = dir.join(name);
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(failed(format!(
+            "{} not found next to rally (build it: cargo build --release -p {name})",
+            path.display()
+        )))
+    }
+}
+
+fn default_policy() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/default.safetensors")
+}
+
+fn resolve_policy(setup: &SetupArgs) -> Result<PathBuf, Failure> {
+    let path = setup.policy.clone().unwrap_or_else(default_policy);
+    if path.is_file() {
+        Ok(path)
+    } else if setup.policy.is_some() {
+        Err(bad_input(format!(
+            "the policy {} does not exist",
+            path.display()
+        )))
+    } else {
+        Err(bad_input(format!(
+            "the default policy {} does not exist; pass --policy",
+            path.display()
+        )))
+    }
+}
+
+fn instance_of(setup: &SetupArgs, prefix: &str) -> InstanceName {
+    setup.instance.clone().unwrap_or_else(|| {
+        InstanceName::new(&format!("{prefix}-{}", std::process::id()))
+            .expect("prefix and pid form a valid instance name")
+    })
+}
+
+struct RunPlan {
+    mode: Mode,
+    throws: u64,
+    duration: Option<Duration>,
+    status_every_s: Option<f64>,
+    report: PathBuf,
+}
+
+/// Children that are killed if the launcher leaves early.
+struct Children(Vec<(&'static str, Child)>);
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            if let Ok(None) = child.try_wait() {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
+
+fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus> {
+    let started = Instant::now();
+    loop {
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some(status);
+        }
+        if shutdown::requested() {
+            // Forward the stop to the child so that it finishes its report.
+            // SAFETY: kill with a child pid we own.
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        }
+        if timeout.is_some_and(|t| started.elapsed() > t) {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
+    shutdown::install_handlers();
+    let policy = resolve_policy(setup)?;
+    let sim_bin = sibling_binary("sim-process")?;
+    let policy_bin = sibling_binary("policy-process")?;
+    let instance = instance_of(setup, prefix);
+    let fifo = |cmd: &mut Command| {
+        if setup.no_fifo {
+            cmd.arg("--no-fifo");
+        }
+    };
+
+    let mut policy_cmd = Command::new(&policy_bin);
+    policy_cmd
+        .args(["serve", "--instance", instance.as_str(), "--policy"])
+        .arg(&policy)
+        .args(["--core", &setup.policy_core.to_string()])
+        .args([
+            "--wait",
+            match setup.wait {
+                WaitMode::Spin => "spin",
+                WaitMode::Event => "event",
+            },
+        ]);
+    fifo(&mut policy_cmd);
+
+    let mut sim_cmd = Command::new(&sim_bin);
+    sim_cmd
+        .args(["serve", "--instance", instance.as_str()])
+        .args([
+            "--mode",
+            match plan.mode {
+                Mode::Realtime => "realtime",
+                Mode::Lockstep => "lockstep",
+            },
+        ])
+        .args(["--throws", &plan.throws.to_string()])
+        .args(["--seed", &setup.seed.to_string()])
+        .args(["--core", &setup.sim_core.to_string()])
+        .args([
+            "--command-deadline-us",
+            &setup.command_deadline_us.to_string(),
+        ])
+        .arg("--report")
+        .arg(&plan.report);
+    if let Some(duration) = plan.duration {
+        sim_cmd.args(["--duration", &format!("{}s", duration.as_secs_f64())]);
+    }
+    if let Some(every) = plan.status_every_s {
+        sim_cmd.args(["--status", "--interval-s", &every.to_string()]);
+    }
+    if let Some(log) = &setup.interval_log {
+        sim_cmd.arg("--interval-log").arg(log);
+    }
+    fifo(&mut sim_cmd);
+
+    let _ = std::fs::remove_file(&plan.report);
+    eprintln!("rally: instance {instance}, policy {}", policy.display());
+    let mut children = Children(Vec::new());
+    children.0.push((
+        "policy-process",
+        policy_cmd
+            .spawn()
+            .map_err(|e| failed(format!("cannot start {}: {e}", policy_bin.display())))?,
+    ));
+    children.0.push((
+        "sim-process",
+        sim_cmd
+            .spawn()
+            .map_err(|e| failed(format!("cannot start {}: {e}", sim_bin.display())))?,
+    ));
+    let sim_status = wait_child(&mut children.0[1].1, None)
+        .ok_or_else(|| failed("sim-process did not finish"))?;
+    let policy_status = wait_child(&mut children.0[0].1, Some(Duration::from_secs(5)));
+    if !sim_status.success() {
+        return Err(failed(format!("sim-process failed ({sim_status})")));
+    }
+    match policy_status {
+        Some(status) if status.success() => {}
+        Some(status) => eprintln!("rally: warning: policy-process ended with {status}"),
+        None => eprintln!("rally: warning: policy-process did not exit after the run; killed it"),
+    }
+    RunReport::read_json(&plan.report).map_err(failed)
+}
+
+fn report_path(given: &Option<PathBuf>, prefix: &str) -> PathBuf {
+    given.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("rally-{prefix}-{}.json", std::process::id()))
+    })
+}
+
+fn play(args: PlayArgs) -> Result<(), Failure> {
+    let plan = RunPlan {
+        mode: args.mode,
+        throws: args.throws,
+        duration: None,
+        status_every_s: None,
+        report: report_path(&args.report, "play"),
+    };
+    let report = run_loop(&args.setup, &plan, "play")?;
+    if args.report.is_some() {
+        eprintln!("rally: report written to {}", plan.report.display());
+    } else {
+        let _ = std::fs::remove_file(&plan.report);
+    }
+    eprintln!(
+        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses",
+        report.throws, report.success_rate, report.hit_rate, report.deadline_misses
+    );
+    Ok(())
+}
+
+fn soak(args: SoakArgs) -> Result<(), Failure> {
+    if !(args.status_every_s.is_finite() && args.status_every_s > 0.0) {
+        return Err(bad_input("--status-every-s must be positive"));
+    }
+    let plan = RunPlan {
+        mode: Mode::Realtime,
+        throws: 0,
+        duration: Some(args.duration),
+        status_every_s: Some(args.status_every_s),
+        report: report_path(&args.report, "soak"),
+    };
+    let report = run_loop(&args.setup, &plan, "soak")?;
+    eprintln!(
+        "rally: soak of {:.0} s: {} cycles, {} deadline misses, end-to-end p99 {} us, tick lateness p99 {} us",
+        report.duration_s,
+        report.cycles,
+        report.deadline_misses,
+        micros(report.latency_ns.end_to_end.p99),
+        micros(report.latency_ns.tick_lateness.p99)
+    );
+    Ok(())
+}
+
+fn bench(args: BenchArgs) -> Result<(), Failure> {
+    shutdown::install_handlers();
+    let instance = instance_of(&args.setup, "bench");
+    let floor_instance = InstanceName::new(&format!("{instance}-floor"))
+        .map_err(|e| bad_input(format!("instance name: {e}")))?;
+    let rally = std::env::current_exe().map_err(|e| failed(format!("cannot locate rally: {e}")))?;
+    let mut echo_cmd = Command::new(&rally);
+    echo_cmd
+        .args(["pingpong-echo", "--instance", floor_instance.as_str()])
+        .args(["--core", &args.setup.policy_core.to_string()]);
+    if args.setup.no_fifo {
+        echo_cmd.arg("--no-fifo");
+    }
+    let mut echo = Children(vec![(
+        "echo",
+        echo_cmd
+            .spawn()
+            .map_err(|e| failed(format!("cannot start the echo process: {e}")))?,
+    )]);
+    // The pinger runs on a helper thread so that the launcher's own affinity stays untouched.
+    let pinger = {
+        let floor_instance = floor_instance.clone();
+        let request = RealtimeRequest {
+            core: Some(args.setup.sim_core),
+            fifo_priority: (!args.setup.no_fifo).then_some(80),
+            lock_memory: true,
+        };
+        let (warmup, rounds) = (args.warmup, args.rounds);
+        std::thread::spawn(move || {
+            let setup = realtime::apply(request);
+            for warning in &setup.warnings {
+                eprintln!("rally: warning: {warning}");
+            }
+            pingpong::run_pinger(&floor_instance, warmup, rounds)
+        })
+    };
+    let floor = pinger
+        .join()
+        .map_err(|_| failed("the ping-pong thread panicked"))?
+        .map_err(|e| failed(e.to_string()))?;
+    let _ = wait_child(&mut echo.0[0].1, Some(Duration::from_secs(2)));
+    drop(echo);
+    let floor = Percentiles::of(&floor);
+
+    let plan = RunPlan {
+        mode: Mode::Realtime,
+        throws: 0,
+        duration: Some(args.loop_duration),
+        status_every_s: None,
+        report: report_path(&args.report, "bench"),
+    };
+    let report = run_loop(&args.setup, &plan, "bench")?;
+    let e2e = report.latency_ns.end_to_end;
+    let inference = report.latency_ns.inference;
+    println!();
+    println!(
+        "rally bench: ping-pong floor (round trip, {} rounds) vs full loop ({:.0} s, {} cycles)",
+        args.rounds, report.duration_s, report.cycles
+    );
+    print!(
+        "{}",
+        format_table([
+            ("floor_round_trip", floor),
+            ("loop_end_to_end", e2e),
+            ("loop_inference", inference),
+            ("loop_tick_lateness", report.latency_ns.tick_lateness),
+        ])
+    );
+    let ratio = |a: u64, b: u64| {
+        if b == 0 {
+            f64::NAN
+        } else {
+            a as f64 / b as f64
+        }
+    };
+    println!(
+        "end-to-end / floor: p50 {:.2}x, p99 {:.2}x; target p99 <= 2 x floor p99 + inference p99 = {} us: {}",
+        ratio(e2e.p50, floor.p50),
+        ratio(e2e.p99, floor.p99),
+        micros(2 * floor.p99 + inference.p99),
+        if e2e.p99 <= 2 * floor.p99 + inference.p99 {
+            "met"
+        } else {
+            "missed"
+        }
+    );
+    println!("deadline misses: {}", report.deadline_misses);
+    Ok(())
+}
+
+fn publish(args: PublishArgs) -> Result<(), Failure> {
+    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
+        return Err(bad_input("--timeout-s must be positive"));
+    }
+    let blob = std::fs::read(&args.params)
+        .map_err(|e| bad_input(format!("cannot read {}: {e}", args.params.display())))?;
+    let verdict = publish_params(
+        &args.instance,
+        &blob,
+        Duration::from_secs_f64(args.timeout_s),
+    )
+    .map_err(|e| match e {
+        rally_runtime::params::PublishError::TooLarge { .. } => bad_input(e.to_string()),
+        other => failed(other.to_string()),
+    })?;
+    if verdict.is_accepted() {
+        println!(
+            "accepted: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
+            verdict.active_hash,
+            verdict.swap_ns,
+            micros(verdict.request_to_swap_ns)
+        );
+        Ok(())
+    } else {
+        Err(bad_input(format!(
+            "rejected: {} (parameters {:016x} remain active)",
+            verdict.reason(),
+            verdict.active_hash
+        )))
+    }
+}
+
+fn echo(args: EchoArgs) -> Result<(), Failure> {
+    shutdown::install_handlers();
+    let setup = realtime::apply(RealtimeRequest {
+        core: args.core,
+        fifo_priority: (!args.no_fifo).then_some(80),
+        lock_memory: true,
+    });
+    for warning in &setup.warnings {
+        eprintln!("rally pingpong-echo: warning: {warning}");
+    }
+    pingpong::run_echo(&args.instance)
+        .map(|_| ())
+        .map_err(|e| failed(e.to_string()))
 }

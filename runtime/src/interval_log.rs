@@ -1,0 +1,344 @@
+//! HdrHistogram interval logs (the format of the Java `HistogramLogWriter`, readable by
+//! `HistogramLogProcessor` and the other HdrHistogram tools), written by a helper thread.
+//!
+//! The control loop records into the current interval's histograms; at an interval boundary
+//! it hands them to the writer thread through a [`SwapSlot`] and continues with the spare set
+//! the writer handed back, so the loop neither allocates nor does file I/O. If the writer is
+//! still busy with the previous interval, the current one simply grows until it is free.
+//!
+//! The same thread prints the optional status line of long runs (`rally soak`): counters come
+//! from [`LoopCounters`], which the loop updates with relaxed atomic stores.
+
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, SystemTime};
+
+use hdrhistogram::serialization::V2DeflateSerializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+
+use crate::latency::{LatencySet, Metric};
+use crate::swap_slot::SwapSlot;
+
+/// Why an interval log could not be written.
+#[derive(Debug)]
+pub enum IntervalLogError {
+    /// The log file could not be created.
+    Create(PathBuf, io::Error),
+    /// Writing failed.
+    Write(PathBuf, String),
+}
+
+impl std::fmt::Display for IntervalLogError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Create(path, e) => {
+                write!(f, "cannot create interval log {}: {e}", path.display())
+            }
+            Self::Write(path, e) => write!(f, "cannot write interval log {}: {e}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for IntervalLogError {}
+
+/// Counters the control loop publishes for the status line.
+#[derive(Debug, Default)]
+pub struct LoopCounters {
+    /// Ticks run.
+    pub cycles: AtomicU64,
+    /// Deadline misses.
+    pub misses: AtomicU64,
+    /// Episodes finished.
+    pub throws: AtomicU64,
+}
+
+struct IntervalBatch {
+    start_ns: u64,
+    end_ns: u64,
+    set: LatencySet,
+}
+
+/// Records latencies per interval and streams the intervals to a log file.
+pub struct IntervalLogger {
+    current: Option<Box<IntervalBatch>>,
+    to_writer: Arc<SwapSlot<IntervalBatch>>,
+    from_writer: Arc<SwapSlot<IntervalBatch>>,
+    stop: Arc<AtomicBool>,
+    writer: Option<JoinHandle<Result<(), IntervalLogError>>>,
+    interval_ns: u64,
+}
+
+impl IntervalLogger {
+    /// Creates the log at `path` (if given) and starts the writer thread, which also prints a
+    /// status line per interval to stderr if `status` is given. Interval timestamps in the
+    /// log are seconds since `run_start_ns` (CLOCK_MONOTONIC), which the log's BaseTime maps
+    /// to wall time.
+    pub fn create(
+        path: Option<&Path>,
+        interval: Duration,
+        run_start_ns: u64,
+        status: Option<Arc<LoopCounters>>,
+    ) -> Result<Self, IntervalLogError> {
+        let file = path
+            .map(|p| File::create(p).map_err(|e| IntervalLogError::Create(p.into(), e)))
+            .transpose()?;
+        let path = path.map(Path::to_path_buf).unwrap_or_default();
+        let to_writer = Arc::new(SwapSlot::new());
+        let from_writer = Arc::new(SwapSlot::new());
+        from_writer.put(Box::new(IntervalBatch {
+            start_ns: run_start_ns,
+            end_ns: run_start_ns,
+            set: LatencySet::default(),
+        }));
+        let stop = Arc::new(AtomicBool::new(false));
+        let writer = {
+            let (to_writer, from_writer, stop) =
+                (to_writer.clone(), from_writer.clone(), stop.clone());
+            let thread_path = path.clone();
+            std::thread::Builder::new()
+                .name("interval-log".into())
+                .spawn(move || {
+                    let sink = Sink {
+                        file,
+                        path: &thread_path,
+                        status,
+                        run_start_ns,
+                    };
+                    write_intervals(sink, &to_writer, &from_writer, &stop)
+                })
+                .map_err(|e| IntervalLogError::Create(path.clone(), e))?
+        };
+        Ok(Self {
+            current: Some(Box::new(IntervalBatch {
+                start_ns: run_start_ns,
+                end_ns: run_start_ns,
+                set: LatencySet::default(),
+            })),
+            to_writer,
+            from_writer,
+            stop,
+            writer: Some(writer),
+            interval_ns: interval.as_nanos() as u64,
+        })
+    }
+
+    /// Records into the current interval (never allocates).
+    #[inline]
+    pub fn record(&mut self, metric: Metric, value_ns: u64) {
+        if let Some(batch) = self.current.as_mut() {
+            batch.set.record(metric, value_ns);
+        }
+    }
+
+    /// Hands the current interval to the writer if it is at least one interval long and the
+    /// writer has a spare set ready. Lock-free and allocation-free.
+    pub fn rotate_if_due(&mut self, now_ns: u64) {
+        let due = self
+            .current
+            .as_ref()
+            .is_some_and(|b| now_ns.saturating_sub(b.start_ns) >= self.interval_ns);
+        if !due {
+            return;
+        }
+        if let Some(mut spare) = self.from_writer.take() {
+            spare.start_ns = now_ns;
+            spare.end_ns = now_ns;
+            if let Some(mut full) = self.current.replace(spare) {
+                full.end_ns = now_ns;
+                // Two batches exist and the writer handed one back, so its inbox is empty.
+                let _ = self.to_writer.put(full);
+            }
+        }
+    }
+
+    /// Writes the last interval, stops the writer thread and reports any write error.
+    pub fn finish(mut self, now_ns: u64) -> Result<(), IntervalLogError> {
+        self.flush_and_stop(now_ns)
+    }
+
+    fn flush_and_stop(&mut self, now_ns: u64) -> Result<(), IntervalLogError> {
+        let Some(writer) = self.writer.take() else {
+            return Ok(());
+        };
+        if let Some(mut last) = self.current.take() {
+            // Wait until the writer is done with the previous interval (off the hot path).
+            while self.to_writer.is_occupied() && !writer.is_finished() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            last.end_ns = now_ns;
+            let _ = self.to_writer.put(last);
+        }
+        self.stop.store(true, Ordering::Release);
+        writer.join().unwrap_or_else(|_| {
+            Err(IntervalLogError::Write(
+                PathBuf::new(),
+                "writer panicked".into(),
+            ))
+        })
+    }
+}
+
+impl Drop for IntervalLogger {
+    fn drop(&mut self) {
+        let _ = self.flush_and_stop(crate::clock::monotonic_ns());
+    }
+}
+
+struct Sink<'p> {
+    file: Option<File>,
+    path: &'p Path,
+    status: Option<Arc<LoopCounters>>,
+    run_start_ns: u64,
+}
+
+fn resident_memory_mib() -> f64 {
+    // statm's second field is the resident set in pages.
+    let pages = std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1)?.parse::<u64>().ok())
+        .unwrap_or(0);
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(1) as u64;
+    (pages * page) as f64 / (1024.0 * 1024.0)
+}
+
+fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u64) {
+    let p99 = |m| crate::latency::micros(batch.set.histogram(m).value_at_quantile(0.99));
+    eprintln!(
+        "[{:>7.1} s] cycles {} misses {} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
+        batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
+        counters.cycles.load(Ordering::Relaxed),
+        counters.misses.load(Ordering::Relaxed),
+        counters.throws.load(Ordering::Relaxed),
+        batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
+        p99(Metric::EndToEnd),
+        p99(Metric::TickLateness),
+        resident_memory_mib(),
+    );
+}
+
+fn write_intervals(
+    sink: Sink<'_>,
+    inbox: &SwapSlot<IntervalBatch>,
+    outbox: &SwapSlot<IntervalBatch>,
+    stop: &AtomicBool,
+) -> Result<(), IntervalLogError> {
+    let write_err = |e: String| IntervalLogError::Write(sink.path.to_path_buf(), e);
+    let mut out = sink.file.map(BufWriter::new);
+    let mut serializer = V2DeflateSerializer::new();
+    let wall_start = SystemTime::now()
+        - Duration::from_nanos(crate::clock::monotonic_ns().saturating_sub(sink.run_start_ns));
+    let mut log = match out.as_mut() {
+        Some(out) => Some(
+            IntervalLogWriterBuilder::new()
+                .add_comment("Rally latency intervals, values in nanoseconds (CLOCK_MONOTONIC)")
+                .with_start_time(wall_start)
+                .with_base_time(wall_start)
+                .with_max_value_divisor(1.0)
+                .begin_log_with(out, &mut serializer)
+                .map_err(|e| write_err(e.to_string()))?,
+        ),
+        None => None,
+    };
+    loop {
+        if let Some(mut batch) = inbox.take() {
+            if let Some(counters) = &sink.status {
+                print_status(counters, &batch, sink.run_start_ns);
+            }
+            if let Some(log) = log.as_mut() {
+                let start = Duration::from_nanos(batch.start_ns.saturating_sub(sink.run_start_ns));
+                let length = Duration::from_nanos(batch.end_ns.saturating_sub(batch.start_ns));
+                for metric in Metric::ALL {
+                    let histogram = batch.set.histogram(metric);
+                    if histogram.is_empty() {
+                        continue;
+                    }
+                    log.write_histogram(histogram, start, length, Tag::new(metric.key()))
+                        .map_err(|e| write_err(e.to_string()))?;
+                }
+            }
+            batch.set.reset();
+            let _ = outbox.put(batch);
+        } else if stop.load(Ordering::Acquire) {
+            break;
+        } else {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    drop(log);
+    match out {
+        Some(mut out) => out.flush().map_err(|e| write_err(e.to_string())),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::monotonic_ns;
+    use hdrhistogram::serialization::Deserializer;
+    use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
+
+    #[test]
+    fn intervals_are_written_tagged_and_read_back() {
+        let dir = std::env::temp_dir().join(format!("rally-ilog-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.hlog");
+        let start = monotonic_ns();
+        let mut logger =
+            IntervalLogger::create(Some(&path), Duration::from_millis(1), start, None).unwrap();
+        let mut expected_total = 0u64;
+        for round in 0..3u64 {
+            for v in 0..100u64 {
+                logger.record(Metric::EndToEnd, 1000 + v);
+                expected_total += 1;
+            }
+            logger.record(Metric::TickLateness, 5000 + round);
+            std::thread::sleep(Duration::from_millis(30));
+            logger.rotate_if_due(monotonic_ns());
+        }
+        logger.finish(monotonic_ns()).unwrap();
+
+        let text = std::fs::read(&path).unwrap();
+        let mut end_to_end = 0u64;
+        let mut lateness = 0u64;
+        let mut deserializer = Deserializer::new();
+        for entry in IntervalLogIterator::new(&text) {
+            if let Ok(LogEntry::Interval(h)) = entry {
+                let bytes = base64_decode(h.encoded_histogram());
+                let hist: hdrhistogram::Histogram<u64> =
+                    deserializer.deserialize(&mut bytes.as_slice()).unwrap();
+                match h.tag().map(|t| t.as_str()) {
+                    Some("end_to_end") => end_to_end += hist.len(),
+                    Some("tick_lateness") => lateness += hist.len(),
+                    other => panic!("unexpected tag {other:?}"),
+                }
+            }
+        }
+        assert_eq!(end_to_end, expected_total);
+        assert_eq!(lateness, 3);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn base64_decode(text: &str) -> Vec<u8> {
+        const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+        let mut out = Vec::new();
+        let mut acc = 0u32;
+        let mut bits = 0;
+        for c in text.bytes().filter(|c| *c != b'=') {
+            let v = ALPHABET.iter().position(|a| *a == c).unwrap() as u32;
+            acc = (acc << 6) | v;
+            bits += 6;
+            if bits >= 8 {
+                bits -= 8;
+                out.push((acc >> bits) as u8);
+                acc &= (1 << bits) - 1;
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,288 @@
+//! iceoryx2 plumbing: nodes named after their role and instance, the instance's services
+//! (opened with the same settings by every side), the "one simulator per instance" guard and
+//! dead-node cleanup.
+
+use std::fmt;
+
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::prelude::*;
+use shm_schemas::frames::{
+    Channel, CommandFrame, InstanceName, MAX_PARAM_BLOB_BYTES, ObservationFrame, ParamVerdict,
+};
+
+/// The iceoryx2 service flavour Rally uses: inter-process, one thread per port.
+pub type Ipc = ipc::Service;
+/// The observation publish-subscribe service.
+pub type ObservationService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, ObservationFrame, ()>;
+/// The command publish-subscribe service.
+pub type CommandService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, CommandFrame, ()>;
+/// The "observation ready" event service.
+pub type ObservationReadyService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
+/// The parameter-blob request-response service.
+pub type ParamsService =
+    iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), ParamVerdict, ()>;
+
+/// Who a node belongs to; part of the node name, which is how the guards find their peers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The simulator process (owner of the clock; one per instance).
+    Simulator,
+    /// The policy process's control thread (one per instance).
+    Policy,
+    /// The policy process's parameter-validation thread.
+    PolicyParams,
+    /// A client that publishes parameter blobs.
+    ParamPublisher,
+    /// The ping-pong benchmark's processes.
+    PingPong,
+}
+
+impl Role {
+    fn label(self) -> &'static str {
+        match self {
+            Role::Simulator => "sim",
+            Role::Policy => "policy",
+            Role::PolicyParams => "policy-params",
+            Role::ParamPublisher => "param-publisher",
+            Role::PingPong => "pingpong",
+        }
+    }
+
+    /// The node name of this role on `instance`.
+    pub fn node_name(self, instance: &InstanceName) -> String {
+        format!("rally.{}.{}", self.label(), instance)
+    }
+}
+
+/// Why iceoryx2 set-up failed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum IpcError {
+    /// The node could not be created.
+    Node(String),
+    /// A service could not be opened or created.
+    Service {
+        /// Service name.
+        service: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// A port (publisher, subscriber, ...) could not be created.
+    Port {
+        /// Service name.
+        service: String,
+        /// Which port.
+        port: &'static str,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// Another live process already plays this role on the instance.
+    AlreadyRunning {
+        /// The role.
+        role: Role,
+        /// The instance.
+        instance: String,
+        /// Its process id.
+        pid: i32,
+    },
+    /// The node list could not be read.
+    NodeList(String),
+}
+
+impl fmt::Display for IpcError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Node(reason) => write!(f, "cannot create the iceoryx2 node: {reason}"),
+            Self::Service { service, reason } => {
+                write!(f, "cannot open service {service}: {reason}")
+            }
+            Self::Port {
+                service,
+                port,
+                reason,
+            } => write!(f, "cannot create the {port} on {service}: {reason}"),
+            Self::AlreadyRunning {
+                role,
+                instance,
+                pid,
+            } => write!(
+                f,
+                "a {} is already running on instance {instance:?} (pid {pid}); stop it or choose another --instance",
+                match role {
+                    Role::Simulator => "simulator",
+                    Role::Policy => "policy process",
+                    other => other.label(),
+                }
+            ),
+            Self::NodeList(reason) => write!(f, "cannot list iceoryx2 nodes: {reason}"),
+        }
+    }
+}
+
+impl std::error::Error for IpcError {}
+
+/// Creates the node of `role` on `instance`. Signal handling is left to Rally (see
+/// [`crate::shutdown`]) so that iceoryx2 installs no handlers of its own.
+pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, IpcError> {
+    let name = role.node_name(instance);
+    let node_name = NodeName::new(&name).map_err(|e| IpcError::Node(format!("{e:?}")))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| IpcError::Node(e.to_string()))
+}
+
+/// Removes the resources of dead nodes (of any instance) and returns how many were removed.
+pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
+    node.try_cleanup_dead_nodes().cleanups
+}
+
+/// Fails with [`IpcError::AlreadyRunning`] if a live node other than `node` plays `role` on
+/// `instance`. Call after [`cleanup_dead_nodes`] so that a crashed predecessor does not count.
+pub fn ensure_sole(role: Role, instance: &InstanceName, node: &Node<Ipc>) -> Result<(), IpcError> {
+    let wanted = role.node_name(instance);
+    let mut other = None;
+    Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && view.id() != node.id()
+            && let Some(details) = view.details()
+            && details.name().as_str() == wanted
+        {
+            other = Some(details.process_id().value());
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::NodeList(e.to_string()))?;
+    match other {
+        Some(pid) => Err(IpcError::AlreadyRunning {
+            role,
+            instance: instance.to_string(),
+            pid,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Whether any live node plays `role` on `instance`.
+pub fn is_role_alive(role: Role, instance: &InstanceName) -> Result<bool, IpcError> {
+    let wanted = role.node_name(instance);
+    let mut alive = false;
+    Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == wanted)
+        {
+            alive = true;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::NodeList(e.to_string()))?;
+    Ok(alive)
+}
+
+fn service_name(
+    instance: &InstanceName,
+    channel: Channel,
+) -> Result<(String, ServiceName), IpcError> {
+    let text = instance.service_name(channel);
+    let name = ServiceName::new(&text).map_err(|e| IpcError::Service {
+        service: text.clone(),
+        reason: format!("{e:?}"),
+    })?;
+    Ok((text, name))
+}
+
+fn service_error(service: &str, e: impl fmt::Debug) -> IpcError {
+    IpcError::Service {
+        service: service.to_owned(),
+        reason: format!("{e:?}"),
+    }
+}
+
+/// The observation service: one publisher (the simulator), a few subscribers (the policy and
+/// monitors), no history (a late joiner must not act on a stale observation).
+pub fn observation_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+) -> Result<ObservationService, IpcError> {
+    let (text, name) = service_name(instance, Channel::Observation)?;
+    node.service_builder(&name)
+        .publish_subscribe::<ObservationFrame>()
+        .max_publishers(1)
+        .max_subscribers(4)
+        .history_size(0)
+        .subscriber_max_buffer_size(4)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| service_error(&text, e))
+}
+
+/// The command service: two publishers so that a restarted policy can connect before the
+/// dead one's port has been cleaned up.
+pub fn command_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+) -> Result<CommandService, IpcError> {
+    let (text, name) = service_name(instance, Channel::Command)?;
+    node.service_builder(&name)
+        .publish_subscribe::<CommandFrame>()
+        .max_publishers(2)
+        .max_subscribers(4)
+        .history_size(0)
+        .subscriber_max_buffer_size(4)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| service_error(&text, e))
+}
+
+/// The event the simulator raises after publishing each observation.
+pub fn observation_ready_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+) -> Result<ObservationReadyService, IpcError> {
+    let (text, name) = service_name(instance, Channel::ObservationReady)?;
+    node.service_builder(&name)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(4)
+        .open_or_create()
+        .map_err(|e| service_error(&text, e))
+}
+
+/// The parameter-blob service (`[u8]` request, [`ParamVerdict`] response).
+pub fn params_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+) -> Result<ParamsService, IpcError> {
+    let (text, name) = service_name(instance, Channel::Params)?;
+    node.service_builder(&name)
+        .request_response::<[u8], ParamVerdict>()
+        .max_servers(2)
+        .max_clients(8)
+        .max_active_requests_per_client(1)
+        .open_or_create()
+        .map_err(|e| service_error(&text, e))
+}
+
+/// Bytes reserved for one parameter blob (the request slice is allocated at this size).
+pub const PARAM_BLOB_CAPACITY: usize = MAX_PARAM_BLOB_BYTES;
+
+/// Maps an iceoryx2 port-creation failure to [`IpcError::Port`].
+pub fn port_error(
+    instance: &InstanceName,
+    channel: Channel,
+    port: &'static str,
+    e: impl fmt::Debug,
+) -> IpcError {
+    IpcError::Port {
+        service: instance.service_name(channel),
+        port,
+        reason: format!("{e:?}"),
+    }
+}

@@ -1,0 +1,112 @@
+//! Absolute-deadline pacing for the 100 Hz loop.
+
+use crate::clock::{monotonic_ns, sleep_until_ns, spin_until_ns};
+
+/// Wakes up at `start + k * period` for k = 1, 2, ...: the deadlines are computed from the
+/// start, never from the previous wake-up, so lateness does not accumulate into drift.
+///
+/// Each wait sleeps (absolute `clock_nanosleep`) until `spin_window_ns` before the deadline
+/// and then spins on the clock, because a sleep alone wakes up tens of microseconds late
+/// while the spin reaches the deadline within the clock's read time.
+#[derive(Debug, Clone)]
+pub struct Pacer {
+    period_ns: u64,
+    spin_window_ns: u64,
+    next_deadline_ns: u64,
+}
+
+/// What one [`Pacer::wait`] observed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wakeup {
+    /// The deadline that was waited for.
+    pub deadline_ns: u64,
+    /// When the wait returned.
+    pub woke_ns: u64,
+    /// Deadlines skipped because the caller was already past them (an overrun).
+    pub skipped: u64,
+}
+
+impl Wakeup {
+    /// Wake-up minus deadline.
+    pub fn lateness_ns(&self) -> u64 {
+        self.woke_ns - self.deadline_ns
+    }
+}
+
+impl Pacer {
+    /// A pacer whose first deadline is one period from now.
+    pub fn new(period_ns: u64, spin_window_ns: u64) -> Self {
+        Self::starting_at(monotonic_ns() + period_ns, period_ns, spin_window_ns)
+    }
+
+    /// A pacer whose first deadline is `first_deadline_ns`.
+    pub fn starting_at(first_deadline_ns: u64, period_ns: u64, spin_window_ns: u64) -> Self {
+        assert!(period_ns > 0, "a pacer needs a positive period");
+        Self {
+            period_ns,
+            spin_window_ns: spin_window_ns.min(period_ns),
+            next_deadline_ns: first_deadline_ns,
+        }
+    }
+
+    /// The deadline the next [`Pacer::wait`] waits for.
+    pub fn next_deadline_ns(&self) -> u64 {
+        self.next_deadline_ns
+    }
+
+    /// The period.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Waits for the next deadline. If the caller overran one or more whole periods, the
+    /// missed deadlines are skipped (counted in [`Wakeup::skipped`]) and the wait returns at
+    /// once with the lateness against the latest deadline that has passed, so the schedule
+    /// keeps its phase.
+    pub fn wait(&mut self) -> Wakeup {
+        let now = monotonic_ns();
+        let mut skipped = 0;
+        if now > self.next_deadline_ns + self.period_ns {
+            skipped = (now - self.next_deadline_ns) / self.period_ns;
+            self.next_deadline_ns += skipped * self.period_ns;
+        }
+        let deadline = self.next_deadline_ns;
+        if deadline > now + self.spin_window_ns {
+            sleep_until_ns(deadline - self.spin_window_ns);
+        }
+        let woke_ns = spin_until_ns(deadline);
+        self.next_deadline_ns += self.period_ns;
+        Wakeup {
+            deadline_ns: deadline,
+            woke_ns,
+            skipped,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deadlines_are_absolute_multiples_of_the_period() {
+        let start = monotonic_ns() + 1_000_000;
+        let mut pacer = Pacer::starting_at(start, 1_000_000, 200_000);
+        for k in 0..5 {
+            let wake = pacer.wait();
+            assert_eq!(wake.deadline_ns, start + k * 1_000_000);
+            assert!(wake.woke_ns >= wake.deadline_ns);
+        }
+    }
+
+    #[test]
+    fn an_overrun_skips_whole_periods_and_keeps_the_phase() {
+        let start = monotonic_ns();
+        let mut pacer = Pacer::starting_at(start, 1_000_000, 100_000);
+        spin_until_ns(start + 3_500_000);
+        let wake = pacer.wait();
+        assert!(wake.skipped >= 3, "skipped {}", wake.skipped);
+        assert_eq!((wake.deadline_ns - start) % 1_000_000, 0);
+        assert_eq!(pacer.next_deadline_ns(), wake.deadline_ns + 1_000_000);
+    }
+}

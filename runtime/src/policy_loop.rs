@@ -1,0 +1,580 @@
+//! The policy side of the loop: waits for each observation (busy-polling or on an iceoryx2
+//! event), answers with a command computed by a [`PolicyBackend`], and swaps in new
+//! parameters between two ticks.
+//!
+//! Parameter blobs arrive on a helper thread, which validates them and builds a complete new
+//! backend there, off the control thread. The finished backend is handed over through a
+//! lock-free [`SwapSlot`]; the control thread swaps it in before its next wait (a `mem::swap`,
+//! no allocation) and hands the old one back for the helper to drop. A rejected blob never
+//! reaches the control thread, so the running parameters stay untouched.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schemas::frames::{
+    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, ParamVerdict,
+    SAFE_VELOCITIES, command_flags, observation_flags,
+};
+
+use crate::clock::monotonic_ns;
+use crate::ipc::{self, Ipc, IpcError, Role};
+use crate::realtime::{self, RealtimeSetup};
+use crate::shutdown;
+use crate::sim_loop::RealtimeArgs;
+use crate::swap_slot::SwapSlot;
+
+/// A policy the serve loop can run. `act` is called once per tick and must not allocate,
+/// lock or make syscalls. A backend is built from a parameter blob by the validator given to
+/// [`serve_policy`]; building happens off the control thread.
+pub trait PolicyBackend: Send + 'static {
+    /// Content hash of the parameters (carried by every command).
+    fn param_hash(&self) -> u64;
+    /// Forgets the history of the previous episode.
+    fn reset(&mut self);
+    /// Computes joint velocities for a finite observation.
+    fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]);
+}
+
+/// How the policy waits for the next observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WaitMode {
+    /// Busy-poll the subscriber (lowest latency, one core at 100 %).
+    Spin,
+    /// Sleep on the simulator's "observation ready" event.
+    Event,
+}
+
+/// `policy-process serve` options.
+#[derive(Debug, Clone, Args)]
+pub struct PolicyServeArgs {
+    /// Instance name (the same as the simulator's).
+    #[arg(long)]
+    pub instance: InstanceName,
+    /// Parameter blob to start with.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// How to wait for observations.
+    #[arg(long, value_enum, default_value_t = WaitMode::Spin)]
+    pub wait: WaitMode,
+    /// How long to wait for a simulator to appear.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout_s: f64,
+    /// After this long without an observation, check whether the simulator is still alive.
+    #[arg(long, default_value_t = 100)]
+    pub silence_check_ms: u64,
+    #[command(flatten)]
+    pub realtime: RealtimeArgs,
+}
+
+/// Why `policy-process serve` stopped with an error.
+#[derive(Debug)]
+pub enum PolicyServeError {
+    /// The initial parameter blob could not be read.
+    ReadPolicy(PathBuf, std::io::Error),
+    /// The initial parameter blob was rejected.
+    InvalidPolicy(PathBuf, String),
+    /// iceoryx2 set-up failed (including "a policy process already runs on this instance").
+    Ipc(IpcError),
+    /// No simulator appeared within the connect timeout.
+    SimulatorNeverConnected {
+        /// The timeout, seconds.
+        timeout_s: f64,
+    },
+    /// Sending or receiving a frame failed.
+    Transport(String),
+}
+
+impl std::fmt::Display for PolicyServeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::ReadPolicy(path, e) => {
+                write!(f, "cannot read the policy {}: {e}", path.display())
+            }
+            Self::InvalidPolicy(path, e) => {
+                write!(f, "the policy {} is invalid: {e}", path.display())
+            }
+            Self::Ipc(e) => e.fmt(f),
+            Self::SimulatorNeverConnected { timeout_s } => write!(
+                f,
+                "no simulator appeared within {timeout_s} s (start `sim-process serve` with the same --instance)"
+            ),
+            Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for PolicyServeError {}
+
+impl From<IpcError> for PolicyServeError {
+    fn from(e: IpcError) -> Self {
+        Self::Ipc(e)
+    }
+}
+
+impl PolicyServeError {
+    /// Whether the error comes from bad input (exit code 2) rather than a runtime failure.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            Self::ReadPolicy(..)
+                | Self::InvalidPolicy(..)
+                | Self::Ipc(IpcError::AlreadyRunning { .. })
+        )
+    }
+}
+
+/// A validated backend on its way to the control thread, and (after the swap) the old one on
+/// its way back.
+struct PendingSwap<B> {
+    backend: B,
+    hash: u64,
+    swap_ns: u64,
+    installed_ns: u64,
+}
+
+struct ParamExchange<B> {
+    ready: SwapSlot<PendingSwap<B>>,
+    installed: SwapSlot<PendingSwap<B>>,
+    active_hash: AtomicU64,
+    stop: AtomicBool,
+}
+
+/// What one [`PolicyLoop::poll`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PollOutcome {
+    /// Answered an observation.
+    Answered,
+    /// No observation arrived.
+    Idle,
+    /// The simulator sent its shutdown frame.
+    Shutdown,
+    /// The simulator vanished (its process died or it closed its ports).
+    SimulatorGone,
+}
+
+/// Counters of a policy run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PolicyStats {
+    /// Observations answered.
+    pub answered: u64,
+    /// Observations with non-finite values (answered with the safe command).
+    pub rejected_nan_inputs: u64,
+    /// Non-finite policy outputs (replaced by the safe command).
+    pub nan_outputs: u64,
+    /// Parameter swaps installed.
+    pub swaps: u64,
+    /// Observations skipped because a newer one was already waiting.
+    pub skipped_observations: u64,
+}
+
+/// The policy's serve loop over a [`PolicyBackend`].
+pub struct PolicyLoop<B: PolicyBackend> {
+    node: Node<Ipc>,
+    observation_service: ipc::ObservationService,
+    observations: Subscriber<Ipc, ObservationFrame, ()>,
+    commands: Publisher<Ipc, CommandFrame, ()>,
+    listener: Option<Listener<Ipc>>,
+    active: B,
+    exchange: Arc<ParamExchange<B>>,
+    params_thread: Option<JoinHandle<()>>,
+    last_swap_ns: u64,
+    swapped_since_last_command: bool,
+    silence_check_ns: u64,
+    last_activity_ns: u64,
+    simulator_seen: bool,
+    stats: PolicyStats,
+}
+
+const EVENT_WAIT: Duration = Duration::from_millis(10);
+
+impl<B: PolicyBackend> PolicyLoop<B> {
+    /// Creates the node and ports (refusing to start if another policy process is alive on
+    /// the instance) and starts the parameter thread, which validates blobs with `validate`.
+    pub fn new<V>(args: &PolicyServeArgs, initial: B, validate: V) -> Result<Self, PolicyServeError>
+    where
+        V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+    {
+        let instance = &args.instance;
+        let node = ipc::create_node(Role::Policy, instance)?;
+        ipc::cleanup_dead_nodes(&node);
+        ipc::ensure_sole(Role::Policy, instance, &node)?;
+        let observation_service = ipc::observation_service(&node, instance)?;
+        let command_service = ipc::command_service(&node, instance)?;
+        let observations = observation_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::Observation, "subscriber", e))?;
+        let commands = command_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::Command, "publisher", e))?;
+        let listener = match args.wait {
+            WaitMode::Spin => None,
+            WaitMode::Event => Some(
+                ipc::observation_ready_service(&node, instance)?
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| {
+                        ipc::port_error(instance, Channel::ObservationReady, "listener", e)
+                    })?,
+            ),
+        };
+        let exchange = Arc::new(ParamExchange {
+            ready: SwapSlot::new(),
+            installed: SwapSlot::new(),
+            active_hash: AtomicU64::new(initial.param_hash()),
+            stop: AtomicBool::new(false),
+        });
+        let params_thread = spawn_params_thread(instance.clone(), exchange.clone(), validate)?;
+        Ok(Self {
+            node,
+            observation_service,
+            observations,
+            commands,
+            listener,
+            active: initial,
+            exchange,
+            params_thread: Some(params_thread),
+            last_swap_ns: 0,
+            swapped_since_last_command: false,
+            silence_check_ns: args.silence_check_ms.max(1) * 1_000_000,
+            last_activity_ns: monotonic_ns(),
+            simulator_seen: false,
+            stats: PolicyStats::default(),
+        })
+    }
+
+    /// Hash of the running parameters.
+    pub fn active_hash(&self) -> u64 {
+        self.active.param_hash()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> PolicyStats {
+        self.stats
+    }
+
+    /// Whether a simulator has been seen since the loop started.
+    pub fn simulator_seen(&self) -> bool {
+        self.simulator_seen
+    }
+
+    /// Installs validated parameters if any are waiting (between two ticks: one atomic swap
+    /// and a `mem::swap` of the backend; allocation-free).
+    fn install_pending(&mut self) {
+        if let Some(mut pending) = self.exchange.ready.take() {
+            let start = monotonic_ns();
+            std::mem::swap(&mut self.active, &mut pending.backend);
+            let end = monotonic_ns();
+            pending.swap_ns = end - start;
+            pending.installed_ns = end;
+            self.last_swap_ns = pending.swap_ns;
+            self.swapped_since_last_command = true;
+            self.stats.swaps += 1;
+            self.exchange
+                .active_hash
+                .store(pending.hash, Ordering::Release);
+            // The helper drops the old backend, so its memory is freed off this thread.
+            let _ = self.exchange.installed.put(pending);
+        }
+    }
+
+    /// Waits for the next observation (spinning once, or up to 10 ms on the event) and
+    /// answers it.
+    pub fn poll(&mut self) -> Result<PollOutcome, PolicyServeError> {
+        self.install_pending();
+        let mut latest = None;
+        loop {
+            match self.observations.receive() {
+                Ok(Some(sample)) => {
+                    if latest.is_some() {
+                        self.stats.skipped_observations += 1;
+                    }
+                    latest = Some((*sample.payload(), monotonic_ns()));
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    return Err(PolicyServeError::Transport(format!(
+                        "receive observation: {e:?}"
+                    )));
+                }
+            }
+        }
+        let Some((frame, receive_ns)) = latest else {
+            return self.idle();
+        };
+        self.simulator_seen = true;
+        self.last_activity_ns = receive_ns;
+        if frame.flags & observation_flags::SHUTDOWN != 0 {
+            return Ok(PollOutcome::Shutdown);
+        }
+        if frame.flags & observation_flags::EPISODE_START != 0 {
+            self.active.reset();
+        }
+        let mut flags = 0;
+        if self.swapped_since_last_command {
+            flags |= command_flags::PARAMS_SWAPPED;
+            self.swapped_since_last_command = false;
+        }
+        let mut velocities = SAFE_VELOCITIES;
+        if !frame.is_finite() {
+            flags |= command_flags::SAFE_COMMAND | command_flags::INPUT_REJECTED_NAN;
+            self.stats.rejected_nan_inputs += 1;
+        } else {
+            self.active.act(&frame, &mut velocities);
+            if !velocities.iter().all(|v| v.is_finite()) {
+                velocities = SAFE_VELOCITIES;
+                flags |= command_flags::SAFE_COMMAND | command_flags::OUTPUT_NAN;
+                self.stats.nan_outputs += 1;
+            }
+        }
+        let sample = self
+            .commands
+            .loan_uninit()
+            .map_err(|e| PolicyServeError::Transport(format!("loan command: {e:?}")))?;
+        let command = CommandFrame {
+            answers_sequence: frame.sequence,
+            param_hash: self.active.param_hash(),
+            receive_ns,
+            send_ns: monotonic_ns(),
+            velocities,
+            last_swap_ns: self.last_swap_ns,
+            flags,
+            reserved: 0,
+        };
+        sample
+            .write_payload(command)
+            .send()
+            .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
+        self.stats.answered += 1;
+        Ok(PollOutcome::Answered)
+    }
+
+    fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {
+        if let Some(listener) = &self.listener {
+            // Any activation means "look again"; the ids carry nothing.
+            listener
+                .timed_wait(|_| {}, EVENT_WAIT)
+                .map_err(|e| PolicyServeError::Transport(format!("wait for event: {e:?}")))?;
+        } else {
+            core::hint::spin_loop();
+        }
+        let now = monotonic_ns();
+        if now.saturating_sub(self.last_activity_ns) < self.silence_check_ns {
+            return Ok(PollOutcome::Idle);
+        }
+        // Silence: this is off the tick path (no observation is waiting to be answered).
+        self.last_activity_ns = now;
+        ipc::cleanup_dead_nodes(&self.node);
+        let publishers = self
+            .observation_service
+            .dynamic_config()
+            .number_of_publishers();
+        if publishers > 0 {
+            self.simulator_seen = true;
+            Ok(PollOutcome::Idle)
+        } else if self.simulator_seen {
+            Ok(PollOutcome::SimulatorGone)
+        } else {
+            Ok(PollOutcome::Idle)
+        }
+    }
+}
+
+impl<B: PolicyBackend> Drop for PolicyLoop<B> {
+    fn drop(&mut self) {
+        self.exchange.stop.store(true, Ordering::Release);
+        if let Some(thread) = self.params_thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+fn spawn_params_thread<B, V>(
+    instance: InstanceName,
+    exchange: Arc<ParamExchange<B>>,
+    mut validate: V,
+) -> Result<JoinHandle<()>, PolicyServeError>
+where
+    B: PolicyBackend,
+    V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+{
+    // The thread opens its own node: iceoryx2's ipc ports are single-threaded by design.
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
+    let handle = std::thread::Builder::new()
+        .name("policy-params".into())
+        .spawn(move || {
+            let setup = (|| {
+                let node = ipc::create_node(Role::PolicyParams, &instance)?;
+                let service = ipc::params_service(&node, &instance)?;
+                let server = service
+                    .server_builder()
+                    .create()
+                    .map_err(|e| ipc::port_error(&instance, Channel::Params, "server", e))?;
+                Ok((node, service, server))
+            })();
+            let (_node, _service, server) = match setup {
+                Ok(ports) => {
+                    let _ = ready_tx.send(Ok(()));
+                    ports
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            while !exchange.stop.load(Ordering::Acquire) {
+                let request = match server.receive() {
+                    Ok(Some(request)) => request,
+                    Ok(None) => {
+                        std::thread::sleep(Duration::from_millis(1));
+                        continue;
+                    }
+                    Err(e) => {
+                        eprintln!("policy-process: parameter service failed: {e:?}");
+                        std::thread::sleep(Duration::from_millis(100));
+                        continue;
+                    }
+                };
+                let received_ns = monotonic_ns();
+                let verdict = match validate(request.payload()) {
+                    Ok(backend) => {
+                        let hash = backend.param_hash();
+                        let _ = exchange.ready.put(Box::new(PendingSwap {
+                            backend,
+                            hash,
+                            swap_ns: 0,
+                            installed_ns: 0,
+                        }));
+                        match wait_until_installed(&exchange) {
+                            Some(done) => ParamVerdict::accepted(
+                                hash,
+                                done.swap_ns,
+                                done.installed_ns.saturating_sub(received_ns),
+                            ),
+                            None => ParamVerdict::rejected(
+                                exchange.active_hash.load(Ordering::Acquire),
+                                "the policy process is shutting down",
+                            ),
+                        }
+                    }
+                    Err(reason) => ParamVerdict::rejected(
+                        exchange.active_hash.load(Ordering::Acquire),
+                        &reason,
+                    ),
+                };
+                let answer = request
+                    .loan_uninit()
+                    .map(|r| r.write_payload(verdict).send());
+                if !matches!(answer, Ok(Ok(()))) {
+                    eprintln!("policy-process: could not answer a parameter request");
+                }
+            }
+        })
+        .map_err(|e| {
+            PolicyServeError::Transport(format!("cannot start the parameter thread: {e}"))
+        })?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => {
+            let _ = handle.join();
+            Err(e.into())
+        }
+        Err(_) => Err(PolicyServeError::Transport(
+            "the parameter thread stopped during set-up".into(),
+        )),
+    }
+}
+
+fn wait_until_installed<B>(exchange: &ParamExchange<B>) -> Option<Box<PendingSwap<B>>> {
+    loop {
+        if let Some(done) = exchange.installed.take() {
+            return Some(done);
+        }
+        if exchange.stop.load(Ordering::Acquire) {
+            return None;
+        }
+        std::thread::sleep(Duration::from_micros(100));
+    }
+}
+
+/// How a policy run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PolicyExit {
+    /// The simulator sent its shutdown frame.
+    SimulatorShutdown,
+    /// The simulator vanished without a shutdown frame.
+    SimulatorGone,
+    /// A stop signal arrived.
+    Stopped,
+}
+
+/// `policy-process serve`: reads and validates the initial blob with `validate`, then answers
+/// observations until the simulator shuts down or vanishes, or a stop signal arrives.
+pub fn serve_policy<B, V>(
+    args: &PolicyServeArgs,
+    mut validate: V,
+) -> Result<(PolicyExit, PolicyStats, RealtimeSetup), PolicyServeError>
+where
+    B: PolicyBackend,
+    V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+{
+    shutdown::install_handlers();
+    let blob = std::fs::read(&args.policy)
+        .map_err(|e| PolicyServeError::ReadPolicy(args.policy.clone(), e))?;
+    let initial =
+        validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(args.policy.clone(), e))?;
+    drop(blob);
+    // Spawns the parameter thread before pinning, so that it keeps the default scheduling.
+    let mut policy = PolicyLoop::new(args, initial, validate)?;
+    let setup = realtime::apply(args.realtime.request());
+    for warning in &setup.warnings {
+        eprintln!("policy-process: warning: {warning}");
+    }
+    eprintln!(
+        "policy-process: instance {}, parameters {:016x}, waiting with {:?} ({setup})",
+        args.instance,
+        policy.active_hash(),
+        args.wait
+    );
+    let give_up = monotonic_ns() + (args.connect_timeout_s.max(0.0) * 1e9) as u64;
+    let exit = loop {
+        if shutdown::requested() {
+            break PolicyExit::Stopped;
+        }
+        match policy.poll()? {
+            PollOutcome::Answered => {}
+            PollOutcome::Idle => {
+                if !policy.simulator_seen() && monotonic_ns() > give_up {
+                    return Err(PolicyServeError::SimulatorNeverConnected {
+                        timeout_s: args.connect_timeout_s,
+                    });
+                }
+            }
+            PollOutcome::Shutdown => break PolicyExit::SimulatorShutdown,
+            PollOutcome::SimulatorGone => break PolicyExit::SimulatorGone,
+        }
+    };
+    let stats = policy.stats();
+    eprintln!(
+        "policy-process: {} ({} answered, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps)",
+        match exit {
+            PolicyExit::SimulatorShutdown => "simulator finished",
+            PolicyExit::SimulatorGone => "simulator vanished; exiting",
+            PolicyExit::Stopped => "stopped",
+        },
+        stats.answered,
+        stats.rejected_nan_inputs,
+        stats.nan_outputs,
+        stats.swaps
+    );
+    Ok((exit, stats, setup))
+}

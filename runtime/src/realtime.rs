@@ -1,0 +1,120 @@
+//! Core pinning, SCHED_FIFO and mlockall, each of which degrades to a warning when the
+//! system does not permit it (a development machine without CAP_SYS_NICE still runs).
+
+use std::fmt;
+
+/// What a process asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RealtimeRequest {
+    /// Core to pin the calling thread to (None: leave the affinity alone).
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority (1..=99; None: keep the normal scheduler).
+    pub fifo_priority: Option<i32>,
+    /// Lock current and future pages in memory so that no page fault hits the hot loop.
+    pub lock_memory: bool,
+}
+
+/// What was actually granted; `warnings` lists what was asked for but refused.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RealtimeSetup {
+    /// Core the thread is pinned to.
+    pub pinned_core: Option<usize>,
+    /// SCHED_FIFO priority in effect.
+    pub fifo_priority: Option<i32>,
+    /// Whether mlockall succeeded.
+    pub memory_locked: bool,
+    /// One line per refused request.
+    pub warnings: Vec<String>,
+}
+
+impl fmt::Display for RealtimeSetup {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let core = self
+            .pinned_core
+            .map_or_else(|| "unpinned".to_owned(), |c| format!("core {c}"));
+        let sched = self
+            .fifo_priority
+            .map_or_else(|| "SCHED_OTHER".to_owned(), |p| format!("SCHED_FIFO {p}"));
+        let mem = if self.memory_locked {
+            "memory locked"
+        } else {
+            "memory not locked"
+        };
+        write!(f, "{core}, {sched}, {mem}")
+    }
+}
+
+/// Applies `request` to the calling thread (and, for mlockall, the process).
+pub fn apply(request: RealtimeRequest) -> RealtimeSetup {
+    let mut setup = RealtimeSetup::default();
+    if let Some(core) = request.core {
+        let available = core_affinity::get_core_ids().unwrap_or_default();
+        match available.iter().find(|c| c.id == core) {
+            Some(id) if core_affinity::set_for_current(*id) => setup.pinned_core = Some(core),
+            Some(_) => setup
+                .warnings
+                .push(format!("could not pin to core {core}; running unpinned")),
+            None => setup.warnings.push(format!(
+                "core {core} is not available (this machine offers {} cores); running unpinned",
+                available.len()
+            )),
+        }
+    }
+    if let Some(priority) = request.fifo_priority {
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            setup.fifo_priority = Some(priority);
+        } else {
+            setup.warnings.push(format!(
+                "SCHED_FIFO priority {priority} refused ({}); running under SCHED_OTHER",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    if request.lock_memory {
+        // SAFETY: mlockall takes flags only.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            setup.memory_locked = true;
+        } else {
+            setup.warnings.push(format!(
+                "mlockall refused ({}); pages may fault in the hot loop",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    setup
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unavailable_core_is_a_warning_not_an_error() {
+        let setup = apply(RealtimeRequest {
+            core: Some(100_000),
+            fifo_priority: None,
+            lock_memory: false,
+        });
+        assert_eq!(setup.pinned_core, None);
+        assert_eq!(setup.warnings.len(), 1);
+        assert!(setup.warnings[0].contains("core 100000"));
+    }
+
+    #[test]
+    fn an_invalid_priority_is_refused_with_a_warning() {
+        // 1000 is outside SCHED_FIFO's range for every user, root included.
+        let setup = apply(RealtimeRequest {
+            core: None,
+            fifo_priority: Some(1000),
+            lock_memory: false,
+        });
+        assert_eq!(setup.fifo_priority, None);
+        assert!(setup.warnings[0].contains("SCHED_FIFO priority 1000 refused"));
+    }
+}

@@ -1,0 +1,243 @@
+//! The run report the simulator writes (JSON) and the launcher reads.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use shm_schemas::frames::FRAME_JOINT_COUNT;
+
+use crate::latency::LatencySummary;
+use crate::realtime::RealtimeSetup;
+use crate::sim_loop::Mode;
+
+/// Something that went wrong during a run and was handled.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Fault {
+    /// The policy missed `LOST_AFTER_MISSES` consecutive ticks; the simulator applies the safe
+    /// command until it answers again.
+    PolicyLost {
+        /// Tick at which the policy was declared lost.
+        tick: u64,
+        /// Last tick the policy answered in time (None if it never did).
+        last_answered_tick: Option<u64>,
+    },
+    /// A lost policy answered in time again.
+    PolicyResumed {
+        /// First tick answered again.
+        tick: u64,
+        /// Ticks between loss and resumption.
+        lost_ticks: u64,
+    },
+    /// The simulator removed the iceoryx2 resources of dead nodes.
+    DeadNodesCleaned {
+        /// Tick of the cleanup.
+        tick: u64,
+        /// Nodes removed.
+        nodes: u64,
+    },
+    /// The world's state became non-finite; the episode was ended as a failure.
+    StateNan {
+        /// Tick at which it was detected.
+        tick: u64,
+        /// The episode.
+        episode: u64,
+    },
+}
+
+/// What the scheduler granted, as reported.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RealtimeReport {
+    /// Core the simulator's control thread ran on.
+    pub pinned_core: Option<usize>,
+    /// SCHED_FIFO priority in effect.
+    pub fifo_priority: Option<i32>,
+    /// Whether memory was locked.
+    pub memory_locked: bool,
+    /// What was refused.
+    pub warnings: Vec<String>,
+}
+
+impl From<&RealtimeSetup> for RealtimeReport {
+    fn from(setup: &RealtimeSetup) -> Self {
+        Self {
+            pinned_core: setup.pinned_core,
+            fifo_priority: setup.fifo_priority,
+            memory_locked: setup.memory_locked,
+            warnings: setup.warnings.clone(),
+        }
+    }
+}
+
+/// The simulator's account of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunReport {
+    /// Frame schema version.
+    pub schema_version: u32,
+    /// Instance name.
+    pub instance: String,
+    /// Pacing mode.
+    pub mode: Mode,
+    /// Run seed.
+    pub seed: u64,
+    /// Ticks run.
+    pub cycles: u64,
+    /// Episodes finished.
+    pub throws: u64,
+    /// Episodes in which the paddle hit the ball.
+    pub hits: u64,
+    /// Episodes in which the ball was returned onto the opponent's side.
+    pub successes: u64,
+    /// successes / throws.
+    pub success_rate: f64,
+    /// hits / throws.
+    pub hit_rate: f64,
+    /// Ticks whose command was missing at the command deadline.
+    pub deadline_misses: u64,
+    /// Commands that arrived after their tick was over (discarded).
+    pub late_commands: u64,
+    /// Commands with non-finite velocities (replaced by the safe command).
+    pub invalid_commands: u64,
+    /// Whole periods skipped because a tick overran.
+    pub overruns: u64,
+    /// Parameter swaps seen (changes of the commands' parameter hash).
+    pub param_swaps: u64,
+    /// Hash of the parameters of the last command (hex), None if no command arrived.
+    pub policy_hash: Option<String>,
+    /// FNV-1a hash (hex) of the sequence of applied commands: equal streams, equal hash.
+    pub command_stream_hash: String,
+    /// Faults in order.
+    pub faults: Vec<Fault>,
+    /// Faults beyond the report's capacity (counted only).
+    pub faults_dropped: u64,
+    /// Latency percentiles, nanoseconds.
+    pub latency_ns: LatencySummary,
+    /// Wall time of the run, seconds.
+    pub duration_s: f64,
+    /// Control period, microseconds.
+    pub period_us: u64,
+    /// Command deadline after the tick deadline, microseconds.
+    pub command_deadline_us: u64,
+    /// The simulator's scheduling.
+    pub realtime: RealtimeReport,
+}
+
+impl RunReport {
+    /// Writes the report as pretty JSON.
+    pub fn write_json(&self, path: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        std::fs::write(path, text + "\n")
+    }
+
+    /// Reads a report written by [`RunReport::write_json`].
+    pub fn read_json(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read report {}: {e}", path.display()))?;
+        serde_json::from_str(&text)
+            .map_err(|e| format!("report {} is malformed: {e}", path.display()))
+    }
+
+    /// A few human-readable lines.
+    pub fn summary_text(&self) -> String {
+        format!(
+            "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
+             deadline misses {}, late commands {}, overruns {}, parameter swaps {}, faults {}\n\
+             policy hash {}, command stream hash {}",
+            match self.mode {
+                Mode::Realtime => "realtime",
+                Mode::Lockstep => "lockstep",
+            },
+            self.instance,
+            self.cycles,
+            self.duration_s,
+            self.throws,
+            self.hit_rate,
+            self.success_rate,
+            self.deadline_misses,
+            self.late_commands,
+            self.overruns,
+            self.param_swaps,
+            self.faults.len() as u64 + self.faults_dropped,
+            self.policy_hash.as_deref().unwrap_or("-"),
+            self.command_stream_hash,
+        )
+    }
+}
+
+/// A 64-bit hash as 16 hex digits.
+pub fn hex_hash(hash: u64) -> String {
+    format!("{hash:016x}")
+}
+
+/// FNV-1a over the applied command stream (tick number and velocity bits), allocation-free.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamHash(u64);
+
+impl Default for StreamHash {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl StreamHash {
+    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+
+    /// The hash of the empty stream.
+    pub fn new() -> Self {
+        Self(Self::OFFSET)
+    }
+
+    fn add_bytes(&mut self, bytes: [u8; 8]) {
+        for b in bytes {
+            self.0 = (self.0 ^ u64::from(b)).wrapping_mul(Self::PRIME);
+        }
+    }
+
+    /// Adds one applied command.
+    pub fn add(&mut self, tick: u64, velocities: &[f64; FRAME_JOINT_COUNT]) {
+        self.add_bytes(tick.to_le_bytes());
+        for v in velocities {
+            self.add_bytes(v.to_bits().to_le_bytes());
+        }
+    }
+
+    /// The hash so far.
+    pub fn value(&self) -> u64 {
+        self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_stream_hash_sees_every_bit_and_the_order() {
+        let mut a = StreamHash::new();
+        let mut b = StreamHash::new();
+        a.add(0, &[1.0; 8]);
+        b.add(0, &[1.0; 8]);
+        assert_eq!(a, b);
+        let mut c = b;
+        c.add(1, &[0.0; 8]);
+        let mut d = b;
+        d.add(1, &[-0.0; 8]);
+        assert_ne!(c, d, "the sign bit of zero must count");
+        let mut e = StreamHash::new();
+        e.add(1, &[1.0; 8]);
+        assert_ne!(e, a, "the tick number must count");
+    }
+
+    #[test]
+    fn faults_serialize_with_a_kind_tag() {
+        let json = serde_json::to_string(&Fault::PolicyLost {
+            tick: 12,
+            last_answered_tick: Some(10),
+        })
+        .unwrap();
+        assert_eq!(
+            json,
+            r#"{"kind":"policy_lost","tick":12,"last_answered_tick":10}"#
+        );
+    }
+}

@@ -1,0 +1,791 @@
+//! The simulator side of the loop: owns the clock, publishes observations, waits for the
+//! matching command until the command deadline, applies it (or the safe command) and steps
+//! the world. Generic over [`SimBackend`] so that it knows nothing about physics.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+use shm_schemas::frames::{
+    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
+    SCHEMA_VERSION, observation_flags,
+};
+
+use crate::clock::monotonic_ns;
+use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
+use crate::ipc::{self, Ipc, IpcError, Role};
+use crate::latency::{LatencySet, LatencySummary, Metric, format_table};
+use crate::pacer::Pacer;
+use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::report::{Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
+use crate::shutdown;
+
+/// The robot and ball state the simulator publishes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobotState {
+    /// Joint positions (contract order).
+    pub joints: [f64; FRAME_JOINT_COUNT],
+    /// Ball position.
+    pub ball: [f64; 3],
+}
+
+impl RobotState {
+    /// Whether every value is finite.
+    pub fn is_finite(&self) -> bool {
+        self.joints.iter().chain(&self.ball).all(|v| v.is_finite())
+    }
+}
+
+/// The result of one simulator step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimStep {
+    /// State after the step.
+    pub state: RobotState,
+    /// Whether the episode is over.
+    pub done: bool,
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EpisodeOutcome {
+    /// The paddle hit the ball.
+    pub hit: bool,
+    /// The returned ball landed on the opponent's side.
+    pub success: bool,
+}
+
+/// A world the serve loop can drive. `step` is called once per tick and must not allocate,
+/// lock or make syscalls.
+pub trait SimBackend {
+    /// Starts an episode whose randomness comes from `episode_seed` only.
+    fn reset(&mut self, episode_seed: u64) -> RobotState;
+    /// Applies joint velocities for one control period.
+    fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
+    /// The outcome of the episode that just ended.
+    fn episode_outcome(&self) -> EpisodeOutcome;
+}
+
+/// How the simulator paces ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Absolute 100 Hz deadlines on the monotonic clock; a command later than the command
+    /// deadline is a miss.
+    Realtime,
+    /// Step as soon as each command arrives (no wall clock): fast and deterministic.
+    Lockstep,
+}
+
+/// Scheduling options shared by both serve commands.
+#[derive(Debug, Clone, Args)]
+pub struct RealtimeArgs {
+    /// Core to pin the control thread to.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority of the control thread.
+    #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub fifo_priority: i32,
+    /// Keep the normal scheduler instead of SCHED_FIFO.
+    #[arg(long)]
+    pub no_fifo: bool,
+    /// Do not mlockall.
+    #[arg(long)]
+    pub no_mlock: bool,
+}
+
+impl RealtimeArgs {
+    /// The request these options make.
+    pub fn request(&self) -> RealtimeRequest {
+        RealtimeRequest {
+            core: self.core,
+            fifo_priority: (!self.no_fifo).then_some(self.fifo_priority),
+            lock_memory: !self.no_mlock,
+        }
+    }
+}
+
+/// Parses durations like `10m`, `30s`, `1.5h`, `250ms` or a plain number of seconds.
+pub fn parse_duration(text: &str) -> Result<Duration, String> {
+    let text = text.trim();
+    let split = text
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(text.len());
+    let (number, unit) = text.split_at(split);
+    let value: f64 = number
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration (examples: 90s, 10m, 1.5h, 250ms)"))?;
+    let seconds = match unit {
+        "" | "s" => value,
+        "ms" => value / 1e3,
+        "m" | "min" => value * 60.0,
+        "h" => value * 3600.0,
+        other => {
+            return Err(format!(
+                "unknown duration unit {other:?} in {text:?} (use ms, s, m or h)"
+            ));
+        }
+    };
+    if !seconds.is_finite() || seconds <= 0.0 {
+        return Err(format!("the duration {text:?} must be positive"));
+    }
+    Ok(Duration::from_secs_f64(seconds))
+}
+
+/// `sim-process serve` options.
+#[derive(Debug, Clone, Args)]
+pub struct SimServeArgs {
+    /// Instance name: the setup's services are rally/v<schema>/<instance>/...
+    #[arg(long)]
+    pub instance: InstanceName,
+    /// Pacing mode.
+    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
+    pub mode: Mode,
+    /// Episodes (throws) to run; 0 runs until --duration or a stop signal.
+    #[arg(long, default_value_t = 10)]
+    pub throws: u64,
+    /// Stop after this long (e.g. 10m), whatever the number of throws.
+    #[arg(long, value_parser = parse_duration)]
+    pub duration: Option<Duration>,
+    /// Run seed; episode seeds are derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Control period in microseconds (10000 = the contract's 100 Hz).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(100..=1_000_000))]
+    pub period_us: u64,
+    /// Realtime: a command arriving later than this after the tick deadline is a miss.
+    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub command_deadline_us: u64,
+    /// Realtime: sleep until this long before each deadline, then spin.
+    #[arg(long, default_value_t = 200)]
+    pub spin_window_us: u64,
+    /// Lockstep: a command not received within this long is a miss.
+    #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub lockstep_timeout_ms: u64,
+    /// How long to wait for the policy process to connect before the first tick.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout_s: f64,
+    /// Write the JSON run report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Write an HdrHistogram interval log here (one interval per --interval-s).
+    #[arg(long)]
+    pub interval_log: Option<PathBuf>,
+    /// Length of one interval of the interval log and the status line.
+    #[arg(long, default_value_t = 1.0)]
+    pub interval_s: f64,
+    /// Print a status line (cycles, misses, latency p99, resident memory) every interval.
+    #[arg(long)]
+    pub status: bool,
+    #[command(flatten)]
+    pub realtime: RealtimeArgs,
+}
+
+/// Why `sim-process serve` stopped with an error.
+#[derive(Debug)]
+pub enum SimServeError {
+    /// Options that contradict each other.
+    InvalidArguments(String),
+    /// iceoryx2 set-up failed (including "a simulator already runs on this instance").
+    Ipc(IpcError),
+    /// No policy process connected within the connect timeout.
+    PolicyNeverConnected {
+        /// The timeout, seconds.
+        timeout_s: f64,
+    },
+    /// The simulator's world produced an error.
+    Backend(String),
+    /// Sending or receiving a frame failed.
+    Transport(String),
+    /// The interval log failed.
+    IntervalLog(IntervalLogError),
+    /// The report could not be written.
+    Report(PathBuf, std::io::Error),
+}
+
+impl std::fmt::Display for SimServeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::InvalidArguments(e) => write!(f, "invalid arguments: {e}"),
+            Self::Ipc(e) => e.fmt(f),
+            Self::PolicyNeverConnected { timeout_s } => write!(
+                f,
+                "no policy process connected within {timeout_s} s (start `policy-process serve` with the same --instance)"
+            ),
+            Self::Backend(e) => write!(f, "simulator error: {e}"),
+            Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+            Self::IntervalLog(e) => e.fmt(f),
+            Self::Report(path, e) => write!(f, "cannot write the report {}: {e}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for SimServeError {}
+
+impl From<IpcError> for SimServeError {
+    fn from(e: IpcError) -> Self {
+        Self::Ipc(e)
+    }
+}
+
+impl SimServeError {
+    /// Whether the error comes from bad input (exit code 2) rather than a runtime failure.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            Self::InvalidArguments(_) | Self::Ipc(IpcError::AlreadyRunning { .. })
+        )
+    }
+}
+
+/// The seed of episode `episode` of a run seeded with `run_seed` (SplitMix64 of the pair, so
+/// neighbouring episodes get unrelated seeds).
+pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
+    let mut z = run_seed
+        .wrapping_add(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Consecutive missed ticks after which the policy counts as lost.
+pub const LOST_AFTER_MISSES: u64 = 2;
+/// While the policy is lost, dead-node cleanup runs every this many ticks.
+const CLEANUP_EVERY_TICKS: u64 = 50;
+/// Faults kept in the report; later ones are only counted.
+const FAULT_CAPACITY: usize = 1024;
+
+/// Whether the loop goes on after a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TickOutcome {
+    /// More ticks to run.
+    Continue,
+    /// The run is over (throws done, duration elapsed or stop requested).
+    Finished,
+}
+
+#[derive(Debug, Default)]
+struct RunStats {
+    cycles: u64,
+    throws: u64,
+    hits: u64,
+    successes: u64,
+    deadline_misses: u64,
+    late_commands: u64,
+    invalid_commands: u64,
+    overruns: u64,
+    param_swaps: u64,
+    consecutive_misses: u64,
+    last_answered_tick: Option<u64>,
+    lost_since: Option<u64>,
+    active_hash: Option<u64>,
+    faults_dropped: u64,
+}
+
+/// The simulator's serve loop over a [`SimBackend`].
+pub struct SimLoop<B: SimBackend> {
+    args: SimServeArgs,
+    backend: B,
+    node: Node<Ipc>,
+    observations: Publisher<Ipc, ObservationFrame, ()>,
+    commands: Subscriber<Ipc, CommandFrame, ()>,
+    observation_ready: Notifier<Ipc>,
+    observation_service: ipc::ObservationService,
+    command_service: ipc::CommandService,
+    pacer: Option<Pacer>,
+    latency: LatencySet,
+    intervals: Option<IntervalLogger>,
+    counters: Arc<LoopCounters>,
+    state: RobotState,
+    next_flags: u32,
+    sequence: u64,
+    episode: u64,
+    tick_in_episode: u64,
+    stats: RunStats,
+    faults: Vec<Fault>,
+    command_stream: StreamHash,
+    realtime: RealtimeSetup,
+    started_ns: u64,
+    stop_at_ns: Option<u64>,
+}
+
+impl<B: SimBackend> SimLoop<B> {
+    /// Creates the node and ports, refusing to start if another simulator is alive on the
+    /// instance, and resets the world for the first episode.
+    pub fn new(args: &SimServeArgs, mut backend: B) -> Result<Self, SimServeError> {
+        if args.throws == 0 && args.duration.is_none() {
+            return Err(SimServeError::InvalidArguments(
+                "--throws 0 runs forever; give --duration too (or use a stop signal with --duration)".into(),
+            ));
+        }
+        if !(args.interval_s.is_finite() && args.interval_s > 0.0) {
+            return Err(SimServeError::InvalidArguments(format!(
+                "--interval-s must be positive, got {}",
+                args.interval_s
+            )));
+        }
+        if args.command_deadline_us >= args.period_us {
+            return Err(SimServeError::InvalidArguments(format!(
+                "--command-deadline-us {} must be shorter than the period ({} us)",
+                args.command_deadline_us, args.period_us
+            )));
+        }
+        let instance = &args.instance;
+        let node = ipc::create_node(Role::Simulator, instance)?;
+        ipc::cleanup_dead_nodes(&node);
+        ipc::ensure_sole(Role::Simulator, instance, &node)?;
+        let observation_service = ipc::observation_service(&node, instance)?;
+        let command_service = ipc::command_service(&node, instance)?;
+        let ready_service = ipc::observation_ready_service(&node, instance)?;
+        let observations = observation_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::Observation, "publisher", e))?;
+        let commands = command_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::Command, "subscriber", e))?;
+        let observation_ready = ready_service
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
+        let state = backend.reset(episode_seed(args.seed, 0));
+        let mut faults = Vec::with_capacity(FAULT_CAPACITY);
+        if !state.is_finite() {
+            faults.push(Fault::StateNan {
+                tick: 0,
+                episode: 0,
+            });
+        }
+        Ok(Self {
+            args: args.clone(),
+            backend,
+            node,
+            observations,
+            commands,
+            observation_ready,
+            observation_service,
+            command_service,
+            pacer: None,
+            latency: LatencySet::default(),
+            intervals: None,
+            counters: Arc::new(LoopCounters::default()),
+            state,
+            next_flags: observation_flags::EPISODE_START,
+            sequence: 0,
+            episode: 0,
+            tick_in_episode: 0,
+            stats: RunStats::default(),
+            faults,
+            command_stream: StreamHash::new(),
+            realtime: RealtimeSetup::default(),
+            started_ns: 0,
+            stop_at_ns: None,
+        })
+    }
+
+    /// Waits until a policy process subscribes to observations and publishes commands.
+    pub fn wait_for_policy(&self) -> Result<(), SimServeError> {
+        let give_up = monotonic_ns() + (self.args.connect_timeout_s.max(0.0) * 1e9) as u64;
+        loop {
+            let subscribed = self
+                .observation_service
+                .dynamic_config()
+                .number_of_subscribers()
+                > 0;
+            let publishing = self.command_service.dynamic_config().number_of_publishers() > 0;
+            if subscribed && publishing {
+                return Ok(());
+            }
+            if shutdown::requested() {
+                return Ok(());
+            }
+            if monotonic_ns() > give_up {
+                return Err(SimServeError::PolicyNeverConnected {
+                    timeout_s: self.args.connect_timeout_s,
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Applies the scheduling options to the calling thread, starts the interval logger and
+    /// the clock. Call once, on the thread that runs the ticks.
+    pub fn start(&mut self) -> Result<(), SimServeError> {
+        let now = monotonic_ns();
+        if self.args.interval_log.is_some() || self.args.status {
+            self.intervals = Some(
+                IntervalLogger::create(
+                    self.args.interval_log.as_deref(),
+                    Duration::from_secs_f64(self.args.interval_s),
+                    now,
+                    self.args.status.then(|| self.counters.clone()),
+                )
+                .map_err(SimServeError::IntervalLog)?,
+            );
+        }
+        // After spawning the logger thread, so that it does not inherit pinning and priority.
+        self.realtime = realtime::apply(self.args.realtime.request());
+        let now = monotonic_ns();
+        self.started_ns = now;
+        self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
+        if self.args.mode == Mode::Realtime {
+            let period = self.args.period_us * 1000;
+            self.pacer = Some(Pacer::new(period, self.args.spin_window_us * 1000));
+        }
+        Ok(())
+    }
+
+    /// What [`SimLoop::start`] obtained from the scheduler.
+    pub fn realtime_setup(&self) -> &RealtimeSetup {
+        &self.realtime
+    }
+
+    /// Runs one tick: wait for the deadline (realtime), publish the observation, wait for the
+    /// answer until the command deadline, step the world with it or with the safe command.
+    /// Allocates nothing unless a fault is recorded for the first time past capacity.
+    pub fn tick(&mut self) -> Result<TickOutcome, SimServeError> {
+        let sequence = self.sequence;
+        let tick_deadline = match self.pacer.as_mut() {
+            Some(pacer) => {
+                let wake = pacer.wait();
+                self.stats.overruns += wake.skipped;
+                let lateness = wake.lateness_ns();
+                self.record(Metric::TickLateness, lateness);
+                Some(wake.deadline_ns)
+            }
+            None => None,
+        };
+
+        let frame = ObservationFrame {
+            sequence,
+            episode: self.episode,
+            sim_time_s: self.tick_in_episode as f64 * self.args.period_us as f64 * 1e-6,
+            send_ns: 0,
+            joints: self.state.joints,
+            ball: self.state.ball,
+            flags: self.next_flags,
+            reserved: 0,
+        };
+        let send_ns = self.publish(frame)?;
+        let command_deadline = match tick_deadline {
+            Some(deadline) => deadline + self.args.command_deadline_us * 1000,
+            None => send_ns + self.args.lockstep_timeout_ms * 1_000_000,
+        };
+
+        let velocities = match self.await_command(sequence, command_deadline)? {
+            Some((command, receive_ns)) => self.accept_command(&command, send_ns, receive_ns),
+            None => {
+                self.count_miss(sequence);
+                SAFE_VELOCITIES
+            }
+        };
+        if self.stats.lost_since.is_some()
+            && (sequence - self.stats.lost_since.unwrap_or(sequence)) % CLEANUP_EVERY_TICKS == 0
+        {
+            let nodes = ipc::cleanup_dead_nodes(&self.node);
+            if nodes > 0 {
+                self.push_fault(Fault::DeadNodesCleaned {
+                    tick: sequence,
+                    nodes,
+                });
+            }
+        }
+
+        self.command_stream.add(sequence, &velocities);
+        let step = self.backend.step(&velocities);
+        self.stats.cycles += 1;
+        self.sequence += 1;
+        self.tick_in_episode += 1;
+        self.state = step.state;
+        self.next_flags = 0;
+        let state_nan = !step.state.is_finite();
+        if state_nan {
+            self.push_fault(Fault::StateNan {
+                tick: sequence,
+                episode: self.episode,
+            });
+        }
+        let mut outcome = TickOutcome::Continue;
+        if step.done || state_nan {
+            let result = if state_nan {
+                EpisodeOutcome::default()
+            } else {
+                self.backend.episode_outcome()
+            };
+            self.stats.throws += 1;
+            self.stats.hits += u64::from(result.hit);
+            self.stats.successes += u64::from(result.success);
+            self.episode += 1;
+            self.tick_in_episode = 0;
+            if self.args.throws != 0 && self.stats.throws >= self.args.throws {
+                outcome = TickOutcome::Finished;
+            } else {
+                self.state = self
+                    .backend
+                    .reset(episode_seed(self.args.seed, self.episode));
+                self.next_flags = observation_flags::EPISODE_START;
+            }
+        }
+
+        self.counters
+            .cycles
+            .store(self.stats.cycles, Ordering::Relaxed);
+        self.counters
+            .misses
+            .store(self.stats.deadline_misses, Ordering::Relaxed);
+        self.counters
+            .throws
+            .store(self.stats.throws, Ordering::Relaxed);
+        let now = monotonic_ns();
+        if let Some(intervals) = self.intervals.as_mut() {
+            intervals.rotate_if_due(now);
+        }
+        if shutdown::requested() || self.stop_at_ns.is_some_and(|stop| now >= stop) {
+            outcome = TickOutcome::Finished;
+        }
+        Ok(outcome)
+    }
+
+    fn publish(&mut self, mut frame: ObservationFrame) -> Result<u64, SimServeError> {
+        let sample = self
+            .observations
+            .loan_uninit()
+            .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?;
+        let send_ns = monotonic_ns();
+        frame.send_ns = send_ns;
+        sample
+            .write_payload(frame)
+            .send()
+            .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
+        // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
+        // to its wait timeout, so it is not an error of the tick.
+        let _ = self.observation_ready.notify();
+        Ok(send_ns)
+    }
+
+    fn await_command(
+        &mut self,
+        sequence: u64,
+        deadline_ns: u64,
+    ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
+        loop {
+            match self.commands.receive() {
+                Ok(Some(sample)) => {
+                    let receive_ns = monotonic_ns();
+                    let command = *sample.payload();
+                    if command.answers_sequence == sequence {
+                        return Ok(Some((command, receive_ns)));
+                    }
+                    self.stats.late_commands += 1;
+                }
+                Ok(None) => {
+                    if monotonic_ns() >= deadline_ns {
+                        return Ok(None);
+                    }
+                    core::hint::spin_loop();
+                }
+                Err(e) => return Err(SimServeError::Transport(format!("receive command: {e:?}"))),
+            }
+        }
+    }
+
+    fn accept_command(
+        &mut self,
+        command: &CommandFrame,
+        send_ns: u64,
+        receive_ns: u64,
+    ) -> [f64; FRAME_JOINT_COUNT] {
+        let sequence = command.answers_sequence;
+        self.record(
+            Metric::ObservationToPolicy,
+            command.receive_ns.saturating_sub(send_ns),
+        );
+        self.record(
+            Metric::Inference,
+            command.send_ns.saturating_sub(command.receive_ns),
+        );
+        self.record(
+            Metric::CommandToSimulator,
+            receive_ns.saturating_sub(command.send_ns),
+        );
+        self.record(Metric::EndToEnd, receive_ns.saturating_sub(send_ns));
+        if let Some(lost_at) = self.stats.lost_since.take() {
+            self.push_fault(Fault::PolicyResumed {
+                tick: sequence,
+                lost_ticks: sequence - lost_at,
+            });
+        }
+        self.stats.consecutive_misses = 0;
+        self.stats.last_answered_tick = Some(sequence);
+        match self.stats.active_hash {
+            Some(hash) if hash != command.param_hash => {
+                self.stats.param_swaps += 1;
+                self.record(Metric::ParamSwap, command.last_swap_ns);
+                self.stats.active_hash = Some(command.param_hash);
+            }
+            Some(_) => {}
+            None => self.stats.active_hash = Some(command.param_hash),
+        }
+        if command.velocities.iter().all(|v| v.is_finite()) {
+            command.velocities
+        } else {
+            self.stats.invalid_commands += 1;
+            SAFE_VELOCITIES
+        }
+    }
+
+    fn count_miss(&mut self, sequence: u64) {
+        self.stats.deadline_misses += 1;
+        self.stats.consecutive_misses += 1;
+        if self.stats.consecutive_misses == LOST_AFTER_MISSES {
+            self.stats.lost_since = Some(sequence);
+            self.push_fault(Fault::PolicyLost {
+                tick: sequence,
+                last_answered_tick: self.stats.last_answered_tick,
+            });
+        }
+    }
+
+    #[inline]
+    fn record(&mut self, metric: Metric, value_ns: u64) {
+        self.latency.record(metric, value_ns);
+        if let Some(intervals) = self.intervals.as_mut() {
+            intervals.record(metric, value_ns);
+        }
+    }
+
+    fn push_fault(&mut self, fault: Fault) {
+        if self.faults.len() < FAULT_CAPACITY {
+            self.faults.push(fault);
+        } else {
+            self.stats.faults_dropped += 1;
+        }
+    }
+
+    /// The latency summary so far.
+    pub fn latency(&self) -> LatencySummary {
+        self.latency.summary()
+    }
+
+    /// Sends the shutdown frame, closes the interval log and builds the report.
+    pub fn finish(mut self) -> Result<RunReport, SimServeError> {
+        let shutdown_frame = ObservationFrame {
+            sequence: self.sequence,
+            episode: self.episode,
+            flags: observation_flags::SHUTDOWN,
+            ..ObservationFrame::ZERO
+        };
+        self.publish(shutdown_frame)?;
+        let now = monotonic_ns();
+        if let Some(intervals) = self.intervals.take() {
+            intervals.finish(now).map_err(SimServeError::IntervalLog)?;
+        }
+        let stats = &self.stats;
+        let rate = |n: u64| {
+            if stats.throws == 0 {
+                0.0
+            } else {
+                n as f64 / stats.throws as f64
+            }
+        };
+        Ok(RunReport {
+            schema_version: SCHEMA_VERSION,
+            instance: self.args.instance.to_string(),
+            mode: self.args.mode,
+            seed: self.args.seed,
+            cycles: stats.cycles,
+            throws: stats.throws,
+            hits: stats.hits,
+            successes: stats.successes,
+            success_rate: rate(stats.successes),
+            hit_rate: rate(stats.hits),
+            deadline_misses: stats.deadline_misses,
+            late_commands: stats.late_commands,
+            invalid_commands: stats.invalid_commands,
+            overruns: stats.overruns,
+            param_swaps: stats.param_swaps,
+            policy_hash: stats.active_hash.map(hex_hash),
+            command_stream_hash: hex_hash(self.command_stream.value()),
+            faults: std::mem::take(&mut self.faults),
+            faults_dropped: stats.faults_dropped,
+            latency_ns: self.latency.summary(),
+            duration_s: now.saturating_sub(self.started_ns) as f64 / 1e9,
+            period_us: self.args.period_us,
+            command_deadline_us: self.args.command_deadline_us,
+            realtime: RealtimeReport::from(&self.realtime),
+        })
+    }
+}
+
+/// `sim-process serve`: runs the loop over `backend` and returns the report (also written to
+/// `--report` if given, and printed as a summary to stdout).
+pub fn serve_simulator<B: SimBackend>(
+    args: &SimServeArgs,
+    backend: B,
+) -> Result<RunReport, SimServeError> {
+    shutdown::install_handlers();
+    let mut sim = SimLoop::new(args, backend)?;
+    eprintln!(
+        "sim-process: instance {} ({:?}), waiting for the policy process",
+        args.instance, args.mode
+    );
+    sim.wait_for_policy()?;
+    sim.start()?;
+    for warning in &sim.realtime_setup().warnings {
+        eprintln!("sim-process: warning: {warning}");
+    }
+    eprintln!("sim-process: running ({})", sim.realtime_setup());
+    while sim.tick()? == TickOutcome::Continue {}
+    let report = sim.finish()?;
+    if let Some(path) = &args.report {
+        report
+            .write_json(path)
+            .map_err(|e| SimServeError::Report(path.clone(), e))?;
+    }
+    println!("{}", report.summary_text());
+    println!("{}", format_table(report.latency_ns.rows()));
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_parse_with_units_and_reject_nonsense() {
+        assert_eq!(parse_duration("10m"), Ok(Duration::from_secs(600)));
+        assert_eq!(parse_duration("1.5h"), Ok(Duration::from_secs(5400)));
+        assert_eq!(parse_duration("250ms"), Ok(Duration::from_millis(250)));
+        assert_eq!(parse_duration("42"), Ok(Duration::from_secs(42)));
+        assert!(
+            parse_duration("ten")
+                .unwrap_err()
+                .contains("not a duration")
+        );
+        assert!(
+            parse_duration("5y")
+                .unwrap_err()
+                .contains("unknown duration unit")
+        );
+        assert!(parse_duration("0s").unwrap_err().contains("positive"));
+    }
+
+    #[test]
+    fn episode_seeds_are_distinct_and_reproducible() {
+        let seeds: Vec<u64> = (0..1000).map(|e| episode_seed(7, e)).collect();
+        let mut unique = seeds.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), seeds.len());
+        assert_eq!(episode_seed(7, 3), seeds[3]);
+        assert_ne!(episode_seed(8, 3), seeds[3]);
+    }
+}
