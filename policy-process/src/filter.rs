@@ -106,7 +106,7 @@ impl ActionFilter {
     pub fn new(cutoff_hz: f64) -> Result<Self, FilterError> {
         Ok(Self {
             cutoff_hz,
-            coefficients: ButterworthCoefficients::low_pass(cutoff_hz, CONTROL_HZ)?,
+            coefficients: ButterworthCoefficients::low_pass(cutoff_hz, f64::from(CONTROL_HZ))?,
             joints: [Biquad::ZERO; JOINT_COUNT],
             primed: false,
         })
