@@ -77,11 +77,7 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// Adds `weights[row] * x` into `accumulators` for each input value, rows in input order.
-fn accumulate<'a>(
-    accumulators: &mut [f32],
-    weights: &[f32],
-    inputs: impl Iterator<Item = &'a f32>,
-) {
+fn accumulate(accumulators: &mut [f32], weights: &[f32], inputs: &[f32]) {
     for (row, &x) in weights.chunks_exact(accumulators.len()).zip(inputs) {
         for (accumulator, &w) in accumulators.iter_mut().zip(row) {
             *accumulator += w * x;
@@ -144,11 +140,13 @@ impl ConvLayer {
     /// y = tanh(filter) * sigmoid(gate) when gated, else tanh(filter).
     fn column(&mut self, older: &[f32], newer: &[f32], out: &mut [f32]) {
         self.accumulators.copy_from_slice(&self.bias);
-        accumulate(
-            &mut self.accumulators,
-            &self.weights,
-            older.iter().chain(newer),
-        );
+        // Tap 0 rows then tap 1 rows, as two plain loops (a chained iterator
+        // keeps the compiler from vectorizing).
+        let (older_rows, newer_rows) = self
+            .weights
+            .split_at(self.in_channels * self.accumulators.len());
+        accumulate(&mut self.accumulators, older_rows, older);
+        accumulate(&mut self.accumulators, newer_rows, newer);
         let (filter, gate) = self.accumulators.split_at(self.out_channels);
         if self.gated {
             for ((y, &f), &g) in out.iter_mut().zip(filter).zip(gate) {
@@ -198,7 +196,7 @@ impl DenseLayer {
 
     fn forward(&self, input: &[f32], out: &mut [f32]) {
         out.copy_from_slice(&self.bias);
-        accumulate(out, &self.weights, input.iter());
+        accumulate(out, &self.weights, input);
         for y in out.iter_mut() {
             *y = y.tanh();
         }

@@ -1,0 +1,147 @@
+//! Nanoseconds per policy step (`Policy::act`: normalize, network, no filter),
+//! single thread, for the paper's architectures.
+//!
+//! cargo run --release -p rally-benches --bin policy_inference [-- STEPS]
+//!
+//! Each step is timed on its own (Instant around one act call), so the
+//! percentiles include the timer's own cost, printed on the first line; the
+//! "mean (batch)" column times whole batches and has no per-call timer cost.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use rally_policy::robot::OBS_LEN;
+use rally_policy::{Architecture, CnnSpec, Evaluation, MlpSpec, Policy, PolicyParams};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const EPISODE_STEPS: usize = 150;
+
+fn percentile(sorted: &[u64], fraction: f64) -> u64 {
+    let index = ((sorted.len() - 1) as f64 * fraction).round() as usize;
+    sorted[index]
+}
+
+fn observations(count: usize) -> Vec<[f32; OBS_LEN]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    (0..count)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-1.5f32..1.5)))
+        .collect()
+}
+
+fn timer_overhead_ns(samples: usize) -> u64 {
+    let mut deltas: Vec<u64> = (0..samples)
+        .map(|_| {
+            let start = Instant::now();
+            black_box(());
+            start.elapsed().as_nanos() as u64
+        })
+        .collect();
+    deltas.sort_unstable();
+    percentile(&deltas, 0.5)
+}
+
+fn measure(label: &str, architecture: Architecture, evaluation: Evaluation, steps: usize) {
+    let params = PolicyParams::initialize(architecture, 7);
+    let mut policy = Policy::with_evaluation(&params, evaluation);
+    let inputs = observations(4096);
+    let mut step = |index: usize| {
+        if index % EPISODE_STEPS == 0 {
+            policy.reset();
+        }
+        black_box(
+            policy
+                .act(black_box(&inputs[index % inputs.len()]))
+                .unwrap(),
+        );
+    };
+    for index in 0..steps / 10 {
+        step(index);
+    }
+    let batch_start = Instant::now();
+    for index in 0..steps {
+        step(index);
+    }
+    let batch_mean = batch_start.elapsed().as_nanos() as f64 / steps as f64;
+    let mut per_step: Vec<u64> = (0..steps)
+        .map(|index| {
+            let start = Instant::now();
+            step(index);
+            start.elapsed().as_nanos() as u64
+        })
+        .collect();
+    per_step.sort_unstable();
+    println!(
+        "{label:<34} {:>7} {:>8.0} {:>7} {:>7} {:>7} {:>8} {:>8}",
+        params.num_params(),
+        batch_mean,
+        percentile(&per_step, 0.5),
+        percentile(&per_step, 0.9),
+        percentile(&per_step, 0.99),
+        percentile(&per_step, 0.999),
+        per_step[per_step.len() - 1],
+    );
+}
+
+fn main() {
+    let steps = match std::env::args().nth(1) {
+        None => 200_000,
+        Some(text) => match text.parse::<usize>() {
+            Ok(steps) if steps > 0 => steps,
+            _ => {
+                eprintln!("policy_inference: STEPS must be a positive integer, got `{text}`");
+                std::process::exit(2);
+            }
+        },
+    };
+    println!(
+        "policy_inference: {steps} steps per row, episodes of {EPISODE_STEPS}, timer overhead p50 {} ns",
+        timer_overhead_ns(100_000)
+    );
+    println!(
+        "{:<34} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8} {:>8}",
+        "policy (ns per step)", "params", "mean", "p50", "p90", "p99", "p99.9", "max"
+    );
+    let ppo_small = CnnSpec::new(&[16, 32, 16], &[true; 3]).expect("valid spec");
+    let ppo_large = CnnSpec::new(&[32, 64, 32], &[true; 3]).expect("valid spec");
+    let rows = [
+        (
+            "cnn 8-12-8 (ES) incremental",
+            Architecture::Cnn(CnnSpec::ES),
+            Evaluation::Incremental,
+        ),
+        (
+            "cnn 8-12-8 (ES) full window",
+            Architecture::Cnn(CnnSpec::ES),
+            Evaluation::FullWindow,
+        ),
+        (
+            "cnn 16-32-16 gated incremental",
+            Architecture::Cnn(ppo_small),
+            Evaluation::Incremental,
+        ),
+        (
+            "cnn 16-32-16 gated full window",
+            Architecture::Cnn(ppo_small),
+            Evaluation::FullWindow,
+        ),
+        (
+            "cnn 32-64-32 gated incremental",
+            Architecture::Cnn(ppo_large),
+            Evaluation::Incremental,
+        ),
+        (
+            "cnn 32-64-32 gated full window",
+            Architecture::Cnn(ppo_large),
+            Evaluation::FullWindow,
+        ),
+        (
+            "mlp 88-50-10-8",
+            Architecture::Mlp(MlpSpec::baseline()),
+            Evaluation::Incremental,
+        ),
+    ];
+    for (label, architecture, evaluation) in rows {
+        measure(label, architecture, evaluation, steps);
+    }
+}
