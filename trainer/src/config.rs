@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use rally_sim::{BallDistribution, SimConfig};
+
 use crate::es::{EsConfig, OptimizerConfig};
 use crate::rewards::{RewardThresholds, RewardWeights};
 
@@ -70,49 +72,6 @@ pub struct TrainingConfig {
     pub check_episodes: u32,
 }
 
-/// Which throws a stage trains on.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum BallSpec {
-    /// x1 in [-0.2, 0.7].
-    Forehand,
-    /// x1 in [-0.7, 0.7].
-    Full,
-    /// x1 in [-b, -a] U [a, b].
-    Range(f64, f64),
-}
-
-impl std::str::FromStr for BallSpec {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "forehand" => Ok(BallSpec::Forehand),
-            "full" => Ok(BallSpec::Full),
-            _ => {
-                let bad =
-                    || format!("expected forehand, full or range:A,B with 0 <= A < B, got {s:?}");
-                let bounds = s.strip_prefix("range:").ok_or_else(bad)?;
-                let (a, b) = bounds.split_once(',').ok_or_else(bad)?;
-                let a: f64 = a.trim().parse().map_err(|_| bad())?;
-                let b: f64 = b.trim().parse().map_err(|_| bad())?;
-                if !(a >= 0.0 && a < b && b.is_finite()) {
-                    return Err(bad());
-                }
-                Ok(BallSpec::Range(a, b))
-            }
-        }
-    }
-}
-
-impl fmt::Display for BallSpec {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            BallSpec::Forehand => write!(f, "forehand"),
-            BallSpec::Full => write!(f, "full"),
-            BallSpec::Range(a, b) => write!(f, "range:{a},{b}"),
-        }
-    }
-}
-
 /// When a curriculum stage ends (whichever comes first); the last stage runs to the end.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -130,18 +89,10 @@ pub struct EndCondition {
 pub struct Stage {
     pub name: String,
     /// forehand | full | range:A,B
-    pub ball: String,
+    pub ball: BallDistribution,
     #[serde(default)]
     pub end: EndCondition,
     pub rewards: RewardWeights,
-}
-
-impl Stage {
-    pub fn ball_spec(&self) -> BallSpec {
-        self.ball
-            .parse()
-            .expect("validated when the experiment was loaded")
-    }
 }
 
 /// Why an experiment file was refused.
@@ -235,6 +186,19 @@ impl Experiment {
                 message,
             })?;
         Ok(experiment)
+    }
+
+    /// The simulator configuration of a stage: the `[simulator]` table over the simulator's
+    /// defaults, with the stage's ball distribution.
+    pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, String> {
+        let mut config: SimConfig = self
+            .simulator
+            .clone()
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))?;
+        config.distribution = ball;
+        config.validate().map_err(|e| e.to_string())?;
+        Ok(config)
     }
 
     pub fn to_toml(&self) -> String {
@@ -380,15 +344,25 @@ impl Experiment {
             }
         }
 
+        if self.simulator.contains_key("distribution") {
+            return fail(
+                "simulator.distribution",
+                "the ball distribution is set per stage, as stages[i].ball".into(),
+            );
+        }
+        self.sim_config(
+            self.stages
+                .first()
+                .map_or(BallDistribution::Full, |s| s.ball),
+        )
+        .map_err(|message| ("simulator".to_string(), message))?;
+
         if self.stages.is_empty() {
             return fail("stages", "at least one [[stages]] is needed".into());
         }
         let last = self.stages.len() - 1;
         for (i, stage) in self.stages.iter().enumerate() {
             let at = |field: &str| format!("stages[{i}].{field}");
-            if let Err(message) = stage.ball.parse::<BallSpec>() {
-                return fail(&at("ball"), message);
-            }
             if let Some(0) = stage.end.updates {
                 return fail(&at("end.updates"), "must be >= 1, got 0".into());
             }
@@ -486,7 +460,13 @@ rewards = { st = 1.0 }
         assert_eq!(e.es.directions, 8);
         assert_eq!(e.rewards.paddle_table_min_distance, 0.04);
         assert_eq!(e.rewards.joint_limit_margin, 0.05);
-        assert_eq!(e.stages[0].ball_spec(), BallSpec::Range(0.3, 0.7));
+        assert_eq!(
+            e.stages[0].ball,
+            BallDistribution::Range {
+                inner: 0.3,
+                outer: 0.7
+            }
+        );
         assert_eq!(e.stages[0].rewards.dcps, 0.5);
         assert_eq!(e.stages[1].rewards.cpt, 0.0);
         assert_eq!(parse(&e.to_toml()).unwrap(), e);
@@ -524,8 +504,8 @@ rewards = { st = 1.0 }
                 "es.optimizer.learning_rate",
             ),
             ("updates = 10", "updates = 0", "training.updates"),
-            ("ball = \"forehand\"", "ball = \"left\"", "stages[1].ball"),
-            ("range:0.3,0.7", "range:0.7,0.3", "stages[0].ball"),
+            ("ball = \"forehand\"", "ball = \"left\"", "at `ball`"),
+            ("range:0.3,0.7", "range:0.7,0.3", "at `ball`"),
             ("end = { updates = 5 }\n", "", "stages[0].end"),
             ("dcps = 0.5", "dcps = -0.5", "stages[0].rewards.dcps"),
             (
@@ -553,19 +533,29 @@ rewards = { st = 1.0 }
     }
 
     #[test]
-    fn ball_specs_parse_and_print() {
-        for s in ["forehand", "full", "range:0.1,0.7"] {
-            assert_eq!(s.parse::<BallSpec>().unwrap().to_string(), s);
-        }
-        for s in [
-            "",
-            "range:",
-            "range:1",
-            "range:-0.1,0.5",
-            "range:0.5,0.5",
-            "range:a,b",
-        ] {
-            assert!(s.parse::<BallSpec>().is_err(), "{s}");
-        }
+    fn simulator_table_reaches_the_simulator_and_is_checked() {
+        let with_noise = GOOD.replace(
+            "[rewards]",
+            "[simulator]\ndisturbances = { ball_noise = 0.01 }\n\n[rewards]",
+        );
+        let e = parse(&with_noise).unwrap();
+        let config = e.sim_config(BallDistribution::Forehand).unwrap();
+        assert_eq!(config.disturbances.ball_noise, 0.01);
+        assert_eq!(config.distribution, BallDistribution::Forehand);
+        let unknown = GOOD.replace("[rewards]", "[simulator]\ngravityy = 1.0\n\n[rewards]");
+        let message = parse(&unknown).unwrap_err();
+        assert!(
+            message.contains("simulator") && message.contains("gravityy"),
+            "{message}"
+        );
+        let distribution = GOOD.replace(
+            "[rewards]",
+            "[simulator]\ndistribution = \"full\"\n\n[rewards]",
+        );
+        assert!(
+            parse(&distribution)
+                .unwrap_err()
+                .contains("simulator.distribution")
+        );
     }
 }

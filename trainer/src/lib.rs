@@ -12,6 +12,7 @@ pub mod plot;
 pub mod rewards;
 pub mod rollout;
 pub mod seeds;
+pub mod sim_env;
 pub mod smoothness;
 pub mod trace;
 pub mod train;

@@ -90,10 +90,13 @@ impl Default for RewardThresholds {
     }
 }
 
-/// Reference forehand pose J1..J6 (rad): see docs/TRAINER.md.
-pub const FOREHAND_POSE: [f64; ARM_JOINTS] = [0.6, 0.5, 0.2, 1.2, 0.8, 0.0];
-/// Reference backhand pose J1..J6 (rad), the forehand mirrored in J1 and J4.
-pub const BACKHAND_POSE: [f64; ARM_JOINTS] = [-0.6, 0.5, 0.2, -1.2, 0.8, 0.0];
+/// Reference forehand pose J1..J6 (rad): the simulator's initial forehand pose (base turned
+/// towards +x, the forehand half) with the forearm rolled to -0.5 rad so that J4 has a
+/// side. See docs/TRAINER.md.
+pub const FOREHAND_POSE: [f64; ARM_JOINTS] = [-1.2, 0.4, 0.3, -0.5, -0.7, 0.0];
+/// Reference backhand pose J1..J6 (rad): the forehand pose mirrored in the arm's vertical
+/// plane (J1, J4 and J6 change sign), so the paddle meets -x balls with its other face.
+pub const BACKHAND_POSE: [f64; ARM_JOINTS] = [1.2, 0.4, 0.3, 0.5, -0.7, 0.0];
 
 /// The unweighted value of every term for one episode.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -430,9 +433,11 @@ mod tests {
     #[test]
     fn pose_distance_is_the_minimum_l2_over_arm_joints_before_contact() {
         let mut o = Owned::at_rest(3);
-        o.positions[1] = with_arm([0.6, 0.5, 0.2, 1.2, 0.8, 0.0]);
+        o.positions[1] = with_arm(FOREHAND_POSE);
         o.positions[1][0] = 0.7; // linear axes do not count
-        o.positions[2] = with_arm([0.6, 0.5, 0.2, 1.2, 0.8, 3.0]);
+        let mut twisted = FOREHAND_POSE;
+        twisted[5] += 3.0;
+        o.positions[2] = with_arm(twisted);
         assert_eq!(min_pose_distance(&o.positions, 3, &FOREHAND_POSE), 0.0);
         assert_eq!(min_pose_distance(&o.positions[2..], 1, &FOREHAND_POSE), 3.0);
         let th = RewardThresholds::default();
@@ -466,10 +471,10 @@ mod tests {
     #[test]
     fn cpt_compares_time_in_the_j1_j4_halves() {
         let mut o = Owned::at_rest(4);
-        o.positions[0] = with_arm([0.3, 0.0, 0.0, 0.4, 0.0, 0.0]); // forehand half
-        o.positions[1] = with_arm([0.3, 0.0, 0.0, 0.4, 0.0, 0.0]); // forehand half
-        o.positions[2] = with_arm([-0.3, 0.0, 0.0, -0.4, 0.0, 0.0]); // backhand half
-        o.positions[3] = with_arm([0.3, 0.0, 0.0, -0.4, 0.0, 0.0]); // neither
+        o.positions[0] = with_arm([-0.3, 0.0, 0.0, -0.4, 0.0, 0.0]); // forehand half
+        o.positions[1] = with_arm([-0.3, 0.0, 0.0, -0.4, 0.0, 0.0]); // forehand half
+        o.positions[2] = with_arm([0.3, 0.0, 0.0, 0.4, 0.0, 0.0]); // backhand half
+        o.positions[3] = with_arm([-0.3, 0.0, 0.0, 0.4, 0.0, 0.0]); // neither
         let th = RewardThresholds::default();
         assert!((conditional_pose_timesteps(&o.trace(0.7, None), &th) - 0.25).abs() < 1e-12);
         assert!((conditional_pose_timesteps(&o.trace(-0.7, None), &th) + 0.25).abs() < 1e-12);

@@ -11,16 +11,16 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use rally_policy::{Normalizer, Policy, PolicyParams, actions_to_velocities};
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
-use crate::config::BallSpec;
 use crate::obs_stats::ObsStats;
 use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights, reward_terms};
 use crate::smoothness::{EpisodeSmoothness, JointRange, episode_smoothness};
 use crate::trace::EpisodeTrace;
+use rally_sim::BallDistribution;
 
 /// What the trainer needs from a simulated world.
 pub trait Environment: Send {
     /// Switches the throw distribution (a curriculum stage change).
-    fn set_ball(&mut self, ball: BallSpec) -> Result<(), EnvironmentError>;
+    fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError>;
     /// Starts an episode whose throw and perturbations come from `episode_seed`.
     fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError>;
     /// One 100 Hz control step with joint velocity commands; `None` once the episode is over.
@@ -91,7 +91,7 @@ impl<E: Environment> Worker<E> {
         &self.env
     }
 
-    pub fn set_ball(&mut self, ball: BallSpec) -> Result<(), EnvironmentError> {
+    pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
         self.env.set_ball(ball)
     }
 

@@ -255,7 +255,7 @@ impl<E: Environment> Trainer<E> {
         std::fs::write(&copy, experiment.to_toml()).map_err(io(&copy))?;
         let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), progress.es.update)?;
 
-        let ball = experiment.stages[progress.stage].ball_spec();
+        let ball = experiment.stages[progress.stage].ball;
         let mut workers = Vec::with_capacity(threads.max(1));
         for _ in 0..threads.max(1) {
             let mut env = make_env()?;
@@ -430,7 +430,7 @@ impl<E: Environment> Trainer<E> {
             self.progress.stage += 1;
             self.progress.stage_start_update = done;
             self.progress.best = None;
-            let ball = self.experiment.stages[self.progress.stage].ball_spec();
+            let ball = self.experiment.stages[self.progress.stage].ball;
             for worker in self.pool.workers_mut() {
                 worker.set_ball(ball)?;
             }

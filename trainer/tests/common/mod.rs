@@ -2,7 +2,8 @@
 //! at a seed-dependent x; the episode "hits" when linear axis x ends near it. Its per-step
 //! buffers are allocated once, like the simulator's.
 
-use rally_trainer::config::{BallSpec, Experiment};
+use rally_sim::BallDistribution;
+use rally_trainer::config::Experiment;
 use rally_trainer::rollout::{Environment, EnvironmentError};
 use rally_trainer::trace::EpisodeTrace;
 use rand::{Rng, SeedableRng};
@@ -48,7 +49,7 @@ impl ToyEnv {
 }
 
 impl Environment for ToyEnv {
-    fn set_ball(&mut self, _ball: BallSpec) -> Result<(), EnvironmentError> {
+    fn set_ball(&mut self, _ball: BallDistribution) -> Result<(), EnvironmentError> {
         Ok(())
     }
 

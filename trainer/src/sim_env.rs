@@ -1,0 +1,95 @@
+//! The simulator as the trainer's [`Environment`].
+
+use rally_sim::{BallDistribution, SimConfig, Termination, World};
+use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
+
+use crate::rollout::{Environment, EnvironmentError};
+use crate::trace::EpisodeTrace;
+
+pub struct SimEnvironment {
+    config: SimConfig,
+    world: World,
+    /// Per-step "touched itself or the table", kept here because the record stores both
+    /// flags separately; capacity for a whole episode is reserved once.
+    collision: Vec<bool>,
+}
+
+fn flatten(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
+    std::array::from_fn(|i| {
+        if i < JOINT_COUNT {
+            observation.joints[i]
+        } else {
+            observation.ball[i - JOINT_COUNT]
+        }
+    })
+}
+
+impl SimEnvironment {
+    pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
+        let world =
+            World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;
+        Ok(Self {
+            collision: Vec::with_capacity(config.time_limit_steps + 1),
+            config,
+            world,
+        })
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+}
+
+impl Environment for SimEnvironment {
+    fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
+        if self.config.distribution != ball {
+            let mut config = self.config.clone();
+            config.distribution = ball;
+            *self = SimEnvironment::new(config)?;
+        }
+        Ok(())
+    }
+
+    fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError> {
+        let observation = self
+            .world
+            .reset(episode_seed)
+            .map_err(|e| EnvironmentError::Reset(e.to_string()))?;
+        self.collision.clear();
+        Ok(flatten(&observation))
+    }
+
+    fn step(
+        &mut self,
+        velocities: &[f64; JOINT_COUNT],
+    ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
+        let result = self.world.step(velocities);
+        self.collision
+            .push(result.collisions.table || result.collisions.self_collision);
+        let record = self.world.record();
+        if record.termination == Termination::InvalidBallState {
+            return Err(EnvironmentError::NonFiniteState(format!(
+                "the ball state became invalid at step {} (throw {:?})",
+                record.steps(),
+                record.throw
+            )));
+        }
+        Ok((!result.done).then(|| flatten(&result.observation)))
+    }
+
+    fn trace(&self) -> EpisodeTrace<'_> {
+        let record = self.world.record();
+        EpisodeTrace {
+            joint_positions: &record.joint_positions,
+            joint_velocities: &record.joint_velocities,
+            paddle_table_distance: &record.paddle_table_distances,
+            collision: &self.collision,
+            hit: record.hit,
+            success: record.success,
+            // The record counts steps from 1; the trace indexes them from 0.
+            contact_step: record.contact_step.map(|step| step.saturating_sub(1)),
+            return_table_distance: record.min_return_distance,
+            landing_x: record.throw.target.x,
+        }
+    }
+}
