@@ -94,11 +94,13 @@ impl Default for DragConfig {
 }
 
 /// The pose each episode starts from (before perturbation).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InitialPose {
     Forehand,
     Central,
+    /// Explicit joint positions (clamped to the limits).
+    Joints([f64; shm_schemas::robot::JOINT_COUNT]),
     /// Forehand pose for the forehand distribution, central otherwise (the paper).
     ByDistribution,
 }
@@ -151,6 +153,8 @@ pub enum ConfigError {
     },
     /// A count that must be at least one is zero.
     Zero { field: &'static str },
+    /// A value that must be finite is not.
+    NotFinite { field: &'static str, value: f64 },
     /// A value that must be finite and non-negative is not.
     Negative { field: &'static str, value: f64 },
 }
@@ -173,6 +177,9 @@ impl std::fmt::Display for ConfigError {
                     f,
                     "config: range {field} = [{low}, {high}] is empty or not finite"
                 )
+            }
+            ConfigError::NotFinite { field, value } => {
+                write!(f, "config: {field} must be finite, got {value}")
             }
             ConfigError::Zero { field } => write!(f, "config: {field} must be at least 1"),
             ConfigError::Negative { field, value } => {
@@ -235,6 +242,14 @@ impl SimConfig {
             });
         }
         self.throw_ranges.validate()?;
+        if let InitialPose::Joints(joints) = self.initial_pose
+            && let Some(value) = joints.iter().find(|value| !value.is_finite())
+        {
+            return Err(ConfigError::NotFinite {
+                field: "initial_pose",
+                value: *value,
+            });
+        }
         non_negative("pose_perturbation.linear", self.pose_perturbation.linear)?;
         non_negative("pose_perturbation.angular", self.pose_perturbation.angular)?;
         non_negative("disturbances.ball_noise", self.disturbances.ball_noise)?;

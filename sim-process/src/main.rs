@@ -49,7 +49,7 @@ struct TrajectoryArgs {
     #[arg(long, value_parser = parse_throw, allow_hyphen_values = true)]
     throw: [f64; 6],
     /// Control steps to simulate (at most; the episode may end earlier).
-    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    #[arg(long, default_value_t = 300, allow_hyphen_values = true, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     steps: u32,
     #[arg(long, value_enum, default_value_t = Format::Csv)]
     format: Format,
@@ -61,9 +61,9 @@ struct ThrowsArgs {
     #[arg(long, value_parser = parse_distribution)]
     dist: BallDistribution,
     /// Number of throws.
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    #[arg(long, allow_hyphen_values = true, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
     n: u64,
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     seed: u64,
     #[arg(long, value_enum, default_value_t = Format::Csv)]
     format: Format,
@@ -71,9 +71,9 @@ struct ThrowsArgs {
 
 #[derive(Args)]
 struct BenchArgs {
-    #[arg(long, default_value_t = 3.0, value_parser = parse_seconds)]
+    #[arg(long, default_value_t = 3.0, allow_hyphen_values = true, value_parser = parse_seconds)]
     seconds: f64,
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = clap::value_parser!(u32).range(1..=1024))]
     threads: u32,
 }
 

@@ -174,6 +174,8 @@ pub struct EpisodeRecord {
     pub table_collision: bool,
     pub self_collision: bool,
     pub invalid_command: bool,
+    /// Where the thrown ball first touched the table before any hit.
+    pub incoming_bounce: Option<DVec3>,
     /// Where the returned ball first came down (table or floor).
     pub landing_point: Option<DVec3>,
     pub termination: Termination,
@@ -204,6 +206,7 @@ impl EpisodeRecord {
             table_collision: false,
             self_collision: false,
             invalid_command: false,
+            incoming_bounce: None,
             landing_point: None,
             termination: Termination::Running,
             joint_positions: Vec::with_capacity(steps),
@@ -228,6 +231,7 @@ impl EpisodeRecord {
         self.table_collision = false;
         self.self_collision = false;
         self.invalid_command = false;
+        self.incoming_bounce = None;
         self.landing_point = None;
         self.termination = Termination::Running;
         self.joint_positions.clear();
@@ -351,6 +355,7 @@ impl World {
         let base = match self.config.initial_pose {
             InitialPose::Forehand => FOREHAND_POSE,
             InitialPose::Central => CENTRAL_POSE,
+            InitialPose::Joints(joints) => joints,
             InitialPose::ByDistribution if self.config.distribution.is_forehand() => FOREHAND_POSE,
             InitialPose::ByDistribution => CENTRAL_POSE,
         };
@@ -580,8 +585,11 @@ impl World {
                         self.record.success = event == BallEvent::TableOpponent;
                         self.record.landing_point = Some(after.position);
                         self.record.termination = Termination::LandedAfterHit;
-                    } else if after.velocity.z < MIN_BOUNCE_SPEED {
-                        self.record.termination = Termination::BallSettled;
+                    } else {
+                        self.record.incoming_bounce.get_or_insert(after.position);
+                        if after.velocity.z < MIN_BOUNCE_SPEED {
+                            self.record.termination = Termination::BallSettled;
+                        }
                     }
                 }
                 BallEvent::Net => after.velocity.y *= -self.config.net_restitution,
