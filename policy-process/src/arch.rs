@@ -202,16 +202,19 @@ impl Architecture {
         let mut shapes: Vec<(String, Vec<usize>)> = Vec::new();
         match self {
             Self::Cnn(spec) => {
-                let in_channels = spec.in_channels();
-                for layer in 0..3 {
-                    let (cin, cout) = (in_channels[layer], spec.channels[layer]);
+                let layers = spec
+                    .in_channels()
+                    .into_iter()
+                    .zip(spec.channels)
+                    .zip(spec.gated);
+                for (layer, ((cin, cout), gated)) in layers.enumerate() {
                     let number = layer + 1;
                     shapes.push((
                         format!("conv{number}.filter.weight"),
                         vec![cout, cin, KERNEL_SIZE],
                     ));
                     shapes.push((format!("conv{number}.filter.bias"), vec![cout]));
-                    if spec.gated[layer] {
+                    if gated {
                         shapes.push((
                             format!("conv{number}.gate.weight"),
                             vec![cout, cin, KERNEL_SIZE],

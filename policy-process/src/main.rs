@@ -6,7 +6,7 @@ mod episode_csv;
 
 use std::fmt;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
@@ -160,10 +160,33 @@ fn run_new(args: NewArgs) -> Result<(), NewError> {
     Ok(())
 }
 
+/// A blob that failed to load, shown with its path (I/O errors already name it).
+#[derive(Debug)]
+struct LoadFailure {
+    path: PathBuf,
+    error: BlobError,
+}
+
+impl fmt::Display for LoadFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match &self.error {
+            BlobError::Io { .. } => write!(f, "{}", self.error),
+            other => write!(f, "{}: {other}", self.path.display()),
+        }
+    }
+}
+
+fn load_blob(path: &Path) -> Result<PolicyParams, LoadFailure> {
+    load(path).map_err(|error| LoadFailure {
+        path: path.to_path_buf(),
+        error,
+    })
+}
+
 /// Failures of `inspect`.
 #[derive(Debug)]
 enum InspectError {
-    Load(BlobError),
+    Load(LoadFailure),
 }
 
 impl fmt::Display for InspectError {
@@ -175,7 +198,7 @@ impl fmt::Display for InspectError {
 }
 
 fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
-    let params = load(&args.path).map_err(InspectError::Load)?;
+    let params = load_blob(&args.path).map_err(InspectError::Load)?;
     let normalizer_params = 2 * params.normalizer().mean().len();
     println!("blob: {}", args.path.display());
     println!("hash: {}", params.content_hash());
@@ -201,7 +224,7 @@ fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
 /// Failures of `infer`.
 #[derive(Debug)]
 enum InferError {
-    Load(BlobError),
+    Load(LoadFailure),
     Filter(rally_policy::FilterError),
     Input(CsvError),
     Act {
@@ -227,7 +250,7 @@ impl fmt::Display for InferError {
 }
 
 fn run_infer(args: InferArgs) -> Result<(), InferError> {
-    let params = load(&args.params).map_err(InferError::Load)?;
+    let params = load_blob(&args.params).map_err(InferError::Load)?;
     let episode = read_observations(&args.input).map_err(InferError::Input)?;
     let mut policy = Policy::new(&params);
     if let Some(hz) = args.action_filter_hz {

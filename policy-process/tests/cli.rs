@@ -292,7 +292,10 @@ fn bad_input_is_one_line_and_exit_code_2() {
     );
 
     let garbage = csv("garbage.safetensors", "not a blob at all, just text");
-    assert_bad_input(&run(&["inspect", text(&garbage)]), "blob");
+    assert_bad_input(
+        &run(&["inspect", text(&garbage)]),
+        "garbage.safetensors: not a safetensors blob",
+    );
     assert_bad_input(
         &run(&["inspect", text(&scratch.path("nope"))]),
         "cannot read",

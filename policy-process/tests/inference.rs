@@ -64,20 +64,20 @@ fn reference_forward(params: &PolicyParams, window: &Window) -> [f32; JOINT_COUN
             let mut x: Vec<Vec<f64>> = (0..OBS_LEN)
                 .map(|c| window.iter().map(|obs| f64::from(obs[c])).collect())
                 .collect();
-            for layer in 0..3 {
+            for (layer, dilation) in DILATIONS.into_iter().enumerate() {
                 let n = layer + 1;
                 let filter = conv1d(
                     &x,
                     tensor(&format!("conv{n}.filter.weight")),
                     tensor(&format!("conv{n}.filter.bias")),
-                    DILATIONS[layer],
+                    dilation,
                 );
                 x = if spec.gated()[layer] {
                     let gate = conv1d(
                         &x,
                         tensor(&format!("conv{n}.gate.weight")),
                         tensor(&format!("conv{n}.gate.bias")),
-                        DILATIONS[layer],
+                        dilation,
                     );
                     filter
                         .iter()
