@@ -125,6 +125,9 @@ impl std::error::Error for IpcError {}
 /// Creates the node of `role` on `instance`. Signal handling is left to Rally (see
 /// [`crate::shutdown`]) so that iceoryx2 installs no handlers of its own.
 pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, IpcError> {
+    // iceoryx2 warns on stderr that it runs with its built-in default config; that is the
+    // intended set-up, so only its errors are shown.
+    set_log_level(LogLevel::Error);
     let name = role.node_name(instance);
     let node_name = NodeName::new(&name).map_err(|e| IpcError::Node(format!("{e:?}")))?;
     NodeBuilder::new()

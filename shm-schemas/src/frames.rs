@@ -19,8 +19,8 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Version of the frame layouts below. Bump on any layout or meaning change.
 pub const SCHEMA_VERSION: u32 = 1;
 
-/// Joints carried by the frames (equals `robot::JOINT_COUNT`; kept here so that the frame
-/// layout is visibly fixed in this file).
+/// Joints carried by the frames (equals `robot::JOINT_COUNT`, asserted below; spelled out
+/// here so that the frame layout is visibly fixed in this file).
 pub const FRAME_JOINT_COUNT: usize = 8;
 
 /// Largest parameter blob the parameter service accepts. The publisher allocates this much
@@ -329,6 +329,7 @@ const _: () = {
     assert!(core::mem::size_of::<ParamVerdict>() == 32 + VERDICT_REASON_BYTES);
     assert!(core::mem::align_of::<ParamVerdict>() == 8);
     assert!(MAX_PARAM_BLOB_BYTES >= 1 << 20);
+    assert!(FRAME_JOINT_COUNT == crate::robot::JOINT_COUNT);
 };
 
 #[cfg(test)]

@@ -1,0 +1,166 @@
+//! A stand-in simulator and policy over the real serve loops and real iceoryx2, for the
+//! runtime's own process-level tests (the real backends live in other crates, which the
+//! runtime must not depend on).
+//!
+//! The fake world integrates the commanded velocities and moves the ball on a line; an
+//! episode lasts `--episode-ticks` ticks. The fake policy's blob is `FAKEPOL1` followed by
+//! eight little-endian f64 gains; it steers each joint towards a ball coordinate.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use rally_runtime::policy_loop::{PolicyBackend, PolicyServeArgs, serve_policy};
+use rally_runtime::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimServeArgs, SimStep, serve_simulator,
+};
+use shm_schemas::frames::{FRAME_JOINT_COUNT, ObservationFrame};
+
+#[derive(Parser)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    Sim {
+        #[command(flatten)]
+        serve: SimServeArgs,
+        #[arg(long, default_value_t = 50)]
+        episode_ticks: u64,
+        /// Make the world's state NaN at this tick of every episode.
+        #[arg(long)]
+        nan_at_tick: Option<u64>,
+    },
+    Policy {
+        #[command(flatten)]
+        serve: PolicyServeArgs,
+    },
+}
+
+struct FakeWorld {
+    episode_ticks: u64,
+    nan_at_tick: Option<u64>,
+    tick: u64,
+    state: RobotState,
+    ball_velocity: [f64; 3],
+}
+
+impl SimBackend for FakeWorld {
+    fn reset(&mut self, episode_seed: u64) -> RobotState {
+        let unit = |shift: u32| ((episode_seed >> shift) & 0xffff) as f64 / 65535.0;
+        self.tick = 0;
+        self.state = RobotState {
+            joints: [0.0; FRAME_JOINT_COUNT],
+            ball: [unit(0) - 0.5, 2.0, 1.0],
+        };
+        self.ball_velocity = [unit(16) - 0.5, -4.0, unit(32)];
+        self.state
+    }
+
+    fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep {
+        let dt = 0.01;
+        for (joint, v) in self.state.joints.iter_mut().zip(velocities) {
+            *joint += v * dt;
+        }
+        for (b, v) in self.state.ball.iter_mut().zip(&self.ball_velocity) {
+            *b += v * dt;
+        }
+        self.tick += 1;
+        if self.nan_at_tick == Some(self.tick) {
+            self.state.ball[1] = f64::NAN;
+        }
+        SimStep {
+            state: self.state,
+            done: self.tick >= self.episode_ticks,
+        }
+    }
+
+    fn episode_outcome(&self) -> EpisodeOutcome {
+        let hit = (self.state.joints[0] - self.state.ball[0]).abs() < 0.5;
+        EpisodeOutcome {
+            hit,
+            success: hit && self.state.joints[1] > 0.0,
+        }
+    }
+}
+
+const MAGIC: &[u8; 8] = b"FAKEPOL1";
+
+struct FakePolicy {
+    gains: [f64; FRAME_JOINT_COUNT],
+    hash: u64,
+}
+
+impl FakePolicy {
+    fn from_blob(blob: &[u8]) -> Result<Self, String> {
+        let expected = MAGIC.len() + 8 * FRAME_JOINT_COUNT;
+        if blob.len() < MAGIC.len() || &blob[..MAGIC.len()] != MAGIC {
+            return Err("not a fake policy blob (bad magic)".into());
+        }
+        if blob.len() != expected {
+            return Err(format!("blob is {} bytes, expected {expected}", blob.len()));
+        }
+        let mut gains = [0.0; FRAME_JOINT_COUNT];
+        for (i, gain) in gains.iter_mut().enumerate() {
+            let at = MAGIC.len() + 8 * i;
+            *gain = f64::from_le_bytes(blob[at..at + 8].try_into().expect("8 bytes"));
+            if !gain.is_finite() {
+                return Err(format!("gain {i} is not finite"));
+            }
+        }
+        let hash = blob.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(*b)).wrapping_mul(0x100_0000_01b3)
+        });
+        Ok(Self { gains, hash })
+    }
+}
+
+impl PolicyBackend for FakePolicy {
+    fn param_hash(&self) -> u64 {
+        self.hash
+    }
+
+    fn reset(&mut self) {}
+
+    fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+        for (i, v) in velocities.iter_mut().enumerate() {
+            *v = self.gains[i] * (observation.ball[i % 3] - observation.joints[i]);
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match Cli::parse().command {
+        Cmd::Sim {
+            serve,
+            episode_ticks,
+            nan_at_tick,
+        } => {
+            let world = FakeWorld {
+                episode_ticks,
+                nan_at_tick,
+                tick: 0,
+                state: RobotState {
+                    joints: [0.0; FRAME_JOINT_COUNT],
+                    ball: [0.0; 3],
+                },
+                ball_velocity: [0.0; 3],
+            };
+            match serve_simulator(&serve, world) {
+                Ok(_) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("fake sim: {e}");
+                    ExitCode::from(if e.is_bad_input() { 2 } else { 1 })
+                }
+            }
+        }
+        Cmd::Policy { serve } => match serve_policy(&serve, FakePolicy::from_blob) {
+            Ok(_) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("fake policy: {e}");
+                ExitCode::from(if e.is_bad_input() { 2 } else { 1 })
+            }
+        },
+    }
+}

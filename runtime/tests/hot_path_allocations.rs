@@ -1,0 +1,293 @@
+//! The per-tick paths of both serve loops allocate nothing of their own: a counting global
+//! allocator that counts only on the two control threads, around thousands of lockstep ticks
+//! over real iceoryx2 ports, with a parameter swap installed in the middle of the counted
+//! window.
+//!
+//! iceoryx2 0.10 itself heap-allocates one small reference-counted handle per loaned sample
+//! (`ChunkMutSharedState::new` -> `Rc::new`), so every send costs one allocation and one free
+//! inside the library. The test measures that per-send cost on a scratch service first and
+//! requires the loops to allocate exactly `sends x per-send cost`: anything the loops added
+//! (a Vec, a format!, a Box) would break the equality.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use clap::Parser;
+use rally_runtime::ipc::{self, Role};
+use rally_runtime::params::publish_params;
+use rally_runtime::policy_loop::{PolicyBackend, PolicyLoop, PolicyServeArgs, PollOutcome};
+use rally_runtime::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimLoop, SimServeArgs, SimStep, TickOutcome,
+};
+use shm_schemas::frames::{FRAME_JOINT_COUNT, InstanceName, ObservationFrame};
+
+struct CountingAllocator;
+
+thread_local! {
+    static COUNT_THIS_THREAD: Cell<bool> = const { Cell::new(false) };
+    static EVENTS_THIS_THREAD: Cell<u64> = const { Cell::new(0) };
+}
+
+/// Counts one allocator event if the calling thread is counting (per thread, so the two
+/// control threads' counts do not mix).
+fn count_event() {
+    if COUNT_THIS_THREAD.try_with(Cell::get).unwrap_or(false) {
+        let _ = EVENTS_THIS_THREAD.try_with(|n| n.set(n.get() + 1));
+    }
+}
+
+fn events() -> u64 {
+    EVENTS_THIS_THREAD.with(Cell::get)
+}
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count_event();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        count_event();
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count_event();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+struct LineWorld {
+    tick: u64,
+    state: RobotState,
+}
+
+impl SimBackend for LineWorld {
+    fn reset(&mut self, seed: u64) -> RobotState {
+        self.tick = 0;
+        self.state = RobotState {
+            joints: [0.0; FRAME_JOINT_COUNT],
+            ball: [(seed % 7) as f64 * 0.1, 2.0, 1.0],
+        };
+        self.state
+    }
+    fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep {
+        for (j, v) in self.state.joints.iter_mut().zip(velocities) {
+            *j += v * 0.01;
+        }
+        self.state.ball[1] -= 0.04;
+        self.tick += 1;
+        SimStep {
+            state: self.state,
+            done: self.tick == 20,
+        }
+    }
+    fn episode_outcome(&self) -> EpisodeOutcome {
+        EpisodeOutcome {
+            hit: self.state.joints[0] > 0.0,
+            success: false,
+        }
+    }
+}
+
+struct GainPolicy {
+    gain: f64,
+}
+
+impl PolicyBackend for GainPolicy {
+    fn param_hash(&self) -> u64 {
+        self.gain.to_bits()
+    }
+    fn reset(&mut self) {}
+    fn act(&mut self, obs: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+        for (i, v) in velocities.iter_mut().enumerate() {
+            *v = self.gain * (obs.ball[i % 3] - obs.joints[i]);
+        }
+    }
+}
+
+fn gain_from_blob(blob: &[u8]) -> Result<GainPolicy, String> {
+    let bytes: [u8; 8] = blob.try_into().map_err(|_| "need 8 bytes".to_string())?;
+    Ok(GainPolicy {
+        gain: f64::from_le_bytes(bytes),
+    })
+}
+
+#[derive(Parser)]
+struct SimCli {
+    #[command(flatten)]
+    args: SimServeArgs,
+}
+
+#[derive(Parser)]
+struct PolicyCli {
+    #[command(flatten)]
+    args: PolicyServeArgs,
+}
+
+/// Allocator events (allocations + frees) of one iceoryx2 loan-and-send, measured.
+fn iceoryx2_events_per_send(instance: &InstanceName) -> u64 {
+    let node = ipc::create_node(Role::PingPong, instance).unwrap();
+    let service = ipc::observation_service(&node, instance).unwrap();
+    let publisher = service.publisher_builder().create().unwrap();
+    let subscriber = service.subscriber_builder().create().unwrap();
+    let send = || {
+        let sample = publisher.loan_uninit().unwrap();
+        sample.write_payload(ObservationFrame::ZERO).send().unwrap();
+        while subscriber.receive().unwrap().is_some() {}
+    };
+    for _ in 0..10 {
+        send();
+    }
+    let before = events();
+    COUNT_THIS_THREAD.with(|c| c.set(true));
+    for _ in 0..100 {
+        send();
+    }
+    COUNT_THIS_THREAD.with(|c| c.set(false));
+    let events = events() - before;
+    assert_eq!(
+        events % 100,
+        0,
+        "iceoryx2's per-send cost is not constant: {events} / 100"
+    );
+    events / 100
+}
+
+const WARMUP_TICKS: u64 = 300;
+const COUNTED_TICKS: u64 = 4000;
+
+#[test]
+fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
+    let instance = format!("alloc-{}", std::process::id());
+    let per_send =
+        iceoryx2_events_per_send(&InstanceName::new(&format!("{instance}-base")).unwrap());
+    assert!(
+        per_send <= 2,
+        "iceoryx2 costs {per_send} allocator events per send"
+    );
+    let dir = std::env::temp_dir().join(&instance);
+    std::fs::create_dir_all(&dir).unwrap();
+    let blob_path = dir.join("gain.bin");
+    std::fs::write(&blob_path, 0.5f64.to_le_bytes()).unwrap();
+
+    let sim_args = SimCli::parse_from([
+        "sim",
+        "--instance",
+        &instance,
+        "--mode",
+        "lockstep",
+        "--throws",
+        "100000",
+        "--no-fifo",
+        "--no-mlock",
+    ])
+    .args;
+    let policy_args = PolicyCli::parse_from([
+        "policy",
+        "--instance",
+        &instance,
+        "--policy",
+        blob_path.to_str().unwrap(),
+        "--no-fifo",
+        "--no-mlock",
+    ])
+    .args;
+
+    let counting_window = Arc::new(AtomicBool::new(false));
+    let policy_thread = {
+        let counting_window = counting_window.clone();
+        std::thread::spawn(move || {
+            let initial = gain_from_blob(&std::fs::read(&policy_args.policy).unwrap()).unwrap();
+            let mut policy = PolicyLoop::new(&policy_args, initial, gain_from_blob).unwrap();
+            let mut counted_polls = 0u64;
+            let mut allocations = 0u64;
+            loop {
+                let window = counting_window.load(Ordering::Acquire);
+                let before = events();
+                COUNT_THIS_THREAD.with(|c| c.set(window));
+                let outcome = policy.poll().unwrap();
+                COUNT_THIS_THREAD.with(|c| c.set(false));
+                if window {
+                    allocations += events() - before;
+                    counted_polls += u64::from(outcome == PollOutcome::Answered);
+                }
+                if outcome == PollOutcome::Shutdown {
+                    return (
+                        allocations,
+                        counted_polls,
+                        policy.stats().swaps,
+                        policy.active_hash(),
+                    );
+                }
+            }
+        })
+    };
+
+    let mut sim = SimLoop::new(
+        &sim_args,
+        LineWorld {
+            tick: 0,
+            state: RobotState {
+                joints: [0.0; FRAME_JOINT_COUNT],
+                ball: [0.0; 3],
+            },
+        },
+    )
+    .unwrap();
+    sim.wait_for_policy().unwrap();
+    sim.start().unwrap();
+    for _ in 0..WARMUP_TICKS {
+        assert_eq!(sim.tick().unwrap(), TickOutcome::Continue);
+    }
+
+    counting_window.store(true, Ordering::Release);
+    let publisher = {
+        let instance = InstanceName::new(&instance).unwrap();
+        std::thread::spawn(move || {
+            // Let the counted window get going before the swap lands in it.
+            std::thread::sleep(Duration::from_millis(20));
+            publish_params(&instance, &2.0f64.to_le_bytes(), Duration::from_secs(10)).unwrap()
+        })
+    };
+    let before = events();
+    COUNT_THIS_THREAD.with(|c| c.set(true));
+    let mut ticks = 0;
+    while ticks < COUNTED_TICKS || !publisher.is_finished() {
+        assert_eq!(sim.tick().unwrap(), TickOutcome::Continue);
+        ticks += 1;
+    }
+    COUNT_THIS_THREAD.with(|c| c.set(false));
+    let sim_allocations = events() - before;
+    counting_window.store(false, Ordering::Release);
+    let verdict = publisher.join().unwrap();
+
+    let report = sim.finish().unwrap();
+    let (policy_allocations, counted_polls, swaps, active_hash) = policy_thread.join().unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    assert!(verdict.is_accepted(), "{verdict:?}");
+    assert_eq!(swaps, 1);
+    assert_eq!(active_hash, 2.0f64.to_bits());
+    assert_eq!(report.param_swaps, 1);
+    assert_eq!(report.deadline_misses, 0);
+    assert!(
+        counted_polls >= COUNTED_TICKS - 1,
+        "{counted_polls} polls counted"
+    );
+    // One observation sent per tick, one command per answered poll; nothing else.
+    assert_eq!(
+        sim_allocations,
+        ticks * per_send,
+        "simulator ticks allocated beyond iceoryx2's sends"
+    );
+    assert_eq!(
+        policy_allocations,
+        counted_polls * per_send,
+        "policy polls allocated beyond iceoryx2's sends"
+    );
+}
