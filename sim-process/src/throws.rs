@@ -407,7 +407,7 @@ impl Throw {
         let height_at_net = match flight_of(config) {
             Flight::Vacuum { gravity } => {
                 let t = -self.position.y / self.velocity.y;
-                (t >= 0.0).then(|| self.position.z + self.velocity.z * t - 0.5 * gravity * t * t)
+                (t >= 0.0).then_some(self.position.z + self.velocity.z * t - 0.5 * gravity * t * t)
             }
             Flight::Drag { .. } => {
                 landing(
