@@ -20,5 +20,5 @@ pub use filter::{ActionFilter, ButterworthCoefficients, FilterError};
 pub use network::Evaluation;
 pub use normalizer::{Normalizer, NormalizerError, ObsStats, ObsStatsError};
 pub use params::{FlatError, PolicyParams, Provenance};
-pub use policy::{ActError, Policy};
+pub use policy::{ActError, Policy, SwapError};
 pub use robot::actions_to_velocities;

@@ -268,6 +268,16 @@ impl CnnNet {
         if first {
             self.window.fill_with_newest();
         }
+        self.full_layers_1_and_2();
+        self.layers[2].column(
+            self.layer2.at(0),
+            self.layer2.at(DILATIONS[2]),
+            &mut self.features,
+        );
+    }
+
+    /// Every column of layers 1 and 2 over `window`.
+    fn full_layers_1_and_2(&mut self) {
         for t in 0..HISTORY_LEN - DILATIONS[0] {
             self.layers[0].column(
                 self.window.at(t),
@@ -282,12 +292,26 @@ impl CnnNet {
                 self.layer2.at_mut(t),
             );
         }
-        self.layers[2].column(
-            self.layer2.at(0),
-            self.layer2.at(DILATIONS[2]),
-            &mut self.features,
-        );
     }
+
+    /// Recomputes every cache from a window of normalized observations, as if
+    /// the current weights had produced them; both evaluations then continue
+    /// bit-identically.
+    fn rebuild(&mut self, window: &[[f32; OBS_LEN]; HISTORY_LEN]) {
+        for (t, observation) in window.iter().enumerate() {
+            self.window.at_mut(t).copy_from_slice(observation);
+        }
+        self.full_layers_1_and_2();
+        copy_newest(&self.window, &mut self.recent_inputs);
+        copy_newest(&self.layer1, &mut self.recent_layer1);
+        copy_newest(&self.layer2, &mut self.recent_layer2);
+    }
+}
+
+/// Copies the newest columns of `source` into all of `target` (same width).
+fn copy_newest(source: &ColumnHistory, target: &mut ColumnHistory) {
+    let start = source.data.len() - target.data.len();
+    target.data.copy_from_slice(&source.data[start..]);
 }
 
 #[derive(Clone, Debug)]
@@ -391,6 +415,19 @@ impl Network {
         match self {
             Network::Cnn(net) => net.step(x, first),
             Network::Mlp(net) => net.step(x, first),
+        }
+    }
+
+    /// Re-derives the network's state from the normalized window (after new
+    /// weights or a new normalizer in mid-episode).
+    pub(crate) fn rebuild(&mut self, window: &[[f32; OBS_LEN]; HISTORY_LEN]) {
+        match self {
+            Network::Cnn(net) => net.rebuild(window),
+            Network::Mlp(net) => {
+                for (t, observation) in window.iter().enumerate() {
+                    net.window.at_mut(t).copy_from_slice(observation);
+                }
+            }
         }
     }
 }

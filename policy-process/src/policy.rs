@@ -2,7 +2,7 @@
 
 use std::fmt;
 
-use crate::arch::Architecture;
+use crate::arch::{Architecture, HISTORY_LEN};
 use crate::filter::ActionFilter;
 use crate::network::{Evaluation, Network};
 use crate::normalizer::Normalizer;
@@ -45,6 +45,32 @@ impl fmt::Display for ActError {
 
 impl std::error::Error for ActError {}
 
+/// Why parameters could not be swapped into a running policy.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SwapError {
+    /// In-place swaps keep every buffer, so the architecture must be the same;
+    /// build a new `Policy` for another one.
+    ArchitectureMismatch {
+        running: Architecture,
+        offered: Architecture,
+    },
+}
+
+impl fmt::Display for SwapError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::ArchitectureMismatch { running, offered } => write!(
+                f,
+                "parameters are for {}, the running policy is {}",
+                offered.describe(),
+                running.describe()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for SwapError {}
+
 /// A policy ready to act at 100 Hz. `act` allocates nothing, locks nothing and
 /// makes no syscalls; all buffers are created by `new`.
 #[derive(Clone, Debug)]
@@ -54,6 +80,9 @@ pub struct Policy {
     network: Network,
     normalizer: Normalizer,
     filter: Option<ActionFilter>,
+    /// The raw observations of the window, oldest first: lets new weights or a
+    /// new normalizer take over mid-episode as if they had seen the whole window.
+    history: [[f32; OBS_LEN]; HISTORY_LEN],
     episode_started: bool,
 }
 
@@ -72,6 +101,7 @@ impl Policy {
             network,
             normalizer: *params.normalizer(),
             filter: params.action_filter(),
+            history: [[0.0; OBS_LEN]; HISTORY_LEN],
             episode_started: false,
         }
     }
@@ -106,7 +136,14 @@ impl Policy {
         if let Some(feature) = normalized.iter().position(|v| !v.is_finite()) {
             return Err(ActError::NonFiniteNormalized { feature });
         }
-        let actions = self.network.step(&normalized, !self.episode_started);
+        let first = !self.episode_started;
+        if first {
+            self.history = [*observation; HISTORY_LEN];
+        } else {
+            self.history.copy_within(1.., 0);
+            self.history[HISTORY_LEN - 1] = *observation;
+        }
+        let actions = self.network.step(&normalized, first);
         self.episode_started = true;
         if let Some(joint) = actions.iter().position(|v| !v.is_finite()) {
             return Err(ActError::NonFiniteAction { joint });
@@ -117,16 +154,49 @@ impl Policy {
         })
     }
 
-    /// Re-parameterizes in place without allocating (the ES inner loop);
-    /// takes effect from the next step, so call `reset` between episodes.
+    /// Re-parameterizes in place without allocating (the ES inner loop). In
+    /// mid-episode the next action is the one the new weights give for the
+    /// same observation window.
     pub fn set_flat(&mut self, flat: &[f32]) -> Result<(), FlatError> {
         check_flat(self.num_params, flat)?;
         self.network.load(flat);
+        self.rebuild_from_history();
         Ok(())
     }
 
+    /// Replaces the normalizer; in mid-episode the window is re-normalized.
     pub fn set_normalizer(&mut self, normalizer: Normalizer) {
         self.normalizer = normalizer;
+        self.rebuild_from_history();
+    }
+
+    /// Swaps in another blob of the same architecture without allocating:
+    /// weights, normalizer and, if its cutoff differs, the action filter (a new
+    /// filter primes at the next step; an unchanged one keeps its state so the
+    /// actions stay continuous). The observation window is kept.
+    pub fn set_params(&mut self, params: &PolicyParams) -> Result<(), SwapError> {
+        if params.architecture() != &self.architecture {
+            return Err(SwapError::ArchitectureMismatch {
+                running: self.architecture.clone(),
+                offered: params.architecture().clone(),
+            });
+        }
+        self.network.load(params.flat());
+        self.normalizer = *params.normalizer();
+        if self.filter.map(|f| f.cutoff_hz()) != params.action_filter_hz() {
+            self.filter = params.action_filter();
+        }
+        self.rebuild_from_history();
+        Ok(())
+    }
+
+    fn rebuild_from_history(&mut self) {
+        if self.episode_started {
+            let normalized = self
+                .history
+                .map(|observation| self.normalizer.apply(&observation));
+            self.network.rebuild(&normalized);
+        }
     }
 
     pub fn normalizer(&self) -> &Normalizer {

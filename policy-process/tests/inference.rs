@@ -6,7 +6,7 @@ use rally_policy::arch::DILATIONS;
 use rally_policy::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{
     ActError, ActionFilter, Architecture, CnnSpec, Evaluation, HISTORY_LEN, MlpSpec, Normalizer,
-    Policy, PolicyParams,
+    Policy, PolicyParams, SwapError,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -271,27 +271,75 @@ fn zero_weights_give_tanh_of_the_last_bias() {
     }
 }
 
+/// New weights or a new normalizer mid-episode: from then on the actions are
+/// bit-identical to those of a policy that had them from the episode's start,
+/// because the receptive field is the 8-step window the policy keeps.
 #[test]
-fn set_flat_in_place_equals_a_fresh_policy() {
-    let architecture = Architecture::Cnn(CnnSpec::ES);
-    let first = PolicyParams::initialize(architecture.clone(), 1);
-    let second = PolicyParams::initialize(architecture, 2);
-    let mut reused = Policy::new(&first);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    for _ in 0..30 {
-        reused.act(&random_observation(&mut rng)).unwrap();
+fn mid_episode_swaps_equal_a_policy_that_had_the_new_parameters_all_along() {
+    let architectures = [
+        Architecture::Cnn(CnnSpec::ES),
+        Architecture::Cnn(CnnSpec::new(&[16, 32, 16], &[true; 3]).unwrap()),
+        Architecture::Mlp(MlpSpec::baseline()),
+    ];
+    for (index, architecture) in architectures.into_iter().enumerate() {
+        let mut rng = ChaCha8Rng::seed_from_u64(50 + index as u64);
+        let old = PolicyParams::initialize(architecture.clone(), 1);
+        let mut new = PolicyParams::initialize(architecture.clone(), 2);
+        new.set_normalizer(random_normalizer(&mut rng));
+        let episode: Vec<_> = (0..40).map(|_| random_observation(&mut rng)).collect();
+        for evaluation in [Evaluation::Incremental, Evaluation::FullWindow] {
+            let mut reference = Policy::with_evaluation(&new, evaluation);
+            let expected: Vec<_> = episode.iter().map(|o| reference.act(o).unwrap()).collect();
+            // Swap after 3 steps (window still padded with the first observation) and after 20.
+            for swap_at in [3, 20] {
+                let swaps: [&dyn Fn(&mut Policy); 2] = [
+                    &|p: &mut Policy| p.set_params(&new).unwrap(),
+                    &|p: &mut Policy| {
+                        p.set_flat(new.flat()).unwrap();
+                        p.set_normalizer(*new.normalizer());
+                    },
+                ];
+                for swap in swaps {
+                    let mut policy = Policy::with_evaluation(&old, evaluation);
+                    for (step, observation) in episode.iter().enumerate() {
+                        if step == swap_at {
+                            swap(&mut policy);
+                        }
+                        let action = policy.act(observation).unwrap();
+                        if step >= swap_at {
+                            assert_eq!(
+                                action.map(f32::to_bits),
+                                expected[step].map(f32::to_bits),
+                                "{} {evaluation:?} swap at {swap_at}, step {step}",
+                                architecture.describe()
+                            );
+                        } else {
+                            assert_ne!(action, expected[step]);
+                        }
+                    }
+                }
+            }
+        }
     }
-    reused.set_flat(second.flat()).unwrap();
-    reused.reset();
-    let mut fresh = Policy::new(&second);
-    for _ in 0..50 {
-        let observation = random_observation(&mut rng);
-        assert_eq!(
-            reused.act(&observation).unwrap(),
-            fresh.act(&observation).unwrap()
-        );
-    }
-    assert!(reused.set_flat(&second.flat()[..975]).is_err());
+}
+
+#[test]
+fn swapping_another_architecture_is_refused() {
+    let mut policy = Policy::new(&PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 1));
+    let mlp = PolicyParams::initialize(Architecture::Mlp(MlpSpec::baseline()), 1);
+    let error = policy.set_params(&mlp).unwrap_err();
+    assert!(matches!(error, SwapError::ArchitectureMismatch { .. }));
+    assert_eq!(
+        error.to_string(),
+        "parameters are for mlp hidden 50,10, the running policy is cnn channels 8,12,8 gating 1,1,0"
+    );
+    assert_eq!(
+        policy.set_flat(&mlp.flat()[..976 - 1]),
+        Err(rally_policy::FlatError::WrongLength {
+            expected: 976,
+            found: 975
+        })
+    );
 }
 
 #[test]

@@ -1,5 +1,6 @@
 //! The hot path allocates nothing: a counting global allocator wrapped around
-//! act(), reset() and set_flat() for every architecture and evaluation mode.
+//! act(), reset(), set_flat(), set_params() and set_normalizer() (the last
+//! three in mid-episode), for every architecture and evaluation mode.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -42,7 +43,7 @@ fn allocations_during(work: impl FnOnce()) -> usize {
 }
 
 #[test]
-fn act_reset_and_set_flat_never_allocate() {
+fn act_reset_and_parameter_swaps_never_allocate() {
     // The counter sees allocations at all.
     assert!(allocations_during(|| drop(std::hint::black_box(vec![0u8; 16]))) > 0);
     let architectures = [
@@ -66,6 +67,10 @@ fn act_reset_and_set_flat_never_allocate() {
                     if step == 250 {
                         policy.set_flat(other.flat()).unwrap();
                         policy.set_action_filter(Some(ActionFilter::new(2.0).unwrap()));
+                    }
+                    if step == 333 {
+                        policy.set_params(&params).unwrap();
+                        policy.set_normalizer(*other.normalizer());
                     }
                     let observation: [f32; OBS_LEN] =
                         std::array::from_fn(|i| (step as f32 * 0.01 + i as f32).sin());
