@@ -3,15 +3,18 @@
 //! The data flows world -> episode record -> rewards -> returns -> ES update -> policy
 //! parameters; modules follow that order.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod es;
+pub mod eval;
 pub mod metrics_log;
 pub mod obs_stats;
 pub mod plot;
 pub mod rewards;
 pub mod rollout;
 pub mod seeds;
+pub mod signal;
 pub mod sim_env;
 pub mod smoothness;
 pub mod trace;

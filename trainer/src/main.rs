@@ -1,1 +1,349 @@
-fn main() {}
+//! `trainer`: train ES policies, evaluate them, plot runs, measure rollout speed.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use rally_policy::PolicyParams;
+use rally_sim::{BallDistribution, SimConfig};
+use rally_trainer::config::Experiment;
+use rally_trainer::metrics_log::{UpdateMetrics, read_metrics};
+use rally_trainer::rollout::{EnvironmentError, Worker, WorkerPool};
+use rally_trainer::sim_env::SimEnvironment;
+use rally_trainer::train::{RunEnd, Trainer, initial_params};
+use rally_trainer::{bench, eval, plot, signal};
+
+#[derive(Parser)]
+#[command(name = "trainer", about = "Rally's ES trainer", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train (or with --resume continue) the run described by an experiment file.
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        resume: bool,
+        /// Worker threads (default: the experiment's, 0 = one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Stop after this many more updates (default: run to the experiment's total).
+        #[arg(long)]
+        updates: Option<u64>,
+    },
+    /// Evaluate a policy blob on fresh throws (seeds disjoint from any training seed).
+    Eval {
+        #[arg(long)]
+        params: PathBuf,
+        /// forehand | full | range:A,B
+        #[arg(long, default_value = "forehand")]
+        dist: BallDistribution,
+        #[arg(long, default_value_t = 2500)]
+        episodes: usize,
+        #[arg(long)]
+        seed: u64,
+        /// Print JSON instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Take the simulator settings (disturbances) from this experiment file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Draw a run's training curves (SVG).
+    Plot {
+        run: PathBuf,
+        /// Default: RUN/curves.svg.
+        #[arg(long)]
+        output: Option<PathBuf>,
+    },
+    /// Rollout throughput with a fixed policy; prints JSON.
+    Bench {
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Policy to roll out (default: the ES architecture's seeded initialization).
+        #[arg(long)]
+        params: Option<PathBuf>,
+        #[arg(long, default_value = "forehand")]
+        dist: BallDistribution,
+    },
+    /// Send a policy blob to a running policy process (provided by the runtime).
+    Publish {
+        #[arg(long)]
+        params: PathBuf,
+    },
+}
+
+/// A failure and its exit code: 2 for bad input, 1 for failures while working.
+struct Failure {
+    code: u8,
+    message: String,
+}
+
+fn bad_input(message: impl std::fmt::Display) -> Failure {
+    Failure {
+        code: 2,
+        message: message.to_string(),
+    }
+}
+
+fn failed(message: impl std::fmt::Display) -> Failure {
+    Failure {
+        code: 1,
+        message: message.to_string(),
+    }
+}
+
+fn thread_count(requested: usize) -> usize {
+    if requested > 0 {
+        requested
+    } else {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    }
+}
+
+fn sim_pool(
+    config: SimConfig,
+    params: &PolicyParams,
+    threads: usize,
+) -> Result<WorkerPool<SimEnvironment>, EnvironmentError> {
+    let workers = (0..threads)
+        .map(|_| SimEnvironment::new(config.clone()).map(|env| Worker::new(env, params)))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(WorkerPool::new(workers))
+}
+
+fn progress_bar(total: u64, position: u64) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} updates {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(position);
+    bar
+}
+
+/// Means of the last few updates, for the progress line.
+struct Recent {
+    window: std::collections::VecDeque<UpdateMetrics>,
+}
+
+impl Recent {
+    fn push(&mut self, m: &UpdateMetrics) -> String {
+        if self.window.len() == 10 {
+            self.window.pop_front();
+        }
+        self.window.push_back(m.clone());
+        let n = self.window.len() as f64;
+        let mean = |f: fn(&UpdateMetrics) -> f64| self.window.iter().map(f).sum::<f64>() / n;
+        let updates_per_s = m.episodes_per_s / (m.episodes as f64 / m.update as f64).max(1.0);
+        let check = m
+            .check_success
+            .map(|s| format!(", check success {:.1}%", 100.0 * s))
+            .unwrap_or_default();
+        format!(
+            "{updates_per_s:.2} upd/s, {:.0} ep/s, success {:.1}%, hit {:.1}%, return {:.3}{check}",
+            m.episodes_per_s,
+            100.0 * mean(|m| m.success),
+            100.0 * mean(|m| m.hit),
+            mean(|m| m.mean_return),
+        )
+    }
+}
+
+fn train(
+    config: &Path,
+    out: &Path,
+    resume: bool,
+    threads: Option<usize>,
+    updates: Option<u64>,
+) -> Result<String, Failure> {
+    let experiment = Experiment::load(config).map_err(bad_input)?;
+    let threads = thread_count(threads.unwrap_or(experiment.training.threads));
+    let sim = experiment.clone();
+    let make = move || {
+        let ball = sim.stages[0].ball;
+        SimEnvironment::new(sim.sim_config(ball).map_err(EnvironmentError::Config)?)
+    };
+    let total = experiment.training.updates;
+    let check_every = experiment.training.check_every;
+    let mut trainer = Trainer::start(experiment, out, resume, threads, &make).map_err(bad_input)?;
+    let stop = signal::install_sigint_handler();
+    let bar = progress_bar(total, trainer.state().update);
+    let plain = bar.is_hidden();
+    let mut recent = Recent {
+        window: Default::default(),
+    };
+    let end = trainer
+        .run(updates, stop, &mut |m| {
+            let line = recent.push(m);
+            if plain {
+                if m.update % check_every == 0 {
+                    println!("update {}: {line}", m.update);
+                }
+            } else {
+                bar.set_position(m.update);
+                bar.set_message(line);
+            }
+        })
+        .map_err(failed)?;
+    bar.finish();
+    let p = trainer.progress();
+    let best = p
+        .best
+        .as_ref()
+        .map(|b| {
+            format!(
+                ", best check success {:.1}% at update {} ({})",
+                100.0 * b.check_success,
+                b.update,
+                b.hash
+            )
+        })
+        .unwrap_or_default();
+    let how = match end {
+        RunEnd::Finished => "finished",
+        RunEnd::Interrupted => "interrupted, checkpoint written",
+    };
+    Ok(format!(
+        "{how}: {} updates, {} episodes, {:.0} s{best}; checkpoint {}",
+        p.es.update,
+        p.episodes,
+        p.wall_s,
+        out.join("checkpoints/latest.json").display()
+    ))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    params: &Path,
+    dist: BallDistribution,
+    episodes: usize,
+    seed: u64,
+    json: bool,
+    config: Option<&Path>,
+    threads: usize,
+) -> Result<String, Failure> {
+    if episodes == 0 {
+        return Err(bad_input("--episodes must be at least 1"));
+    }
+    let policy =
+        rally_policy::load(params).map_err(|e| bad_input(format!("{}: {e}", params.display())))?;
+    let sim_config = match config {
+        Some(path) => Experiment::load(path)
+            .map_err(bad_input)?
+            .sim_config(dist)
+            .map_err(|e| bad_input(format!("{}: simulator: {e}", path.display())))?,
+        None => SimConfig {
+            distribution: dist,
+            ..SimConfig::default()
+        },
+    };
+    let mut pool = sim_pool(sim_config, &policy, thread_count(threads)).map_err(bad_input)?;
+    let report = eval::evaluate(&mut pool, &policy, episodes, seed).map_err(failed)?;
+    if json {
+        let mut value = serde_json::to_value(&report).expect("report serializes");
+        value["dist"] = dist.to_string().into();
+        value["seed"] = seed.into();
+        value["policy_hash"] = policy.content_hash().to_string().into();
+        Ok(value.to_string())
+    } else {
+        Ok(format!(
+            "policy {} on {dist}, {episodes} episodes, eval seed {seed}\n{}",
+            policy.content_hash(),
+            report.table()
+        ))
+    }
+}
+
+fn run(cli: Cli) -> Result<String, Failure> {
+    match cli.command {
+        Command::Train {
+            config,
+            out,
+            resume,
+            threads,
+            updates,
+        } => train(&config, &out, resume, threads, updates),
+        Command::Eval {
+            params,
+            dist,
+            episodes,
+            seed,
+            json,
+            config,
+            threads,
+        } => evaluate(
+            &params,
+            dist,
+            episodes,
+            seed,
+            json,
+            config.as_deref(),
+            threads,
+        ),
+        Command::Plot { run, output } => {
+            let metrics = read_metrics(&run.join("metrics.jsonl")).map_err(bad_input)?;
+            let output = output.unwrap_or_else(|| run.join("curves.svg"));
+            plot::plot_curves(&metrics, &output).map_err(bad_input)?;
+            Ok(format!("wrote {}", output.display()))
+        }
+        Command::Bench {
+            seconds,
+            threads,
+            params,
+            dist,
+        } => {
+            if !(seconds > 0.0 && seconds.is_finite()) {
+                return Err(bad_input(format!("--seconds must be > 0, got {seconds}")));
+            }
+            let policy = match params {
+                Some(path) => rally_policy::load(&path)
+                    .map_err(|e| bad_input(format!("{}: {e}", path.display())))?,
+                None => initial_params(
+                    &Experiment::parse(DEFAULT_BENCH_EXPERIMENT, Path::new("bench"))
+                        .expect("built-in experiment is valid"),
+                )
+                .map_err(failed)?,
+            };
+            let config = SimConfig {
+                distribution: dist,
+                ..SimConfig::default()
+            };
+            let mut pool = sim_pool(config, &policy, thread_count(threads)).map_err(bad_input)?;
+            let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
+            Ok(serde_json::to_string(&report).expect("report serializes"))
+        }
+        Command::Publish { .. } => Err(failed(
+            "trainer publish is provided by the runtime (rally_runtime) and is not built into this trainer yet",
+        )),
+    }
+}
+
+/// The policy `trainer bench` rolls out without --params: the ES architecture initialized
+/// as a training run would be.
+const DEFAULT_BENCH_EXPERIMENT: &str = include_str!("../../experiments/forehand.toml");
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(text) => {
+            println!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(failure) => {
+            eprintln!("trainer: {}", failure.message);
+            ExitCode::from(failure.code)
+        }
+    }
+}

@@ -1,0 +1,213 @@
+//! Evaluation of a fixed policy: the paper's columns S, H, J, A, V, JR, S-F, H-F, S-B, H-B.
+//!
+//! Episode seeds come from `seeds::eval_episode`, which lives in the half of the seed space
+//! that training never touches, so no evaluation throw was seen in training whatever seeds
+//! the two used.
+
+use rally_policy::PolicyParams;
+use serde::Serialize;
+
+use crate::rewards::{RewardThresholds, RewardWeights};
+use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, WorkerPool};
+use crate::seeds;
+use crate::smoothness::JointRange;
+use crate::trace::Side;
+
+/// Rates are fractions in [0, 1]; `jerk`, `accel`, `vel` are per-step maxima over joints
+/// averaged over each episode's steps and then over episodes (m/s^3 or rad/s^3, m/s^2 or
+/// rad/s^2, m/s or rad/s); `joint_range` is the sum over joints of max - min position over
+/// all episodes (m for the linear axes plus rad for J1..J6). Side rates are `None` when no
+/// throw went to that side.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalReport {
+    pub episodes: usize,
+    pub success: f64,
+    pub hit: f64,
+    pub jerk: f64,
+    pub accel: f64,
+    pub vel: f64,
+    pub joint_range: f64,
+    pub success_forehand: Option<f64>,
+    pub hit_forehand: Option<f64>,
+    pub success_backhand: Option<f64>,
+    pub hit_backhand: Option<f64>,
+    pub forehand_episodes: usize,
+    pub backhand_episodes: usize,
+}
+
+pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
+    let n = outcomes.len();
+    let mean = |f: &dyn Fn(&EpisodeOutcome) -> f64| {
+        if n == 0 {
+            0.0
+        } else {
+            outcomes.iter().map(f).sum::<f64>() / n as f64
+        }
+    };
+    let mut range = JointRange::default();
+    for o in outcomes {
+        range.merge(&o.joint_range);
+    }
+    let side = |side: Side| {
+        let of_side: Vec<&EpisodeOutcome> = outcomes
+            .iter()
+            .filter(|o| Side::of_landing_x(o.landing_x) == side)
+            .collect();
+        let count = of_side.len();
+        let rate = |f: fn(&EpisodeOutcome) -> bool| {
+            (count > 0).then(|| of_side.iter().filter(|o| f(o)).count() as f64 / count as f64)
+        };
+        (count, rate(|o| o.success), rate(|o| o.hit))
+    };
+    let (forehand_episodes, success_forehand, hit_forehand) = side(Side::Forehand);
+    let (backhand_episodes, success_backhand, hit_backhand) = side(Side::Backhand);
+    EvalReport {
+        episodes: n,
+        success: mean(&|o| f64::from(u8::from(o.success))),
+        hit: mean(&|o| f64::from(u8::from(o.hit))),
+        jerk: mean(&|o| o.smoothness.jerk),
+        accel: mean(&|o| o.smoothness.acceleration),
+        vel: mean(&|o| o.smoothness.velocity),
+        joint_range: range.sum_of_ranges(),
+        success_forehand,
+        hit_forehand,
+        success_backhand,
+        hit_backhand,
+        forehand_episodes,
+        backhand_episodes,
+    }
+}
+
+/// Runs `episodes` evaluation throws of `params` on the pool (whose environments already
+/// have the wanted ball distribution).
+pub fn evaluate<E: Environment>(
+    pool: &mut WorkerPool<E>,
+    params: &PolicyParams,
+    episodes: usize,
+    eval_seed: u64,
+) -> Result<EvalReport, EnvironmentError> {
+    for worker in pool.workers_mut() {
+        worker.set_normalizer(*params.normalizer());
+    }
+    let jobs: Vec<Job> = (0..episodes as u64)
+        .map(|i| Job {
+            direction: None,
+            episode_seed: seeds::eval_episode(eval_seed, i),
+        })
+        .collect();
+    let mut outcomes = Vec::with_capacity(episodes);
+    pool.run(
+        &jobs,
+        params.flat(),
+        &|_| &[],
+        &RewardWeights::default(),
+        &RewardThresholds::default(),
+        &mut outcomes,
+    )?;
+    Ok(report(&outcomes))
+}
+
+fn percent(rate: Option<f64>) -> String {
+    rate.map_or_else(|| "-".into(), |r| format!("{:.1}", 100.0 * r))
+}
+
+impl EvalReport {
+    /// The paper's table row (rates in %).
+    pub fn table(&self) -> String {
+        format!(
+            "{:>6} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n{:>6} {:>6} {:>8.1} {:>8.2} {:>6.2} {:>6.2} {:>6} {:>6} {:>6} {:>6}\n",
+            "S",
+            "H",
+            "J",
+            "A",
+            "V",
+            "JR",
+            "S-F",
+            "H-F",
+            "S-B",
+            "H-B",
+            percent(Some(self.success)),
+            percent(Some(self.hit)),
+            self.jerk,
+            self.accel,
+            self.vel,
+            self.joint_range,
+            percent(self.success_forehand),
+            percent(self.hit_forehand),
+            percent(self.success_backhand),
+            percent(self.hit_backhand),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::obs_stats::ObsStats;
+    use crate::rewards::RewardTerms;
+    use crate::smoothness::EpisodeSmoothness;
+
+    fn outcome(landing_x: f64, hit: bool, success: bool, v: f64, top: f64) -> EpisodeOutcome {
+        let mut joint_range = JointRange::default();
+        let mut p = [[0.0; 8]; 2];
+        p[1][2] = top;
+        joint_range.extend(&p);
+        EpisodeOutcome {
+            episode_return: 0.0,
+            hit,
+            success,
+            steps: 10,
+            landing_x,
+            terms: RewardTerms::default(),
+            smoothness: EpisodeSmoothness {
+                velocity: v,
+                acceleration: 2.0 * v,
+                jerk: 3.0 * v,
+            },
+            joint_range,
+            obs_stats: ObsStats::default(),
+        }
+    }
+
+    #[test]
+    fn columns_follow_their_definitions() {
+        let outcomes = [
+            outcome(0.5, true, true, 1.0, 0.5),
+            outcome(0.1, true, false, 2.0, 1.0),
+            outcome(-0.1, false, false, 3.0, -0.5),
+            outcome(-0.6, true, true, 6.0, 0.0),
+        ];
+        let r = report(&outcomes);
+        assert_eq!(r.episodes, 4);
+        assert_eq!(r.success, 0.5);
+        assert_eq!(r.hit, 0.75);
+        assert_eq!(r.vel, 3.0);
+        assert_eq!(r.accel, 6.0);
+        assert_eq!(r.jerk, 9.0);
+        // J1 spans -0.5..1.0 over all episodes.
+        assert_eq!(r.joint_range, 1.5);
+        assert_eq!((r.forehand_episodes, r.backhand_episodes), (2, 2));
+        assert_eq!(r.success_forehand, Some(0.5));
+        assert_eq!(r.hit_forehand, Some(1.0));
+        assert_eq!(r.success_backhand, Some(0.5));
+        assert_eq!(r.hit_backhand, Some(0.5));
+        let only_forehand = report(&outcomes[..2]);
+        assert_eq!(only_forehand.success_backhand, None);
+        let json = serde_json::to_value(&r).unwrap();
+        for key in [
+            "success",
+            "hit",
+            "jerk",
+            "accel",
+            "vel",
+            "joint_range",
+            "success_forehand",
+            "hit_forehand",
+            "success_backhand",
+            "hit_backhand",
+        ] {
+            assert!(json.get(key).is_some(), "{key}");
+        }
+        assert!(r.table().contains("50.0"));
+    }
+}
