@@ -1,5 +1,6 @@
 //! Nanoseconds per policy step (`Policy::act`: normalize, network, no filter),
-//! single thread, for the paper's architectures.
+//! single thread, for the paper's architectures; then the cost of receiving a
+//! new blob (`parse_blob`) and swapping it into a running policy (`set_params`).
 //!
 //! cargo run --release -p rally-benches --bin policy_inference [-- STEPS]
 //!
@@ -11,7 +12,7 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use rally_policy::robot::OBS_LEN;
-use rally_policy::{Architecture, CnnSpec, Evaluation, MlpSpec, Policy, PolicyParams};
+use rally_policy::{Architecture, CnnSpec, Evaluation, MlpSpec, Policy, PolicyParams, parse_blob};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -83,6 +84,47 @@ fn measure(label: &str, architecture: Architecture, evaluation: Evaluation, step
     );
 }
 
+/// Median and p99 of `samples` timings of `operation`, ns.
+fn time_operation(samples: usize, mut operation: impl FnMut()) -> (u64, u64) {
+    let mut deltas: Vec<u64> = (0..samples)
+        .map(|_| {
+            let start = Instant::now();
+            operation();
+            start.elapsed().as_nanos() as u64
+        })
+        .collect();
+    deltas.sort_unstable();
+    (percentile(&deltas, 0.5), percentile(&deltas, 0.99))
+}
+
+fn measure_swaps(label: &str, architecture: Architecture) {
+    let running = PolicyParams::initialize(architecture.clone(), 1);
+    let offered = PolicyParams::initialize(architecture, 2);
+    let bytes = offered.to_bytes();
+    let (parse_p50, parse_p99) = time_operation(2_000, || {
+        black_box(parse_blob(black_box(&bytes)).unwrap());
+    });
+    let mut policy = Policy::new(&running);
+    let inputs = observations(16);
+    for observation in &inputs {
+        policy.act(observation).unwrap();
+    }
+    let mut toggle = false;
+    let (swap_p50, swap_p99) = time_operation(20_000, || {
+        toggle = !toggle;
+        let params = if toggle { &offered } else { &running };
+        policy.set_params(black_box(params)).unwrap();
+    });
+    println!(
+        "{label:<34} {:>7} {:>9} {:>9} {:>9} {:>9}",
+        bytes.len(),
+        parse_p50,
+        parse_p99,
+        swap_p50,
+        swap_p99
+    );
+}
+
 fn main() {
     let steps = match std::env::args().nth(1) {
         None => 200_000,
@@ -144,4 +186,12 @@ fn main() {
     for (label, architecture, evaluation) in rows {
         measure(label, architecture, evaluation, steps);
     }
+    println!();
+    println!(
+        "{:<34} {:>7} {:>9} {:>9} {:>9} {:>9}",
+        "blob (ns)", "bytes", "parse p50", "parse p99", "swap p50", "swap p99"
+    );
+    measure_swaps("cnn 8-12-8 (ES)", Architecture::Cnn(CnnSpec::ES));
+    measure_swaps("cnn 32-64-32 gated", Architecture::Cnn(ppo_large));
+    measure_swaps("mlp 88-50-10-8", Architecture::Mlp(MlpSpec::baseline()));
 }
