@@ -1,0 +1,211 @@
+//! The `trainer` binary: bad input gives exit code 2 and a one-line message; train, eval,
+//! plot and resume work end to end on the real simulator.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn trainer(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_trainer"))
+        .args(args)
+        .output()
+        .expect("trainer runs")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rally-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+const SMALL: &str = r#"
+name = "small"
+seed = 5
+
+[policy]
+architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
+init_scale = 0.5
+
+[es]
+directions = 4
+sigma = 0.03
+repeats = 1
+top_directions = 2
+shaping = "centered_rank"
+state_normalization = true
+optimizer = { kind = "adam", learning_rate = 0.02 }
+
+[training]
+updates = 4
+threads = 2
+checkpoint_every = 1
+check_every = 2
+check_episodes = 8
+
+[[stages]]
+name = "only"
+ball = "forehand"
+rewards = { st = 1.0, dtr = 0.3, v = 0.1 }
+"#;
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+fn assert_bad_input(output: &Output, needle: &str) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
+    assert!(stderr.contains(needle), "{needle:?} not in {stderr:?}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr:?}");
+    assert!(!stderr.contains("panicked"));
+}
+
+#[test]
+fn bad_input_exits_2_with_one_line_naming_the_problem() {
+    let dir = scratch("bad");
+    let bad_sigma = write(
+        &dir,
+        "sigma.toml",
+        &SMALL.replace("sigma = 0.03", "sigma = -0.1"),
+    );
+    let out = dir.join("run");
+    let out = out.to_str().unwrap();
+    assert_bad_input(
+        &trainer(&["train", "--config", &bad_sigma, "--out", out]),
+        "es.sigma: must be > 0, got -0.1",
+    );
+    let unknown = write(
+        &dir,
+        "unknown.toml",
+        &SMALL.replace("[es]", "[es]\nsigmaa = 1"),
+    );
+    assert_bad_input(
+        &trainer(&["train", "--config", &unknown, "--out", out]),
+        "sigmaa",
+    );
+    assert_bad_input(
+        &trainer(&["train", "--config", "/nonexistent.toml", "--out", out]),
+        "/nonexistent.toml",
+    );
+    let good = write(&dir, "good.toml", SMALL);
+    assert_bad_input(
+        &trainer(&["train", "--config", &good, "--out", out, "--resume"]),
+        "--resume",
+    );
+    let junk = write(&dir, "junk.safetensors", "not a blob");
+    assert_bad_input(
+        &trainer(&["eval", "--params", &junk, "--seed", "1"]),
+        "junk.safetensors",
+    );
+    // Argument errors come from clap, also with exit code 2.
+    let out = trainer(&[
+        "eval", "--params", &junk, "--seed", "1", "--dist", "sideways",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert_bad_input(&trainer(&["plot", dir.to_str().unwrap()]), "metrics.jsonl");
+}
+
+#[test]
+fn train_resume_eval_and_plot_end_to_end() {
+    let dir = scratch("e2e");
+    let config = write(&dir, "small.toml", SMALL);
+    let run = dir.join("run");
+    let run_s = run.to_str().unwrap();
+    let first = trainer(&[
+        "train",
+        "--config",
+        &config,
+        "--out",
+        run_s,
+        "--updates",
+        "2",
+    ]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let resumed = trainer(&["train", "--config", &config, "--out", run_s, "--resume"]);
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&resumed.stdout);
+    assert!(stdout.contains("finished: 4 updates"), "{stdout}");
+
+    let params = run.join("checkpoints/latest.safetensors");
+    let params = params.to_str().unwrap();
+    let eval = |threads: &str| {
+        let out = trainer(&[
+            "eval",
+            "--params",
+            params,
+            "--dist",
+            "full",
+            "--episodes",
+            "40",
+            "--seed",
+            "9",
+            "--json",
+            "--threads",
+            threads,
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let json = eval("1");
+    for key in [
+        "success",
+        "hit",
+        "jerk",
+        "accel",
+        "vel",
+        "joint_range",
+        "success_forehand",
+        "hit_forehand",
+        "success_backhand",
+        "hit_backhand",
+    ] {
+        assert!(json.get(key).is_some(), "missing {key} in {json}");
+    }
+    let hit = json["hit"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&hit));
+    assert!(json["vel"].as_f64().unwrap() > 0.0, "the arm moves");
+    assert_eq!(json["episodes"], 40);
+    assert_eq!(
+        eval("2"),
+        json,
+        "evaluation is deterministic and thread-independent"
+    );
+
+    let table = trainer(&[
+        "eval",
+        "--params",
+        params,
+        "--episodes",
+        "20",
+        "--seed",
+        "9",
+    ]);
+    let table = String::from_utf8_lossy(&table.stdout);
+    assert!(table.contains("S-F") && table.contains("H-B"), "{table}");
+
+    let plot = trainer(&["plot", run_s]);
+    assert!(
+        plot.status.success(),
+        "{}",
+        String::from_utf8_lossy(&plot.stderr)
+    );
+    assert!(
+        std::fs::read_to_string(run.join("curves.svg"))
+            .unwrap()
+            .starts_with("<svg")
+    );
+}
