@@ -3,6 +3,7 @@
 //! Every failure prints one line, `policy-process: <problem>`, and exits with code 2.
 
 mod episode_csv;
+mod serve;
 
 use std::fmt;
 use std::io::Write;
@@ -35,6 +36,8 @@ enum Command {
     Inspect(InspectArgs),
     /// Run a blob over one episode of observations (CSV) and write its actions (CSV).
     Infer(InferArgs),
+    /// Serve the 100 Hz loop over shared memory and accept parameter blobs.
+    Serve(rally_runtime::policy_loop::PolicyServeArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -316,6 +319,7 @@ fn main() -> ExitCode {
         Command::New(args) => run_new(args).map_err(|e| e.to_string()),
         Command::Inspect(args) => run_inspect(args).map_err(|e| e.to_string()),
         Command::Infer(args) => run_infer(args).map_err(|e| e.to_string()),
+        Command::Serve(args) => return serve::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

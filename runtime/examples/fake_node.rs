@@ -47,7 +47,7 @@ struct FakeWorld {
 }
 
 impl SimBackend for FakeWorld {
-    fn reset(&mut self, episode_seed: u64) -> RobotState {
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
         let unit = |shift: u32| ((episode_seed >> shift) & 0xffff) as f64 / 65535.0;
         self.tick = 0;
         self.state = RobotState {
@@ -55,7 +55,7 @@ impl SimBackend for FakeWorld {
             ball: [unit(0) - 0.5, 2.0, 1.0],
         };
         self.ball_velocity = [unit(16) - 0.5, -4.0, unit(32)];
-        self.state
+        Ok(self.state)
     }
 
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep {

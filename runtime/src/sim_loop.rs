@@ -64,8 +64,9 @@ pub struct EpisodeOutcome {
 /// A world the serve loop can drive. `step` is called once per tick and must not allocate,
 /// lock or make syscalls.
 pub trait SimBackend {
-    /// Starts an episode whose randomness comes from `episode_seed` only.
-    fn reset(&mut self, episode_seed: u64) -> RobotState;
+    /// Starts an episode whose randomness comes from `episode_seed` only; an error ends the
+    /// run with its message.
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String>;
     /// Applies joint velocities for one control period.
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
     /// The outcome of the episode that just ended.
@@ -356,7 +357,9 @@ impl<B: SimBackend> SimLoop<B> {
             .notifier_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
-        let state = backend.reset(episode_seed(args.seed, 0));
+        let state = backend
+            .reset(episode_seed(args.seed, 0))
+            .map_err(SimServeError::Backend)?;
         let mut faults = Vec::with_capacity(FAULT_CAPACITY);
         if !state.is_finite() {
             faults.push(Fault::StateNan {
@@ -530,7 +533,8 @@ impl<B: SimBackend> SimLoop<B> {
             } else {
                 self.state = self
                     .backend
-                    .reset(episode_seed(self.args.seed, self.episode));
+                    .reset(episode_seed(self.args.seed, self.episode))
+                    .map_err(SimServeError::Backend)?;
                 self.next_flags = observation_flags::EPISODE_START;
             }
         }

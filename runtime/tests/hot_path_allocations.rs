@@ -67,13 +67,13 @@ struct LineWorld {
 }
 
 impl SimBackend for LineWorld {
-    fn reset(&mut self, seed: u64) -> RobotState {
+    fn reset(&mut self, seed: u64) -> Result<RobotState, String> {
         self.tick = 0;
         self.state = RobotState {
             joints: [0.0; FRAME_JOINT_COUNT],
             ball: [(seed % 7) as f64 * 0.1, 2.0, 1.0],
         };
-        self.state
+        Ok(self.state)
     }
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep {
         for (j, v) in self.state.joints.iter_mut().zip(velocities) {

@@ -4,6 +4,8 @@
 //! input of any kind ends in a one-line `error: ...` on stderr and exit
 //! code 2.
 
+mod serve;
+
 use std::fmt::Write as _;
 use std::process::ExitCode;
 
@@ -35,6 +37,8 @@ enum Command {
     Throws(ThrowsArgs),
     /// Full-episode throughput with a fixed joint-velocity pattern.
     Bench(BenchArgs),
+    /// Serve the 100 Hz loop over shared memory (owns the clock).
+    Serve(serve::ServeArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -244,6 +248,7 @@ fn main() -> ExitCode {
         Command::Trajectory(args) => trajectory(args),
         Command::Throws(args) => throws(args),
         Command::Bench(args) => bench(args),
+        Command::Serve(args) => return serve::run(args),
     };
     match result {
         Ok(text) => {

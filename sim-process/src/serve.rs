@@ -1,0 +1,77 @@
+//! `sim-process serve`: the simulator end of the 100 Hz loop. The runtime's serve loop owns
+//! the clock and the transport; this module only adapts [`World`] to its [`SimBackend`].
+
+use clap::Args;
+use rally_runtime::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimServeArgs, SimStep, serve_simulator,
+};
+use rally_sim::{BallDistribution, Observation, SimConfig, World};
+use shm_schemas::robot::JOINT_COUNT;
+
+#[derive(Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub serve: SimServeArgs,
+    /// Ball distribution of the throws: forehand, full or range:A,B.
+    #[arg(long, default_value = "forehand")]
+    pub dist: BallDistribution,
+}
+
+struct WorldBackend {
+    world: World,
+}
+
+fn state_of(observation: &Observation) -> RobotState {
+    RobotState {
+        joints: observation.joints,
+        ball: observation.ball,
+    }
+}
+
+impl SimBackend for WorldBackend {
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
+        self.world
+            .reset(episode_seed)
+            .map(|observation| state_of(&observation))
+            .map_err(|e| e.to_string())
+    }
+
+    fn step(&mut self, velocities: &[f64; JOINT_COUNT]) -> SimStep {
+        let result = self.world.step(velocities);
+        SimStep {
+            state: state_of(&result.observation),
+            done: result.done,
+        }
+    }
+
+    fn episode_outcome(&self) -> EpisodeOutcome {
+        let record = self.world.record();
+        EpisodeOutcome {
+            hit: record.hit,
+            success: record.success,
+        }
+    }
+}
+
+/// Runs the loop; the error is the one-line message and whether it was bad input.
+fn serve(args: &ServeArgs) -> Result<(), (String, bool)> {
+    let config = SimConfig {
+        distribution: args.dist.clone(),
+        ..SimConfig::default()
+    };
+    let world = World::new(config).map_err(|e| (e.to_string(), true))?;
+    serve_simulator(&args.serve, WorldBackend { world })
+        .map(|_| ())
+        .map_err(|e| (e.to_string(), e.is_bad_input()))
+}
+
+/// Runs the loop and maps its outcome to the exit code (2 for bad input, 1 for a failed run).
+pub fn run(args: &ServeArgs) -> std::process::ExitCode {
+    match serve(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err((message, bad_input)) => {
+            eprintln!("error: {message}");
+            std::process::ExitCode::from(if bad_input { 2 } else { 1 })
+        }
+    }
+}
