@@ -251,7 +251,8 @@ impl std::error::Error for SaveError {}
 fn size_mismatch(bytes: &[u8]) -> BlobError {
     let declared = || -> Option<u64> {
         let header_len = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
-        let header = bytes.get(8..8 + usize::try_from(header_len).ok()?)?;
+        let header_end = usize::try_from(header_len).ok()?.checked_add(8)?;
+        let header = bytes.get(8..header_end)?;
         let header: HashMap<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
         let data_end = header
             .iter()
@@ -259,7 +260,7 @@ fn size_mismatch(bytes: &[u8]) -> BlobError {
             .filter_map(|(_, info)| info.get("data_offsets")?.get(1)?.as_u64())
             .max()
             .unwrap_or(0);
-        Some(8 + header_len + data_end)
+        header_len.checked_add(8)?.checked_add(data_end)
     };
     match declared() {
         Some(expected) if expected > bytes.len() as u64 => BlobError::Truncated {

@@ -377,3 +377,35 @@ fn every_error_is_one_line_naming_the_problem() {
     assert!(message.contains("conv2.gate.bias"), "{message}");
     assert!(!message.contains('\n'));
 }
+
+/// Random corruption (byte flips, cuts, splices) gives an error or a valid
+/// blob, never a panic.
+#[test]
+fn corrupted_blobs_never_panic() {
+    use rand::{RngExt, SeedableRng};
+    let bytes = sample_params().to_bytes();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+    let mut refused = 0;
+    for _ in 0..3000 {
+        let mut corrupted = bytes.clone();
+        match rng.random_range(0..3) {
+            0 => {
+                for _ in 0..rng.random_range(1..8) {
+                    let index = rng.random_range(0..corrupted.len());
+                    corrupted[index] = rng.random();
+                }
+            }
+            1 => corrupted.truncate(rng.random_range(0..bytes.len())),
+            _ => {
+                let at = rng.random_range(0..corrupted.len());
+                let junk: Vec<u8> = (0..rng.random_range(1..64)).map(|_| rng.random()).collect();
+                corrupted.splice(at..at, junk);
+            }
+        }
+        if parse_blob(&corrupted).is_err() {
+            refused += 1;
+        }
+    }
+    // Most corruptions hit the header or the data layout and are refused.
+    assert!(refused > 1000, "only {refused} of 3000 refused");
+}
