@@ -108,8 +108,7 @@ impl CollisionModel {
 
         let mut flags = CollisionFlags::default();
         // The base column cannot reach the table (the y axis stops behind it).
-        for part in 1..LINK_COUNT {
-            let (centre, radius) = spheres[part];
+        for (part, &(centre, radius)) in spheres.iter().enumerate().take(LINK_COUNT).skip(1) {
             if distance_to_table_box(centre) <= radius
                 && intersects(
                     &Pose::IDENTITY,

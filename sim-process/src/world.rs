@@ -501,6 +501,11 @@ impl World {
     ) -> StepEvents {
         let radius = self.config.ball_radius;
         let mut events = StepEvents::default();
+        if !self.ball.is_finite() {
+            // A non-finite throw handed to reset_with_throw: report, do not fly it.
+            self.record.termination = Termination::InvalidBallState;
+            return events;
+        }
         let mut elapsed = 0.0;
         for _ in 0..MAX_EVENTS_PER_STEP {
             if elapsed >= CONTROL_DT || self.is_done() {

@@ -184,8 +184,8 @@ fn an_action_delay_applies_each_command_that_many_steps_later() {
         } else {
             [0.0; JOINT_COUNT]
         };
-        for joint in 0..JOINT_COUNT {
-            assert!((record.joint_velocities[step][joint] - expected[joint]).abs() < 1e-9);
+        for (realised, commanded) in record.joint_velocities[step].iter().zip(expected) {
+            assert!((realised - commanded).abs() < 1e-9);
         }
     }
 }
@@ -292,4 +292,19 @@ fn bad_configurations_are_refused_with_the_field_named() {
         let message = World::new(config).unwrap_err().to_string();
         assert!(message.contains(field), "{message}");
     }
+}
+
+#[test]
+fn a_non_finite_ball_state_ends_the_episode_as_invalid() {
+    let mut world = World::new(SimConfig::default()).unwrap();
+    let throw = rally_sim::Throw {
+        position: glam::DVec3::new(0.0, 1.4, f64::NAN),
+        velocity: glam::DVec3::new(0.0, -5.0, 1.0),
+        target: glam::DVec3::ZERO,
+    };
+    world.reset_with_throw(0, throw);
+    let result = world.step(&[0.0; JOINT_COUNT]);
+    assert!(result.done);
+    assert_eq!(world.record().termination, Termination::InvalidBallState);
+    assert!(!world.record().hit);
 }
