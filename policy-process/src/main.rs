@@ -108,6 +108,7 @@ enum NewError {
     Filter(rally_policy::FilterError),
     Clip(rally_policy::NormalizerError),
     Save(rally_policy::SaveError),
+    Stdout(std::io::Error),
 }
 
 impl fmt::Display for NewError {
@@ -118,6 +119,7 @@ impl fmt::Display for NewError {
             Self::Filter(e) => write!(f, "{e}"),
             Self::Clip(e) => write!(f, "{e}"),
             Self::Save(e) => write!(f, "{e}"),
+            Self::Stdout(e) => write!(f, "cannot write standard output: {e}"),
         }
     }
 }
@@ -153,14 +155,21 @@ fn run_new(args: NewArgs) -> Result<(), NewError> {
         .map_err(NewError::Clip)?;
     params.set_normalizer(normalizer);
     params.save(&args.output).map_err(NewError::Save)?;
-    println!(
-        "{} {} parameters {} -> {}",
+    print_stdout(&format!(
+        "{} {} parameters {} -> {}\n",
         params.content_hash(),
         params.architecture().describe(),
         params.num_params(),
         args.output.display()
-    );
-    Ok(())
+    ))
+    .map_err(NewError::Stdout)
+}
+
+/// Writes to standard output, reporting (not panicking on) a closed pipe.
+fn print_stdout(text: &str) -> std::io::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    stdout.write_all(text.as_bytes())?;
+    stdout.flush()
 }
 
 /// A blob that failed to load, shown with its path (I/O errors already name it).
@@ -190,12 +199,14 @@ fn load_blob(path: &Path) -> Result<PolicyParams, LoadFailure> {
 #[derive(Debug)]
 enum InspectError {
     Load(LoadFailure),
+    Stdout(std::io::Error),
 }
 
 impl fmt::Display for InspectError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Load(e) => write!(f, "{e}"),
+            Self::Stdout(e) => write!(f, "cannot write standard output: {e}"),
         }
     }
 }
@@ -203,25 +214,35 @@ impl fmt::Display for InspectError {
 fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
     let params = load_blob(&args.path).map_err(InspectError::Load)?;
     let normalizer_params = 2 * params.normalizer().mean().len();
-    println!("blob: {}", args.path.display());
-    println!("hash: {}", params.content_hash());
-    println!("hash_u64: {:016x}", params.hash_u64());
-    println!("architecture: {}", params.architecture().describe());
-    println!(
-        "parameters: {} (network) + {normalizer_params} (normalizer)",
-        params.num_params()
+    let mut lines = vec![
+        format!("blob: {}", args.path.display()),
+        format!("hash: {}", params.content_hash()),
+        format!("hash_u64: {:016x}", params.hash_u64()),
+        format!("architecture: {}", params.architecture().describe()),
+        format!(
+            "parameters: {} (network) + {normalizer_params} (normalizer)",
+            params.num_params()
+        ),
+        "metadata:".to_string(),
+    ];
+    lines.extend(
+        params
+            .metadata()
+            .into_iter()
+            .map(|(key, value)| format!("  {key} = {value}")),
     );
-    println!("metadata:");
-    for (key, value) in params.metadata() {
-        println!("  {key} = {value}");
-    }
-    println!("tensors:");
-    for tensor in params.architecture().layout() {
-        println!("  {} {:?}", tensor.name, tensor.shape);
-    }
-    println!("  obs_norm.mean [11]");
-    println!("  obs_norm.std [11]");
-    Ok(())
+    lines.push("tensors:".to_string());
+    lines.extend(
+        params
+            .architecture()
+            .layout()
+            .into_iter()
+            .map(|tensor| format!("  {} {:?}", tensor.name, tensor.shape)),
+    );
+    lines.push("  obs_norm.mean [11]".to_string());
+    lines.push("  obs_norm.std [11]".to_string());
+    lines.push(String::new());
+    print_stdout(&lines.join("\n")).map_err(InspectError::Stdout)
 }
 
 /// Failures of `infer`.
