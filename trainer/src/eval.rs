@@ -33,6 +33,8 @@ pub struct EvalReport {
     pub hit_backhand: Option<f64>,
     pub forehand_episodes: usize,
     pub backhand_episodes: usize,
+    /// Episodes the simulator ended with an invalid ball state (counted as unsuccessful).
+    pub invalid_episodes: usize,
 }
 
 pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
@@ -75,6 +77,7 @@ pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
         hit_backhand,
         forehand_episodes,
         backhand_episodes,
+        invalid_episodes: outcomes.iter().filter(|o| o.invalid_state).count(),
     }
 }
 
@@ -158,6 +161,7 @@ mod tests {
             success,
             steps: 10,
             landing_x,
+            invalid_state: false,
             terms: RewardTerms::default(),
             smoothness: EpisodeSmoothness {
                 velocity: v,
@@ -191,6 +195,10 @@ mod tests {
         assert_eq!(r.hit_forehand, Some(1.0));
         assert_eq!(r.success_backhand, Some(0.5));
         assert_eq!(r.hit_backhand, Some(0.5));
+        assert_eq!(r.invalid_episodes, 0);
+        let mut with_invalid = outcomes;
+        with_invalid[1].invalid_state = true;
+        assert_eq!(report(&with_invalid).invalid_episodes, 1);
         let only_forehand = report(&outcomes[..2]);
         assert_eq!(only_forehand.success_backhand, None);
         let json = serde_json::to_value(&r).unwrap();

@@ -24,6 +24,9 @@ pub struct UpdateMetrics {
     pub mean_return: f64,
     pub success: f64,
     pub hit: f64,
+    /// Episodes of this update that the simulator ended with an invalid ball state.
+    #[serde(default)]
+    pub invalid_episodes: u64,
     /// The periodic check of the unperturbed policy, on updates where it ran.
     #[serde(default)]
     pub check_success: Option<f64>,
@@ -151,6 +154,7 @@ mod tests {
             mean_return: 0.5,
             success: 0.25,
             hit: 0.75,
+            invalid_episodes: 0,
             check_success: (update % 2 == 0).then_some(0.5),
             check_hit: None,
             best_hash: None,

@@ -132,6 +132,7 @@ mod tests {
                 mean_return: u as f64 * 0.1,
                 success: u as f64 / 40.0,
                 hit: u as f64 / 20.0,
+                invalid_episodes: 0,
                 check_success: (u % 5 == 0).then_some(u as f64 / 30.0),
                 check_hit: (u % 5 == 0).then_some(u as f64 / 25.0),
                 best_hash: None,

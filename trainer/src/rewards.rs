@@ -364,6 +364,7 @@ mod tests {
                 contact_step,
                 return_table_distance: None,
                 landing_x,
+                invalid_state: false,
             }
         }
     }

@@ -37,8 +37,6 @@ pub trait Environment: Send {
 pub enum EnvironmentError {
     Config(String),
     Reset(String),
-    /// The simulator detected a non-finite state.
-    NonFiniteState(String),
     /// The policy produced or was given a non-finite value.
     Policy(String),
 }
@@ -48,7 +46,6 @@ impl std::fmt::Display for EnvironmentError {
         match self {
             EnvironmentError::Config(m) => write!(f, "simulator configuration: {m}"),
             EnvironmentError::Reset(m) => write!(f, "episode reset: {m}"),
-            EnvironmentError::NonFiniteState(m) => write!(f, "simulator state: {m}"),
             EnvironmentError::Policy(m) => write!(f, "policy: {m}"),
         }
     }
@@ -64,6 +61,8 @@ pub struct EpisodeOutcome {
     pub success: bool,
     pub steps: usize,
     pub landing_x: f64,
+    /// The simulator reported an invalid ball state (counted as a miss of the return).
+    pub invalid_state: bool,
     pub terms: RewardTerms,
     pub smoothness: EpisodeSmoothness,
     pub joint_range: JointRange,
@@ -148,6 +147,7 @@ impl<E: Environment> Worker<E> {
             success: trace.success,
             steps: trace.steps(),
             landing_x: trace.landing_x,
+            invalid_state: trace.invalid_state,
             terms,
             obs_stats,
         })

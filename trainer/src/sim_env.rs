@@ -66,30 +66,24 @@ impl Environment for SimEnvironment {
         let result = self.world.step(velocities);
         self.collision
             .push(result.collisions.table || result.collisions.self_collision);
-        let record = self.world.record();
-        if record.termination == Termination::InvalidBallState {
-            return Err(EnvironmentError::NonFiniteState(format!(
-                "the ball state became invalid at step {} (throw {:?})",
-                record.steps(),
-                record.throw
-            )));
-        }
         Ok((!result.done).then(|| flatten(&result.observation)))
     }
 
     fn trace(&self) -> EpisodeTrace<'_> {
         let record = self.world.record();
+        let invalid_state = record.termination == Termination::InvalidBallState;
         EpisodeTrace {
             joint_positions: &record.joint_positions,
             joint_velocities: &record.joint_velocities,
             paddle_table_distance: &record.paddle_table_distances,
             collision: &self.collision,
             hit: record.hit,
-            success: record.success,
+            success: record.success && !invalid_state,
             // The record counts steps from 1; the trace indexes them from 0.
             contact_step: record.contact_step.map(|step| step.saturating_sub(1)),
             return_table_distance: record.min_return_distance,
             landing_x: record.throw.target.x,
+            invalid_state,
         }
     }
 }

@@ -42,6 +42,9 @@ pub struct EpisodeTrace<'a> {
     pub return_table_distance: Option<f64>,
     /// x of the throw's target landing point on the robot's side (m).
     pub landing_x: f64,
+    /// The simulator ended the episode because the ball state became non-finite or
+    /// trapped; the episode counts as unsuccessful and is reported, not propagated.
+    pub invalid_state: bool,
 }
 
 impl EpisodeTrace<'_> {

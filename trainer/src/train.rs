@@ -399,6 +399,7 @@ impl<E: Environment> Trainer<E> {
             mean_return: summary.mean_return,
             success: summary.success,
             hit: summary.hit,
+            invalid_episodes: self.outcomes.iter().filter(|o| o.invalid_state).count() as u64,
             check_success: None,
             check_hit: None,
             best_hash: None,

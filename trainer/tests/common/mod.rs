@@ -71,7 +71,7 @@ impl Environment for ToyEnv {
         velocities: &[f64; JOINT_COUNT],
     ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
         if velocities.iter().any(|v| !v.is_finite()) {
-            return Err(EnvironmentError::NonFiniteState("velocity".into()));
+            return Err(EnvironmentError::Policy("non-finite velocity".into()));
         }
         for (j, v) in self.joints.iter_mut().zip(velocities) {
             *j += v * CONTROL_DT * 4.0;
@@ -96,6 +96,7 @@ impl Environment for ToyEnv {
             contact_step: None,
             return_table_distance: Some(error),
             landing_x: self.target,
+            invalid_state: false,
         }
     }
 }
