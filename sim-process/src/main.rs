@@ -226,6 +226,22 @@ fn bench(args: &BenchArgs) -> Result<String, Failure> {
     Ok(format!("{}\n", serde_json::to_string(&report)?))
 }
 
+/// Clap's usage error as one line: its first paragraph (which names the
+/// argument), without the usage and help hints.
+fn one_line(error: &clap::Error) -> String {
+    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        return "error: a subcommand is required (see sim-process --help)".to_string();
+    }
+    let rendered = error.render().to_string();
+    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
+    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
+    if words.is_empty() {
+        "error: invalid arguments".to_string()
+    } else {
+        words.join(" ")
+    }
+}
+
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
@@ -235,12 +251,7 @@ fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
         Err(error) => {
-            let rendered = error.render().to_string();
-            let line = rendered
-                .lines()
-                .next()
-                .unwrap_or("error: invalid arguments");
-            eprintln!("{line}");
+            eprintln!("{}", one_line(&error));
             return ExitCode::from(2);
         }
     };

@@ -169,6 +169,14 @@ fn malformed_numbers_are_refused() {
 }
 
 #[test]
+fn missing_arguments_and_subcommands_are_named() {
+    assert_bad_input(&["trajectory"], "--throw");
+    assert_bad_input(&["throws", "--dist", "full", "--seed", "1"], "--n");
+    assert_bad_input(&[], "subcommand is required");
+    assert_bad_input(&["frobnicate"], "frobnicate");
+}
+
+#[test]
 fn an_unknown_distribution_is_refused() {
     assert_bad_input(
         &["throws", "--dist", "backhand", "--n", "5", "--seed", "1"],
