@@ -2,15 +2,19 @@
 """Optional check: Rally policy blobs load into plain PyTorch modules and give
 the same actions as `policy-process infer`.
 
-Needs torch, safetensors and numpy (pip install torch safetensors numpy) and a
-release build of policy-process (cargo build --release -p policy-process).
+Needs torch, safetensors and numpy (pip install torch safetensors numpy; scipy
+too for the action-filter check) and a release build of policy-process
+(cargo build --release -p policy-process).
 
     python3 docs/check_torch.py [--binary target/release/policy-process]
 
 For each architecture it creates a blob with `policy-process new`, gives it a
 non-trivial normalizer and clip from the PyTorch side (so a blob written by
 PyTorch is read back by Rust too), runs a random episode through both, and
-prints the largest absolute difference. Exit code 1 if any exceeds 1e-5.
+prints the largest absolute difference; with scipy it also filters the torch
+actions with scipy.signal.butter/lfilter (started at lfilter_zi * first action)
+and compares with `infer --action-filter-hz`. Exit code 1 if any difference
+exceeds 1e-5.
 The Rust test suite does not depend on this script.
 """
 
@@ -25,6 +29,11 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
+
+try:  # optional: checks the action filter against scipy too
+    from scipy import signal
+except ImportError:
+    signal = None
 
 HISTORY = 8
 OBS_LEN = 11
@@ -152,6 +161,20 @@ def check(binary, workdir, name, new_args, rng):
     torch_actions = run_episode(module, episode).astype(np.float64)
     worst = float(np.abs(rust - torch_actions).max())
     print(f"{name:<28} params {flat.numel():>6}  steps {len(episode)}  max |rust - torch| = {worst:.3e}")
+    if signal is not None:
+        # The action filter: scipy's Butterworth, started in steady state at the first action.
+        for cutoff in (2.0, 5.0, 10.0):
+            result = subprocess.run([binary, "infer", "--params", blob, "--input", csv_in,
+                                     "--action-filter-hz", str(cutoff)],
+                                    check=True, capture_output=True, text=True)
+            rust_filtered = np.loadtxt(result.stdout.splitlines(), delimiter=",", skiprows=1)
+            b, a = signal.butter(2, cutoff, fs=100)
+            zi = signal.lfilter_zi(b, a)
+            expected = np.stack([signal.lfilter(b, a, torch_actions[:, j], zi=zi * torch_actions[0, j])[0]
+                                 for j in range(JOINTS)], axis=1)
+            difference = float(np.abs(rust_filtered - expected).max())
+            print(f"{'':<28} filter {cutoff:>4} Hz  max |rust - scipy(torch)| = {difference:.3e}")
+            worst = max(worst, difference)
     return worst
 
 
