@@ -171,6 +171,7 @@ pub fn ensure_sole(role: Role, instance: &InstanceName, node: &Node<Ipc>) -> Res
 
 /// Whether any live node plays `role` on `instance`.
 pub fn is_role_alive(role: Role, instance: &InstanceName) -> Result<bool, IpcError> {
+    set_log_level(LogLevel::Error);
     let wanted = role.node_name(instance);
     let mut alive = false;
     Node::<Ipc>::list(Config::global_config(), |state| {

@@ -141,7 +141,7 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
     let blob = blob.to_str().unwrap();
     let report = scratch.path("r.json");
     let mut monitor = observation_monitor(&scratch.instance);
-    let mut policy = spawn("policy", &policy_args(&scratch, blob, &[]));
+    let mut policy = spawn("policy", &policy_args(&scratch, blob, &["--wait", "event"]));
     let mut sim = spawn(
         "sim",
         &sim_args(
@@ -160,7 +160,7 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
         wait_for(GENEROUS, || monitor() >= killed_at + 50),
         "the clock stopped"
     );
-    let mut restarted = spawn("policy", &policy_args(&scratch, blob, &[]));
+    let mut restarted = spawn("policy", &policy_args(&scratch, blob, &["--wait", "event"]));
     let (status, _, err) = sim.finish(GENEROUS);
     assert!(status.success(), "{err}");
     assert!(restarted.finish(GENEROUS).0.success());
@@ -183,13 +183,9 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
         LOST_AFTER_MISSES,
         "noticed within 2 ticks"
     );
+    // Whoever lists nodes first removes a dead one (the simulator, the restarted policy or a
+    // process of another test), so the check is that none is left, below.
     let after = &report.faults[lost..];
-    assert!(
-        after
-            .iter()
-            .any(|f| matches!(f, Fault::DeadNodesCleaned { nodes, .. } if *nodes >= 1)),
-        "dead policy not cleaned up: {after:?}"
-    );
     assert!(
         after
             .iter()
