@@ -86,10 +86,6 @@ impl<E: Environment> Worker<E> {
         }
     }
 
-    pub fn env(&self) -> &E {
-        &self.env
-    }
-
     pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
         self.env.set_ball(ball)
     }

@@ -34,10 +34,6 @@ impl SimEnvironment {
             world,
         })
     }
-
-    pub fn world(&self) -> &World {
-        &self.world
-    }
 }
 
 impl Environment for SimEnvironment {

@@ -18,7 +18,6 @@ use crate::config::{ArchitectureConfig, Experiment, ExperimentError};
 use crate::es::{DirectionReturns, EsPipeline, EsState, ask};
 use crate::metrics_log::{MetricsLog, MetricsLogError, UpdateMetrics};
 use crate::obs_stats::ObsStats;
-use crate::rewards::RewardWeights;
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 
@@ -283,10 +282,6 @@ impl<E: Environment> Trainer<E> {
         &self.progress
     }
 
-    pub fn threads(&self) -> usize {
-        self.pool.threads()
-    }
-
     /// Runs updates until the experiment's total, `max_updates` more, or `stop` is set
     /// (checked between updates); writes a checkpoint every `checkpoint_every` updates and
     /// whenever it returns.
@@ -495,9 +490,4 @@ impl<E: Environment> Trainer<E> {
         self.progress.save(&dir.join("latest.json"))?;
         Ok(())
     }
-}
-
-/// Weights that make every episode's return 0: for runs that only measure (eval, bench).
-pub fn no_rewards() -> RewardWeights {
-    RewardWeights::default()
 }

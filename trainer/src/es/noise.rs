@@ -111,16 +111,8 @@ impl Perturbations {
         }
     }
 
-    pub fn key(&self) -> Option<u64> {
-        self.key
-    }
-
     pub fn direction(&self, index: usize) -> &[f32] {
         &self.values[index * self.dim..(index + 1) * self.dim]
-    }
-
-    pub fn directions(&self) -> usize {
-        self.directions
     }
 }
 
