@@ -5,7 +5,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rally_sim::command::fixed_pattern;
-use rally_sim::{Disturbances, SimConfig, World};
+use rally_sim::kinematics::CENTRAL_POSE;
+use rally_sim::{Disturbances, InitialPose, SimConfig, World};
 
 struct Counting;
 
@@ -28,8 +29,8 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn episodes(world: &mut World, seeds: std::ops::Range<u64>) -> (usize, usize) {
-    let (mut steps, mut hits) = (0, 0);
+fn episodes(world: &mut World, seeds: std::ops::Range<u64>) -> (usize, usize, usize) {
+    let (mut steps, mut hits, mut collisions) = (0, 0, 0);
     for seed in seeds {
         world.reset(seed).unwrap();
         let mut step = 0;
@@ -37,9 +38,11 @@ fn episodes(world: &mut World, seeds: std::ops::Range<u64>) -> (usize, usize) {
             step += 1;
         }
         steps += step + 1;
-        hits += world.record().hit as usize;
+        let record = world.record();
+        hits += record.hit as usize;
+        collisions += (record.table_collision || record.self_collision) as usize;
     }
-    (steps, hits)
+    (steps, hits, collisions)
 }
 
 #[test]
@@ -55,20 +58,34 @@ fn reset_and_step_allocate_nothing() {
         ..SimConfig::default()
     };
     disturbed.drag.enabled = true;
-    for config in [plain, disturbed] {
+    // Starting folded into itself and into the table puts parry's
+    // intersection and distance queries inside the counted region too.
+    let folded = SimConfig {
+        initial_pose: InitialPose::Joints([0.0, -1.55, 0.0, 1.9, 1.22, 0.0, 0.0, 0.0]),
+        ..SimConfig::default()
+    };
+    let mut low = CENTRAL_POSE;
+    low[1] = -1.55;
+    low[3] = 1.6;
+    low[4] = 0.5;
+    let into_table = SimConfig {
+        initial_pose: InitialPose::Joints(low),
+        ..SimConfig::default()
+    };
+    let (mut hits_total, mut collisions_total) = (0, 0);
+    for config in [plain, disturbed, folded, into_table] {
         let mut world = World::new(config).unwrap();
         let before = ALLOCATIONS.load(Ordering::SeqCst);
-        let (steps, hits) = episodes(&mut world, 0..200);
+        let (steps, hits, collisions) = episodes(&mut world, 0..100);
         let after = ALLOCATIONS.load(Ordering::SeqCst);
-        assert!(steps > 10_000, "{steps} steps");
-        // The pattern sweeps through the ball's path now and then, so
-        // contact handling is inside the counted region too.
-        assert!(hits > 0, "no paddle contact in {steps} steps");
-        assert_eq!(
-            after - before,
-            0,
-            "{} allocations in {steps} steps",
-            after - before
-        );
+        assert!(steps > 5_000, "{steps} steps");
+        let allocations = after - before;
+        assert_eq!(allocations, 0, "{allocations} allocations in {steps} steps");
+        hits_total += hits;
+        collisions_total += collisions;
     }
+    // The pattern sweeps through the ball's path now and then, so contact
+    // handling was exercised as well.
+    assert!(hits_total > 0, "no paddle contact");
+    assert!(collisions_total > 0, "no collision");
 }
