@@ -28,10 +28,12 @@ pub const PADDLE_RADIUS: f64 = 0.076;
 /// Paddle thickness: blade plus two rubbers.
 pub const PADDLE_THICKNESS: f64 = 0.015;
 
-/// Central pose (the paper's figure 2): carriage centred, arm reaching over
-/// the table end with the paddle about 0.25 m above the surface.
-pub const CENTRAL_POSE: [f64; JOINT_COUNT] = [0.0, -1.85, 0.0, 0.4, 0.3, 0.0, -0.7, 0.0];
-/// Forehand pose: the arm turned toward +x (the robot's right).
+/// Central pose (the paper's figure 2): carriage centred, arm reaching
+/// toward the table, paddle centre just behind the end line and 0.25 m above
+/// the surface, face across the table.
+pub const CENTRAL_POSE: [f64; JOINT_COUNT] = [0.0, -2.0, 0.0, 0.4, 0.3, 0.0, -0.7, 0.0];
+/// Forehand pose: the arm turned toward +x (the robot's right), the face
+/// toward the table.
 pub const FOREHAND_POSE: [f64; JOINT_COUNT] = [0.0, -1.85, -1.2, 0.4, 0.3, 0.0, -0.7, 0.0];
 
 /// Radius of the sphere around the paddle centre that contains the paddle.
