@@ -45,3 +45,27 @@ pub const POSITION_LOWER: [f64; JOINT_COUNT] = [
 pub const POSITION_UPPER: [f64; JOINT_COUNT] = [
     0.8, -1.55, 2.87979, 1.91986, 1.22173, 2.79253, 2.094395, 6.98132,
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limits_are_ordered_and_positive_and_sizes_agree() {
+        assert_eq!(OBS_LEN, 11);
+        assert_eq!(CONTROL_DT * CONTROL_HZ as f64, 1.0);
+        for joint in 0..JOINT_COUNT {
+            assert!(
+                POSITION_LOWER[joint] < POSITION_UPPER[joint],
+                "{}",
+                JOINT_NAMES[joint]
+            );
+            assert!(VELOCITY_LIMITS[joint] > 0.0 && ACCELERATION_LIMITS[joint] > 0.0);
+        }
+        // The IRB120 ranges of robot.md are symmetric except J3.
+        for joint in [2, 3, 5, 6, 7] {
+            assert_eq!(POSITION_LOWER[joint], -POSITION_UPPER[joint]);
+        }
+        assert!(POSITION_LOWER[4] < -POSITION_UPPER[4]);
+    }
+}
