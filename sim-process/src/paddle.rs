@@ -164,6 +164,59 @@ pub fn outgoing_velocity(contact: &PaddleContact, restitution: f64, tangential: 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kinematics::CENTRAL_POSE;
+
+    #[test]
+    fn contact_with_a_spinning_paddle_is_on_its_surface_with_the_rigid_point_velocity() {
+        let paddle = Paddle::default();
+        let flight = Flight::Vacuum { gravity: 9.81 };
+        // J6 at full speed turns the face about the handle; J1 swings the
+        // whole arm. The ball comes in off-centre from across the face.
+        let mut rates = [0.0; JOINT_COUNT];
+        rates[2] = 2.0;
+        rates[7] = 7.0;
+        let start_pose = ArmPose::new(&CENTRAL_POSE);
+        let offset = start_pose.flange_rotation.z_axis * 0.04;
+        let ball = BallState {
+            position: start_pose.paddle_centre + offset - 0.08 * start_pose.paddle_normal(),
+            velocity: 8.0 * start_pose.paddle_normal(),
+        };
+        let contact = paddle
+            .find_contact(&flight, ball, 0.02, 0.0, 0.01, &CENTRAL_POSE, &rates)
+            .expect("the ball meets the spinning paddle");
+        let at = |time: f64| ArmPose::new(&joints_at(&CENTRAL_POSE, &rates, time));
+        // The ball state is the flight at the contact time.
+        let flown = flight.advance(ball, contact.time);
+        assert!((flown.position - contact.ball.position).length() < 1e-12);
+        // The ball touches the paddle surface there (within the tolerance).
+        let (distance, point, _) = paddle.closest(&at(contact.time), contact.ball.position);
+        assert!(
+            (distance - 0.02).abs() <= CONTACT_TOLERANCE + 1e-9,
+            "{distance}"
+        );
+        assert!((point - contact.point).length() < 1e-9);
+        // Paddle velocity = derivative of the rigidly attached point.
+        let pose = at(contact.time);
+        let local = pose.flange_rotation.transpose() * (contact.point - pose.paddle_centre);
+        let attached = |time: f64| {
+            let pose = at(time);
+            pose.paddle_centre + pose.flange_rotation * local
+        };
+        let h = 1e-6;
+        let numeric = (attached(contact.time + h) - attached(contact.time - h)) / (2.0 * h);
+        assert!((numeric - contact.paddle_velocity).length() < 1e-6);
+        // No earlier moment of the step had the ball touching.
+        for sample in 0..1000 {
+            let time = contact.time * sample as f64 / 1000.0;
+            let (distance, _, _) = paddle.closest(&at(time), flight.advance(ball, time).position);
+            assert!(distance - 0.02 > -1e-9, "overlap at {time}");
+        }
+        // The law: relative normal velocity reversed and scaled.
+        let out = outgoing_velocity(&contact, 0.78, 1.0);
+        let incoming = (contact.ball.velocity - contact.paddle_velocity).dot(contact.normal);
+        let outgoing = (out - contact.paddle_velocity).dot(contact.normal);
+        assert!(incoming < 0.0 && (outgoing + 0.78 * incoming).abs() < 1e-9);
+    }
 
     #[test]
     fn closest_point_on_the_face_and_on_the_rim() {
