@@ -308,3 +308,17 @@ fn a_non_finite_ball_state_ends_the_episode_as_invalid() {
     assert_eq!(world.record().termination, Termination::InvalidBallState);
     assert!(!world.record().hit);
 }
+
+#[test]
+fn reset_reports_ranges_that_admit_no_throw() {
+    let mut config = SimConfig::default();
+    // No throw from behind the far end reaches the robot's half this slowly.
+    config.throw_ranges.vy = [-1.0, -0.5];
+    let mut world = World::new(config).unwrap();
+    let error = world.reset(0).unwrap_err();
+    assert!(matches!(
+        error,
+        rally_sim::ThrowError::NoAcceptedThrow { .. }
+    ));
+    assert!(error.to_string().contains("no acceptable throw"), "{error}");
+}
