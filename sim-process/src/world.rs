@@ -507,7 +507,10 @@ impl World {
             return events;
         }
         let mut elapsed = 0.0;
-        for _ in 0..MAX_EVENTS_PER_STEP {
+        // Each pass flies one segment or up to one event; one spare pass
+        // absorbs the rounding of the summed substeps.
+        let passes = self.config.drag.substeps + MAX_EVENTS_PER_STEP + 1;
+        for _ in 0..passes {
             if elapsed >= CONTROL_DT || self.is_done() {
                 return events;
             }

@@ -322,3 +322,27 @@ fn reset_reports_ranges_that_admit_no_throw() {
     ));
     assert!(error.to_string().contains("no acceptable throw"), "{error}");
 }
+
+#[test]
+fn fine_drag_substeps_give_the_same_episode_as_coarse_ones_up_to_integration_error() {
+    let mut coarse = SimConfig::default();
+    coarse.drag.enabled = true;
+    let mut fine = coarse.clone();
+    fine.drag.substeps = 100;
+    let mut coarse_world = World::new(coarse).unwrap();
+    let mut fine_world = World::new(fine).unwrap();
+    for seed in 0..5 {
+        let (_, a) = run_episode(&mut coarse_world, seed);
+        let (_, b) = run_episode(&mut fine_world, seed);
+        assert_ne!(b.termination, Termination::InvalidBallState);
+        assert_eq!(a.termination, b.termination);
+        assert_eq!(a.steps(), b.steps());
+        let gap = a
+            .ball_positions
+            .iter()
+            .zip(&b.ball_positions)
+            .map(|(p, q)| (*p - *q).length())
+            .fold(0.0, f64::max);
+        assert!(gap < 1e-6, "seed {seed}: {gap}");
+    }
+}
