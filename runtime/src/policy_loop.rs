@@ -24,7 +24,7 @@ use shm_schemas::frames::{
     SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
-use crate::clock::monotonic_ns;
+use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::ipc::{self, Ipc, IpcError, Role};
 use crate::realtime::{self, RealtimeSetup};
 use crate::shutdown;
@@ -70,6 +70,12 @@ pub struct PolicyServeArgs {
     /// After this long without an observation, check whether the simulator is still alive.
     #[arg(long, default_value_t = 100)]
     pub silence_check_ms: u64,
+    /// Spin mode: once the simulator ticks at a steady period, sleep after each answer until
+    /// this long before the next observation is due, then poll (0: poll all the time). A
+    /// SCHED_FIFO thread that never sleeps starves the core's other tasks, and the kernel's
+    /// fair server then preempts it for tens of milliseconds.
+    #[arg(long, default_value_t = 500)]
+    pub spin_window_us: u64,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -191,7 +197,14 @@ pub struct PolicyLoop<B: PolicyBackend> {
     last_activity_ns: u64,
     simulator_seen: bool,
     stats: PolicyStats,
+    spin_window_ns: u64,
+    previous_send_ns: Option<u64>,
+    poll_from_ns: u64,
 }
+
+/// Inter-arrival periods between these bounds count as a steady tick (lockstep runs send
+/// faster, and longer gaps are pauses, not a period).
+const STEADY_PERIOD_NS: core::ops::RangeInclusive<u64> = 1_000_000..=1_000_000_000;
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
 
@@ -249,6 +262,12 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             last_activity_ns: monotonic_ns(),
             simulator_seen: false,
             stats: PolicyStats::default(),
+            spin_window_ns: match args.wait {
+                WaitMode::Spin => args.spin_window_us * 1000,
+                WaitMode::Event => 0,
+            },
+            previous_send_ns: None,
+            poll_from_ns: 0,
         })
     }
 
@@ -290,6 +309,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     /// Waits for the next observation (spinning once, or up to 10 ms on the event) and
     /// answers it.
     pub fn poll(&mut self) -> Result<PollOutcome, PolicyServeError> {
+        if self.poll_from_ns > monotonic_ns() {
+            sleep_until_ns(self.poll_from_ns);
+        }
         self.install_pending();
         let mut latest = None;
         loop {
@@ -355,7 +377,26 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             .send()
             .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
         self.stats.answered += 1;
+        self.plan_next_poll(frame.send_ns);
         Ok(PollOutcome::Answered)
+    }
+
+    /// In spin mode with a steady simulator, the next observation is due one period after
+    /// this one was sent (the simulator's deadlines are absolute): poll from `spin_window`
+    /// before that.
+    fn plan_next_poll(&mut self, send_ns: u64) {
+        if self.spin_window_ns == 0 {
+            return;
+        }
+        if let Some(previous) = self.previous_send_ns
+            && STEADY_PERIOD_NS.contains(&send_ns.saturating_sub(previous))
+            && send_ns.saturating_sub(previous) > 2 * self.spin_window_ns
+        {
+            self.poll_from_ns = send_ns + (send_ns - previous) - self.spin_window_ns;
+        } else {
+            self.poll_from_ns = 0;
+        }
+        self.previous_send_ns = Some(send_ns);
     }
 
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {

@@ -99,6 +99,9 @@ pub struct RunReport {
     pub invalid_commands: u64,
     /// Whole periods skipped because a tick overran.
     pub overruns: u64,
+    /// Ticks on which the simulator itself woke up later than the command deadline (each is
+    /// necessarily a deadline miss: the observation went out after the command was due).
+    pub late_wakeups: u64,
     /// Parameter swaps seen (changes of the commands' parameter hash).
     pub param_swaps: u64,
     /// Hash of the parameters of the last command (hex), None if no command arrived.
@@ -140,7 +143,7 @@ impl RunReport {
     pub fn summary_text(&self) -> String {
         format!(
             "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
-             deadline misses {}, late commands {}, overruns {}, parameter swaps {}, faults {}\n\
+             deadline misses {} ({} after a late simulator wake-up), late commands {}, overruns {}, parameter swaps {}, faults {}\n\
              policy hash {}, command stream hash {}",
             match self.mode {
                 Mode::Realtime => "realtime",
@@ -153,6 +156,7 @@ impl RunReport {
             self.hit_rate,
             self.success_rate,
             self.deadline_misses,
+            self.late_wakeups,
             self.late_commands,
             self.overruns,
             self.param_swaps,

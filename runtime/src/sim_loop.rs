@@ -282,6 +282,7 @@ struct RunStats {
     late_commands: u64,
     invalid_commands: u64,
     overruns: u64,
+    late_wakeups: u64,
     param_swaps: u64,
     consecutive_misses: u64,
     last_answered_tick: Option<u64>,
@@ -462,6 +463,9 @@ impl<B: SimBackend> SimLoop<B> {
                 self.stats.overruns += wake.skipped;
                 let lateness = wake.lateness_ns();
                 self.record(Metric::TickLateness, lateness);
+                if lateness >= self.args.command_deadline_us * 1000 {
+                    self.stats.late_wakeups += 1;
+                }
                 Some(wake.deadline_ns)
             }
             None => None,
@@ -715,6 +719,7 @@ impl<B: SimBackend> SimLoop<B> {
             late_commands: stats.late_commands,
             invalid_commands: stats.invalid_commands,
             overruns: stats.overruns,
+            late_wakeups: stats.late_wakeups,
             param_swaps: stats.param_swaps,
             policy_hash: stats.active_hash.map(hex_hash),
             command_stream_hash: hex_hash(self.command_stream.value()),
