@@ -9,6 +9,10 @@ use crate::throws::{BallDistribution, ThrowRanges};
 /// preallocated delay lines hold.
 pub const MAX_DELAY_STEPS: usize = 31;
 
+/// Most RK4 substeps per control step (1 kHz already integrates a ball
+/// to well under a micrometre).
+pub const MAX_DRAG_SUBSTEPS: usize = 1000;
+
 /// Everything that defines a simulated world. All lengths in metres, times
 /// in seconds, velocities in m/s.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -151,6 +155,12 @@ pub enum ConfigError {
         low: f64,
         high: f64,
     },
+    /// A count above its maximum.
+    TooMany {
+        field: &'static str,
+        value: usize,
+        max: usize,
+    },
     /// A count that must be at least one is zero.
     Zero { field: &'static str },
     /// A value that must be finite is not.
@@ -180,6 +190,9 @@ impl std::fmt::Display for ConfigError {
             }
             ConfigError::NotFinite { field, value } => {
                 write!(f, "config: {field} must be finite, got {value}")
+            }
+            ConfigError::TooMany { field, value, max } => {
+                write!(f, "config: {field} = {value} exceeds the maximum of {max}")
             }
             ConfigError::Zero { field } => write!(f, "config: {field} must be at least 1"),
             ConfigError::Negative { field, value } => {
@@ -239,6 +252,13 @@ impl SimConfig {
         if self.drag.substeps == 0 {
             return Err(ConfigError::Zero {
                 field: "drag.substeps",
+            });
+        }
+        if self.drag.substeps > MAX_DRAG_SUBSTEPS {
+            return Err(ConfigError::TooMany {
+                field: "drag.substeps",
+                value: self.drag.substeps,
+                max: MAX_DRAG_SUBSTEPS,
             });
         }
         self.throw_ranges.validate()?;

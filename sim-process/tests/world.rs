@@ -282,6 +282,16 @@ fn bad_configurations_are_refused_with_the_field_named() {
         ),
         (
             SimConfig {
+                drag: rally_sim::DragConfig {
+                    substeps: 1_000_000,
+                    ..rally_sim::DragConfig::default()
+                },
+                ..SimConfig::default()
+            },
+            "drag.substeps",
+        ),
+        (
+            SimConfig {
                 initial_pose: InitialPose::Joints([f64::NAN; 8]),
                 ..SimConfig::default()
             },
