@@ -13,6 +13,10 @@ pub const MAX_DELAY_STEPS: usize = 31;
 /// to well under a micrometre).
 pub const MAX_DRAG_SUBSTEPS: usize = 1000;
 
+/// Longest episode in control steps (1000 s): the record buffers are sized
+/// by the time limit up front.
+pub const MAX_TIME_LIMIT_STEPS: usize = 100_000;
+
 /// Everything that defines a simulated world. All lengths in metres, times
 /// in seconds, velocities in m/s.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -288,6 +292,13 @@ impl SimConfig {
         if self.time_limit_steps == 0 {
             return Err(ConfigError::Zero {
                 field: "time_limit_steps",
+            });
+        }
+        if self.time_limit_steps > MAX_TIME_LIMIT_STEPS {
+            return Err(ConfigError::TooMany {
+                field: "time_limit_steps",
+                value: self.time_limit_steps,
+                max: MAX_TIME_LIMIT_STEPS,
             });
         }
         Ok(())

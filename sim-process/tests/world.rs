@@ -272,6 +272,13 @@ fn bad_configurations_are_refused_with_the_field_named() {
         ),
         (
             SimConfig {
+                time_limit_steps: usize::MAX,
+                ..SimConfig::default()
+            },
+            "time_limit_steps",
+        ),
+        (
+            SimConfig {
                 disturbances: Disturbances {
                     max_ball_delay_steps: 99,
                     ..Disturbances::default()
