@@ -70,10 +70,10 @@ pub struct PolicyServeArgs {
     /// After this long without an observation, check whether the simulator is still alive.
     #[arg(long, default_value_t = 100)]
     pub silence_check_ms: u64,
-    /// Spin mode: once the simulator ticks at a steady period, sleep after each answer until
-    /// this long before the next observation is due, then poll (0: poll all the time). A
-    /// SCHED_FIFO thread that never sleeps starves the core's other tasks, and the kernel's
-    /// fair server then preempts it for tens of milliseconds.
+    /// Spin mode, realtime simulator: sleep after each answer until this long before the next
+    /// observation is due (one period after this one was sent), then poll; 0 polls all the
+    /// time. A SCHED_FIFO thread that never sleeps starves the core's other tasks, and the
+    /// kernel's fair server then preempts it for tens of milliseconds.
     #[arg(long, default_value_t = 500)]
     pub spin_window_us: u64,
     #[command(flatten)]
@@ -198,13 +198,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     simulator_seen: bool,
     stats: PolicyStats,
     spin_window_ns: u64,
-    previous_send_ns: Option<u64>,
     poll_from_ns: u64,
 }
-
-/// Inter-arrival periods between these bounds count as a steady tick (lockstep runs send
-/// faster, and longer gaps are pauses, not a period).
-const STEADY_PERIOD_NS: core::ops::RangeInclusive<u64> = 1_000_000..=1_000_000_000;
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
 
@@ -266,7 +261,6 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 WaitMode::Spin => args.spin_window_us * 1000,
                 WaitMode::Event => 0,
             },
-            previous_send_ns: None,
             poll_from_ns: 0,
         })
     }
@@ -377,26 +371,20 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             .send()
             .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
         self.stats.answered += 1;
-        self.plan_next_poll(frame.send_ns);
+        self.plan_next_poll(&frame);
         Ok(PollOutcome::Answered)
     }
 
-    /// In spin mode with a steady simulator, the next observation is due one period after
-    /// this one was sent (the simulator's deadlines are absolute): poll from `spin_window`
+    /// In spin mode with a wall-clock-paced simulator, the next observation is due one
+    /// period after this one was sent (its deadlines are absolute): poll from `spin_window`
     /// before that.
-    fn plan_next_poll(&mut self, send_ns: u64) {
-        if self.spin_window_ns == 0 {
-            return;
-        }
-        if let Some(previous) = self.previous_send_ns
-            && STEADY_PERIOD_NS.contains(&send_ns.saturating_sub(previous))
-            && send_ns.saturating_sub(previous) > 2 * self.spin_window_ns
-        {
-            self.poll_from_ns = send_ns + (send_ns - previous) - self.spin_window_ns;
+    fn plan_next_poll(&mut self, frame: &ObservationFrame) {
+        let period_ns = u64::from(frame.period_us) * 1000;
+        self.poll_from_ns = if self.spin_window_ns > 0 && period_ns > 2 * self.spin_window_ns {
+            frame.send_ns + period_ns - self.spin_window_ns
         } else {
-            self.poll_from_ns = 0;
-        }
-        self.previous_send_ns = Some(send_ns);
+            0
+        };
     }
 
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {

@@ -479,7 +479,10 @@ impl<B: SimBackend> SimLoop<B> {
             joints: self.state.joints,
             ball: self.state.ball,
             flags: self.next_flags,
-            reserved: 0,
+            period_us: match self.args.mode {
+                Mode::Realtime => self.args.period_us as u32,
+                Mode::Lockstep => 0,
+            },
         };
         let send_ns = self.publish(frame)?;
         let command_deadline = match tick_deadline {

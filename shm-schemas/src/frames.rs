@@ -71,8 +71,10 @@ pub struct ObservationFrame {
     pub ball: [f64; 3],
     /// [`observation_flags`] bits.
     pub flags: u32,
-    /// Explicit padding so that the layout has no implicit holes.
-    pub reserved: u32,
+    /// The simulator's control period in microseconds when it paces ticks by the wall clock
+    /// (the next observation is sent one period after this one); 0 in lockstep, where the
+    /// next observation follows the command at once.
+    pub period_us: u32,
 }
 
 /// What the policy answers.
@@ -188,7 +190,7 @@ impl ObservationFrame {
         joints: [0.0; FRAME_JOINT_COUNT],
         ball: [0.0; 3],
         flags: 0,
-        reserved: 0,
+        period_us: 0,
     };
 
     /// Whether every joint and ball value is finite.
