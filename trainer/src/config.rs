@@ -93,6 +93,29 @@ pub struct Stage {
     #[serde(default)]
     pub end: EndCondition,
     pub rewards: RewardWeights,
+    /// Overrides of `es.optimizer.learning_rate` and `es.sigma` in this stage (a later,
+    /// finer stage takes smaller steps); the optimizer state carries over.
+    #[serde(default)]
+    pub learning_rate: Option<f64>,
+    #[serde(default)]
+    pub sigma: Option<f64>,
+}
+
+impl Stage {
+    /// The ES settings in force during this stage.
+    pub fn es_config(&self, es: &EsConfig) -> EsConfig {
+        let mut config = es.clone();
+        if let Some(sigma) = self.sigma {
+            config.sigma = sigma;
+        }
+        if let Some(rate) = self.learning_rate {
+            match &mut config.optimizer {
+                OptimizerConfig::Sgd { learning_rate }
+                | OptimizerConfig::Adam { learning_rate, .. } => *learning_rate = rate,
+            }
+        }
+        config
+    }
 }
 
 /// Why an experiment file was refused.
@@ -380,6 +403,16 @@ impl Experiment {
                     "every stage but the last needs updates or success_at_least".into(),
                 );
             }
+            for (name, value) in [
+                ("learning_rate", stage.learning_rate),
+                ("sigma", stage.sigma),
+            ] {
+                if let Some(v) = value
+                    && !(v > 0.0 && v.is_finite())
+                {
+                    return fail(&at(name), format!("must be > 0, got {v}"));
+                }
+            }
             let w = &stage.rewards;
             for (name, value) in [
                 ("st", w.st),
@@ -469,6 +502,12 @@ rewards = { st = 1.0 }
         );
         assert_eq!(e.stages[0].rewards.dcps, 0.5);
         assert_eq!(e.stages[1].rewards.cpt, 0.0);
+        assert_eq!(e.stages[0].es_config(&e.es), e.es);
+        let mut fine = e.stages[1].clone();
+        fine.learning_rate = Some(0.001);
+        fine.sigma = Some(0.01);
+        let es = fine.es_config(&e.es);
+        assert_eq!((es.sigma, es.optimizer.learning_rate()), (0.01, 0.001));
         assert_eq!(parse(&e.to_toml()).unwrap(), e);
     }
 
@@ -514,6 +553,16 @@ rewards = { st = 1.0 }
                 "rewards.joint_limit_margin",
             ),
             ("init_scale = 0.1", "init_scale = -1.0", "policy.init_scale"),
+            (
+                "name = \"two\"",
+                "name = \"two\"\nsigma = 0.0",
+                "stages[1].sigma",
+            ),
+            (
+                "name = \"two\"",
+                "name = \"two\"\nlearning_rate = -1.0",
+                "stages[1].learning_rate",
+            ),
         ] {
             assert!(GOOD.contains(from), "{from}");
             let message = parse(&GOOD.replace(from, to)).unwrap_err();

@@ -322,10 +322,10 @@ impl<E: Environment> Trainer<E> {
     pub fn update(&mut self) -> Result<UpdateMetrics, TrainError> {
         let started = Instant::now();
         let experiment = &self.experiment;
-        let es = &experiment.es;
+        let stage = &experiment.stages[self.progress.stage];
+        let es = &stage.es_config(&experiment.es);
         let state = &self.progress.es;
         let update = state.update;
-        let stage = &experiment.stages[self.progress.stage];
         let key = seeds::es_key(experiment.seed, update);
         let direction_seeds = ask(es, key);
 
