@@ -159,6 +159,14 @@ pub enum ConfigError {
         low: f64,
         high: f64,
     },
+    /// A ball range outside the table or empty.
+    InvalidDistribution(crate::throws::DistributionError),
+    /// A value above its maximum.
+    AboveMaximum {
+        field: &'static str,
+        value: f64,
+        max: f64,
+    },
     /// A count above its maximum.
     TooMany {
         field: &'static str,
@@ -194,6 +202,10 @@ impl std::fmt::Display for ConfigError {
             }
             ConfigError::NotFinite { field, value } => {
                 write!(f, "config: {field} must be finite, got {value}")
+            }
+            ConfigError::InvalidDistribution(error) => write!(f, "config: distribution: {error}"),
+            ConfigError::AboveMaximum { field, value, max } => {
+                write!(f, "config: {field} = {value} exceeds the maximum of {max}")
             }
             ConfigError::TooMany { field, value, max } => {
                 write!(f, "config: {field} = {value} exceeds the maximum of {max}")
@@ -232,6 +244,17 @@ fn non_negative(field: &'static str, value: f64) -> Result<(), ConfigError> {
     }
 }
 
+/// Non-negative and at most `max` (beyond which the value is meaningless
+/// for a table-tennis world).
+fn at_most(field: &'static str, value: f64, max: f64) -> Result<(), ConfigError> {
+    non_negative(field, value)?;
+    if value <= max {
+        Ok(())
+    } else {
+        Err(ConfigError::AboveMaximum { field, value, max })
+    }
+}
+
 fn delay(field: &'static str, value: usize) -> Result<(), ConfigError> {
     if value <= MAX_DELAY_STEPS {
         Ok(())
@@ -265,6 +288,9 @@ impl SimConfig {
                 max: MAX_DRAG_SUBSTEPS,
             });
         }
+        self.distribution
+            .validate()
+            .map_err(ConfigError::InvalidDistribution)?;
         self.throw_ranges.validate()?;
         if let InitialPose::Joints(joints) = self.initial_pose
             && let Some(value) = joints.iter().find(|value| !value.is_finite())
@@ -274,9 +300,17 @@ impl SimConfig {
                 value: *value,
             });
         }
-        non_negative("pose_perturbation.linear", self.pose_perturbation.linear)?;
-        non_negative("pose_perturbation.angular", self.pose_perturbation.angular)?;
-        non_negative("disturbances.ball_noise", self.disturbances.ball_noise)?;
+        at_most(
+            "pose_perturbation.linear",
+            self.pose_perturbation.linear,
+            0.5,
+        )?;
+        at_most(
+            "pose_perturbation.angular",
+            self.pose_perturbation.angular,
+            1.0,
+        )?;
+        at_most("disturbances.ball_noise", self.disturbances.ball_noise, 1.0)?;
         delay(
             "disturbances.max_ball_delay_steps",
             self.disturbances.max_ball_delay_steps,

@@ -54,6 +54,18 @@ impl BallDistribution {
         }
     }
 
+    /// A range needs 0 <= inner < outer <= the table's half width.
+    pub fn validate(&self) -> Result<(), DistributionError> {
+        match *self {
+            BallDistribution::Range { inner, outer }
+                if !(0.0 <= inner && inner < outer && outer <= TABLE_HALF_WIDTH) =>
+            {
+                Err(DistributionError::RangeOutOfBounds { inner, outer })
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// Whether the paper starts this distribution from the forehand pose.
     pub fn is_forehand(&self) -> bool {
         matches!(self, BallDistribution::Forehand)
@@ -109,15 +121,9 @@ impl FromStr for BallDistribution {
         let (inner, outer) = bounds.split_once(',').ok_or_else(malformed)?;
         let inner: f64 = inner.trim().parse().map_err(|_| malformed())?;
         let outer: f64 = outer.trim().parse().map_err(|_| malformed())?;
-        let valid = inner.is_finite()
-            && outer.is_finite()
-            && 0.0 <= inner
-            && inner < outer
-            && outer <= TABLE_HALF_WIDTH;
-        if !valid {
-            return Err(DistributionError::RangeOutOfBounds { inner, outer });
-        }
-        Ok(BallDistribution::Range { inner, outer })
+        let distribution = BallDistribution::Range { inner, outer };
+        distribution.validate()?;
+        Ok(distribution)
     }
 }
 
@@ -186,7 +192,8 @@ impl ThrowRanges {
             ("throw_ranges.vy", self.vy),
         ];
         for (field, [low, high]) in ranges {
-            if !(low.is_finite() && high.is_finite() && low < high) {
+            // A finite width keeps the uniform draws well defined.
+            if !(low < high && (high - low).is_finite()) {
                 return Err(ConfigError::EmptyRange { field, low, high });
             }
         }
@@ -440,6 +447,9 @@ impl ThrowSampler {
         distribution: BallDistribution,
     ) -> Result<ThrowSampler, ConfigError> {
         config.validate()?;
+        distribution
+            .validate()
+            .map_err(ConfigError::InvalidDistribution)?;
         Ok(ThrowSampler {
             config: config.clone(),
             distribution,

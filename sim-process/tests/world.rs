@@ -272,6 +272,46 @@ fn bad_configurations_are_refused_with_the_field_named() {
         ),
         (
             SimConfig {
+                throw_ranges: rally_sim::ThrowRanges {
+                    x0: [-1e308, 1e308],
+                    ..rally_sim::ThrowRanges::default()
+                },
+                ..SimConfig::default()
+            },
+            "throw_ranges.x0",
+        ),
+        (
+            SimConfig {
+                disturbances: Disturbances {
+                    ball_noise: 1e300,
+                    ..Disturbances::default()
+                },
+                ..SimConfig::default()
+            },
+            "ball_noise",
+        ),
+        (
+            SimConfig {
+                pose_perturbation: PosePerturbation {
+                    linear: -0.1,
+                    angular: 0.0,
+                },
+                ..SimConfig::default()
+            },
+            "pose_perturbation.linear",
+        ),
+        (
+            SimConfig {
+                distribution: rally_sim::BallDistribution::Range {
+                    inner: 0.6,
+                    outer: 0.2,
+                },
+                ..SimConfig::default()
+            },
+            "ball range (0.6, 0.2)",
+        ),
+        (
+            SimConfig {
                 time_limit_steps: usize::MAX,
                 ..SimConfig::default()
             },
