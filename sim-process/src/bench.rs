@@ -52,8 +52,9 @@ fn worker(config: SimConfig, thread: u64, duration: Duration) -> Result<(u64, u6
     let mut world = World::new(config).map_err(BenchError::World)?;
     let started = Instant::now();
     let (mut steps, mut episodes) = (0u64, 0u64);
-    // The clock is read once per episode, never inside the step loop.
-    while started.elapsed() < duration {
+    // At least one episode, so that any duration yields a figure; the clock
+    // is read once per episode, never inside the step loop.
+    while episodes == 0 || started.elapsed() < duration {
         world
             .reset((thread << 32) | episodes)
             .map_err(BenchError::Throw)?;

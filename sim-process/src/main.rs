@@ -115,6 +115,21 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
     }
 }
 
+/// A CSV number: shortest round-trip form, in exponent notation when the
+/// plain form would be very long (tiny or huge magnitudes).
+struct Number(f64);
+
+impl std::fmt::Display for Number {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let magnitude = self.0.abs();
+        if magnitude != 0.0 && !(1e-4..1e7).contains(&magnitude) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
+}
+
 /// Failure of a subcommand: a one-line message.
 struct Failure(String);
 
@@ -155,7 +170,12 @@ fn trajectory(args: &TrajectoryArgs) -> Result<String, Failure> {
                 writeln!(
                     out,
                     "{step},{t},{},{},{},{},{},{},{event}",
-                    p.x, p.y, p.z, v.x, v.y, v.z
+                    Number(p.x),
+                    Number(p.y),
+                    Number(p.z),
+                    Number(v.x),
+                    Number(v.y),
+                    Number(v.z)
                 )
                 .expect("writing to a String cannot fail");
             }
@@ -206,7 +226,18 @@ fn throws(args: &ThrowsArgs) -> Result<String, Failure> {
         let throw = sampler.sample(&mut rng)?;
         let (p, v, t) = (throw.position, throw.velocity, throw.target);
         match args.format {
-            Format::Csv => writeln!(out, "{},{},{},{},{},{},{},{}", p.x, p.y, p.z, v.x, v.y, v.z, t.x, t.y)
+            Format::Csv => writeln!(
+                out,
+                "{},{},{},{},{},{},{},{}",
+                Number(p.x),
+                Number(p.y),
+                Number(p.z),
+                Number(v.x),
+                Number(v.y),
+                Number(v.z),
+                Number(t.x),
+                Number(t.y)
+            )
                 .expect("writing to a String cannot fail"),
             Format::Json => rows.push(serde_json::json!({
                 "x0": p.x, "y0": p.y, "z0": p.z, "vx": v.x, "vy": v.y, "vz": v.z, "x1": t.x, "y1": t.y,
