@@ -129,6 +129,20 @@ impl ArmPose {
         velocity
     }
 
+    /// Columns of the paddle Jacobian: per joint, the centre's linear and the
+    /// paddle's angular velocity for a unit rate of that joint.
+    pub fn paddle_jacobian(&self) -> [[f64; 6]; JOINT_COUNT] {
+        std::array::from_fn(|joint| {
+            let mut unit = [0.0; JOINT_COUNT];
+            unit[joint] = 1.0;
+            let linear = self.point_velocity(self.paddle_centre, &unit);
+            let angular = self.angular_velocity(&unit);
+            [
+                linear.x, linear.y, linear.z, angular.x, angular.y, angular.z,
+            ]
+        })
+    }
+
     /// Angular velocity of the paddle.
     pub fn angular_velocity(&self, rates: &[f64; JOINT_COUNT]) -> DVec3 {
         (0..6).fold(DVec3::ZERO, |sum, joint| {
@@ -169,6 +183,122 @@ pub fn solve_paddle_position(
             let solved = jjt.inverse() * error;
             for (joint, column) in columns.iter().enumerate() {
                 joints[joint] = (joints[joint] + column.dot(solved))
+                    .clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
+            }
+        }
+    }
+    None
+}
+
+/// Solves the 6x6 system `matrix * x = rhs` by Gaussian elimination with
+/// partial pivoting; None when singular.
+fn solve6(mut matrix: [[f64; 6]; 6], mut rhs: [f64; 6]) -> Option<[f64; 6]> {
+    for column in 0..6 {
+        let pivot = (column..6)
+            .max_by(|&a, &b| matrix[a][column].abs().total_cmp(&matrix[b][column].abs()))?;
+        if matrix[pivot][column].abs() < 1e-12 {
+            return None;
+        }
+        matrix.swap(column, pivot);
+        rhs.swap(column, pivot);
+        for row in column + 1..6 {
+            let factor = matrix[row][column] / matrix[column][column];
+            for k in column..6 {
+                matrix[row][k] -= factor * matrix[column][k];
+            }
+            rhs[row] -= factor * rhs[column];
+        }
+    }
+    let mut solution = [0.0; 6];
+    for row in (0..6).rev() {
+        let tail: f64 = (row + 1..6).map(|k| matrix[row][k] * solution[k]).sum();
+        solution[row] = (rhs[row] - tail) / matrix[row][row];
+    }
+    Some(solution)
+}
+
+/// Jᵀ (J Jᵀ + damping I)⁻¹ twist for the 6x8 paddle Jacobian J (columns).
+fn damped_pseudo_inverse(
+    columns: &[[f64; 6]; JOINT_COUNT],
+    twist: [f64; 6],
+    damping_squared: f64,
+) -> Option<[f64; JOINT_COUNT]> {
+    let mut jjt = [[0.0; 6]; 6];
+    for (row, jjt_row) in jjt.iter_mut().enumerate() {
+        for (col, entry) in jjt_row.iter_mut().enumerate() {
+            *entry = columns.iter().map(|c| c[row] * c[col]).sum::<f64>()
+                + if row == col { damping_squared } else { 0.0 };
+        }
+    }
+    let solved = solve6(jjt, twist)?;
+    Some(std::array::from_fn(|joint| {
+        (0..6).map(|k| columns[joint][k] * solved[k]).sum()
+    }))
+}
+
+/// Joint rates that give the paddle centre the linear velocity `linear` and
+/// the paddle the angular velocity `angular` (resolved-rate control, damped
+/// least squares); None at a singular configuration.
+pub fn joint_rates_for_paddle_twist(
+    joints: &[f64; JOINT_COUNT],
+    linear: DVec3,
+    angular: DVec3,
+) -> Option<[f64; JOINT_COUNT]> {
+    let columns = ArmPose::new(joints).paddle_jacobian();
+    let twist = [
+        linear.x, linear.y, linear.z, angular.x, angular.y, angular.z,
+    ];
+    damped_pseudo_inverse(&columns, twist, 1e-6)
+}
+
+/// Configuration whose paddle centre is within `tolerance` of `target` and
+/// whose face normal is within `tolerance` (radians, roughly) of `normal`,
+/// by damped least squares on position and orientation from each seed in
+/// turn (joint limits enforced by clamping). The spin of the face about its
+/// normal is left free.
+pub fn solve_paddle_pose(
+    target: DVec3,
+    normal: DVec3,
+    seeds: &[[f64; JOINT_COUNT]],
+    tolerance: f64,
+) -> Option<[f64; JOINT_COUNT]> {
+    const ITERATIONS: usize = 300;
+    const DAMPING_SQUARED: f64 = 1e-3;
+    let normal = normal.normalize();
+    for seed in seeds {
+        let mut joints = *seed;
+        for _ in 0..ITERATIONS {
+            let pose = ArmPose::new(&joints);
+            let position_error = target - pose.paddle_centre;
+            // Rotation vector that turns the current normal onto the target.
+            let rotation_error = pose.paddle_normal().cross(normal);
+            let aligned = pose.paddle_normal().dot(normal) > 0.0;
+            if position_error.length() < tolerance && rotation_error.length() < tolerance && aligned
+            {
+                return Some(joints);
+            }
+            let columns = pose.paddle_jacobian();
+            // A face pointing away is turned through a right angle first.
+            let rotation_error = if aligned {
+                rotation_error
+            } else if rotation_error.length() > 1e-9 {
+                rotation_error.normalize()
+            } else {
+                pose.flange_rotation.x_axis
+            };
+            let error = [
+                position_error.x,
+                position_error.y,
+                position_error.z,
+                rotation_error.x,
+                rotation_error.y,
+                rotation_error.z,
+            ];
+            let Some(step) = damped_pseudo_inverse(&columns, error, DAMPING_SQUARED) else {
+                break;
+            };
+            for joint in 0..JOINT_COUNT {
+                joints[joint] = (joints[joint] + step[joint])
                     .clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
             }
         }
@@ -274,6 +404,30 @@ mod tests {
             let rim = pose.paddle_centre + pose.flange_rotation.z_axis * PADDLE_RADIUS;
             assert!(pose.point_velocity(rim, &unit).length() <= levers[joint] + 1e-12);
         }
+    }
+
+    #[test]
+    fn pose_inverse_kinematics_places_and_turns_the_face() {
+        let target = DVec3::new(0.3, -1.55, 0.25);
+        let normal = DVec3::new(0.2, 1.0, 0.3).normalize();
+        let joints = solve_paddle_pose(target, normal, &[FOREHAND_POSE, CENTRAL_POSE], 1e-4)
+            .expect("reachable");
+        let pose = ArmPose::new(&joints);
+        assert!((pose.paddle_centre - target).length() < 1e-4);
+        assert!(pose.paddle_normal().dot(normal) > 1.0 - 1e-7);
+        for joint in 0..JOINT_COUNT {
+            assert!((POSITION_LOWER[joint]..=POSITION_UPPER[joint]).contains(&joints[joint]));
+        }
+    }
+
+    #[test]
+    fn resolved_rates_produce_the_requested_paddle_twist() {
+        let joints = [0.1, -1.9, -0.8, 0.5, 0.4, 0.3, -0.6, 0.2];
+        let linear = DVec3::new(0.3, 1.2, -0.4);
+        let rates = joint_rates_for_paddle_twist(&joints, linear, DVec3::ZERO).unwrap();
+        let pose = ArmPose::new(&joints);
+        assert!((pose.point_velocity(pose.paddle_centre, &rates) - linear).length() < 1e-4);
+        assert!(pose.angular_velocity(&rates).length() < 1e-4);
     }
 
     #[test]
