@@ -497,8 +497,8 @@ impl<B: SimBackend> SimLoop<B> {
                 SAFE_VELOCITIES
             }
         };
-        if self.stats.lost_since.is_some()
-            && (sequence - self.stats.lost_since.unwrap_or(sequence)) % CLEANUP_EVERY_TICKS == 0
+        if let Some(lost_at) = self.stats.lost_since
+            && (sequence - lost_at).is_multiple_of(CLEANUP_EVERY_TICKS)
         {
             let nodes = ipc::cleanup_dead_nodes(&self.node);
             if nodes > 0 {

@@ -56,7 +56,7 @@ impl SimBackend for WorldBackend {
 /// Runs the loop; the error is the one-line message and whether it was bad input.
 fn serve(args: &ServeArgs) -> Result<(), (String, bool)> {
     let config = SimConfig {
-        distribution: args.dist.clone(),
+        distribution: args.dist,
         ..SimConfig::default()
     };
     let world = World::new(config).map_err(|e| (e.to_string(), true))?;
