@@ -80,9 +80,18 @@ pub struct DirectionReturns {
 /// Why `tell` refused an update.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TellError {
-    CountMismatch { seeds: usize, returns: usize },
+    CountMismatch {
+        seeds: usize,
+        returns: usize,
+    },
     MixedKeys,
-    NonFiniteReturn { direction: u32 },
+    /// A seed names a direction index beyond `directions`.
+    UnknownDirection {
+        direction: u32,
+    },
+    NonFiniteReturn {
+        direction: u32,
+    },
     NonFiniteParameters,
     OptimizerMismatch,
 }
@@ -94,6 +103,12 @@ impl std::fmt::Display for TellError {
                 write!(f, "{seeds} direction seeds but {returns} returns")
             }
             TellError::MixedKeys => write!(f, "direction seeds come from different updates"),
+            TellError::UnknownDirection { direction } => {
+                write!(
+                    f,
+                    "direction seed {direction} is beyond the configured directions"
+                )
+            }
             TellError::NonFiniteReturn { direction } => {
                 write!(f, "direction {direction} has a non-finite return")
             }
@@ -169,13 +184,14 @@ impl EsPipeline {
                 direction: seed.index,
             });
         }
+        if let Some(seed) = seeds.iter().find(|s| s.index as usize >= config.directions) {
+            return Err(TellError::UnknownDirection {
+                direction: seed.index,
+            });
+        }
         let dim = state.theta.len();
-        self.perturbations.regenerate(
-            first.key,
-            config.directions.max(seeds.len()),
-            dim,
-            config.orthogonal,
-        );
+        self.perturbations
+            .regenerate(first.key, config.directions, dim, config.orthogonal);
 
         self.plus.clear();
         self.plus.extend(returns.iter().map(|r| r.plus));
@@ -396,6 +412,12 @@ mod tests {
         let mut mixed = seeds.clone();
         mixed[2].key = 2;
         returns[5].minus = 0.0;
+        let mut beyond = seeds.clone();
+        beyond[7].index = 8;
+        assert_eq!(
+            pipeline.tell(&c, &state, &beyond, &returns, &none),
+            Err(TellError::UnknownDirection { direction: 8 })
+        );
         assert_eq!(
             pipeline.tell(&c, &state, &mixed, &returns, &none),
             Err(TellError::MixedKeys)
