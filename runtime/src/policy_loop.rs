@@ -464,7 +464,8 @@ where
                 let request = match server.receive() {
                     Ok(Some(request)) => request,
                     Ok(None) => {
-                        std::thread::sleep(Duration::from_millis(1));
+                        // Blobs are rare; a 5 ms poll keeps this thread's wake-ups few.
+                        std::thread::sleep(Duration::from_millis(5));
                         continue;
                     }
                     Err(e) => {

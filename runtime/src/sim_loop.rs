@@ -324,7 +324,7 @@ impl<B: SimBackend> SimLoop<B> {
     pub fn new(args: &SimServeArgs, mut backend: B) -> Result<Self, SimServeError> {
         if args.throws == 0 && args.duration.is_none() {
             return Err(SimServeError::InvalidArguments(
-                "--throws 0 runs forever; give --duration too (or use a stop signal with --duration)".into(),
+                "--throws 0 needs --duration: a run with neither limit would never end".into(),
             ));
         }
         if !(args.interval_s.is_finite() && args.interval_s > 0.0) {
