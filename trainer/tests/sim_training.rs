@@ -1,0 +1,96 @@
+//! Training on the real simulator is bit-reproducible whatever the thread count, and a
+//! resumed run matches a straight one.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use rally_trainer::checkpoint::Checkpoint;
+use rally_trainer::config::Experiment;
+use rally_trainer::rollout::EnvironmentError;
+use rally_trainer::sim_env::SimEnvironment;
+use rally_trainer::train::Trainer;
+
+const EXPERIMENT: &str = r#"
+name = "sim"
+seed = 77
+
+[policy]
+architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
+init_scale = 0.5
+observation_clip = 5.0
+
+[es]
+directions = 4
+sigma = 0.03
+repeats = 2
+top_directions = 3
+shaping = "standardize"
+orthogonal = true
+state_normalization = true
+optimizer = { kind = "adam", learning_rate = 0.02 }
+
+[training]
+updates = 4
+checkpoint_every = 1
+check_every = 2
+check_episodes = 6
+
+[simulator]
+disturbances = { ball_noise = 0.005, max_action_delay_steps = 2 }
+
+[[stages]]
+name = "first"
+ball = "range:0.3,0.7"
+end = { updates = 1 }
+rewards = { st = 1.0, dtr = 0.3 }
+
+[[stages]]
+name = "second"
+ball = "forehand"
+rewards = { st = 1.0, dtr = 0.3, v = 0.1, j = 0.1 }
+"#;
+
+fn train(dir: &Path, threads: usize, run_for: Option<u64>, resume: bool) -> Checkpoint {
+    let experiment = Experiment::parse(EXPERIMENT, Path::new("sim.toml")).unwrap();
+    let sim = experiment.clone();
+    let make = move || {
+        SimEnvironment::new(
+            sim.sim_config(sim.stages[0].ball)
+                .map_err(EnvironmentError::Config)?,
+        )
+    };
+    let mut trainer = Trainer::start(experiment, dir, resume, threads, &make).unwrap();
+    trainer
+        .run(run_for, &AtomicBool::new(false), &mut |_| {})
+        .unwrap();
+    Checkpoint::load(&dir.join("checkpoints/latest.json")).unwrap()
+}
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("rally-sim-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn simulator_runs_are_reproducible_across_threads_and_resume() {
+    let one = train(&scratch("one"), 1, None, false);
+    let two = train(&scratch("two"), 2, None, false);
+    assert_eq!(one.es.update, 4);
+    assert_eq!(one.stage, 1);
+    assert_eq!(one.es, two.es);
+    assert_eq!(one.episodes, two.episodes);
+    let split = scratch("split");
+    train(&split, 2, Some(1), false);
+    let resumed = train(&split, 1, None, true);
+    assert_eq!(one.es, resumed.es);
+    assert_ne!(
+        one.es.theta,
+        rally_trainer::train::initial_params(
+            &Experiment::parse(EXPERIMENT, Path::new("x")).unwrap()
+        )
+        .unwrap()
+        .flat(),
+        "the updates moved theta"
+    );
+}
