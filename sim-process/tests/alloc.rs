@@ -2,6 +2,7 @@
 //! allocator around whole episodes, with every disturbance and drag on.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rally_sim::command::fixed_pattern;
@@ -12,18 +13,39 @@ struct Counting;
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only the measured thread counts: the test harness's own threads may
+    // allocate at any time.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note_allocation() {
+    if COUNTING.with(Cell::get) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        note_allocation();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        note_allocation();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
+}
+
+/// Allocations made by this thread while running `work`.
+fn allocations_during<T>(work: impl FnOnce() -> T) -> (T, usize) {
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    COUNTING.with(|counting| counting.set(true));
+    let result = work();
+    COUNTING.with(|counting| counting.set(false));
+    (result, ALLOCATIONS.load(Ordering::SeqCst) - before)
 }
 
 #[global_allocator]
@@ -58,6 +80,9 @@ fn reset_and_step_allocate_nothing() {
         ..SimConfig::default()
     };
     disturbed.drag.enabled = true;
+    // The counter itself must see allocations, or a zero proves nothing.
+    let (_, boxed) = allocations_during(|| std::hint::black_box(Box::new(1u64)));
+    assert!(boxed >= 1);
     // Starting folded into itself and into the table puts parry's
     // intersection and distance queries inside the counted region too.
     let folded = SimConfig {
@@ -75,11 +100,9 @@ fn reset_and_step_allocate_nothing() {
     let (mut hits_total, mut collisions_total) = (0, 0);
     for config in [plain, disturbed, folded, into_table] {
         let mut world = World::new(config).unwrap();
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
-        let (steps, hits, collisions) = episodes(&mut world, 0..100);
-        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        let ((steps, hits, collisions), allocations) =
+            allocations_during(|| episodes(&mut world, 0..100));
         assert!(steps > 5_000, "{steps} steps");
-        let allocations = after - before;
         assert_eq!(allocations, 0, "{allocations} allocations in {steps} steps");
         hits_total += hits;
         collisions_total += collisions;
