@@ -90,12 +90,18 @@ mod tests {
 
     #[test]
     fn deadlines_are_absolute_multiples_of_the_period() {
-        let start = monotonic_ns() + 1_000_000;
-        let mut pacer = Pacer::starting_at(start, 1_000_000, 200_000);
-        for k in 0..5 {
+        let period = 1_000_000;
+        let start = monotonic_ns() + period;
+        let mut pacer = Pacer::starting_at(start, period, 200_000);
+        let mut expected = start;
+        for _ in 0..5 {
             let wake = pacer.wait();
-            assert_eq!(wake.deadline_ns, start + k * 1_000_000);
+            // A loaded machine may delay the caller past whole periods; those are skipped,
+            // never shifted.
+            expected += wake.skipped * period;
+            assert_eq!(wake.deadline_ns, expected);
             assert!(wake.woke_ns >= wake.deadline_ns);
+            expected += period;
         }
     }
 
