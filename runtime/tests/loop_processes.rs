@@ -166,11 +166,17 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
     assert!(restarted.finish(GENEROUS).0.success());
 
     let report = read_report(&report);
-    let lost = report
+    // The outage of the kill is the loss whose resumption came 50 or more ticks later
+    // (a loaded machine may add short losses of its own before or after it).
+    let resumed = report
         .faults
         .iter()
-        .position(|f| matches!(f, Fault::PolicyLost { tick, .. } if *tick >= killed_at))
-        .unwrap_or_else(|| panic!("no policy_lost after tick {killed_at}: {:?}", report.faults));
+        .position(|f| matches!(f, Fault::PolicyResumed { lost_ticks, .. } if *lost_ticks >= 50))
+        .unwrap_or_else(|| panic!("the restarted policy never resumed: {:?}", report.faults));
+    let lost = report.faults[..resumed]
+        .iter()
+        .rposition(|f| matches!(f, Fault::PolicyLost { .. }))
+        .unwrap_or_else(|| panic!("no policy_lost before the resumption: {:?}", report.faults));
     let Fault::PolicyLost {
         tick: lost_tick,
         last_answered_tick: Some(last_answered),
@@ -183,15 +189,8 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
         LOST_AFTER_MISSES,
         "noticed within 2 ticks"
     );
-    // Whoever lists nodes first removes a dead one (the simulator, the restarted policy or a
-    // process of another test), so the check is that none is left, below.
-    let after = &report.faults[lost..];
-    assert!(
-        after
-            .iter()
-            .any(|f| matches!(f, Fault::PolicyResumed { .. })),
-        "restarted policy never resumed: {after:?}"
-    );
+    // Whoever lists nodes first removes a dead one (the simulator, the restarted policy or
+    // a process of another test), so the check is that none is left, below.
     assert!(
         report.deadline_misses >= 50,
         "misses while the policy was dead: {}",
