@@ -6,9 +6,7 @@ use std::fmt;
 
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
-use shm_schemas::frames::{
-    Channel, CommandFrame, InstanceName, MAX_PARAM_BLOB_BYTES, ObservationFrame, ParamVerdict,
-};
+use shm_schemas::frames::{Channel, CommandFrame, InstanceName, ObservationFrame, ParamVerdict};
 
 /// The iceoryx2 service flavour Rally uses: inter-process, one thread per port.
 pub type Ipc = ipc::Service;
@@ -273,9 +271,6 @@ pub fn params_service(
         .open_or_create()
         .map_err(|e| service_error(&text, e))
 }
-
-/// Bytes reserved for one parameter blob (the request slice is allocated at this size).
-pub const PARAM_BLOB_CAPACITY: usize = MAX_PARAM_BLOB_BYTES;
 
 /// Maps an iceoryx2 port-creation failure to [`IpcError::Port`].
 pub fn port_error(

@@ -54,11 +54,6 @@ impl Pacer {
         self.next_deadline_ns
     }
 
-    /// The period.
-    pub fn period_ns(&self) -> u64 {
-        self.period_ns
-    }
-
     /// Waits for the next deadline. If the caller overran one or more whole periods, the
     /// missed deadlines are skipped (counted in [`Wakeup::skipped`]) and the wait returns at
     /// once with the lateness against the latest deadline that has passed, so the schedule

@@ -595,13 +595,14 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
             PolicyExit::Stopped => "stopped",
         },
         stats.answered,
+        stats.skipped_observations,
         stats.rejected_nan_inputs,
         stats.nan_outputs,
         stats.swaps

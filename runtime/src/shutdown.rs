@@ -24,8 +24,3 @@ pub fn install_handlers() {
 pub fn requested() -> bool {
     REQUESTED.load(Ordering::Relaxed)
 }
-
-/// Requests a stop from inside the process.
-pub fn request() {
-    REQUESTED.store(true, Ordering::Relaxed);
-}

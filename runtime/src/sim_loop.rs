@@ -21,7 +21,7 @@ use shm_schemas::frames::{
 use crate::clock::monotonic_ns;
 use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
 use crate::ipc::{self, Ipc, IpcError, Role};
-use crate::latency::{LatencySet, LatencySummary, Metric, format_table};
+use crate::latency::{LatencySet, Metric, format_table};
 use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::report::{Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
@@ -679,11 +679,6 @@ impl<B: SimBackend> SimLoop<B> {
         } else {
             self.stats.faults_dropped += 1;
         }
-    }
-
-    /// The latency summary so far.
-    pub fn latency(&self) -> LatencySummary {
-        self.latency.summary()
     }
 
     /// Sends the shutdown frame, closes the interval log and builds the report.
