@@ -99,6 +99,9 @@ pub struct Stage {
     pub learning_rate: Option<f64>,
     #[serde(default)]
     pub sigma: Option<f64>,
+    /// Override of `es.repeats` in this stage.
+    #[serde(default)]
+    pub repeats: Option<usize>,
 }
 
 impl Stage {
@@ -107,6 +110,9 @@ impl Stage {
         let mut config = es.clone();
         if let Some(sigma) = self.sigma {
             config.sigma = sigma;
+        }
+        if let Some(repeats) = self.repeats {
+            config.repeats = repeats;
         }
         if let Some(rate) = self.learning_rate {
             match &mut config.optimizer {
@@ -413,6 +419,9 @@ impl Experiment {
                     return fail(&at(name), format!("must be > 0, got {v}"));
                 }
             }
+            if stage.repeats == Some(0) {
+                return fail(&at("repeats"), "must be >= 1, got 0".into());
+            }
             let w = &stage.rewards;
             for (name, value) in [
                 ("st", w.st),
@@ -506,8 +515,10 @@ rewards = { st = 1.0 }
         let mut fine = e.stages[1].clone();
         fine.learning_rate = Some(0.001);
         fine.sigma = Some(0.01);
+        fine.repeats = Some(7);
         let es = fine.es_config(&e.es);
         assert_eq!((es.sigma, es.optimizer.learning_rate()), (0.01, 0.001));
+        assert_eq!(es.repeats, 7);
         assert_eq!(parse(&e.to_toml()).unwrap(), e);
     }
 
