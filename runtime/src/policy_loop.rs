@@ -8,6 +8,7 @@
 //! no allocation) and hands the old one back for the helper to drop. A rejected blob never
 //! reaches the control thread, so the running parameters stay untouched.
 
+use std::mem::MaybeUninit;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -19,6 +20,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use shm_schemas::frames::{
     Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, ParamVerdict,
     SAFE_VELOCITIES, command_flags, observation_flags,
@@ -187,6 +189,7 @@ pub struct PolicyLoop<B: PolicyBackend> {
     observation_service: ipc::ObservationService,
     observations: Subscriber<Ipc, ObservationFrame, ()>,
     commands: Publisher<Ipc, CommandFrame, ()>,
+    next_command: Option<SampleMutUninit<Ipc, MaybeUninit<CommandFrame>, ()>>,
     listener: Option<Listener<Ipc>>,
     active: B,
     exchange: Arc<ParamExchange<B>>,
@@ -242,11 +245,12 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             stop: AtomicBool::new(false),
         });
         let params_thread = spawn_params_thread(instance.clone(), exchange.clone(), validate)?;
-        Ok(Self {
+        let mut policy = Self {
             node,
             observation_service,
             observations,
             commands,
+            next_command: None,
             listener,
             active: initial,
             exchange,
@@ -262,7 +266,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 WaitMode::Event => 0,
             },
             poll_from_ns: 0,
-        })
+        };
+        policy.loan_ahead()?;
+        Ok(policy)
     }
 
     /// Hash of the running parameters.
@@ -352,10 +358,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 self.stats.nan_outputs += 1;
             }
         }
+        self.loan_ahead()?;
         let sample = self
-            .commands
-            .loan_uninit()
-            .map_err(|e| PolicyServeError::Transport(format!("loan command: {e:?}")))?;
+            .next_command
+            .take()
+            .expect("loan_ahead leaves a loaned sample");
         let command = CommandFrame {
             answers_sequence: frame.sequence,
             param_hash: self.active.param_hash(),
@@ -371,6 +378,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             .send()
             .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
         self.stats.answered += 1;
+        // The simulator has its command: loaning the next sample now keeps the loan out of
+        // the next observation's receive-to-send window.
+        self.loan_ahead()?;
         self.plan_next_poll(&frame);
         Ok(PollOutcome::Answered)
     }
@@ -385,6 +395,17 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         } else {
             0
         };
+    }
+
+    fn loan_ahead(&mut self) -> Result<(), PolicyServeError> {
+        if self.next_command.is_none() {
+            self.next_command = Some(
+                self.commands
+                    .loan_uninit()
+                    .map_err(|e| PolicyServeError::Transport(format!("loan command: {e:?}")))?,
+            );
+        }
+        Ok(())
     }
 
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {

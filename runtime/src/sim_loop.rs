@@ -2,6 +2,7 @@
 //! matching command until the command deadline, applies it (or the safe command) and steps
 //! the world. Generic over [`SimBackend`] so that it knows nothing about physics.
 
+use std::mem::MaybeUninit;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -12,6 +13,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::{
     Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
@@ -299,6 +301,7 @@ pub struct SimLoop<B: SimBackend> {
     observations: Publisher<Ipc, ObservationFrame, ()>,
     commands: Subscriber<Ipc, CommandFrame, ()>,
     observation_ready: Notifier<Ipc>,
+    next_observation: Option<SampleMutUninit<Ipc, MaybeUninit<ObservationFrame>, ()>>,
     observation_service: ipc::ObservationService,
     command_service: ipc::CommandService,
     pacer: Option<Pacer>,
@@ -375,6 +378,7 @@ impl<B: SimBackend> SimLoop<B> {
             observations,
             commands,
             observation_ready,
+            next_observation: None,
             observation_service,
             command_service,
             pacer: None,
@@ -437,6 +441,7 @@ impl<B: SimBackend> SimLoop<B> {
         }
         // After spawning the logger thread, so that it does not inherit pinning and priority.
         self.realtime = realtime::apply(self.args.realtime.request());
+        self.loan_ahead()?;
         let now = monotonic_ns();
         self.started_ns = now;
         self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
@@ -511,6 +516,7 @@ impl<B: SimBackend> SimLoop<B> {
 
         self.command_stream.add(sequence, &velocities);
         let step = self.backend.step(&velocities);
+        self.loan_ahead()?;
         self.stats.cycles += 1;
         self.sequence += 1;
         self.tick_in_episode += 1;
@@ -565,11 +571,25 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(outcome)
     }
 
+    /// Loans the next observation's sample ahead of its deadline, so that publishing at the
+    /// deadline is only a write and a send.
+    fn loan_ahead(&mut self) -> Result<(), SimServeError> {
+        if self.next_observation.is_none() {
+            self.next_observation = Some(
+                self.observations
+                    .loan_uninit()
+                    .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?,
+            );
+        }
+        Ok(())
+    }
+
     fn publish(&mut self, mut frame: ObservationFrame) -> Result<u64, SimServeError> {
+        self.loan_ahead()?;
         let sample = self
-            .observations
-            .loan_uninit()
-            .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?;
+            .next_observation
+            .take()
+            .expect("loan_ahead leaves a loaned sample");
         let send_ns = monotonic_ns();
         frame.send_ns = send_ns;
         sample
