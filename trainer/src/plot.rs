@@ -27,6 +27,23 @@ impl std::fmt::Display for PlotError {
 
 impl std::error::Error for PlotError {}
 
+/// Longest series drawn: longer ones are averaged over consecutive buckets of updates, so
+/// a 20,000-update run stays a small, readable SVG.
+const MAX_POINTS: usize = 1000;
+
+/// Means of consecutive buckets of `points`, at most `max_points` of them (each at its
+/// bucket's last update).
+pub fn bucket_means(points: &[(u64, f64)], max_points: usize) -> Vec<(u64, f64)> {
+    let size = points.len().div_ceil(max_points.max(1)).max(1);
+    points
+        .chunks(size)
+        .map(|chunk| {
+            let mean = chunk.iter().map(|p| p.1).sum::<f64>() / chunk.len() as f64;
+            (chunk[chunk.len() - 1].0, mean)
+        })
+        .collect()
+}
+
 /// Two panels: mean training return, and success/hit rates (training rollouts and, where
 /// present, the periodic unperturbed check) against updates.
 pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotError> {
@@ -69,7 +86,13 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
         .map_err(|e| draw(&e))?;
     chart
         .draw_series(LineSeries::new(
-            metrics.iter().map(|m| (m.update, m.mean_return)),
+            bucket_means(
+                &metrics
+                    .iter()
+                    .map(|m| (m.update, m.mean_return))
+                    .collect::<Vec<_>>(),
+                MAX_POINTS,
+            ),
             &BLUE,
         ))
         .map_err(|e| draw(&e))?;
@@ -101,7 +124,7 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
             continue;
         }
         chart
-            .draw_series(LineSeries::new(points, &color))
+            .draw_series(LineSeries::new(bucket_means(&points, MAX_POINTS), &color))
             .map_err(|e| draw(&e))?
             .label(label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
@@ -119,6 +142,17 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn long_series_are_bucket_averaged() {
+        let points: Vec<(u64, f64)> = (1..=10).map(|u| (u, u as f64)).collect();
+        assert_eq!(bucket_means(&points, 20), points);
+        assert_eq!(
+            bucket_means(&points, 3),
+            vec![(4, 2.5), (8, 6.5), (10, 9.5)]
+        );
+        assert_eq!(bucket_means(&points, 5).len(), 5);
+    }
 
     #[test]
     fn curves_are_written_as_svg_and_other_formats_are_refused() {
