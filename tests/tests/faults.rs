@@ -33,6 +33,7 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
         wait_for(GENEROUS, || monitor() >= killed_at + 50),
         "the simulator's clock stopped"
     );
+    let restarted_at = monitor();
     let mut restarted = Proc::policy(&scratch, &blob, &["--wait", "event"]);
     sim.finish_ok();
     restarted.finish_ok();
@@ -45,6 +46,13 @@ fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() 
         .iter()
         .position(|f| matches!(f, Fault::PolicyResumed { lost_ticks, .. } if *lost_ticks >= 50))
         .unwrap_or_else(|| panic!("the restarted policy never resumed: {:?}", report.faults));
+    if let Fault::PolicyResumed { tick, .. } = report.faults[resumed] {
+        // A figure, not a bound: process start-up time depends on the machine's load.
+        eprintln!(
+            "restarted policy answered {} ticks (10 ms each) after it was started",
+            tick.saturating_sub(restarted_at)
+        );
+    }
     let lost = report.faults[..resumed]
         .iter()
         .rposition(|f| matches!(f, Fault::PolicyLost { .. }))
