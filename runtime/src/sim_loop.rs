@@ -352,7 +352,16 @@ impl<B: SimBackend> SimLoop<B> {
         let observations = observation_service
             .publisher_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::Observation, "publisher", e))?;
+            .map_err(|e| {
+                // Two simulators started at the same moment both pass the guard above; the
+                // service's single publisher slot then refuses the second one, which names
+                // the first if it can.
+                ipc::ensure_sole(Role::Simulator, instance, &node)
+                    .err()
+                    .unwrap_or_else(|| {
+                        ipc::port_error(instance, Channel::Observation, "publisher", e)
+                    })
+            })?;
         let commands = command_service
             .subscriber_builder()
             .create()
