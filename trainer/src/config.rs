@@ -284,7 +284,7 @@ impl Experiment {
                     );
                 }
             }
-            if !(epsilon > 0.0) {
+            if epsilon.is_nan() || epsilon <= 0.0 {
                 return fail(
                     "es.optimizer.epsilon",
                     format!("must be > 0, got {epsilon}"),

@@ -155,7 +155,7 @@ mod tests {
             success: 0.25,
             hit: 0.75,
             invalid_episodes: 0,
-            check_success: (update % 2 == 0).then_some(0.5),
+            check_success: update.is_multiple_of(2).then_some(0.5),
             check_hit: None,
             best_hash: None,
         }

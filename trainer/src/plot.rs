@@ -109,7 +109,8 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
         .x_desc("update")
         .draw()
         .map_err(|e| draw(&e))?;
-    let series: [(&str, RGBColor, fn(&UpdateMetrics) -> Option<f64>); 4] = [
+    type Series = (&'static str, RGBColor, fn(&UpdateMetrics) -> Option<f64>);
+    let series: [Series; 4] = [
         ("success (training)", RED, |m| Some(m.success)),
         ("hit (training)", GREEN, |m| Some(m.hit)),
         ("success (check)", BLACK, |m| m.check_success),

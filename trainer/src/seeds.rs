@@ -19,9 +19,9 @@ pub fn derive(words: &[u64]) -> u64 {
 }
 
 const DOMAIN_ES_KEY: u64 = 0x4553_5F4B_4559; // "ES_KEY"
-const DOMAIN_TRAIN_EPISODE: u64 = 0x5452_4149_4E; // "TRAIN"
+const DOMAIN_TRAIN_EPISODE: u64 = 0x0054_5241_494E; // "TRAIN"
 const DOMAIN_EVAL_EPISODE: u64 = 0x4556_414C; // "EVAL"
-const DOMAIN_CHECK_EPISODE: u64 = 0x4348_4543_4B; // "CHECK"
+const DOMAIN_CHECK_EPISODE: u64 = 0x0043_4845_434B; // "CHECK"
 const EVAL_BIT: u64 = 1 << 63;
 
 /// The perturbation key of one ES update.

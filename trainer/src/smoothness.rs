@@ -65,9 +65,9 @@ impl Default for JointRange {
 impl JointRange {
     pub fn extend(&mut self, positions: &[[f64; JOINT_COUNT]]) {
         for p in positions {
-            for j in 0..JOINT_COUNT {
-                self.lowest[j] = self.lowest[j].min(p[j]);
-                self.highest[j] = self.highest[j].max(p[j]);
+            for ((low, high), &x) in self.lowest.iter_mut().zip(&mut self.highest).zip(p) {
+                *low = low.min(x);
+                *high = high.max(x);
             }
         }
     }

@@ -304,7 +304,12 @@ impl<E: Environment> Trainer<E> {
             let metrics = self.update()?;
             self.log.append(&metrics)?;
             on_update(&metrics);
-            if self.progress.es.update % self.experiment.training.checkpoint_every == 0 {
+            if self
+                .progress
+                .es
+                .update
+                .is_multiple_of(self.experiment.training.checkpoint_every)
+            {
                 self.write_checkpoint()?;
             }
         }
@@ -401,7 +406,7 @@ impl<E: Environment> Trainer<E> {
         };
         let last_stage = self.progress.stage + 1 == self.experiment.stages.len();
         let mut next_stage = false;
-        if done % self.experiment.training.check_every == 0
+        if done.is_multiple_of(self.experiment.training.check_every)
             || done == self.experiment.training.updates
         {
             let check = self.check()?;

@@ -2,6 +2,7 @@
 //! per-step statistics, and the per-episode rewards) allocates nothing once warmed up.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rally_policy::{Architecture, CnnSpec, PolicyParams};
@@ -14,16 +15,27 @@ struct Counting;
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only the measured thread counts: the test harness's own threads allocate at will.
+    static MEASURED: Cell<bool> = const { Cell::new(false) };
+}
+
+fn count() {
+    if MEASURED.with(Cell::get) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -60,6 +72,12 @@ fn episodes_allocate_nothing_after_the_first() {
     worker.load_parameters(&theta, None);
     worker.run_episode(1, &weights, &thresholds).unwrap();
 
+    // The counter sees this thread's allocations at all.
+    MEASURED.with(|m| m.set(true));
+    let probe = ALLOCATIONS.load(Ordering::Relaxed);
+    drop(std::hint::black_box(Box::new(1u64)));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), probe + 1);
+
     let before = ALLOCATIONS.load(Ordering::Relaxed);
     let mut steps = 0;
     for seed in 2..40 {
@@ -71,6 +89,7 @@ fn episodes_allocate_nothing_after_the_first() {
             .steps;
     }
     let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    MEASURED.with(|m| m.set(false));
     assert!(steps > 38 * 10, "episodes really ran ({steps} steps)");
     assert_eq!(
         allocations, 0,
