@@ -2,23 +2,30 @@
 //! the transport and the parameter swaps; this module only adapts [`Policy`] to its
 //! [`PolicyBackend`] and validates blobs with [`parse_blob`].
 
-use rally_policy::{Policy, actions_to_velocities, parse_blob};
+use rally_policy::{Policy, PolicyParams, actions_to_velocities, parse_blob};
 use rally_runtime::policy_loop::{PolicyBackend, PolicyServeArgs, serve_policy};
 use shm_schemas::frames::ObservationFrame;
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
+/// A running policy and the parsed parameters it was built from. The parameters travel with
+/// it so that, at a swap, the running policy can adopt them in place ([`Policy::set_params`])
+/// instead of being replaced by a policy with an empty history.
 struct ServedPolicy {
     policy: Policy,
+    params: PolicyParams,
     hash: u64,
 }
 
 /// Parses and validates a blob and builds the ready-to-act policy (runs on the runtime's
-/// parameter thread, never on the control thread).
+/// parameter thread, never on the control thread). The complete policy is built even though
+/// a same-architecture swap only uses `params`: a blob of another architecture replaces the
+/// running policy whole.
 fn build(blob: &[u8]) -> Result<ServedPolicy, String> {
     let params = parse_blob(blob).map_err(|e| e.to_string())?;
     Ok(ServedPolicy {
         policy: Policy::new(&params),
         hash: params.content_hash().as_u64(),
+        params,
     })
 }
 
@@ -49,6 +56,25 @@ impl PolicyBackend for ServedPolicy {
             }
         }
     }
+
+    /// Same architecture: the running policy takes the new weights, normalizer and filter
+    /// cutoff in place (`Policy::set_params`, no allocation) and keeps its 8-observation
+    /// history and action-filter state, so from the next step its network output is the one
+    /// a policy that had the new parameters all along would give (the filter, if kept, also
+    /// keeps the past actions it smooths). The old parameters go back to the parameter
+    /// thread inside `incoming`. Another architecture cannot keep the history: `false`, the
+    /// loop swaps the new policy in whole and the episode continues from a fresh history.
+    fn adopt(&mut self, incoming: &mut Self) -> bool {
+        // Checked first: the mismatch error of `set_params` clones the architectures.
+        if self.policy.architecture() != incoming.params.architecture()
+            || self.policy.set_params(&incoming.params).is_err()
+        {
+            return false;
+        }
+        std::mem::swap(&mut self.params, &mut incoming.params);
+        std::mem::swap(&mut self.hash, &mut incoming.hash);
+        true
+    }
 }
 
 /// Runs the loop; the error is the one-line message and whether it was bad input.
@@ -66,5 +92,93 @@ pub fn run(args: &PolicyServeArgs) -> std::process::ExitCode {
             eprintln!("policy-process: {message}");
             std::process::ExitCode::from(if bad_input { 2 } else { 1 })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rally_policy::{Architecture, CnnSpec, MlpSpec};
+    use rally_runtime::policy_loop::{SwapKind, install_backend};
+
+    fn observation(step: usize) -> ObservationFrame {
+        let mut frame = ObservationFrame::ZERO;
+        let t = step as f64 * 0.01;
+        for (i, joint) in frame.joints.iter_mut().enumerate() {
+            *joint = (t * (1.0 + i as f64) + 0.3 * i as f64).sin() * 0.5;
+        }
+        frame.ball = [1.5 - t, 0.2 * (3.0 * t).cos(), 0.3 + 0.1 * (5.0 * t).sin()];
+        frame
+    }
+
+    fn blob(architecture: Architecture, seed: u64) -> Vec<u8> {
+        PolicyParams::initialize(architecture, seed).to_bytes()
+    }
+
+    fn run(policy: &mut ServedPolicy, steps: std::ops::Range<usize>) -> Vec<[f64; JOINT_COUNT]> {
+        steps
+            .map(|step| {
+                let mut velocities = [0.0; JOINT_COUNT];
+                policy.act(&observation(step), &mut velocities);
+                velocities
+            })
+            .collect()
+    }
+
+    /// Acts 20 steps with `before`, swaps in `after` the way the control thread does, acts
+    /// 20 more; returns the swap's kind, the policy and the actions after the swap.
+    fn swap_mid_episode(before: &[u8], after: &[u8]) -> (SwapKind, ServedPolicy, Vec<[f64; 8]>) {
+        let mut running = build(before).unwrap();
+        running.reset();
+        run(&mut running, 0..20);
+        let mut incoming = build(after).unwrap();
+        let kind = install_backend(&mut running, &mut incoming);
+        // What goes back to the parameter thread carries the old parameters.
+        assert_eq!(incoming.param_hash(), build(before).unwrap().param_hash());
+        let actions = run(&mut running, 20..40);
+        (kind, running, actions)
+    }
+
+    #[test]
+    fn a_mid_episode_swap_acts_like_the_new_parameters_from_the_episode_start() {
+        for architecture in [
+            Architecture::Cnn(CnnSpec::ES),
+            Architecture::Mlp(MlpSpec::baseline()),
+        ] {
+            let (old, new) = (blob(architecture.clone(), 1), blob(architecture.clone(), 2));
+            let (kind, running, after_swap) = swap_mid_episode(&old, &new);
+            assert_eq!(kind, SwapKind::InPlace, "{architecture:?}");
+            assert_eq!(running.param_hash(), build(&new).unwrap().param_hash());
+
+            let mut all_along = build(&new).unwrap();
+            all_along.reset();
+            let reference = run(&mut all_along, 0..40).split_off(20);
+            // Bit for bit, from the first action after the swap on.
+            let bits = |actions: &[[f64; 8]]| -> Vec<[u64; 8]> {
+                actions.iter().map(|a| a.map(f64::to_bits)).collect()
+            };
+            assert_eq!(bits(&after_swap), bits(&reference), "{architecture:?}");
+
+            // A fresh policy with the new parameters (what the swap used to install) does not
+            // give these actions: the test would catch a history lost at the swap.
+            let mut fresh = build(&new).unwrap();
+            assert_ne!(bits(&run(&mut fresh, 20..21)), bits(&reference[..1]));
+        }
+    }
+
+    #[test]
+    fn a_blob_of_another_architecture_replaces_the_policy_with_a_fresh_history() {
+        let cnn = blob(Architecture::Cnn(CnnSpec::ES), 1);
+        let mlp = blob(Architecture::Mlp(MlpSpec::baseline()), 3);
+        let (kind, running, after_swap) = swap_mid_episode(&cnn, &mlp);
+        assert_eq!(kind, SwapKind::Replaced);
+        assert_eq!(running.param_hash(), build(&mlp).unwrap().param_hash());
+        assert_eq!(
+            running.policy.architecture(),
+            &Architecture::Mlp(MlpSpec::baseline())
+        );
+        // The episode goes on from a history filled with the first observation after the swap.
+        let mut fresh = build(&mlp).unwrap();
+        assert_eq!(after_swap, run(&mut fresh, 20..40));
     }
 }

@@ -4,9 +4,12 @@
 //!
 //! Parameter blobs arrive on a helper thread, which validates them and builds a complete new
 //! backend there, off the control thread. The finished backend is handed over through a
-//! lock-free [`SwapSlot`]; the control thread swaps it in before its next wait (a `mem::swap`,
-//! no allocation) and hands the old one back for the helper to drop. A rejected blob never
-//! reaches the control thread, so the running parameters stay untouched.
+//! lock-free [`SwapSlot`]; the control thread installs it before its next wait
+//! ([`install_backend`]: the running backend adopts the new parameters in place, keeping its
+//! episode state, if [`PolicyBackend::adopt`] can; otherwise a `mem::swap` of the whole
+//! backend; no allocation either way) and hands the leftover backend back for the helper to
+//! drop. A rejected blob never reaches the control thread, so the running parameters stay
+//! untouched.
 
 use std::mem::MaybeUninit;
 use std::path::PathBuf;
@@ -43,6 +46,43 @@ pub trait PolicyBackend: Send + 'static {
     fn reset(&mut self);
     /// Computes joint velocities for a finite observation.
     fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]);
+
+    /// Parameter swap, on the control thread between two ticks: `incoming` was built from a
+    /// new blob on the parameter thread and is about to replace `self`. Returning `true`
+    /// means `self` has taken over `incoming`'s parameters in place and kept its own episode
+    /// state (observation history, filter state), so that a swap in the middle of an episode
+    /// does not restart it; from then on `self.param_hash()` must be the new hash, and
+    /// `incoming` (holding whatever `self` gave away) goes back to the parameter thread to be
+    /// dropped there. Returning `false` (the default; e.g. for parameters of another
+    /// architecture, which cannot keep the history) makes the loop swap `incoming` in whole:
+    /// it starts with its own fresh episode state. Like `act`, this must not allocate, free,
+    /// lock or make syscalls.
+    fn adopt(&mut self, incoming: &mut Self) -> bool {
+        let _ = incoming;
+        false
+    }
+}
+
+/// How [`install_backend`] installed new parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SwapKind {
+    /// The running backend adopted them in place and kept its episode state.
+    InPlace,
+    /// The new backend replaced the running one whole (fresh episode state).
+    Replaced,
+}
+
+/// The control thread's parameter swap: `active` adopts `incoming`'s parameters in place if
+/// [`PolicyBackend::adopt`] accepts them, otherwise the two are swapped. Afterwards `active`
+/// runs the new parameters and `incoming` holds what is to be dropped (off the control
+/// thread). Allocation-free as long as `adopt` is.
+pub fn install_backend<B: PolicyBackend>(active: &mut B, incoming: &mut B) -> SwapKind {
+    if active.adopt(incoming) {
+        SwapKind::InPlace
+    } else {
+        std::mem::swap(active, incoming);
+        SwapKind::Replaced
+    }
 }
 
 /// How the policy waits for the next observation.
@@ -179,6 +219,8 @@ pub struct PolicyStats {
     pub nan_outputs: u64,
     /// Parameter swaps installed.
     pub swaps: u64,
+    /// Of these, swaps adopted in place (episode state kept; the others started afresh).
+    pub swaps_in_place: u64,
     /// Observations skipped because a newer one was already waiting.
     pub skipped_observations: u64,
 }
@@ -287,12 +329,15 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     }
 
     /// Installs validated parameters if any are waiting (between two ticks: one atomic swap
-    /// and a `mem::swap` of the backend; allocation-free).
+    /// and [`install_backend`]; allocation-free). The reported swap time covers
+    /// `install_backend` (the in-place adoption or the `mem::swap`).
     fn install_pending(&mut self) {
         if let Some(mut pending) = self.exchange.ready.take() {
             let start = monotonic_ns();
-            std::mem::swap(&mut self.active, &mut pending.backend);
+            let kind = install_backend(&mut self.active, &mut pending.backend);
             let end = monotonic_ns();
+            debug_assert_eq!(self.active.param_hash(), pending.hash);
+            self.stats.swaps_in_place += u64::from(kind == SwapKind::InPlace);
             pending.swap_ns = end - start;
             pending.installed_ns = end;
             self.last_swap_ns = pending.swap_ns;
@@ -616,7 +661,7 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
@@ -626,7 +671,8 @@ where
         stats.skipped_observations,
         stats.rejected_nan_inputs,
         stats.nan_outputs,
-        stats.swaps
+        stats.swaps,
+        stats.swaps_in_place
     );
     Ok((exit, stats, setup))
 }

@@ -1,7 +1,8 @@
 //! The per-tick paths of both serve loops allocate nothing of their own: a counting global
 //! allocator that counts only on the two control threads, around thousands of lockstep ticks
-//! over real iceoryx2 ports, with a parameter swap installed in the middle of the counted
-//! window.
+//! over real iceoryx2 ports, with two parameter swaps installed in the middle of the counted
+//! window: one adopted in place by the running backend (`PolicyBackend::adopt`), one that
+//! replaces the backend whole.
 //!
 //! iceoryx2 0.10 itself heap-allocates one small reference-counted handle per loaned sample
 //! (`ChunkMutSharedState::new` -> `Rc::new`), so every send costs one allocation and one free
@@ -94,19 +95,32 @@ impl SimBackend for LineWorld {
     }
 }
 
+/// A gain with episode state; gains of the same sign count as "the same architecture" and are
+/// adopted in place, a change of sign replaces the backend.
 struct GainPolicy {
     gain: f64,
+    ticks: u64,
 }
 
 impl PolicyBackend for GainPolicy {
     fn param_hash(&self) -> u64 {
         self.gain.to_bits()
     }
-    fn reset(&mut self) {}
+    fn reset(&mut self) {
+        self.ticks = 0;
+    }
     fn act(&mut self, obs: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+        self.ticks += 1;
         for (i, v) in velocities.iter_mut().enumerate() {
             *v = self.gain * (obs.ball[i % 3] - obs.joints[i]);
         }
+    }
+    fn adopt(&mut self, incoming: &mut Self) -> bool {
+        if self.gain.is_sign_negative() != incoming.gain.is_sign_negative() {
+            return false;
+        }
+        std::mem::swap(&mut self.gain, &mut incoming.gain);
+        true
     }
 }
 
@@ -114,6 +128,7 @@ fn gain_from_blob(blob: &[u8]) -> Result<GainPolicy, String> {
     let bytes: [u8; 8] = blob.try_into().map_err(|_| "need 8 bytes".to_string())?;
     Ok(GainPolicy {
         gain: f64::from_le_bytes(bytes),
+        ticks: 0,
     })
 }
 
@@ -220,7 +235,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
                     return (
                         allocations,
                         counted_polls,
-                        policy.stats().swaps,
+                        policy.stats(),
                         policy.active_hash(),
                     );
                 }
@@ -249,9 +264,15 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     let publisher = {
         let instance = InstanceName::new(&instance).unwrap();
         std::thread::spawn(move || {
-            // Let the counted window get going before the swap lands in it.
+            // Let the counted window get going before the swaps land in it.
             std::thread::sleep(Duration::from_millis(20));
-            publish_params(&instance, &2.0f64.to_le_bytes(), Duration::from_secs(10)).unwrap()
+            [2.0f64, -1.0].map(|gain| {
+                let verdict =
+                    publish_params(&instance, &gain.to_le_bytes(), Duration::from_secs(10))
+                        .unwrap();
+                std::thread::sleep(Duration::from_millis(20));
+                verdict
+            })
         })
     };
     let before = events();
@@ -264,16 +285,19 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     COUNT_THIS_THREAD.with(|c| c.set(false));
     let sim_allocations = events() - before;
     counting_window.store(false, Ordering::Release);
-    let verdict = publisher.join().unwrap();
+    let verdicts = publisher.join().unwrap();
 
     let report = sim.finish().unwrap();
-    let (policy_allocations, counted_polls, swaps, active_hash) = policy_thread.join().unwrap();
+    let (policy_allocations, counted_polls, stats, active_hash) = policy_thread.join().unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
 
-    assert!(verdict.is_accepted(), "{verdict:?}");
-    assert_eq!(swaps, 1);
-    assert_eq!(active_hash, 2.0f64.to_bits());
-    assert_eq!(report.param_swaps, 1);
+    for verdict in verdicts {
+        assert!(verdict.is_accepted(), "{verdict:?}");
+    }
+    assert_eq!(stats.swaps, 2);
+    assert_eq!(stats.swaps_in_place, 1);
+    assert_eq!(active_hash, (-1.0f64).to_bits());
+    assert_eq!(report.param_swaps, 2);
     assert_eq!(report.deadline_misses, 0);
     assert!(
         counted_polls >= COUNTED_TICKS - 1,
