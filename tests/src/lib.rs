@@ -1,13 +1,19 @@
-//! Helpers for tests that start the real binaries (`sim-process`, `policy-process`, `rally`)
-//! from the same target directory as the test executable.
+//! Helpers for tests that start Rally's processes from the same target directory as the test
+//! executable: the real binaries (`sim-process`, `policy-process`, `rally`; this crate's
+//! tests) and the runtime's fake backends (`examples/fake_node`; `rally-runtime`'s process
+//! tests use this library as a dev-dependency). Also the checks both kinds of process tests
+//! share.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use rally_runtime::ipc::{self, Role};
-use rally_runtime::report::RunReport;
-use shm_schemas::frames::InstanceName;
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::prelude::*;
+use rally_runtime::ipc::{self, Ipc, Role};
+use rally_runtime::report::{Fault, RunReport};
+use rally_runtime::sim_loop::LOST_AFTER_MISSES;
+use shm_schemas::frames::{CommandFrame, InstanceName, ObservationFrame};
 
 /// Generous bound for process start-up and shutdown on a loaded 2-core CI machine.
 pub const GENEROUS: Duration = Duration::from_secs(30);
@@ -16,7 +22,8 @@ pub const GENEROUS: Duration = Duration::from_secs(30);
 /// no SCHED_FIFO (two FIFO busy-pollers on one core would starve each other) and no mlock.
 pub const TEST_SCHED: [&str; 2] = ["--no-fifo", "--no-mlock"];
 
-/// `target/<profile>/<name>`: the test executable lives in `target/<profile>/deps/`.
+/// `target/<profile>/<name>` (e.g. `sim-process`, `examples/fake_node`): the test executable
+/// lives in `target/<profile>/deps/`.
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let profile_dir = exe
@@ -26,7 +33,7 @@ pub fn binary(name: &str) -> PathBuf {
     let path = profile_dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build the workspace first (cargo build --release --workspace)",
+        "{} is missing: build the workspace first (cargo build --release --workspace; `cargo test -p rally-runtime` builds its examples)",
         path.display()
     );
     path
@@ -111,20 +118,35 @@ impl Proc {
         }
     }
 
-    /// `sim-process serve --instance I --report R <TEST_SCHED> <extra>`.
-    pub fn sim(scratch: &Scratch, report: &str, extra: &[&str]) -> Self {
-        let mut args = vec!["serve", "--instance", &scratch.instance, "--report", report];
+    /// `<binary> <subcommand> --instance I <option> <value> <TEST_SCHED> <extra>`: a serve
+    /// loop of the test's instance.
+    pub fn serve(
+        binary_name: &str,
+        subcommand: &str,
+        scratch: &Scratch,
+        (option, value): (&str, &str),
+        extra: &[&str],
+    ) -> Self {
+        let mut args = vec![subcommand, "--instance", &scratch.instance, option, value];
         args.extend(TEST_SCHED);
         args.extend(extra);
-        Self::spawn("sim-process", &args)
+        Self::spawn(binary_name, &args)
+    }
+
+    /// `sim-process serve --instance I --report R <TEST_SCHED> <extra>`.
+    pub fn sim(scratch: &Scratch, report: &str, extra: &[&str]) -> Self {
+        Self::serve("sim-process", "serve", scratch, ("--report", report), extra)
     }
 
     /// `policy-process serve --instance I --policy P <TEST_SCHED> <extra>`.
     pub fn policy(scratch: &Scratch, blob: &str, extra: &[&str]) -> Self {
-        let mut args = vec!["serve", "--instance", &scratch.instance, "--policy", blob];
-        args.extend(TEST_SCHED);
-        args.extend(extra);
-        Self::spawn("policy-process", &args)
+        Self::serve(
+            "policy-process",
+            "serve",
+            scratch,
+            ("--policy", blob),
+            extra,
+        )
     }
 
     pub fn pid(&self) -> i32 {
@@ -230,4 +252,247 @@ pub fn observation_monitor(instance: &InstanceName) -> impl FnMut() -> u64 + use
         }
         highest
     }
+}
+
+/// The checks of a run in which the policy was killed (after answering) and restarted: the
+/// loss was noticed at the 2nd consecutive miss, the simulator kept its clock and counted the
+/// misses, and the restarted policy resumed. Returns the tick at which it resumed.
+pub fn check_killed_policy_resumed(report: &RunReport) -> u64 {
+    // The outage of the kill is the loss whose resumption came 50 or more ticks later
+    // (a loaded machine may add short losses of its own before or after it).
+    let resumed = report
+        .faults
+        .iter()
+        .position(|f| matches!(f, Fault::PolicyResumed { lost_ticks, .. } if *lost_ticks >= 50))
+        .unwrap_or_else(|| panic!("the restarted policy never resumed: {:?}", report.faults));
+    let Fault::PolicyResumed {
+        tick: resumed_tick, ..
+    } = report.faults[resumed]
+    else {
+        unreachable!()
+    };
+    let lost = report.faults[..resumed]
+        .iter()
+        .rposition(|f| matches!(f, Fault::PolicyLost { .. }))
+        .unwrap_or_else(|| panic!("no policy_lost before the resumption: {:?}", report.faults));
+    let Fault::PolicyLost {
+        tick: lost_tick,
+        last_answered_tick: Some(last_answered),
+    } = report.faults[lost]
+    else {
+        panic!("{:?}", report.faults[lost]);
+    };
+    assert_eq!(
+        lost_tick - last_answered,
+        LOST_AFTER_MISSES,
+        "noticed within 2 ticks"
+    );
+    // Whoever lists nodes first removes a dead one (the simulator, the restarted policy or
+    // a process of another test), so the check is that none is left ([`assert_no_dead_node`]).
+    assert!(
+        report.deadline_misses >= 50,
+        "misses while the policy was dead: {}",
+        report.deadline_misses
+    );
+    assert!(
+        report.cycles > lost_tick + 50,
+        "the simulator kept its clock"
+    );
+    resumed_tick
+}
+
+/// No dead iceoryx2 node of `role` on `instance` is left behind.
+pub fn assert_no_dead_node(role: Role, instance: &InstanceName) {
+    let wanted = role.node_name(instance);
+    let mut dead = 0;
+    Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = &state
+            && view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == wanted)
+        {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    assert_eq!(dead, 0, "the killed {wanted} iceoryx2 node was left behind");
+}
+
+/// The JSON report has every documented key and the latency statistics are integers.
+pub fn assert_every_report_key(json: &serde_json::Value) {
+    for key in [
+        "cycles",
+        "throws",
+        "success_rate",
+        "hit_rate",
+        "deadline_misses",
+        "param_swaps",
+        "policy_hash",
+        "faults",
+        "latency_ns",
+    ] {
+        assert!(json.get(key).is_some(), "report lacks {key}: {json}");
+    }
+    for metric in ["end_to_end", "tick_lateness", "inference"] {
+        for stat in ["p50", "p99", "p999", "max"] {
+            assert!(
+                json["latency_ns"][metric][stat].is_u64(),
+                "latency_ns.{metric}.{stat}"
+            );
+        }
+    }
+}
+
+/// A second simulator on the instance of the running simulator `first_pid` was refused:
+/// exit code 2, one line naming the running pid.
+pub fn assert_refused_as_second_simulator(status: ExitStatus, err: &str, first_pid: i32) {
+    assert_eq!(status.code(), Some(2), "{err}");
+    let message = err.trim().lines().last().unwrap();
+    assert!(
+        message.contains("a simulator is already running on instance"),
+        "{err}"
+    );
+    assert!(message.contains(&format!("pid {first_pid}")), "{err}");
+    assert_eq!(message.matches("already running").count(), 1, "{err}");
+}
+
+/// The test plays the simulator of an instance: publishes observations and reads the
+/// policy's commands.
+pub struct PlayedSimulator {
+    // Field order: the ports before the services and the node.
+    publisher: iceoryx2::port::publisher::Publisher<Ipc, ObservationFrame, ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, CommandFrame, ()>,
+    _services: (ipc::ObservationService, ipc::CommandService),
+    _node: Node<Ipc>,
+}
+
+impl PlayedSimulator {
+    /// Opens the simulator's ports and waits until a policy is connected.
+    pub fn connect(instance: &InstanceName) -> Self {
+        let node = ipc::create_node(Role::Simulator, instance).unwrap();
+        let observations = ipc::observation_service(&node, instance).unwrap();
+        let commands = ipc::command_service(&node, instance).unwrap();
+        let publisher = observations.publisher_builder().create().unwrap();
+        let subscriber = commands.subscriber_builder().create().unwrap();
+        assert!(
+            wait_for(GENEROUS, || {
+                commands.dynamic_config().number_of_publishers() > 0
+                    && observations.dynamic_config().number_of_subscribers() > 0
+            }),
+            "no policy connected"
+        );
+        Self {
+            publisher,
+            subscriber,
+            _services: (observations, commands),
+            _node: node,
+        }
+    }
+
+    /// Publishes `frame` without waiting for an answer.
+    pub fn send(&self, frame: ObservationFrame) {
+        self.publisher.send_copy(frame).unwrap();
+    }
+
+    /// Publishes `frame` and returns the command that answers it.
+    pub fn ask(&self, frame: ObservationFrame) -> CommandFrame {
+        self.send(frame);
+        let mut answer = None;
+        assert!(
+            wait_for(GENEROUS, || {
+                while let Some(sample) = self.subscriber.receive().unwrap() {
+                    if sample.payload().answers_sequence == frame.sequence {
+                        answer = Some(*sample.payload());
+                    }
+                }
+                answer.is_some()
+            }),
+            "observation {} was not answered",
+            frame.sequence
+        );
+        answer.unwrap()
+    }
+}
+
+/// After one accepted swap to `hash` (bad blobs rejected before it): the report counts one
+/// swap, ends with `hash` and has one swap time, and no deadline was missed.
+pub fn assert_one_swap_to(report: &RunReport, hash: u64) {
+    assert_eq!(report.param_swaps, 1);
+    assert_eq!(report.policy_hash, Some(format!("{hash:016x}")));
+    assert_eq!(report.deadline_misses, 0);
+    assert_eq!(report.latency_ns.param_swap.count, 1);
+}
+
+/// Starts a simulator of `scratch`'s instance: `(scratch, report, extra options)`.
+pub type StartSimulator<'a> = &'a dyn Fn(&Scratch, &str, &[&str]) -> Proc;
+
+/// A second simulator on an instance is refused (exit 2, one line naming the running pid)
+/// while a simulator on another instance starts.
+pub fn check_one_simulator_per_instance(start: StartSimulator) {
+    let scratch = Scratch::new("twosims");
+    let other = Scratch::new("twosims-other");
+    let report = scratch.path_str("r.json");
+    let waiting = ["--connect-timeout-s", "60"];
+    let first = start(&scratch, &report, &waiting);
+    let instance = scratch.instance_name();
+    assert!(
+        wait_for(GENEROUS, || ipc::is_role_alive(Role::Simulator, &instance)
+            .unwrap()),
+        "the first simulator did not come up"
+    );
+    let mut second = start(&scratch, &report, &waiting);
+    let (status, _, err) = second.finish(GENEROUS);
+    assert_refused_as_second_simulator(status, &err, first.pid());
+
+    let other_report = other.path_str("r.json");
+    let mut third = start(&other, &other_report, &waiting);
+    let other_instance = other.instance_name();
+    assert!(
+        wait_for(GENEROUS, || ipc::is_role_alive(
+            Role::Simulator,
+            &other_instance
+        )
+        .unwrap()),
+        "a simulator on another instance was refused"
+    );
+    assert!(third.is_running());
+}
+
+/// Starts a policy of `scratch`'s instance: `(scratch, extra options)`.
+pub type StartPolicy<'a> = &'a dyn Fn(&Scratch, &[&str]) -> Proc;
+
+/// A policy killed (kill -9) after 100 ticks is noticed at the 2nd miss while the simulator
+/// keeps its clock, its node is cleaned up, and a policy restarted 50 ticks later resumes
+/// ([`check_killed_policy_resumed`]). The simulator runs for `duration` (`--throws 0`).
+/// Returns how many ticks after its start the restarted policy answered (a figure).
+pub fn check_a_killed_policy_is_replaced(
+    scratch: &Scratch,
+    sim: StartSimulator,
+    policy: StartPolicy,
+    duration: &str,
+) -> u64 {
+    let report = scratch.path_str("r.json");
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    let mut first = policy(scratch, &["--wait", "event"]);
+    let mut sim = sim(scratch, &report, &["--throws", "0", "--duration", duration]);
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 100),
+        "the loop did not start"
+    );
+    first.kill9();
+    let killed_at = monitor();
+    assert!(
+        wait_for(GENEROUS, || monitor() >= killed_at + 50),
+        "the simulator's clock stopped"
+    );
+    let restarted_at = monitor();
+    let mut restarted = policy(scratch, &["--wait", "event"]);
+    sim.finish_ok();
+    restarted.finish_ok();
+
+    let resumed_tick = check_killed_policy_resumed(&read_report(&report));
+    assert_no_dead_node(Role::Policy, &scratch.instance_name());
+    resumed_tick.saturating_sub(restarted_at)
 }

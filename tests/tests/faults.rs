@@ -3,99 +3,24 @@
 
 use std::time::Duration;
 
-use iceoryx2::node::{NodeState, NodeView};
-use iceoryx2::prelude::*;
-use rally_runtime::ipc::{self, Ipc, Role};
 use rally_runtime::params::{PublishError, publish_params};
-use rally_runtime::report::Fault;
-use rally_runtime::sim_loop::LOST_AFTER_MISSES;
 use rally_tests::*;
 use shm_schemas::frames::{
-    CommandFrame, MAX_PARAM_BLOB_BYTES, ObservationFrame, SAFE_VELOCITIES, command_flags,
-    observation_flags,
+    MAX_PARAM_BLOB_BYTES, ObservationFrame, SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
 #[test]
 fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() {
     let scratch = Scratch::new("kill-policy");
     let blob = scratch.new_blob("p.safetensors", 1);
-    let report = scratch.path_str("r.json");
-    let mut monitor = observation_monitor(&scratch.instance_name());
-    let mut policy = Proc::policy(&scratch, &blob, &["--wait", "event"]);
-    let mut sim = Proc::sim(&scratch, &report, &["--throws", "0", "--duration", "6s"]);
-    assert!(
-        wait_for(GENEROUS, || monitor() >= 100),
-        "the loop did not start"
+    let restart_ticks = check_a_killed_policy_is_replaced(
+        &scratch,
+        &Proc::sim,
+        &|scratch, extra| Proc::policy(scratch, &blob, extra),
+        "6s",
     );
-    policy.kill9();
-    let killed_at = monitor();
-    assert!(
-        wait_for(GENEROUS, || monitor() >= killed_at + 50),
-        "the simulator's clock stopped"
-    );
-    let restarted_at = monitor();
-    let mut restarted = Proc::policy(&scratch, &blob, &["--wait", "event"]);
-    sim.finish_ok();
-    restarted.finish_ok();
-
-    let report = read_report(&report);
-    // The outage of the kill is the loss whose resumption came 50 or more ticks later
-    // (a loaded machine may add short losses of its own before or after it).
-    let resumed = report
-        .faults
-        .iter()
-        .position(|f| matches!(f, Fault::PolicyResumed { lost_ticks, .. } if *lost_ticks >= 50))
-        .unwrap_or_else(|| panic!("the restarted policy never resumed: {:?}", report.faults));
-    if let Fault::PolicyResumed { tick, .. } = report.faults[resumed] {
-        // A figure, not a bound: process start-up time depends on the machine's load.
-        eprintln!(
-            "restarted policy answered {} ticks (10 ms each) after it was started",
-            tick.saturating_sub(restarted_at)
-        );
-    }
-    let lost = report.faults[..resumed]
-        .iter()
-        .rposition(|f| matches!(f, Fault::PolicyLost { .. }))
-        .unwrap_or_else(|| panic!("no policy_lost before the resumption: {:?}", report.faults));
-    let Fault::PolicyLost {
-        tick: lost_tick,
-        last_answered_tick: Some(last_answered),
-    } = report.faults[lost]
-    else {
-        panic!("{:?}", report.faults[lost]);
-    };
-    assert_eq!(
-        lost_tick - last_answered,
-        LOST_AFTER_MISSES,
-        "noticed within 2 ticks"
-    );
-    // Whoever lists nodes first removes a dead one (the simulator, the restarted policy or
-    // a process of another test), so the check is that none is left, below.
-    assert!(
-        report.deadline_misses >= 50,
-        "{} misses",
-        report.deadline_misses
-    );
-    assert!(
-        report.cycles > lost_tick + 50,
-        "the simulator kept its clock"
-    );
-
-    let wanted = Role::Policy.node_name(&scratch.instance_name());
-    let mut dead = 0;
-    Node::<Ipc>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = &state
-            && view
-                .details()
-                .as_ref()
-                .is_some_and(|d| d.name().as_str() == wanted)
-        {
-            dead += 1;
-        }
-        CallbackProgression::Continue
-    })
-    .unwrap();
-    assert_eq!(dead, 0, "the killed policy's iceoryx2 node was left behind");
+    // A figure, not a bound: process start-up time depends on the machine's load.
+    eprintln!("restarted policy answered {restart_ticks} ticks (10 ms each) after it was started");
 }
 
 #[test]
@@ -209,13 +134,7 @@ fn bad_blobs_are_rejected_with_a_reason_and_a_good_one_swaps_between_ticks() {
     policy.finish_ok();
     let report = read_report(&report);
     // The first, identical blob swapped too (same hash, so not a visible change).
-    assert_eq!(report.param_swaps, 1);
-    assert_eq!(
-        report.policy_hash,
-        Some(format!("{:016x}", verdict.active_hash))
-    );
-    assert_eq!(report.deadline_misses, 0);
-    assert_eq!(report.latency_ns.param_swap.count, 1);
+    assert_one_swap_to(&report, verdict.active_hash);
 }
 
 #[test]
@@ -224,29 +143,8 @@ fn a_nan_observation_is_answered_with_the_safe_command_and_a_flag() {
     let blob = scratch.new_blob("p.safetensors", 5);
     let mut policy = Proc::policy(&scratch, &blob, &[]);
     // The test plays the simulator.
-    let instance = scratch.instance_name();
-    let node = ipc::create_node(Role::Simulator, &instance).unwrap();
-    let observations = ipc::observation_service(&node, &instance).unwrap();
-    let commands = ipc::command_service(&node, &instance).unwrap();
-    let publisher = observations.publisher_builder().create().unwrap();
-    let subscriber = commands.subscriber_builder().create().unwrap();
-    assert!(wait_for(GENEROUS, || {
-        commands.dynamic_config().number_of_publishers() > 0
-            && observations.dynamic_config().number_of_subscribers() > 0
-    }));
-    let ask = |frame: ObservationFrame| -> CommandFrame {
-        publisher.send_copy(frame).unwrap();
-        let mut answer = None;
-        assert!(wait_for(GENEROUS, || {
-            while let Some(sample) = subscriber.receive().unwrap() {
-                if sample.payload().answers_sequence == frame.sequence {
-                    answer = Some(*sample.payload());
-                }
-            }
-            answer.is_some()
-        }));
-        answer.unwrap()
-    };
+    let simulator = PlayedSimulator::connect(&scratch.instance_name());
+    let ask = |frame| simulator.ask(frame);
     let mut frame = ObservationFrame {
         sequence: 1,
         flags: observation_flags::EPISODE_START,
@@ -270,13 +168,11 @@ fn a_nan_observation_is_answered_with_the_safe_command_and_a_flag() {
     );
     assert!(answer.velocities.iter().all(|v| v.is_finite()));
 
-    publisher
-        .send_copy(ObservationFrame {
-            sequence: 3,
-            flags: observation_flags::SHUTDOWN,
-            ..ObservationFrame::ZERO
-        })
-        .unwrap();
+    simulator.send(ObservationFrame {
+        sequence: 3,
+        flags: observation_flags::SHUTDOWN,
+        ..ObservationFrame::ZERO
+    });
     std::thread::sleep(Duration::from_millis(10));
     let (_, err) = policy.finish_ok();
     assert!(err.contains("1 NaN inputs rejected"), "{err}");

@@ -46,27 +46,7 @@ fn rally_play_runs_a_short_realtime_session_and_reports_every_key() {
 
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
-    for key in [
-        "cycles",
-        "throws",
-        "success_rate",
-        "hit_rate",
-        "deadline_misses",
-        "param_swaps",
-        "policy_hash",
-        "faults",
-        "latency_ns",
-    ] {
-        assert!(json.get(key).is_some(), "report lacks {key}");
-    }
-    for metric in ["end_to_end", "tick_lateness", "inference"] {
-        for stat in ["p50", "p99", "p999", "max"] {
-            assert!(
-                json["latency_ns"][metric][stat].is_u64(),
-                "latency_ns.{metric}.{stat}"
-            );
-        }
-    }
+    assert_every_report_key(&json);
     assert!(json["faults"].is_array());
 }
 
@@ -115,37 +95,5 @@ fn the_simulator_may_start_before_the_policy() {
 
 #[test]
 fn a_second_simulator_on_an_instance_is_refused_while_another_instance_coexists() {
-    let scratch = Scratch::new("twosims");
-    let other = Scratch::new("twosims-other");
-    let report = scratch.path_str("r.json");
-    let first = Proc::sim(&scratch, &report, &["--connect-timeout-s", "60"]);
-    let instance = scratch.instance_name();
-    assert!(wait_for(GENEROUS, || ipc::is_role_alive(
-        Role::Simulator,
-        &instance
-    )
-    .unwrap()));
-
-    let mut second = Proc::sim(&scratch, &report, &[]);
-    let (status, _, err) = second.finish(GENEROUS);
-    assert_eq!(status.code(), Some(2), "{err}");
-    let message = err.trim().lines().last().unwrap();
-    assert!(
-        message.contains("a simulator is already running on instance"),
-        "{err}"
-    );
-    assert!(message.contains(&format!("pid {}", first.pid())), "{err}");
-
-    let other_report = other.path_str("r.json");
-    let mut third = Proc::sim(&other, &other_report, &["--connect-timeout-s", "60"]);
-    let other_instance = other.instance_name();
-    assert!(
-        wait_for(GENEROUS, || ipc::is_role_alive(
-            Role::Simulator,
-            &other_instance
-        )
-        .unwrap()),
-        "a simulator on another instance was refused"
-    );
-    assert!(third.is_running());
+    check_one_simulator_per_instance(&Proc::sim);
 }
