@@ -1,6 +1,27 @@
 //! Robot-table and self-collision, for the penalties: the arm's links as
-//! capsules and the paddle as its cylinder, tested with parry only when
-//! their bounding spheres are close.
+//! capsules and the paddle as its cylinder.
+//!
+//! Every query the flags and the paddle-table distance need is answered in
+//! closed form where one exists, so the cost of a step does not depend on
+//! where the arm is:
+//!
+//! - capsule-capsule: segment-segment closest points (intersecting iff the
+//!   segment distance is at most the radius sum);
+//! - capsule-table: exact segment-box distance (the squared distance is a
+//!   piecewise quadratic in the segment parameter, with breakpoints where a
+//!   coordinate crosses a face plane, minimised piece by piece);
+//! - paddle-table: the cylinder's lowest point (centre z minus radius times
+//!   the horizontal part of the face normal minus half the thickness times
+//!   its vertical part) gives the exact distance whenever it lies over the
+//!   table top; the cylinder's bounding box gives a lower bound that
+//!   saturates the distance at the cap or proves contact-free;
+//! - paddle-capsule: the face-plane slab and the distance to the paddle's
+//!   axis segment separate or prove contact in almost every case.
+//!
+//! Only the remaining, rare configurations (the paddle beside a table edge
+//! within the cap, a capsule grazing the paddle rim) ask parry, as the
+//! whole check did before; [`CollisionModel::check_reference`] keeps that
+//! parry-only version, and the tests compare the two on random poses.
 
 use glam::DVec3;
 use rapier3d_f64::parry::math::{Pose, Rot3};
@@ -8,7 +29,9 @@ use rapier3d_f64::parry::query;
 use rapier3d_f64::parry::shape::{Capsule, Cuboid, Shape};
 use serde::{Deserialize, Serialize};
 
-use crate::kinematics::{ArmPose, PADDLE_OFFSET, PADDLE_RADIUS, paddle_bounding_radius};
+use crate::kinematics::{
+    ArmPose, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, paddle_bounding_radius,
+};
 use crate::paddle::Paddle;
 use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box};
 
@@ -96,7 +119,109 @@ fn bounding_spheres(
 }
 
 impl CollisionModel {
+    /// Collision flags and paddle-table distance of one pose, closed form
+    /// first (see the module documentation), parry only for the rare rest.
     pub fn check(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
+        let segments = link_segments(pose);
+        let spheres = bounding_spheres(&segments, pose);
+        let mut flags = CollisionFlags::default();
+        // The base column cannot reach the table (the y axis stops behind it).
+        for part in 1..LINK_COUNT {
+            let (centre, radius) = spheres[part];
+            if distance_to_table_box(centre) > radius {
+                continue;
+            }
+            let (a, b) = segments[part];
+            if segment_table_distance(a, b) <= LINK_RADII[part] {
+                flags.table = true;
+                break;
+            }
+        }
+        let paddle_table_distance = self.paddle_table_distance(pose, paddle, spheres[PADDLE]);
+        if paddle_table_distance <= 0.0 {
+            flags.table = true;
+        }
+        let disc = PaddleDisc::new(pose);
+        for (first, second) in SELF_COLLISION_PAIRS {
+            let (c1, r1) = spheres[first];
+            let (c2, r2) = spheres[second];
+            if (c1 - c2).length_squared() > (r1 + r2) * (r1 + r2) {
+                continue;
+            }
+            let (a, b) = segments[first];
+            let radius = LINK_RADII[first];
+            let hit = if second == PADDLE {
+                match disc.capsule_test(a, b, radius) {
+                    Some(hit) => hit,
+                    None => intersects(
+                        &Pose::IDENTITY,
+                        &Capsule::new(a, b, radius),
+                        &disc.pose(),
+                        paddle.shape(),
+                    ),
+                }
+            } else {
+                let (c, d) = segments[second];
+                segment_segment_distance(a, b, c, d) <= radius + LINK_RADII[second]
+            };
+            if hit {
+                flags.self_collision = true;
+                break;
+            }
+        }
+        CollisionReport {
+            flags,
+            paddle_table_distance,
+        }
+    }
+
+    /// Paddle-table distance, saturated at the cap.
+    fn paddle_table_distance(
+        &self,
+        pose: &ArmPose,
+        paddle: &Paddle,
+        (centre, radius): (DVec3, f64),
+    ) -> f64 {
+        if distance_to_table_box(centre) - radius >= PADDLE_TABLE_DISTANCE_CAP {
+            return PADDLE_TABLE_DISTANCE_CAP;
+        }
+        let disc = PaddleDisc::new(pose);
+        let (low, high) = disc.aabb();
+        // Distance between the paddle's bounding box and the table box: a
+        // lower bound of the true distance.
+        let gap = |low: f64, high: f64, box_low: f64, box_high: f64| {
+            (box_low - high).max(low - box_high).max(0.0)
+        };
+        let gx = gap(low.x, high.x, -TABLE_HALF_WIDTH, TABLE_HALF_WIDTH);
+        let gy = gap(low.y, high.y, -TABLE_HALF_LENGTH, TABLE_HALF_LENGTH);
+        let gz = gap(low.z, high.z, -TABLE_THICKNESS, 0.0);
+        let bound_squared = gx * gx + gy * gy + gz * gz;
+        if bound_squared >= PADDLE_TABLE_DISTANCE_CAP * PADDLE_TABLE_DISTANCE_CAP {
+            return PADDLE_TABLE_DISTANCE_CAP;
+        }
+        // Lowest point over the table top and not below it: every table
+        // point is at z <= 0, so the lowest point's height is the distance.
+        let lowest = disc.lowest_point();
+        if lowest.z >= 0.0
+            && lowest.x.abs() <= TABLE_HALF_WIDTH
+            && lowest.y.abs() <= TABLE_HALF_LENGTH
+        {
+            return lowest.z.min(PADDLE_TABLE_DISTANCE_CAP);
+        }
+        // Lowest point inside the table box: touching.
+        if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
+            return 0.0;
+        }
+        query::distance(&disc.pose(), paddle.shape(), &self.table_pose, &self.table)
+            .map(|d| d.distance)
+            .unwrap_or(0.0)
+            .min(PADDLE_TABLE_DISTANCE_CAP)
+    }
+
+    /// The parry-only version of [`CollisionModel::check`] (GJK on every
+    /// pair whose bounding spheres overlap): same meaning, kept as the
+    /// reference the closed forms are tested against.
+    pub fn check_reference(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
         let segments = link_segments(pose);
         let spheres = bounding_spheres(&segments, pose);
         let capsule = |part: usize| {
@@ -169,4 +294,207 @@ fn intersects(pose1: &Pose, shape1: &dyn Shape, pose2: &Pose, shape2: &dyn Shape
     query::intersection_test(pose1, shape1, pose2, shape2)
         .map(|result| result.intersecting)
         .unwrap_or(false)
+}
+
+/// The paddle cylinder in world coordinates: centre, unit face normal
+/// (parry's cylinder axis, flange y), radius and half thickness.
+#[derive(Clone, Copy, Debug)]
+struct PaddleDisc {
+    centre: DVec3,
+    normal: DVec3,
+    rotation: glam::DMat3,
+}
+
+const PADDLE_HALF_THICKNESS: f64 = 0.5 * PADDLE_THICKNESS;
+
+impl PaddleDisc {
+    fn new(pose: &ArmPose) -> PaddleDisc {
+        PaddleDisc {
+            centre: pose.paddle_centre,
+            normal: pose.flange_rotation.y_axis,
+            rotation: pose.flange_rotation,
+        }
+    }
+
+    fn pose(&self) -> Pose {
+        Pose::from_parts(self.centre, Rot3::from_mat3(&self.rotation))
+    }
+
+    /// Half extents of the axis-aligned bounding box along each world axis:
+    /// radius times the in-plane part plus half thickness times the normal
+    /// part.
+    fn half_extents(&self) -> DVec3 {
+        let n = self.normal;
+        let in_plane = |c: f64| (1.0 - c * c).max(0.0).sqrt();
+        DVec3::new(
+            PADDLE_RADIUS * in_plane(n.x) + PADDLE_HALF_THICKNESS * n.x.abs(),
+            PADDLE_RADIUS * in_plane(n.y) + PADDLE_HALF_THICKNESS * n.y.abs(),
+            PADDLE_RADIUS * in_plane(n.z) + PADDLE_HALF_THICKNESS * n.z.abs(),
+        )
+    }
+
+    fn aabb(&self) -> (DVec3, DVec3) {
+        let e = self.half_extents();
+        (self.centre - e, self.centre + e)
+    }
+
+    /// A lowest point of the cylinder (its support point along -z).
+    fn lowest_point(&self) -> DVec3 {
+        let n = self.normal;
+        // Downward direction within the face plane.
+        let down = DVec3::new(0.0, 0.0, -1.0) + n.z * n;
+        let length = down.length();
+        let rim = if length > 1e-12 {
+            down * (PADDLE_RADIUS / length)
+        } else {
+            DVec3::ZERO
+        };
+        let face = if n.z > 0.0 { -n } else { n };
+        self.centre + rim + PADDLE_HALF_THICKNESS * face
+    }
+
+    /// Whether a capsule (segment a-b, radius r) intersects the paddle, if
+    /// that is decided without parry: `None` leaves it to the exact query.
+    fn capsule_test(&self, a: DVec3, b: DVec3, radius: f64) -> Option<bool> {
+        let slab = PADDLE_HALF_THICKNESS + radius;
+        let (ha, hb) = (
+            (a - self.centre).dot(self.normal),
+            (b - self.centre).dot(self.normal),
+        );
+        if (ha > slab && hb > slab) || (ha < -slab && hb < -slab) {
+            return Some(false);
+        }
+        let axis_a = self.centre - PADDLE_HALF_THICKNESS * self.normal;
+        let axis_b = self.centre + PADDLE_HALF_THICKNESS * self.normal;
+        let axis_distance = segment_segment_distance(a, b, axis_a, axis_b);
+        // The cylinder lies within its radius of its axis and contains it.
+        if axis_distance > PADDLE_RADIUS + radius + 1e-9 {
+            return Some(false);
+        }
+        if axis_distance <= radius {
+            return Some(true);
+        }
+        None
+    }
+}
+
+/// Distance between segments p1-q1 and p2-q2 (closest points, Ericson,
+/// Real-Time Collision Detection, 5.1.9), robust for parallel and
+/// degenerate segments.
+pub fn segment_segment_distance(p1: DVec3, q1: DVec3, p2: DVec3, q2: DVec3) -> f64 {
+    let d1 = q1 - p1;
+    let d2 = q2 - p2;
+    let r = p1 - p2;
+    let a = d1.length_squared();
+    let e = d2.length_squared();
+    let f = d2.dot(r);
+    const EPS: f64 = 1e-18;
+    let (s, t);
+    if a <= EPS && e <= EPS {
+        return r.length();
+    }
+    if a <= EPS {
+        s = 0.0;
+        t = (f / e).clamp(0.0, 1.0);
+    } else {
+        let c = d1.dot(r);
+        if e <= EPS {
+            t = 0.0;
+            s = (-c / a).clamp(0.0, 1.0);
+        } else {
+            let b = d1.dot(d2);
+            let denom = a * e - b * b;
+            let mut s0 = if denom > EPS * a * e {
+                ((b * f - c * e) / denom).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let mut t0 = (b * s0 + f) / e;
+            if t0 < 0.0 {
+                t0 = 0.0;
+                s0 = (-c / a).clamp(0.0, 1.0);
+            } else if t0 > 1.0 {
+                t0 = 1.0;
+                s0 = ((b - c) / a).clamp(0.0, 1.0);
+            }
+            s = s0;
+            t = t0;
+        }
+    }
+    ((p1 + d1 * s) - (p2 + d2 * t)).length()
+}
+
+/// Exact distance from segment a-b to the table-top box (zero if they
+/// meet). Along the segment, p(t) = a + t (b - a), the squared distance to
+/// the box is a quadratic in t between the parameters where a coordinate
+/// crosses a face plane; each piece is minimised in closed form.
+pub fn segment_table_distance(a: DVec3, b: DVec3) -> f64 {
+    let centre = DVec3::new(0.0, 0.0, -0.5 * TABLE_THICKNESS);
+    let half = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.5 * TABLE_THICKNESS);
+    segment_box_distance(a - centre, b - centre, half)
+}
+
+/// Exact distance from segment a-b to the box |x_i| <= half_i.
+pub fn segment_box_distance(a: DVec3, b: DVec3, half: DVec3) -> f64 {
+    let d = b - a;
+    let mut breaks = [0.0f64; 8];
+    let mut count = 0;
+    breaks[count] = 0.0;
+    count += 1;
+    for axis in 0..3 {
+        if d[axis] != 0.0 {
+            for bound in [-half[axis], half[axis]] {
+                let t = (bound - a[axis]) / d[axis];
+                if t > 0.0 && t < 1.0 {
+                    breaks[count] = t;
+                    count += 1;
+                }
+            }
+        }
+    }
+    breaks[count] = 1.0;
+    count += 1;
+    let breaks = &mut breaks[..count];
+    breaks.sort_unstable_by(|x, y| x.total_cmp(y));
+    let point_distance_squared = |t: f64| {
+        let p = a + d * t;
+        let q = p.abs() - half;
+        q.max(DVec3::ZERO).length_squared()
+    };
+    let mut best = point_distance_squared(0.0).min(point_distance_squared(1.0));
+    for window in breaks.windows(2) {
+        let (t0, t1) = (window[0], window[1]);
+        if t1 <= t0 {
+            continue;
+        }
+        let middle = a + d * (0.5 * (t0 + t1));
+        // The pattern of clamped axes is fixed on (t0, t1).
+        let (mut qa, mut qb, mut clamped) = (0.0, 0.0, false);
+        for axis in 0..3 {
+            let offset = if middle[axis] > half[axis] {
+                a[axis] - half[axis]
+            } else if middle[axis] < -half[axis] {
+                a[axis] + half[axis]
+            } else {
+                continue;
+            };
+            qa += d[axis] * d[axis];
+            qb += offset * d[axis];
+            clamped = true;
+        }
+        if !clamped {
+            // The segment runs inside the box here.
+            return 0.0;
+        }
+        let t = if qa > 0.0 {
+            (-qb / qa).clamp(t0, t1)
+        } else {
+            t0
+        };
+        best = best.min(point_distance_squared(t));
+        if best == 0.0 {
+            break;
+        }
+    }
+    best.sqrt()
 }

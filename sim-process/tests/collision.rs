@@ -1,0 +1,179 @@
+//! The closed-form collision checks against parry's answers: segment
+//! distances, segment-table distances, and the whole per-step check
+//! (flags and paddle-table distance) against the parry-only reference on
+//! many random arm poses, most of them near the table or folded.
+
+use glam::DVec3;
+use rally_sim::collision::{
+    CollisionModel, PADDLE_TABLE_DISTANCE_CAP, segment_segment_distance, segment_table_distance,
+};
+use rally_sim::kinematics::{ArmPose, CENTRAL_POSE, PADDLE_RADIUS, PADDLE_THICKNESS};
+use rally_sim::paddle::Paddle;
+use rally_sim::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d_f64::parry::math::Pose;
+use rapier3d_f64::parry::query;
+use rapier3d_f64::parry::shape::{Cuboid, Segment};
+use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
+
+const TOLERANCE: f64 = 1e-9;
+
+fn random_point(rng: &mut ChaCha8Rng, low: DVec3, high: DVec3) -> DVec3 {
+    DVec3::new(
+        rng.random_range(low.x..high.x),
+        rng.random_range(low.y..high.y),
+        rng.random_range(low.z..high.z),
+    )
+}
+
+fn parry_distance(
+    a: &dyn rapier3d_f64::parry::shape::Shape,
+    pa: &Pose,
+    b: &dyn rapier3d_f64::parry::shape::Shape,
+    pb: &Pose,
+) -> f64 {
+    query::distance(pa, a, pb, b).unwrap().distance
+}
+
+#[test]
+fn segment_segment_distance_matches_parry() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (low, high) = (DVec3::splat(-0.5), DVec3::splat(0.5));
+    for case in 0..20_000 {
+        let p1 = random_point(&mut rng, low, high);
+        let q1 = random_point(&mut rng, low, high);
+        let p2 = random_point(&mut rng, low, high);
+        let mut q2 = random_point(&mut rng, low, high);
+        // Some parallel, some degenerate (point) segments.
+        match case % 10 {
+            0 => q2 = p2 + (q1 - p1) * rng.random_range(-1.5..1.5),
+            1 => q2 = p2,
+            _ => {}
+        }
+        let ours = segment_segment_distance(p1, q1, p2, q2);
+        let theirs = parry_distance(
+            &Segment::new(p1, q1),
+            &Pose::IDENTITY,
+            &Segment::new(p2, q2),
+            &Pose::IDENTITY,
+        );
+        assert!(
+            (ours - theirs).abs() <= TOLERANCE,
+            "case {case}: {ours} vs parry {theirs}"
+        );
+    }
+}
+
+#[test]
+fn segment_table_distance_matches_parry() {
+    let table = Cuboid::new(DVec3::new(
+        TABLE_HALF_WIDTH,
+        TABLE_HALF_LENGTH,
+        0.5 * TABLE_THICKNESS,
+    ));
+    let table_pose = Pose::from_translation(DVec3::new(0.0, 0.0, -0.5 * TABLE_THICKNESS));
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    // Around the robot's end of the table and its corners, where the arm is.
+    let low = DVec3::new(-1.2, -2.0, -0.4);
+    let high = DVec3::new(1.2, -0.8, 0.6);
+    let mut touching = 0;
+    for case in 0..20_000 {
+        let a = random_point(&mut rng, low, high);
+        let b = if case % 2 == 0 {
+            a + random_point(&mut rng, DVec3::splat(-0.35), DVec3::splat(0.35))
+        } else {
+            random_point(&mut rng, low, high)
+        };
+        let ours = segment_table_distance(a, b);
+        let theirs = parry_distance(&Segment::new(a, b), &Pose::IDENTITY, &table, &table_pose);
+        assert!(
+            (ours - theirs).abs() <= TOLERANCE,
+            "case {case}: {a} {b}: {ours} vs parry {theirs}"
+        );
+        touching += (ours == 0.0) as usize;
+    }
+    assert!(touching > 1000, "{touching}");
+}
+
+/// Poses spread over the whole joint range, and poses near the table and
+/// folded (around the central pose, the arm leaning over the table end).
+fn random_pose(rng: &mut ChaCha8Rng, case: usize) -> [f64; JOINT_COUNT] {
+    let mut joints: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..POSITION_UPPER[j]));
+    if case % 2 == 0 {
+        let mut near = CENTRAL_POSE;
+        near[1] = rng.random_range(-1.75..-1.55);
+        near[3] = rng.random_range(0.6..1.9);
+        near[4] = rng.random_range(-0.3..1.2);
+        for j in [0, 2, 5, 6, 7] {
+            near[j] += rng.random_range(-1.2..1.2);
+        }
+        joints = std::array::from_fn(|j| near[j].clamp(POSITION_LOWER[j], POSITION_UPPER[j]));
+    }
+    joints
+}
+
+/// Lowest height of the paddle cylinder by sampling both rims densely.
+fn sampled_lowest_height(pose: &ArmPose) -> f64 {
+    let rotation = pose.flange_rotation;
+    let (u, normal, v) = (rotation.x_axis, rotation.y_axis, rotation.z_axis);
+    let half = 0.5 * PADDLE_THICKNESS;
+    let faces =
+        (pose.paddle_centre.z + half * normal.z).min(pose.paddle_centre.z - half * normal.z);
+    (0..100_000)
+        .map(|k| {
+            let angle = std::f64::consts::TAU * k as f64 / 100_000.0;
+            faces + PADDLE_RADIUS * (angle.cos() * u.z + angle.sin() * v.z)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[test]
+fn the_closed_form_check_gives_parrys_flags_and_paddle_table_distance() {
+    let model = CollisionModel::default();
+    let paddle = Paddle::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (mut table, mut self_collision, mut within_cap) = (0, 0, 0);
+    let (mut largest_below, mut refined) = (0.0f64, 0);
+    for case in 0..100_000 {
+        let joints = random_pose(&mut rng, case);
+        let pose = ArmPose::new(&joints);
+        let ours = model.check(&pose, &paddle);
+        let reference = model.check_reference(&pose, &paddle);
+        assert_eq!(ours.flags, reference.flags, "case {case}: {joints:?}");
+        let difference = ours.paddle_table_distance - reference.paddle_table_distance;
+        // parry's GJK on the curved cylinder stops within a few nm above
+        // the true distance; the closed form is never above parry's answer.
+        assert!(
+            difference <= 1e-12 && difference >= -1e-8,
+            "case {case}: {joints:?}: {} vs parry {}",
+            ours.paddle_table_distance,
+            reference.paddle_table_distance
+        );
+        if difference < -TOLERANCE {
+            // Where the two differ by more than 1e-9 the closed form used
+            // the paddle's lowest point: it is the cylinder's minimum height
+            // (dense rim sampling, whose error is below 2e-10 m).
+            let sampled = sampled_lowest_height(&pose);
+            assert!(
+                (ours.paddle_table_distance - sampled).abs() <= TOLERANCE,
+                "case {case}: {} vs sampled {sampled}",
+                ours.paddle_table_distance
+            );
+            refined += 1;
+        }
+        largest_below = largest_below.max(-difference);
+        table += ours.flags.table as usize;
+        self_collision += ours.flags.self_collision as usize;
+        within_cap += (ours.paddle_table_distance < PADDLE_TABLE_DISTANCE_CAP) as usize;
+    }
+    eprintln!(
+        "largest amount parry is above: {largest_below:e} m ({refined} cases above 1e-9); \
+         table {table}, self {self_collision}, within cap {within_cap} of 100000"
+    );
+    // The sample exercises every outcome often.
+    assert!(table > 5_000, "{table}");
+    assert!(self_collision > 5_000, "{self_collision}");
+    assert!(within_cap > 20_000, "{within_cap}");
+}
