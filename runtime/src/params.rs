@@ -115,3 +115,81 @@ pub fn publish_params(
         std::thread::sleep(Duration::from_micros(200));
     }
 }
+
+/// Why [`publish_file`] did not get a blob accepted.
+#[derive(Debug)]
+pub enum PublishFileError {
+    /// The blob file could not be read.
+    Unreadable {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What reading it said.
+        error: std::io::Error,
+    },
+    /// The blob was delivered and the policy process refused it; its old parameters stay.
+    Rejected(ParamVerdict),
+    /// The blob could not be delivered.
+    Publish(PublishError),
+}
+
+impl PublishFileError {
+    /// Whether the fault is in what the caller gave (the file, the blob) rather than in the
+    /// running system: command lines exit with 2 for those.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            Self::Unreadable { .. }
+                | Self::Rejected(_)
+                | Self::Publish(PublishError::TooLarge { .. })
+        )
+    }
+}
+
+impl fmt::Display for PublishFileError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Unreadable { path, error } => {
+                write!(f, "cannot read {}: {error}", path.display())
+            }
+            Self::Rejected(verdict) => write!(
+                f,
+                "rejected: {} (parameters {:016x} remain active)",
+                verdict.reason(),
+                verdict.active_hash
+            ),
+            Self::Publish(e) => e.fmt(f),
+        }
+    }
+}
+
+impl std::error::Error for PublishFileError {}
+
+/// Reads the blob at `path`, sends it to the policy process of `instance` and returns the
+/// verdict of an accepted blob; a refused blob is [`PublishFileError::Rejected`]. This is
+/// `rally publish` and `trainer publish`.
+pub fn publish_file(
+    instance: &InstanceName,
+    path: &std::path::Path,
+    timeout: Duration,
+) -> Result<ParamVerdict, PublishFileError> {
+    let blob = std::fs::read(path).map_err(|error| PublishFileError::Unreadable {
+        path: path.to_path_buf(),
+        error,
+    })?;
+    let verdict = publish_params(instance, &blob, timeout).map_err(PublishFileError::Publish)?;
+    if verdict.is_accepted() {
+        Ok(verdict)
+    } else {
+        Err(PublishFileError::Rejected(verdict))
+    }
+}
+
+/// The line a command prints for an accepted blob.
+pub fn describe_accepted(verdict: &ParamVerdict) -> String {
+    format!(
+        "accepted: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
+        verdict.active_hash,
+        verdict.swap_ns,
+        crate::latency::micros(verdict.request_to_swap_ns)
+    )
+}

@@ -126,15 +126,34 @@ fn bad_blobs_are_rejected_with_a_reason_and_a_good_one_swaps_between_ticks() {
     assert!(err.starts_with("rally: rejected: "), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
 
-    let verdict = send(&std::fs::read(&next).unwrap()).unwrap();
-    assert!(verdict.is_accepted(), "{verdict:?}");
-    assert_ne!(verdict.active_hash, running_hash);
+    // `trainer publish` is the trainer's way to the running policy: a refused blob is exit 2
+    // with the reason, an accepted one prints the hash now active.
+    let trainer_publish = |path: &str| {
+        Proc::spawn(
+            "trainer",
+            &["publish", "--instance", &scratch.instance, "--params", path],
+        )
+        .finish(GENEROUS)
+    };
+    let (status, _, err) = trainer_publish(&corrupt_path);
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.starts_with("trainer: rejected: "), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+
+    let (status, out, err) = trainer_publish(&next);
+    assert!(status.success(), "{err}");
+    let active_hash = out
+        .strip_prefix("accepted: parameters ")
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|hex| u64::from_str_radix(hex, 16).ok())
+        .unwrap_or_else(|| panic!("no active hash in {out:?}"));
+    assert_ne!(active_hash, running_hash);
 
     sim.finish_ok();
     policy.finish_ok();
     let report = read_report(&report);
     // The first, identical blob swapped too (same hash, so not a visible change).
-    assert_one_swap_to(&report, verdict.active_hash);
+    assert_one_swap_to(&report, active_hash);
 }
 
 #[test]

@@ -77,10 +77,17 @@ enum Command {
         #[arg(long, default_value = "forehand")]
         dist: BallDistribution,
     },
-    /// Send a policy blob to a running policy process (provided by the runtime).
+    /// Send a policy blob to a running policy process and report whether it was accepted.
     Publish {
         #[arg(long)]
         params: PathBuf,
+        /// Instance of the running policy process (`--instance` of `rally` or of
+        /// `policy-process serve`).
+        #[arg(long)]
+        instance: shm_schemas::frames::InstanceName,
+        /// How long to wait for the policy process and its answer.
+        #[arg(long, default_value_t = 10.0)]
+        timeout_s: f64,
     },
 }
 
@@ -325,9 +332,23 @@ fn run(cli: Cli) -> Result<String, Failure> {
             let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
             Ok(serde_json::to_string(&report).expect("report serializes"))
         }
-        Command::Publish { .. } => Err(failed(
-            "trainer publish is provided by the runtime (rally_runtime) and is not built into this trainer yet",
-        )),
+        Command::Publish {
+            params,
+            instance,
+            timeout_s,
+        } => {
+            if !(timeout_s.is_finite() && timeout_s > 0.0) {
+                return Err(bad_input(format!(
+                    "--timeout-s must be > 0, got {timeout_s}"
+                )));
+            }
+            let timeout = std::time::Duration::from_secs_f64(timeout_s);
+            match rally_runtime::params::publish_file(&instance, &params, timeout) {
+                Ok(verdict) => Ok(rally_runtime::params::describe_accepted(&verdict)),
+                Err(e) if e.is_bad_input() => Err(bad_input(e)),
+                Err(e) => Err(failed(e)),
+            }
+        }
     }
 }
 

@@ -41,7 +41,9 @@ fn median(values: &mut [f64]) -> f64 {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let seconds = args.first().map_or("3", String::as_str);
-    let rounds: usize = args.get(1).map_or(5, |r| r.parse().expect("ROUNDS is a count"));
+    let rounds: usize = args
+        .get(1)
+        .map_or(5, |r| r.parse().expect("ROUNDS is a count"));
     let params = args.get(2);
     let trainer = binary("trainer");
     let sim = binary("sim-process");
@@ -56,7 +58,9 @@ fn main() {
             }
             let report = run_json(&trainer, &trainer_args);
             let eps = report["episodes_per_s"].as_f64().expect("episodes_per_s");
-            let steps = report["control_steps_per_s"].as_f64().expect("control_steps_per_s");
+            let steps = report["control_steps_per_s"]
+                .as_f64()
+                .expect("control_steps_per_s");
             if threads == "1" {
                 t1_eps.push(eps);
                 t1_steps.push(steps);
@@ -66,7 +70,11 @@ fn main() {
             }
         }
         let report = run_json(&sim, &["bench", "--seconds", seconds, "--threads", "1"]);
-        sim_steps.push(report["control_steps_per_s"].as_f64().expect("control_steps_per_s"));
+        sim_steps.push(
+            report["control_steps_per_s"]
+                .as_f64()
+                .expect("control_steps_per_s"),
+        );
         sim_eps.push(report["episodes_per_s"].as_f64().expect("episodes_per_s"));
     }
     let (t1e, t1s, t2e, t2s) = (
@@ -81,5 +89,8 @@ fn main() {
     println!("trainer bench, 2 threads: {t2e:>9.0} episodes/s {t2s:>10.0} control steps/s");
     println!("sim-process bench, 1 thr: {se:>9.0} episodes/s {ss:>10.0} control steps/s");
     println!("2-thread / 1-thread (episodes/s): {:.2}", t2e / t1e);
-    println!("trainer 1 thread / sim-process bench (control steps/s): {:.2}", t1s / ss);
+    println!(
+        "trainer 1 thread / sim-process bench (control steps/s): {:.2}",
+        t1s / ss
+    );
 }

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
 use rally_runtime::latency::{Percentiles, format_table, micros};
-use rally_runtime::params::publish_params;
+use rally_runtime::params::{describe_accepted, publish_file};
 use rally_runtime::pingpong;
 use rally_runtime::policy_loop::WaitMode;
 use rally_runtime::realtime::{self, RealtimeRequest};
@@ -510,32 +510,20 @@ fn publish(args: PublishArgs) -> Result<(), Failure> {
     if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
         return Err(bad_input("--timeout-s must be positive"));
     }
-    let blob = std::fs::read(&args.params)
-        .map_err(|e| bad_input(format!("cannot read {}: {e}", args.params.display())))?;
-    let verdict = publish_params(
+    let verdict = publish_file(
         &args.instance,
-        &blob,
+        &args.params,
         Duration::from_secs_f64(args.timeout_s),
     )
-    .map_err(|e| match e {
-        rally_runtime::params::PublishError::TooLarge { .. } => bad_input(e.to_string()),
-        other => failed(other.to_string()),
+    .map_err(|e| {
+        if e.is_bad_input() {
+            bad_input(e.to_string())
+        } else {
+            failed(e.to_string())
+        }
     })?;
-    if verdict.is_accepted() {
-        println!(
-            "accepted: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
-            verdict.active_hash,
-            verdict.swap_ns,
-            micros(verdict.request_to_swap_ns)
-        );
-        Ok(())
-    } else {
-        Err(bad_input(format!(
-            "rejected: {} (parameters {:016x} remain active)",
-            verdict.reason(),
-            verdict.active_hash
-        )))
-    }
+    println!("{}", describe_accepted(&verdict));
+    Ok(())
 }
 
 fn echo(args: EchoArgs) -> Result<(), Failure> {
