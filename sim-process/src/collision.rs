@@ -212,6 +212,9 @@ impl CollisionModel {
         if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
             return 0.0;
         }
+        if let Some(distance) = feature_distance(pose, paddle, low, high) {
+            return distance.min(PADDLE_TABLE_DISTANCE_CAP);
+        }
         query::distance(&disc.pose(), paddle.shape(), &self.table_pose, &self.table)
             .map(|d| d.distance)
             .unwrap_or(0.0)
@@ -497,4 +500,103 @@ pub fn segment_box_distance(a: DVec3, b: DVec3, half: DVec3) -> f64 {
         }
     }
     best.sqrt()
+}
+
+/// Exact paddle-table distance when the paddle's bounding box is, along
+/// every world axis, either within the table box's range or wholly beyond
+/// one of its faces (`None` when it straddles a face plane). Then for every
+/// paddle point the closest table point clamps the same axes to the same
+/// bounds, so the distance is that from the paddle to a plane (one axis
+/// beyond: the bounding-box gap, exact), a line (two: a 1D convex
+/// minimisation along the table edge with the closed-form point projection
+/// onto the cylinder, its derivative from the projection's normal), or a
+/// point (three: the table corner's projection).
+fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) -> Option<f64> {
+    let box_low = DVec3::new(-TABLE_HALF_WIDTH, -TABLE_HALF_LENGTH, -TABLE_THICKNESS);
+    let box_high = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.0);
+    let mut base = DVec3::ZERO;
+    let mut outside = [false; 3];
+    let mut gaps = DVec3::ZERO;
+    for axis in 0..3 {
+        if low[axis] >= box_low[axis] && high[axis] <= box_high[axis] {
+            continue;
+        } else if low[axis] > box_high[axis] {
+            base[axis] = box_high[axis];
+            gaps[axis] = low[axis] - box_high[axis];
+        } else if high[axis] < box_low[axis] {
+            base[axis] = box_low[axis];
+            gaps[axis] = box_low[axis] - high[axis];
+        } else {
+            return None;
+        }
+        outside[axis] = true;
+    }
+    let count = outside.iter().filter(|&&o| o).count();
+    match count {
+        // Wholly inside the table box.
+        0 => Some(0.0),
+        // A face: the support distance along its normal.
+        1 => Some(gaps.x + gaps.y + gaps.z),
+        2 => {
+            let free = outside.iter().position(|&o| !o).unwrap_or(0);
+            let at = |x: f64| {
+                let mut point = base;
+                point[free] = x;
+                let (distance, _, normal) = paddle.closest(pose, point);
+                (distance, normal[free])
+            };
+            Some(minimise_along_edge(at, low[free], high[free]))
+        }
+        _ => Some(paddle.closest(pose, base).0.max(0.0)),
+    }
+}
+
+/// Minimum of a convex, differentiable distance f on [a, b], given f and
+/// f' at any point (safeguarded regula falsi, Illinois variant, on f').
+fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
+    let (fa, mut da) = at(a);
+    let (fb, mut db) = at(b);
+    if fa <= 0.0 || fb <= 0.0 {
+        return 0.0;
+    }
+    if da >= 0.0 {
+        return fa;
+    }
+    if db <= 0.0 {
+        return fb;
+    }
+    let (mut a, mut b) = (a, b);
+    let mut best = fa.min(fb);
+    let mut side = 0i8;
+    for _ in 0..100 {
+        let x = (a * db - b * da) / (db - da);
+        let x = if x > a && x < b { x } else { 0.5 * (a + b) };
+        let (fx, dx) = at(x);
+        if fx <= 0.0 {
+            return 0.0;
+        }
+        best = best.min(fx);
+        if dx < 0.0 {
+            a = x;
+            da = dx;
+            if side == -1 {
+                db *= 0.5;
+            }
+            side = -1;
+        } else if dx > 0.0 {
+            b = x;
+            db = dx;
+            if side == 1 {
+                da *= 0.5;
+            }
+            side = 1;
+        } else {
+            return fx;
+        }
+        // Convexity: f >= f(x) - |f'| (b - a) on the bracket.
+        if (b - a) * dx.abs().max(1e-300) <= 1e-13 || b - a <= 1e-13 {
+            break;
+        }
+    }
+    best
 }

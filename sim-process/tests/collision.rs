@@ -9,7 +9,9 @@ use rally_sim::collision::{
 };
 use rally_sim::kinematics::{ArmPose, CENTRAL_POSE, PADDLE_RADIUS, PADDLE_THICKNESS};
 use rally_sim::paddle::Paddle;
-use rally_sim::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS};
+use rally_sim::table::{
+    TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box,
+};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d_f64::parry::math::Pose;
@@ -18,6 +20,9 @@ use rapier3d_f64::parry::shape::{Cuboid, Segment};
 use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
 
 const TOLERANCE: f64 = 1e-9;
+/// How far above the exact paddle-table distance parry's GJK on the
+/// cylinder may stop without the test asking for an independent check.
+const PARRY_TOLERANCE: f64 = 1e-8;
 
 fn random_point(rng: &mut ChaCha8Rng, low: DVec3, high: DVec3) -> DVec3 {
     DVec3::new(
@@ -114,19 +119,23 @@ fn random_pose(rng: &mut ChaCha8Rng, case: usize) -> [f64; JOINT_COUNT] {
     joints
 }
 
-/// Lowest height of the paddle cylinder by sampling both rims densely.
-fn sampled_lowest_height(pose: &ArmPose) -> f64 {
+/// Distance from the paddle's two rims to the table box, by dense
+/// sampling (200,000 points per rim; sampling error below 1e-10 m).
+fn sampled_rim_distance(pose: &ArmPose) -> f64 {
     let rotation = pose.flange_rotation;
     let (u, normal, v) = (rotation.x_axis, rotation.y_axis, rotation.z_axis);
     let half = 0.5 * PADDLE_THICKNESS;
-    let faces =
-        (pose.paddle_centre.z + half * normal.z).min(pose.paddle_centre.z - half * normal.z);
-    (0..100_000)
-        .map(|k| {
-            let angle = std::f64::consts::TAU * k as f64 / 100_000.0;
-            faces + PADDLE_RADIUS * (angle.cos() * u.z + angle.sin() * v.z)
-        })
-        .fold(f64::INFINITY, f64::min)
+    let mut best = f64::INFINITY;
+    for side in [-half, half] {
+        for k in 0..200_000 {
+            let angle = std::f64::consts::TAU * k as f64 / 200_000.0;
+            let point = pose.paddle_centre
+                + side * normal
+                + PADDLE_RADIUS * (angle.cos() * u + angle.sin() * v);
+            best = best.min(distance_to_table_box(point));
+        }
+    }
+    best
 }
 
 #[test]
@@ -143,23 +152,24 @@ fn the_closed_form_check_gives_parrys_flags_and_paddle_table_distance() {
         let reference = model.check_reference(&pose, &paddle);
         assert_eq!(ours.flags, reference.flags, "case {case}: {joints:?}");
         let difference = ours.paddle_table_distance - reference.paddle_table_distance;
-        // parry's GJK on the curved cylinder stops within a few nm above
-        // the true distance; the closed form is never above parry's answer.
+        // The closed form is never above parry's answer (a distance between
+        // two witness points) ...
         assert!(
-            difference <= 1e-12 && difference >= -1e-8,
+            difference <= 1e-12,
             "case {case}: {joints:?}: {} vs parry {}",
             ours.paddle_table_distance,
             reference.paddle_table_distance
         );
-        if difference < -TOLERANCE {
-            // Where the two differ by more than 1e-9 the closed form used
-            // the paddle's lowest point: it is the cylinder's minimum height
-            // (dense rim sampling, whose error is below 2e-10 m).
-            let sampled = sampled_lowest_height(&pose);
+        if difference < -PARRY_TOLERANCE {
+            // ... and where it is more than 1e-8 below (up to ~5e-6 seen),
+            // parry's GJK stopped early on the curved cylinder: dense
+            // sampling of the rims reaches the closed form's value.
+            let sampled = sampled_rim_distance(&pose);
             assert!(
                 (ours.paddle_table_distance - sampled).abs() <= TOLERANCE,
-                "case {case}: {} vs sampled {sampled}",
-                ours.paddle_table_distance
+                "case {case}: {joints:?}: {} vs sampled {sampled} (parry {})",
+                ours.paddle_table_distance,
+                reference.paddle_table_distance
             );
             refined += 1;
         }
@@ -169,7 +179,7 @@ fn the_closed_form_check_gives_parrys_flags_and_paddle_table_distance() {
         within_cap += (ours.paddle_table_distance < PADDLE_TABLE_DISTANCE_CAP) as usize;
     }
     eprintln!(
-        "largest amount parry is above: {largest_below:e} m ({refined} cases above 1e-9); \
+        "largest amount parry is above: {largest_below:e} m ({refined} cases above 1e-8, all matched by rim sampling); \
          table {table}, self {self_collision}, within cap {within_cap} of 100000"
     );
     // The sample exercises every outcome often.
