@@ -341,6 +341,21 @@ impl PaddleDisc {
         (self.centre - e, self.centre + e)
     }
 
+    /// The cylinder's support point along a unit direction, `None` where it
+    /// is not unique (the direction along or across the face normal).
+    fn support(&self, direction: DVec3) -> Option<DVec3> {
+        let along = direction.dot(self.normal);
+        if along.abs() < 1e-9 || along.abs() > 1.0 - 1e-9 {
+            return None;
+        }
+        let in_plane = direction - along * self.normal;
+        Some(
+            self.centre
+                + in_plane * (PADDLE_RADIUS / in_plane.length())
+                + PADDLE_HALF_THICKNESS * along.signum() * self.normal,
+        )
+    }
+
     /// A lowest point of the cylinder (its support point along -z).
     fn lowest_point(&self) -> DVec3 {
         let n = self.normal;
@@ -516,20 +531,73 @@ fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) ->
     let box_high = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.0);
     let mut base = DVec3::ZERO;
     let mut outside = [false; 3];
+    let mut straddles = [false; 3];
     let mut gaps = DVec3::ZERO;
+    let mut beyond = None;
     for axis in 0..3 {
         if low[axis] >= box_low[axis] && high[axis] <= box_high[axis] {
             continue;
         } else if low[axis] > box_high[axis] {
             base[axis] = box_high[axis];
             gaps[axis] = low[axis] - box_high[axis];
+            beyond = Some((axis, 1.0));
         } else if high[axis] < box_low[axis] {
             base[axis] = box_low[axis];
             gaps[axis] = box_low[axis] - high[axis];
+            beyond = Some((axis, -1.0));
         } else {
-            return None;
+            straddles[axis] = true;
+            continue;
         }
         outside[axis] = true;
+    }
+    let straddle_count = straddles.iter().filter(|&&s| s).count();
+    if straddle_count > 0 {
+        // Only one face beyond: its support point decides. If it lies in
+        // the face's range on the straddled axes, the plane gap is attained;
+        // if it is beyond one edge of the face while the third axis is free
+        // (inside), the problem is two-dimensional and the nearest feature
+        // is that edge (the distance along the face is convex with its
+        // unconstrained minimum at the support point).
+        let (axis, sign) = beyond?;
+        if outside.iter().filter(|&&o| o).count() != 1 {
+            return None;
+        }
+        let mut direction = DVec3::ZERO;
+        direction[axis] = -sign;
+        let support = PaddleDisc::new(pose).support(direction)?;
+        let mut edge = None;
+        for other in 0..3 {
+            if other == axis {
+                continue;
+            }
+            let bound = if support[other] > box_high[other] {
+                box_high[other]
+            } else if support[other] < box_low[other] {
+                box_low[other]
+            } else {
+                continue;
+            };
+            if edge.is_some() || !straddles[other] {
+                return None;
+            }
+            edge = Some((other, bound));
+        }
+        let Some((other, bound)) = edge else {
+            return Some(gaps[axis]);
+        };
+        let free = 3 - axis - other;
+        if straddles[free] {
+            return None;
+        }
+        base[other] = bound;
+        let at = |x: f64| {
+            let mut point = base;
+            point[free] = x;
+            let (distance, _, normal) = paddle.closest(pose, point);
+            (distance, normal[free])
+        };
+        return Some(minimise_along_edge(at, low[free], high[free]));
     }
     let count = outside.iter().filter(|&&o| o).count();
     match count {
