@@ -154,14 +154,24 @@ impl Recent {
         self.window.push_back(m.clone());
         let n = self.window.len() as f64;
         let mean = |f: fn(&UpdateMetrics) -> f64| self.window.iter().map(f).sum::<f64>() / n;
-        let updates_per_s = m.episodes_per_s / (m.episodes as f64 / m.update as f64).max(1.0);
+        // Rates over the window's wall time, so checks, checkpoints and a stage's own
+        // episodes-per-update all count (a single update's rollout rate would not).
+        let first = &self.window[0];
+        let span_s = m.wall_s - first.wall_s;
+        let (updates_per_s, episodes_per_s) = if self.window.len() > 1 && span_s > 0.0 {
+            (
+                (m.update - first.update) as f64 / span_s,
+                (m.episodes - first.episodes) as f64 / span_s,
+            )
+        } else {
+            (0.0, m.episodes_per_s)
+        };
         let check = m
             .check_success
             .map(|s| format!(", check success {:.1}%", 100.0 * s))
             .unwrap_or_default();
         format!(
-            "{updates_per_s:.2} upd/s, {:.0} ep/s, success {:.1}%, hit {:.1}%, return {:.3}{check}",
-            m.episodes_per_s,
+            "{updates_per_s:.2} upd/s, {episodes_per_s:.0} ep/s, success {:.1}%, hit {:.1}%, return {:.3}{check}",
             100.0 * mean(|m| m.success),
             100.0 * mean(|m| m.hit),
             mean(|m| m.mean_return),
