@@ -13,8 +13,8 @@
 
 use std::time::Instant;
 
+use rally_sim::World;
 use rally_sim::collision::PADDLE_TABLE_DISTANCE_CAP;
-use rally_sim::{SimConfig, World};
 use shm_schemas::robot::{CONTROL_DT, JOINT_COUNT, VELOCITY_LIMITS};
 
 const DEFAULT_STEPS: usize = 1_000_000;
@@ -43,23 +43,8 @@ fn command(step: usize, joints: &[f64; JOINT_COUNT]) -> [f64; JOINT_COUNT] {
 }
 
 fn main() {
-    let steps = match std::env::args().nth(1) {
-        None => DEFAULT_STEPS,
-        Some(text) => match text.parse::<usize>() {
-            Ok(n) if n > 0 => n,
-            _ => {
-                eprintln!("error: STEPS must be a positive integer, got {text:?}");
-                std::process::exit(2);
-            }
-        },
-    };
-    let mut world = match World::new(SimConfig::default()) {
-        Ok(world) => world,
-        Err(error) => {
-            eprintln!("error: {error}");
-            std::process::exit(2);
-        }
-    };
+    let steps = rally_benches::steps_argument(DEFAULT_STEPS);
+    let mut world = rally_benches::default_world();
     let reset = |world: &mut World, episode: u64| {
         if let Err(error) = world.reset(episode) {
             eprintln!("error: {error}");

@@ -7,29 +7,14 @@
 
 use std::time::Instant;
 
+use rally_sim::World;
 use rally_sim::command::fixed_pattern;
-use rally_sim::{SimConfig, World};
 
 const DEFAULT_STEPS: usize = 1_000_000;
 
 fn main() {
-    let steps = match std::env::args().nth(1) {
-        None => DEFAULT_STEPS,
-        Some(text) => match text.parse::<usize>() {
-            Ok(n) if n > 0 => n,
-            _ => {
-                eprintln!("error: STEPS must be a positive integer, got {text:?}");
-                std::process::exit(2);
-            }
-        },
-    };
-    let mut world = match World::new(SimConfig::default()) {
-        Ok(world) => world,
-        Err(error) => {
-            eprintln!("error: {error}");
-            std::process::exit(2);
-        }
-    };
+    let steps = rally_benches::steps_argument(DEFAULT_STEPS);
+    let mut world = rally_benches::default_world();
     let mut nanos = Vec::with_capacity(steps);
     let (mut episode, mut step_in_episode, mut hits) = (0u64, 0usize, 0usize);
     let reset = |world: &mut World, episode: u64| {
