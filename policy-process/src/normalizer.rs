@@ -3,6 +3,8 @@
 
 use std::fmt;
 
+use serde::{Deserialize, Serialize};
+
 use crate::robot::OBS_LEN;
 
 /// Frozen per-feature normalization x' = (x - mean) / std, then optionally
@@ -126,7 +128,11 @@ impl Normalizer {
 
 /// Running per-feature mean and variance (Welford), in f64 so that millions of
 /// samples do not lose precision. Workers each keep one and the trainer merges them.
-#[derive(Clone, Copy, Debug, PartialEq)]
+///
+/// Serializes as `{"count", "mean", "m2"}`: the trainer's checkpoints store it this way
+/// and resume from it bit for bit (shortest round-trip f64 text), so the field names and
+/// their meaning are part of the checkpoint format.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ObsStats {
     count: u64,
     mean: [f64; OBS_LEN],
@@ -137,7 +143,7 @@ pub struct ObsStats {
 /// Why an observation was not added to the statistics.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ObsStatsError {
-    NonFiniteObservation { feature: usize, value: f32 },
+    NonFiniteObservation { feature: usize, value: f64 },
 }
 
 impl fmt::Display for ObsStatsError {
@@ -175,6 +181,12 @@ impl ObsStats {
         &self.mean
     }
 
+    /// Sum of squared deviations from the mean (the exact Welford state, for comparisons
+    /// that must not go through a division).
+    pub fn m2(&self) -> &[f64; OBS_LEN] {
+        &self.m2
+    }
+
     /// Sample variance (divides by n - 1); 0 with fewer than two samples.
     pub fn variance(&self) -> [f64; OBS_LEN] {
         if self.count < 2 {
@@ -184,8 +196,13 @@ impl ObsStats {
         self.m2.map(|m2| m2 / denominator)
     }
 
-    /// Adds one observation; a non-finite one is refused so it cannot poison the statistics.
-    pub fn push(&mut self, observation: &[f32; OBS_LEN]) -> Result<(), ObsStatsError> {
+    /// Adds one observation, f32 (as the policy sees it) or f64 (as the simulator makes
+    /// it); a non-finite one is refused so it cannot poison the statistics.
+    pub fn push<T: Copy + Into<f64>>(
+        &mut self,
+        observation: &[T; OBS_LEN],
+    ) -> Result<(), ObsStatsError> {
+        let observation: [f64; OBS_LEN] = observation.map(Into::into);
         if let Some(feature) = observation.iter().position(|v| !v.is_finite()) {
             return Err(ObsStatsError::NonFiniteObservation {
                 feature,
@@ -195,7 +212,6 @@ impl ObsStats {
         self.count += 1;
         let count = self.count as f64;
         for (i, &value) in observation.iter().enumerate() {
-            let value = f64::from(value);
             let delta = value - self.mean[i];
             self.mean[i] += delta / count;
             self.m2[i] += delta * (value - self.mean[i]);
@@ -298,6 +314,50 @@ mod tests {
             let var = single.variance()[i];
             assert!((merged.variance()[i] - var).abs() < 1e-12 * var.max(1.0));
         }
+    }
+
+    #[test]
+    fn f64_observations_keep_their_precision() {
+        let narrow: [f32; OBS_LEN] = std::array::from_fn(|i| i as f32 * 0.1 - 0.3);
+        let mut from_f32 = ObsStats::new();
+        let mut widened = ObsStats::new();
+        from_f32.push(&narrow).unwrap();
+        widened.push(&narrow.map(f64::from)).unwrap();
+        assert_eq!(from_f32, widened);
+        // 0.1 has no exact f32: an f64 sample must not be rounded through f32 first.
+        let mut wide = ObsStats::new();
+        wide.push(&[0.1f64; OBS_LEN]).unwrap();
+        assert_eq!(wide.mean()[0].to_bits(), 0.1f64.to_bits());
+        let mut bad = [0.0f64; OBS_LEN];
+        bad[3] = f64::INFINITY;
+        assert_eq!(
+            wide.push(&bad),
+            Err(ObsStatsError::NonFiniteObservation {
+                feature: 3,
+                value: f64::INFINITY
+            })
+        );
+        assert_eq!(wide.count(), 1);
+    }
+
+    #[test]
+    fn statistics_serialize_as_count_mean_and_m2() {
+        let mut stats = ObsStats::new();
+        stats.push(&[0.5f64; OBS_LEN]).unwrap();
+        stats.push(&[1.5f64; OBS_LEN]).unwrap();
+        let json = serde_json::to_value(stats).unwrap();
+        let keys: Vec<&str> = json
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        assert_eq!(keys, ["count", "m2", "mean"]);
+        assert_eq!(json["count"], 2);
+        assert_eq!(json["mean"][OBS_LEN - 1], 1.0);
+        assert_eq!(json["m2"][0], 0.5);
+        let back: ObsStats = serde_json::from_value(json).unwrap();
+        assert_eq!(back, stats);
     }
 
     #[test]

@@ -111,13 +111,17 @@ impl Checkpoint {
 mod tests {
     use super::*;
     use crate::es::OptimizerState;
-    use crate::obs_stats::ObsStats;
+    use rally_policy::ObsStats;
 
     #[test]
     fn checkpoints_round_trip_bit_exactly() {
         let mut obs_stats = ObsStats::default();
-        obs_stats.push(&std::array::from_fn(|i| (i as f64).sin() / 3.0));
-        obs_stats.push(&std::array::from_fn(|i| (i as f64).cos() * 1e-7));
+        obs_stats
+            .push(&std::array::from_fn(|i| (i as f64).sin() / 3.0))
+            .unwrap();
+        obs_stats
+            .push(&std::array::from_fn(|i| (i as f64).cos() * 1e-7))
+            .unwrap();
         let checkpoint = Checkpoint {
             format: CHECKPOINT_FORMAT,
             experiment_name: "x".into(),
@@ -155,6 +159,12 @@ mod tests {
             OptimizerState::Sgd => vec![],
         };
         assert_eq!(bits(&loaded.es), bits(&checkpoint.es));
+        let stats_bits = |s: &EsState| {
+            let stats = &s.obs_stats;
+            let words = stats.mean().iter().chain(stats.m2()).map(|v| v.to_bits());
+            (stats.count(), words.collect::<Vec<_>>())
+        };
+        assert_eq!(stats_bits(&loaded.es), stats_bits(&checkpoint.es));
         std::fs::write(&path, "{\"format\": 99}").unwrap();
         assert!(Checkpoint::load(&path).is_err());
         std::fs::remove_file(&path).unwrap();

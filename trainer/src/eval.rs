@@ -146,9 +146,9 @@ impl EvalReport {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::obs_stats::ObsStats;
     use crate::rewards::RewardTerms;
     use crate::smoothness::EpisodeSmoothness;
+    use rally_policy::ObsStats;
 
     fn outcome(landing_x: f64, hit: bool, success: bool, v: f64, top: f64) -> EpisodeOutcome {
         let mut joint_range = JointRange::default();

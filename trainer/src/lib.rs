@@ -9,7 +9,6 @@ pub mod config;
 pub mod es;
 pub mod eval;
 pub mod metrics_log;
-pub mod obs_stats;
 pub mod plot;
 pub mod rewards;
 pub mod rollout;

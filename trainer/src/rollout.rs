@@ -8,10 +8,9 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use rally_policy::{Normalizer, Policy, PolicyParams, actions_to_velocities};
+use rally_policy::{Normalizer, ObsStats, Policy, PolicyParams, actions_to_velocities};
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
-use crate::obs_stats::ObsStats;
 use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights, reward_terms};
 use crate::smoothness::{EpisodeSmoothness, JointRange, episode_smoothness};
 use crate::trace::EpisodeTrace;
@@ -120,7 +119,9 @@ impl<E: Environment> Worker<E> {
         let mut observation = self.env.reset(episode_seed)?;
         self.policy.reset();
         loop {
-            obs_stats.push(&observation);
+            obs_stats
+                .push(&observation)
+                .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
             let input: [f32; OBS_LEN] = observation.map(|v| v as f32);
             let actions = self
                 .policy

@@ -11,13 +11,14 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use rally_policy::{Architecture, CnnSpec, MlpSpec, Normalizer, PolicyParams, Provenance};
+use rally_policy::{
+    Architecture, CnnSpec, MlpSpec, Normalizer, ObsStats, PolicyParams, Provenance,
+};
 
 use crate::checkpoint::{BestPolicy, CHECKPOINT_FORMAT, Checkpoint, CheckpointError};
 use crate::config::{ArchitectureConfig, Experiment, ExperimentError};
 use crate::es::{DirectionReturns, EsPipeline, EsState, ask};
 use crate::metrics_log::{MetricsLog, MetricsLogError, UpdateMetrics};
-use crate::obs_stats::ObsStats;
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 
@@ -112,17 +113,23 @@ pub fn initial_params(experiment: &Experiment) -> Result<PolicyParams, TrainErro
 }
 
 /// The frozen normalizer of an update: from the statistics so far, identity before any.
+/// Channels with (almost) no spread get std 1 rather than a floor (unlike
+/// `ObsStats::to_normalizer`), so a channel that was constant so far is not magnified
+/// 1e8-fold once it starts to vary; the shipped policies were trained with this rule.
 pub fn normalizer(experiment: &Experiment, stats: &ObsStats) -> Normalizer {
     let identity = Normalizer::identity();
-    if !experiment.es.state_normalization || stats.count < 2 {
+    if !experiment.es.state_normalization || stats.count() < 2 {
         return identity
             .with_clip(experiment.policy.observation_clip)
             .expect("validated clip");
     }
-    let (mean, std) = stats.mean_std();
+    let std = stats.variance().map(|variance| {
+        let std = variance.sqrt();
+        (if std > 1e-8 { std } else { 1.0 }) as f32
+    });
     Normalizer::new(
-        mean.map(|m| m as f32),
-        std.map(|s| s as f32),
+        stats.mean().map(|m| m as f32),
+        std,
         experiment.policy.observation_clip,
     )
     .unwrap_or(identity)

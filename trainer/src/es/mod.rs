@@ -12,9 +12,9 @@ pub mod shaping;
 
 use serde::{Deserialize, Serialize};
 
-use crate::obs_stats::ObsStats;
 pub use noise::{Perturbations, perturb};
 pub use optimizer::{OptimizerConfig, OptimizerState};
+use rally_policy::ObsStats;
 pub use shaping::Shaping;
 
 /// ES settings (the `[es]` table of an experiment).
@@ -429,7 +429,7 @@ mod tests {
         let c = config(Shaping::Standardize, false, 8);
         let state = EsState::new(&c, vec![0.0; 20]);
         let mut stats = ObsStats::default();
-        stats.push(&[1.0; crate::OBS_LEN]);
+        stats.push(&[1.0; crate::OBS_LEN]).unwrap();
         let seeds = ask(&c, 3);
         let returns = vec![
             DirectionReturns {
@@ -441,6 +441,6 @@ mod tests {
         let next = EsPipeline::default()
             .tell(&c, &state, &seeds, &returns, &stats)
             .unwrap();
-        assert_eq!(next.obs_stats.count, 1);
+        assert_eq!(next.obs_stats.count(), 1);
     }
 }
