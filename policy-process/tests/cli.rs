@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use rally_policy::robot::OBS_LEN;
-use rally_policy::{ActionFilter, Policy, load};
+use rally_policy::{ActionFilter, Policy, PolicyParams, load};
 
 fn binary() -> Command {
     Command::new(env!("CARGO_BIN_EXE_policy-process"))
@@ -42,6 +42,21 @@ fn text(path: &Path) -> &str {
 
 fn stderr(output: &Output) -> String {
     String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// `policy-process new --arch ARCH --seed SEED [EXTRA...] --output BLOB`.
+fn new_blob(arch: &str, seed: &str, extra: &[&str], blob: &Path) -> Output {
+    let mut args = vec!["new", "--arch", arch, "--seed", seed];
+    args.extend_from_slice(extra);
+    args.extend(["--output", text(blob)]);
+    run(&args)
+}
+
+/// [`new_blob`] that must succeed, and the blob it wrote.
+fn create(arch: &str, seed: &str, extra: &[&str], blob: &Path) -> (Output, PolicyParams) {
+    let created = new_blob(arch, seed, extra, blob);
+    assert!(created.status.success(), "{}", stderr(&created));
+    (created, load(blob).unwrap())
 }
 
 /// Exit code 2 and exactly one stderr line containing `needle`.
@@ -87,17 +102,7 @@ fn parse_actions(csv: &str) -> Vec<Vec<f32>> {
 fn new_inspect_infer_end_to_end() {
     let scratch = Scratch::new("e2e");
     let blob = scratch.path("policy.safetensors");
-    let created = run(&[
-        "new",
-        "--arch",
-        "cnn",
-        "--seed",
-        "42",
-        "--output",
-        text(&blob),
-    ]);
-    assert!(created.status.success(), "{}", stderr(&created));
-    let params = load(&blob).unwrap();
+    let (created, params) = create("cnn", "42", &[], &blob);
     let hash = params.content_hash().to_string();
     assert!(String::from_utf8_lossy(&created.stdout).contains(&hash));
 
@@ -138,15 +143,7 @@ fn new_inspect_infer_end_to_end() {
 
     // Same seed, same blob.
     let again = scratch.path("again.safetensors");
-    run(&[
-        "new",
-        "--arch",
-        "cnn",
-        "--seed",
-        "42",
-        "--output",
-        text(&again),
-    ]);
+    create("cnn", "42", &[], &again);
     assert_eq!(
         std::fs::read(&blob).unwrap(),
         std::fs::read(&again).unwrap()
@@ -157,19 +154,7 @@ fn new_inspect_infer_end_to_end() {
 fn infer_applies_the_blob_filter_and_the_override() {
     let scratch = Scratch::new("filter");
     let blob = scratch.path("mlp.safetensors");
-    let created = run(&[
-        "new",
-        "--arch",
-        "mlp",
-        "--seed",
-        "3",
-        "--action-filter-hz",
-        "10",
-        "--output",
-        text(&blob),
-    ]);
-    assert!(created.status.success(), "{}", stderr(&created));
-    let params = load(&blob).unwrap();
+    let (_, params) = create("mlp", "3", &["--action-filter-hz", "10"], &blob);
     assert_eq!(params.num_params(), 5048);
     assert_eq!(params.action_filter_hz(), Some(10.0));
     let rows = episode_rows(40);
@@ -210,21 +195,12 @@ fn infer_applies_the_blob_filter_and_the_override() {
 fn new_builds_the_ppo_sizes_and_custom_gating() {
     let scratch = Scratch::new("ppo");
     let blob = scratch.path("ppo.safetensors");
-    let created = run(&[
-        "new",
-        "--arch",
+    let (_, params) = create(
         "cnn",
-        "--channels",
-        "32,64,32",
-        "--gating",
-        "1,1,1",
-        "--seed",
         "1",
-        "--output",
-        text(&blob),
-    ]);
-    assert!(created.status.success(), "{}", stderr(&created));
-    let params = load(&blob).unwrap();
+        &["--channels", "32,64,32", "--gating", "1,1,1"],
+        &blob,
+    );
     assert_eq!(params.num_params(), 1472 + 8320 + 8256 + 264);
     assert!(params.tensor("conv3.gate.weight").is_some());
     assert!(params.tensor("head.weight").is_some());
@@ -234,19 +210,7 @@ fn new_builds_the_ppo_sizes_and_custom_gating() {
 fn bad_input_is_one_line_and_exit_code_2() {
     let scratch = Scratch::new("bad");
     let blob = scratch.path("policy.safetensors");
-    assert!(
-        run(&[
-            "new",
-            "--arch",
-            "cnn",
-            "--seed",
-            "1",
-            "--output",
-            text(&blob)
-        ])
-        .status
-        .success()
-    );
+    create("cnn", "1", &[], &blob);
     let csv = |name: &str, body: &str| {
         let path = scratch.path(name);
         std::fs::write(&path, body).unwrap();
@@ -301,89 +265,21 @@ fn bad_input_is_one_line_and_exit_code_2() {
         "cannot read",
     );
 
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "cnn",
-            "--channels",
-            "8,12",
-            "--seed",
-            "1",
-            "--output",
-            text(&blob),
-        ]),
-        "3 layers",
-    );
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "mlp",
-            "--gating",
-            "1,1",
-            "--seed",
-            "1",
-            "--output",
-            text(&blob),
-        ]),
-        "--gating",
-    );
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "cnn",
-            "--gating",
-            "1,2,0",
-            "--seed",
-            "1",
-            "--output",
-            text(&blob),
-        ]),
-        "not 0 or 1",
-    );
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "rnn",
-            "--seed",
-            "1",
-            "--output",
-            text(&blob),
-        ]),
-        "rnn",
-    );
+    let bad_new = [
+        ("cnn", &["--channels", "8,12"][..], "3 layers"),
+        ("mlp", &["--gating", "1,1"], "--gating"),
+        ("cnn", &["--gating", "1,2,0"], "not 0 or 1"),
+        ("rnn", &[], "rnn"),
+        ("cnn", &["--obs-clip", "0"], "clip"),
+    ];
+    for (arch, extra, needle) in bad_new {
+        assert_bad_input(&new_blob(arch, "1", extra, &blob), needle);
+    }
     assert_bad_input(
         &run(&["new", "--arch", "cnn", "--output", text(&blob)]),
         "--seed",
     );
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "cnn",
-            "--seed",
-            "1",
-            "--obs-clip",
-            "0",
-            "--output",
-            text(&blob),
-        ]),
-        "clip",
-    );
-    assert_bad_input(
-        &run(&[
-            "new",
-            "--arch",
-            "cnn",
-            "--seed",
-            "1",
-            "--output",
-            "/nonexistent-dir/x.safetensors",
-        ]),
-        "cannot write",
-    );
+    let unwritable = Path::new("/nonexistent-dir/x.safetensors");
+    assert_bad_input(&new_blob("cnn", "1", &[], unwritable), "cannot write");
     assert_bad_input(&run(&["frobnicate"]), "frobnicate");
 }
