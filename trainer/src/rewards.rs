@@ -22,34 +22,6 @@ const J4: usize = 5;
 const ARM: std::ops::Range<usize> = 2..JOINT_COUNT;
 pub const ARM_JOINTS: usize = JOINT_COUNT - 2;
 
-/// The weight of every term (the reward set of a curriculum stage). Absent terms are off.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RewardWeights {
-    /// ST: +1 for a hit, +1 for a successful return.
-    pub st: f64,
-    /// IC: self-collision or collision with the table.
-    pub ic: f64,
-    /// BBR: base joint rotated too far back.
-    pub bbr: f64,
-    /// PH: paddle too close to the table.
-    pub ph: f64,
-    /// JA: a joint near its position limit.
-    pub ja: f64,
-    /// V / A / J: over the velocity, acceleration or jerk limit.
-    pub v: f64,
-    pub a: f64,
-    pub j: f64,
-    /// Pose rewards.
-    pub cps: f64,
-    pub dcps: f64,
-    pub cpt: f64,
-    /// DTR = max(1 - d, -2), d the returned ball's closest approach to the opponent's table.
-    pub dtr: f64,
-    /// Extra reward for a success (the paper's landing bonus).
-    pub landing_bonus: f64,
-}
-
 /// Thresholds of the terms (the `[rewards]` table of an experiment).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -98,25 +70,41 @@ pub const FOREHAND_POSE: [f64; ARM_JOINTS] = [-1.2, 0.4, 0.3, -0.5, -0.7, 0.0];
 /// plane (J1, J4 and J6 change sign), so the paddle meets -x balls with its other face.
 pub const BACKHAND_POSE: [f64; ARM_JOINTS] = [1.2, 0.4, 0.3, 0.5, -0.7, 0.0];
 
-/// The unweighted value of every term for one episode.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+/// One number per reward term: an episode's unweighted values, or (as [`RewardWeights`])
+/// the weights of a curriculum stage's reward set. One type, so that a term added here is
+/// both computed and weighted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct RewardTerms {
+    /// ST: +1 for a hit, +1 for a successful return.
     pub st: f64,
+    /// IC: self-collision or collision with the table.
     pub ic: f64,
+    /// BBR: base joint rotated too far back.
     pub bbr: f64,
+    /// PH: paddle too close to the table.
     pub ph: f64,
+    /// JA: a joint near its position limit.
     pub ja: f64,
+    /// V / A / J: over the velocity, acceleration or jerk limit.
     pub v: f64,
     pub a: f64,
     pub j: f64,
+    /// Pose rewards.
     pub cps: f64,
     pub dcps: f64,
     pub cpt: f64,
+    /// DTR = max(1 - d, -2), d the returned ball's closest approach to the opponent's table.
     pub dtr: f64,
+    /// Extra reward for a success (the paper's landing bonus).
     pub landing_bonus: f64,
 }
 
-impl RewardWeights {
+/// The weight of every term (a curriculum stage's `rewards`); absent terms are off.
+pub type RewardWeights = RewardTerms;
+
+impl RewardTerms {
+    /// The episode return: `self` as weights applied to the values `t`.
     pub fn total(&self, t: &RewardTerms) -> f64 {
         self.st * t.st
             + self.ic * t.ic
@@ -257,6 +245,20 @@ pub fn pose_scale(landing_x: f64, centre_width: f64) -> f64 {
     (landing_x.abs() / centre_width).min(1.0)
 }
 
+/// w (value of the throw's side - value of the other side), the shape DCPS and CPT share.
+fn scaled_side_advantage(
+    trace: &EpisodeTrace,
+    th: &RewardThresholds,
+    forehand: f64,
+    backhand: f64,
+) -> f64 {
+    let w = pose_scale(trace.landing_x, th.pose_centre_width);
+    match Side::of_landing_x(trace.landing_x) {
+        Side::Forehand => w * (forehand - backhand),
+        Side::Backhand => w * (backhand - forehand),
+    }
+}
+
 /// CPS: 1 - d to the reference pose of the side the throw lands on.
 pub fn conditional_pose_state(trace: &EpisodeTrace, th: &RewardThresholds) -> f64 {
     let (forehand, backhand) = pose_state_rewards(trace, th);
@@ -269,11 +271,7 @@ pub fn conditional_pose_state(trace: &EpisodeTrace, th: &RewardThresholds) -> f6
 /// DCPS: w (R_side - R_other side).
 pub fn dense_conditional_pose_state(trace: &EpisodeTrace, th: &RewardThresholds) -> f64 {
     let (forehand, backhand) = pose_state_rewards(trace, th);
-    let w = pose_scale(trace.landing_x, th.pose_centre_width);
-    match Side::of_landing_x(trace.landing_x) {
-        Side::Forehand => w * (forehand - backhand),
-        Side::Backhand => w * (backhand - forehand),
-    }
+    scaled_side_advantage(trace, th, forehand, backhand)
 }
 
 /// Whether a pose lies in the reference pose's half of the J1 and J4 ranges (both joints'
@@ -297,13 +295,8 @@ pub fn conditional_pose_timesteps(trace: &EpisodeTrace, th: &RewardThresholds) -
             .count() as f64
             / steps as f64
     };
-    let forehand = fraction(&th.forehand_pose);
-    let backhand = fraction(&th.backhand_pose);
-    let w = pose_scale(trace.landing_x, th.pose_centre_width);
-    match Side::of_landing_x(trace.landing_x) {
-        Side::Forehand => w * (forehand - backhand),
-        Side::Backhand => w * (backhand - forehand),
-    }
+    let (forehand, backhand) = (fraction(&th.forehand_pose), fraction(&th.backhand_pose));
+    scaled_side_advantage(trace, th, forehand, backhand)
 }
 
 /// DTR: max(1 - d, -2); an unreturned ball gets the floor, -2.
