@@ -5,7 +5,7 @@ use std::time::Instant;
 use rally_policy::PolicyParams;
 use serde::Serialize;
 
-use crate::rewards::{RewardThresholds, RewardWeights};
+use crate::eval::run_fixed_policy;
 use crate::rollout::{Environment, EnvironmentError, Job, WorkerPool};
 use crate::seeds;
 
@@ -25,9 +25,6 @@ pub fn bench<E: Environment>(
     params: &PolicyParams,
     seconds: f64,
 ) -> Result<BenchReport, EnvironmentError> {
-    for worker in pool.workers_mut() {
-        worker.set_normalizer(*params.normalizer());
-    }
     let batch = 16 * pool.threads();
     let mut jobs = Vec::with_capacity(batch);
     let mut outcomes = Vec::with_capacity(batch);
@@ -39,14 +36,7 @@ pub fn bench<E: Environment>(
             direction: None,
             episode_seed: seeds::check_episode(0xBE4C, episodes + i, 0),
         }));
-        pool.run(
-            &jobs,
-            params.flat(),
-            &|_| &[],
-            &RewardWeights::default(),
-            &RewardThresholds::default(),
-            &mut outcomes,
-        )?;
+        run_fixed_policy(pool, params, &jobs, &mut outcomes)?;
         episodes += outcomes.len() as u64;
         steps += outcomes.iter().map(|o| o.steps as u64).sum::<u64>();
     }

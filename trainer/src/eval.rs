@@ -89,9 +89,6 @@ pub fn evaluate<E: Environment>(
     episodes: usize,
     eval_seed: u64,
 ) -> Result<EvalReport, EnvironmentError> {
-    for worker in pool.workers_mut() {
-        worker.set_normalizer(*params.normalizer());
-    }
     let jobs: Vec<Job> = (0..episodes as u64)
         .map(|i| Job {
             direction: None,
@@ -99,15 +96,29 @@ pub fn evaluate<E: Environment>(
         })
         .collect();
     let mut outcomes = Vec::with_capacity(episodes);
+    run_fixed_policy(pool, params, &jobs, &mut outcomes)?;
+    Ok(report(&outcomes))
+}
+
+/// Runs `jobs` (unperturbed) with `params` as they are, normalizer included, into
+/// `outcomes`. Returns are not looked at, so the reward weights are all off.
+pub fn run_fixed_policy<E: Environment>(
+    pool: &mut WorkerPool<E>,
+    params: &PolicyParams,
+    jobs: &[Job],
+    outcomes: &mut Vec<EpisodeOutcome>,
+) -> Result<(), EnvironmentError> {
+    for worker in pool.workers_mut() {
+        worker.set_normalizer(*params.normalizer());
+    }
     pool.run(
-        &jobs,
+        jobs,
         params.flat(),
         &|_| &[],
         &RewardWeights::default(),
         &RewardThresholds::default(),
-        &mut outcomes,
-    )?;
-    Ok(report(&outcomes))
+        outcomes,
+    )
 }
 
 fn percent(rate: Option<f64>) -> String {

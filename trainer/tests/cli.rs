@@ -1,8 +1,12 @@
 //! The `trainer` binary: bad input gives exit code 2 and a one-line message; train, eval,
 //! plot and resume work end to end on the real simulator.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::{Command, Output};
+
+use common::scratch_dir as scratch;
 
 fn trainer(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_trainer"))
@@ -11,11 +15,15 @@ fn trainer(args: &[&str]) -> Output {
         .expect("trainer runs")
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rally-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// [`trainer`] that must succeed.
+fn trainer_ok(args: &[&str]) -> Output {
+    let output = trainer(args);
+    assert!(
+        output.status.success(),
+        "trainer {args:?}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
 }
 
 const SMALL: &str = r#"
@@ -113,7 +121,7 @@ fn train_resume_eval_and_plot_end_to_end() {
     let config = write(&dir, "small.toml", SMALL);
     let run = dir.join("run");
     let run_s = run.to_str().unwrap();
-    let first = trainer(&[
+    trainer_ok(&[
         "train",
         "--config",
         &config,
@@ -122,24 +130,14 @@ fn train_resume_eval_and_plot_end_to_end() {
         "--updates",
         "2",
     ]);
-    assert!(
-        first.status.success(),
-        "{}",
-        String::from_utf8_lossy(&first.stderr)
-    );
-    let resumed = trainer(&["train", "--config", &config, "--out", run_s, "--resume"]);
-    assert!(
-        resumed.status.success(),
-        "{}",
-        String::from_utf8_lossy(&resumed.stderr)
-    );
+    let resumed = trainer_ok(&["train", "--config", &config, "--out", run_s, "--resume"]);
     let stdout = String::from_utf8_lossy(&resumed.stdout);
     assert!(stdout.contains("finished: 4 updates"), "{stdout}");
 
     let params = run.join("checkpoints/latest.safetensors");
     let params = params.to_str().unwrap();
     let eval = |threads: &str| {
-        let out = trainer(&[
+        let out = trainer_ok(&[
             "eval",
             "--params",
             params,
@@ -153,11 +151,6 @@ fn train_resume_eval_and_plot_end_to_end() {
             "--threads",
             threads,
         ]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
         serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
     };
     let json = eval("1");
@@ -185,7 +178,7 @@ fn train_resume_eval_and_plot_end_to_end() {
         "evaluation is deterministic and thread-independent"
     );
 
-    let table = trainer(&[
+    let table = trainer_ok(&[
         "eval",
         "--params",
         params,
@@ -197,12 +190,7 @@ fn train_resume_eval_and_plot_end_to_end() {
     let table = String::from_utf8_lossy(&table.stdout);
     assert!(table.contains("S-F") && table.contains("H-B"), "{table}");
 
-    let plot = trainer(&["plot", run_s]);
-    assert!(
-        plot.status.success(),
-        "{}",
-        String::from_utf8_lossy(&plot.stderr)
-    );
+    trainer_ok(&["plot", run_s]);
     assert!(
         std::fs::read_to_string(run.join("curves.svg"))
             .unwrap()

@@ -1,8 +1,12 @@
 //! Training on the real simulator is bit-reproducible whatever the thread count, and a
 //! resumed run matches a straight one.
 
+mod common;
+
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
+
+use common::scratch_dir as scratch;
 
 use rally_trainer::checkpoint::Checkpoint;
 use rally_trainer::config::Experiment;
@@ -64,12 +68,6 @@ fn train(dir: &Path, threads: usize, run_for: Option<u64>, resume: bool) -> Chec
         .run(run_for, &AtomicBool::new(false), &mut |_| {})
         .unwrap();
     Checkpoint::load(&dir.join("checkpoints/latest.json")).unwrap()
-}
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("rally-sim-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
 }
 
 #[test]

@@ -1,6 +1,8 @@
 //! A tiny deterministic environment for testing the training machinery fast: the ball sits
 //! at a seed-dependent x; the episode "hits" when linear axis x ends near it. Its per-step
-//! buffers are allocated once, like the simulator's.
+//! buffers are allocated once, like the simulator's. Also the helpers every trainer test
+//! binary shares; each binary uses only some of this module.
+#![allow(dead_code)]
 
 use rally_sim::BallDistribution;
 use rally_trainer::config::Experiment;
