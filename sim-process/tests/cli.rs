@@ -30,6 +30,11 @@ fn assert_bad_input(args: &[&str], mentions: &str) {
 
 const THROW: &str = "0.1,1.4,0.3,-0.2,-5.0,1.0";
 
+/// `throws --dist DIST --n N --seed SEED`.
+fn throws<'a>(dist: &'a str, n: &'a str, seed: &'a str) -> [&'a str; 7] {
+    ["throws", "--dist", dist, "--n", n, "--seed", seed]
+}
+
 #[test]
 fn trajectory_csv_has_one_row_per_step_and_names_events() {
     let output = run(&["trajectory", "--throw", THROW, "--steps", "120"]);
@@ -92,26 +97,10 @@ fn trajectory_json_holds_rows_and_params() {
 
 #[test]
 fn throws_are_seeded_and_in_the_distribution() {
-    let args = [
-        "throws",
-        "--dist",
-        "range:0.4,0.6",
-        "--n",
-        "50",
-        "--seed",
-        "9",
-    ];
+    let args = throws("range:0.4,0.6", "50", "9");
     let first = stdout(&run(&args));
     assert_eq!(first, stdout(&run(&args)));
-    let other = stdout(&run(&[
-        "throws",
-        "--dist",
-        "range:0.4,0.6",
-        "--n",
-        "50",
-        "--seed",
-        "10",
-    ]));
+    let other = stdout(&run(&throws("range:0.4,0.6", "50", "10")));
     assert_ne!(first, other);
     let mut lines = first.lines();
     assert_eq!(lines.next(), Some("x0,y0,z0,vx,vy,vz,x1,y1"));
@@ -149,22 +138,8 @@ fn malformed_numbers_are_refused() {
         &["trajectory", "--throw", THROW, "--steps", "ten"],
         "--steps",
     );
-    assert_bad_input(
-        &["throws", "--dist", "full", "--n", "5", "--seed", "x"],
-        "--seed",
-    );
-    assert_bad_input(
-        &[
-            "throws",
-            "--dist",
-            "range:0.1,abc",
-            "--n",
-            "5",
-            "--seed",
-            "1",
-        ],
-        "malformed ball range",
-    );
+    assert_bad_input(&throws("full", "5", "x"), "--seed");
+    assert_bad_input(&throws("range:0.1,abc", "5", "1"), "malformed ball range");
     assert_bad_input(&["bench", "--seconds", "soon"], "not a number");
 }
 
@@ -178,10 +153,7 @@ fn missing_arguments_and_subcommands_are_named() {
 
 #[test]
 fn an_unknown_distribution_is_refused() {
-    assert_bad_input(
-        &["throws", "--dist", "backhand", "--n", "5", "--seed", "1"],
-        "unknown ball distribution",
-    );
+    assert_bad_input(&throws("backhand", "5", "1"), "unknown ball distribution");
 }
 
 #[test]
@@ -197,30 +169,13 @@ fn an_unsolvable_throw_is_refused() {
         "never touches the table",
     );
     // A range outside the table has no landing points.
-    assert_bad_input(
-        &[
-            "throws",
-            "--dist",
-            "range:0.5,0.9",
-            "--n",
-            "5",
-            "--seed",
-            "1",
-        ],
-        "0 <= A < B",
-    );
+    assert_bad_input(&throws("range:0.5,0.9", "5", "1"), "0 <= A < B");
 }
 
 #[test]
 fn out_of_range_values_are_refused() {
-    assert_bad_input(
-        &["throws", "--dist", "full", "--n", "-3", "--seed", "1"],
-        "--n",
-    );
-    assert_bad_input(
-        &["throws", "--dist", "full", "--n", "0", "--seed", "1"],
-        "--n",
-    );
+    assert_bad_input(&throws("full", "-3", "1"), "--n");
+    assert_bad_input(&throws("full", "0", "1"), "--n");
     assert_bad_input(&["trajectory", "--throw", THROW, "--steps", "0"], "--steps");
     assert_bad_input(&["bench", "--threads", "0"], "--threads");
     assert_bad_input(&["bench", "--seconds", "-1"], "--seconds");
@@ -237,9 +192,7 @@ fn out_of_range_values_are_refused() {
         "at or below the table",
     );
     assert_bad_input(
-        &[
-            "throws", "--dist", "full", "--n", "5", "--seed", "1", "--format", "xml",
-        ],
+        &[&throws("full", "5", "1")[..], &["--format", "xml"]].concat(),
         "--format",
     );
 }
