@@ -2,6 +2,8 @@
 
 use std::path::Path;
 
+use plotters::coord::Shift;
+use plotters::coord::types::{RangedCoordf64, RangedCoordu64};
 use plotters::prelude::*;
 
 use crate::metrics_log::UpdateMetrics;
@@ -44,6 +46,34 @@ pub fn bucket_means(points: &[(u64, f64)], max_points: usize) -> Vec<(u64, f64)>
         .collect()
 }
 
+fn draw(e: &dyn std::fmt::Display) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+type Panel<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordu64, RangedCoordf64>>;
+
+/// One panel of the figure against updates, with its caption and grid drawn.
+fn panel<'a, 'b>(
+    area: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    caption: &str,
+    updates: std::ops::Range<u64>,
+    y: std::ops::Range<f64>,
+) -> Result<Panel<'a, 'b>, PlotError> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(updates, y)
+        .map_err(|e| draw(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("update")
+        .draw()
+        .map_err(|e| draw(&e))?;
+    Ok(chart)
+}
+
 /// Two panels: mean training return, and success/hit rates (training rollouts and, where
 /// present, the periodic unperturbed check) against updates.
 pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotError> {
@@ -58,7 +88,6 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
     if metrics.is_empty() {
         return Err(PlotError::Empty);
     }
-    let draw = |e: &dyn std::fmt::Display| PlotError::Draw(e.to_string());
     let root = SVGBackend::new(output, (1000, 800)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| draw(&e))?;
     let (top, bottom) = root.split_vertically(400);
@@ -72,18 +101,12 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
             (l.min(r), h.max(r))
         });
     let pad = ((high - low) * 0.05).max(1e-3);
-    let mut chart = ChartBuilder::on(&top)
-        .caption("mean training return", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(50)
-        .build_cartesian_2d(first..last, (low - pad)..(high + pad))
-        .map_err(|e| draw(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("update")
-        .draw()
-        .map_err(|e| draw(&e))?;
+    let mut chart = panel(
+        &top,
+        "mean training return",
+        first..last,
+        (low - pad)..(high + pad),
+    )?;
     chart
         .draw_series(LineSeries::new(
             bucket_means(
@@ -97,18 +120,7 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
         ))
         .map_err(|e| draw(&e))?;
 
-    let mut chart = ChartBuilder::on(&bottom)
-        .caption("success and hit rate", ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(50)
-        .build_cartesian_2d(first..last, 0.0..1.0)
-        .map_err(|e| draw(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("update")
-        .draw()
-        .map_err(|e| draw(&e))?;
+    let mut chart = panel(&bottom, "success and hit rate", first..last, 0.0..1.0)?;
     type Series = (&'static str, RGBColor, fn(&UpdateMetrics) -> Option<f64>);
     let series: [Series; 4] = [
         ("success (training)", RED, |m| Some(m.success)),
