@@ -52,6 +52,13 @@ fn new_blob(arch: &str, seed: &str, extra: &[&str], blob: &Path) -> Output {
     run(&args)
 }
 
+/// `policy-process infer --params BLOB --input CSV [EXTRA...]`.
+fn infer(blob: &Path, input: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["infer", "--params", text(blob), "--input", text(input)];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 /// [`new_blob`] that must succeed, and the blob it wrote.
 fn create(arch: &str, seed: &str, extra: &[&str], blob: &Path) -> (Output, PolicyParams) {
     let created = new_blob(arch, seed, extra, blob);
@@ -124,15 +131,7 @@ fn new_inspect_infer_end_to_end() {
     let input = scratch.path("episode.csv");
     write_episode(&input, &rows, true);
     let output = scratch.path("actions.csv");
-    let inferred = run(&[
-        "infer",
-        "--params",
-        text(&blob),
-        "--input",
-        text(&input),
-        "--output",
-        text(&output),
-    ]);
+    let inferred = infer(&blob, &input, &["--output", text(&output)]);
     assert!(inferred.status.success(), "{}", stderr(&inferred));
     let actions = parse_actions(&std::fs::read_to_string(&output).unwrap());
     assert_eq!(actions.len(), rows.len());
@@ -169,22 +168,14 @@ fn infer_applies_the_blob_filter_and_the_override() {
             .collect::<Vec<_>>()
     };
     // Without --output the actions go to standard output; the blob's 10 Hz applies.
-    let default = run(&["infer", "--params", text(&blob), "--input", text(&input)]);
+    let default = infer(&blob, &input, &[]);
     assert!(default.status.success(), "{}", stderr(&default));
     assert_eq!(
         parse_actions(&String::from_utf8_lossy(&default.stdout)),
         expect(10.0)
     );
 
-    let overridden = run(&[
-        "infer",
-        "--params",
-        text(&blob),
-        "--input",
-        text(&input),
-        "--action-filter-hz",
-        "2",
-    ]);
+    let overridden = infer(&blob, &input, &["--action-filter-hz", "2"]);
     assert!(overridden.status.success(), "{}", stderr(&overridden));
     let actions = parse_actions(&String::from_utf8_lossy(&overridden.stdout));
     assert_eq!(actions, expect(2.0));
@@ -217,41 +208,33 @@ fn bad_input_is_one_line_and_exit_code_2() {
         path
     };
     let row = "0,0,0,0,0,0,0,0,1,2,3";
-    let infer = |input: &Path| run(&["infer", "--params", text(&blob), "--input", text(input)]);
+    let infer_csv = |input: &Path| infer(&blob, input, &[]);
 
     assert_bad_input(
-        &infer(&csv("short.csv", &format!("{row}\n1,2,3\n"))),
+        &infer_csv(&csv("short.csv", &format!("{row}\n1,2,3\n"))),
         "line 2 has 3 fields",
     );
     assert_bad_input(
-        &infer(&csv(
+        &infer_csv(&csv(
             "word.csv",
             &format!("{row}\n0,0,0,zero,0,0,0,0,1,2,3\n"),
         )),
         "line 2 field 4: `zero` is not a number",
     );
     assert_bad_input(
-        &infer(&csv(
+        &infer_csv(&csv(
             "nan.csv",
             &format!("h\n{row}\n0,0,0,0,0,0,0,0,NaN,2,3\n"),
         )),
         "line 3 field 9 is not finite",
     );
     assert_bad_input(
-        &infer(&csv("empty.csv", "a,b,c\n\n")),
+        &infer_csv(&csv("empty.csv", "a,b,c\n\n")),
         "no observation rows",
     );
-    assert_bad_input(&infer(&scratch.path("missing.csv")), "cannot read");
+    assert_bad_input(&infer_csv(&scratch.path("missing.csv")), "cannot read");
     assert_bad_input(
-        &run(&[
-            "infer",
-            "--params",
-            text(&blob),
-            "--input",
-            text(&csv("ok.csv", row)),
-            "--action-filter-hz",
-            "75",
-        ]),
+        &infer(&blob, &csv("ok.csv", row), &["--action-filter-hz", "75"]),
         "outside (0, 50) Hz",
     );
 
