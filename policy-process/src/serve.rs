@@ -75,6 +75,14 @@ impl PolicyBackend for ServedPolicy {
         std::mem::swap(&mut self.hash, &mut incoming.hash);
         true
     }
+
+    /// Re-adopts the running parameters: `set_params` with the policy's own parameters
+    /// rebuilds its caches from the 8-observation window through the same layers `act`
+    /// runs, so weights, caches and code are hot when the observation comes, and (as for
+    /// any same-architecture swap) the actions that follow are bit-identical. No allocation.
+    fn warm(&mut self) {
+        let _ = self.policy.set_params(&self.params);
+    }
 }
 
 /// Runs the loop; the error is the one-line message and whether it was bad input.
@@ -163,6 +171,32 @@ mod tests {
             // give these actions: the test would catch a history lost at the swap.
             let mut fresh = build(&new).unwrap();
             assert_ne!(bits(&run(&mut fresh, 20..21)), bits(&reference[..1]));
+        }
+    }
+
+    #[test]
+    fn warming_between_steps_leaves_every_action_bit_identical() {
+        for architecture in [
+            Architecture::Cnn(CnnSpec::ES),
+            Architecture::Mlp(MlpSpec::baseline()),
+        ] {
+            let blob = blob(architecture.clone(), 5);
+            let mut plain = build(&blob).unwrap();
+            let mut warmed = build(&blob).unwrap();
+            plain.reset();
+            warmed.reset();
+            for step in 0..30 {
+                let mut expected = [0.0; JOINT_COUNT];
+                plain.act(&observation(step), &mut expected);
+                warmed.warm();
+                let mut got = [0.0; JOINT_COUNT];
+                warmed.act(&observation(step), &mut got);
+                assert_eq!(
+                    got.map(f64::to_bits),
+                    expected.map(f64::to_bits),
+                    "{architecture:?} step {step}"
+                );
+            }
         }
     }
 

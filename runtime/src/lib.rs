@@ -4,6 +4,7 @@
 //! Data flow of a tick: [`sim_loop`] (world -> observation) -> iceoryx2 -> [`policy_loop`]
 //! (observation -> command) -> iceoryx2 -> [`sim_loop`] (command -> world).
 
+pub mod cadence;
 pub mod clock;
 pub mod interval_log;
 pub mod ipc;

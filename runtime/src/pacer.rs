@@ -1,6 +1,6 @@
 //! Absolute-deadline pacing for the 100 Hz loop.
 
-use crate::clock::{monotonic_ns, sleep_until_ns, spin_until_ns};
+use crate::clock::{monotonic_ns, sleep_until_ns};
 
 /// Wakes up at `start + k * period` for k = 1, 2, ...: the deadlines are computed from the
 /// start, never from the previous wake-up, so lateness does not accumulate into drift.
@@ -59,6 +59,15 @@ impl Pacer {
     /// once with the lateness against the latest deadline that has passed, so the schedule
     /// keeps its phase.
     pub fn wait(&mut self) -> Wakeup {
+        self.wait_warming(|| {})
+    }
+
+    /// [`Pacer::wait`], calling `warm` between clock reads of the spin phase: the caller
+    /// keeps the data its deadline work touches (the loaned sample, the ports) in this
+    /// core's cache, since a sleep of most of a period lets other tasks evict it. `warm`
+    /// must be short (the deadline is seen at most one `warm` call late) and must not
+    /// allocate or block.
+    pub fn wait_warming(&mut self, mut warm: impl FnMut()) -> Wakeup {
         let now = monotonic_ns();
         let mut skipped = 0;
         if now > self.next_deadline_ns + self.period_ns {
@@ -69,7 +78,14 @@ impl Pacer {
         if deadline > now + self.spin_window_ns {
             sleep_until_ns(deadline - self.spin_window_ns);
         }
-        let woke_ns = spin_until_ns(deadline);
+        let woke_ns = loop {
+            let now = monotonic_ns();
+            if now >= deadline {
+                break now;
+            }
+            warm();
+            core::hint::spin_loop();
+        };
         self.next_deadline_ns += self.period_ns;
         Wakeup {
             deadline_ns: deadline,
@@ -82,6 +98,7 @@ impl Pacer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::clock::spin_until_ns;
 
     #[test]
     fn deadlines_are_absolute_multiples_of_the_period() {

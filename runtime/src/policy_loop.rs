@@ -61,6 +61,12 @@ pub trait PolicyBackend: Send + 'static {
         let _ = incoming;
         false
     }
+
+    /// Called on the control thread once after each sleep between ticks, a spin window ahead
+    /// of the next observation: bring the data and code `act` uses back into this core's
+    /// caches (other tasks ran here during the sleep). Must leave every later action
+    /// bit-identical, and must not allocate, lock or make syscalls. The default does nothing.
+    fn warm(&mut self) {}
 }
 
 /// How [`install_backend`] installed new parameters.
@@ -113,13 +119,85 @@ pub struct PolicyServeArgs {
     #[arg(long, default_value_t = 100)]
     pub silence_check_ms: u64,
     /// Spin mode, realtime simulator: sleep after each answer until this long before the next
-    /// observation is due (one period after this one was sent), then poll; 0 polls all the
-    /// time. A SCHED_FIFO thread that never sleeps starves the core's other tasks, and the
-    /// kernel's fair server then preempts it for tens of milliseconds.
-    #[arg(long, default_value_t = 500)]
+    /// observation is due (predicted from the simulator's cadence), then poll; 0, or half the
+    /// period or more, polls all the time. A SCHED_FIFO thread that never sleeps is
+    /// throttled by the kernel (kernel.sched_rt_runtime_us) and starves the core's other
+    /// tasks; one that sleeps must wake early enough to absorb its wake-up latency, which on
+    /// a kernel without preemption (preempt=none) or in a VM reaches milliseconds.
+    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US)]
     pub spin_window_us: u64,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
+}
+
+/// The policy's default `--spin-window-us`: 2 ms of polling before each predicted
+/// observation (20 % of a 100 Hz period) absorbed every policy wake-up delay measured on the
+/// project's VM, where 0.5 ms did not.
+pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 2_000;
+
+/// Whether a policy with this `--spin-window-us` polls all the time against a simulator of
+/// `period_us` (it never sleeps between ticks).
+pub fn spins_continuously(spin_window_us: u64, period_us: u64) -> bool {
+    spin_window_us == 0 || 2 * spin_window_us >= period_us
+}
+
+/// Predicts when a wall-clock-paced simulator publishes its next observation. The
+/// simulator's deadlines are `start + k * period` and it publishes a few hundred nanoseconds
+/// after a deadline unless it woke late, so the earliest send time of recent frames, carried
+/// forward by whole periods, marks the deadlines; predicting from the last frame's send time
+/// alone would carry that tick's lateness into the next wake-up.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CadencePredictor {
+    /// A send time on the simulator's grid (the earliest seen in the current window).
+    anchor_ns: u64,
+    period_ns: u64,
+    last_sequence: u64,
+    /// Smallest (send - grid) over the frames of the current window.
+    window_min_ns: u64,
+    window_frames: u32,
+    tracking: bool,
+}
+
+impl CadencePredictor {
+    /// Frames after which the grid moves to the earliest send time of the window, so that a
+    /// simulator whose phase moved later is followed too.
+    const WINDOW: u32 = 64;
+
+    /// Takes frame `sequence`, sent at `send_ns` by a simulator of period `period_ns`, and
+    /// returns when the next observation is due.
+    pub fn next_due(&mut self, sequence: u64, send_ns: u64, period_ns: u64) -> u64 {
+        let continues =
+            self.tracking && period_ns == self.period_ns && sequence > self.last_sequence;
+        self.last_sequence = sequence;
+        if !continues || send_ns < self.anchor_ns {
+            // A new simulator (or a restarted one): start on this frame.
+            *self = Self {
+                anchor_ns: send_ns,
+                period_ns,
+                last_sequence: sequence,
+                window_min_ns: u64::MAX,
+                window_frames: 0,
+                tracking: true,
+            };
+        }
+        let since = send_ns - self.anchor_ns;
+        let mut excess = since % period_ns;
+        if excess > period_ns / 2 {
+            // Earlier in its period than the grid allows: the grid was late, and this frame
+            // (short of a whole period after it) lies on the true one.
+            self.anchor_ns = (self.anchor_ns + excess).saturating_sub(period_ns);
+            excess = 0;
+        }
+        self.window_min_ns = self.window_min_ns.min(excess);
+        self.window_frames += 1;
+        if self.window_frames >= Self::WINDOW {
+            // Every frame of the window came at least this late: the grid is that much later.
+            self.anchor_ns += self.window_min_ns;
+            self.window_min_ns = u64::MAX;
+            self.window_frames = 0;
+        }
+        send_ns - excess + period_ns
+    }
 }
 
 /// Why `policy-process serve` stopped with an error.
@@ -223,6 +301,13 @@ pub struct PolicyStats {
     pub swaps_in_place: u64,
     /// Observations skipped because a newer one was already waiting.
     pub skipped_observations: u64,
+    /// Sleeps between ticks (spin mode against a realtime simulator).
+    pub sleeps: u64,
+    /// Of these, sleeps that ended after the predicted observation time: the wake-up delay
+    /// exceeded the spin window, and the observation waited for the policy.
+    pub woke_after_due: u64,
+    /// The longest wake-up delay (wake-up minus the planned wake-up), nanoseconds.
+    pub max_wake_delay_ns: u64,
 }
 
 /// The policy's serve loop over a [`PolicyBackend`].
@@ -244,6 +329,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     stats: PolicyStats,
     spin_window_ns: u64,
     poll_from_ns: u64,
+    next_due_ns: u64,
+    cadence: CadencePredictor,
 }
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
@@ -308,6 +395,8 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 WaitMode::Event => 0,
             },
             poll_from_ns: 0,
+            next_due_ns: 0,
+            cadence: CadencePredictor::default(),
         };
         policy.loan_ahead()?;
         Ok(policy)
@@ -356,6 +445,17 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     pub fn poll(&mut self) -> Result<PollOutcome, PolicyServeError> {
         if self.poll_from_ns > monotonic_ns() {
             sleep_until_ns(self.poll_from_ns);
+            let delay = monotonic_ns().saturating_sub(self.poll_from_ns);
+            self.stats.sleeps += 1;
+            self.stats.max_wake_delay_ns = self.stats.max_wake_delay_ns.max(delay);
+            self.stats.woke_after_due += u64::from(self.poll_from_ns + delay > self.next_due_ns);
+            // Sleep once per tick: polling resumes until the next answer plans the next one.
+            self.poll_from_ns = 0;
+            self.active.warm();
+            if let Some(sample) = self.next_command.as_mut() {
+                // Touches the loaned command's shared-memory lines; overwritten at the send.
+                sample.payload_mut().write(CommandFrame::safe(0, 0, 0));
+            }
         }
         self.install_pending();
         let mut latest = None;
@@ -430,15 +530,21 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         Ok(PollOutcome::Answered)
     }
 
-    /// In spin mode with a wall-clock-paced simulator, the next observation is due one
-    /// period after this one was sent (its deadlines are absolute): poll from `spin_window`
-    /// before that.
+    /// In spin mode with a wall-clock-paced simulator, the next observation is due on the
+    /// simulator's deadline grid ([`CadencePredictor`]): poll from `spin_window` before that.
     fn plan_next_poll(&mut self, frame: &ObservationFrame) {
         let period_ns = u64::from(frame.period_us) * 1000;
-        self.poll_from_ns = if self.spin_window_ns > 0 && period_ns > 2 * self.spin_window_ns {
-            frame.send_ns + period_ns - self.spin_window_ns
-        } else {
+        if period_ns == 0 || self.spin_window_ns == 0 {
+            self.poll_from_ns = 0;
+            return;
+        }
+        self.next_due_ns = self
+            .cadence
+            .next_due(frame.sequence, frame.send_ns, period_ns);
+        self.poll_from_ns = if spins_continuously(self.spin_window_ns / 1000, period_ns / 1000) {
             0
+        } else {
+            self.next_due_ns - self.spin_window_ns
         };
     }
 
@@ -661,7 +767,7 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
@@ -672,7 +778,60 @@ where
         stats.rejected_nan_inputs,
         stats.nan_outputs,
         stats.swaps,
-        stats.swaps_in_place
+        stats.swaps_in_place,
+        stats.sleeps,
+        stats.woke_after_due,
+        stats.max_wake_delay_ns as f64 / 1e3
     );
     Ok((exit, stats, setup))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: u64 = 10_000_000;
+    const T0: u64 = 1_000_000_000_000;
+
+    #[test]
+    fn the_next_observation_is_predicted_on_the_deadline_grid_not_from_a_late_frame() {
+        let mut cadence = CadencePredictor::default();
+        assert_eq!(cadence.next_due(0, T0 + 300, P), T0 + 300 + P);
+        assert_eq!(cadence.next_due(1, T0 + P + 250, P), T0 + 2 * P + 250);
+        // Tick 2 went out 3 ms late: tick 3 is still due on the grid.
+        assert_eq!(
+            cadence.next_due(2, T0 + 2 * P + 3_000_000, P),
+            T0 + 3 * P + 250
+        );
+        // A frame earlier in its period than the grid moves the grid to it.
+        assert_eq!(cadence.next_due(3, T0 + 3 * P + 100, P), T0 + 4 * P + 100);
+        // Skipped ticks (a gap in the sequence) keep the grid.
+        assert_eq!(cadence.next_due(7, T0 + 7 * P + 900, P), T0 + 8 * P + 100);
+    }
+
+    #[test]
+    fn a_later_phase_is_followed_after_a_window_and_a_restart_starts_afresh() {
+        let mut cadence = CadencePredictor::default();
+        cadence.next_due(0, T0, P);
+        // From tick 1 on every frame comes 1.5 ms later in its period: the first window
+        // still holds tick 0, the second one moves the grid.
+        let shift = 1_500_000;
+        let window = u64::from(CadencePredictor::WINDOW);
+        assert_eq!(cadence.next_due(1, T0 + P + shift, P), T0 + 2 * P);
+        let mut due = 0;
+        for k in 2..=2 * window {
+            due = cadence.next_due(k, T0 + k * P + shift, P);
+        }
+        assert_eq!(due, T0 + (2 * window + 1) * P + shift);
+        // A simulator restarted on the instance begins at sequence 0 again, on its own grid.
+        assert_eq!(cadence.next_due(0, T0 + 500 * P + 7, P), T0 + 501 * P + 7);
+    }
+
+    #[test]
+    fn a_window_of_half_the_period_or_zero_means_polling_all_the_time() {
+        assert!(spins_continuously(0, 10_000));
+        assert!(spins_continuously(5_000, 10_000));
+        assert!(spins_continuously(20_000, 10_000));
+        assert!(!spins_continuously(DEFAULT_POLICY_SPIN_WINDOW_US, 10_000));
+    }
 }

@@ -90,9 +90,47 @@ pub fn apply(request: RealtimeRequest) -> RealtimeSetup {
     setup
 }
 
+const RT_RUNTIME_SYSCTL: &str = "/proc/sys/kernel/sched_rt_runtime_us";
+const RT_PERIOD_SYSCTL: &str = "/proc/sys/kernel/sched_rt_period_us";
+
+/// A one-line warning for a run in which `who` (a SCHED_FIFO thread that may spin without
+/// sleeping) would be throttled by the kernel: None when `kernel.sched_rt_runtime_us` is -1
+/// (no limit) or cannot be read. Only reads the setting; changing it is the operator's call.
+pub fn rt_throttling_warning(who: &str) -> Option<String> {
+    let runtime = std::fs::read_to_string(RT_RUNTIME_SYSCTL).ok()?;
+    let period = std::fs::read_to_string(RT_PERIOD_SYSCTL).unwrap_or_default();
+    throttling_warning(who, &runtime, &period)
+}
+
+fn throttling_warning(who: &str, runtime_text: &str, period_text: &str) -> Option<String> {
+    let runtime: i64 = runtime_text.trim().parse().ok()?;
+    if runtime < 0 {
+        return None;
+    }
+    let period: i64 = period_text.trim().parse().unwrap_or(1_000_000);
+    Some(format!(
+        "{who} spins under SCHED_FIFO but kernel.sched_rt_runtime_us is {runtime} (period {period}): the kernel stops SCHED_FIFO threads for {} ms of every {} ms; `sysctl -w kernel.sched_rt_runtime_us=-1` lifts the limit (docs/RUNTIME.md, machine tuning)",
+        (period - runtime).max(0) / 1000,
+        period / 1000
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_throttling_warning_names_the_sysctl_unless_the_limit_is_off() {
+        let line = throttling_warning("the policy", "950000\n", "1000000\n").unwrap();
+        assert!(
+            line.contains("kernel.sched_rt_runtime_us is 950000"),
+            "{line}"
+        );
+        assert!(line.contains("for 50 ms of every 1000 ms"), "{line}");
+        assert!(!line.contains('\n'));
+        assert_eq!(throttling_warning("the policy", "-1\n", "1000000"), None);
+        assert_eq!(throttling_warning("the policy", "garbage", "1000000"), None);
+    }
 
     #[test]
     fn an_unavailable_core_is_a_warning_not_an_error() {

@@ -91,16 +91,24 @@ pub struct RunReport {
     pub success_rate: f64,
     /// hits / throws.
     pub hit_rate: f64,
-    /// Ticks whose command was missing at the command deadline.
+    /// Ticks whose matching command the simulator had not received by the command deadline
+    /// (observation publish time + `command_deadline_us`; lockstep: + the lockstep
+    /// timeout); they stepped with the safe command. See [`crate::cadence`].
     pub deadline_misses: u64,
-    /// Commands that arrived after their tick was over (discarded).
+    /// Commands that arrived after their command deadline (discarded).
     pub late_commands: u64,
     /// Commands with non-finite velocities (replaced by the safe command).
     pub invalid_commands: u64,
-    /// Whole periods skipped because a tick overran.
-    pub overruns: u64,
-    /// Ticks on which the simulator itself woke up later than the command deadline (each is
-    /// necessarily a deadline miss: the observation went out after the command was due).
+    /// Tick deadlines that got no tick because the loop was more than a period behind
+    /// (missed cycles).
+    #[serde(default)]
+    pub skipped_periods: u64,
+    /// Ticks whose work ran past the next tick's deadline (overrun cycles).
+    #[serde(default)]
+    pub overrun_ticks: u64,
+    /// Ticks the simulator woke at least `command_deadline_us` after their tick deadline: a
+    /// cadence fault of the simulator, not by itself a deadline miss (the policy's budget
+    /// runs from the publish time), so it may exceed `deadline_misses`.
     pub late_wakeups: u64,
     /// Parameter swaps seen (changes of the commands' parameter hash).
     pub param_swaps: u64,
@@ -143,7 +151,8 @@ impl RunReport {
     pub fn summary_text(&self) -> String {
         format!(
             "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
-             deadline misses {} ({} after a late simulator wake-up), late commands {}, overruns {}, parameter swaps {}, faults {}\n\
+             deadline misses {}, late commands {}, parameter swaps {}, faults {}\n\
+             cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
              policy hash {}, command stream hash {}",
             match self.mode {
                 Mode::Realtime => "realtime",
@@ -156,11 +165,12 @@ impl RunReport {
             self.hit_rate,
             self.success_rate,
             self.deadline_misses,
-            self.late_wakeups,
             self.late_commands,
-            self.overruns,
             self.param_swaps,
             self.faults.len() as u64 + self.faults_dropped,
+            self.late_wakeups,
+            self.overrun_ticks,
+            self.skipped_periods,
             self.policy_hash.as_deref().unwrap_or("-"),
             self.command_stream_hash,
         )

@@ -2,7 +2,6 @@
 //! matching command until the command deadline, applies it (or the safe command) and steps
 //! the world. Generic over [`SimBackend`] so that it knows nothing about physics.
 
-use std::mem::MaybeUninit;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -12,14 +11,16 @@ use clap::{Args, ValueEnum};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use iceoryx2::sample_mut::SampleMut;
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::{
     Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
     SCHEMA_VERSION, observation_flags,
 };
 
+use crate::cadence::{Cadence, TickTimes};
 use crate::clock::monotonic_ns;
 use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
 use crate::ipc::{self, Ipc, IpcError, Role};
@@ -165,8 +166,10 @@ pub struct SimServeArgs {
     /// Realtime: a command arriving later than this after the tick deadline is a miss.
     #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub command_deadline_us: u64,
-    /// Realtime: sleep until this long before each deadline, then spin.
-    #[arg(long, default_value_t = 200)]
+    /// Realtime: sleep until this long before each deadline, then spin (keeping the next
+    /// observation's sample and the ports in cache). A wake-up that comes later than this
+    /// shows as tick lateness.
+    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     pub spin_window_us: u64,
     /// Lockstep: a command not received within this long is a miss.
     #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
@@ -258,6 +261,9 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The simulator's default `--spin-window-us`.
+pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 200;
+
 /// Consecutive missed ticks after which the policy counts as lost.
 pub const LOST_AFTER_MISSES: u64 = 2;
 /// While the policy is lost, dead-node cleanup runs every this many ticks.
@@ -280,11 +286,8 @@ struct RunStats {
     throws: u64,
     hits: u64,
     successes: u64,
-    deadline_misses: u64,
     late_commands: u64,
     invalid_commands: u64,
-    overruns: u64,
-    late_wakeups: u64,
     param_swaps: u64,
     consecutive_misses: u64,
     last_answered_tick: Option<u64>,
@@ -301,11 +304,14 @@ pub struct SimLoop<B: SimBackend> {
     observations: Publisher<Ipc, ObservationFrame, ()>,
     commands: Subscriber<Ipc, CommandFrame, ()>,
     observation_ready: Notifier<Ipc>,
-    next_observation: Option<SampleMutUninit<Ipc, MaybeUninit<ObservationFrame>, ()>>,
+    /// The next tick's observation, loaned and written at the end of the previous tick: at
+    /// the deadline only the send time is written before it goes out.
+    next_observation: Option<SampleMut<Ipc, ObservationFrame, ()>>,
     observation_service: ipc::ObservationService,
     command_service: ipc::CommandService,
     pacer: Option<Pacer>,
     latency: LatencySet,
+    cadence: Cadence,
     intervals: Option<IntervalLogger>,
     counters: Arc<LoopCounters>,
     state: RobotState,
@@ -392,6 +398,13 @@ impl<B: SimBackend> SimLoop<B> {
             command_service,
             pacer: None,
             latency: LatencySet::default(),
+            cadence: Cadence::new(
+                args.period_us * 1000,
+                match args.mode {
+                    Mode::Realtime => args.command_deadline_us * 1000,
+                    Mode::Lockstep => args.lockstep_timeout_ms * 1_000_000,
+                },
+            ),
             intervals: None,
             counters: Arc::new(LoopCounters::default()),
             state,
@@ -450,7 +463,7 @@ impl<B: SimBackend> SimLoop<B> {
         }
         // After spawning the logger thread, so that it does not inherit pinning and priority.
         self.realtime = realtime::apply(self.args.realtime.request());
-        self.loan_ahead()?;
+        self.prepare_observation(self.observation_frame())?;
         let now = monotonic_ns();
         self.started_ns = now;
         self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
@@ -471,42 +484,32 @@ impl<B: SimBackend> SimLoop<B> {
     /// Allocates nothing unless a fault is recorded for the first time past capacity.
     pub fn tick(&mut self) -> Result<TickOutcome, SimServeError> {
         let sequence = self.sequence;
-        let tick_deadline = match self.pacer.as_mut() {
+        let wake = match self.pacer.as_mut() {
             Some(pacer) => {
-                let wake = pacer.wait();
-                self.stats.overruns += wake.skipped;
-                let lateness = wake.lateness_ns();
-                self.record(Metric::TickLateness, lateness);
-                if lateness >= self.args.command_deadline_us * 1000 {
-                    self.stats.late_wakeups += 1;
-                }
-                Some(wake.deadline_ns)
+                let (observations, commands) = (&self.observations, &self.commands);
+                let (prepared, stale) = (&mut self.next_observation, &mut self.stats.late_commands);
+                let wake =
+                    pacer.wait_warming(|| keep_warm(observations, commands, prepared, stale));
+                self.record(Metric::TickLateness, wake.lateness_ns());
+                Some(wake)
             }
             None => None,
         };
 
-        let frame = ObservationFrame {
-            sequence,
-            episode: self.episode,
-            sim_time_s: self.tick_in_episode as f64 * self.args.period_us as f64 * 1e-6,
-            send_ns: 0,
-            joints: self.state.joints,
-            ball: self.state.ball,
-            flags: self.next_flags,
-            period_us: match self.args.mode {
-                Mode::Realtime => self.args.period_us as u32,
-                Mode::Lockstep => 0,
-            },
-        };
-        let send_ns = self.publish(frame)?;
-        let command_deadline = match tick_deadline {
-            Some(deadline) => deadline + self.args.command_deadline_us * 1000,
-            None => send_ns + self.args.lockstep_timeout_ms * 1_000_000,
-        };
-
-        let velocities = match self.await_command(sequence, command_deadline)? {
-            Some((command, receive_ns)) => self.accept_command(&command, send_ns, receive_ns),
-            None => {
+        let published_ns = self.publish_prepared()?;
+        let command_deadline = self.cadence.command_deadline(published_ns);
+        let answer = self.await_command(sequence, command_deadline)?;
+        let received_ns = answer.map(|(_, received_ns)| received_ns);
+        let velocities = match answer {
+            Some((command, received_ns))
+                if self.cadence.on_time(published_ns, Some(received_ns)) =>
+            {
+                self.accept_command(&command, published_ns, received_ns)
+            }
+            late_or_none => {
+                // A matching command first seen after the deadline (the simulator was not
+                // running when it arrived) is too late for this tick as well.
+                self.stats.late_commands += u64::from(late_or_none.is_some());
                 self.count_miss(sequence);
                 SAFE_VELOCITIES
             }
@@ -525,7 +528,6 @@ impl<B: SimBackend> SimLoop<B> {
 
         self.command_stream.add(sequence, &velocities);
         let step = self.backend.step(&velocities);
-        self.loan_ahead()?;
         self.stats.cycles += 1;
         self.sequence += 1;
         self.tick_in_episode += 1;
@@ -560,49 +562,90 @@ impl<B: SimBackend> SimLoop<B> {
                 self.next_flags = observation_flags::EPISODE_START;
             }
         }
+        if outcome == TickOutcome::Continue {
+            self.prepare_observation(self.observation_frame())?;
+        }
 
+        let finished_ns = monotonic_ns();
+        match wake {
+            Some(wake) => {
+                self.cadence.account(&TickTimes {
+                    deadline_ns: wake.deadline_ns,
+                    woke_ns: wake.woke_ns,
+                    skipped_periods: wake.skipped,
+                    published_ns,
+                    command_received_ns: received_ns,
+                    finished_ns,
+                });
+            }
+            None => {
+                self.cadence.account_unpaced(published_ns, received_ns);
+            }
+        }
         self.counters
             .cycles
             .store(self.stats.cycles, Ordering::Relaxed);
         self.counters
             .misses
-            .store(self.stats.deadline_misses, Ordering::Relaxed);
+            .store(self.cadence.deadline_misses, Ordering::Relaxed);
         self.counters
             .throws
             .store(self.stats.throws, Ordering::Relaxed);
-        let now = monotonic_ns();
         if let Some(intervals) = self.intervals.as_mut() {
-            intervals.rotate_if_due(now);
+            intervals.rotate_if_due(finished_ns);
         }
-        if shutdown::requested() || self.stop_at_ns.is_some_and(|stop| now >= stop) {
+        if shutdown::requested() || self.stop_at_ns.is_some_and(|stop| finished_ns >= stop) {
             outcome = TickOutcome::Finished;
         }
         Ok(outcome)
     }
 
-    /// Loans the next observation's sample ahead of its deadline, so that publishing at the
-    /// deadline is only a write and a send.
-    fn loan_ahead(&mut self) -> Result<(), SimServeError> {
-        if self.next_observation.is_none() {
-            self.next_observation = Some(
-                self.observations
+    /// The observation of the coming tick, as far as it is known before its deadline (all
+    /// but the send time).
+    fn observation_frame(&self) -> ObservationFrame {
+        ObservationFrame {
+            sequence: self.sequence,
+            episode: self.episode,
+            sim_time_s: self.tick_in_episode as f64 * self.args.period_us as f64 * 1e-6,
+            send_ns: 0,
+            joints: self.state.joints,
+            ball: self.state.ball,
+            flags: self.next_flags,
+            period_us: match self.args.mode {
+                Mode::Realtime => self.args.period_us as u32,
+                Mode::Lockstep => 0,
+            },
+        }
+    }
+
+    /// Loans the next observation's sample (if not yet loaned) and writes `frame` into it,
+    /// ahead of the deadline.
+    fn prepare_observation(&mut self, frame: ObservationFrame) -> Result<(), SimServeError> {
+        match self.next_observation.as_mut() {
+            Some(sample) => *sample.payload_mut() = frame,
+            None => {
+                let sample = self
+                    .observations
                     .loan_uninit()
-                    .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?,
-            );
+                    .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?;
+                self.next_observation = Some(sample.write_payload(frame));
+            }
         }
         Ok(())
     }
 
-    fn publish(&mut self, mut frame: ObservationFrame) -> Result<u64, SimServeError> {
-        self.loan_ahead()?;
-        let sample = self
+    /// Stamps the prepared observation with the send time and sends it; returns that time.
+    fn publish_prepared(&mut self) -> Result<u64, SimServeError> {
+        if self.next_observation.is_none() {
+            self.prepare_observation(self.observation_frame())?;
+        }
+        let mut sample = self
             .next_observation
             .take()
-            .expect("loan_ahead leaves a loaned sample");
+            .expect("prepare_observation leaves a loaned sample");
         let send_ns = monotonic_ns();
-        frame.send_ns = send_ns;
+        sample.payload_mut().send_ns = send_ns;
         sample
-            .write_payload(frame)
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
         // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
@@ -682,8 +725,8 @@ impl<B: SimBackend> SimLoop<B> {
         }
     }
 
+    /// The policy side of a miss (the count itself is the cadence probe's).
     fn count_miss(&mut self, sequence: u64) {
-        self.stats.deadline_misses += 1;
         self.stats.consecutive_misses += 1;
         if self.stats.consecutive_misses == LOST_AFTER_MISSES {
             self.stats.lost_since = Some(sequence);
@@ -718,7 +761,8 @@ impl<B: SimBackend> SimLoop<B> {
             flags: observation_flags::SHUTDOWN,
             ..ObservationFrame::ZERO
         };
-        self.publish(shutdown_frame)?;
+        self.prepare_observation(shutdown_frame)?;
+        self.publish_prepared()?;
         let now = monotonic_ns();
         if let Some(intervals) = self.intervals.take() {
             intervals.finish(now).map_err(SimServeError::IntervalLog)?;
@@ -742,11 +786,12 @@ impl<B: SimBackend> SimLoop<B> {
             successes: stats.successes,
             success_rate: rate(stats.successes),
             hit_rate: rate(stats.hits),
-            deadline_misses: stats.deadline_misses,
+            deadline_misses: self.cadence.deadline_misses,
             late_commands: stats.late_commands,
             invalid_commands: stats.invalid_commands,
-            overruns: stats.overruns,
-            late_wakeups: stats.late_wakeups,
+            skipped_periods: self.cadence.skipped_periods,
+            overrun_ticks: self.cadence.overrun_ticks,
+            late_wakeups: self.cadence.late_wakeups,
             param_swaps: stats.param_swaps,
             policy_hash: stats.active_hash.map(hex_hash),
             command_stream_hash: hex_hash(self.command_stream.value()),
@@ -758,6 +803,29 @@ impl<B: SimBackend> SimLoop<B> {
             command_deadline_us: self.args.command_deadline_us,
             realtime: RealtimeReport::from(&self.realtime),
         })
+    }
+}
+
+/// The simulator's work while it spins towards a deadline: touch what publishing at the
+/// deadline touches (the publisher's connection state, the prepared sample) and drain
+/// commands that arrived too late for their tick, so that the deadline finds them in cache
+/// and the command queue empty.
+#[inline]
+fn keep_warm(
+    observations: &Publisher<Ipc, ObservationFrame, ()>,
+    commands: &Subscriber<Ipc, CommandFrame, ()>,
+    prepared: &mut Option<SampleMut<Ipc, ObservationFrame, ()>>,
+    stale_commands: &mut u64,
+) {
+    let _ = observations.update_connections();
+    if let Some(sample) = prepared.as_mut() {
+        let payload = sample.payload_mut();
+        payload.send_ns = 0;
+        core::hint::black_box(payload);
+    }
+    // Any command waiting before this tick's observation is out answers an earlier tick.
+    while let Ok(Some(_)) = commands.receive() {
+        *stale_commands += 1;
     }
 }
 

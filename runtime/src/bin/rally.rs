@@ -9,11 +9,11 @@ use clap::{Args, Parser, Subcommand};
 use rally_runtime::latency::{Percentiles, format_table, micros};
 use rally_runtime::params::{describe_accepted, publish_file};
 use rally_runtime::pingpong;
-use rally_runtime::policy_loop::WaitMode;
+use rally_runtime::policy_loop::{DEFAULT_POLICY_SPIN_WINDOW_US, WaitMode, spins_continuously};
 use rally_runtime::realtime::{self, RealtimeRequest};
 use rally_runtime::report::RunReport;
 use rally_runtime::shutdown;
-use rally_runtime::sim_loop::{Mode, parse_duration};
+use rally_runtime::sim_loop::{DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration};
 use shm_schemas::frames::InstanceName;
 
 #[derive(Parser)]
@@ -64,6 +64,17 @@ struct SetupArgs {
     /// Keep both processes under the normal scheduler (no SCHED_FIFO).
     #[arg(long)]
     no_fifo: bool,
+    /// Keep only the policy process under the normal scheduler (e.g. with
+    /// --policy-spin-window-us 20000, a policy that polls all the time).
+    #[arg(long)]
+    policy_no_fifo: bool,
+    /// Spin mode: the policy sleeps between ticks until this long before the next
+    /// observation is due, then polls; 0 or half the period or more polls all the time.
+    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US)]
+    policy_spin_window_us: u64,
+    /// The simulator sleeps until this long before each tick deadline, then spins.
+    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
+    sim_spin_window_us: u64,
     /// Command deadline after each tick deadline, microseconds.
     #[arg(long, default_value_t = 2_000)]
     command_deadline_us: u64,
@@ -241,6 +252,9 @@ fn instance_of(setup: &SetupArgs, prefix: &str) -> InstanceName {
     })
 }
 
+/// The simulator's period as `rally` runs it (sim-process's default, the contract's 100 Hz).
+const PERIOD_US: u64 = 10_000;
+
 struct RunPlan {
     mode: Mode,
     throws: u64,
@@ -287,11 +301,15 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
     let instance = instance_of(setup, prefix);
-    let fifo = |cmd: &mut Command| {
-        if setup.no_fifo {
-            cmd.arg("--no-fifo");
-        }
-    };
+    let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
+    if policy_fifo
+        && setup.wait == WaitMode::Spin
+        && plan.mode == Mode::Realtime
+        && spins_continuously(setup.policy_spin_window_us, PERIOD_US)
+        && let Some(warning) = realtime::rt_throttling_warning("the policy process")
+    {
+        eprintln!("rally: warning: {warning}");
+    }
 
     let mut policy_cmd = Command::new(&policy_bin);
     policy_cmd
@@ -304,8 +322,11 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
                 WaitMode::Spin => "spin",
                 WaitMode::Event => "event",
             },
-        ]);
-    fifo(&mut policy_cmd);
+        ])
+        .args(["--spin-window-us", &setup.policy_spin_window_us.to_string()]);
+    if !policy_fifo {
+        policy_cmd.arg("--no-fifo");
+    }
 
     let mut sim_cmd = Command::new(&sim_bin);
     sim_cmd
@@ -324,6 +345,7 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
             "--command-deadline-us",
             &setup.command_deadline_us.to_string(),
         ])
+        .args(["--spin-window-us", &setup.sim_spin_window_us.to_string()])
         .arg("--report")
         .arg(&plan.report);
     if let Some(duration) = plan.duration {
@@ -335,7 +357,9 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
     if let Some(log) = &setup.interval_log {
         sim_cmd.arg("--interval-log").arg(log);
     }
-    fifo(&mut sim_cmd);
+    if setup.no_fifo {
+        sim_cmd.arg("--no-fifo");
+    }
 
     let _ = std::fs::remove_file(&plan.report);
     eprintln!("rally: instance {instance}, policy {}", policy.display());
@@ -406,12 +430,16 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
-        "rally: soak of {:.0} s: {} cycles, {} deadline misses, end-to-end p99 {} us, tick lateness p99 {} us",
+        "rally: soak of {:.0} s: {} cycles, {} deadline misses, end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.duration_s,
         report.cycles,
         report.deadline_misses,
         micros(report.latency_ns.end_to_end.p99),
-        micros(report.latency_ns.tick_lateness.p99)
+        micros(report.latency_ns.tick_lateness.p99),
+        micros(report.latency_ns.tick_lateness.max),
+        report.late_wakeups,
+        report.overrun_ticks,
+        report.skipped_periods
     );
     Ok(())
 }
@@ -428,6 +456,8 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         .args(["--core", &args.setup.policy_core.to_string()]);
     if args.setup.no_fifo {
         echo_cmd.arg("--no-fifo");
+    } else if let Some(warning) = realtime::rt_throttling_warning("the ping-pong floor") {
+        eprintln!("rally: warning: {warning}");
     }
     let mut echo = Children(vec![(
         "echo",
@@ -502,7 +532,14 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
             "missed"
         }
     );
-    println!("deadline misses: {}", report.deadline_misses);
+    println!(
+        "deadline misses: {} in {} ticks; cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
+        report.deadline_misses,
+        report.cycles,
+        report.late_wakeups,
+        report.overrun_ticks,
+        report.skipped_periods
+    );
     Ok(())
 }
 
