@@ -109,7 +109,7 @@ fn throttling_warning(who: &str, runtime_text: &str, period_text: &str) -> Optio
     }
     let period: i64 = period_text.trim().parse().unwrap_or(1_000_000);
     Some(format!(
-        "{who} spins under SCHED_FIFO but kernel.sched_rt_runtime_us is {runtime} (period {period}): the kernel stops SCHED_FIFO threads for {} ms of every {} ms; `sysctl -w kernel.sched_rt_runtime_us=-1` lifts the limit (docs/RUNTIME.md, machine tuning)",
+        "{who} spins under SCHED_FIFO but kernel.sched_rt_runtime_us is {runtime} (period {period}): the kernel stops SCHED_FIFO threads for {} ms of every {} ms; `sysctl -w kernel.sched_rt_runtime_us=-1` lifts that limit (see docs/RUNTIME.md, machine tuning)",
         (period - runtime).max(0) / 1000,
         period / 1000
     ))
