@@ -72,15 +72,82 @@ impl ColumnHistory {
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// Lanes of the fixed-size accumulator blocks: each layer's outputs are padded
+/// to a multiple of it so that every inner loop has a constant trip count the
+/// compiler turns into SIMD without bounds checks.
+const LANES: usize = 8;
+
+type Block = [f32; LANES];
+
+fn blocks_for(width: usize) -> usize {
+    width.div_ceil(LANES)
 }
 
-/// Adds `weights[row] * x` into `accumulators` for each input value, rows in input order.
-fn accumulate(accumulators: &mut [f32], weights: &[f32], inputs: &[f32]) {
-    for (row, &x) in weights.chunks_exact(accumulators.len()).zip(inputs) {
-        for (accumulator, &w) in accumulators.iter_mut().zip(row) {
-            *accumulator += w * x;
+/// NaN-preserving clamp (`f32::clamp` would too, but this form vectorizes).
+#[inline(always)]
+fn clamp_keep_nan(x: f32, low: f32, high: f32) -> f32 {
+    if x > high {
+        high
+    } else if x < low {
+        low
+    } else {
+        x
+    }
+}
+
+/// e^x for |x| <= 80 (NaN in, NaN out), branch-free so that loops over it
+/// vectorize. Range reduction x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite:
+/// `LN2_HI` has 16 significant bits, so n * LN2_HI is exact for |n| <= 128),
+/// then the degree-7 Taylor polynomial of e^r, whose truncation error is below
+/// 0.35^8 / 8! * e^0.35 < 6e-9 relative (a tenth of an f32 ulp), then the
+/// scale 2^n built in the exponent bits.
+#[inline(always)]
+fn exp_reduced(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Adding 1.5 * 2^23 rounds to an integer held in the low mantissa bits.
+    const ROUNDER: f32 = 12_582_912.0;
+    let shifted = x * LOG2_E + ROUNDER;
+    let n = shifted - ROUNDER;
+    let n_bits = shifted.to_bits().wrapping_sub(ROUNDER.to_bits());
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 / 5040.0 + r * (1.0 / 40320.0);
+    let p = 1.0 / 720.0 + r * p;
+    let p = 1.0 / 120.0 + r * p;
+    let p = 1.0 / 24.0 + r * p;
+    let p = 1.0 / 6.0 + r * p;
+    let p = 0.5 + r * p;
+    let p = 1.0 + r * p;
+    let p = 1.0 + r * p;
+    p * f32::from_bits(n_bits.wrapping_add(127).wrapping_shl(23))
+}
+
+/// tanh(x) = (e^2x - 1) / (e^2x + 1); beyond |x| = 10 it is +-1 in f32.
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    let e = exp_reduced(2.0 * clamp_keep_nan(x, -10.0, 10.0));
+    (e - 1.0) / (e + 1.0)
+}
+
+/// tanh(f) * sigmoid(g) with one division: (e^2f - 1) / ((e^2f + 1)(1 + e^-g)).
+/// g is clamped to +-40, where sigmoid is within 5e-18 of 0 or 1.
+#[inline(always)]
+fn tanh_times_sigmoid(f: f32, g: f32) -> f32 {
+    let e = exp_reduced(2.0 * clamp_keep_nan(f, -10.0, 10.0));
+    let d = exp_reduced(-clamp_keep_nan(g, -40.0, 40.0));
+    (e - 1.0) / ((e + 1.0) * (1.0 + d))
+}
+
+/// Adds `rows[i] * inputs[i]` into `accumulators`, inputs in order.
+#[inline(always)]
+fn accumulate(accumulators: &mut [Block], rows: &[Block], inputs: &[f32]) {
+    let width = accumulators.len();
+    for (row, &x) in rows.chunks_exact(width).zip(inputs) {
+        for (accumulator, weights) in accumulators.iter_mut().zip(row) {
+            for lane in 0..LANES {
+                accumulator[lane] += weights[lane] * x;
+            }
         }
     }
 }
@@ -92,23 +159,28 @@ struct ConvLayer {
     in_channels: usize,
     out_channels: usize,
     gated: bool,
-    /// [tap][input channel][accumulator]; the accumulators are the filter
-    /// outputs followed, when gated, by the gate outputs.
-    weights: Vec<f32>,
-    bias: Vec<f32>,
-    accumulators: Vec<f32>,
+    /// Blocks per accumulator part (filter, gate): out_channels padded to LANES.
+    part_blocks: usize,
+    /// [tap][input channel][accumulator block]; the accumulators are the
+    /// filter outputs, then (when gated) the gate outputs, each part padded
+    /// with zero weights to whole blocks.
+    weights: Vec<Block>,
+    bias: Vec<Block>,
+    accumulators: Vec<Block>,
 }
 
 impl ConvLayer {
     fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
-        let accumulators = out_channels * if gated { 2 } else { 1 };
+        let part_blocks = blocks_for(out_channels);
+        let blocks = part_blocks * if gated { 2 } else { 1 };
         Self {
             in_channels,
             out_channels,
             gated,
-            weights: vec![0.0; KERNEL_SIZE * in_channels * accumulators],
-            bias: vec![0.0; accumulators],
-            accumulators: vec![0.0; accumulators],
+            part_blocks,
+            weights: vec![[0.0; LANES]; KERNEL_SIZE * in_channels * blocks],
+            bias: vec![[0.0; LANES]; blocks],
+            accumulators: vec![[0.0; LANES]; blocks],
         }
     }
 
@@ -124,14 +196,15 @@ impl ConvLayer {
             let torch_weight = &flat[cursor..cursor + weight_len];
             cursor += weight_len;
             for o in 0..cout {
+                let (block, lane) = (part * self.part_blocks + o / LANES, o % LANES);
                 for i in 0..cin {
                     for tap in 0..KERNEL_SIZE {
-                        self.weights[(tap * cin + i) * stride + part * cout + o] =
+                        self.weights[(tap * cin + i) * stride + block][lane] =
                             torch_weight[(o * cin + i) * KERNEL_SIZE + tap];
                     }
                 }
+                self.bias[block][lane] = flat[cursor + o];
             }
-            self.bias[part * cout..(part + 1) * cout].copy_from_slice(&flat[cursor..cursor + cout]);
             cursor += cout;
         }
         cursor
@@ -147,15 +220,21 @@ impl ConvLayer {
             .split_at(self.in_channels * self.accumulators.len());
         accumulate(&mut self.accumulators, older_rows, older);
         accumulate(&mut self.accumulators, newer_rows, newer);
-        let (filter, gate) = self.accumulators.split_at(self.out_channels);
-        if self.gated {
-            for ((y, &f), &g) in out.iter_mut().zip(filter).zip(gate) {
-                *y = f.tanh() * sigmoid(g);
+        let (filter, gate) = self.accumulators.split_at(self.part_blocks);
+        let mut activated: Block = [0.0; LANES];
+        for (block, out) in out.chunks_mut(LANES).enumerate() {
+            let f = &filter[block];
+            if self.gated {
+                let g = &gate[block];
+                for lane in 0..LANES {
+                    activated[lane] = tanh_times_sigmoid(f[lane], g[lane]);
+                }
+            } else {
+                for lane in 0..LANES {
+                    activated[lane] = tanh(f[lane]);
+                }
             }
-        } else {
-            for (y, &f) in out.iter_mut().zip(filter) {
-                *y = f.tanh();
-            }
+            out.copy_from_slice(&activated[..out.len()]);
         }
     }
 }
@@ -196,9 +275,13 @@ impl DenseLayer {
 
     fn forward(&self, input: &[f32], out: &mut [f32]) {
         out.copy_from_slice(&self.bias);
-        accumulate(out, &self.weights, input);
+        for (row, &x) in self.weights.chunks_exact(out.len()).zip(input) {
+            for (y, &w) in out.iter_mut().zip(row) {
+                *y += w * x;
+            }
+        }
         for y in out.iter_mut() {
-            *y = y.tanh();
+            *y = tanh(*y);
         }
     }
 }
@@ -482,6 +565,78 @@ mod tests {
         // 0.5 + 0.1 - 0.4 + 0.9 = 1.1 ; -0.5 - 0.1 + 0.15 = -0.45
         assert!((out[0] - 1.1f32.tanh()).abs() < 1e-7);
         assert!((out[1] - (-0.45f32).tanh()).abs() < 1e-7);
+    }
+
+    /// Dense sweep plus the clamp edges, against the f64 functions.
+    fn activation_arguments() -> impl Iterator<Item = f32> {
+        (-200_000..=200_000)
+            .map(|i| i as f32 * 1e-4)
+            .chain([
+                1e-30, -1e-30, 0.0, -0.0, 39.99, 40.0, 40.01, 85.0, -85.0, 1e30, -1e30,
+            ])
+            .chain([f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY])
+    }
+
+    #[test]
+    fn fast_exp_is_within_two_ulp_where_the_activations_use_it() {
+        for i in -80_000..=80_000 {
+            let x = i as f32 * 1e-3;
+            let exact = (x as f64).exp();
+            let relative = ((exp_reduced(x) as f64 - exact) / exact).abs();
+            assert!(relative < 2.0 * f32::EPSILON as f64, "exp({x}): {relative}");
+        }
+    }
+
+    #[test]
+    fn fast_tanh_and_gate_match_f64_and_keep_nan() {
+        let mut worst = 0.0f64;
+        for x in activation_arguments() {
+            let error = (tanh(x) as f64 - (x as f64).tanh()).abs();
+            worst = worst.max(error);
+            for g in [-50.0f32, -3.0, -0.1, 0.0, 0.7, 5.0, 50.0] {
+                let exact = (x as f64).tanh() / (1.0 + (-(g as f64)).exp());
+                let error = (tanh_times_sigmoid(x, g) as f64 - exact).abs();
+                worst = worst.max(error);
+                let swapped = (g as f64).tanh() / (1.0 + (-(x as f64)).exp());
+                worst = worst.max((tanh_times_sigmoid(g, x) as f64 - swapped).abs());
+            }
+        }
+        assert!(worst < 3e-7, "worst absolute error {worst}");
+        assert!(tanh(f32::NAN).is_nan());
+        assert!(tanh_times_sigmoid(f32::NAN, 0.5).is_nan());
+        assert!(tanh_times_sigmoid(0.5, f32::NAN).is_nan());
+        assert_eq!(tanh(0.0), 0.0);
+    }
+
+    #[test]
+    fn padded_layers_match_a_direct_evaluation() {
+        // 12 outputs over 5 inputs: one whole and one partial block per part.
+        let (cin, cout) = (5, 12);
+        let flat: Vec<f32> = (0..2 * (cout * cin * KERNEL_SIZE + cout))
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
+            .collect();
+        let mut layer = ConvLayer::new(cin, cout, true);
+        assert_eq!(layer.load(&flat), flat.len());
+        let older: Vec<f32> = (0..cin).map(|i| 0.3 * i as f32 - 0.5).collect();
+        let newer: Vec<f32> = (0..cin).map(|i| 0.8 - 0.25 * i as f32).collect();
+        let mut out = vec![0.0; cout];
+        layer.column(&older, &newer, &mut out);
+        let part = cout * cin * KERNEL_SIZE + cout;
+        let affine = |offset: usize, o: usize| {
+            let mut sum = flat[offset + cout * cin * KERNEL_SIZE + o] as f64;
+            for i in 0..cin {
+                let w = |tap: usize| flat[offset + (o * cin + i) * KERNEL_SIZE + tap] as f64;
+                sum += w(0) * older[i] as f64 + w(1) * newer[i] as f64;
+            }
+            sum
+        };
+        for (o, &y) in out.iter().enumerate() {
+            let expected = affine(0, o).tanh() / (1.0 + (-affine(part, o)).exp());
+            assert!(
+                (y as f64 - expected).abs() < 1e-6,
+                "output {o}: {y} vs {expected}"
+            );
+        }
     }
 
     #[test]

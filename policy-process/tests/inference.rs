@@ -243,8 +243,14 @@ fn dilations_reach_the_hand_computed_input_columns() {
     for (t, action) in actions.iter().enumerate() {
         // At the episode's start the history holds observation 0 (value 0).
         let source = t.saturating_sub(6) as f32;
-        let expected = (0.1f32 * source).tanh().tanh().tanh();
-        assert_eq!(action[0], expected, "step {t}");
+        let expected = (0.1f64 * source as f64).tanh().tanh().tanh();
+        // The network's tanh is a vectorizable approximation (within ~1e-7 of
+        // the exact value), not libm's, so compare with a tolerance.
+        assert!(
+            (action[0] as f64 - expected).abs() < 1e-6,
+            "step {t}: {} vs {expected}",
+            action[0]
+        );
         assert!(action[1..].iter().all(|&a| a == 0.0));
     }
     assert_eq!(actions[6][0], 0.0);
@@ -267,7 +273,11 @@ fn zero_weights_give_tanh_of_the_last_bias() {
     let params = PolicyParams::new(architecture, flat, Normalizer::identity()).unwrap();
     let actions = Policy::new(&params).act(&[3.0; OBS_LEN]).unwrap();
     for (joint, action) in actions.iter().enumerate() {
-        assert_eq!(*action, (0.5 * joint as f32 - 1.0).tanh());
+        let expected = (0.5 * joint as f64 - 1.0).tanh();
+        assert!(
+            (*action as f64 - expected).abs() < 3e-7,
+            "{action} vs {expected}"
+        );
     }
 }
 
