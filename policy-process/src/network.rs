@@ -139,17 +139,16 @@ fn tanh_times_sigmoid(f: f32, g: f32) -> f32 {
     (e - 1.0) / ((e + 1.0) * (1.0 + d))
 }
 
-/// Adds `rows[i] * inputs[i]` into `accumulators`, inputs in order.
 #[inline(always)]
-fn accumulate(accumulators: &mut [Block], rows: &[Block], inputs: &[f32]) {
-    let width = accumulators.len();
-    for (row, &x) in rows.chunks_exact(width).zip(inputs) {
-        for (accumulator, weights) in accumulators.iter_mut().zip(row) {
-            for lane in 0..LANES {
-                accumulator[lane] += weights[lane] * x;
-            }
-        }
+fn multiply_add(sum: &mut Block, weights: &Block, x: f32) {
+    for lane in 0..LANES {
+        sum[lane] += weights[lane] * x;
     }
+}
+
+#[inline(always)]
+fn add(a: Block, b: Block) -> Block {
+    std::array::from_fn(|lane| a[lane] + b[lane])
 }
 
 /// One Conv1d of kernel 2 evaluated at one output position: it sees the input
@@ -159,14 +158,12 @@ struct ConvLayer {
     in_channels: usize,
     out_channels: usize,
     gated: bool,
-    /// Blocks per accumulator part (filter, gate): out_channels padded to LANES.
+    /// Blocks per part (filter, gate): out_channels padded to whole LANES.
     part_blocks: usize,
-    /// [tap][input channel][accumulator block]; the accumulators are the
-    /// filter outputs, then (when gated) the gate outputs, each part padded
-    /// with zero weights to whole blocks.
+    /// [block][tap][input channel]: the blocks are the filter outputs, then
+    /// (when gated) the gate outputs, each part padded with zero weights.
     weights: Vec<Block>,
     bias: Vec<Block>,
-    accumulators: Vec<Block>,
 }
 
 impl ConvLayer {
@@ -178,9 +175,8 @@ impl ConvLayer {
             out_channels,
             gated,
             part_blocks,
-            weights: vec![[0.0; LANES]; KERNEL_SIZE * in_channels * blocks],
+            weights: vec![[0.0; LANES]; blocks * KERNEL_SIZE * in_channels],
             bias: vec![[0.0; LANES]; blocks],
-            accumulators: vec![[0.0; LANES]; blocks],
         }
     }
 
@@ -188,7 +184,6 @@ impl ConvLayer {
     /// from the front of `flat`; returns how many values it consumed.
     fn load(&mut self, flat: &[f32]) -> usize {
         let (cin, cout) = (self.in_channels, self.out_channels);
-        let stride = self.accumulators.len();
         let weight_len = cout * cin * KERNEL_SIZE;
         let mut cursor = 0;
         let parts = if self.gated { 2 } else { 1 };
@@ -197,9 +192,9 @@ impl ConvLayer {
             cursor += weight_len;
             for o in 0..cout {
                 let (block, lane) = (part * self.part_blocks + o / LANES, o % LANES);
-                for i in 0..cin {
-                    for tap in 0..KERNEL_SIZE {
-                        self.weights[(tap * cin + i) * stride + block][lane] =
+                for tap in 0..KERNEL_SIZE {
+                    for i in 0..cin {
+                        self.weights[(block * KERNEL_SIZE + tap) * cin + i][lane] =
                             torch_weight[(o * cin + i) * KERNEL_SIZE + tap];
                     }
                 }
@@ -210,26 +205,47 @@ impl ConvLayer {
         cursor
     }
 
+    /// Tap 0 (older) and tap 1 (newer) weight rows of output block `block`.
+    #[inline(always)]
+    fn rows(&self, block: usize) -> (&[Block], &[Block]) {
+        let cin = self.in_channels;
+        self.weights[block * KERNEL_SIZE * cin..(block + 1) * KERNEL_SIZE * cin].split_at(cin)
+    }
+
     /// y = tanh(filter) * sigmoid(gate) when gated, else tanh(filter).
-    fn column(&mut self, older: &[f32], newer: &[f32], out: &mut [f32]) {
-        self.accumulators.copy_from_slice(&self.bias);
-        // Tap 0 rows then tap 1 rows, as two plain loops (a chained iterator
-        // keeps the compiler from vectorizing).
-        let (older_rows, newer_rows) = self
-            .weights
-            .split_at(self.in_channels * self.accumulators.len());
-        accumulate(&mut self.accumulators, older_rows, older);
-        accumulate(&mut self.accumulators, newer_rows, newer);
-        let (filter, gate) = self.accumulators.split_at(self.part_blocks);
+    ///
+    /// Each output's sum is (bias + tap-0 terms in input order) + (tap-1 terms
+    /// in input order): two (four, gated) independent chains, so the adds'
+    /// latency overlaps instead of serialising every term of a layer.
+    fn column(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
         let mut activated: Block = [0.0; LANES];
         for (block, out) in out.chunks_mut(LANES).enumerate() {
-            let f = &filter[block];
+            let (f_older, f_newer) = self.rows(block);
+            let mut f = self.bias[block];
+            let mut f_tap1 = [0.0; LANES];
             if self.gated {
-                let g = &gate[block];
+                let gate_block = self.part_blocks + block;
+                let (g_older, g_newer) = self.rows(gate_block);
+                let mut g = self.bias[gate_block];
+                let mut g_tap1 = [0.0; LANES];
+                let rows = f_older.iter().zip(f_newer).zip(g_older.iter().zip(g_newer));
+                for (((fo, fn_), (go, gn)), (&xo, &xn)) in rows.zip(older.iter().zip(newer)) {
+                    multiply_add(&mut f, fo, xo);
+                    multiply_add(&mut f_tap1, fn_, xn);
+                    multiply_add(&mut g, go, xo);
+                    multiply_add(&mut g_tap1, gn, xn);
+                }
+                let (f, g) = (add(f, f_tap1), add(g, g_tap1));
                 for lane in 0..LANES {
                     activated[lane] = tanh_times_sigmoid(f[lane], g[lane]);
                 }
             } else {
+                let rows = f_older.iter().zip(f_newer);
+                for ((fo, fn_), (&xo, &xn)) in rows.zip(older.iter().zip(newer)) {
+                    multiply_add(&mut f, fo, xo);
+                    multiply_add(&mut f_tap1, fn_, xn);
+                }
+                let f = add(f, f_tap1);
                 for lane in 0..LANES {
                     activated[lane] = tanh(f[lane]);
                 }

@@ -75,6 +75,9 @@ pub struct CollisionReport {
 pub struct CollisionModel {
     table: Cuboid,
     table_pose: Pose,
+    /// Skips work whose outcome a bound already decides (see
+    /// [`CollisionModel::without_culling`]); on by default.
+    cull: bool,
 }
 
 impl Default for CollisionModel {
@@ -86,6 +89,7 @@ impl Default for CollisionModel {
                 0.5 * TABLE_THICKNESS,
             )),
             table_pose: Pose::from_translation(DVec3::new(0.0, 0.0, -0.5 * TABLE_THICKNESS)),
+            cull: true,
         }
     }
 }
@@ -119,6 +123,15 @@ fn bounding_spheres(
 }
 
 impl CollisionModel {
+    /// The same model computing everything the culls would skip: the
+    /// reference the exactness tests compare the default against.
+    pub fn without_culling() -> CollisionModel {
+        CollisionModel {
+            cull: false,
+            ..CollisionModel::default()
+        }
+    }
+
     /// Collision flags and paddle-table distance of one pose, closed form
     /// first (see the module documentation), parry only for the rare rest.
     pub fn check(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
@@ -212,7 +225,7 @@ impl CollisionModel {
         if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
             return 0.0;
         }
-        if let Some(distance) = feature_distance(pose, paddle, low, high) {
+        if let Some(distance) = feature_distance(pose, paddle, low, high, self.cull) {
             return distance.min(PADDLE_TABLE_DISTANCE_CAP);
         }
         query::distance(&disc.pose(), paddle.shape(), &self.table_pose, &self.table)
@@ -526,7 +539,13 @@ pub fn segment_box_distance(a: DVec3, b: DVec3, half: DVec3) -> f64 {
 /// minimisation along the table edge with the closed-form point projection
 /// onto the cylinder, its derivative from the projection's normal), or a
 /// point (three: the table corner's projection).
-fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) -> Option<f64> {
+fn feature_distance(
+    pose: &ArmPose,
+    paddle: &Paddle,
+    low: DVec3,
+    high: DVec3,
+    cull: bool,
+) -> Option<f64> {
     let box_low = DVec3::new(-TABLE_HALF_WIDTH, -TABLE_HALF_LENGTH, -TABLE_THICKNESS);
     let box_high = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.0);
     let mut base = DVec3::ZERO;
@@ -597,7 +616,7 @@ fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) ->
             let (distance, _, normal) = paddle.closest(pose, point);
             (distance, normal[free])
         };
-        return Some(minimise_along_edge(at, low[free], high[free]));
+        return Some(minimise_along_edge(at, low[free], high[free], cull));
     }
     let count = outside.iter().filter(|&&o| o).count();
     match count {
@@ -613,15 +632,17 @@ fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) ->
                 let (distance, _, normal) = paddle.closest(pose, point);
                 (distance, normal[free])
             };
-            Some(minimise_along_edge(at, low[free], high[free]))
+            Some(minimise_along_edge(at, low[free], high[free], cull))
         }
         _ => Some(paddle.closest(pose, base).0.max(0.0)),
     }
 }
 
 /// Minimum of a convex, differentiable distance f on [a, b], given f and
-/// f' at any point (safeguarded regula falsi, Illinois variant, on f').
-fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
+/// f' at any point (safeguarded regula falsi, Illinois variant, on f'),
+/// or [`PADDLE_TABLE_DISTANCE_CAP`] when the minimum is at least that (the
+/// callers saturate there anyway).
+fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64, cull: bool) -> f64 {
     let (fa, mut da) = at(a);
     let (fb, mut db) = at(b);
     if fa <= 0.0 || fb <= 0.0 {
@@ -632,6 +653,17 @@ fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
     }
     if db <= 0.0 {
         return fb;
+    }
+    if cull {
+        // Convexity: f lies above both end tangents, so above their meeting
+        // point, fa + da (x - a) with x where the tangents cross (da < 0 < db).
+        // The margin covers rounding in f and f' (unit-normal components).
+        let crossing = (fb - fa + da * a - db * b) / (da - db);
+        if fa + da * (crossing - a) >= PADDLE_TABLE_DISTANCE_CAP + 1e-9 {
+            #[cfg(test)]
+            EDGE_CULLS.with(|count| count.set(count.get() + 1));
+            return PADDLE_TABLE_DISTANCE_CAP;
+        }
     }
     let (mut a, mut b) = (a, b);
     let mut best = fa.min(fb);
@@ -667,4 +699,42 @@ fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
         }
     }
     best
+}
+
+#[cfg(test)]
+thread_local! {
+    static EDGE_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
+
+    #[test]
+    fn the_edge_cap_bound_fires_and_changes_no_report() {
+        let (culled, reference) = (CollisionModel::default(), CollisionModel::without_culling());
+        let paddle = Paddle::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let before = EDGE_CULLS.with(|count| count.get());
+        for case in 0..200_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let pose = ArmPose::new(&joints);
+            let (a, b) = (
+                culled.check(&pose, &paddle),
+                reference.check(&pose, &paddle),
+            );
+            assert_eq!(a.flags, b.flags, "case {case}");
+            assert_eq!(
+                a.paddle_table_distance.to_bits(),
+                b.paddle_table_distance.to_bits(),
+                "case {case}: {joints:?}"
+            );
+        }
+        let fired = EDGE_CULLS.with(|count| count.get()) - before;
+        assert!(fired > 100, "the bound fired {fired} times");
+    }
 }

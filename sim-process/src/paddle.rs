@@ -116,18 +116,52 @@ impl Paddle {
         joints: &[f64; JOINT_COUNT],
         rates: &[f64; JOINT_COUNT],
     ) -> Option<PaddleContact> {
+        let start_pose = ArmPose::new(&joints_at(joints, rates, start));
+        self.find_contact_from(
+            flight,
+            ball,
+            ball_radius,
+            start,
+            horizon,
+            joints,
+            rates,
+            &start_pose,
+        )
+    }
+
+    /// [`Paddle::find_contact`] given the pose at `start` (the pose of
+    /// `joints + rates * start`), which the world already has for a search
+    /// that begins with the step.
+    #[allow(clippy::too_many_arguments)]
+    pub fn find_contact_from(
+        &self,
+        flight: &Flight,
+        ball: BallState,
+        ball_radius: f64,
+        start: f64,
+        horizon: f64,
+        joints: &[f64; JOINT_COUNT],
+        rates: &[f64; JOINT_COUNT],
+        start_pose: &ArmPose,
+    ) -> Option<PaddleContact> {
         let bound = flight.speed_bound(ball, horizon) + self.speed_bound(rates);
-        let pose = ArmPose::new(&joints_at(joints, rates, start));
-        let sphere_gap =
-            (ball.position - pose.paddle_centre).length() - self.bounding_radius - ball_radius;
+        let sphere_gap = (ball.position - start_pose.paddle_centre).length()
+            - self.bounding_radius
+            - ball_radius;
         if sphere_gap > bound * horizon {
             return None;
         }
         let mut tau = 0.0;
         for _ in 0..MAX_ADVANCEMENT_ITERATIONS {
             let state = flight.advance(ball, tau);
-            let pose = ArmPose::new(&joints_at(joints, rates, start + tau));
-            let (distance, point, normal) = self.closest(&pose, state.position);
+            let moved;
+            let pose = if tau == 0.0 {
+                start_pose
+            } else {
+                moved = ArmPose::new(&joints_at(joints, rates, start + tau));
+                &moved
+            };
+            let (distance, point, normal) = self.closest(pose, state.position);
             let gap = distance - ball_radius;
             if gap <= CONTACT_TOLERANCE {
                 let paddle_velocity = pose.point_velocity(point, rates);

@@ -280,6 +280,9 @@ pub struct World {
     paddle: Paddle,
     collision: CollisionModel,
     joints: [f64; JOINT_COUNT],
+    /// Forward kinematics of `joints`: the step's collision check and the
+    /// next step's first contact search share it.
+    pose: ArmPose,
     ball: BallState,
     steps_taken: usize,
     delays: EpisodeDelays,
@@ -319,6 +322,7 @@ impl World {
             paddle: Paddle::default(),
             collision: CollisionModel::default(),
             joints: CENTRAL_POSE,
+            pose: ArmPose::new(&CENTRAL_POSE),
             ball: still,
             steps_taken: 0,
             delays: EpisodeDelays::default(),
@@ -337,6 +341,17 @@ impl World {
 
     pub fn config(&self) -> &SimConfig {
         &self.config
+    }
+
+    /// Switches off (or back on) the computations skipped because a bound
+    /// already decides their outcome. On by default; off is the reference
+    /// path the exactness tests compare trajectories against bit for bit.
+    pub fn set_culling(&mut self, on: bool) {
+        self.collision = if on {
+            CollisionModel::default()
+        } else {
+            CollisionModel::without_culling()
+        };
     }
 
     /// Starts an episode with a throw sampled from the configured
@@ -374,6 +389,7 @@ impl World {
             };
             *position = (base[joint] + offset).clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
         }
+        self.pose = ArmPose::new(&self.joints);
         self.ball = BallState {
             position: throw.position,
             velocity: throw.velocity,
@@ -442,8 +458,8 @@ impl World {
         self.joints = end;
         self.steps_taken += 1;
 
-        let pose = ArmPose::new(&self.joints);
-        let report = self.collision.check(&pose, &self.paddle);
+        self.pose = ArmPose::new(&self.joints);
+        let report = self.collision.check(&self.pose, &self.paddle);
         let record = &mut self.record;
         record.invalid_command |= invalid_command;
         record.table_collision |= report.flags.table;
@@ -553,15 +569,30 @@ impl World {
                 }
             }
             let paddle_horizon = earliest.map_or(horizon, |(tau, _)| tau);
-            let contact = self.paddle.find_contact(
-                &self.flight,
-                state,
-                radius,
-                elapsed,
-                paddle_horizon,
-                start,
-                rates,
-            );
+            // `self.pose` is still the pose of `start`, which is where a
+            // search from the step's beginning starts (start + rates * 0).
+            let contact = if elapsed == 0.0 {
+                self.paddle.find_contact_from(
+                    &self.flight,
+                    state,
+                    radius,
+                    elapsed,
+                    paddle_horizon,
+                    start,
+                    rates,
+                    &self.pose,
+                )
+            } else {
+                self.paddle.find_contact(
+                    &self.flight,
+                    state,
+                    radius,
+                    elapsed,
+                    paddle_horizon,
+                    start,
+                    rates,
+                )
+            };
             if let Some(contact) = &contact {
                 earliest = Some((contact.time - elapsed, BallEvent::Paddle));
             }

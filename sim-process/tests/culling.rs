@@ -1,0 +1,102 @@
+//! The culls are exact: a world with them and one without give bit-identical
+//! episodes (every step result and the whole record), under random commands
+//! and under commands that chase the ball or press the paddle toward the
+//! table, where the skipped queries would otherwise run.
+
+use glam::DVec3;
+use rally_sim::kinematics::{ArmPose, joint_rates_for_paddle_twist};
+use rally_sim::{BallDistribution, SimConfig, World};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use shm_schemas::robot::{JOINT_COUNT, VELOCITY_LIMITS};
+
+#[derive(Clone, Copy, Debug)]
+enum Driver {
+    /// Uniform random velocities within the limits.
+    Random,
+    /// Resolved-rate motion of the paddle centre toward the ball, plus noise.
+    Chase,
+    /// Toward a point just above the table's end edge, plus noise.
+    Edge,
+}
+
+fn command(
+    driver: Driver,
+    world: &World,
+    rng: &mut ChaCha8Rng,
+    target_offset: DVec3,
+) -> [f64; JOINT_COUNT] {
+    let noise: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| rng.random_range(-1.0..=1.0) * VELOCITY_LIMITS[j]);
+    let target = match driver {
+        Driver::Random => return noise,
+        Driver::Chase => world.ball().position + target_offset,
+        Driver::Edge => DVec3::new(0.0, -1.37, 0.03) + target_offset,
+    };
+    let pose = ArmPose::new(world.joints());
+    let linear = 8.0 * (target - pose.paddle_centre);
+    let rates = joint_rates_for_paddle_twist(world.joints(), linear, DVec3::ZERO)
+        .unwrap_or([0.0; JOINT_COUNT]);
+    std::array::from_fn(|j| rates[j] + 0.3 * noise[j])
+}
+
+/// Every step result and the final record, in a form that tells -0.0 from
+/// 0.0 and keeps every f64 bit (Debug prints shortest round-trip values).
+fn episode(world: &mut World, seed: u64, driver: Driver) -> Vec<String> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let target_offset = DVec3::new(
+        rng.random_range(-0.1..=0.1),
+        rng.random_range(-0.1..=0.1),
+        rng.random_range(-0.05..=0.1),
+    );
+    let mut trace = vec![format!("{:?}", world.reset(seed).unwrap())];
+    loop {
+        let command = command(driver, world, &mut rng, target_offset);
+        let result = world.step(&command);
+        trace.push(format!("{result:?}"));
+        if result.done {
+            trace.push(format!("{:?}", world.record()));
+            return trace;
+        }
+    }
+}
+
+#[test]
+fn culled_and_unculled_worlds_give_bit_identical_episodes() {
+    let mut config = SimConfig {
+        distribution: BallDistribution::Forehand,
+        ..SimConfig::default()
+    };
+    let mut drag = config.clone();
+    drag.drag.enabled = true;
+    config.time_limit_steps = 300;
+    let (mut hits, mut near_table, mut steps) = (0, 0, 0);
+    for config in [config, drag] {
+        let mut culled = World::new(config.clone()).unwrap();
+        let mut reference = World::new(config).unwrap();
+        reference.set_culling(false);
+        for seed in 0..300u64 {
+            let driver = [Driver::Random, Driver::Chase, Driver::Edge][seed as usize % 3];
+            let a = episode(&mut culled, seed, driver);
+            let b = episode(&mut reference, seed, driver);
+            assert_eq!(a.len(), b.len(), "seed {seed} {driver:?}: episode lengths");
+            for (step, (a, b)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(a, b, "seed {seed} {driver:?}, entry {step}");
+            }
+            let record = culled.record();
+            hits += record.hit as usize;
+            steps += record.steps();
+            near_table += record
+                .paddle_table_distances
+                .iter()
+                .filter(|&&d| d < 0.25)
+                .count();
+        }
+    }
+    // The workload reaches the cases the culls are about.
+    assert!(hits > 20, "only {hits} hits");
+    assert!(
+        near_table > steps / 10,
+        "{near_table} of {steps} steps near the table"
+    );
+}
