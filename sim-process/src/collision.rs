@@ -610,13 +610,13 @@ fn feature_distance(
             return None;
         }
         base[other] = bound;
-        let at = |x: f64| {
-            let mut point = base;
-            point[free] = x;
-            let (distance, _, normal) = paddle.closest(pose, point);
-            (distance, normal[free])
-        };
-        return Some(minimise_along_edge(at, low[free], high[free], cull));
+        let edge = EdgeLine::new(pose, base, free);
+        return Some(minimise_along_edge(
+            |x| edge.distance(x),
+            low[free],
+            high[free],
+            cull,
+        ));
     }
     let count = outside.iter().filter(|&&o| o).count();
     match count {
@@ -626,15 +626,67 @@ fn feature_distance(
         1 => Some(gaps.x + gaps.y + gaps.z),
         2 => {
             let free = outside.iter().position(|&o| !o).unwrap_or(0);
-            let at = |x: f64| {
-                let mut point = base;
-                point[free] = x;
-                let (distance, _, normal) = paddle.closest(pose, point);
-                (distance, normal[free])
-            };
-            Some(minimise_along_edge(at, low[free], high[free], cull))
+            let edge = EdgeLine::new(pose, base, free);
+            Some(minimise_along_edge(
+                |x| edge.distance(x),
+                low[free],
+                high[free],
+                cull,
+            ))
         }
         _ => Some(paddle.closest(pose, base).0.max(0.0)),
+    }
+}
+
+/// A table edge, the line `base + x e_free`, in the paddle's frame (parry's
+/// cylinder frame: local y is the face normal), where the distance to the
+/// cylinder and its derivative along the line are a few flops: no rotation
+/// per evaluation, unlike a world-frame point query.
+struct EdgeLine {
+    /// The line's point at x = 0 and its unit direction, paddle frame.
+    origin: DVec3,
+    direction: DVec3,
+}
+
+impl EdgeLine {
+    fn new(pose: &ArmPose, mut base: DVec3, free: usize) -> EdgeLine {
+        base[free] = 0.0;
+        let rotation = pose.flange_rotation;
+        EdgeLine {
+            origin: rotation.transpose() * (base - pose.paddle_centre),
+            direction: DVec3::new(
+                rotation.x_axis[free],
+                rotation.y_axis[free],
+                rotation.z_axis[free],
+            ),
+        }
+    }
+
+    /// Distance from the line's point at `x` to the cylinder (0 on or
+    /// inside it) and its derivative in x: the unit offset from the closest
+    /// surface point, projected on the line.
+    fn distance(&self, x: f64) -> (f64, f64) {
+        let p = self.origin + x * self.direction;
+        let radial = (p.x * p.x + p.z * p.z).sqrt();
+        let beyond_rim = (radial - PADDLE_RADIUS).max(0.0);
+        let beyond_face = (p.y.abs() - PADDLE_HALF_THICKNESS).max(0.0);
+        if beyond_rim == 0.0 && beyond_face == 0.0 {
+            return (0.0, 0.0);
+        }
+        let distance = (beyond_rim * beyond_rim + beyond_face * beyond_face).sqrt();
+        // Offset from the surface: radial part along (p.x, 0, p.z) / radial
+        // (radial > PADDLE_RADIUS wherever beyond_rim > 0), axial part.
+        let radial_scale = if beyond_rim > 0.0 {
+            beyond_rim / radial
+        } else {
+            0.0
+        };
+        let offset = DVec3::new(
+            p.x * radial_scale,
+            beyond_face.copysign(p.y),
+            p.z * radial_scale,
+        );
+        (distance, offset.dot(self.direction) / distance)
     }
 }
 
