@@ -218,6 +218,27 @@ impl ConvLayer {
     /// in input order): two (four, gated) independent chains, so the adds'
     /// latency overlaps instead of serialising every term of a layer.
     fn column(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { self.column_avx2(older, newer, out) };
+            return;
+        }
+        self.column_body(older, newer, out);
+    }
+
+    /// The same code compiled for 8-wide registers. Only AVX2 is enabled,
+    /// not FMA, and Rust never fuses a multiply and an add by itself, so
+    /// every operation rounds exactly as in the baseline build: actions are
+    /// bit-identical whichever path a machine takes.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn column_avx2(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
+        self.column_body(older, newer, out);
+    }
+
+    #[inline(always)]
+    fn column_body(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
         let mut activated: Block = [0.0; LANES];
         for (block, out) in out.chunks_mut(LANES).enumerate() {
             let (f_older, f_newer) = self.rows(block);
@@ -652,6 +673,42 @@ mod tests {
                 (y as f64 - expected).abs() < 1e-6,
                 "output {o}: {y} vs {expected}"
             );
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_path_is_bit_identical_to_the_baseline_one() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            eprintln!("no AVX2 on this CPU: the baseline path is the only one");
+            return;
+        }
+        for (cin, cout, gated) in [(11, 8, true), (8, 12, true), (12, 8, false), (7, 21, true)] {
+            let len = (if gated { 2 } else { 1 }) * (cout * cin * KERNEL_SIZE + cout);
+            let flat: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919 % 1009) as f32 - 504.0) * 0.004)
+                .collect();
+            let mut layer = ConvLayer::new(cin, cout, gated);
+            layer.load(&flat);
+            for trial in 0..200 {
+                let input = |shift: usize| -> Vec<f32> {
+                    (0..cin)
+                        .map(|i| {
+                            (((i + trial * 13 + shift) * 104_729 % 2003) as f32 - 1001.0) * 0.003
+                        })
+                        .collect()
+                };
+                let (older, newer) = (input(0), input(5));
+                let (mut baseline, mut wide) = (vec![0.0; cout], vec![0.0; cout]);
+                layer.column_body(&older, &newer, &mut baseline);
+                // SAFETY: AVX2 is present (checked at the top).
+                unsafe { layer.column_avx2(&older, &newer, &mut wide) };
+                assert_eq!(
+                    baseline.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    wide.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "{cin}x{cout} trial {trial}"
+                );
+            }
         }
     }
 
