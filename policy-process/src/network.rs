@@ -271,7 +271,11 @@ impl ConvLayer {
                     activated[lane] = tanh(f[lane]);
                 }
             }
-            out.copy_from_slice(&activated[..out.len()]);
+            // Element by element: a copy of a variable-length prefix would be
+            // a memcpy call per block.
+            for (y, &a) in out.iter_mut().zip(&activated) {
+                *y = a;
+            }
         }
     }
 }
