@@ -29,8 +29,11 @@ use rapier3d_f64::parry::query;
 use rapier3d_f64::parry::shape::{Capsule, Cuboid, Shape};
 use serde::{Deserialize, Serialize};
 
+use shm_schemas::robot::JOINT_COUNT;
+
 use crate::kinematics::{
-    ArmPose, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, paddle_bounding_radius,
+    ArmPose, ELBOW_OFFSET, FOREARM, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, UPPER_ARM,
+    WRIST, lever_arms, paddle_bounding_radius,
 };
 use crate::paddle::Paddle;
 use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box};
@@ -68,6 +71,106 @@ pub struct CollisionReport {
     /// Distance between paddle and table top, saturated at
     /// [`PADDLE_TABLE_DISTANCE_CAP`].
     pub paddle_table_distance: f64,
+}
+
+/// Per self-collision pair and joint, an upper bound of the distance from
+/// the joint's axis to any point of the pair's second part, for the joints
+/// that move that part relative to the first (zero for the others). The
+/// linear axes and the joints before the first part move both parts rigidly
+/// together (J1 turns everything about the base column's own axis), joints
+/// after the second move neither, and a joint turning a link about that
+/// link's own axis (J4 for the forearm, J6 for the handle) leaves it in
+/// place. The bounds are sums of the link lengths from the joint's origin
+/// out to the part's far end (the paddle's: the lever arms).
+fn pair_levers() -> [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()] {
+    // Far ends measured from the origins of J2 (index 3) .. J6 (index 7).
+    let forearm = [UPPER_ARM + ELBOW_OFFSET + FOREARM, ELBOW_OFFSET + FOREARM];
+    let wrist = [
+        forearm[0] + WRIST,
+        forearm[1] + WRIST,
+        FOREARM + WRIST,
+        WRIST,
+    ];
+    let handle_length = PADDLE_OFFSET - PADDLE_RADIUS;
+    let handle = wrist.map(|reach| reach + handle_length);
+    let paddle = lever_arms();
+    let levers = |reach: &[f64], first_joint: usize| {
+        let mut row = [0.0; JOINT_COUNT];
+        for (offset, &value) in reach.iter().enumerate().skip(first_joint - 3) {
+            row[3 + offset] = value;
+        }
+        row
+    };
+    let paddle_from = |first_joint: usize| {
+        let mut row = [0.0; JOINT_COUNT];
+        row[first_joint..].copy_from_slice(&paddle[first_joint..]);
+        row
+    };
+    [
+        levers(&forearm, 3), // base column - forearm: J2, J3
+        levers(&wrist, 3),   // base column - wrist: J2..J5
+        levers(&handle, 3),  // base column - handle: J2..J5
+        paddle_from(3),      // base column - paddle: J2..J6
+        levers(&wrist, 4),   // upper arm - wrist: J3..J5
+        levers(&handle, 4),  // upper arm - handle: J3..J5
+        paddle_from(4),      // upper arm - paddle: J3..J6
+        paddle_from(5),      // forearm - paddle: J4..J6
+    ]
+}
+
+/// Per self-collision pair: the joints at its last exact test and a lower
+/// bound of its clearance (surface distance) then.
+///
+/// Why a skip is exact: in the first part's frame only the pair's relative
+/// joints move the second part, and along the straight joint-space path
+/// between the two poses a point of it moves at most sum_k |dq_k| lever_k
+/// ([`pair_levers`]). The clearance can have shrunk by no more than that;
+/// when the cached value still exceeds it by a margin far above rounding and
+/// parry's tolerance, the exact test would report no contact.
+#[derive(Clone, Debug)]
+pub struct ClearanceCache {
+    joints: [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+    clearance: [f64; SELF_COLLISION_PAIRS.len()],
+    levers: [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+}
+
+impl Default for ClearanceCache {
+    fn default() -> Self {
+        ClearanceCache {
+            joints: [[0.0; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+            clearance: [f64::NEG_INFINITY; SELF_COLLISION_PAIRS.len()],
+            levers: pair_levers(),
+        }
+    }
+}
+
+/// Clearance a skip must keep beyond the motion bound.
+const CLEARANCE_MARGIN: f64 = 1e-6;
+
+impl ClearanceCache {
+    /// Forgets every pair.
+    pub fn clear(&mut self) {
+        self.clearance = [f64::NEG_INFINITY; SELF_COLLISION_PAIRS.len()];
+    }
+
+    fn still_clear(&self, pair: usize, joints: &[f64; JOINT_COUNT]) -> bool {
+        let clearance = self.clearance[pair];
+        if clearance <= CLEARANCE_MARGIN {
+            return false;
+        }
+        let then = &self.joints[pair];
+        let levers = &self.levers[pair];
+        let mut motion = 0.0;
+        for k in 3..JOINT_COUNT {
+            motion += (joints[k] - then[k]).abs() * levers[k];
+        }
+        clearance - motion > CLEARANCE_MARGIN
+    }
+
+    fn remember(&mut self, pair: usize, joints: &[f64; JOINT_COUNT], clearance: f64) {
+        self.joints[pair] = *joints;
+        self.clearance[pair] = clearance;
+    }
 }
 
 /// The table top as a parry shape.
@@ -135,6 +238,32 @@ impl CollisionModel {
     /// Collision flags and paddle-table distance of one pose, closed form
     /// first (see the module documentation), parry only for the rare rest.
     pub fn check(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
+        self.check_inner(pose, paddle, &[0.0; JOINT_COUNT], None)
+    }
+
+    /// [`CollisionModel::check`] of the pose of `joints`, skipping the exact
+    /// test of a self-collision pair whose clearance at an earlier pose
+    /// (kept in `cache`) exceeds the most the joints' change since can have
+    /// closed (see [`ClearanceCache`]); a model built by
+    /// [`CollisionModel::without_culling`] tests every pair.
+    pub fn check_cached(
+        &self,
+        pose: &ArmPose,
+        paddle: &Paddle,
+        joints: &[f64; JOINT_COUNT],
+        cache: &mut ClearanceCache,
+    ) -> CollisionReport {
+        let cache = self.cull.then_some(cache);
+        self.check_inner(pose, paddle, joints, cache)
+    }
+
+    fn check_inner(
+        &self,
+        pose: &ArmPose,
+        paddle: &Paddle,
+        joints: &[f64; JOINT_COUNT],
+        mut cache: Option<&mut ClearanceCache>,
+    ) -> CollisionReport {
         let segments = link_segments(pose);
         let spheres = bounding_spheres(&segments, pose);
         let mut flags = CollisionFlags::default();
@@ -155,28 +284,42 @@ impl CollisionModel {
             flags.table = true;
         }
         let disc = PaddleDisc::new(pose);
-        for (first, second) in SELF_COLLISION_PAIRS {
+        for (pair, (first, second)) in SELF_COLLISION_PAIRS.into_iter().enumerate() {
             let (c1, r1) = spheres[first];
             let (c2, r2) = spheres[second];
             if (c1 - c2).length_squared() > (r1 + r2) * (r1 + r2) {
                 continue;
             }
+            if cache
+                .as_ref()
+                .is_some_and(|cache| cache.still_clear(pair, joints))
+            {
+                continue;
+            }
             let (a, b) = segments[first];
             let radius = LINK_RADII[first];
-            let hit = if second == PADDLE {
+            let (hit, clearance) = if second == PADDLE {
                 match disc.capsule_test(a, b, radius) {
-                    Some(hit) => hit,
-                    None => intersects(
-                        &Pose::IDENTITY,
-                        &Capsule::new(a, b, radius),
-                        &disc.pose(),
-                        paddle.shape(),
+                    (Some(hit), clearance) => (hit, clearance),
+                    (None, _) => (
+                        intersects(
+                            &Pose::IDENTITY,
+                            &Capsule::new(a, b, radius),
+                            &disc.pose(),
+                            paddle.shape(),
+                        ),
+                        f64::NEG_INFINITY,
                     ),
                 }
             } else {
                 let (c, d) = segments[second];
-                segment_segment_distance(a, b, c, d) <= radius + LINK_RADII[second]
+                let distance = segment_segment_distance(a, b, c, d);
+                let radii = radius + LINK_RADII[second];
+                (distance <= radii, distance - radii)
             };
+            if let Some(cache) = &mut cache {
+                cache.remember(pair, joints, clearance);
+            }
             if hit {
                 flags.self_collision = true;
                 break;
@@ -385,27 +528,30 @@ impl PaddleDisc {
     }
 
     /// Whether a capsule (segment a-b, radius r) intersects the paddle, if
-    /// that is decided without parry: `None` leaves it to the exact query.
-    fn capsule_test(&self, a: DVec3, b: DVec3, radius: f64) -> Option<bool> {
+    /// that is decided without parry (`None` leaves it to the exact query),
+    /// and a lower bound of the capsule-paddle clearance (distance between
+    /// the surfaces; -inf when nothing is known).
+    fn capsule_test(&self, a: DVec3, b: DVec3, radius: f64) -> (Option<bool>, f64) {
         let slab = PADDLE_HALF_THICKNESS + radius;
         let (ha, hb) = (
             (a - self.centre).dot(self.normal),
             (b - self.centre).dot(self.normal),
         );
         if (ha > slab && hb > slab) || (ha < -slab && hb < -slab) {
-            return Some(false);
+            // Every segment point is that far beyond the face plane.
+            return (Some(false), ha.abs().min(hb.abs()) - slab);
         }
         let axis_a = self.centre - PADDLE_HALF_THICKNESS * self.normal;
         let axis_b = self.centre + PADDLE_HALF_THICKNESS * self.normal;
         let axis_distance = segment_segment_distance(a, b, axis_a, axis_b);
         // The cylinder lies within its radius of its axis and contains it.
         if axis_distance > PADDLE_RADIUS + radius + 1e-9 {
-            return Some(false);
+            return (Some(false), axis_distance - (PADDLE_RADIUS + radius));
         }
         if axis_distance <= radius {
-            return Some(true);
+            return (Some(true), f64::NEG_INFINITY);
         }
-        None
+        (None, f64::NEG_INFINITY)
     }
 }
 
@@ -763,7 +909,71 @@ mod tests {
     use super::*;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
-    use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
+    use shm_schemas::robot::{POSITION_LOWER, POSITION_UPPER};
+
+    /// Surface distance of a self-collision pair, by parry.
+    fn pair_distance(pose: &ArmPose, paddle: &Paddle, pair: usize) -> f64 {
+        let (first, second) = SELF_COLLISION_PAIRS[pair];
+        let segments = link_segments(pose);
+        let capsule = |part: usize| {
+            let (a, b) = segments[part];
+            Capsule::new(a, b, LINK_RADII[part])
+        };
+        let result = if second == PADDLE {
+            let disc = PaddleDisc::new(pose).pose();
+            query::distance(&Pose::IDENTITY, &capsule(first), &disc, paddle.shape())
+        } else {
+            query::distance(
+                &Pose::IDENTITY,
+                &capsule(first),
+                &Pose::IDENTITY,
+                &capsule(second),
+            )
+        };
+        result.unwrap().distance
+    }
+
+    #[test]
+    fn pair_clearances_change_no_faster_than_the_relative_joints_allow() {
+        // Every joint changes, the rigid ones by a lot: the bound must hold
+        // through those too, since it ignores them.
+        let paddle = Paddle::default();
+        let levers = pair_levers();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut tightest = f64::INFINITY;
+        for case in 0..20_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let scale = [1e-3, 1e-2, 0.1, 0.5][case % 4];
+            let moved: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                let step = if j < 3 { 1.0 } else { scale };
+                joints[j] + step * rng.random_range(-1.0..=1.0)
+            });
+            let (before, after) = (ArmPose::new(&joints), ArmPose::new(&moved));
+            for pair in 0..SELF_COLLISION_PAIRS.len() {
+                let (d0, d1) = (
+                    pair_distance(&before, &paddle, pair),
+                    pair_distance(&after, &paddle, pair),
+                );
+                if d0 <= 0.0 || d1 <= 0.0 {
+                    continue;
+                }
+                let bound: f64 = (3..JOINT_COUNT)
+                    .map(|k| (moved[k] - joints[k]).abs() * levers[pair][k])
+                    .sum();
+                let change = (d1 - d0).abs();
+                assert!(
+                    change <= bound + 1e-7,
+                    "case {case} pair {pair}: changed {change}, bound {bound}"
+                );
+                if bound > 1e-3 {
+                    tightest = tightest.min((bound - change) / bound);
+                }
+            }
+        }
+        // The bounds are not vacuous: some cases come close to them.
+        assert!(tightest < 0.5, "slack at least {tightest} of the bound");
+    }
 
     #[test]
     fn the_edge_cap_bound_fires_and_changes_no_report() {

@@ -16,7 +16,7 @@ use shm_schemas::robot::{
 };
 
 use crate::ball::{BallState, Flight};
-use crate::collision::{CollisionFlags, CollisionModel, PADDLE_TABLE_DISTANCE_CAP};
+use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel, PADDLE_TABLE_DISTANCE_CAP};
 use crate::config::{ConfigError, InitialPose, SimConfig};
 use crate::disturbance::{DelayLine, EpisodeDelays, ball_noise};
 use crate::kinematics::{ArmPose, CENTRAL_POSE, FOREHAND_POSE};
@@ -279,6 +279,7 @@ pub struct World {
     sampler: ThrowSampler,
     paddle: Paddle,
     collision: CollisionModel,
+    clearances: ClearanceCache,
     joints: [f64; JOINT_COUNT],
     /// Forward kinematics of `joints`: the step's collision check and the
     /// next step's first contact search share it.
@@ -321,6 +322,7 @@ impl World {
             sampler,
             paddle: Paddle::default(),
             collision: CollisionModel::default(),
+            clearances: ClearanceCache::default(),
             joints: CENTRAL_POSE,
             pose: ArmPose::new(&CENTRAL_POSE),
             ball: still,
@@ -390,6 +392,7 @@ impl World {
             *position = (base[joint] + offset).clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
         }
         self.pose = ArmPose::new(&self.joints);
+        self.clearances.clear();
         self.ball = BallState {
             position: throw.position,
             velocity: throw.velocity,
@@ -459,7 +462,12 @@ impl World {
         self.steps_taken += 1;
 
         self.pose = ArmPose::new(&self.joints);
-        let report = self.collision.check(&self.pose, &self.paddle);
+        let report = self.collision.check_cached(
+            &self.pose,
+            &self.paddle,
+            &self.joints,
+            &mut self.clearances,
+        );
         let record = &mut self.record;
         record.invalid_command |= invalid_command;
         record.table_collision |= report.flags.table;
