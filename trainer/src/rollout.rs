@@ -94,8 +94,13 @@ impl<E: Environment> Worker<E> {
         self.policy.set_normalizer(normalizer);
     }
 
-    /// Loads `theta + scale * direction` (a zero scale loads theta itself).
+    /// Loads `theta + scale * direction` (a zero scale loads theta itself) and ends any
+    /// episode in progress (the next `run_episode` starts one).
     pub fn load_parameters(&mut self, theta: &[f32], direction: Option<(&[f32], f32)>) {
+        // Between episodes: without this the policy would re-derive its
+        // caches from the last episode's window for the new weights, work
+        // the next reset throws away.
+        self.policy.reset();
         match direction {
             Some((d, scale)) => {
                 for ((c, &t), &d) in self.candidate.iter_mut().zip(theta).zip(d) {
