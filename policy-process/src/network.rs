@@ -98,9 +98,10 @@ fn clamp_keep_nan(x: f32, low: f32, high: f32) -> f32 {
 /// e^x for |x| <= 80 (NaN in, NaN out), branch-free so that loops over it
 /// vectorize. Range reduction x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite:
 /// `LN2_HI` has 16 significant bits, so n * LN2_HI is exact for |n| <= 128),
-/// then the degree-7 Taylor polynomial of e^r, whose truncation error is below
-/// 0.35^8 / 8! * e^0.35 < 6e-9 relative (a tenth of an f32 ulp), then the
+/// then the degree-8 Taylor polynomial of e^r, whose truncation error is below
+/// 0.35^9 / 9! * e^0.35 < 3e-10 relative (far below an f32 ulp), then the
 /// scale 2^n built in the exponent bits.
+/// (c_k = 1/k!: `low` holds the c0..c3 terms, the rest is c4..c8 over r^4.)
 #[inline(always)]
 fn exp_reduced(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
@@ -112,14 +113,13 @@ fn exp_reduced(x: f32) -> f32 {
     let n = shifted - ROUNDER;
     let n_bits = shifted.to_bits().wrapping_sub(ROUNDER.to_bits());
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 / 5040.0 + r * (1.0 / 40320.0);
-    let p = 1.0 / 720.0 + r * p;
-    let p = 1.0 / 120.0 + r * p;
-    let p = 1.0 / 24.0 + r * p;
-    let p = 1.0 / 6.0 + r * p;
-    let p = 0.5 + r * p;
-    let p = 1.0 + r * p;
-    let p = 1.0 + r * p;
+    // Estrin's scheme: pairs of terms in parallel, so the chain of dependent
+    // operations is 4 deep instead of Horner's 14 (activations are latency-bound).
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let low = (1.0 + r) + r2 * (0.5 + r * (1.0 / 6.0));
+    let high = (1.0 / 24.0 + r * (1.0 / 120.0)) + r2 * (1.0 / 720.0 + r * (1.0 / 5040.0));
+    let p = low + r4 * (high + r4 * (1.0 / 40320.0));
     p * f32::from_bits(n_bits.wrapping_add(127).wrapping_shl(23))
 }
 
