@@ -97,7 +97,7 @@ fn clamp_keep_nan(x: f32, low: f32, high: f32) -> f32 {
 
 /// e^x for |x| <= 80 (NaN in, NaN out), branch-free so that loops over it
 /// vectorize. Range reduction x = n ln2 + r with |r| <= ln2 / 2 (Cody-Waite:
-/// `LN2_HI` has 16 significant bits, so n * LN2_HI is exact for |n| <= 128),
+/// `LN2_HI` has 15 significant bits, so n * LN2_HI is exact for |n| <= 128),
 /// then the degree-8 Taylor polynomial of e^r, whose truncation error is below
 /// 0.35^9 / 9! * e^0.35 < 3e-10 relative (far below an f32 ulp), then the
 /// scale 2^n built in the exponent bits.

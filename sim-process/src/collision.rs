@@ -950,7 +950,7 @@ mod tests {
                 joints[j] + step * rng.random_range(-1.0..=1.0)
             });
             let (before, after) = (ArmPose::new(&joints), ArmPose::new(&moved));
-            for pair in 0..SELF_COLLISION_PAIRS.len() {
+            for (pair, row) in levers.iter().enumerate() {
                 let (d0, d1) = (
                     pair_distance(&before, &paddle, pair),
                     pair_distance(&after, &paddle, pair),
@@ -959,7 +959,7 @@ mod tests {
                     continue;
                 }
                 let bound: f64 = (3..JOINT_COUNT)
-                    .map(|k| (moved[k] - joints[k]).abs() * levers[pair][k])
+                    .map(|k| (moved[k] - joints[k]).abs() * row[k])
                     .sum();
                 let change = (d1 - d0).abs();
                 assert!(
