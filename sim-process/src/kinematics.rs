@@ -73,7 +73,78 @@ pub struct ArmPose {
 
 impl ArmPose {
     /// Forward kinematics.
+    ///
+    /// Each joint's rotation about a coordinate axis mixes only two columns
+    /// of the accumulated rotation, and each link offset lies along one
+    /// column, so both are applied column-wise: the same products and sums
+    /// as the full 3x3 products (`new_by_matrices`, kept for the tests) without the
+    /// terms multiplied by the rotation matrices' zeros and ones, hence the
+    /// same values (up to the sign of a zero; a test compares the two).
     pub fn new(joints: &[f64; JOINT_COUNT]) -> ArmPose {
+        // R * Rz(a): x' = x c + y s, y' = y c - x s (z unchanged).
+        fn turn_z(r: &mut DMat3, a: f64) {
+            let (s, c) = a.sin_cos();
+            let (x, y) = (r.x_axis, r.y_axis);
+            r.x_axis = x * c + y * s;
+            r.y_axis = y * c - x * s;
+        }
+        // R * Ry(a): x' = x c - z s, z' = x s + z c.
+        fn turn_y(r: &mut DMat3, a: f64) {
+            let (s, c) = a.sin_cos();
+            let (x, z) = (r.x_axis, r.z_axis);
+            r.x_axis = x * c - z * s;
+            r.z_axis = x * s + z * c;
+        }
+        // R * Rx(a): y' = y c + z s, z' = z c - y s.
+        fn turn_x(r: &mut DMat3, a: f64) {
+            let (s, c) = a.sin_cos();
+            let (y, z) = (r.y_axis, r.z_axis);
+            r.y_axis = y * c + z * s;
+            r.z_axis = z * c - y * s;
+        }
+        let mut rotation = DMat3::from_rotation_z(MOUNT_YAW);
+        let base = DVec3::new(joints[0], joints[1], MOUNT_HEIGHT);
+        let mut origins = [DVec3::ZERO; 6];
+        let mut axes = [DVec3::ZERO; 6];
+
+        origins[0] = base;
+        axes[0] = rotation.z_axis;
+        turn_z(&mut rotation, joints[2]);
+
+        origins[1] = origins[0] + rotation.z_axis * SHOULDER_HEIGHT;
+        axes[1] = rotation.y_axis;
+        turn_y(&mut rotation, joints[3]);
+
+        origins[2] = origins[1] + rotation.z_axis * UPPER_ARM;
+        axes[2] = rotation.y_axis;
+        turn_y(&mut rotation, joints[4]);
+
+        origins[3] = origins[2] + rotation.z_axis * ELBOW_OFFSET;
+        axes[3] = rotation.x_axis;
+        turn_x(&mut rotation, joints[5]);
+
+        origins[4] = origins[3] + rotation.x_axis * FOREARM;
+        axes[4] = rotation.y_axis;
+        turn_y(&mut rotation, joints[6]);
+
+        origins[5] = origins[4] + rotation.x_axis * WRIST;
+        axes[5] = rotation.x_axis;
+        turn_x(&mut rotation, joints[7]);
+
+        let flange_position = origins[5];
+        ArmPose {
+            joint_origins: origins,
+            joint_axes: axes,
+            flange_position,
+            flange_rotation: rotation,
+            paddle_centre: flange_position + rotation.x_axis * PADDLE_OFFSET,
+        }
+    }
+
+    /// Forward kinematics by full matrix products: the reference for
+    /// [`ArmPose::new`].
+    #[cfg(test)]
+    fn new_by_matrices(joints: &[f64; JOINT_COUNT]) -> ArmPose {
         let mut rotation = DMat3::from_rotation_z(MOUNT_YAW);
         let base = DVec3::new(joints[0], joints[1], MOUNT_HEIGHT);
         let mut origins = [DVec3::ZERO; 6];
@@ -312,6 +383,29 @@ mod tests {
 
     fn close(a: DVec3, b: DVec3) -> bool {
         (a - b).length() < 1e-12
+    }
+
+    #[test]
+    fn column_wise_kinematics_equal_the_matrix_products() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for case in 0..100_000 {
+            let joints: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                let (low, high) = (POSITION_LOWER[j], POSITION_UPPER[j]);
+                if case % 10 == 0 {
+                    // Limits and zeros, where exact zeros appear in the products.
+                    [low, high, 0.0][rng.random_range(0..3)]
+                } else {
+                    rng.random_range(low..=high)
+                }
+            });
+            // PartialEq on f64: equal values (0.0 == -0.0).
+            assert_eq!(
+                ArmPose::new(&joints),
+                ArmPose::new_by_matrices(&joints),
+                "{joints:?}"
+            );
+        }
     }
 
     #[test]
