@@ -29,8 +29,11 @@ use rapier3d_f64::parry::query;
 use rapier3d_f64::parry::shape::{Capsule, Cuboid, Shape};
 use serde::{Deserialize, Serialize};
 
+use shm_schemas::robot::JOINT_COUNT;
+
 use crate::kinematics::{
-    ArmPose, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, paddle_bounding_radius,
+    ArmPose, ELBOW_OFFSET, FOREARM, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, UPPER_ARM,
+    WRIST, lever_arms, paddle_bounding_radius,
 };
 use crate::paddle::Paddle;
 use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box};
@@ -70,11 +73,114 @@ pub struct CollisionReport {
     pub paddle_table_distance: f64,
 }
 
+/// Per self-collision pair and joint, an upper bound of the distance from
+/// the joint's axis to any point of the pair's second part, for the joints
+/// that move that part relative to the first (zero for the others). The
+/// linear axes and the joints before the first part move both parts rigidly
+/// together (J1 turns everything about the base column's own axis), joints
+/// after the second move neither, and a joint turning a link about that
+/// link's own axis (J4 for the forearm, J6 for the handle) leaves it in
+/// place. The bounds are sums of the link lengths from the joint's origin
+/// out to the part's far end (the paddle's: the lever arms).
+fn pair_levers() -> [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()] {
+    // Far ends measured from the origins of J2 (index 3) .. J6 (index 7).
+    let forearm = [UPPER_ARM + ELBOW_OFFSET + FOREARM, ELBOW_OFFSET + FOREARM];
+    let wrist = [
+        forearm[0] + WRIST,
+        forearm[1] + WRIST,
+        FOREARM + WRIST,
+        WRIST,
+    ];
+    let handle_length = PADDLE_OFFSET - PADDLE_RADIUS;
+    let handle = wrist.map(|reach| reach + handle_length);
+    let paddle = lever_arms();
+    let levers = |reach: &[f64], first_joint: usize| {
+        let mut row = [0.0; JOINT_COUNT];
+        for (offset, &value) in reach.iter().enumerate().skip(first_joint - 3) {
+            row[3 + offset] = value;
+        }
+        row
+    };
+    let paddle_from = |first_joint: usize| {
+        let mut row = [0.0; JOINT_COUNT];
+        row[first_joint..].copy_from_slice(&paddle[first_joint..]);
+        row
+    };
+    [
+        levers(&forearm, 3), // base column - forearm: J2, J3
+        levers(&wrist, 3),   // base column - wrist: J2..J5
+        levers(&handle, 3),  // base column - handle: J2..J5
+        paddle_from(3),      // base column - paddle: J2..J6
+        levers(&wrist, 4),   // upper arm - wrist: J3..J5
+        levers(&handle, 4),  // upper arm - handle: J3..J5
+        paddle_from(4),      // upper arm - paddle: J3..J6
+        paddle_from(5),      // forearm - paddle: J4..J6
+    ]
+}
+
+/// Per self-collision pair: the joints at its last exact test and a lower
+/// bound of its clearance (surface distance) then.
+///
+/// Why a skip is exact: in the first part's frame only the pair's relative
+/// joints move the second part, and along the straight joint-space path
+/// between the two poses a point of it moves at most sum_k |dq_k| lever_k
+/// ([`pair_levers`]). The clearance can have shrunk by no more than that;
+/// when the cached value still exceeds it by a margin far above rounding and
+/// parry's tolerance, the exact test would report no contact.
+#[derive(Clone, Debug)]
+pub struct ClearanceCache {
+    joints: [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+    clearance: [f64; SELF_COLLISION_PAIRS.len()],
+    levers: [[f64; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+}
+
+impl Default for ClearanceCache {
+    fn default() -> Self {
+        ClearanceCache {
+            joints: [[0.0; JOINT_COUNT]; SELF_COLLISION_PAIRS.len()],
+            clearance: [f64::NEG_INFINITY; SELF_COLLISION_PAIRS.len()],
+            levers: pair_levers(),
+        }
+    }
+}
+
+/// Clearance a skip must keep beyond the motion bound.
+const CLEARANCE_MARGIN: f64 = 1e-6;
+
+impl ClearanceCache {
+    /// Forgets every pair.
+    pub fn clear(&mut self) {
+        self.clearance = [f64::NEG_INFINITY; SELF_COLLISION_PAIRS.len()];
+    }
+
+    fn still_clear(&self, pair: usize, joints: &[f64; JOINT_COUNT]) -> bool {
+        let clearance = self.clearance[pair];
+        if clearance <= CLEARANCE_MARGIN {
+            return false;
+        }
+        let then = &self.joints[pair];
+        let levers = &self.levers[pair];
+        let mut motion = 0.0;
+        for k in 3..JOINT_COUNT {
+            motion += (joints[k] - then[k]).abs() * levers[k];
+        }
+        clearance - motion > CLEARANCE_MARGIN
+    }
+
+    fn remember(&mut self, pair: usize, joints: &[f64; JOINT_COUNT], clearance: f64) {
+        self.joints[pair] = *joints;
+        self.clearance[pair] = clearance;
+    }
+}
+
 /// The table top as a parry shape.
 #[derive(Clone, Debug)]
 pub struct CollisionModel {
     table: Cuboid,
     table_pose: Pose,
+    /// Skips work whose outcome a bound already decides (see
+    /// [`CollisionModel::without_culling`]); on by default.
+    cull: bool,
 }
 
 impl Default for CollisionModel {
@@ -86,6 +192,7 @@ impl Default for CollisionModel {
                 0.5 * TABLE_THICKNESS,
             )),
             table_pose: Pose::from_translation(DVec3::new(0.0, 0.0, -0.5 * TABLE_THICKNESS)),
+            cull: true,
         }
     }
 }
@@ -119,9 +226,44 @@ fn bounding_spheres(
 }
 
 impl CollisionModel {
+    /// The same model computing everything the culls would skip: the
+    /// reference the exactness tests compare the default against.
+    pub fn without_culling() -> CollisionModel {
+        CollisionModel {
+            cull: false,
+            ..CollisionModel::default()
+        }
+    }
+
     /// Collision flags and paddle-table distance of one pose, closed form
     /// first (see the module documentation), parry only for the rare rest.
     pub fn check(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
+        self.check_inner(pose, paddle, &[0.0; JOINT_COUNT], None)
+    }
+
+    /// [`CollisionModel::check`] of the pose of `joints`, skipping the exact
+    /// test of a self-collision pair whose clearance at an earlier pose
+    /// (kept in `cache`) exceeds the most the joints' change since can have
+    /// closed (see [`ClearanceCache`]); a model built by
+    /// [`CollisionModel::without_culling`] tests every pair.
+    pub fn check_cached(
+        &self,
+        pose: &ArmPose,
+        paddle: &Paddle,
+        joints: &[f64; JOINT_COUNT],
+        cache: &mut ClearanceCache,
+    ) -> CollisionReport {
+        let cache = self.cull.then_some(cache);
+        self.check_inner(pose, paddle, joints, cache)
+    }
+
+    fn check_inner(
+        &self,
+        pose: &ArmPose,
+        paddle: &Paddle,
+        joints: &[f64; JOINT_COUNT],
+        mut cache: Option<&mut ClearanceCache>,
+    ) -> CollisionReport {
         let segments = link_segments(pose);
         let spheres = bounding_spheres(&segments, pose);
         let mut flags = CollisionFlags::default();
@@ -142,28 +284,42 @@ impl CollisionModel {
             flags.table = true;
         }
         let disc = PaddleDisc::new(pose);
-        for (first, second) in SELF_COLLISION_PAIRS {
+        for (pair, (first, second)) in SELF_COLLISION_PAIRS.into_iter().enumerate() {
             let (c1, r1) = spheres[first];
             let (c2, r2) = spheres[second];
             if (c1 - c2).length_squared() > (r1 + r2) * (r1 + r2) {
                 continue;
             }
+            if cache
+                .as_ref()
+                .is_some_and(|cache| cache.still_clear(pair, joints))
+            {
+                continue;
+            }
             let (a, b) = segments[first];
             let radius = LINK_RADII[first];
-            let hit = if second == PADDLE {
+            let (hit, clearance) = if second == PADDLE {
                 match disc.capsule_test(a, b, radius) {
-                    Some(hit) => hit,
-                    None => intersects(
-                        &Pose::IDENTITY,
-                        &Capsule::new(a, b, radius),
-                        &disc.pose(),
-                        paddle.shape(),
+                    (Some(hit), clearance) => (hit, clearance),
+                    (None, _) => (
+                        intersects(
+                            &Pose::IDENTITY,
+                            &Capsule::new(a, b, radius),
+                            &disc.pose(),
+                            paddle.shape(),
+                        ),
+                        f64::NEG_INFINITY,
                     ),
                 }
             } else {
                 let (c, d) = segments[second];
-                segment_segment_distance(a, b, c, d) <= radius + LINK_RADII[second]
+                let distance = segment_segment_distance(a, b, c, d);
+                let radii = radius + LINK_RADII[second];
+                (distance <= radii, distance - radii)
             };
+            if let Some(cache) = &mut cache {
+                cache.remember(pair, joints, clearance);
+            }
             if hit {
                 flags.self_collision = true;
                 break;
@@ -212,7 +368,7 @@ impl CollisionModel {
         if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
             return 0.0;
         }
-        if let Some(distance) = feature_distance(pose, paddle, low, high) {
+        if let Some(distance) = feature_distance(pose, paddle, low, high, self.cull) {
             return distance.min(PADDLE_TABLE_DISTANCE_CAP);
         }
         query::distance(&disc.pose(), paddle.shape(), &self.table_pose, &self.table)
@@ -372,27 +528,30 @@ impl PaddleDisc {
     }
 
     /// Whether a capsule (segment a-b, radius r) intersects the paddle, if
-    /// that is decided without parry: `None` leaves it to the exact query.
-    fn capsule_test(&self, a: DVec3, b: DVec3, radius: f64) -> Option<bool> {
+    /// that is decided without parry (`None` leaves it to the exact query),
+    /// and a lower bound of the capsule-paddle clearance (distance between
+    /// the surfaces; -inf when nothing is known).
+    fn capsule_test(&self, a: DVec3, b: DVec3, radius: f64) -> (Option<bool>, f64) {
         let slab = PADDLE_HALF_THICKNESS + radius;
         let (ha, hb) = (
             (a - self.centre).dot(self.normal),
             (b - self.centre).dot(self.normal),
         );
         if (ha > slab && hb > slab) || (ha < -slab && hb < -slab) {
-            return Some(false);
+            // Every segment point is that far beyond the face plane.
+            return (Some(false), ha.abs().min(hb.abs()) - slab);
         }
         let axis_a = self.centre - PADDLE_HALF_THICKNESS * self.normal;
         let axis_b = self.centre + PADDLE_HALF_THICKNESS * self.normal;
         let axis_distance = segment_segment_distance(a, b, axis_a, axis_b);
         // The cylinder lies within its radius of its axis and contains it.
         if axis_distance > PADDLE_RADIUS + radius + 1e-9 {
-            return Some(false);
+            return (Some(false), axis_distance - (PADDLE_RADIUS + radius));
         }
         if axis_distance <= radius {
-            return Some(true);
+            return (Some(true), f64::NEG_INFINITY);
         }
-        None
+        (None, f64::NEG_INFINITY)
     }
 }
 
@@ -526,7 +685,13 @@ pub fn segment_box_distance(a: DVec3, b: DVec3, half: DVec3) -> f64 {
 /// minimisation along the table edge with the closed-form point projection
 /// onto the cylinder, its derivative from the projection's normal), or a
 /// point (three: the table corner's projection).
-fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) -> Option<f64> {
+fn feature_distance(
+    pose: &ArmPose,
+    paddle: &Paddle,
+    low: DVec3,
+    high: DVec3,
+    cull: bool,
+) -> Option<f64> {
     let box_low = DVec3::new(-TABLE_HALF_WIDTH, -TABLE_HALF_LENGTH, -TABLE_THICKNESS);
     let box_high = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.0);
     let mut base = DVec3::ZERO;
@@ -591,13 +756,13 @@ fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) ->
             return None;
         }
         base[other] = bound;
-        let at = |x: f64| {
-            let mut point = base;
-            point[free] = x;
-            let (distance, _, normal) = paddle.closest(pose, point);
-            (distance, normal[free])
-        };
-        return Some(minimise_along_edge(at, low[free], high[free]));
+        let edge = EdgeLine::new(pose, base, free);
+        return Some(minimise_along_edge(
+            |x| edge.distance(x),
+            low[free],
+            high[free],
+            cull,
+        ));
     }
     let count = outside.iter().filter(|&&o| o).count();
     match count {
@@ -607,21 +772,75 @@ fn feature_distance(pose: &ArmPose, paddle: &Paddle, low: DVec3, high: DVec3) ->
         1 => Some(gaps.x + gaps.y + gaps.z),
         2 => {
             let free = outside.iter().position(|&o| !o).unwrap_or(0);
-            let at = |x: f64| {
-                let mut point = base;
-                point[free] = x;
-                let (distance, _, normal) = paddle.closest(pose, point);
-                (distance, normal[free])
-            };
-            Some(minimise_along_edge(at, low[free], high[free]))
+            let edge = EdgeLine::new(pose, base, free);
+            Some(minimise_along_edge(
+                |x| edge.distance(x),
+                low[free],
+                high[free],
+                cull,
+            ))
         }
         _ => Some(paddle.closest(pose, base).0.max(0.0)),
     }
 }
 
+/// A table edge, the line `base + x e_free`, in the paddle's frame (parry's
+/// cylinder frame: local y is the face normal), where the distance to the
+/// cylinder and its derivative along the line are a few flops: no rotation
+/// per evaluation, unlike a world-frame point query.
+struct EdgeLine {
+    /// The line's point at x = 0 and its unit direction, paddle frame.
+    origin: DVec3,
+    direction: DVec3,
+}
+
+impl EdgeLine {
+    fn new(pose: &ArmPose, mut base: DVec3, free: usize) -> EdgeLine {
+        base[free] = 0.0;
+        let rotation = pose.flange_rotation;
+        EdgeLine {
+            origin: rotation.transpose() * (base - pose.paddle_centre),
+            direction: DVec3::new(
+                rotation.x_axis[free],
+                rotation.y_axis[free],
+                rotation.z_axis[free],
+            ),
+        }
+    }
+
+    /// Distance from the line's point at `x` to the cylinder (0 on or
+    /// inside it) and its derivative in x: the unit offset from the closest
+    /// surface point, projected on the line.
+    fn distance(&self, x: f64) -> (f64, f64) {
+        let p = self.origin + x * self.direction;
+        let radial = (p.x * p.x + p.z * p.z).sqrt();
+        let beyond_rim = (radial - PADDLE_RADIUS).max(0.0);
+        let beyond_face = (p.y.abs() - PADDLE_HALF_THICKNESS).max(0.0);
+        if beyond_rim == 0.0 && beyond_face == 0.0 {
+            return (0.0, 0.0);
+        }
+        let distance = (beyond_rim * beyond_rim + beyond_face * beyond_face).sqrt();
+        // Offset from the surface: radial part along (p.x, 0, p.z) / radial
+        // (radial > PADDLE_RADIUS wherever beyond_rim > 0), axial part.
+        let radial_scale = if beyond_rim > 0.0 {
+            beyond_rim / radial
+        } else {
+            0.0
+        };
+        let offset = DVec3::new(
+            p.x * radial_scale,
+            beyond_face.copysign(p.y),
+            p.z * radial_scale,
+        );
+        (distance, offset.dot(self.direction) / distance)
+    }
+}
+
 /// Minimum of a convex, differentiable distance f on [a, b], given f and
-/// f' at any point (safeguarded regula falsi, Illinois variant, on f').
-fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
+/// f' at any point (safeguarded regula falsi, Illinois variant, on f'),
+/// or [`PADDLE_TABLE_DISTANCE_CAP`] when the minimum is at least that (the
+/// callers saturate there anyway).
+fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64, cull: bool) -> f64 {
     let (fa, mut da) = at(a);
     let (fb, mut db) = at(b);
     if fa <= 0.0 || fb <= 0.0 {
@@ -632,6 +851,17 @@ fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
     }
     if db <= 0.0 {
         return fb;
+    }
+    if cull {
+        // Convexity: f lies above both end tangents, so above their meeting
+        // point, fa + da (x - a) with x where the tangents cross (da < 0 < db).
+        // The margin covers rounding in f and f' (unit-normal components).
+        let crossing = (fb - fa + da * a - db * b) / (da - db);
+        if fa + da * (crossing - a) >= PADDLE_TABLE_DISTANCE_CAP + 1e-9 {
+            #[cfg(test)]
+            EDGE_CULLS.with(|count| count.set(count.get() + 1));
+            return PADDLE_TABLE_DISTANCE_CAP;
+        }
     }
     let (mut a, mut b) = (a, b);
     let mut best = fa.min(fb);
@@ -667,4 +897,106 @@ fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64) -> f64 {
         }
     }
     best
+}
+
+#[cfg(test)]
+thread_local! {
+    static EDGE_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use shm_schemas::robot::{POSITION_LOWER, POSITION_UPPER};
+
+    /// Surface distance of a self-collision pair, by parry.
+    fn pair_distance(pose: &ArmPose, paddle: &Paddle, pair: usize) -> f64 {
+        let (first, second) = SELF_COLLISION_PAIRS[pair];
+        let segments = link_segments(pose);
+        let capsule = |part: usize| {
+            let (a, b) = segments[part];
+            Capsule::new(a, b, LINK_RADII[part])
+        };
+        let result = if second == PADDLE {
+            let disc = PaddleDisc::new(pose).pose();
+            query::distance(&Pose::IDENTITY, &capsule(first), &disc, paddle.shape())
+        } else {
+            query::distance(
+                &Pose::IDENTITY,
+                &capsule(first),
+                &Pose::IDENTITY,
+                &capsule(second),
+            )
+        };
+        result.unwrap().distance
+    }
+
+    #[test]
+    fn pair_clearances_change_no_faster_than_the_relative_joints_allow() {
+        // Every joint changes, the rigid ones by a lot: the bound must hold
+        // through those too, since it ignores them.
+        let paddle = Paddle::default();
+        let levers = pair_levers();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut tightest = f64::INFINITY;
+        for case in 0..20_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let scale = [1e-3, 1e-2, 0.1, 0.5][case % 4];
+            let moved: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                let step = if j < 3 { 1.0 } else { scale };
+                joints[j] + step * rng.random_range(-1.0..=1.0)
+            });
+            let (before, after) = (ArmPose::new(&joints), ArmPose::new(&moved));
+            for (pair, row) in levers.iter().enumerate() {
+                let (d0, d1) = (
+                    pair_distance(&before, &paddle, pair),
+                    pair_distance(&after, &paddle, pair),
+                );
+                if d0 <= 0.0 || d1 <= 0.0 {
+                    continue;
+                }
+                let bound: f64 = (3..JOINT_COUNT)
+                    .map(|k| (moved[k] - joints[k]).abs() * row[k])
+                    .sum();
+                let change = (d1 - d0).abs();
+                assert!(
+                    change <= bound + 1e-7,
+                    "case {case} pair {pair}: changed {change}, bound {bound}"
+                );
+                if bound > 1e-3 {
+                    tightest = tightest.min((bound - change) / bound);
+                }
+            }
+        }
+        // The bounds are not vacuous: some cases come close to them.
+        assert!(tightest < 0.5, "slack at least {tightest} of the bound");
+    }
+
+    #[test]
+    fn the_edge_cap_bound_fires_and_changes_no_report() {
+        let (culled, reference) = (CollisionModel::default(), CollisionModel::without_culling());
+        let paddle = Paddle::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let before = EDGE_CULLS.with(|count| count.get());
+        for case in 0..200_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let pose = ArmPose::new(&joints);
+            let (a, b) = (
+                culled.check(&pose, &paddle),
+                reference.check(&pose, &paddle),
+            );
+            assert_eq!(a.flags, b.flags, "case {case}");
+            assert_eq!(
+                a.paddle_table_distance.to_bits(),
+                b.paddle_table_distance.to_bits(),
+                "case {case}: {joints:?}"
+            );
+        }
+        let fired = EDGE_CULLS.with(|count| count.get()) - before;
+        assert!(fired > 100, "the bound fired {fired} times");
+    }
 }
