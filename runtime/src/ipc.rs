@@ -140,6 +140,98 @@ pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
     node.try_cleanup_dead_nodes().cleanups
 }
 
+/// Removes dead nodes' resources on a thread of its own, for a control thread that must not
+/// do it inline: listing and cleaning the nodes walks files and formats paths (thousands of
+/// allocations, milliseconds with many stale nodes), which on the tick path turned one lost
+/// policy into more missed ticks. The control thread only raises a flag and reads a counter.
+pub struct DeadNodeCleaner {
+    shared: std::sync::Arc<CleanerShared>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    reported: u64,
+}
+
+#[derive(Default)]
+struct CleanerShared {
+    requested: std::sync::atomic::AtomicBool,
+    stop: std::sync::atomic::AtomicBool,
+    cleaned: std::sync::atomic::AtomicU64,
+}
+
+/// How often the cleaner looks for a request; a dead peer is cleaned within this after the
+/// control thread asks.
+const CLEANER_POLL: std::time::Duration = std::time::Duration::from_millis(5);
+
+impl DeadNodeCleaner {
+    /// Starts the cleaner thread (under the normal scheduler and affinity of the caller, so
+    /// start it before the control thread raises its own priority).
+    pub fn spawn() -> std::io::Result<Self> {
+        use std::sync::atomic::Ordering;
+        let shared = std::sync::Arc::new(CleanerShared::default());
+        let worker = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("rally-node-cleaner".into())
+            .spawn(move || {
+                while !worker.stop.load(Ordering::Acquire) {
+                    if worker.requested.swap(false, Ordering::AcqRel) {
+                        let nodes = cleanup_dead_nodes_of(Config::global_config());
+                        worker.cleaned.fetch_add(nodes, Ordering::AcqRel);
+                    }
+                    std::thread::sleep(CLEANER_POLL);
+                }
+            })?;
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+            reported: 0,
+        })
+    }
+
+    /// Asks for one cleanup pass (an atomic store; no lock, no syscall).
+    pub fn request(&self) {
+        self.shared
+            .requested
+            .store(true, std::sync::atomic::Ordering::Release);
+    }
+
+    /// Dead nodes removed since the last call (an atomic load).
+    pub fn take_cleaned(&mut self) -> u64 {
+        let total = self
+            .shared
+            .cleaned
+            .load(std::sync::atomic::Ordering::Acquire);
+        let new = total - self.reported;
+        self.reported = total;
+        new
+    }
+}
+
+impl Drop for DeadNodeCleaner {
+    fn drop(&mut self) {
+        self.shared
+            .stop
+            .store(true, std::sync::atomic::Ordering::Release);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// [`cleanup_dead_nodes`] without a node of one's own: what [`DeadNodeCleaner`]'s thread runs.
+pub fn cleanup_dead_nodes_of(config: &Config) -> u64 {
+    let mut cleaned = 0;
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(dead) = state
+            && dead
+                .blocking_remove_stale_resources(std::time::Duration::ZERO)
+                .is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
 /// Fails with [`IpcError::AlreadyRunning`] if a live node other than `node` plays `role` on
 /// `instance`. Call after [`cleanup_dead_nodes`] so that a crashed predecessor does not count.
 pub fn ensure_sole(role: Role, instance: &InstanceName, node: &Node<Ipc>) -> Result<(), IpcError> {

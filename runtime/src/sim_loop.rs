@@ -300,7 +300,10 @@ struct RunStats {
 pub struct SimLoop<B: SimBackend> {
     args: SimServeArgs,
     backend: B,
-    node: Node<Ipc>,
+    /// Kept alive for the run: it is what other processes see as this instance's simulator.
+    _node: Node<Ipc>,
+    /// Cleans a lost peer's resources off the control thread.
+    cleaner: ipc::DeadNodeCleaner,
     observations: Publisher<Ipc, ObservationFrame, ()>,
     commands: Subscriber<Ipc, CommandFrame, ()>,
     observation_ready: Notifier<Ipc>,
@@ -379,6 +382,8 @@ impl<B: SimBackend> SimLoop<B> {
         let state = backend
             .reset(episode_seed(args.seed, 0))
             .map_err(SimServeError::Backend)?;
+        let cleaner = ipc::DeadNodeCleaner::spawn()
+            .map_err(|e| SimServeError::Transport(format!("start the dead-node cleaner: {e}")))?;
         let mut faults = Vec::with_capacity(FAULT_CAPACITY);
         if !state.is_finite() {
             faults.push(Fault::StateNan {
@@ -389,7 +394,8 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(Self {
             args: args.clone(),
             backend,
-            node,
+            _node: node,
+            cleaner,
             observations,
             commands,
             observation_ready,
@@ -517,7 +523,10 @@ impl<B: SimBackend> SimLoop<B> {
         if let Some(lost_at) = self.stats.lost_since
             && (sequence - lost_at).is_multiple_of(CLEANUP_EVERY_TICKS)
         {
-            let nodes = ipc::cleanup_dead_nodes(&self.node);
+            self.cleaner.request();
+        }
+        {
+            let nodes = self.cleaner.take_cleaned();
             if nodes > 0 {
                 self.push_fault(Fault::DeadNodesCleaned {
                     tick: sequence,

@@ -173,12 +173,68 @@ fn iceoryx2_events_per_send(instance: &InstanceName) -> u64 {
     events / 100
 }
 
-const WARMUP_TICKS: u64 = 300;
-const COUNTED_TICKS: u64 = 4000;
+/// What one counted run saw.
+struct CountedRun {
+    ticks: u64,
+    per_send: u64,
+    sim_allocations: u64,
+    policy_allocations: u64,
+    counted_polls: u64,
+    deadline_misses: u64,
+}
 
 #[test]
 fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
-    let instance = format!("alloc-{}", std::process::id());
+    let run = counted_run("lockstep", 300, 4000);
+    // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
+    assert_eq!(run.deadline_misses, 0);
+    assert_allocations_are_only_sends(&run, 4000 - 1);
+}
+
+/// The realtime paths lockstep never takes: the simulator's sleep until shortly before each
+/// deadline and its spin, the policy's sleep until the predicted observation and its wake-up
+/// work. Misses are not asserted (a loaded machine may miss); a missed tick's safe command
+/// must allocate nothing either.
+#[test]
+fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
+    let run = counted_run("realtime", 20, 120);
+    // On a loaded machine some ticks miss (their command comes too late or is not counted
+    // because the window opened mid-poll); most must still be answered and counted.
+    assert_allocations_are_only_sends(&run, 60);
+}
+
+fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
+    assert!(
+        run.counted_polls >= min_counted_polls,
+        "{} polls counted in {} ticks",
+        run.counted_polls,
+        run.ticks
+    );
+    // One observation sent per tick, one command per answered poll; nothing else.
+    assert_eq!(
+        run.sim_allocations,
+        run.ticks * run.per_send,
+        "simulator ticks allocated beyond iceoryx2's sends"
+    );
+    // The policy loans its next command sample right after each send, so a sample's
+    // allocation and its free fall in two polls and the counting window's edge can split one
+    // pair; anything a poll added itself would show once per poll, not once per window.
+    assert!(
+        run.policy_allocations
+            .abs_diff(run.counted_polls * run.per_send)
+            < run.per_send,
+        "policy polls allocated beyond iceoryx2's sends: {} events in {} answered polls ({} per send)",
+        run.policy_allocations,
+        run.counted_polls,
+        run.per_send
+    );
+}
+
+/// Runs both loops in this process over real iceoryx2 ports in `mode`, counting the control
+/// threads' allocator events over `counted_ticks` ticks (or longer, until both parameter
+/// swaps were answered) after `warmup_ticks`.
+fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun {
+    let instance = format!("alloc-{mode}-{}", std::process::id());
     let per_send =
         iceoryx2_events_per_send(&InstanceName::new(&format!("{instance}-base")).unwrap());
     assert!(
@@ -195,7 +251,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
         "--instance",
         &instance,
         "--mode",
-        "lockstep",
+        mode,
         "--throws",
         "100000",
         "--no-fifo",
@@ -256,7 +312,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     .unwrap();
     sim.wait_for_policy().unwrap();
     sim.start().unwrap();
-    for _ in 0..WARMUP_TICKS {
+    for _ in 0..warmup_ticks {
         assert_eq!(sim.tick().unwrap(), TickOutcome::Continue);
     }
 
@@ -278,9 +334,13 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     let before = events();
     COUNT_THIS_THREAD.with(|c| c.set(true));
     let mut ticks = 0;
-    while ticks < COUNTED_TICKS || !publisher.is_finished() {
+    // An accepted blob is installed at the policy's next poll, so the counted window runs
+    // a few ticks past the second verdict.
+    let mut ticks_after_verdicts = 0;
+    while ticks < counted_ticks || ticks_after_verdicts < 3 {
         assert_eq!(sim.tick().unwrap(), TickOutcome::Continue);
         ticks += 1;
+        ticks_after_verdicts += u64::from(publisher.is_finished());
     }
     COUNT_THIS_THREAD.with(|c| c.set(false));
     let sim_allocations = events() - before;
@@ -294,24 +354,16 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     for verdict in verdicts {
         assert!(verdict.is_accepted(), "{verdict:?}");
     }
-    assert_eq!(stats.swaps, 2);
+    assert_eq!(stats.swaps, 2, "{stats:?} after {ticks} ticks");
     assert_eq!(stats.swaps_in_place, 1);
     assert_eq!(active_hash, (-1.0f64).to_bits());
     assert_eq!(report.param_swaps, 2);
-    assert_eq!(report.deadline_misses, 0);
-    assert!(
-        counted_polls >= COUNTED_TICKS - 1,
-        "{counted_polls} polls counted"
-    );
-    // One observation sent per tick, one command per answered poll; nothing else.
-    assert_eq!(
+    CountedRun {
+        ticks,
+        per_send,
         sim_allocations,
-        ticks * per_send,
-        "simulator ticks allocated beyond iceoryx2's sends"
-    );
-    assert_eq!(
         policy_allocations,
-        counted_polls * per_send,
-        "policy polls allocated beyond iceoryx2's sends"
-    );
+        counted_polls,
+        deadline_misses: report.deadline_misses,
+    }
 }
