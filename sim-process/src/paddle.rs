@@ -59,7 +59,7 @@ impl Default for Paddle {
 }
 
 /// Joint positions `time` seconds into a step.
-fn joints_at(
+pub(crate) fn joints_at(
     start: &[f64; JOINT_COUNT],
     rates: &[f64; JOINT_COUNT],
     time: f64,

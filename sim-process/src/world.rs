@@ -20,7 +20,7 @@ use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel, PADDLE_TA
 use crate::config::{ConfigError, InitialPose, SimConfig};
 use crate::disturbance::{DelayLine, EpisodeDelays, ball_noise};
 use crate::kinematics::{ArmPose, CENTRAL_POSE, FOREHAND_POSE};
-use crate::paddle::{Paddle, outgoing_velocity};
+use crate::paddle::{Paddle, joints_at, outgoing_velocity};
 use crate::table::{
     FLOOR_Z, NET_HALF_THICKNESS, NET_HALF_WIDTH, NET_HEIGHT, distance_to_opponent_surface,
     over_table,
@@ -579,28 +579,23 @@ impl World {
             let paddle_horizon = earliest.map_or(horizon, |(tau, _)| tau);
             // `self.pose` is still the pose of `start`, which is where a
             // search from the step's beginning starts (start + rates * 0).
-            let contact = if elapsed == 0.0 {
-                self.paddle.find_contact_from(
-                    &self.flight,
-                    state,
-                    radius,
-                    elapsed,
-                    paddle_horizon,
-                    start,
-                    rates,
-                    &self.pose,
-                )
+            let later_pose;
+            let search_pose = if elapsed == 0.0 {
+                &self.pose
             } else {
-                self.paddle.find_contact(
-                    &self.flight,
-                    state,
-                    radius,
-                    elapsed,
-                    paddle_horizon,
-                    start,
-                    rates,
-                )
+                later_pose = ArmPose::new(&joints_at(start, rates, elapsed));
+                &later_pose
             };
+            let contact = self.paddle.find_contact_from(
+                &self.flight,
+                state,
+                radius,
+                elapsed,
+                paddle_horizon,
+                start,
+                rates,
+                search_pose,
+            );
             if let Some(contact) = &contact {
                 earliest = Some((contact.time - elapsed, BallEvent::Paddle));
             }
