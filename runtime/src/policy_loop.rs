@@ -142,27 +142,28 @@ pub fn spins_continuously(spin_window_us: u64, period_us: u64) -> bool {
 }
 
 /// Predicts when a wall-clock-paced simulator publishes its next observation. The
-/// simulator's deadlines are `start + k * period` and it publishes a few hundred nanoseconds
-/// after a deadline unless it woke late, so the earliest send time of recent frames, carried
-/// forward by whole periods, marks the deadlines; predicting from the last frame's send time
-/// alone would carry that tick's lateness into the next wake-up.
+/// simulator's deadlines are `start + k * period` (absolute, skipped periods keep the grid)
+/// and it publishes a few hundred nanoseconds after a deadline unless it woke late, never
+/// before. So the grid is anchored on a send time and a late frame does not move it:
+/// predicting from the last frame's send time alone would carry that tick's lateness into
+/// the next wake-up, and the policy would sleep through an on-time observation.
+///
+/// A frame more than half a period "early" on the grid is ambiguous: the tick was late by
+/// more than half a period, or the anchor itself was a late frame. The prediction then
+/// stays on the grid (the earlier of the two readings, so the policy at worst polls longer),
+/// and the grid moves to such a frame only when the next frame confirms it.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct CadencePredictor {
-    /// A send time on the simulator's grid (the earliest seen in the current window).
+    /// A send time on the simulator's grid.
     anchor_ns: u64,
     period_ns: u64,
     last_sequence: u64,
-    /// Smallest (send - grid) over the frames of the current window.
-    window_min_ns: u64,
-    window_frames: u32,
+    /// The previous frame was more than half a period early on the grid.
+    unconfirmed_early: bool,
     tracking: bool,
 }
 
 impl CadencePredictor {
-    /// Frames after which the grid moves to the earliest send time of the window, so that a
-    /// simulator whose phase moved later is followed too.
-    const WINDOW: u32 = 64;
-
     /// Takes frame `sequence`, sent at `send_ns` by a simulator of period `period_ns`, and
     /// returns when the next observation is due.
     pub fn next_due(&mut self, sequence: u64, send_ns: u64, period_ns: u64) -> u64 {
@@ -175,26 +176,19 @@ impl CadencePredictor {
                 anchor_ns: send_ns,
                 period_ns,
                 last_sequence: sequence,
-                window_min_ns: u64::MAX,
-                window_frames: 0,
+                unconfirmed_early: false,
                 tracking: true,
             };
         }
-        let since = send_ns - self.anchor_ns;
-        let mut excess = since % period_ns;
-        if excess > period_ns / 2 {
-            // Earlier in its period than the grid allows: the grid was late, and this frame
-            // (short of a whole period after it) lies on the true one.
-            self.anchor_ns = (self.anchor_ns + excess).saturating_sub(period_ns);
+        let mut excess = (send_ns - self.anchor_ns) % period_ns;
+        let early = excess > period_ns / 2;
+        if early && self.unconfirmed_early {
+            // Two frames in a row early on the grid: the anchor was a late frame.
+            self.anchor_ns = send_ns;
             excess = 0;
-        }
-        self.window_min_ns = self.window_min_ns.min(excess);
-        self.window_frames += 1;
-        if self.window_frames >= Self::WINDOW {
-            // Every frame of the window came at least this late: the grid is that much later.
-            self.anchor_ns += self.window_min_ns;
-            self.window_min_ns = u64::MAX;
-            self.window_frames = 0;
+            self.unconfirmed_early = false;
+        } else {
+            self.unconfirmed_early = early;
         }
         send_ns - excess + period_ns
     }
@@ -451,7 +445,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.stats.woke_after_due += u64::from(self.poll_from_ns + delay > self.next_due_ns);
             // Sleep once per tick: polling resumes until the next answer plans the next one.
             self.poll_from_ns = 0;
-            self.active.warm();
+            // Re-warming costs microseconds; a policy that woke after the observation was
+            // due answers first.
+            if monotonic_ns() < self.next_due_ns {
+                self.active.warm();
+            }
             if let Some(sample) = self.next_command.as_mut() {
                 // Touches the loaned command's shared-memory lines; overwritten at the send.
                 sample.payload_mut().write(CommandFrame::safe(0, 0, 0));
@@ -797,34 +795,62 @@ mod tests {
     fn the_next_observation_is_predicted_on_the_deadline_grid_not_from_a_late_frame() {
         let mut cadence = CadencePredictor::default();
         assert_eq!(cadence.next_due(0, T0 + 300, P), T0 + 300 + P);
-        assert_eq!(cadence.next_due(1, T0 + P + 250, P), T0 + 2 * P + 250);
+        assert_eq!(cadence.next_due(1, T0 + P + 400, P), T0 + 2 * P + 300);
         // Tick 2 went out 3 ms late: tick 3 is still due on the grid.
         assert_eq!(
             cadence.next_due(2, T0 + 2 * P + 3_000_000, P),
-            T0 + 3 * P + 250
+            T0 + 3 * P + 300
         );
-        // A frame earlier in its period than the grid moves the grid to it.
-        assert_eq!(cadence.next_due(3, T0 + 3 * P + 100, P), T0 + 4 * P + 100);
         // Skipped ticks (a gap in the sequence) keep the grid.
-        assert_eq!(cadence.next_due(7, T0 + 7 * P + 900, P), T0 + 8 * P + 100);
+        assert_eq!(cadence.next_due(7, T0 + 7 * P + 900, P), T0 + 8 * P + 300);
     }
 
     #[test]
-    fn a_later_phase_is_followed_after_a_window_and_a_restart_starts_afresh() {
+    fn a_tick_more_than_half_a_period_late_does_not_make_the_policy_sleep_through_the_next() {
         let mut cadence = CadencePredictor::default();
-        cadence.next_due(0, T0, P);
-        // From tick 1 on every frame comes 1.5 ms later in its period: the first window
-        // still holds tick 0, the second one moves the grid.
-        let shift = 1_500_000;
-        let window = u64::from(CadencePredictor::WINDOW);
-        assert_eq!(cadence.next_due(1, T0 + P + shift, P), T0 + 2 * P);
-        let mut due = 0;
-        for k in 2..=2 * window {
-            due = cadence.next_due(k, T0 + k * P + shift, P);
-        }
-        assert_eq!(due, T0 + (2 * window + 1) * P + shift);
+        cadence.next_due(0, T0 + 200, P);
+        // Tick 1 went out 6 ms late (more than half a period): tick 2 is due on the grid,
+        // not 6 ms after it.
+        assert_eq!(cadence.next_due(1, T0 + P + 6_000_000, P), T0 + 2 * P + 200);
+        // Tick 2 on time: the grid has not moved.
+        assert_eq!(cadence.next_due(2, T0 + 2 * P + 200, P), T0 + 3 * P + 200);
+        // Two late ticks in a row (each 6 ms) and then an on-time one: the prediction never
+        // lies after the true deadline.
+        cadence.next_due(3, T0 + 3 * P + 6_000_000, P);
+        let due = cadence.next_due(4, T0 + 4 * P + 6_000_000, P);
+        assert!(due <= T0 + 5 * P + 6_000_000, "{due}");
+        let due = cadence.next_due(5, T0 + 5 * P + 200, P);
+        assert!(due <= T0 + 6 * P + 200, "{due}");
+    }
+
+    #[test]
+    fn a_late_anchor_is_corrected_by_two_earlier_frames_and_a_restart_starts_afresh() {
+        let mut cadence = CadencePredictor::default();
+        // The first frame went out 3 ms late; the simulator's grid is T0 + k P.
+        cadence.next_due(0, T0 + 3_000_000, P);
+        // The first on-time frame is ambiguous: the prediction stays on the (late) grid
+        // point, which is earlier than the true next deadline, so the policy polls longer.
+        assert_eq!(cadence.next_due(1, T0 + P, P), T0 + P + 3_000_000);
+        // The second confirms it: the grid moves to the on-time frames.
+        assert_eq!(cadence.next_due(2, T0 + 2 * P, P), T0 + 3 * P);
+        assert_eq!(cadence.next_due(3, T0 + 3 * P + 150, P), T0 + 4 * P);
         // A simulator restarted on the instance begins at sequence 0 again, on its own grid.
         assert_eq!(cadence.next_due(0, T0 + 500 * P + 7, P), T0 + 501 * P + 7);
+    }
+
+    #[test]
+    fn a_consistently_late_simulator_is_answered_from_the_grid_never_after_it() {
+        let mut cadence = CadencePredictor::default();
+        cadence.next_due(0, T0, P);
+        // Every frame from tick 1 on comes 4 ms late: the policy keeps waking for the grid
+        // (polling 4 ms longer), so the first on-time frame after them is not slept through.
+        for k in 1..200 {
+            assert_eq!(
+                cadence.next_due(k, T0 + k * P + 4_000_000, P),
+                T0 + (k + 1) * P
+            );
+        }
+        assert_eq!(cadence.next_due(200, T0 + 200 * P, P), T0 + 201 * P);
     }
 
     #[test]

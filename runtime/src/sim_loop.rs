@@ -163,7 +163,8 @@ pub struct SimServeArgs {
     /// Control period in microseconds (10000 = the contract's 100 Hz).
     #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(100..=1_000_000))]
     pub period_us: u64,
-    /// Realtime: a command arriving later than this after the tick deadline is a miss.
+    /// Realtime: a command arriving later than this after its observation was published is a
+    /// miss.
     #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub command_deadline_us: u64,
     /// Realtime: sleep until this long before each deadline, then spin (keeping the next
@@ -492,10 +493,12 @@ impl<B: SimBackend> SimLoop<B> {
         let sequence = self.sequence;
         let wake = match self.pacer.as_mut() {
             Some(pacer) => {
-                let (observations, commands) = (&self.observations, &self.commands);
+                // Once per tick, before the spin: a subscriber that connected since the last
+                // tick (a restarted policy) is mapped now, not inside the spin or the send.
+                let _ = self.observations.update_connections();
+                let commands = &self.commands;
                 let (prepared, stale) = (&mut self.next_observation, &mut self.stats.late_commands);
-                let wake =
-                    pacer.wait_warming(|| keep_warm(observations, commands, prepared, stale));
+                let wake = pacer.wait_warming(|| keep_warm(commands, prepared, stale));
                 self.record(Metric::TickLateness, wake.lateness_ns());
                 Some(wake)
             }
@@ -816,17 +819,15 @@ impl<B: SimBackend> SimLoop<B> {
 }
 
 /// The simulator's work while it spins towards a deadline: touch what publishing at the
-/// deadline touches (the publisher's connection state, the prepared sample) and drain
+/// deadline touches (the prepared sample) and drain
 /// commands that arrived too late for their tick, so that the deadline finds them in cache
 /// and the command queue empty.
 #[inline]
 fn keep_warm(
-    observations: &Publisher<Ipc, ObservationFrame, ()>,
     commands: &Subscriber<Ipc, CommandFrame, ()>,
     prepared: &mut Option<SampleMut<Ipc, ObservationFrame, ()>>,
     stale_commands: &mut u64,
 ) {
-    let _ = observations.update_connections();
     if let Some(sample) = prepared.as_mut() {
         let payload = sample.payload_mut();
         payload.send_ns = 0;

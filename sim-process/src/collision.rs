@@ -941,6 +941,7 @@ mod tests {
         let levers = pair_levers();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut tightest = f64::INFINITY;
+        let mut contacts_begun = 0;
         for case in 0..20_000 {
             let joints: [f64; JOINT_COUNT] =
                 std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
@@ -955,12 +956,21 @@ mod tests {
                     pair_distance(&before, &paddle, pair),
                     pair_distance(&after, &paddle, pair),
                 );
-                if d0 <= 0.0 || d1 <= 0.0 {
-                    continue;
-                }
                 let bound: f64 = (3..JOINT_COUNT)
                     .map(|k| (moved[k] - joints[k]).abs() * row[k])
                     .sum();
+                if d0 > 0.0 && d1 <= 0.0 {
+                    // Contact begins: the case a wrong skip would hide. The clearance that
+                    // closed cannot exceed the bound.
+                    assert!(
+                        d0 <= bound + 1e-7,
+                        "case {case} pair {pair}: clearance {d0} closed, bound {bound}"
+                    );
+                    contacts_begun += 1;
+                }
+                if d0 <= 0.0 || d1 <= 0.0 {
+                    continue;
+                }
                 let change = (d1 - d0).abs();
                 assert!(
                     change <= bound + 1e-7,
@@ -973,6 +983,7 @@ mod tests {
         }
         // The bounds are not vacuous: some cases come close to them.
         assert!(tightest < 0.5, "slack at least {tightest} of the bound");
+        assert!(contacts_begun > 0, "no case began a contact");
     }
 
     #[test]

@@ -75,7 +75,7 @@ struct SetupArgs {
     /// The simulator sleeps until this long before each tick deadline, then spins.
     #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     sim_spin_window_us: u64,
-    /// Command deadline after each tick deadline, microseconds.
+    /// Command deadline after each observation's publish time, microseconds.
     #[arg(long, default_value_t = 2_000)]
     command_deadline_us: u64,
     /// Write an HdrHistogram interval log here.
