@@ -105,35 +105,10 @@ impl Paddle {
     /// First time in [start, start + horizon] at which the ball, in state
     /// `ball` at `start`, touches the paddle while approaching it. `joints`
     /// are the joint positions at the beginning of the control step.
+    /// `start_pose` is the pose of `joints + rates * start` (the world already has it for
+    /// a search that begins with the step).
     #[allow(clippy::too_many_arguments)]
     pub fn find_contact(
-        &self,
-        flight: &Flight,
-        ball: BallState,
-        ball_radius: f64,
-        start: f64,
-        horizon: f64,
-        joints: &[f64; JOINT_COUNT],
-        rates: &[f64; JOINT_COUNT],
-    ) -> Option<PaddleContact> {
-        let start_pose = ArmPose::new(&joints_at(joints, rates, start));
-        self.find_contact_from(
-            flight,
-            ball,
-            ball_radius,
-            start,
-            horizon,
-            joints,
-            rates,
-            &start_pose,
-        )
-    }
-
-    /// [`Paddle::find_contact`] given the pose at `start` (the pose of
-    /// `joints + rates * start`), which the world already has for a search
-    /// that begins with the step.
-    #[allow(clippy::too_many_arguments)]
-    pub fn find_contact_from(
         &self,
         flight: &Flight,
         ball: BallState,
@@ -216,7 +191,16 @@ mod tests {
             velocity: 8.0 * start_pose.paddle_normal(),
         };
         let contact = paddle
-            .find_contact(&flight, ball, 0.02, 0.0, 0.01, &CENTRAL_POSE, &rates)
+            .find_contact(
+                &flight,
+                ball,
+                0.02,
+                0.0,
+                0.01,
+                &CENTRAL_POSE,
+                &rates,
+                &start_pose,
+            )
             .expect("the ball meets the spinning paddle");
         let at = |time: f64| ArmPose::new(&joints_at(&CENTRAL_POSE, &rates, time));
         // The ball state is the flight at the contact time.

@@ -586,7 +586,7 @@ impl World {
                 later_pose = ArmPose::new(&joints_at(start, rates, elapsed));
                 &later_pose
             };
-            let contact = self.paddle.find_contact_from(
+            let contact = self.paddle.find_contact(
                 &self.flight,
                 state,
                 radius,
