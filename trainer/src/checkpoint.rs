@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::es::EsState;
+use crate::replay::ReplayBuffer;
 
 pub const CHECKPOINT_FORMAT: u32 = 1;
 
@@ -39,6 +40,9 @@ pub struct Checkpoint {
     /// Wall time so far over all sessions, seconds.
     pub wall_s: f64,
     pub best: Option<BestPolicy>,
+    /// Missed-throw replay seeds of the current stage (absent when the stage has none).
+    #[serde(default, skip_serializing_if = "ReplayBuffer::is_empty")]
+    pub replay: ReplayBuffer,
 }
 
 #[derive(Debug)]
@@ -147,6 +151,10 @@ mod tests {
                 check_hit: 0.9,
                 hash: "ab".into(),
             }),
+            replay: crate::replay::ReplayBuffer {
+                seeds: vec![u64::MAX >> 1, 3, 0x7FFF_0000_1234_5678],
+                next: 1,
+            },
         };
         let path = std::env::temp_dir().join(format!("rally-ckpt-{}.json", std::process::id()));
         checkpoint.save(&path).unwrap();

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use rally_sim::{BallDistribution, SimConfig};
 
 use crate::es::{EsConfig, OptimizerConfig};
+use crate::replay::ReplayConfig;
 use crate::rewards::{RewardThresholds, RewardWeights};
 
 /// One experiment: policy architecture, ES settings, simulator disturbances, reward
@@ -102,6 +103,9 @@ pub struct Stage {
     /// Override of `es.repeats` in this stage.
     #[serde(default)]
     pub repeats: Option<usize>,
+    /// Missed-throw replay in this stage (absent = every episode is a fresh throw).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay: Option<ReplayConfig>,
 }
 
 impl Stage {
@@ -422,6 +426,11 @@ impl Experiment {
             if stage.repeats == Some(0) {
                 return fail(&at("repeats"), "must be >= 1, got 0".into());
             }
+            if let Some(replay) = &stage.replay
+                && let Err((field, message)) = replay.validate()
+            {
+                return fail(&at(field), message);
+            }
             let w = &stage.rewards;
             for (name, value) in [
                 ("st", w.st),
@@ -573,6 +582,21 @@ rewards = { st = 1.0 }
                 "name = \"two\"",
                 "name = \"two\"\nlearning_rate = -1.0",
                 "stages[1].learning_rate",
+            ),
+            (
+                "name = \"two\"",
+                "name = \"two\"\nreplay = { fraction = 1.5, capacity = 10 }",
+                "stages[1].replay.fraction: must be in (0, 1), got 1.5",
+            ),
+            (
+                "name = \"two\"",
+                "name = \"two\"\nreplay = { fraction = 0.5, capacity = 0 }",
+                "stages[1].replay.capacity",
+            ),
+            (
+                "name = \"two\"",
+                "name = \"two\"\nreplay = { fraction = 0.5, capacity = 9, on = \"x\" }",
+                "unknown field `on`",
             ),
         ] {
             assert!(GOOD.contains(from), "{from}");

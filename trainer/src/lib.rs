@@ -10,6 +10,7 @@ pub mod es;
 pub mod eval;
 pub mod metrics_log;
 pub mod plot;
+pub mod replay;
 pub mod rewards;
 pub mod rollout;
 pub mod seeds;

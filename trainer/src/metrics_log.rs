@@ -35,6 +35,12 @@ pub struct UpdateMetrics {
     /// Content hash (hex) of the best policy saved so far.
     #[serde(default)]
     pub best_hash: Option<String>,
+    /// With missed-throw replay: this update's replayed episodes (left out of the rates
+    /// above) and the seeds in the buffer after it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replayed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replay_seeds: Option<u64>,
 }
 
 #[derive(Debug)]
@@ -158,6 +164,8 @@ mod tests {
             check_success: update.is_multiple_of(2).then_some(0.5),
             check_hit: None,
             best_hash: None,
+            replayed: None,
+            replay_seeds: None,
         }
     }
 

@@ -183,6 +183,8 @@ mod tests {
                 check_success: (u % 5 == 0).then_some(u as f64 / 30.0),
                 check_hit: (u % 5 == 0).then_some(u as f64 / 25.0),
                 best_hash: None,
+                replayed: None,
+                replay_seeds: None,
             })
             .collect();
         let path = std::env::temp_dir().join(format!("rally-plot-{}.svg", std::process::id()));

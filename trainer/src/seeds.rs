@@ -22,6 +22,7 @@ const DOMAIN_ES_KEY: u64 = 0x4553_5F4B_4559; // "ES_KEY"
 const DOMAIN_TRAIN_EPISODE: u64 = 0x0054_5241_494E; // "TRAIN"
 const DOMAIN_EVAL_EPISODE: u64 = 0x4556_414C; // "EVAL"
 const DOMAIN_CHECK_EPISODE: u64 = 0x0043_4845_434B; // "CHECK"
+const DOMAIN_REPLAY_DRAW: u64 = 0x5245_504C_4159; // "REPLAY"
 const EVAL_BIT: u64 = 1 << 63;
 
 /// The perturbation key of one ES update.
@@ -40,6 +41,18 @@ pub fn train_episode(run_seed: u64, update: u64, direction: u32, repeat: u32) ->
         u64::from(direction),
         u64::from(repeat),
     ]) & !EVAL_BIT
+}
+
+/// The word that decides whether training job (update, direction, repeat) replays a missed
+/// throw, and which one. Like the episode seed it ignores the sign.
+pub fn replay_draw(run_seed: u64, update: u64, direction: u32, repeat: u32) -> u64 {
+    derive(&[
+        DOMAIN_REPLAY_DRAW,
+        run_seed,
+        update,
+        u64::from(direction),
+        u64::from(repeat),
+    ])
 }
 
 /// Episode seed of the periodic unperturbed check of the current policy during training

@@ -19,6 +19,7 @@ use crate::checkpoint::{BestPolicy, CHECKPOINT_FORMAT, Checkpoint, CheckpointErr
 use crate::config::{ArchitectureConfig, Experiment, ExperimentError};
 use crate::es::{DirectionReturns, EsPipeline, EsState, ask};
 use crate::metrics_log::{MetricsLog, MetricsLogError, UpdateMetrics};
+use crate::replay::ReplayBuffer;
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 
@@ -172,6 +173,19 @@ pub fn summarize(outcomes: &[EpisodeOutcome]) -> BatchSummary {
     }
 }
 
+/// [`summarize`] over the episodes that were not replays.
+fn summarize_fresh(outcomes: &[EpisodeOutcome], replayed: &[bool]) -> BatchSummary {
+    let mut fresh = Vec::with_capacity(outcomes.len());
+    fresh.extend(
+        outcomes
+            .iter()
+            .zip(replayed)
+            .filter(|(_, replayed)| !**replayed)
+            .map(|(outcome, _)| *outcome),
+    );
+    summarize(&fresh)
+}
+
 pub struct Trainer<E> {
     experiment: Experiment,
     run_dir: PathBuf,
@@ -181,6 +195,8 @@ pub struct Trainer<E> {
     progress: Checkpoint,
     log: MetricsLog,
     jobs: Vec<Job>,
+    /// Per training job: whether it replays a missed throw.
+    replayed: Vec<bool>,
     outcomes: Vec<EpisodeOutcome>,
 }
 
@@ -254,6 +270,7 @@ impl<E: Environment> Trainer<E> {
                 episodes: 0,
                 wall_s: 0.0,
                 best: None,
+                replay: ReplayBuffer::default(),
             }
         };
         std::fs::create_dir_all(&checkpoints).map_err(io(&checkpoints))?;
@@ -277,6 +294,7 @@ impl<E: Environment> Trainer<E> {
             progress,
             log,
             jobs: Vec::new(),
+            replayed: Vec::new(),
             outcomes: Vec::new(),
         })
     }
@@ -336,23 +354,29 @@ impl<E: Environment> Trainer<E> {
         let experiment = &self.experiment;
         let stage = &experiment.stages[self.progress.stage];
         let es = &stage.es_config(&experiment.es);
+        let replay = stage.replay;
         let state = &self.progress.es;
         let update = state.update;
         let key = seeds::es_key(experiment.seed, update);
         let direction_seeds = ask(es, key);
 
         self.jobs.clear();
+        self.replayed.clear();
         for d in 0..es.directions {
             for sign in [1.0f32, -1.0] {
                 for r in 0..es.repeats {
+                    let (d32, r32) = (d as u32, r as u32);
+                    let replayed = replay.and_then(|config| {
+                        self.progress
+                            .replay
+                            .draw(&config, experiment.seed, update, d32, r32)
+                    });
+                    self.replayed.push(replayed.is_some());
                     self.jobs.push(Job {
                         direction: Some((d, sign * es.sigma as f32)),
-                        episode_seed: seeds::train_episode(
-                            experiment.seed,
-                            update,
-                            d as u32,
-                            r as u32,
-                        ),
+                        episode_seed: replayed.unwrap_or_else(|| {
+                            seeds::train_episode(experiment.seed, update, d32, r32)
+                        }),
                     });
                 }
             }
@@ -393,6 +417,12 @@ impl<E: Environment> Trainer<E> {
             .tell(es, state, &direction_seeds, &returns, &observed)
             .map_err(TrainError::Update)?;
         let summary = summarize(&self.outcomes);
+        // The logged training rates describe the stage's throw distribution, so they leave
+        // the replayed (deliberately hard) throws out.
+        let fresh = summarize_fresh(&self.outcomes, &self.replayed);
+        if let Some(config) = replay {
+            self.feed_replay(config.capacity, repeats);
+        }
         self.progress.es = next;
         self.progress.episodes += summary.episodes as u64;
 
@@ -403,13 +433,15 @@ impl<E: Environment> Trainer<E> {
             episodes: self.progress.episodes,
             wall_s: 0.0,
             episodes_per_s: 0.0,
-            mean_return: summary.mean_return,
-            success: summary.success,
-            hit: summary.hit,
+            mean_return: fresh.mean_return,
+            success: fresh.success,
+            hit: fresh.hit,
             invalid_episodes: self.outcomes.iter().filter(|o| o.invalid_state).count() as u64,
             check_success: None,
             check_hit: None,
             best_hash: None,
+            replayed: replay.map(|_| self.replayed.iter().filter(|&&r| r).count() as u64),
+            replay_seeds: replay.map(|_| self.progress.replay.len() as u64),
         };
         let last_stage = self.progress.stage + 1 == self.experiment.stages.len();
         let mut next_stage = false;
@@ -438,6 +470,7 @@ impl<E: Environment> Trainer<E> {
             self.progress.stage += 1;
             self.progress.stage_start_update = done;
             self.progress.best = None;
+            self.progress.replay.clear();
             let ball = self.experiment.stages[self.progress.stage].ball;
             for worker in self.pool.workers_mut() {
                 worker.set_ball(ball)?;
@@ -449,6 +482,25 @@ impl<E: Environment> Trainer<E> {
         metrics.episodes_per_s = summary.episodes as f64 / elapsed.max(1e-9);
         metrics.best_hash = self.progress.best.as_ref().map(|b| b.hash.clone());
         Ok(metrics)
+    }
+
+    /// Adds this update's fresh throws that both halves of their antithetic pair missed.
+    /// Jobs are ordered (direction, sign, repeat), so repeat r of direction d has its plus
+    /// half at 2*d*repeats + r and its minus half `repeats` later.
+    fn feed_replay(&mut self, capacity: usize, repeats: usize) {
+        for (pair, (outcomes, replayed)) in self
+            .outcomes
+            .chunks_exact(2 * repeats)
+            .zip(self.replayed.chunks_exact(2 * repeats))
+            .enumerate()
+        {
+            for r in 0..repeats {
+                if !replayed[r] && !outcomes[r].hit && !outcomes[r + repeats].hit {
+                    let seed = self.jobs[2 * pair * repeats + r].episode_seed;
+                    self.progress.replay.push(seed, capacity);
+                }
+            }
+        }
     }
 
     /// Episodes of the unperturbed policy on the current stage, on seeds no update uses;

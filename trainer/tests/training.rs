@@ -120,3 +120,68 @@ fn fresh_start_over_a_run_and_resume_without_one_are_refused() {
         .unwrap();
     assert!(error.to_string().contains("already holds a run"), "{error}");
 }
+
+/// The toy experiment with missed-throw replay in both stages.
+fn replay_experiment(updates: u64) -> rally_trainer::config::Experiment {
+    let mut experiment = toy_experiment(updates);
+    for stage in &mut experiment.stages {
+        stage.replay = Some(rally_trainer::replay::ReplayConfig {
+            fraction: 0.5,
+            capacity: 16,
+        });
+    }
+    experiment
+}
+
+fn train_with_replay(
+    dir: &std::path::Path,
+    updates: u64,
+    run_for: Option<u64>,
+    resume: bool,
+    threads: usize,
+) -> (Checkpoint, Vec<rally_trainer::metrics_log::UpdateMetrics>) {
+    let mut trainer =
+        Trainer::start(replay_experiment(updates), dir, resume, threads, &make).unwrap();
+    let mut metrics = Vec::new();
+    trainer
+        .run(run_for, &AtomicBool::new(false), &mut |m| {
+            metrics.push(m.clone())
+        })
+        .unwrap();
+    (
+        Checkpoint::load(&dir.join("checkpoints/latest.json")).unwrap(),
+        metrics,
+    )
+}
+
+#[test]
+fn missed_throw_replay_replays_training_misses_and_resumes_exactly() {
+    let (straight, metrics) = train_with_replay(&scratch_dir("replay-straight"), 6, None, false, 2);
+    // The first update has nothing to replay; the untrained toy policy misses plenty, so
+    // later updates replay (about half of their 24 episodes) from a non-empty buffer.
+    assert_eq!(metrics[0].replayed, Some(0));
+    assert!(metrics[0].replay_seeds.unwrap() > 0);
+    for m in [&metrics[1], &metrics[2], &metrics[4], &metrics[5]] {
+        assert!(m.replayed.unwrap() > 0, "{m:?}");
+    }
+    assert!(metrics.iter().all(|m| m.replay_seeds.unwrap() <= 16));
+    // Only training seeds enter the buffer (the evaluation half has the top bit set).
+    assert!(!straight.replay.is_empty());
+    assert!(straight.replay.seeds.iter().all(|seed| seed >> 63 == 0));
+    // The stage changed after update 3: the buffer was emptied then, so update 4 had
+    // nothing to replay.
+    assert_eq!(metrics[3].stage, 1);
+    assert_eq!(metrics[3].replayed, Some(0));
+
+    let split = scratch_dir("replay-split");
+    let (half, _) = train_with_replay(&split, 6, Some(5), false, 2);
+    assert!(!half.replay.is_empty(), "the buffer is in the checkpoint");
+    let (resumed, _) = train_with_replay(&split, 6, None, true, 1);
+    assert_eq!(straight.es, resumed.es, "resumed on another thread count");
+    assert_eq!(straight.replay, resumed.replay);
+
+    // Replay changes what is trained on.
+    let plain = train(&scratch_dir("replay-plain"), 6, None, false, 2);
+    assert_ne!(plain.es.theta, straight.es.theta);
+    assert!(plain.replay.is_empty());
+}
