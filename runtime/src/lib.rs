@@ -17,4 +17,5 @@ pub mod realtime;
 pub mod report;
 pub mod shutdown;
 pub mod sim_loop;
+pub mod stall_probe;
 pub mod swap_slot;

@@ -38,5 +38,36 @@ fn bad_input_is_one_line_and_exit_code_2() {
         ],
         "cannot read /nonexistent/blob",
     );
+    refused(&["probe", "--cores", "0,0"], "--cores lists a core twice");
+    refused(
+        &["probe", "--cores", "100000"],
+        "core 100000 does not exist",
+    );
+    refused(&["probe", "--threshold-us", "0"], "--threshold-us");
     refused(&["launch"], "unrecognized subcommand");
+}
+
+#[test]
+fn probe_reports_the_probed_core_as_json() {
+    let path = std::env::temp_dir().join(format!("rally-probe-{}.json", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_rally"))
+        .args(["probe", "--cores", "0", "--duration", "200ms", "--report"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("core 0 clock-read gap"), "{stdout}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let cores = report["cores"].as_array().unwrap();
+    assert_eq!(cores.len(), 1);
+    assert_eq!(cores[0]["core"], 0);
+    assert!(cores[0]["clock_reads"].as_u64().unwrap() > 1000);
+    assert!(cores[0]["gap_ns"]["p50"].as_u64().unwrap() > 0);
+    let _ = std::fs::remove_file(path);
 }

@@ -14,6 +14,7 @@ use rally_runtime::realtime::{self, RealtimeRequest};
 use rally_runtime::report::RunReport;
 use rally_runtime::shutdown;
 use rally_runtime::sim_loop::{DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration};
+use rally_runtime::stall_probe;
 use shm_schemas::frames::InstanceName;
 
 #[derive(Parser)]
@@ -36,6 +37,9 @@ enum Cmd {
     Bench(BenchArgs),
     /// Send a parameter blob to a running policy process.
     Publish(PublishArgs),
+    /// Qualify the machine: spin on each core and report when and for how long it was
+    /// taken away, with the hypervisor's steal time (run it on a quiet machine).
+    Probe(ProbeArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
     PingpongEcho(EchoArgs),
@@ -132,6 +136,22 @@ struct BenchArgs {
 }
 
 #[derive(Args)]
+struct ProbeArgs {
+    /// How long to probe (e.g. 10m).
+    #[arg(long, value_parser = parse_duration, default_value = "60s")]
+    duration: Duration,
+    /// Cores to probe, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    cores: Vec<usize>,
+    /// A gap between two clock reads of at least this long is a stall, microseconds.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    threshold_us: u64,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct PublishArgs {
     /// Instance of the running policy process.
     #[arg(long)]
@@ -197,6 +217,7 @@ fn main() -> ExitCode {
         Cmd::Soak(args) => soak(args),
         Cmd::Bench(args) => bench(args),
         Cmd::Publish(args) => publish(args),
+        Cmd::Probe(args) => probe(args),
         Cmd::PingpongEcho(args) => echo(args),
     };
     match result {
@@ -540,6 +561,103 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         report.overrun_ticks,
         report.skipped_periods
     );
+    Ok(())
+}
+
+fn probe(args: ProbeArgs) -> Result<(), Failure> {
+    let mut cores = args.cores.clone();
+    cores.sort_unstable();
+    cores.dedup();
+    if cores.len() != args.cores.len() {
+        return Err(bad_input("--cores lists a core twice"));
+    }
+    stall_probe::core_ids(&args.cores).map_err(|e| bad_input(e.to_string()))?;
+    eprintln!(
+        "rally: probing cores {:?} for {:.0} s (stall = gap of {} us or more)",
+        args.cores,
+        args.duration.as_secs_f64(),
+        args.threshold_us
+    );
+    let report = stall_probe::run(&args.cores, args.duration, args.threshold_us * 1000)
+        .map_err(|e| bad_input(e.to_string()))?;
+    let rows: Vec<(String, Percentiles)> = report
+        .cores
+        .iter()
+        .map(|c| (format!("core {} clock-read gap", c.core), c.gap_ns))
+        .collect();
+    print!(
+        "{}",
+        format_table(rows.iter().map(|(name, p)| (name.as_str(), *p)))
+    );
+    let ms = |ns: u64| ns as f64 / 1e6;
+    for core in &report.cores {
+        println!(
+            "core {}: {} stalls, {:.1} ms stalled, {:.0} ms steal; longest (at s: ms): {}",
+            core.core,
+            core.stalls,
+            core.stalled_ms,
+            core.steal_ms,
+            core.longest
+                .iter()
+                .map(|s| format!("{:.1}: {:.2}", s.start_ns as f64 / 1e9, ms(s.length_ns)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    if report.cores.len() > 1 {
+        println!(
+            "all cores stalled together {} times; longest (at s: ms): {}",
+            report.simultaneous_stalls,
+            report
+                .simultaneous_longest
+                .iter()
+                .map(|s| format!("{:.1}: {:.2}", s.start_ns as f64 / 1e9, ms(s.length_ns)))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let mut intervals = report.intervals_between_1ms_stalls_s.clone();
+    if !intervals.is_empty() {
+        let listed = if intervals.len() <= 20 {
+            intervals
+                .iter()
+                .map(|s| format!("{s:.1}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        } else {
+            "(see --report)".to_owned()
+        };
+        intervals.sort_by(f64::total_cmp);
+        println!(
+            "seconds between stalls of 1 ms or more on core {}: median {:.2}, min {:.2}, max {:.2}: {listed}",
+            report.cores[0].core,
+            intervals[intervals.len() / 2],
+            intervals[0],
+            intervals[intervals.len() - 1],
+        );
+    }
+    println!(
+        "seconds with steal time (at s: ms per core): {}",
+        report
+            .steal
+            .iter()
+            .map(|s| format!(
+                "{:.0}: {}",
+                s.at_s,
+                s.steal_ms
+                    .iter()
+                    .map(|v| format!("{v:.0}"))
+                    .collect::<Vec<_>>()
+                    .join("/")
+            ))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    if let Some(path) = &args.report {
+        let text = serde_json::to_string_pretty(&report).expect("the report serializes");
+        std::fs::write(path, text)
+            .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
+    }
     Ok(())
 }
 

@@ -1,0 +1,445 @@
+//! Machine qualification: how long, how often and when the machine takes a core away from a
+//! thread that never yields (`rally probe`), in the spirit of rt-tests' hwlatdetect.
+//!
+//! One thread per probed core reads the monotonic clock in a tight loop; a gap between two
+//! consecutive reads is time the thread did not run (an interrupt, a kernel thread, another
+//! task, or the host not running the vCPU). A sampler thread reads each CPU's steal time
+//! (the hypervisor's count of time the vCPU was runnable but not run) from /proc/stat, so a
+//! report can tell stalls the guest causes from stalls the host causes. Gaps that overlap on
+//! every probed core point at the host or at something that stops all CPUs at once.
+//!
+//! The loop's figures are only those of a quiet machine: other work on the cores shows up
+//! as gaps (which is the point when judging a machine, and noise otherwise).
+
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+use serde::Serialize;
+
+use crate::clock::{NANOS_PER_SECOND, monotonic_ns};
+use crate::latency::Percentiles;
+
+/// A stretch of time one probe thread did not run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Stall {
+    /// Start, nanoseconds after the probe started.
+    pub start_ns: u64,
+    pub length_ns: u64,
+}
+
+/// What one probe thread saw: every gap into a histogram, the stalls (gaps of at least
+/// the threshold) with their times, up to a preallocated capacity.
+#[derive(Debug)]
+pub struct GapRecorder {
+    origin_ns: u64,
+    /// The previous read (none before the first).
+    last_ns: Option<u64>,
+    threshold_ns: u64,
+    reads: u64,
+    gaps: Histogram<u64>,
+    stalls: Vec<Stall>,
+    stalls_not_kept: u64,
+}
+
+impl GapRecorder {
+    /// Stall times are given from `origin_ns`; `capacity` stalls are kept with their times,
+    /// later ones only counted.
+    pub fn new(origin_ns: u64, threshold_ns: u64, capacity: usize) -> Self {
+        Self {
+            origin_ns,
+            last_ns: None,
+            threshold_ns,
+            reads: 0,
+            gaps: Histogram::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3)
+                .expect("valid histogram bounds"),
+            stalls: Vec::with_capacity(capacity),
+            stalls_not_kept: 0,
+        }
+    }
+
+    /// One clock read. Allocates nothing once built.
+    #[inline]
+    pub fn observe(&mut self, now_ns: u64) {
+        self.reads += 1;
+        let Some(last_ns) = self.last_ns.replace(now_ns) else {
+            return;
+        };
+        let gap = now_ns.saturating_sub(last_ns);
+        // Gaps below 1 ns are two reads of the same clock tick.
+        if gap > 0 {
+            self.gaps.saturating_record(gap);
+        }
+        if gap >= self.threshold_ns {
+            if self.stalls.len() < self.stalls.capacity() {
+                self.stalls.push(Stall {
+                    start_ns: last_ns.saturating_sub(self.origin_ns),
+                    length_ns: gap,
+                });
+            } else {
+                self.stalls_not_kept += 1;
+            }
+        }
+    }
+
+    pub fn stalls(&self) -> &[Stall] {
+        &self.stalls
+    }
+
+    pub fn stall_count(&self) -> u64 {
+        self.stalls.len() as u64 + self.stalls_not_kept
+    }
+
+    /// Total time lost in stalls that were kept.
+    pub fn stalled_ns(&self) -> u64 {
+        self.stalls.iter().map(|s| s.length_ns).sum()
+    }
+
+    pub fn core_report(&self, core: usize, steal_ns: u64) -> CoreReport {
+        CoreReport {
+            core,
+            clock_reads: self.reads,
+            gap_ns: Percentiles::of(&self.gaps),
+            stalls: self.stall_count(),
+            stalled_ms: self.stalled_ns() as f64 / 1e6,
+            steal_ms: steal_ns as f64 / 1e6,
+            longest: longest(&self.stalls, 10),
+        }
+    }
+}
+
+/// The `count` longest stalls, longest first.
+pub fn longest(stalls: &[Stall], count: usize) -> Vec<Stall> {
+    let mut sorted = stalls.to_vec();
+    sorted.sort_by(|a, b| {
+        b.length_ns
+            .cmp(&a.length_ns)
+            .then(a.start_ns.cmp(&b.start_ns))
+    });
+    sorted.truncate(count);
+    sorted
+}
+
+/// Stalls of `first` that overlap a stall of every other list: times when all the probed
+/// cores stood still together.
+pub fn simultaneous(first: &[Stall], others: &[&[Stall]]) -> Vec<Stall> {
+    let overlaps = |a: &Stall, b: &Stall| {
+        a.start_ns < b.start_ns + b.length_ns && b.start_ns < a.start_ns + a.length_ns
+    };
+    first
+        .iter()
+        .filter(|a| {
+            others
+                .iter()
+                .all(|list| list.iter().any(|b| overlaps(a, b)))
+        })
+        .copied()
+        .collect()
+}
+
+/// Time between the starts of consecutive stalls of at least `min_ns`: a regular pattern
+/// (a timer, a periodic host task) shows as repeated intervals.
+pub fn intervals_between(stalls: &[Stall], min_ns: u64) -> Vec<u64> {
+    let starts: Vec<u64> = stalls
+        .iter()
+        .filter(|s| s.length_ns >= min_ns)
+        .map(|s| s.start_ns)
+        .collect();
+    starts.windows(2).map(|w| w[1] - w[0]).collect()
+}
+
+/// Per-CPU steal time in nanoseconds from the text of /proc/stat (`cpuN` lines; the 8th
+/// number is steal, in USER_HZ ticks).
+pub fn parse_steal_ns(proc_stat: &str, user_hz: u64) -> Vec<(usize, u64)> {
+    proc_stat
+        .lines()
+        .filter_map(|line| {
+            let rest = line.strip_prefix("cpu")?;
+            let (index, fields) = rest.split_once(' ')?;
+            let cpu: usize = index.parse().ok()?;
+            let steal: u64 = fields.split_whitespace().nth(7)?.parse().ok()?;
+            Some((cpu, steal * (NANOS_PER_SECOND / user_hz.max(1))))
+        })
+        .collect()
+}
+
+/// The steal time of `cpu` now, if the kernel reports it.
+pub fn steal_ns_of(cpu: usize) -> Option<u64> {
+    // SAFETY: sysconf has no preconditions.
+    let user_hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    let text = std::fs::read_to_string("/proc/stat").ok()?;
+    parse_steal_ns(&text, user_hz)
+        .into_iter()
+        .find(|(c, _)| *c == cpu)
+        .map(|(_, steal)| steal)
+}
+
+/// One second of the run in which some CPU's steal time rose.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StealSample {
+    /// Seconds after the probe started.
+    pub at_s: f64,
+    /// Steal added since the previous sample, per probed core, milliseconds.
+    pub steal_ms: Vec<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CoreReport {
+    pub core: usize,
+    pub clock_reads: u64,
+    /// Every gap between two clock reads.
+    pub gap_ns: Percentiles,
+    /// Gaps of at least the threshold.
+    pub stalls: u64,
+    pub stalled_ms: f64,
+    /// The hypervisor's steal time of this CPU during the run.
+    pub steal_ms: f64,
+    pub longest: Vec<Stall>,
+}
+
+/// What `rally probe` prints and writes.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ProbeReport {
+    pub duration_s: f64,
+    pub threshold_ns: u64,
+    pub cores: Vec<CoreReport>,
+    /// Stalls of the first core that overlapped a stall on every other core.
+    pub simultaneous_stalls: u64,
+    /// The longest of those.
+    pub simultaneous_longest: Vec<Stall>,
+    /// Seconds between consecutive stalls of 1 ms or more on the first core.
+    pub intervals_between_1ms_stalls_s: Vec<f64>,
+    /// Seconds in which steal time rose, with the rise per core.
+    pub steal: Vec<StealSample>,
+}
+
+/// Why the probe could not run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ProbeError {
+    NoCores,
+    /// A core to probe does not exist on this machine.
+    UnknownCore(usize),
+    ThreadFailed,
+}
+
+impl std::fmt::Display for ProbeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ProbeError::NoCores => write!(f, "probe: give at least one core"),
+            ProbeError::UnknownCore(core) => {
+                write!(f, "probe: core {core} does not exist on this machine")
+            }
+            ProbeError::ThreadFailed => write!(f, "probe: a probe thread failed"),
+        }
+    }
+}
+
+impl std::error::Error for ProbeError {}
+
+/// The affinity ids of `cores`, or why they cannot be probed.
+pub fn core_ids(cores: &[usize]) -> Result<Vec<core_affinity::CoreId>, ProbeError> {
+    if cores.is_empty() {
+        return Err(ProbeError::NoCores);
+    }
+    let available = core_affinity::get_core_ids().unwrap_or_default();
+    cores
+        .iter()
+        .map(|&core| {
+            available
+                .iter()
+                .find(|c| c.id == core)
+                .copied()
+                .ok_or(ProbeError::UnknownCore(core))
+        })
+        .collect()
+}
+
+/// Keeps at most this many stalls per core with their times.
+const STALL_CAPACITY: usize = 1 << 20;
+
+/// Probes `cores` for `duration`, one pinned spinning thread each (SCHED_OTHER: a probe
+/// under SCHED_FIFO would be throttled by the kernel's RT limit and report that instead).
+pub fn run(
+    cores: &[usize],
+    duration: Duration,
+    threshold_ns: u64,
+) -> Result<ProbeReport, ProbeError> {
+    let ids = core_ids(cores)?;
+    let steal_at_start: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+    let origin = monotonic_ns();
+    let end = origin + duration.as_nanos() as u64;
+    let (recorders, steal) = std::thread::scope(|scope| {
+        let probes: Vec<_> = ids
+            .iter()
+            .map(|&id| {
+                scope.spawn(move || {
+                    let _ = core_affinity::set_for_current(id);
+                    let mut recorder = GapRecorder::new(origin, threshold_ns, STALL_CAPACITY);
+                    loop {
+                        let now = monotonic_ns();
+                        recorder.observe(now);
+                        if now >= end {
+                            return recorder;
+                        }
+                    }
+                })
+            })
+            .collect();
+        // The sampler sleeps a second at a time, so it takes a few microseconds of some
+        // core once a second; it shows in the gap histogram, below any useful threshold.
+        let steal_at_start = &steal_at_start;
+        let sampler = scope.spawn(move || {
+            let mut samples = Vec::new();
+            let mut previous = steal_at_start.clone();
+            while monotonic_ns() < end {
+                std::thread::sleep(Duration::from_secs(1).min(Duration::from_nanos(
+                    end.saturating_sub(monotonic_ns()).max(1),
+                )));
+                let now: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+                if now.iter().zip(&previous).any(|(n, p)| n > p) {
+                    samples.push(StealSample {
+                        at_s: (monotonic_ns() - origin) as f64 / 1e9,
+                        steal_ms: now
+                            .iter()
+                            .zip(&previous)
+                            .map(|(n, p)| n.saturating_sub(*p) as f64 / 1e6)
+                            .collect(),
+                    });
+                }
+                previous = now;
+            }
+            samples
+        });
+        let recorders: Result<Vec<GapRecorder>, ProbeError> = probes
+            .into_iter()
+            .map(|p| p.join().map_err(|_| ProbeError::ThreadFailed))
+            .collect();
+        let steal = sampler.join().map_err(|_| ProbeError::ThreadFailed);
+        (recorders, steal)
+    });
+    let (recorders, steal) = (recorders?, steal?);
+    let steal_at_end: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+    let core_reports: Vec<CoreReport> = recorders
+        .iter()
+        .zip(cores)
+        .zip(steal_at_end.iter().zip(&steal_at_start))
+        .map(|((recorder, &core), (end, start))| {
+            recorder.core_report(core, end.saturating_sub(*start))
+        })
+        .collect();
+    let others: Vec<&[Stall]> = recorders[1..].iter().map(GapRecorder::stalls).collect();
+    let together = if others.is_empty() {
+        Vec::new()
+    } else {
+        simultaneous(recorders[0].stalls(), &others)
+    };
+    Ok(ProbeReport {
+        duration_s: duration.as_secs_f64(),
+        threshold_ns,
+        cores: core_reports,
+        simultaneous_stalls: together.len() as u64,
+        simultaneous_longest: longest(&together, 10),
+        intervals_between_1ms_stalls_s: intervals_between(recorders[0].stalls(), 1_000_000)
+            .into_iter()
+            .map(|ns| ns as f64 / 1e9)
+            .collect(),
+        steal,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stall(start_ns: u64, length_ns: u64) -> Stall {
+        Stall {
+            start_ns,
+            length_ns,
+        }
+    }
+
+    #[test]
+    fn gaps_at_or_above_the_threshold_are_stalls_with_their_times() {
+        let mut recorder = GapRecorder::new(1_000, 500, 2);
+        for now in [1_100, 1_150, 1_700, 1_750, 2_900, 2_950, 4_000] {
+            recorder.observe(now);
+        }
+        // Gaps: 50, 550, 50, 1150, 50, 1050; the third stall is counted, not kept.
+        assert_eq!(recorder.stalls(), &[stall(150, 550), stall(750, 1_150)]);
+        assert_eq!(recorder.stall_count(), 3);
+        assert_eq!(recorder.stalled_ns(), 1_700);
+        let report = recorder.core_report(3, 2_000_000);
+        assert_eq!(report.clock_reads, 7);
+        assert_eq!(report.gap_ns.count, 6);
+        assert_eq!(report.gap_ns.max, 1_150);
+        assert_eq!(report.steal_ms, 2.0);
+        assert_eq!(report.longest, vec![stall(750, 1_150), stall(150, 550)]);
+    }
+
+    #[test]
+    fn stalls_on_every_core_at_once_are_found() {
+        let first = [stall(0, 10), stall(100, 50), stall(300, 5)];
+        let second = [stall(120, 100), stall(303, 1)];
+        let third = [stall(140, 5), stall(250, 10)];
+        assert_eq!(
+            simultaneous(&first, &[&second, &third]),
+            vec![stall(100, 50)]
+        );
+        assert_eq!(
+            simultaneous(&first, &[&second]),
+            vec![stall(100, 50), stall(300, 5)]
+        );
+        // Touching ends do not overlap.
+        assert!(simultaneous(&[stall(0, 10)], &[&[stall(10, 5)]]).is_empty());
+    }
+
+    #[test]
+    fn intervals_between_long_stalls_show_a_period() {
+        let stalls = [
+            stall(5, 2_000),
+            stall(50, 10),
+            stall(120_005, 3_000),
+            stall(240_010, 1_000),
+        ];
+        assert_eq!(intervals_between(&stalls, 1_000), vec![120_000, 120_005]);
+        assert!(intervals_between(&stalls, 5_000).is_empty());
+    }
+
+    #[test]
+    fn steal_is_read_per_cpu_from_proc_stat() {
+        let text = "cpu  3118228 4984 123641 693960 4566 0 1464 4934 0 0\n\
+                    cpu0 1506274 2309 59558 401385 1219 0 299 2523 0 0\n\
+                    cpu1 1611954 2675 64083 292574 3347 0 1164 2411 0 0\n\
+                    intr 12345\n";
+        assert_eq!(
+            parse_steal_ns(text, 100),
+            vec![(0, 25_230_000_000), (1, 24_110_000_000)]
+        );
+        assert!(
+            parse_steal_ns("cpu0 1 2 3\n", 100).is_empty(),
+            "too few fields"
+        );
+    }
+
+    #[test]
+    fn bad_core_lists_are_refused_before_anything_runs() {
+        assert_eq!(
+            run(&[], Duration::from_millis(1), 1_000).unwrap_err(),
+            ProbeError::NoCores
+        );
+        assert_eq!(
+            run(&[100_000], Duration::from_millis(1), 1_000).unwrap_err(),
+            ProbeError::UnknownCore(100_000)
+        );
+    }
+
+    #[test]
+    fn a_short_probe_reports_every_core() {
+        let report = run(&[0], Duration::from_millis(20), 1_000_000).unwrap();
+        assert_eq!(report.cores.len(), 1);
+        assert!(report.cores[0].clock_reads > 1);
+        assert_eq!(
+            report.simultaneous_stalls, 0,
+            "one core has nothing to overlap"
+        );
+    }
+}
