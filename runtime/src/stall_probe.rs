@@ -95,10 +95,30 @@ impl GapRecorder {
     }
 
     pub fn core_report(&self, core: usize, steal_ns: u64) -> CoreReport {
+        let mut lengths = Histogram::<u64>::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3)
+            .expect("valid bounds");
+        for stall in &self.stalls {
+            lengths.saturating_record(stall.length_ns);
+        }
         CoreReport {
             core,
             clock_reads: self.reads,
             gap_ns: Percentiles::of(&self.gaps),
+            stall_ns: Percentiles::of(&lengths),
+            stalls_per_s: self.stall_count() as f64
+                / (self
+                    .last_ns
+                    .unwrap_or(self.origin_ns)
+                    .saturating_sub(self.origin_ns) as f64
+                    / 1e9)
+                    .max(1e-9),
+            stalls_of_1ms_or_more: self
+                .stalls
+                .iter()
+                .filter(|s| s.length_ns >= 1_000_000)
+                .take(LONG_STALLS_LISTED)
+                .copied()
+                .collect(),
             stalls: self.stall_count(),
             stalled_ms: self.stalled_ns() as f64 / 1e6,
             steal_ms: steal_ns as f64 / 1e6,
@@ -188,6 +208,11 @@ pub struct CoreReport {
     pub clock_reads: u64,
     /// Every gap between two clock reads.
     pub gap_ns: Percentiles,
+    /// Lengths of the kept stalls.
+    pub stall_ns: Percentiles,
+    pub stalls_per_s: f64,
+    /// Every stall of 1 ms or more (up to a few thousand), in time order.
+    pub stalls_of_1ms_or_more: Vec<Stall>,
     /// Gaps of at least the threshold.
     pub stalls: u64,
     pub stalled_ms: f64,
@@ -252,6 +277,9 @@ pub fn core_ids(cores: &[usize]) -> Result<Vec<core_affinity::CoreId>, ProbeErro
         })
         .collect()
 }
+
+/// The report lists at most this many stalls of 1 ms or more per core.
+const LONG_STALLS_LISTED: usize = 10_000;
 
 /// Keeps at most this many stalls per core with their times.
 const STALL_CAPACITY: usize = 1 << 20;
@@ -371,6 +399,15 @@ mod tests {
         assert_eq!(report.clock_reads, 7);
         assert_eq!(report.gap_ns.count, 6);
         assert_eq!(report.gap_ns.max, 1_150);
+        assert_eq!(report.stall_ns.count, 2);
+        assert_eq!(report.stall_ns.max, 1_150);
+        // 3 stalls over the 3 us from the origin to the last read.
+        assert!(
+            (report.stalls_per_s - 1e6).abs() < 1.0,
+            "{}",
+            report.stalls_per_s
+        );
+        assert!(report.stalls_of_1ms_or_more.is_empty());
         assert_eq!(report.steal_ms, 2.0);
         assert_eq!(report.longest, vec![stall(750, 1_150), stall(150, 550)]);
     }

@@ -583,7 +583,12 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
     let rows: Vec<(String, Percentiles)> = report
         .cores
         .iter()
-        .map(|c| (format!("core {} clock-read gap", c.core), c.gap_ns))
+        .flat_map(|c| {
+            [
+                (format!("core {} clock-read gap", c.core), c.gap_ns),
+                (format!("core {} stall", c.core), c.stall_ns),
+            ]
+        })
         .collect();
     print!(
         "{}",
@@ -592,9 +597,10 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
     let ms = |ns: u64| ns as f64 / 1e6;
     for core in &report.cores {
         println!(
-            "core {}: {} stalls, {:.1} ms stalled, {:.0} ms steal; longest (at s: ms): {}",
+            "core {}: {} stalls ({:.0}/s), {:.1} ms stalled, {:.0} ms steal; longest (at s: ms): {}",
             core.core,
             core.stalls,
+            core.stalls_per_s,
             core.stalled_ms,
             core.steal_ms,
             core.longest
