@@ -16,8 +16,9 @@ use std::time::Duration;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 
-use crate::clock::{NANOS_PER_SECOND, monotonic_ns};
+use crate::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
 use crate::latency::Percentiles;
+use crate::realtime::{self, RealtimeRequest};
 
 /// A stretch of time one probe thread did not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -79,6 +80,11 @@ impl GapRecorder {
                 self.stalls_not_kept += 1;
             }
         }
+    }
+
+    /// Forgets the previous read, so that a deliberate pause is not a stall.
+    pub fn restart(&mut self) {
+        self.last_ns = None;
     }
 
     pub fn stalls(&self) -> &[Stall] {
@@ -244,6 +250,8 @@ pub enum ProbeError {
     /// A core to probe does not exist on this machine.
     UnknownCore(usize),
     ThreadFailed,
+    /// SCHED_FIFO was asked for and refused (needs CAP_SYS_NICE).
+    FifoRefused,
 }
 
 impl std::fmt::Display for ProbeError {
@@ -254,6 +262,10 @@ impl std::fmt::Display for ProbeError {
                 write!(f, "probe: core {core} does not exist on this machine")
             }
             ProbeError::ThreadFailed => write!(f, "probe: a probe thread failed"),
+            ProbeError::FifoRefused => write!(
+                f,
+                "probe: SCHED_FIFO was refused (needs CAP_SYS_NICE or root); run without --fifo"
+            ),
         }
     }
 }
@@ -286,10 +298,27 @@ const STALL_CAPACITY: usize = 1 << 20;
 
 /// Probes `cores` for `duration`, one pinned spinning thread each (SCHED_OTHER: a probe
 /// under SCHED_FIFO would be throttled by the kernel's RT limit and report that instead).
+/// How the probe threads are scheduled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProbeScheduling {
+    /// SCHED_OTHER, spinning all the time: every other runnable task shows as a stall.
+    Normal,
+    /// SCHED_FIFO at this priority, spinning `FIFO_DUTY` of every second and sleeping the
+    /// rest, so that the kernel's RT limit (`sched_rt_runtime_us`, 95% by default) never
+    /// stops it: what is left is what a real-time loop thread suffers (interrupts, higher
+    /// priorities, the host). The deliberate sleeps are not counted as stalls.
+    Fifo(i32),
+}
+
+/// The share of each second a SCHED_FIFO probe spins.
+pub const FIFO_DUTY: f64 = 0.9;
+
+/// Probes `cores` for `duration`, one pinned spinning thread each.
 pub fn run(
     cores: &[usize],
     duration: Duration,
     threshold_ns: u64,
+    scheduling: ProbeScheduling,
 ) -> Result<ProbeReport, ProbeError> {
     let ids = core_ids(cores)?;
     let steal_at_start: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
@@ -300,13 +329,36 @@ pub fn run(
             .iter()
             .map(|&id| {
                 scope.spawn(move || {
-                    let _ = core_affinity::set_for_current(id);
+                    let fifo = match scheduling {
+                        ProbeScheduling::Normal => None,
+                        ProbeScheduling::Fifo(priority) => Some(priority),
+                    };
+                    let setup = realtime::apply(RealtimeRequest {
+                        core: Some(id.id),
+                        fifo_priority: fifo,
+                        lock_memory: false,
+                    });
+                    if fifo.is_some() && setup.fifo_priority.is_none() {
+                        return Err(ProbeError::FifoRefused);
+                    }
                     let mut recorder = GapRecorder::new(origin, threshold_ns, STALL_CAPACITY);
+                    let spin_ns = (FIFO_DUTY * NANOS_PER_SECOND as f64) as u64;
+                    let mut rest_at = match fifo {
+                        Some(_) => origin + spin_ns,
+                        None => u64::MAX,
+                    };
                     loop {
                         let now = monotonic_ns();
+                        if now >= rest_at {
+                            let resume = rest_at - spin_ns + NANOS_PER_SECOND;
+                            sleep_until_ns(resume.min(end));
+                            recorder.restart();
+                            rest_at = resume + spin_ns;
+                            continue;
+                        }
                         recorder.observe(now);
                         if now >= end {
-                            return recorder;
+                            return Ok(recorder);
                         }
                     }
                 })
@@ -339,7 +391,11 @@ pub fn run(
         });
         let recorders: Result<Vec<GapRecorder>, ProbeError> = probes
             .into_iter()
-            .map(|p| p.join().map_err(|_| ProbeError::ThreadFailed))
+            .map(|p| {
+                p.join()
+                    .map_err(|_| ProbeError::ThreadFailed)
+                    .and_then(|r| r)
+            })
             .collect();
         let steal = sampler.join().map_err(|_| ProbeError::ThreadFailed);
         (recorders, steal)
@@ -413,6 +469,17 @@ mod tests {
     }
 
     #[test]
+    fn a_restart_does_not_count_the_pause_as_a_stall() {
+        let mut recorder = GapRecorder::new(0, 500, 8);
+        recorder.observe(100);
+        recorder.restart();
+        recorder.observe(10_000);
+        recorder.observe(10_100);
+        assert_eq!(recorder.stall_count(), 0);
+        assert_eq!(recorder.core_report(0, 0).gap_ns.count, 1);
+    }
+
+    #[test]
     fn stalls_on_every_core_at_once_are_found() {
         let first = [stall(0, 10), stall(100, 50), stall(300, 5)];
         let second = [stall(120, 100), stall(303, 1)];
@@ -460,18 +527,36 @@ mod tests {
     #[test]
     fn bad_core_lists_are_refused_before_anything_runs() {
         assert_eq!(
-            run(&[], Duration::from_millis(1), 1_000).unwrap_err(),
+            run(
+                &[],
+                Duration::from_millis(1),
+                1_000,
+                ProbeScheduling::Normal
+            )
+            .unwrap_err(),
             ProbeError::NoCores
         );
         assert_eq!(
-            run(&[100_000], Duration::from_millis(1), 1_000).unwrap_err(),
+            run(
+                &[100_000],
+                Duration::from_millis(1),
+                1_000,
+                ProbeScheduling::Normal
+            )
+            .unwrap_err(),
             ProbeError::UnknownCore(100_000)
         );
     }
 
     #[test]
     fn a_short_probe_reports_every_core() {
-        let report = run(&[0], Duration::from_millis(20), 1_000_000).unwrap();
+        let report = run(
+            &[0],
+            Duration::from_millis(20),
+            1_000_000,
+            ProbeScheduling::Normal,
+        )
+        .unwrap();
         assert_eq!(report.cores.len(), 1);
         assert!(report.cores[0].clock_reads > 1);
         assert_eq!(

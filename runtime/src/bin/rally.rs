@@ -146,6 +146,11 @@ struct ProbeArgs {
     /// A gap between two clock reads of at least this long is a stall, microseconds.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     threshold_us: u64,
+    /// Probe under SCHED_FIFO 80 (spinning 90% of each second, under the kernel's RT
+    /// limit), as the loop threads run; without it the probe runs under SCHED_OTHER and
+    /// every other runnable task shows as a stall.
+    #[arg(long)]
+    fifo: bool,
     /// Write the JSON report here.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -572,14 +577,32 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         return Err(bad_input("--cores lists a core twice"));
     }
     stall_probe::core_ids(&args.cores).map_err(|e| bad_input(e.to_string()))?;
+    let scheduling = if args.fifo {
+        stall_probe::ProbeScheduling::Fifo(80)
+    } else {
+        stall_probe::ProbeScheduling::Normal
+    };
     eprintln!(
-        "rally: probing cores {:?} for {:.0} s (stall = gap of {} us or more)",
+        "rally: probing cores {:?} for {:.0} s under {} (stall = gap of {} us or more)",
         args.cores,
         args.duration.as_secs_f64(),
+        if args.fifo {
+            "SCHED_FIFO 80, 90% duty"
+        } else {
+            "SCHED_OTHER"
+        },
         args.threshold_us
     );
-    let report = stall_probe::run(&args.cores, args.duration, args.threshold_us * 1000)
-        .map_err(|e| bad_input(e.to_string()))?;
+    let report = stall_probe::run(
+        &args.cores,
+        args.duration,
+        args.threshold_us * 1000,
+        scheduling,
+    )
+    .map_err(|e| match e {
+        stall_probe::ProbeError::FifoRefused => bad_input(e.to_string()),
+        other => failed(other.to_string()),
+    })?;
     let rows: Vec<(String, Percentiles)> = report
         .cores
         .iter()
