@@ -35,6 +35,73 @@ pub struct EvalReport {
     pub backhand_episodes: usize,
     /// Episodes the simulator ended with an invalid ball state (counted as unsuccessful).
     pub invalid_episodes: usize,
+    /// S and H by throw parameter (where the misses are): `THROW_BINS` equal-width bins of
+    /// each parameter over the range the episodes span.
+    pub by_throw: Vec<ThrowBin>,
+}
+
+/// Success and hit rate of the throws whose `parameter` lies in [low, high].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ThrowBin {
+    /// `landing_x`, `landing_y` (m) or `vy` (initial velocity along y, m/s).
+    pub parameter: &'static str,
+    pub low: f64,
+    pub high: f64,
+    pub episodes: usize,
+    pub success: f64,
+    pub hit: f64,
+}
+
+/// Bins per throw parameter in [`EvalReport::by_throw`].
+pub const THROW_BINS: usize = 5;
+
+/// [`ThrowBin`]s of `bins` equal-width bins per parameter; the last bin includes its upper
+/// edge, and a parameter that does not vary gets a single bin.
+pub fn by_throw(outcomes: &[EpisodeOutcome], bins: usize) -> Vec<ThrowBin> {
+    let parameters: [(&'static str, fn(&EpisodeOutcome) -> f64); 3] = [
+        ("landing_x", |o| o.landing_x),
+        ("landing_y", |o| o.landing_y),
+        ("vy", |o| o.throw_vy),
+    ];
+    let mut rows = Vec::new();
+    if outcomes.is_empty() || bins == 0 {
+        return rows;
+    }
+    for (parameter, value) in parameters {
+        let low = outcomes.iter().map(value).fold(f64::INFINITY, f64::min);
+        let high = outcomes.iter().map(value).fold(f64::NEG_INFINITY, f64::max);
+        let count = if high > low { bins } else { 1 };
+        let width = (high - low) / count as f64;
+        let mut episodes = vec![0usize; count];
+        let mut successes = vec![0usize; count];
+        let mut hits = vec![0usize; count];
+        for o in outcomes {
+            let bin = if width > 0.0 {
+                (((value(o) - low) / width) as usize).min(count - 1)
+            } else {
+                0
+            };
+            episodes[bin] += 1;
+            successes[bin] += usize::from(o.success);
+            hits[bin] += usize::from(o.hit);
+        }
+        for bin in 0..count {
+            let n = episodes[bin].max(1) as f64;
+            rows.push(ThrowBin {
+                parameter,
+                low: low + bin as f64 * width,
+                high: if bin + 1 == count {
+                    high
+                } else {
+                    low + (bin + 1) as f64 * width
+                },
+                episodes: episodes[bin],
+                success: successes[bin] as f64 / n,
+                hit: hits[bin] as f64 / n,
+            });
+        }
+    }
+    rows
 }
 
 pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
@@ -78,6 +145,7 @@ pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
         forehand_episodes,
         backhand_episodes,
         invalid_episodes: outcomes.iter().filter(|o| o.invalid_state).count(),
+        by_throw: by_throw(outcomes, THROW_BINS),
     }
 }
 
@@ -126,6 +194,25 @@ fn percent(rate: Option<f64>) -> String {
 }
 
 impl EvalReport {
+    /// S and H per throw-parameter bin, one line each (rates in %).
+    pub fn throw_table(&self) -> String {
+        let mut out = format!(
+            "{:<10} {:>16} {:>8} {:>6} {:>6}\n",
+            "throw", "range", "episodes", "S", "H"
+        );
+        for bin in &self.by_throw {
+            out += &format!(
+                "{:<10} {:>16} {:>8} {:>6} {:>6}\n",
+                bin.parameter,
+                format!("[{:.2}, {:.2}]", bin.low, bin.high),
+                bin.episodes,
+                percent(Some(bin.success)),
+                percent(Some(bin.hit)),
+            );
+        }
+        out
+    }
+
     /// The paper's table row (rates in %).
     pub fn table(&self) -> String {
         format!(
@@ -162,6 +249,18 @@ mod tests {
     use rally_policy::ObsStats;
 
     fn outcome(landing_x: f64, hit: bool, success: bool, v: f64, top: f64) -> EpisodeOutcome {
+        thrown(landing_x, -0.6, -6.0, hit, success, v, top)
+    }
+
+    fn thrown(
+        landing_x: f64,
+        landing_y: f64,
+        throw_vy: f64,
+        hit: bool,
+        success: bool,
+        v: f64,
+        top: f64,
+    ) -> EpisodeOutcome {
         let mut joint_range = JointRange::default();
         let mut p = [[0.0; 8]; 2];
         p[1][2] = top;
@@ -172,6 +271,8 @@ mod tests {
             success,
             steps: 10,
             landing_x,
+            landing_y,
+            throw_vy,
             invalid_state: false,
             terms: RewardTerms::default(),
             smoothness: EpisodeSmoothness {
@@ -228,5 +329,35 @@ mod tests {
             assert!(json.get(key).is_some(), "{key}");
         }
         assert!(r.table().contains("50.0"));
+    }
+
+    #[test]
+    fn rates_by_throw_parameter_bin_locate_the_misses() {
+        // Landing y spans [-1.0, -0.5]: the two throws nearest the net (y >= -0.6) are the
+        // misses; landing x and vy do not vary (one bin each).
+        let outcomes: Vec<EpisodeOutcome> = [-1.0, -0.9, -0.8, -0.7, -0.6, -0.5]
+            .iter()
+            .map(|&y| thrown(0.3, y, -6.0, y < -0.65, y < -0.85, 1.0, 0.0))
+            .collect();
+        let bins = by_throw(&outcomes, 5);
+        let of = |name: &str| {
+            bins.iter()
+                .filter(|b| b.parameter == name)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(of("landing_x").len(), 1);
+        assert_eq!(of("landing_x")[0].episodes, 6);
+        assert_eq!(of("vy").len(), 1);
+        let y = of("landing_y");
+        assert_eq!(y.len(), 5);
+        assert_eq!(y.iter().map(|b| b.episodes).sum::<usize>(), 6);
+        assert!((y[0].low + 1.0).abs() < 1e-12 && (y[4].high + 0.5).abs() < 1e-12);
+        // [-1.0, -0.9) holds -1.0; the last bin [-0.6, -0.5] holds -0.6 and -0.5.
+        assert_eq!((y[0].episodes, y[0].hit, y[0].success), (1, 1.0, 1.0));
+        assert_eq!((y[4].episodes, y[4].hit), (2, 0.0));
+        let report = report(&outcomes);
+        assert_eq!(report.by_throw, bins);
+        assert!(report.throw_table().contains("landing_y"));
+        assert!(by_throw(&[], 5).is_empty());
     }
 }

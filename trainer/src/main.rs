@@ -52,6 +52,9 @@ enum Command {
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
+        /// Also print S and H by throw parameter (landing x, landing y, vy) bins.
+        #[arg(long)]
+        breakdown: bool,
         /// Take the simulator settings (disturbances) from this experiment file.
         #[arg(long)]
         config: Option<PathBuf>,
@@ -249,6 +252,7 @@ fn evaluate(
     episodes: usize,
     seed: u64,
     json: bool,
+    breakdown: bool,
     config: Option<&Path>,
     threads: usize,
 ) -> Result<String, Failure> {
@@ -277,9 +281,14 @@ fn evaluate(
         Ok(value.to_string())
     } else {
         Ok(format!(
-            "policy {} on {dist}, {episodes} episodes, eval seed {seed}\n{}",
+            "policy {} on {dist}, {episodes} episodes, eval seed {seed}\n{}{}",
             policy.content_hash(),
-            report.table()
+            report.table(),
+            if breakdown {
+                format!("\n{}", report.throw_table())
+            } else {
+                String::new()
+            }
         ))
     }
 }
@@ -299,6 +308,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             episodes,
             seed,
             json,
+            breakdown,
             config,
             threads,
         } => evaluate(
@@ -307,6 +317,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             episodes,
             seed,
             json,
+            breakdown,
             config.as_deref(),
             threads,
         ),

@@ -357,6 +357,8 @@ mod tests {
                 contact_step,
                 return_table_distance: None,
                 landing_x,
+                landing_y: -0.6,
+                throw_vy: -6.0,
                 invalid_state: false,
             }
         }

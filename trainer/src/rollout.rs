@@ -60,6 +60,9 @@ pub struct EpisodeOutcome {
     pub success: bool,
     pub steps: usize,
     pub landing_x: f64,
+    /// See [`EpisodeTrace`]: where the throw lands and how fast it starts along y.
+    pub landing_y: f64,
+    pub throw_vy: f64,
     /// The simulator reported an invalid ball state (counted as a miss of the return).
     pub invalid_state: bool,
     pub terms: RewardTerms,
@@ -149,6 +152,8 @@ impl<E: Environment> Worker<E> {
             success: trace.success,
             steps: trace.steps(),
             landing_x: trace.landing_x,
+            landing_y: trace.landing_y,
+            throw_vy: trace.throw_vy,
             invalid_state: trace.invalid_state,
             terms,
             obs_stats,

@@ -79,6 +79,8 @@ impl Environment for SimEnvironment {
             contact_step: record.contact_step.map(|step| step.saturating_sub(1)),
             return_table_distance: record.min_return_distance,
             landing_x: record.throw.target.x,
+            landing_y: record.throw.target.y,
+            throw_vy: record.throw.velocity.y,
             invalid_state,
         }
     }

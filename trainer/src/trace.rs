@@ -42,6 +42,10 @@ pub struct EpisodeTrace<'a> {
     pub return_table_distance: Option<f64>,
     /// x of the throw's target landing point on the robot's side (m).
     pub landing_x: f64,
+    /// y of that point (m; the net is at 0, the robot's end of the table at -1.37).
+    pub landing_y: f64,
+    /// The throw's initial velocity along y (m/s; negative, towards the robot).
+    pub throw_vy: f64,
     /// The simulator ended the episode because the ball state became non-finite or
     /// trapped; the episode counts as unsuccessful and is reported, not propagated.
     pub invalid_state: bool,

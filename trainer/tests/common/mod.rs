@@ -98,6 +98,8 @@ impl Environment for ToyEnv {
             contact_step: None,
             return_table_distance: Some(error),
             landing_x: self.target,
+            landing_y: -0.5,
+            throw_vy: -5.0,
             invalid_state: false,
         }
     }
