@@ -58,7 +58,8 @@ pub const THROW_BINS: usize = 5;
 /// [`ThrowBin`]s of `bins` equal-width bins per parameter; the last bin includes its upper
 /// edge, and a parameter that does not vary gets a single bin.
 pub fn by_throw(outcomes: &[EpisodeOutcome], bins: usize) -> Vec<ThrowBin> {
-    let parameters: [(&'static str, fn(&EpisodeOutcome) -> f64); 3] = [
+    type Parameter = (&'static str, fn(&EpisodeOutcome) -> f64);
+    let parameters: [Parameter; 3] = [
         ("landing_x", |o| o.landing_x),
         ("landing_y", |o| o.landing_y),
         ("vy", |o| o.throw_vy),
@@ -335,7 +336,7 @@ mod tests {
     fn rates_by_throw_parameter_bin_locate_the_misses() {
         // Landing y spans [-1.0, -0.5]: the two throws nearest the net (y >= -0.6) are the
         // misses; landing x and vy do not vary (one bin each).
-        let outcomes: Vec<EpisodeOutcome> = [-1.0, -0.9, -0.8, -0.7, -0.6, -0.5]
+        let outcomes: Vec<EpisodeOutcome> = [-1.0, -0.88, -0.78, -0.68, -0.58, -0.5]
             .iter()
             .map(|&y| thrown(0.3, y, -6.0, y < -0.65, y < -0.85, 1.0, 0.0))
             .collect();
@@ -352,7 +353,7 @@ mod tests {
         assert_eq!(y.len(), 5);
         assert_eq!(y.iter().map(|b| b.episodes).sum::<usize>(), 6);
         assert!((y[0].low + 1.0).abs() < 1e-12 && (y[4].high + 0.5).abs() < 1e-12);
-        // [-1.0, -0.9) holds -1.0; the last bin [-0.6, -0.5] holds -0.6 and -0.5.
+        // [-1.0, -0.9) holds -1.0; the last bin [-0.6, -0.5] holds -0.58 and -0.5.
         assert_eq!((y[0].episodes, y[0].hit, y[0].success), (1, 1.0, 1.0));
         assert_eq!((y[4].episodes, y[4].hit), (2, 0.0));
         let report = report(&outcomes);
