@@ -32,8 +32,8 @@ use serde::{Deserialize, Serialize};
 use shm_schemas::robot::JOINT_COUNT;
 
 use crate::kinematics::{
-    ArmPose, ELBOW_OFFSET, FOREARM, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS, UPPER_ARM,
-    WRIST, lever_arms, paddle_bounding_radius,
+    ArmPose, ELBOW_OFFSET, FOREARM, PADDLE_OFFSET, PADDLE_RADIUS, PADDLE_THICKNESS,
+    SHOULDER_HEIGHT, UPPER_ARM, WRIST, lever_arms, paddle_bounding_radius,
 };
 use crate::paddle::Paddle;
 use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box};
@@ -210,6 +210,19 @@ fn link_segments(pose: &ArmPose) -> [(DVec3, DVec3); LINK_COUNT] {
     ]
 }
 
+/// Lengths of the link segments of [`link_segments`]: each is a link offset along one
+/// column of a rotation matrix, so its computed length differs from these only by rounding.
+const LINK_LENGTHS: [f64; LINK_COUNT] = [
+    SHOULDER_HEIGHT,
+    UPPER_ARM,
+    FOREARM,
+    WRIST,
+    PADDLE_OFFSET - PADDLE_RADIUS,
+];
+/// Covers that rounding (rotation columns are unit vectors to ~1e-15), so the spheres,
+/// which only decide what to skip, stay bounding.
+const SPHERE_MARGIN: f64 = 1e-9;
+
 /// Bounding sphere (centre, radius) of each link capsule and the paddle.
 fn bounding_spheres(
     segments: &[(DVec3, DVec3); LINK_COUNT],
@@ -220,7 +233,10 @@ fn bounding_spheres(
             (pose.paddle_centre, paddle_bounding_radius())
         } else {
             let (a, b) = segments[part];
-            (0.5 * (a + b), 0.5 * (b - a).length() + LINK_RADII[part])
+            (
+                0.5 * (a + b),
+                0.5 * LINK_LENGTHS[part] + LINK_RADII[part] + SPHERE_MARGIN,
+            )
         }
     })
 }
@@ -279,11 +295,12 @@ impl CollisionModel {
                 break;
             }
         }
-        let paddle_table_distance = self.paddle_table_distance(pose, paddle, spheres[PADDLE]);
+        let disc = PaddleDisc::new(pose);
+        let paddle_table_distance =
+            self.paddle_table_distance(pose, &disc, paddle, spheres[PADDLE]);
         if paddle_table_distance <= 0.0 {
             flags.table = true;
         }
-        let disc = PaddleDisc::new(pose);
         for (pair, (first, second)) in SELF_COLLISION_PAIRS.into_iter().enumerate() {
             let (c1, r1) = spheres[first];
             let (c2, r2) = spheres[second];
@@ -335,13 +352,13 @@ impl CollisionModel {
     fn paddle_table_distance(
         &self,
         pose: &ArmPose,
+        disc: &PaddleDisc,
         paddle: &Paddle,
         (centre, radius): (DVec3, f64),
     ) -> f64 {
         if distance_to_table_box(centre) - radius >= PADDLE_TABLE_DISTANCE_CAP {
             return PADDLE_TABLE_DISTANCE_CAP;
         }
-        let disc = PaddleDisc::new(pose);
         let (low, high) = disc.aabb();
         // Distance between the paddle's bounding box and the table box: a
         // lower bound of the true distance.
@@ -984,6 +1001,30 @@ mod tests {
         // The bounds are not vacuous: some cases come close to them.
         assert!(tightest < 0.5, "slack at least {tightest} of the bound");
         assert!(contacts_begun > 0, "no case began a contact");
+    }
+
+    #[test]
+    fn link_spheres_bound_their_capsules_at_any_pose() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for _ in 0..20_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let pose = ArmPose::new(&joints);
+            let segments = link_segments(&pose);
+            let spheres = bounding_spheres(&segments, &pose);
+            for part in 0..LINK_COUNT {
+                let (a, b) = segments[part];
+                let (centre, radius) = spheres[part];
+                // Both ends plus the capsule radius lie inside the sphere, with room.
+                for end in [a, b] {
+                    assert!(
+                        (end - centre).length() + LINK_RADII[part] < radius - 0.5 * SPHERE_MARGIN,
+                        "part {part} at {joints:?}"
+                    );
+                }
+                assert!(((b - a).length() - LINK_LENGTHS[part]).abs() < 1e-12);
+            }
+        }
     }
 
     #[test]

@@ -81,6 +81,20 @@ impl ArmPose {
     /// terms multiplied by the rotation matrices' zeros and ones, hence the
     /// same values (up to the sign of a zero; a test compares the two).
     pub fn new(joints: &[f64; JOINT_COUNT]) -> ArmPose {
+        let mut pose = ArmPose {
+            joint_origins: [DVec3::ZERO; 6],
+            joint_axes: [DVec3::ZERO; 6],
+            flange_position: DVec3::ZERO,
+            flange_rotation: DMat3::IDENTITY,
+            paddle_centre: DVec3::ZERO,
+        };
+        pose.set(joints);
+        pose
+    }
+
+    /// [`ArmPose::new`] in place: the world's step keeps one pose and rewrites it, rather
+    /// than building a 400-byte value and copying it over.
+    pub fn set(&mut self, joints: &[f64; JOINT_COUNT]) {
         // R * Rz(a): x' = x c + y s, y' = y c - x s (z unchanged).
         fn turn_z(r: &mut DMat3, a: f64) {
             let (s, c) = a.sin_cos();
@@ -104,8 +118,8 @@ impl ArmPose {
         }
         let mut rotation = DMat3::from_rotation_z(MOUNT_YAW);
         let base = DVec3::new(joints[0], joints[1], MOUNT_HEIGHT);
-        let mut origins = [DVec3::ZERO; 6];
-        let mut axes = [DVec3::ZERO; 6];
+        let origins = &mut self.joint_origins;
+        let axes = &mut self.joint_axes;
 
         origins[0] = base;
         axes[0] = rotation.z_axis;
@@ -132,13 +146,9 @@ impl ArmPose {
         turn_x(&mut rotation, joints[7]);
 
         let flange_position = origins[5];
-        ArmPose {
-            joint_origins: origins,
-            joint_axes: axes,
-            flange_position,
-            flange_rotation: rotation,
-            paddle_centre: flange_position + rotation.x_axis * PADDLE_OFFSET,
-        }
+        self.flange_position = flange_position;
+        self.flange_rotation = rotation;
+        self.paddle_centre = flange_position + rotation.x_axis * PADDLE_OFFSET;
     }
 
     /// Forward kinematics by full matrix products: the reference for

@@ -461,7 +461,7 @@ impl World {
         self.joints = end;
         self.steps_taken += 1;
 
-        self.pose = ArmPose::new(&self.joints);
+        self.pose.set(&self.joints);
         let report = self.collision.check_cached(
             &self.pose,
             &self.paddle,
