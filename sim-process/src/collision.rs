@@ -38,7 +38,8 @@ use crate::kinematics::{
 use crate::paddle::Paddle;
 use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distance_to_table_box};
 
-/// Paddle-table distances are exact up to this value and saturate at it.
+/// Paddle-table distances are exact up to this value and saturate at it, unless a model is
+/// built with another cap ([`CollisionModel::with_distance_cap`]).
 pub const PADDLE_TABLE_DISTANCE_CAP: f64 = 0.25;
 
 /// Capsule radii of base column, upper arm, forearm, wrist and handle.
@@ -68,8 +69,8 @@ pub struct CollisionFlags {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CollisionReport {
     pub flags: CollisionFlags,
-    /// Distance between paddle and table top, saturated at
-    /// [`PADDLE_TABLE_DISTANCE_CAP`].
+    /// Distance between paddle and table top, saturated at the model's cap
+    /// ([`PADDLE_TABLE_DISTANCE_CAP`] unless built with another).
     pub paddle_table_distance: f64,
 }
 
@@ -181,6 +182,8 @@ pub struct CollisionModel {
     /// Skips work whose outcome a bound already decides (see
     /// [`CollisionModel::without_culling`]); on by default.
     cull: bool,
+    /// Where paddle-table distances saturate.
+    distance_cap: f64,
 }
 
 impl Default for CollisionModel {
@@ -193,6 +196,7 @@ impl Default for CollisionModel {
             )),
             table_pose: Pose::from_translation(DVec3::new(0.0, 0.0, -0.5 * TABLE_THICKNESS)),
             cull: true,
+            distance_cap: PADDLE_TABLE_DISTANCE_CAP,
         }
     }
 }
@@ -249,6 +253,19 @@ impl CollisionModel {
             cull: false,
             ..CollisionModel::default()
         }
+    }
+
+    /// The same model with paddle-table distances saturating at `cap` (> 0) instead of
+    /// [`PADDLE_TABLE_DISTANCE_CAP`].
+    pub fn with_distance_cap(self, cap: f64) -> CollisionModel {
+        CollisionModel {
+            distance_cap: cap,
+            ..self
+        }
+    }
+
+    pub fn distance_cap(&self) -> f64 {
+        self.distance_cap
     }
 
     /// Collision flags and paddle-table distance of one pose, closed form
@@ -356,8 +373,9 @@ impl CollisionModel {
         paddle: &Paddle,
         (centre, radius): (DVec3, f64),
     ) -> f64 {
-        if distance_to_table_box(centre) - radius >= PADDLE_TABLE_DISTANCE_CAP {
-            return PADDLE_TABLE_DISTANCE_CAP;
+        let cap = self.distance_cap;
+        if distance_to_table_box(centre) - radius >= cap {
+            return cap;
         }
         let (low, high) = disc.aabb();
         // Distance between the paddle's bounding box and the table box: a
@@ -369,8 +387,8 @@ impl CollisionModel {
         let gy = gap(low.y, high.y, -TABLE_HALF_LENGTH, TABLE_HALF_LENGTH);
         let gz = gap(low.z, high.z, -TABLE_THICKNESS, 0.0);
         let bound_squared = gx * gx + gy * gy + gz * gz;
-        if bound_squared >= PADDLE_TABLE_DISTANCE_CAP * PADDLE_TABLE_DISTANCE_CAP {
-            return PADDLE_TABLE_DISTANCE_CAP;
+        if bound_squared >= cap * cap {
+            return cap;
         }
         // Lowest point over the table top and not below it: every table
         // point is at z <= 0, so the lowest point's height is the distance.
@@ -379,19 +397,20 @@ impl CollisionModel {
             && lowest.x.abs() <= TABLE_HALF_WIDTH
             && lowest.y.abs() <= TABLE_HALF_LENGTH
         {
-            return lowest.z.min(PADDLE_TABLE_DISTANCE_CAP);
+            return lowest.z.min(cap);
         }
         // Lowest point inside the table box: touching.
         if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
             return 0.0;
         }
-        if let Some(distance) = feature_distance(pose, paddle, low, high, self.cull) {
-            return distance.min(PADDLE_TABLE_DISTANCE_CAP);
+        if let Some(distance) = feature_distance(pose, paddle, low, high, self.cull.then_some(cap))
+        {
+            return distance.min(cap);
         }
         query::distance(&disc.pose(), paddle.shape(), &self.table_pose, &self.table)
             .map(|d| d.distance)
             .unwrap_or(0.0)
-            .min(PADDLE_TABLE_DISTANCE_CAP)
+            .min(cap)
     }
 
     /// The parry-only version of [`CollisionModel::check`] (GJK on every
@@ -423,13 +442,14 @@ impl CollisionModel {
         }
         let (centre, radius) = spheres[PADDLE];
         let sphere_distance = distance_to_table_box(centre) - radius;
-        let paddle_table_distance = if sphere_distance >= PADDLE_TABLE_DISTANCE_CAP {
-            PADDLE_TABLE_DISTANCE_CAP
+        let cap = self.distance_cap;
+        let paddle_table_distance = if sphere_distance >= cap {
+            cap
         } else {
             query::distance(&paddle_pose, paddle.shape(), &self.table_pose, &self.table)
                 .map(|d| d.distance)
                 .unwrap_or(0.0)
-                .min(PADDLE_TABLE_DISTANCE_CAP)
+                .min(cap)
         };
         if paddle_table_distance <= 0.0 {
             flags.table = true;
@@ -707,7 +727,7 @@ fn feature_distance(
     paddle: &Paddle,
     low: DVec3,
     high: DVec3,
-    cull: bool,
+    cull_at: Option<f64>,
 ) -> Option<f64> {
     let box_low = DVec3::new(-TABLE_HALF_WIDTH, -TABLE_HALF_LENGTH, -TABLE_THICKNESS);
     let box_high = DVec3::new(TABLE_HALF_WIDTH, TABLE_HALF_LENGTH, 0.0);
@@ -778,7 +798,7 @@ fn feature_distance(
             |x| edge.distance(x),
             low[free],
             high[free],
-            cull,
+            cull_at,
         ));
     }
     let count = outside.iter().filter(|&&o| o).count();
@@ -794,7 +814,7 @@ fn feature_distance(
                 |x| edge.distance(x),
                 low[free],
                 high[free],
-                cull,
+                cull_at,
             ))
         }
         _ => Some(paddle.closest(pose, base).0.max(0.0)),
@@ -855,9 +875,14 @@ impl EdgeLine {
 
 /// Minimum of a convex, differentiable distance f on [a, b], given f and
 /// f' at any point (safeguarded regula falsi, Illinois variant, on f'),
-/// or [`PADDLE_TABLE_DISTANCE_CAP`] when the minimum is at least that (the
-/// callers saturate there anyway).
-fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64, cull: bool) -> f64 {
+/// or `cull_at` (the cap) when the minimum is at least that (the callers saturate there
+/// anyway).
+fn minimise_along_edge(
+    at: impl Fn(f64) -> (f64, f64),
+    a: f64,
+    b: f64,
+    cull_at: Option<f64>,
+) -> f64 {
     let (fa, mut da) = at(a);
     let (fb, mut db) = at(b);
     if fa <= 0.0 || fb <= 0.0 {
@@ -869,15 +894,15 @@ fn minimise_along_edge(at: impl Fn(f64) -> (f64, f64), a: f64, b: f64, cull: boo
     if db <= 0.0 {
         return fb;
     }
-    if cull {
+    if let Some(cap) = cull_at {
         // Convexity: f lies above both end tangents, so above their meeting
         // point, fa + da (x - a) with x where the tangents cross (da < 0 < db).
         // The margin covers rounding in f and f' (unit-normal components).
         let crossing = (fb - fa + da * a - db * b) / (da - db);
-        if fa + da * (crossing - a) >= PADDLE_TABLE_DISTANCE_CAP + 1e-9 {
+        if fa + da * (crossing - a) >= cap + 1e-9 {
             #[cfg(test)]
             EDGE_CULLS.with(|count| count.set(count.get() + 1));
-            return PADDLE_TABLE_DISTANCE_CAP;
+            return cap;
         }
     }
     let (mut a, mut b) = (a, b);

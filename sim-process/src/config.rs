@@ -53,6 +53,10 @@ pub struct SimConfig {
     /// Episode time limit in control steps (also the capacity of the
     /// per-step record buffers).
     pub time_limit_steps: usize,
+    /// Paddle-table distances are exact up to this and saturate at it. A consumer that only
+    /// compares them with a smaller threshold (the trainer's PH penalty) may lower it: the
+    /// closer the cap, the more configurations a bound settles without the edge search.
+    pub paddle_table_distance_cap: f64,
 }
 
 impl Default for SimConfig {
@@ -73,6 +77,7 @@ impl Default for SimConfig {
             pose_perturbation: PosePerturbation::default(),
             disturbances: Disturbances::default(),
             time_limit_steps: 300,
+            paddle_table_distance_cap: crate::collision::PADDLE_TABLE_DISTANCE_CAP,
         }
     }
 }
@@ -267,6 +272,7 @@ impl SimConfig {
     /// Checks every value; `World::new` and `ThrowSampler::new` call this.
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("gravity", self.gravity)?;
+        positive("paddle_table_distance_cap", self.paddle_table_distance_cap)?;
         positive("ball_radius", self.ball_radius)?;
         positive("ball_mass", self.ball_mass)?;
         fraction("table_restitution", self.table_restitution)?;

@@ -16,7 +16,7 @@ use shm_schemas::robot::{
 };
 
 use crate::ball::{BallState, Flight};
-use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel, PADDLE_TABLE_DISTANCE_CAP};
+use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel};
 use crate::config::{ConfigError, InitialPose, SimConfig};
 use crate::disturbance::{DelayLine, EpisodeDelays, ball_noise};
 use crate::kinematics::{ArmPose, CENTRAL_POSE, FOREHAND_POSE};
@@ -169,8 +169,10 @@ pub struct EpisodeRecord {
     /// opponent's half of the playing surface (None without a hit).
     pub min_return_distance: Option<f64>,
     /// Minimum paddle-table distance over the episode (saturates at
-    /// PADDLE_TABLE_DISTANCE_CAP).
+    /// `SimConfig::paddle_table_distance_cap`).
     pub min_paddle_table_distance: f64,
+    /// That cap.
+    pub distance_cap: f64,
     pub table_collision: bool,
     pub self_collision: bool,
     pub invalid_command: bool,
@@ -189,7 +191,7 @@ pub struct EpisodeRecord {
 }
 
 impl EpisodeRecord {
-    fn with_capacity(steps: usize) -> EpisodeRecord {
+    fn with_capacity(steps: usize, distance_cap: f64) -> EpisodeRecord {
         EpisodeRecord {
             throw: Throw {
                 position: DVec3::ZERO,
@@ -202,7 +204,8 @@ impl EpisodeRecord {
             success: false,
             contact_step: None,
             min_return_distance: None,
-            min_paddle_table_distance: PADDLE_TABLE_DISTANCE_CAP,
+            min_paddle_table_distance: distance_cap,
+            distance_cap,
             table_collision: false,
             self_collision: false,
             invalid_command: false,
@@ -227,7 +230,7 @@ impl EpisodeRecord {
         self.success = false;
         self.contact_step = None;
         self.min_return_distance = None;
-        self.min_paddle_table_distance = PADDLE_TABLE_DISTANCE_CAP;
+        self.min_paddle_table_distance = self.distance_cap;
         self.table_collision = false;
         self.self_collision = false;
         self.invalid_command = false;
@@ -312,7 +315,8 @@ impl World {
             CONTROL_DT,
             config.drag.substeps,
         );
-        let record = EpisodeRecord::with_capacity(config.time_limit_steps);
+        let record =
+            EpisodeRecord::with_capacity(config.time_limit_steps, config.paddle_table_distance_cap);
         let still = BallState {
             position: DVec3::ZERO,
             velocity: DVec3::ZERO,
@@ -321,7 +325,8 @@ impl World {
             flight,
             sampler,
             paddle: Paddle::default(),
-            collision: CollisionModel::default(),
+            collision: CollisionModel::default()
+                .with_distance_cap(config.paddle_table_distance_cap),
             clearances: ClearanceCache::default(),
             joints: CENTRAL_POSE,
             pose: ArmPose::new(&CENTRAL_POSE),
@@ -353,7 +358,8 @@ impl World {
             CollisionModel::default()
         } else {
             CollisionModel::without_culling()
-        };
+        }
+        .with_distance_cap(self.config.paddle_table_distance_cap);
     }
 
     /// Starts an episode with a throw sampled from the configured

@@ -100,3 +100,62 @@ fn culled_and_unculled_worlds_give_bit_identical_episodes() {
         "{near_table} of {steps} steps near the table"
     );
 }
+
+/// A lower `paddle_table_distance_cap` saturates the distances there and changes nothing
+/// else: every recorded distance is the default world's, capped, bit for bit, and the
+/// episodes are otherwise the same, with and without the culls.
+#[test]
+fn a_lower_distance_cap_only_saturates_the_distances() {
+    let cap = 0.05;
+    let exact_config = SimConfig {
+        distribution: BallDistribution::Forehand,
+        ..SimConfig::default()
+    };
+    let capped_config = SimConfig {
+        paddle_table_distance_cap: cap,
+        ..exact_config.clone()
+    };
+    let mut exact = World::new(exact_config).unwrap();
+    let (mut below, mut saturated) = (0, 0);
+    for culling in [true, false] {
+        let mut capped = World::new(capped_config.clone()).unwrap();
+        capped.set_culling(culling);
+        for seed in 0..150u64 {
+            let driver = [Driver::Random, Driver::Chase, Driver::Edge][seed as usize % 3];
+            episode(&mut exact, seed, driver);
+            episode(&mut capped, seed, driver);
+            let (e, c) = (exact.record(), capped.record());
+            assert_eq!(e.joint_positions, c.joint_positions, "seed {seed}");
+            assert_eq!(e.ball_positions, c.ball_positions, "seed {seed}");
+            assert_eq!(e.collisions, c.collisions, "seed {seed}");
+            assert_eq!((e.hit, e.success), (c.hit, c.success), "seed {seed}");
+            assert_eq!(
+                e.paddle_table_distances.len(),
+                c.paddle_table_distances.len()
+            );
+            for (d, s) in e
+                .paddle_table_distances
+                .iter()
+                .zip(&c.paddle_table_distances)
+            {
+                assert_eq!(d.min(cap).to_bits(), s.to_bits(), "seed {seed}: {d} vs {s}");
+                below += usize::from(*d < cap);
+                saturated += usize::from(*d >= cap && *d < 0.25);
+            }
+            assert_eq!(
+                c.min_paddle_table_distance.to_bits(),
+                e.min_paddle_table_distance.min(cap).to_bits()
+            );
+        }
+    }
+    assert!(
+        below > 100 && saturated > 100,
+        "{below} below, {saturated} saturated"
+    );
+    let bad = SimConfig {
+        paddle_table_distance_cap: 0.0,
+        ..SimConfig::default()
+    };
+    let error = World::new(bad).err().unwrap().to_string();
+    assert!(error.contains("paddle_table_distance_cap"), "{error}");
+}

@@ -192,6 +192,17 @@ fn locate(source: &str, offset: usize) -> String {
     format!("line {line}{table}{key}")
 }
 
+/// `config` with paddle-table distances saturating at the PH threshold: the rewards only
+/// ask whether a distance is below it, which an exact distance and one saturated at the
+/// threshold answer alike, and the simulator settles far more poses by a bound when the cap
+/// is close (the edge search runs only within the cap).
+pub fn rollout_sim_config(config: SimConfig, thresholds: &RewardThresholds) -> SimConfig {
+    SimConfig {
+        paddle_table_distance_cap: thresholds.paddle_table_min_distance,
+        ..config
+    }
+}
+
 impl Experiment {
     pub fn load(path: &Path) -> Result<Experiment, ExperimentError> {
         let source = std::fs::read_to_string(path).map_err(|error| ExperimentError::Read {
@@ -222,7 +233,9 @@ impl Experiment {
     }
 
     /// The simulator configuration of a stage: the `[simulator]` table over the simulator's
-    /// defaults, with the stage's ball distribution.
+    /// defaults, with the stage's ball distribution, and paddle-table distances computed
+    /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
+    /// `paddle_table_distance_cap` itself.
     pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, String> {
         let mut config: SimConfig = self
             .simulator
@@ -230,6 +243,17 @@ impl Experiment {
             .try_into()
             .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))?;
         config.distribution = ball;
+        if self.simulator.contains_key("paddle_table_distance_cap") {
+            let threshold = self.rewards.paddle_table_min_distance;
+            if config.paddle_table_distance_cap < threshold {
+                return Err(format!(
+                    "paddle_table_distance_cap {} is below rewards.paddle_table_min_distance {threshold}: PH would count saturated distances as too close",
+                    config.paddle_table_distance_cap
+                ));
+            }
+        } else {
+            config = rollout_sim_config(config, &self.rewards);
+        }
         config.validate().map_err(|e| e.to_string())?;
         Ok(config)
     }
@@ -640,6 +664,31 @@ rewards = { st = 1.0 }
             parse(&distribution)
                 .unwrap_err()
                 .contains("simulator.distribution")
+        );
+        // Rollouts compute paddle-table distances up to the PH threshold, unless the file
+        // asks for more; less than the threshold would make PH wrong.
+        assert_eq!(
+            config.paddle_table_distance_cap,
+            e.rewards.paddle_table_min_distance
+        );
+        let wider = GOOD.replace(
+            "[rewards]",
+            "[simulator]\npaddle_table_distance_cap = 0.2\n\n[rewards]",
+        );
+        let config = parse(&wider)
+            .unwrap()
+            .sim_config(BallDistribution::Forehand)
+            .unwrap();
+        assert_eq!(config.paddle_table_distance_cap, 0.2);
+        let narrower = GOOD.replace(
+            "[rewards]",
+            "[simulator]\npaddle_table_distance_cap = 0.001\n\n[rewards]",
+        );
+        let message = parse(&narrower).unwrap_err();
+        assert!(
+            message.contains("simulator")
+                && message.contains("below rewards.paddle_table_min_distance"),
+            "{message}"
         );
     }
 }

@@ -345,10 +345,15 @@ fn run(cli: Cli) -> Result<String, Failure> {
                 )
                 .map_err(failed)?,
             };
-            let config = SimConfig {
-                distribution: dist,
-                ..SimConfig::default()
-            };
+            // The simulator as training runs it (paddle-table distances up to the PH
+            // threshold of the default rewards).
+            let config = rally_trainer::config::rollout_sim_config(
+                SimConfig {
+                    distribution: dist,
+                    ..SimConfig::default()
+                },
+                &rally_trainer::rewards::RewardThresholds::default(),
+            );
             let mut pool = sim_pool(config, &policy, thread_count(threads)).map_err(bad_input)?;
             let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
             Ok(serde_json::to_string(&report).expect("report serializes"))

@@ -92,3 +92,64 @@ fn simulator_runs_are_reproducible_across_threads_and_resume() {
         "the updates moved theta"
     );
 }
+
+/// The shipped policy's episodes with the simulator's default paddle-table cap and with the
+/// cap the trainer uses (its PH threshold) have the same rewards, bit for bit: lowering the
+/// cap only saturates distances the PH penalty does not look at.
+#[test]
+fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
+    use rally_sim::{BallDistribution, SimConfig};
+    use rally_trainer::config::rollout_sim_config;
+    use rally_trainer::rewards::{RewardThresholds, RewardWeights};
+    use rally_trainer::rollout::{Job, Worker, WorkerPool};
+
+    let policy = rally_policy::load(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/default.safetensors"),
+    )
+    .unwrap();
+    let thresholds = RewardThresholds::default();
+    let weights = RewardWeights {
+        st: 1.0,
+        dtr: 1.0,
+        ph: 1.0,
+        ic: 1.0,
+        ..RewardWeights::default()
+    };
+    let exact = SimConfig {
+        distribution: BallDistribution::Forehand,
+        ..SimConfig::default()
+    };
+    let capped = rollout_sim_config(exact.clone(), &thresholds);
+    assert!(capped.paddle_table_distance_cap < exact.paddle_table_distance_cap);
+    let jobs: Vec<Job> = (0..200u64)
+        .map(|i| Job {
+            direction: None,
+            episode_seed: rally_trainer::seeds::check_episode(91, i, 0),
+        })
+        .collect();
+    let run = |config: SimConfig| {
+        let env = SimEnvironment::new(config).unwrap();
+        let mut worker = Worker::new(env, &policy);
+        worker.set_normalizer(*policy.normalizer());
+        let mut pool = WorkerPool::new(vec![worker]);
+        let mut outcomes = Vec::new();
+        pool.run(
+            &jobs,
+            policy.flat(),
+            &|_| &[],
+            &weights,
+            &thresholds,
+            &mut outcomes,
+        )
+        .unwrap();
+        outcomes
+    };
+    let (with_exact, with_cap) = (run(exact), run(capped));
+    assert_eq!(with_exact.len(), jobs.len());
+    for (a, b) in with_exact.iter().zip(&with_cap) {
+        assert_eq!(a.episode_return.to_bits(), b.episode_return.to_bits());
+        assert_eq!(a.terms, b.terms);
+        assert_eq!((a.hit, a.success, a.steps), (b.hit, b.success, b.steps));
+    }
+    // (sim-process/tests/distance_cap.rs checks the saturated distances step by step.)
+}
