@@ -296,8 +296,6 @@ const LONG_STALLS_LISTED: usize = 10_000;
 /// Keeps at most this many stalls per core with their times.
 const STALL_CAPACITY: usize = 1 << 20;
 
-/// Probes `cores` for `duration`, one pinned spinning thread each (SCHED_OTHER: a probe
-/// under SCHED_FIFO would be throttled by the kernel's RT limit and report that instead).
 /// How the probe threads are scheduled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ProbeScheduling {
@@ -364,8 +362,9 @@ pub fn run(
                 })
             })
             .collect();
-        // The sampler sleeps a second at a time, so it takes a few microseconds of some
-        // core once a second; it shows in the gap histogram, below any useful threshold.
+        // The sampler sleeps a second at a time and is not pinned: under SCHED_OTHER its
+        // read of /proc/stat can show as one short stall a second on some core; under
+        // SCHED_FIFO it runs in the probes' pauses.
         let steal_at_start = &steal_at_start;
         let sampler = scope.spawn(move || {
             let mut samples = Vec::new();
