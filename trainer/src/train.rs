@@ -164,26 +164,35 @@ pub struct BatchSummary {
 }
 
 pub fn summarize(outcomes: &[EpisodeOutcome]) -> BatchSummary {
-    let n = outcomes.len().max(1) as f64;
-    BatchSummary {
-        episodes: outcomes.len(),
-        mean_return: outcomes.iter().map(|o| o.episode_return).sum::<f64>() / n,
-        success: outcomes.iter().filter(|o| o.success).count() as f64 / n,
-        hit: outcomes.iter().filter(|o| o.hit).count() as f64 / n,
-    }
+    summarize_of(outcomes.iter())
 }
 
 /// [`summarize`] over the episodes that were not replays.
 fn summarize_fresh(outcomes: &[EpisodeOutcome], replayed: &[bool]) -> BatchSummary {
-    let mut fresh = Vec::with_capacity(outcomes.len());
-    fresh.extend(
+    summarize_of(
         outcomes
             .iter()
             .zip(replayed)
             .filter(|(_, replayed)| !**replayed)
-            .map(|(outcome, _)| *outcome),
-    );
-    summarize(&fresh)
+            .map(|(outcome, _)| outcome),
+    )
+}
+
+fn summarize_of<'a>(outcomes: impl Iterator<Item = &'a EpisodeOutcome>) -> BatchSummary {
+    let (mut episodes, mut total_return, mut successes, mut hits) = (0usize, 0.0, 0usize, 0usize);
+    for o in outcomes {
+        episodes += 1;
+        total_return += o.episode_return;
+        successes += usize::from(o.success);
+        hits += usize::from(o.hit);
+    }
+    let n = episodes.max(1) as f64;
+    BatchSummary {
+        episodes,
+        mean_return: total_return / n,
+        success: successes as f64 / n,
+        hit: hits as f64 / n,
+    }
 }
 
 pub struct Trainer<E> {
