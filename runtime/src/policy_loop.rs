@@ -302,6 +302,10 @@ pub struct PolicyStats {
     pub woke_after_due: u64,
     /// The longest wake-up delay (wake-up minus the planned wake-up), nanoseconds.
     pub max_wake_delay_ns: u64,
+    /// `--wait event`: waits on the simulator's event, and those that ended by the timeout
+    /// rather than by a notification.
+    pub event_waits: u64,
+    pub event_timeouts: u64,
 }
 
 /// The policy's serve loop over a [`PolicyBackend`].
@@ -560,9 +564,12 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {
         if let Some(listener) = &self.listener {
             // Any activation means "look again"; the ids carry nothing.
+            let mut notified = false;
             listener
-                .timed_wait(|_| {}, EVENT_WAIT)
+                .timed_wait(|_| notified = true, EVENT_WAIT)
                 .map_err(|e| PolicyServeError::Transport(format!("wait for event: {e:?}")))?;
+            self.stats.event_waits += 1;
+            self.stats.event_timeouts += u64::from(!notified);
         } else {
             core::hint::spin_loop();
         }
@@ -765,7 +772,7 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us; {} event waits, {} timed out)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
@@ -779,7 +786,9 @@ where
         stats.swaps_in_place,
         stats.sleeps,
         stats.woke_after_due,
-        stats.max_wake_delay_ns as f64 / 1e3
+        stats.max_wake_delay_ns as f64 / 1e3,
+        stats.event_waits,
+        stats.event_timeouts
     );
     Ok((exit, stats, setup))
 }

@@ -308,6 +308,8 @@ pub struct SimLoop<B: SimBackend> {
     observations: Publisher<Ipc, ObservationFrame, ()>,
     commands: Subscriber<Ipc, CommandFrame, ()>,
     observation_ready: Notifier<Ipc>,
+    /// Tells whether any policy waits on `observation_ready` (`--wait event`).
+    ready_service: ipc::ObservationReadyService,
     /// The next tick's observation, loaned and written at the end of the previous tick: at
     /// the deadline only the send time is written before it goes out.
     next_observation: Option<SampleMut<Ipc, ObservationFrame, ()>>,
@@ -400,6 +402,7 @@ impl<B: SimBackend> SimLoop<B> {
             observations,
             commands,
             observation_ready,
+            ready_service,
             next_observation: None,
             observation_service,
             command_service,
@@ -661,8 +664,14 @@ impl<B: SimBackend> SimLoop<B> {
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
         // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
-        // to its wait timeout, so it is not an error of the tick.
-        let _ = self.observation_ready.notify();
+        // to its wait timeout, so it is not an error of the tick. Without a listener it is
+        // skipped: iceoryx2's notify refreshes its listener list and walks every listener
+        // slot on each call, 1.5 us on average here, during which the command cannot be
+        // received (a listener that connects later is picked up by the first notify after
+        // it is counted).
+        if self.ready_service.dynamic_config().number_of_listeners() > 0 {
+            let _ = self.observation_ready.notify();
+        }
         Ok(send_ns)
     }
 

@@ -97,3 +97,52 @@ fn the_simulator_may_start_before_the_policy() {
 fn a_second_simulator_on_an_instance_is_refused_while_another_instance_coexists() {
     check_one_simulator_per_instance(&Proc::sim);
 }
+
+/// A policy waiting with `--wait event` is woken by the simulator's notification, not by its
+/// 10 ms wait timeout: the simulator notifies whenever a listener is connected (and skips
+/// the notify, which takes a lock, when none is).
+#[test]
+fn an_event_waiting_policy_is_woken_by_notifications() {
+    let scratch = Scratch::new("event-wake");
+    let blob = scratch.new_blob("p.safetensors", 4);
+    let report = scratch.path_str("r.json");
+    let mut rally = Proc::spawn(
+        "rally",
+        &[
+            "play",
+            "--policy",
+            &blob,
+            "--report",
+            &report,
+            "--no-fifo",
+            "--mode",
+            "lockstep",
+            "--throws",
+            "3",
+            "--wait",
+            "event",
+        ],
+    );
+    let (_, stderr) = rally.finish_ok();
+    let line = stderr
+        .lines()
+        .find(|l| l.contains("event waits"))
+        .unwrap_or_else(|| panic!("no policy exit line in: {stderr}"));
+    let number_before = |word: &str| -> u64 {
+        let head = &line[..line
+            .find(word)
+            .unwrap_or_else(|| panic!("{word} in {line}"))];
+        head.split_whitespace().last().unwrap().parse().unwrap()
+    };
+    let (waits, timeouts) = (number_before("event waits"), number_before("timed out"));
+    let cycles = read_report(&report).cycles;
+    // One wait per tick at least; without notifications every one would time out.
+    assert!(
+        waits >= cycles / 2,
+        "{waits} waits in {cycles} ticks: {line}"
+    );
+    assert!(
+        timeouts * 4 < waits,
+        "{timeouts} of {waits} waits timed out: {line}"
+    );
+}
