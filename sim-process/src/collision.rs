@@ -264,10 +264,6 @@ impl CollisionModel {
         }
     }
 
-    pub fn distance_cap(&self) -> f64 {
-        self.distance_cap
-    }
-
     /// Collision flags and paddle-table distance of one pose, closed form
     /// first (see the module documentation), parry only for the rare rest.
     pub fn check(&self, pose: &ArmPose, paddle: &Paddle) -> CollisionReport {
@@ -403,7 +399,8 @@ impl CollisionModel {
         if lowest.z >= -TABLE_THICKNESS && distance_to_table_box(lowest) == 0.0 {
             return 0.0;
         }
-        if let Some(distance) = feature_distance(pose, paddle, low, high, self.cull.then_some(cap))
+        if let Some(distance) =
+            feature_distance(pose, disc, paddle, low, high, self.cull.then_some(cap))
         {
             return distance.min(cap);
         }
@@ -724,6 +721,7 @@ pub fn segment_box_distance(a: DVec3, b: DVec3, half: DVec3) -> f64 {
 /// point (three: the table corner's projection).
 fn feature_distance(
     pose: &ArmPose,
+    disc: &PaddleDisc,
     paddle: &Paddle,
     low: DVec3,
     high: DVec3,
@@ -767,7 +765,7 @@ fn feature_distance(
         }
         let mut direction = DVec3::ZERO;
         direction[axis] = -sign;
-        let support = PaddleDisc::new(pose).support(direction)?;
+        let support = disc.support(direction)?;
         let mut edge = None;
         for other in 0..3 {
             if other == axis {
