@@ -249,6 +249,8 @@ pub enum ProbeError {
     NoCores,
     /// A core to probe does not exist on this machine.
     UnknownCore(usize),
+    /// A core is listed twice.
+    DuplicateCore(usize),
     ThreadFailed,
     /// SCHED_FIFO was asked for and refused (needs CAP_SYS_NICE).
     FifoRefused,
@@ -260,6 +262,9 @@ impl std::fmt::Display for ProbeError {
             ProbeError::NoCores => write!(f, "probe: give at least one core"),
             ProbeError::UnknownCore(core) => {
                 write!(f, "probe: core {core} does not exist on this machine")
+            }
+            ProbeError::DuplicateCore(core) => {
+                write!(f, "probe: --cores lists core {core} twice")
             }
             ProbeError::ThreadFailed => write!(f, "probe: a probe thread failed"),
             ProbeError::FifoRefused => write!(
@@ -276,6 +281,13 @@ impl std::error::Error for ProbeError {}
 pub fn core_ids(cores: &[usize]) -> Result<Vec<core_affinity::CoreId>, ProbeError> {
     if cores.is_empty() {
         return Err(ProbeError::NoCores);
+    }
+    if let Some((_, &core)) = cores
+        .iter()
+        .enumerate()
+        .find(|&(i, core)| cores[..i].contains(core))
+    {
+        return Err(ProbeError::DuplicateCore(core));
     }
     let available = core_affinity::get_core_ids().unwrap_or_default();
     cores
@@ -544,6 +556,16 @@ mod tests {
             )
             .unwrap_err(),
             ProbeError::UnknownCore(100_000)
+        );
+        assert_eq!(
+            run(
+                &[0, 0],
+                Duration::from_millis(1),
+                1_000,
+                ProbeScheduling::Normal
+            )
+            .unwrap_err(),
+            ProbeError::DuplicateCore(0)
         );
     }
 

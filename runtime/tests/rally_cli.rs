@@ -38,7 +38,7 @@ fn bad_input_is_one_line_and_exit_code_2() {
         ],
         "cannot read /nonexistent/blob",
     );
-    refused(&["probe", "--cores", "0,0"], "--cores lists a core twice");
+    refused(&["probe", "--cores", "0,0"], "--cores lists core 0 twice");
     refused(
         &["probe", "--cores", "100000"],
         "core 100000 does not exist",

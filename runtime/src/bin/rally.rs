@@ -570,12 +570,7 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
 }
 
 fn probe(args: ProbeArgs) -> Result<(), Failure> {
-    let mut cores = args.cores.clone();
-    cores.sort_unstable();
-    cores.dedup();
-    if cores.len() != args.cores.len() {
-        return Err(bad_input("--cores lists a core twice"));
-    }
+    // Checked before the start line, so bad input gets its one line only.
     stall_probe::core_ids(&args.cores).map_err(|e| bad_input(e.to_string()))?;
     let scheduling = if args.fifo {
         stall_probe::ProbeScheduling::Fifo(80)
@@ -617,7 +612,19 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         "{}",
         format_table(rows.iter().map(|(name, p)| (name.as_str(), *p)))
     );
-    let ms = |ns: u64| ns as f64 / 1e6;
+    let listed = |stalls: &[stall_probe::Stall]| {
+        stalls
+            .iter()
+            .map(|s| {
+                format!(
+                    "{:.1}: {:.2}",
+                    s.start_ns as f64 / 1e9,
+                    s.length_ns as f64 / 1e6
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     for core in &report.cores {
         println!(
             "core {}: {} stalls ({:.0}/s), {:.1} ms stalled, {:.0} ms steal; longest (at s: ms): {}",
@@ -626,23 +633,14 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
             core.stalls_per_s,
             core.stalled_ms,
             core.steal_ms,
-            core.longest
-                .iter()
-                .map(|s| format!("{:.1}: {:.2}", s.start_ns as f64 / 1e9, ms(s.length_ns)))
-                .collect::<Vec<_>>()
-                .join(", ")
+            listed(&core.longest)
         );
     }
     if report.cores.len() > 1 {
         println!(
             "all cores stalled together {} times; longest (at s: ms): {}",
             report.simultaneous_stalls,
-            report
-                .simultaneous_longest
-                .iter()
-                .map(|s| format!("{:.1}: {:.2}", s.start_ns as f64 / 1e9, ms(s.length_ns)))
-                .collect::<Vec<_>>()
-                .join(", ")
+            listed(&report.simultaneous_longest)
         );
     }
     let mut intervals = report.intervals_between_1ms_stalls_s.clone();
