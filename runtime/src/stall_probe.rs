@@ -37,6 +37,8 @@ pub struct GapRecorder {
     last_ns: Option<u64>,
     threshold_ns: u64,
     reads: u64,
+    /// Time between the first and the last read, deliberate pauses left out.
+    observed_ns: u64,
     gaps: Histogram<u64>,
     stalls: Vec<Stall>,
     stalls_not_kept: u64,
@@ -51,6 +53,7 @@ impl GapRecorder {
             last_ns: None,
             threshold_ns,
             reads: 0,
+            observed_ns: 0,
             gaps: Histogram::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3)
                 .expect("valid histogram bounds"),
             stalls: Vec::with_capacity(capacity),
@@ -66,6 +69,7 @@ impl GapRecorder {
             return;
         };
         let gap = now_ns.saturating_sub(last_ns);
+        self.observed_ns += gap;
         // Gaps below 1 ns are two reads of the same clock tick.
         if gap > 0 {
             self.gaps.saturating_record(gap);
@@ -111,13 +115,7 @@ impl GapRecorder {
             clock_reads: self.reads,
             gap_ns: Percentiles::of(&self.gaps),
             stall_ns: Percentiles::of(&lengths),
-            stalls_per_s: self.stall_count() as f64
-                / (self
-                    .last_ns
-                    .unwrap_or(self.origin_ns)
-                    .saturating_sub(self.origin_ns) as f64
-                    / 1e9)
-                    .max(1e-9),
+            stalls_per_s: self.stall_count() as f64 / (self.observed_ns as f64 / 1e9).max(1e-9),
             stalls_of_1ms_or_more: self
                 .stalls
                 .iter()
@@ -216,6 +214,7 @@ pub struct CoreReport {
     pub gap_ns: Percentiles,
     /// Lengths of the kept stalls.
     pub stall_ns: Percentiles,
+    /// Per second of observed (spinning) time.
     pub stalls_per_s: f64,
     /// Every stall of 1 ms or more (up to a few thousand), in time order.
     pub stalls_of_1ms_or_more: Vec<Stall>,
@@ -468,9 +467,9 @@ mod tests {
         assert_eq!(report.gap_ns.max, 1_150);
         assert_eq!(report.stall_ns.count, 2);
         assert_eq!(report.stall_ns.max, 1_150);
-        // 3 stalls over the 3 us from the origin to the last read.
+        // 3 stalls over the 2.9 us from the first read to the last.
         assert!(
-            (report.stalls_per_s - 1e6).abs() < 1.0,
+            (report.stalls_per_s - 3.0 / 2.9e-6).abs() < 1.0,
             "{}",
             report.stalls_per_s
         );
@@ -487,6 +486,8 @@ mod tests {
         recorder.observe(10_000);
         recorder.observe(10_100);
         assert_eq!(recorder.stall_count(), 0);
+        // 100 ns observed (the pause is not), no stall in it.
+        assert_eq!(recorder.observed_ns, 100);
         assert_eq!(recorder.core_report(0, 0).gap_ns.count, 1);
     }
 

@@ -578,7 +578,7 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         stall_probe::ProbeScheduling::Normal
     };
     eprintln!(
-        "rally: probing cores {:?} for {:.0} s under {} (stall = gap of {} us or more)",
+        "rally: probing cores {:?} for {:.1} s under {} (stall = gap of {} us or more)",
         args.cores,
         args.duration.as_secs_f64(),
         if args.fifo {
