@@ -146,10 +146,14 @@ fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
     };
     let (with_exact, with_cap) = (run(exact), run(capped));
     assert_eq!(with_exact.len(), jobs.len());
+    // The comparison covers episodes where the paddle came below the threshold (PH fired),
+    // the case a wrong cap would change.
+    let penalised = with_exact.iter().filter(|o| o.terms.ph < 0.0).count();
+    assert!(penalised > 0, "no episode came within the PH threshold");
     for (a, b) in with_exact.iter().zip(&with_cap) {
         assert_eq!(a.episode_return.to_bits(), b.episode_return.to_bits());
         assert_eq!(a.terms, b.terms);
         assert_eq!((a.hit, a.success, a.steps), (b.hit, b.success, b.steps));
     }
-    // (sim-process/tests/distance_cap.rs checks the saturated distances step by step.)
+    // (sim-process/tests/culling.rs checks the saturated distances step by step.)
 }
