@@ -432,8 +432,18 @@ pub fn assert_one_swap_to(report: &RunReport, hash: u64) {
 /// Starts a simulator of `scratch`'s instance: `(scratch, report, extra options)`.
 pub type StartSimulator<'a> = &'a dyn Fn(&Scratch, &str, &[&str]) -> Proc;
 
+/// Whether a simulator publishes `instance`'s observations: it holds the service's only
+/// publisher slot, which is what makes every later simulator on the instance refused.
+pub fn simulator_publishes(instance: &InstanceName) -> bool {
+    let node = ipc::create_node(Role::PingPong, instance).expect("probe node");
+    let service = ipc::observation_service(&node, instance).expect("observation service");
+    service.dynamic_config().number_of_publishers() > 0
+}
+
 /// A second simulator on an instance is refused (exit 2, one line naming the running pid)
-/// while a simulator on another instance starts.
+/// while a simulator on another instance starts. The second starts once the first holds the
+/// observation publisher: two simulators started within the same moment race for that slot,
+/// and either may be the one refused.
 pub fn check_one_simulator_per_instance(start: StartSimulator) {
     let scratch = Scratch::new("twosims");
     let other = Scratch::new("twosims-other");
@@ -442,8 +452,7 @@ pub fn check_one_simulator_per_instance(start: StartSimulator) {
     let first = start(&scratch, &report, &waiting);
     let instance = scratch.instance_name();
     assert!(
-        wait_for(GENEROUS, || ipc::is_role_alive(Role::Simulator, &instance)
-            .unwrap()),
+        wait_for(GENEROUS, || simulator_publishes(&instance)),
         "the first simulator did not come up"
     );
     let mut second = start(&scratch, &report, &waiting);

@@ -100,7 +100,7 @@ fn a_second_simulator_on_an_instance_is_refused_while_another_instance_coexists(
 
 /// A policy waiting with `--wait event` is woken by the simulator's notification, not by its
 /// 10 ms wait timeout: the simulator notifies whenever a listener is connected (and skips
-/// the notify, which takes a lock, when none is).
+/// the notify, which costs microseconds per tick, when none is).
 #[test]
 fn an_event_waiting_policy_is_woken_by_notifications() {
     let scratch = Scratch::new("event-wake");
