@@ -63,8 +63,8 @@ pub trait PolicyBackend: Send + 'static {
     }
 
     /// Called on the control thread once after each sleep between ticks, a spin window ahead
-    /// of the next observation: bring the data and code `act` uses back into this core's
-    /// caches (other tasks ran here during the sleep). Must leave every later action
+    /// of the next observation, and after answering each rehearsal frame: bring the data and
+    /// code `act` uses back into this core's caches (other tasks ran here during the sleep). Must leave every later action
     /// bit-identical, and must not allocate, lock or make syscalls. The default does nothing.
     fn warm(&mut self) {}
 }
@@ -272,6 +272,8 @@ struct ParamExchange<B> {
 pub enum PollOutcome {
     /// Answered an observation.
     Answered,
+    /// Answered a rehearsal frame (without acting).
+    Rehearsed,
     /// No observation arrived.
     Idle,
     /// The simulator sent its shutdown frame.
@@ -306,6 +308,12 @@ pub struct PolicyStats {
     /// rather than by a notification.
     pub event_waits: u64,
     pub event_timeouts: u64,
+    /// Rehearsal frames answered (not counted in `answered`).
+    pub rehearsals: u64,
+}
+
+fn is_rehearsal(frame: &ObservationFrame) -> bool {
+    frame.flags & observation_flags::REHEARSAL != 0
 }
 
 /// The policy's serve loop over a [`PolicyBackend`].
@@ -464,7 +472,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         loop {
             match self.observations.receive() {
                 Ok(Some(sample)) => {
-                    if latest.is_some() {
+                    if latest.is_some_and(|(frame, _)| !is_rehearsal(&frame)) {
                         self.stats.skipped_observations += 1;
                     }
                     latest = Some((*sample.payload(), monotonic_ns()));
@@ -484,6 +492,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         self.last_activity_ns = receive_ns;
         if frame.flags & observation_flags::SHUTDOWN != 0 {
             return Ok(PollOutcome::Shutdown);
+        }
+        if is_rehearsal(&frame) {
+            return self.answer_rehearsal(&frame, receive_ns);
         }
         if frame.flags & observation_flags::EPISODE_START != 0 {
             self.active.reset();
@@ -530,6 +541,40 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         self.loan_ahead()?;
         self.plan_next_poll(&frame);
         Ok(PollOutcome::Answered)
+    }
+
+    /// Answers a rehearsal frame through the same loaned-sample send as a real command, and
+    /// nothing else: the network, the history and the cadence prediction are untouched.
+    fn answer_rehearsal(
+        &mut self,
+        frame: &ObservationFrame,
+        receive_ns: u64,
+    ) -> Result<PollOutcome, PolicyServeError> {
+        self.loan_ahead()?;
+        let sample = self
+            .next_command
+            .take()
+            .expect("loan_ahead leaves a loaned sample");
+        let command = CommandFrame {
+            receive_ns,
+            send_ns: monotonic_ns(),
+            ..CommandFrame::safe(
+                frame.sequence,
+                self.active.param_hash(),
+                command_flags::REHEARSAL,
+            )
+        };
+        sample
+            .write_payload(command)
+            .send()
+            .map_err(|e| PolicyServeError::Transport(format!("send rehearsal answer: {e:?}")))?;
+        self.stats.rehearsals += 1;
+        self.loan_ahead()?;
+        // The real observation is due in tens of microseconds: the network's data and code
+        // go back into cache now, after the answer, so the rehearsal's round trip is not
+        // delayed by it.
+        self.active.warm();
+        Ok(PollOutcome::Rehearsed)
     }
 
     /// In spin mode with a wall-clock-paced simulator, the next observation is due on the
@@ -758,7 +803,7 @@ where
             break PolicyExit::Stopped;
         }
         match policy.poll()? {
-            PollOutcome::Answered => {}
+            PollOutcome::Answered | PollOutcome::Rehearsed => {}
             PollOutcome::Idle => {
                 if !policy.simulator_seen() && monotonic_ns() > give_up {
                     return Err(PolicyServeError::SimulatorNeverConnected {
@@ -772,7 +817,7 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us; {} event waits, {} timed out)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us; {} event waits, {} timed out; {} rehearsals answered)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
@@ -788,7 +833,8 @@ where
         stats.woke_after_due,
         stats.max_wake_delay_ns as f64 / 1e3,
         stats.event_waits,
-        stats.event_timeouts
+        stats.event_timeouts,
+        stats.rehearsals
     );
     Ok((exit, stats, setup))
 }

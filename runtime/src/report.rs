@@ -97,6 +97,12 @@ pub struct RunReport {
     pub deadline_misses: u64,
     /// Commands that arrived after their command deadline (discarded).
     pub late_commands: u64,
+    /// Rehearsal frames sent before deadlines (`--rehearsal-lead-us`) and answers to them
+    /// received (an answer that comes after its tick's observation is counted too).
+    #[serde(default)]
+    pub rehearsals: u64,
+    #[serde(default)]
+    pub rehearsal_answers: u64,
     /// Commands with non-finite velocities (replaced by the safe command).
     pub invalid_commands: u64,
     /// Tick deadlines that got no tick because the loop was more than a period behind
@@ -151,7 +157,7 @@ impl RunReport {
     pub fn summary_text(&self) -> String {
         format!(
             "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
-             deadline misses {}, late commands {}, parameter swaps {}, faults {}\n\
+             deadline misses {}, late commands {}, parameter swaps {}, faults {}, rehearsals {} ({} answered)\n\
              cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
              policy hash {}, command stream hash {}",
             match self.mode {
@@ -168,6 +174,8 @@ impl RunReport {
             self.late_commands,
             self.param_swaps,
             self.faults.len() as u64 + self.faults_dropped,
+            self.rehearsals,
+            self.rehearsal_answers,
             self.late_wakeups,
             self.overrun_ticks,
             self.skipped_periods,

@@ -17,7 +17,7 @@ use iceoryx2::sample_mut::SampleMut;
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::{
     Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
-    SCHEMA_VERSION, observation_flags,
+    SCHEMA_VERSION, command_flags, observation_flags,
 };
 
 use crate::cadence::{Cadence, TickTimes};
@@ -172,6 +172,11 @@ pub struct SimServeArgs {
     /// shows as tick lateness.
     #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     pub spin_window_us: u64,
+    /// Realtime: this long before each deadline, send a rehearsal frame that the policy
+    /// answers at once without acting, so that both sides' transport paths are in cache when
+    /// the real observation goes out (0: no rehearsal). Must be shorter than the spin window.
+    #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
+    pub rehearsal_lead_us: u64,
     /// Lockstep: a command not received within this long is a miss.
     #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub lockstep_timeout_ms: u64,
@@ -265,6 +270,25 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
 /// The simulator's default `--spin-window-us`.
 pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 200;
 
+/// The simulator's default `--rehearsal-lead-us`.
+pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 30;
+
+/// A rehearsal is sent while the simulator spins, so its lead must be shorter than the spin
+/// window (or 0: no rehearsal). `spin_flag` names the window's option in the message.
+pub fn check_rehearsal_lead(
+    lead_us: u64,
+    spin_window_us: u64,
+    spin_flag: &str,
+) -> Result<(), String> {
+    if lead_us > 0 && lead_us >= spin_window_us {
+        return Err(format!(
+            "--rehearsal-lead-us {lead_us} must be shorter than {spin_flag} {spin_window_us} \
+             (the rehearsal is sent while spinning) or 0"
+        ));
+    }
+    Ok(())
+}
+
 /// Consecutive missed ticks after which the policy counts as lost.
 pub const LOST_AFTER_MISSES: u64 = 2;
 /// While the policy is lost, dead-node cleanup runs every this many ticks.
@@ -288,6 +312,8 @@ struct RunStats {
     hits: u64,
     successes: u64,
     late_commands: u64,
+    rehearsals: u64,
+    rehearsal_answers: u64,
     invalid_commands: u64,
     param_swaps: u64,
     consecutive_misses: u64,
@@ -348,6 +374,12 @@ impl<B: SimBackend> SimLoop<B> {
                 args.interval_s
             )));
         }
+        check_rehearsal_lead(
+            args.rehearsal_lead_us,
+            args.spin_window_us,
+            "--spin-window-us",
+        )
+        .map_err(SimServeError::InvalidArguments)?;
         if args.command_deadline_us >= args.period_us {
             return Err(SimServeError::InvalidArguments(format!(
                 "--command-deadline-us {} must be shorter than the period ({} us)",
@@ -484,6 +516,11 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(())
     }
 
+    /// Rehearsal frames sent so far.
+    pub fn rehearsals_sent(&self) -> u64 {
+        self.stats.rehearsals
+    }
+
     /// What [`SimLoop::start`] obtained from the scheduler.
     pub fn realtime_setup(&self) -> &RealtimeSetup {
         &self.realtime
@@ -499,9 +536,18 @@ impl<B: SimBackend> SimLoop<B> {
                 // Once per tick, before the spin: a subscriber that connected since the last
                 // tick (a restarted policy) is mapped now, not inside the spin or the send.
                 let _ = self.observations.update_connections();
-                let commands = &self.commands;
-                let (prepared, stale) = (&mut self.next_observation, &mut self.stats.late_commands);
-                let wake = pacer.wait_warming(|| keep_warm(commands, prepared, stale));
+                let mut warm = WarmUp {
+                    commands: &self.commands,
+                    observations: &self.observations,
+                    prepared: &mut self.next_observation,
+                    stats: &mut self.stats,
+                    rehearse_at_ns: match self.args.rehearsal_lead_us {
+                        0 => u64::MAX,
+                        lead => pacer.next_deadline_ns().saturating_sub(lead * 1000),
+                    },
+                    sequence,
+                };
+                let wake = pacer.wait_warming(|| warm.step());
                 self.record(Metric::TickLateness, wake.lateness_ns());
                 Some(wake)
             }
@@ -685,10 +731,13 @@ impl<B: SimBackend> SimLoop<B> {
                 Ok(Some(sample)) => {
                     let receive_ns = monotonic_ns();
                     let command = *sample.payload();
-                    if command.answers_sequence == sequence {
+                    if command.flags & command_flags::REHEARSAL != 0 {
+                        self.stats.rehearsal_answers += 1;
+                    } else if command.answers_sequence == sequence {
                         return Ok(Some((command, receive_ns)));
+                    } else {
+                        self.stats.late_commands += 1;
                     }
-                    self.stats.late_commands += 1;
                 }
                 Ok(None) => {
                     if monotonic_ns() >= deadline_ns {
@@ -809,6 +858,8 @@ impl<B: SimBackend> SimLoop<B> {
             hit_rate: rate(stats.hits),
             deadline_misses: self.cadence.deadline_misses,
             late_commands: stats.late_commands,
+            rehearsals: stats.rehearsals,
+            rehearsal_answers: stats.rehearsal_answers,
             invalid_commands: stats.invalid_commands,
             skipped_periods: self.cadence.skipped_periods,
             overrun_ticks: self.cadence.overrun_ticks,
@@ -828,23 +879,65 @@ impl<B: SimBackend> SimLoop<B> {
 }
 
 /// The simulator's work while it spins towards a deadline: touch what publishing at the
-/// deadline touches (the prepared sample) and drain
-/// commands that arrived too late for their tick, so that the deadline finds them in cache
-/// and the command queue empty.
-#[inline]
-fn keep_warm(
-    commands: &Subscriber<Ipc, CommandFrame, ()>,
-    prepared: &mut Option<SampleMut<Ipc, ObservationFrame, ()>>,
-    stale_commands: &mut u64,
-) {
-    if let Some(sample) = prepared.as_mut() {
-        let payload = sample.payload_mut();
-        payload.send_ns = 0;
-        core::hint::black_box(payload);
+/// deadline touches (the prepared sample), drain commands that arrived too late for their
+/// tick, so that the deadline finds them in cache and the command queue empty, and once, at
+/// `rehearse_at_ns`, rehearse the exchange.
+///
+/// Why the rehearsal: after most of a period asleep, the lines and page-table entries the
+/// transport touches on both sides are cold (the host runs other work on the physical cores
+/// while the vCPUs halt), and the first exchange of a tick took several times the hot round
+/// trip. A flagged frame that the policy answers at once without acting runs the same
+/// send and receive paths on both sides a few tens of microseconds before they count.
+struct WarmUp<'a> {
+    commands: &'a Subscriber<Ipc, CommandFrame, ()>,
+    observations: &'a Publisher<Ipc, ObservationFrame, ()>,
+    prepared: &'a mut Option<SampleMut<Ipc, ObservationFrame, ()>>,
+    stats: &'a mut RunStats,
+    /// u64::MAX once sent (or when rehearsals are off).
+    rehearse_at_ns: u64,
+    /// The coming tick's.
+    sequence: u64,
+}
+
+impl WarmUp<'_> {
+    #[inline]
+    fn step(&mut self) {
+        if let Some(sample) = self.prepared.as_mut() {
+            let payload = sample.payload_mut();
+            payload.send_ns = 0;
+            core::hint::black_box(payload);
+        }
+        // Any command waiting before this tick's observation is out answers an earlier tick
+        // or the rehearsal.
+        while let Ok(Some(sample)) = self.commands.receive() {
+            if sample.payload().flags & command_flags::REHEARSAL != 0 {
+                self.stats.rehearsal_answers += 1;
+            } else {
+                self.stats.late_commands += 1;
+            }
+        }
+        if monotonic_ns() >= self.rehearse_at_ns {
+            self.rehearse_at_ns = u64::MAX;
+            self.rehearse();
+        }
     }
-    // Any command waiting before this tick's observation is out answers an earlier tick.
-    while let Ok(Some(_)) = commands.receive() {
-        *stale_commands += 1;
+
+    /// Sends the rehearsal frame. A failed loan or send only loses the warm-up, so it is not
+    /// an error of the tick (the publisher keeps a second sample for it: the prepared
+    /// observation holds the first).
+    fn rehearse(&mut self) {
+        let Ok(sample) = self.observations.loan_uninit() else {
+            return;
+        };
+        let frame = ObservationFrame {
+            sequence: self.sequence,
+            flags: observation_flags::REHEARSAL,
+            send_ns: monotonic_ns(),
+            ..ObservationFrame::ZERO
+        };
+        if sample.write_payload(frame).send().is_ok() {
+            self.stats.rehearsals += 1;
+        }
     }
 }
 

@@ -180,6 +180,8 @@ struct CountedRun {
     sim_allocations: u64,
     policy_allocations: u64,
     counted_polls: u64,
+    /// Rehearsal frames the simulator sent in the window (realtime only).
+    rehearsals: u64,
     deadline_misses: u64,
 }
 
@@ -201,6 +203,8 @@ fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
     // On a loaded machine some ticks miss (their command comes too late or is not counted
     // because the window opened mid-poll); most must still be answered and counted.
     assert_allocations_are_only_sends(&run, 60);
+    // The rehearsals before the deadlines (and the policy's answers) were in the window.
+    assert!(run.rehearsals > 0, "no rehearsal in {} ticks", run.ticks);
 }
 
 fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
@@ -210,10 +214,11 @@ fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
         run.counted_polls,
         run.ticks
     );
-    // One observation sent per tick, one command per answered poll; nothing else.
+    // One observation sent per tick and one per rehearsal, one command per answered poll
+    // (observation or rehearsal); nothing else.
     assert_eq!(
         run.sim_allocations,
-        run.ticks * run.per_send,
+        (run.ticks + run.rehearsals) * run.per_send,
         "simulator ticks allocated beyond iceoryx2's sends"
     );
     // The policy loans its next command sample right after each send, so a sample's
@@ -285,7 +290,10 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
                 COUNT_THIS_THREAD.with(|c| c.set(false));
                 if window {
                     allocations += events() - before;
-                    counted_polls += u64::from(outcome == PollOutcome::Answered);
+                    counted_polls += u64::from(matches!(
+                        outcome,
+                        PollOutcome::Answered | PollOutcome::Rehearsed
+                    ));
                 }
                 if outcome == PollOutcome::Shutdown {
                     return (
@@ -331,6 +339,7 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
             })
         })
     };
+    let rehearsals_before = sim.rehearsals_sent();
     let before = events();
     COUNT_THIS_THREAD.with(|c| c.set(true));
     let mut ticks = 0;
@@ -344,6 +353,7 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
     }
     COUNT_THIS_THREAD.with(|c| c.set(false));
     let sim_allocations = events() - before;
+    let rehearsals = sim.rehearsals_sent() - rehearsals_before;
     counting_window.store(false, Ordering::Release);
     let verdicts = publisher.join().unwrap();
 
@@ -364,6 +374,7 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
         sim_allocations,
         policy_allocations,
         counted_polls,
+        rehearsals,
         deadline_misses: report.deadline_misses,
     }
 }

@@ -38,6 +38,10 @@ pub mod observation_flags {
     pub const EPISODE_START: u32 = 1 << 0;
     /// The simulator is finishing: no answer is expected and the policy exits.
     pub const SHUTDOWN: u32 = 1 << 1;
+    /// A warm-up frame sent shortly before a deadline: the policy answers it at once with a
+    /// [`super::command_flags::REHEARSAL`] command and leaves its state alone. It carries
+    /// the coming tick's sequence and nothing else.
+    pub const REHEARSAL: u32 = 1 << 2;
 }
 
 /// Bits of [`CommandFrame::flags`].
@@ -50,6 +54,8 @@ pub mod command_flags {
     pub const OUTPUT_NAN: u32 = 1 << 2;
     /// First command computed with newly swapped parameters.
     pub const PARAMS_SWAPPED: u32 = 1 << 3;
+    /// The answer to a [`super::observation_flags::REHEARSAL`] frame: never applied.
+    pub const REHEARSAL: u32 = 1 << 4;
 }
 
 /// What the simulator tells the policy each tick.

@@ -5,6 +5,9 @@ use std::process::Command;
 
 use rally_runtime::ipc::{self, Role};
 use rally_tests::*;
+use shm_schemas::frames::{
+    CommandFrame, ObservationFrame, SAFE_VELOCITIES, command_flags, observation_flags,
+};
 
 fn blob_hash_prefix(scratch: &Scratch, blob: &str) -> String {
     let out = Command::new(binary("policy-process"))
@@ -144,5 +147,104 @@ fn an_event_waiting_policy_is_woken_by_notifications() {
     assert!(
         timeouts * 4 < waits,
         "{timeouts} of {waits} waits timed out: {line}"
+    );
+}
+
+/// A rehearsal frame is answered at once, flagged, with the safe command, and leaves the
+/// policy exactly as it was: an episode whose every observation follows a rehearsal gets
+/// bit-identical commands to the same episode without them (a rehearsal that reached the
+/// network's history would change every later action).
+#[test]
+fn a_rehearsal_is_answered_at_once_and_changes_no_later_action() {
+    let scratch = Scratch::new("rehearsal");
+    let blob = scratch.new_blob("p.safetensors", 7);
+    let mut policy = Proc::policy(&scratch, &blob, &[]);
+    let simulator = PlayedSimulator::connect(&scratch.instance_name());
+    let observation = |sequence: u64, step: u64| {
+        let t = step as f64 * 0.01;
+        ObservationFrame {
+            sequence,
+            flags: if step == 0 {
+                observation_flags::EPISODE_START
+            } else {
+                0
+            },
+            joints: [0.1 * t, -0.5 + t, 0.2, 0.3 - t, 0.5, 0.1, 0.4 + t, 0.0],
+            ball: [0.2 - t, 1.5 - 3.0 * t, 1.0 + t],
+            ..ObservationFrame::ZERO
+        }
+    };
+    const STEPS: u64 = 12;
+    let plain: Vec<CommandFrame> = (0..STEPS)
+        .map(|step| simulator.ask(observation(step + 1, step)))
+        .collect();
+    let mut rehearsed = Vec::new();
+    for step in 0..STEPS {
+        let sequence = 100 + step;
+        let answer = simulator.ask(ObservationFrame {
+            sequence,
+            flags: observation_flags::REHEARSAL,
+            ..ObservationFrame::ZERO
+        });
+        assert_eq!(
+            answer.flags,
+            command_flags::REHEARSAL | command_flags::SAFE_COMMAND
+        );
+        assert_eq!(answer.velocities, SAFE_VELOCITIES);
+        let command = simulator.ask(observation(sequence, step));
+        assert_eq!(command.flags & command_flags::REHEARSAL, 0);
+        rehearsed.push(command);
+    }
+    let bits = |commands: &[CommandFrame]| -> Vec<[u64; 8]> {
+        commands
+            .iter()
+            .map(|c| c.velocities.map(f64::to_bits))
+            .collect()
+    };
+    assert!(
+        plain.iter().any(|c| c.velocities != SAFE_VELOCITIES),
+        "the policy acts"
+    );
+    assert_eq!(bits(&plain), bits(&rehearsed));
+
+    simulator.send(ObservationFrame {
+        sequence: 200,
+        flags: observation_flags::SHUTDOWN,
+        ..ObservationFrame::ZERO
+    });
+    let (_, err) = policy.finish_ok();
+    assert!(
+        err.contains(&format!("({} answered", 2 * STEPS)) && err.contains("12 rehearsals answered"),
+        "{err}"
+    );
+}
+
+/// The simulator rehearses before each deadline it reaches in time (and the policy answers);
+/// `--rehearsal-lead-us 0` turns it off; a lead that does not fit in the spin window is
+/// refused.
+#[test]
+fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
+    let scratch = Scratch::new("rehearse-rt");
+    let blob = scratch.new_blob("p.safetensors", 8);
+    let on = play(&blob, &scratch.path_str("on.json"), &["--throws", "1"]);
+    assert!(on.rehearsals > 0, "{} ticks, no rehearsal", on.cycles);
+    assert!(on.rehearsals <= on.cycles);
+    assert!(on.rehearsal_answers > 0 && on.rehearsal_answers <= on.rehearsals);
+    let off = play(
+        &blob,
+        &scratch.path_str("off.json"),
+        &["--throws", "1", "--rehearsal-lead-us", "0"],
+    );
+    assert_eq!((off.rehearsals, off.rehearsal_answers), (0, 0));
+
+    let out = Command::new(binary("rally"))
+        .args(["play", "--policy", &blob, "--rehearsal-lead-us", "200"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("--rehearsal-lead-us 200 must be shorter than --sim-spin-window-us 200"),
+        "{err}"
     );
 }

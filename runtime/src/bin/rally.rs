@@ -13,7 +13,10 @@ use rally_runtime::policy_loop::{DEFAULT_POLICY_SPIN_WINDOW_US, WaitMode, spins_
 use rally_runtime::realtime::{self, RealtimeRequest};
 use rally_runtime::report::RunReport;
 use rally_runtime::shutdown;
-use rally_runtime::sim_loop::{DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration};
+use rally_runtime::sim_loop::{
+    DEFAULT_REHEARSAL_LEAD_US, DEFAULT_SIM_SPIN_WINDOW_US, Mode, check_rehearsal_lead,
+    parse_duration,
+};
 use rally_runtime::stall_probe;
 use shm_schemas::frames::InstanceName;
 
@@ -79,6 +82,9 @@ struct SetupArgs {
     /// The simulator sleeps until this long before each tick deadline, then spins.
     #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     sim_spin_window_us: u64,
+    /// The simulator rehearses the exchange this long before each deadline (0: never).
+    #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
+    rehearsal_lead_us: u64,
     /// Command deadline after each observation's publish time, microseconds.
     #[arg(long, default_value_t = 2_000)]
     command_deadline_us: u64,
@@ -323,6 +329,12 @@ fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus
 
 fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
     shutdown::install_handlers();
+    check_rehearsal_lead(
+        setup.rehearsal_lead_us,
+        setup.sim_spin_window_us,
+        "--sim-spin-window-us",
+    )
+    .map_err(bad_input)?;
     let policy = resolve_policy(setup)?;
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
@@ -372,6 +384,7 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
             &setup.command_deadline_us.to_string(),
         ])
         .args(["--spin-window-us", &setup.sim_spin_window_us.to_string()])
+        .args(["--rehearsal-lead-us", &setup.rehearsal_lead_us.to_string()])
         .arg("--report")
         .arg(&plan.report);
     if let Some(duration) = plan.duration {
