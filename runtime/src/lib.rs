@@ -6,6 +6,7 @@
 
 pub mod cadence;
 pub mod clock;
+pub mod deadline_phase;
 pub mod interval_log;
 pub mod ipc;
 pub mod latency;

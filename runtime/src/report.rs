@@ -68,6 +68,20 @@ impl From<&RealtimeSetup> for RealtimeReport {
     }
 }
 
+/// Where the realtime deadlines were put (`--phase-calibration-ms`, [`crate::deadline_phase`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DeadlinePhaseReport {
+    /// How long the simulator's control thread spun to find the stalls.
+    pub calibration_ms: u64,
+    /// Stalls (gaps of 10 us or more) it saw.
+    pub calibration_stalls: u64,
+    /// Deadlines fall at this offset modulo the period on CLOCK_MONOTONIC.
+    pub phase_us: f64,
+    /// Stall hits within 100 us of that phase during the calibration (stalls x 10 us bins;
+    /// 0 when a 200 us stall-free stretch was found).
+    pub stalls_near_phase: u64,
+}
+
 /// The simulator's account of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunReport {
@@ -97,6 +111,9 @@ pub struct RunReport {
     pub deadline_misses: u64,
     /// Commands that arrived after their command deadline (discarded).
     pub late_commands: u64,
+    /// None in lockstep or with `--phase-calibration-ms 0`.
+    #[serde(default)]
+    pub deadline_phase: Option<DeadlinePhaseReport>,
     /// Rehearsal frames sent before deadlines (`--rehearsal-lead-us`) and answers to them
     /// received (an answer that comes after its tick's observation is counted too).
     #[serde(default)]

@@ -22,12 +22,13 @@ use shm_schemas::frames::{
 
 use crate::cadence::{Cadence, TickTimes};
 use crate::clock::monotonic_ns;
+use crate::deadline_phase;
 use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
 use crate::ipc::{self, Ipc, IpcError, Role};
 use crate::latency::{LatencySet, Metric, format_table};
 use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
-use crate::report::{Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
+use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
 use crate::shutdown;
 
 /// The robot and ball state the simulator publishes.
@@ -177,6 +178,11 @@ pub struct SimServeArgs {
     /// the real observation goes out (0: no rehearsal). Must be shorter than the spin window.
     #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
     pub rehearsal_lead_us: u64,
+    /// Realtime: before the first tick, spin this long on the control thread, fold the
+    /// stalls it sees onto one period and put the deadlines where the fewest came near
+    /// (0: the first deadline is one period after the start, at whatever phase that is).
+    #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    pub phase_calibration_ms: u64,
     /// Lockstep: a command not received within this long is a miss.
     #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub lockstep_timeout_ms: u64,
@@ -270,6 +276,9 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
 /// The simulator's default `--spin-window-us`.
 pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 200;
 
+/// The simulator's default `--phase-calibration-ms`.
+pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 300;
+
 /// The simulator's default `--rehearsal-lead-us`.
 pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 30;
 
@@ -357,6 +366,7 @@ pub struct SimLoop<B: SimBackend> {
     realtime: RealtimeSetup,
     started_ns: u64,
     stop_at_ns: Option<u64>,
+    deadline_phase: Option<DeadlinePhaseReport>,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -460,6 +470,7 @@ impl<B: SimBackend> SimLoop<B> {
             realtime: RealtimeSetup::default(),
             started_ns: 0,
             stop_at_ns: None,
+            deadline_phase: None,
         })
     }
 
@@ -511,7 +522,25 @@ impl<B: SimBackend> SimLoop<B> {
         self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
         if self.args.mode == Mode::Realtime {
             let period = self.args.period_us * 1000;
-            self.pacer = Some(Pacer::new(period, self.args.spin_window_us * 1000));
+            let spin_window = self.args.spin_window_us * 1000;
+            self.pacer = Some(match self.args.phase_calibration_ms {
+                0 => Pacer::new(period, spin_window),
+                ms => {
+                    let choice = deadline_phase::calibrate(period, ms * 1_000_000);
+                    self.deadline_phase = Some(DeadlinePhaseReport {
+                        calibration_ms: ms,
+                        calibration_stalls: choice.stalls,
+                        phase_us: choice.phase_ns as f64 / 1e3,
+                        stalls_near_phase: choice.stalls_near,
+                    });
+                    let first = deadline_phase::first_deadline_on_phase(
+                        monotonic_ns(),
+                        period,
+                        choice.phase_ns,
+                    );
+                    Pacer::starting_at(first, period, spin_window)
+                }
+            });
         }
         Ok(())
     }
@@ -858,6 +887,7 @@ impl<B: SimBackend> SimLoop<B> {
             hit_rate: rate(stats.hits),
             deadline_misses: self.cadence.deadline_misses,
             late_commands: stats.late_commands,
+            deadline_phase: self.deadline_phase,
             rehearsals: stats.rehearsals,
             rehearsal_answers: stats.rehearsal_answers,
             invalid_commands: stats.invalid_commands,
@@ -959,6 +989,13 @@ pub fn serve_simulator<B: SimBackend>(
         eprintln!("sim-process: warning: {warning}");
     }
     eprintln!("sim-process: running ({})", sim.realtime_setup());
+    if let Some(phase) = sim.deadline_phase {
+        eprintln!(
+            "sim-process: deadlines at {:.0} us mod the period, where {} of the {} stalls seen in \
+             {} ms of spinning came within 100 us (stall x 10 us bins)",
+            phase.phase_us, phase.stalls_near_phase, phase.calibration_stalls, phase.calibration_ms
+        );
+    }
     while sim.tick()? == TickOutcome::Continue {}
     let report = sim.finish()?;
     if let Some(path) = &args.report {

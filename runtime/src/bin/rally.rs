@@ -14,8 +14,8 @@ use rally_runtime::realtime::{self, RealtimeRequest};
 use rally_runtime::report::RunReport;
 use rally_runtime::shutdown;
 use rally_runtime::sim_loop::{
-    DEFAULT_REHEARSAL_LEAD_US, DEFAULT_SIM_SPIN_WINDOW_US, Mode, check_rehearsal_lead,
-    parse_duration,
+    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_REHEARSAL_LEAD_US, DEFAULT_SIM_SPIN_WINDOW_US, Mode,
+    check_rehearsal_lead, parse_duration,
 };
 use rally_runtime::stall_probe;
 use shm_schemas::frames::InstanceName;
@@ -85,6 +85,10 @@ struct SetupArgs {
     /// The simulator rehearses the exchange this long before each deadline (0: never).
     #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
     rehearsal_lead_us: u64,
+    /// The simulator spins this long before the first tick to place its deadlines away
+    /// from periodic stalls (0: no calibration).
+    #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    phase_calibration_ms: u64,
     /// Command deadline after each observation's publish time, microseconds.
     #[arg(long, default_value_t = 2_000)]
     command_deadline_us: u64,
@@ -385,6 +389,10 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
         ])
         .args(["--spin-window-us", &setup.sim_spin_window_us.to_string()])
         .args(["--rehearsal-lead-us", &setup.rehearsal_lead_us.to_string()])
+        .args([
+            "--phase-calibration-ms",
+            &setup.phase_calibration_ms.to_string(),
+        ])
         .arg("--report")
         .arg(&plan.report);
     if let Some(duration) = plan.duration {
