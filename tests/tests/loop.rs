@@ -238,13 +238,21 @@ fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
     assert_eq!((off.rehearsals, off.rehearsal_answers), (0, 0));
 
     let out = Command::new(binary("rally"))
-        .args(["play", "--policy", &blob, "--rehearsal-lead-us", "200"])
+        .args([
+            "play",
+            "--policy",
+            &blob,
+            "--rehearsal-lead-us",
+            "300",
+            "--sim-spin-window-us",
+            "300",
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("--rehearsal-lead-us 200 must be shorter than --sim-spin-window-us 200"),
+        err.contains("--rehearsal-lead-us 300 must be shorter than --sim-spin-window-us 300"),
         "{err}"
     );
 }
