@@ -312,6 +312,9 @@ pub struct PolicyStats {
     pub rehearsals: u64,
 }
 
+/// Time before the predicted observation below which a rehearsal is not followed by warming.
+const WARM_AFTER_REHEARSAL_BUDGET_NS: u64 = 20_000;
+
 fn is_rehearsal(frame: &ObservationFrame) -> bool {
     frame.flags & observation_flags::REHEARSAL != 0
 }
@@ -572,8 +575,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         self.loan_ahead()?;
         // The real observation is due in tens of microseconds: the network's data and code
         // go back into cache now, after the answer, so the rehearsal's round trip is not
-        // delayed by it.
-        self.active.warm();
+        // delayed by it; unless the rehearsal came so late that warming (p99 7.5 us here, up
+        // to 17) could still be running when the observation arrives.
+        if monotonic_ns() + WARM_AFTER_REHEARSAL_BUDGET_NS < self.next_due_ns {
+            self.active.warm();
+        }
         Ok(PollOutcome::Rehearsed)
     }
 
