@@ -13,6 +13,8 @@
 //! clock drift slowly against it (a few microseconds per second here), so they still cross
 //! the deadlines now and then. Random interrupts are not avoided by any phase.
 
+use serde::Serialize;
+
 use crate::clock::monotonic_ns;
 use crate::stall_probe::{GapRecorder, Stall};
 
@@ -126,6 +128,46 @@ fn longest_circular_run(values: &[u64], target: u64) -> (usize, usize) {
         }
     }
     best
+}
+
+/// How strongly stall starts cluster at one phase of a period.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PhaseConcentration {
+    pub period_us: f64,
+    /// The phase (on CLOCK_MONOTONIC, modulo the period) with the most stall starts within
+    /// [`GUARD_NS`].
+    pub peak_phase_us: f64,
+    /// Their share of all stalls (1/period x 200 us for stalls at random moments).
+    pub share_near_peak: f64,
+}
+
+/// Where the starts of `stalls` (relative to `origin_ns`) cluster modulo `period_ns`.
+pub fn concentration(stalls: &[Stall], origin_ns: u64, period_ns: u64) -> PhaseConcentration {
+    let mut starts = FoldedStalls::new(period_ns);
+    for stall in stalls {
+        // A start, not the stretch the stall covers.
+        starts.add(origin_ns + stall.start_ns, 0);
+    }
+    let n = starts.bins.len();
+    let guard = (GUARD_NS / PHASE_BIN_NS) as usize;
+    let (peak, most) = (0..n)
+        .map(|b| {
+            let near: u64 = (0..=2 * guard)
+                .map(|j| u64::from(starts.bins[(b + n * (guard / n + 1) + j - guard) % n]))
+                .sum();
+            (b, near)
+        })
+        .max_by_key(|&(b, near)| (near, std::cmp::Reverse(b)))
+        .expect("at least two bins");
+    PhaseConcentration {
+        period_us: period_ns as f64 / 1e3,
+        peak_phase_us: ((2 * peak + 1) as u64 * PHASE_BIN_NS / 2) as f64 / 1e3,
+        share_near_peak: if stalls.is_empty() {
+            0.0
+        } else {
+            most.min(stalls.len() as u64) as f64 / stalls.len() as f64
+        },
+    }
 }
 
 /// Folds `stalls` (start times relative to `origin_ns` on CLOCK_MONOTONIC) onto `period_ns`.
@@ -243,6 +285,26 @@ mod tests {
             distance_to(choice.phase_ns, 3_000_000, PERIOD) >= 4_900_000,
             "{choice:?}"
         );
+    }
+
+    #[test]
+    fn stalls_at_one_phase_of_4_ms_concentrate_there_and_random_ones_do_not() {
+        let origin = 7_000_000_123;
+        let ticks: Vec<Stall> = (0..100)
+            .map(|k| Stall {
+                start_ns: 2_500_000 + k * 4_000_000 - origin % 4_000_000 + 4_000_000,
+                length_ns: 30_000,
+            })
+            .collect();
+        let at_4ms = concentration(&ticks, origin, 4_000_000);
+        assert_eq!(at_4ms.share_near_peak, 1.0);
+        assert!(
+            (at_4ms.peak_phase_us - 2_500.0).abs() <= 100.0,
+            "{at_4ms:?}"
+        );
+        // Modulo 3.3 ms the same stalls spread over 33 phases 100 us apart.
+        assert!(concentration(&ticks, origin, 3_300_000).share_near_peak < 0.2);
+        assert_eq!(concentration(&[], origin, 4_000_000).share_near_peak, 0.0);
     }
 
     #[test]

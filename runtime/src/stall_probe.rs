@@ -17,6 +17,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 
 use crate::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
+use crate::deadline_phase::{PhaseConcentration, concentration};
 use crate::latency::Percentiles;
 use crate::realtime::{self, RealtimeRequest};
 
@@ -127,6 +128,10 @@ impl GapRecorder {
             stalled_ms: self.stalled_ns() as f64 / 1e6,
             steal_ms: steal_ns as f64 / 1e6,
             longest: longest(&self.stalls, 10),
+            periodic: PERIODS_CHECKED_NS
+                .iter()
+                .map(|&period| concentration(&self.stalls, self.origin_ns, period))
+                .collect(),
         }
     }
 }
@@ -224,7 +229,14 @@ pub struct CoreReport {
     /// The hypervisor's steal time of this CPU during the run.
     pub steal_ms: f64,
     pub longest: Vec<Stall>,
+    /// How strongly the stalls' starts cluster at one phase of 1, 2, 4 and 10 ms on
+    /// CLOCK_MONOTONIC: a timer tick shows as a share near 1 at its period (what the loop's
+    /// deadline phase calibration avoids, see [`crate::deadline_phase`]).
+    pub periodic: Vec<PhaseConcentration>,
 }
+
+/// Periods at which [`CoreReport::periodic`] looks for clustering.
+pub const PERIODS_CHECKED_NS: [u64; 4] = [1_000_000, 2_000_000, 4_000_000, 10_000_000];
 
 /// What `rally probe` prints and writes.
 #[derive(Clone, Debug, PartialEq, Serialize)]

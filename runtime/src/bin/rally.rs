@@ -656,6 +656,20 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
             core.steal_ms,
             listed(&core.longest)
         );
+        println!(
+            "core {}: share of stalls starting within 100 us of one phase: {}",
+            core.core,
+            core.periodic
+                .iter()
+                .map(|p| format!(
+                    "{:.0}% mod {} ms (at {:.0} us)",
+                    100.0 * p.share_near_peak,
+                    p.period_us / 1e3,
+                    p.peak_phase_us
+                ))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     if report.cores.len() > 1 {
         println!(
