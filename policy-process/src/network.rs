@@ -20,10 +20,15 @@ pub enum Evaluation {
     FullWindow,
 }
 
-/// Fixed number of equally wide columns, oldest first, in one buffer.
+/// Fixed number of equally wide columns in one buffer, used as a ring: a new
+/// step overwrites the oldest slot instead of shifting every column down, so
+/// advancing copies nothing (three histories advance on every CNN step).
 #[derive(Clone, Debug)]
 struct ColumnHistory {
     width: usize,
+    columns: usize,
+    /// Slot of the newest column.
+    newest: usize,
     data: Vec<f32>,
 }
 
@@ -31,43 +36,75 @@ impl ColumnHistory {
     fn new(width: usize, columns: usize) -> Self {
         Self {
             width,
+            columns,
+            newest: columns - 1,
             data: vec![0.0; width * columns],
+        }
+    }
+
+    fn slot(&self, slot: usize) -> &[f32] {
+        &self.data[slot * self.width..(slot + 1) * self.width]
+    }
+
+    /// The slot `lag` columns before the newest (lag < columns), without a
+    /// division: the ring is a handful of columns long.
+    #[inline(always)]
+    fn slot_before_newest(&self, lag: usize) -> usize {
+        debug_assert!(lag < self.columns);
+        if self.newest >= lag {
+            self.newest - lag
+        } else {
+            self.newest + self.columns - lag
         }
     }
 
     /// Column `index`, counted from the oldest.
     fn at(&self, index: usize) -> &[f32] {
-        &self.data[index * self.width..(index + 1) * self.width]
+        self.slot(self.slot_before_newest(self.columns - 1 - index))
     }
 
     fn at_mut(&mut self, index: usize) -> &mut [f32] {
-        &mut self.data[index * self.width..(index + 1) * self.width]
+        let slot = self.slot_before_newest(self.columns - 1 - index);
+        &mut self.data[slot * self.width..(slot + 1) * self.width]
     }
 
     /// Column `lag` steps before the newest.
     fn newest_minus(&self, lag: usize) -> &[f32] {
-        self.at(self.data.len() / self.width - 1 - lag)
+        self.slot(self.slot_before_newest(lag))
     }
 
-    /// Drops the oldest column and returns the (stale) slot of the newest.
+    /// Drops the oldest column and returns its (stale) slot as the newest.
     fn advance(&mut self) -> &mut [f32] {
-        let width = self.width;
-        self.data.copy_within(width.., 0);
-        let start = self.data.len() - width;
-        &mut self.data[start..]
+        self.newest = if self.newest + 1 == self.columns {
+            0
+        } else {
+            self.newest + 1
+        };
+        let start = self.newest * self.width;
+        &mut self.data[start..start + self.width]
     }
 
     /// Copies the newest column into every older one: at an episode's start
     /// the history is the first observation repeated.
     fn fill_with_newest(&mut self) {
-        let split = self.data.len() - self.width;
-        let (older, newest) = self.data.split_at_mut(split);
-        for column in older.chunks_exact_mut(self.width) {
+        let width = self.width;
+        let start = self.newest * width;
+        let (before, rest) = self.data.split_at_mut(start);
+        let (newest, after) = rest.split_at_mut(width);
+        for column in before
+            .chunks_exact_mut(width)
+            .chain(after.chunks_exact_mut(width))
+        {
             column.copy_from_slice(newest);
         }
     }
 
-    fn as_slice(&self) -> &[f32] {
+    /// All columns oldest first, contiguous (the MLP's flattened window): rotates
+    /// the ring in place so that the newest column is the last slot.
+    fn ordered(&mut self) -> &[f32] {
+        let oldest = self.slot_before_newest(self.columns - 1);
+        self.data.rotate_left(oldest * self.width);
+        self.newest = self.columns - 1;
         &self.data
     }
 }
@@ -434,8 +471,11 @@ impl CnnNet {
 
 /// Copies the newest columns of `source` into all of `target` (same width).
 fn copy_newest(source: &ColumnHistory, target: &mut ColumnHistory) {
-    let start = source.data.len() - target.data.len();
-    target.data.copy_from_slice(&source.data[start..]);
+    for lag in 0..target.columns {
+        let slot = target.slot_before_newest(lag);
+        let width = target.width;
+        target.data[slot * width..(slot + 1) * width].copy_from_slice(source.newest_minus(lag));
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -452,7 +492,7 @@ impl MlpNet {
             self.window.fill_with_newest();
         }
         // Oldest observation first, features within each: PyTorch's flatten of [T, 11].
-        let mut input: &[f32] = self.window.as_slice();
+        let mut input: &[f32] = self.window.ordered();
         for (layer, out) in self.layers.iter().zip(self.activations.iter_mut()) {
             layer.forward(input, out);
             input = out;
@@ -721,10 +761,24 @@ mod tests {
         let mut history = ColumnHistory::new(2, 3);
         history.advance().copy_from_slice(&[1.0, 2.0]);
         history.fill_with_newest();
-        assert_eq!(history.as_slice(), [1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
+        assert_eq!(history.ordered(), [1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
         history.advance().copy_from_slice(&[3.0, 4.0]);
         assert_eq!(history.newest_minus(0), [3.0, 4.0]);
         assert_eq!(history.newest_minus(2), [1.0, 2.0]);
         assert_eq!(history.at(1), [1.0, 2.0]);
+        // Around the ring more than once: still oldest first, newest last.
+        for step in 0..7 {
+            let value = 5.0 + 2.0 * step as f32;
+            history.advance().copy_from_slice(&[value, value + 1.0]);
+            assert_eq!(history.newest_minus(0), [value, value + 1.0]);
+            assert_eq!(history.at(2), [value, value + 1.0]);
+            if step >= 1 {
+                assert_eq!(history.newest_minus(1), [value - 2.0, value - 1.0]);
+                assert_eq!(history.at(1), [value - 2.0, value - 1.0]);
+            }
+        }
+        history.at_mut(0).copy_from_slice(&[-1.0, -2.0]);
+        assert_eq!(history.ordered(), [-1.0, -2.0, 15.0, 16.0, 17.0, 18.0]);
+        assert_eq!(history.newest_minus(0), [17.0, 18.0]);
     }
 }

@@ -80,9 +80,12 @@ pub struct Policy {
     network: Network,
     normalizer: Normalizer,
     filter: Option<ActionFilter>,
-    /// The raw observations of the window, oldest first: lets new weights or a
-    /// new normalizer take over mid-episode as if they had seen the whole window.
+    /// The raw observations of the window: lets new weights or a new normalizer
+    /// take over mid-episode as if they had seen the whole window. A ring (the
+    /// newest in slot `history_newest`), so a step stores one observation
+    /// instead of shifting the whole window.
     history: [[f32; OBS_LEN]; HISTORY_LEN],
+    history_newest: usize,
     episode_started: bool,
 }
 
@@ -102,6 +105,7 @@ impl Policy {
             normalizer: *params.normalizer(),
             filter: params.action_filter(),
             history: [[0.0; OBS_LEN]; HISTORY_LEN],
+            history_newest: 0,
             episode_started: false,
         }
     }
@@ -140,8 +144,8 @@ impl Policy {
         if first {
             self.history = [*observation; HISTORY_LEN];
         } else {
-            self.history.copy_within(1.., 0);
-            self.history[HISTORY_LEN - 1] = *observation;
+            self.history_newest = (self.history_newest + 1) % HISTORY_LEN;
+            self.history[self.history_newest] = *observation;
         }
         let actions = self.network.step(&normalized, first);
         self.episode_started = true;
@@ -192,9 +196,11 @@ impl Policy {
 
     fn rebuild_from_history(&mut self) {
         if self.episode_started {
-            let normalized = self
-                .history
-                .map(|observation| self.normalizer.apply(&observation));
+            let oldest = self.history_newest + 1;
+            let normalized: [[f32; OBS_LEN]; HISTORY_LEN] = std::array::from_fn(|t| {
+                self.normalizer
+                    .apply(&self.history[(oldest + t) % HISTORY_LEN])
+            });
             self.network.rebuild(&normalized);
         }
     }
