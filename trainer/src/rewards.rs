@@ -11,7 +11,7 @@ use shm_schemas::robot::{
     ACCELERATION_LIMITS, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
 };
 
-use crate::smoothness::{acceleration, jerk};
+use crate::smoothness::{EpisodeSmoothness, JointRange, acceleration, jerk};
 use crate::trace::{EpisodeTrace, Side};
 
 /// Index of J1 (base rotation) and J4 (forearm roll) in the contract's joint order.
@@ -140,6 +140,119 @@ pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms 
     }
 }
 
+/// Everything a rollout derives from a finished episode's trace.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeScores {
+    pub terms: RewardTerms,
+    pub smoothness: EpisodeSmoothness,
+    pub joint_range: JointRange,
+}
+
+/// [`reward_terms`], [`episode_smoothness`](crate::smoothness::episode_smoothness) and
+/// [`JointRange::extend`] over the trace in one pass: the separate definitions take the
+/// finite differences of the velocities four times and walk the positions five times,
+/// which cost a rollout more than 5% of its time. Every value is computed with the same
+/// operations in the same order as those definitions, so the results are bit-identical
+/// (tests/episode_scores.rs compares them on simulated episodes).
+pub fn score_episode(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    let positions = trace.joint_positions;
+    let velocities = trace.joint_velocities;
+    let (n, n_velocities) = (positions.len(), velocities.len());
+    let velocity_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.velocity_fraction * VELOCITY_LIMITS[j]);
+    let acceleration_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.acceleration_fraction * ACCELERATION_LIMITS[j]);
+    let jerk_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.jerk_per_acceleration * ACCELERATION_LIMITS[j]);
+    let (near_lower, near_upper): ([f64; JOINT_COUNT], [f64; JOINT_COUNT]) = {
+        let band = |j: usize| th.joint_limit_margin * (POSITION_UPPER[j] - POSITION_LOWER[j]);
+        (
+            std::array::from_fn(|j| POSITION_LOWER[j] + band(j)),
+            std::array::from_fn(|j| POSITION_UPPER[j] - band(j)),
+        )
+    };
+
+    let (mut bbr, mut ja) = (0usize, 0usize);
+    let mut range = JointRange::default();
+    for p in positions {
+        bbr += usize::from(p[J1].abs() > th.base_rotation_limit);
+        let mut near = false;
+        for j in 0..JOINT_COUNT {
+            near |= p[j] < near_lower[j] || p[j] > near_upper[j];
+        }
+        ja += usize::from(near);
+        range.include(p);
+    }
+
+    // Velocity terms over every step, acceleration from the 2nd, jerk from the 3rd; the
+    // sums start where `Iterator::sum` starts and add in step order.
+    let (mut v_count, mut a_count, mut j_count) = (0usize, 0usize, 0usize);
+    let (mut v_sum, mut a_sum, mut j_sum) = (-0.0f64, -0.0f64, -0.0f64);
+    for t in 0..n_velocities {
+        let v = &velocities[t];
+        let mut over = false;
+        let mut largest = 0.0f64;
+        for j in 0..JOINT_COUNT {
+            over |= v[j].abs() > velocity_limit[j];
+            largest = largest.max(v[j].abs());
+        }
+        v_count += usize::from(over);
+        v_sum += largest;
+        if t >= 1 {
+            let a = acceleration(velocities, t);
+            let mut over = false;
+            let mut largest = 0.0f64;
+            for j in 0..JOINT_COUNT {
+                over |= a[j].abs() > acceleration_limit[j];
+                largest = largest.max(a[j].abs());
+            }
+            a_count += usize::from(over);
+            a_sum += largest;
+        }
+        if t >= 2 {
+            let jk = jerk(velocities, t);
+            let mut over = false;
+            let mut largest = 0.0f64;
+            for j in 0..JOINT_COUNT {
+                over |= jk[j].abs() > jerk_limit[j];
+                largest = largest.max(jk[j].abs());
+            }
+            j_count += usize::from(over);
+            j_sum += largest;
+        }
+    }
+
+    let (forehand, backhand) = pose_state_rewards(trace, th);
+    let side = Side::of_landing_x(trace.landing_x);
+    let mean = |sum: f64, count: usize| if count == 0 { 0.0 } else { sum / count as f64 };
+    EpisodeScores {
+        terms: RewardTerms {
+            st: sparse_task(trace.hit, trace.success),
+            ic: collision_penalty(trace.collision),
+            bbr: fraction_of(bbr, n),
+            ph: paddle_height_penalty(trace.paddle_table_distance, th.paddle_table_min_distance),
+            ja: fraction_of(ja, n),
+            v: fraction_of(v_count, n_velocities),
+            a: fraction_of(a_count, n_velocities.saturating_sub(1)),
+            j: fraction_of(j_count, n_velocities.saturating_sub(2)),
+            cps: match side {
+                Side::Forehand => forehand,
+                Side::Backhand => backhand,
+            },
+            dcps: scaled_side_advantage(trace, th, forehand, backhand),
+            cpt: conditional_pose_timesteps(trace, th),
+            dtr: distance_to_table(trace.return_table_distance),
+            landing_bonus: landing_bonus(trace.success),
+        },
+        smoothness: EpisodeSmoothness {
+            velocity: mean(v_sum, n_velocities),
+            acceleration: mean(a_sum, n_velocities.saturating_sub(1)),
+            jerk: mean(j_sum, n_velocities.saturating_sub(2)),
+        },
+        joint_range: range,
+    }
+}
+
 /// ST: 1 for a hit plus 1 for a success.
 pub fn sparse_task(hit: bool, success: bool) -> f64 {
     f64::from(u8::from(hit)) + f64::from(u8::from(success))
@@ -156,10 +269,15 @@ pub fn collision_penalty(collision: &[bool]) -> f64 {
 
 /// Minus the fraction of `steps` for which `violated` holds (0 for no steps).
 fn violation_fraction(steps: usize, violated: impl Fn(usize) -> bool) -> f64 {
+    fraction_of((0..steps).filter(|&t| violated(t)).count(), steps)
+}
+
+/// Minus `violations` over `steps` (0 for no steps).
+fn fraction_of(violations: usize, steps: usize) -> f64 {
     if steps == 0 {
         return 0.0;
     }
-    -((0..steps).filter(|&t| violated(t)).count() as f64) / steps as f64
+    -(violations as f64) / steps as f64
 }
 
 /// BBR: minus the fraction of steps with |J1| > `limit` (rad).

@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use rally_policy::{Normalizer, ObsStats, Policy, PolicyParams, actions_to_velocities};
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
-use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights, reward_terms};
-use crate::smoothness::{EpisodeSmoothness, JointRange, episode_smoothness};
+use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights, score_episode};
+use crate::smoothness::{EpisodeSmoothness, JointRange};
 use crate::trace::EpisodeTrace;
 use rally_sim::BallDistribution;
 
@@ -141,12 +141,11 @@ impl<E: Environment> Worker<E> {
             }
         }
         let trace = self.env.trace();
-        let terms = reward_terms(&trace, thresholds);
-        let mut joint_range = JointRange::default();
-        joint_range.extend(trace.joint_positions);
+        let scores = score_episode(&trace, thresholds);
+        let terms = scores.terms;
         Ok(EpisodeOutcome {
-            smoothness: episode_smoothness(trace.joint_velocities),
-            joint_range,
+            smoothness: scores.smoothness,
+            joint_range: scores.joint_range,
             episode_return: weights.total(&terms),
             hit: trace.hit,
             success: trace.success,

@@ -65,10 +65,16 @@ impl Default for JointRange {
 impl JointRange {
     pub fn extend(&mut self, positions: &[[f64; JOINT_COUNT]]) {
         for p in positions {
-            for ((low, high), &x) in self.lowest.iter_mut().zip(&mut self.highest).zip(p) {
-                *low = low.min(x);
-                *high = high.max(x);
-            }
+            self.include(p);
+        }
+    }
+
+    /// One step's positions.
+    #[inline]
+    pub fn include(&mut self, p: &[f64; JOINT_COUNT]) {
+        for ((low, high), &x) in self.lowest.iter_mut().zip(&mut self.highest).zip(p) {
+            *low = low.min(x);
+            *high = high.max(x);
         }
     }
 
