@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 use shm_schemas::robot::{
-    ACCELERATION_LIMITS, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
+    ACCELERATION_LIMITS, CONTROL_DT, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
 };
 
 use crate::smoothness::{EpisodeSmoothness, JointRange, acceleration, jerk};
@@ -155,6 +155,24 @@ pub struct EpisodeScores {
 /// operations in the same order as those definitions, so the results are bit-identical
 /// (tests/episode_scores.rs compares them on simulated episodes).
 pub fn score_episode(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the running CPU supports AVX2, checked just above.
+        return unsafe { score_episode_avx2(trace, th) };
+    }
+    score_episode_body(trace, th)
+}
+
+/// The same code compiled for 4-wide f64 registers: IEEE operations round the same
+/// whatever the width (no FMA is enabled, and Rust never contracts by itself).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn score_episode_avx2(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    score_episode_body(trace, th)
+}
+
+#[inline(always)]
+fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
     let positions = trace.joint_positions;
     let velocities = trace.joint_velocities;
     let (n, n_velocities) = (positions.len(), velocities.len());
@@ -185,40 +203,29 @@ pub fn score_episode(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScor
     }
 
     // Velocity terms over every step, acceleration from the 2nd, jerk from the 3rd; the
-    // sums start where `Iterator::sum` starts and add in step order.
+    // sums start where `Iterator::sum` starts and add in step order. Acceleration and
+    // jerk are the expressions of `smoothness::acceleration` and `smoothness::jerk`.
     let (mut v_count, mut a_count, mut j_count) = (0usize, 0usize, 0usize);
     let (mut v_sum, mut a_sum, mut j_sum) = (-0.0f64, -0.0f64, -0.0f64);
-    for t in 0..n_velocities {
-        let v = &velocities[t];
-        let mut over = false;
-        let mut largest = 0.0f64;
-        for j in 0..JOINT_COUNT {
-            over |= v[j].abs() > velocity_limit[j];
-            largest = largest.max(v[j].abs());
-        }
+    for (t, v) in velocities.iter().enumerate() {
+        let (largest, over) = largest_and_over(v, &velocity_limit);
         v_count += usize::from(over);
         v_sum += largest;
         if t >= 1 {
-            let a = acceleration(velocities, t);
-            let mut over = false;
-            let mut largest = 0.0f64;
-            for j in 0..JOINT_COUNT {
-                over |= a[j].abs() > acceleration_limit[j];
-                largest = largest.max(a[j].abs());
-            }
+            let previous = &velocities[t - 1];
+            let a: [f64; JOINT_COUNT] = std::array::from_fn(|j| (v[j] - previous[j]) / CONTROL_DT);
+            let (largest, over) = largest_and_over(&a, &acceleration_limit);
             a_count += usize::from(over);
             a_sum += largest;
-        }
-        if t >= 2 {
-            let jk = jerk(velocities, t);
-            let mut over = false;
-            let mut largest = 0.0f64;
-            for j in 0..JOINT_COUNT {
-                over |= jk[j].abs() > jerk_limit[j];
-                largest = largest.max(jk[j].abs());
+            if t >= 2 {
+                let before = &velocities[t - 2];
+                let jk: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                    (v[j] - 2.0 * previous[j] + before[j]) / (CONTROL_DT * CONTROL_DT)
+                });
+                let (largest, over) = largest_and_over(&jk, &jerk_limit);
+                j_count += usize::from(over);
+                j_sum += largest;
             }
-            j_count += usize::from(over);
-            j_sum += largest;
         }
     }
 
@@ -251,6 +258,26 @@ pub fn score_episode(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScor
         },
         joint_range: range,
     }
+}
+
+const _: () = assert!(JOINT_COUNT == 8, "largest_and_over reduces 8 lanes");
+
+/// max over the joints of |x_j| (0 for none above 0) and whether any |x_j| exceeds its
+/// limit, as the definitions' `fold(0.0, f64::max)` and `any` compute them. The select
+/// `if x > m` ignores a NaN exactly as `f64::max` does (the running value starts at 0 and
+/// is never NaN) but, unlike `f64::max`, compiles to vector max instructions; a maximum is
+/// exact, so reducing the lanes as a tree gives the same value as the fold.
+#[inline(always)]
+fn largest_and_over(values: &[f64; JOINT_COUNT], limit: &[f64; JOINT_COUNT]) -> (f64, bool) {
+    let select = |m: f64, x: f64| if x > m { x } else { m };
+    let abs: [f64; JOINT_COUNT] = std::array::from_fn(|j| values[j].abs());
+    let mut over = false;
+    for j in 0..JOINT_COUNT {
+        over |= abs[j] > limit[j];
+    }
+    let lanes: [f64; 4] = std::array::from_fn(|j| select(select(0.0, abs[j]), abs[j + 4]));
+    let pairs = [select(lanes[0], lanes[2]), select(lanes[1], lanes[3])];
+    (select(pairs[0], pairs[1]), over)
 }
 
 /// ST: 1 for a hit plus 1 for a success.
