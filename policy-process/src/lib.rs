@@ -18,7 +18,7 @@ pub use arch::{ArchError, Architecture, CnnSpec, HISTORY_LEN, MlpSpec, TensorSpe
 pub use blob::{BlobError, ContentHash, MAX_BLOB_BYTES, SaveError, load, parse_blob};
 pub use filter::{ActionFilter, ButterworthCoefficients, FilterError};
 pub use network::Evaluation;
-pub use normalizer::{Normalizer, NormalizerError, ObsStats, ObsStatsError};
+pub use normalizer::{Normalizer, NormalizerError, ObsStats, ObsStatsError, ObsSums};
 pub use params::{FlatError, PolicyParams, Provenance};
 pub use policy::{ActError, Policy, SwapError};
 pub use robot::actions_to_velocities;

@@ -257,6 +257,86 @@ impl ObsStats {
     }
 }
 
+/// One episode's observation statistics gathered without a division per sample: sums of
+/// the deviations from the episode's first observation and of their squares, turned into
+/// an [`ObsStats`] once at the end. Welford's update divides every feature by the count
+/// at every step, which cost a rollout ~2.5% of its time. Shifting by a sample of the same
+/// episode keeps the sums small, so the cancellation in `sum_sq - sum^2 / n` stays at the
+/// level of rounding (tests compare both against a two-pass reference); the results equal
+/// Welford's only up to rounding, not bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObsSums {
+    count: u64,
+    shift: [f64; OBS_LEN],
+    sum: [f64; OBS_LEN],
+    sum_sq: [f64; OBS_LEN],
+}
+
+impl Default for ObsSums {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ObsSums {
+    pub fn new() -> Self {
+        Self {
+            count: 0,
+            shift: [0.0; OBS_LEN],
+            sum: [0.0; OBS_LEN],
+            sum_sq: [0.0; OBS_LEN],
+        }
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Adds one observation; a non-finite one is refused (nothing is added).
+    #[inline]
+    pub fn push(&mut self, observation: &[f64; OBS_LEN]) -> Result<(), ObsStatsError> {
+        // One vectorizable test on the common path; the position only on the error path.
+        if observation
+            .iter()
+            .fold(false, |bad, v| bad | !v.is_finite())
+        {
+            let feature = observation
+                .iter()
+                .position(|v| !v.is_finite())
+                .expect("a non-finite feature");
+            return Err(ObsStatsError::NonFiniteObservation {
+                feature,
+                value: observation[feature],
+            });
+        }
+        if self.count == 0 {
+            self.shift = *observation;
+        }
+        self.count += 1;
+        for i in 0..OBS_LEN {
+            let deviation = observation[i] - self.shift[i];
+            self.sum[i] += deviation;
+            self.sum_sq[i] += deviation * deviation;
+        }
+        Ok(())
+    }
+
+    /// The statistics of the samples pushed: mean = shift + sum / n and
+    /// M2 = sum_sq - sum^2 / n (floored at 0 against rounding; exactly 0 for a
+    /// constant feature, as with Welford).
+    pub fn to_stats(&self) -> ObsStats {
+        if self.count == 0 {
+            return ObsStats::new();
+        }
+        let n = self.count as f64;
+        ObsStats {
+            count: self.count,
+            mean: std::array::from_fn(|i| self.shift[i] + self.sum[i] / n),
+            m2: std::array::from_fn(|i| (self.sum_sq[i] - self.sum[i] * self.sum[i] / n).max(0.0)),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -290,6 +370,116 @@ mod tests {
             assert!((stats.mean()[i] - mean).abs() < 1e-12);
             assert!((stats.variance()[i] - var).abs() < 1e-12 * var.max(1.0));
         }
+    }
+
+    /// Mean and M2 by the two-pass formulas in f64.
+    fn two_pass(samples: &[[f64; OBS_LEN]]) -> ([f64; OBS_LEN], [f64; OBS_LEN]) {
+        let n = samples.len() as f64;
+        let mean: [f64; OBS_LEN] =
+            std::array::from_fn(|i| samples.iter().map(|s| s[i]).sum::<f64>() / n);
+        let m2 = std::array::from_fn(|i| samples.iter().map(|s| (s[i] - mean[i]).powi(2)).sum());
+        (mean, m2)
+    }
+
+    /// Episode-like samples: features drifting far from their first value (a ball flying
+    /// several metres) around large offsets, plus one constant feature.
+    fn drifting_episode(seed: u64, steps: usize) -> Vec<[f64; OBS_LEN]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let offset: [f64; OBS_LEN] = std::array::from_fn(|i| rng.random_range(-5.0..5.0));
+        let drift: [f64; OBS_LEN] = std::array::from_fn(|i| rng.random_range(-0.1..0.1) * i as f64);
+        (0..steps)
+            .map(|t| {
+                std::array::from_fn(|i| {
+                    if i == 4 {
+                        1.25
+                    } else {
+                        offset[i] + drift[i] * t as f64 + rng.random_range(-0.01..0.01)
+                    }
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn episode_sums_match_the_two_pass_formula_and_merge_like_welford() {
+        let mut merged_sums = ObsStats::new();
+        let mut merged_welford = ObsStats::new();
+        let mut all = Vec::new();
+        for episode in 0..40u64 {
+            let samples = drifting_episode(episode, 20 + 7 * episode as usize);
+            let mut sums = ObsSums::new();
+            let mut welford = ObsStats::new();
+            for sample in &samples {
+                sums.push(sample).unwrap();
+                welford.push(sample).unwrap();
+            }
+            let stats = sums.to_stats();
+            assert_eq!(stats.count(), samples.len() as u64);
+            let (mean, m2) = two_pass(&samples);
+            for i in 0..OBS_LEN {
+                let scale = mean[i].abs().max(1.0);
+                assert!(
+                    (stats.mean()[i] - mean[i]).abs() <= 1e-14 * scale,
+                    "mean {i}"
+                );
+                assert!(
+                    (stats.m2()[i] - m2[i]).abs() <= 1e-11 * m2[i].max(1e-6),
+                    "m2 {i}: {} vs {}",
+                    stats.m2()[i],
+                    m2[i]
+                );
+            }
+            // A constant feature has exactly no spread, as with Welford.
+            assert_eq!(stats.m2()[4], 0.0);
+            assert_eq!(stats.mean()[4], 1.25);
+            merged_sums.merge(&stats);
+            merged_welford.merge(&welford);
+            all.extend(samples);
+        }
+        let (mean, m2) = two_pass(&all);
+        assert_eq!(merged_sums.count(), all.len() as u64);
+        for i in 0..OBS_LEN {
+            for (name, merged) in [("sums", &merged_sums), ("welford", &merged_welford)] {
+                let scale = mean[i].abs().max(1.0);
+                assert!(
+                    (merged.mean()[i] - mean[i]).abs() <= 1e-13 * scale,
+                    "{name} mean {i}"
+                );
+                assert!(
+                    (merged.m2()[i] - m2[i]).abs() <= 1e-11 * m2[i].max(1e-6),
+                    "{name} m2 {i}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn episode_sums_refuse_non_finite_observations_and_start_empty() {
+        let mut sums = ObsSums::new();
+        assert_eq!(sums.to_stats(), ObsStats::new());
+        sums.push(&[1.0; OBS_LEN]).unwrap();
+        let mut bad = [2.0f64; OBS_LEN];
+        bad[7] = f64::NAN;
+        assert!(matches!(
+            sums.push(&bad),
+            Err(ObsStatsError::NonFiniteObservation { feature: 7, .. })
+        ));
+        bad[7] = 2.0;
+        bad[2] = f64::NEG_INFINITY;
+        assert_eq!(
+            sums.push(&bad),
+            Err(ObsStatsError::NonFiniteObservation {
+                feature: 2,
+                value: f64::NEG_INFINITY
+            })
+        );
+        assert_eq!(sums.count(), 1);
+        sums.push(&[3.0; OBS_LEN]).unwrap();
+        let stats = sums.to_stats();
+        assert_eq!(
+            (stats.count(), stats.mean()[0], stats.m2()[0]),
+            (2, 2.0, 2.0)
+        );
     }
 
     #[test]

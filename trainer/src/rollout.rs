@@ -8,7 +8,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use rally_policy::{Normalizer, ObsStats, Policy, PolicyParams, actions_to_velocities};
+use rally_policy::{Normalizer, ObsStats, ObsSums, Policy, PolicyParams, actions_to_velocities};
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
 use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights, score_episode};
@@ -123,11 +123,11 @@ impl<E: Environment> Worker<E> {
         weights: &RewardWeights,
         thresholds: &RewardThresholds,
     ) -> Result<EpisodeOutcome, EnvironmentError> {
-        let mut obs_stats = ObsStats::default();
+        let mut obs_sums = ObsSums::new();
         let mut observation = self.env.reset(episode_seed)?;
         self.policy.reset();
         loop {
-            obs_stats
+            obs_sums
                 .push(&observation)
                 .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
             let input: [f32; OBS_LEN] = observation.map(|v| v as f32);
@@ -155,7 +155,7 @@ impl<E: Environment> Worker<E> {
             throw_vy: trace.throw_vy,
             invalid_state: trace.invalid_state,
             terms,
-            obs_stats,
+            obs_stats: obs_sums.to_stats(),
         })
     }
 }
