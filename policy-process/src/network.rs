@@ -188,6 +188,25 @@ fn add(a: Block, b: Block) -> Block {
     std::array::from_fn(|lane| a[lane] + b[lane])
 }
 
+/// Writes `block[..out.len()]` into `out` (at most one block) as fixed-size copies: a
+/// loop or a copy of a variable-length prefix becomes a memcpy call per block (LLVM
+/// recognises the loop), ~1.5% of a rollout's time.
+#[inline(always)]
+fn store_prefix(out: &mut [f32], block: &Block) {
+    if let Ok(whole) = <&mut Block>::try_from(&mut *out) {
+        *whole = *block;
+        return;
+    }
+    let (mut out, mut block) = (out, &block[..]);
+    for size in [4, 2, 1] {
+        if out.len() >= size {
+            let (head, tail) = std::mem::take(&mut out).split_at_mut(size);
+            head.copy_from_slice(&block[..size]);
+            (out, block) = (tail, &block[size..]);
+        }
+    }
+}
+
 /// One Conv1d of kernel 2 evaluated at one output position: it sees the input
 /// column `dilation` steps older (tap 0) and the current one (tap 1).
 #[derive(Clone, Debug)]
@@ -308,11 +327,7 @@ impl ConvLayer {
                     activated[lane] = tanh(f[lane]);
                 }
             }
-            // Element by element: a copy of a variable-length prefix would be
-            // a memcpy call per block.
-            for (y, &a) in out.iter_mut().zip(&activated) {
-                *y = a;
-            }
+            store_prefix(out, &activated);
         }
     }
 }
@@ -396,12 +411,33 @@ impl CnnNet {
         actions
     }
 
+    /// Detects AVX2 once per step rather than once per layer, and compiles the three
+    /// columns into one function so that the layers' independent chains (tap 0 of a layer
+    /// needs only older columns) overlap in the out-of-order window.
     fn step_incremental(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { self.step_incremental_avx2(x, first) };
+            return;
+        }
+        self.step_incremental_body(x, first);
+    }
+
+    /// See `ConvLayer::column_avx2`: the same operations, so the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn step_incremental_avx2(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        self.step_incremental_body(x, first);
+    }
+
+    #[inline(always)]
+    fn step_incremental_body(&mut self, x: &[f32; OBS_LEN], first: bool) {
         self.recent_inputs.advance().copy_from_slice(x);
         if first {
             self.recent_inputs.fill_with_newest();
         }
-        self.layers[0].column(
+        self.layers[0].column_body(
             self.recent_inputs.newest_minus(DILATIONS[0]),
             self.recent_inputs.newest_minus(0),
             self.recent_layer1.advance(),
@@ -409,7 +445,7 @@ impl CnnNet {
         if first {
             self.recent_layer1.fill_with_newest();
         }
-        self.layers[1].column(
+        self.layers[1].column_body(
             self.recent_layer1.newest_minus(DILATIONS[1]),
             self.recent_layer1.newest_minus(0),
             self.recent_layer2.advance(),
@@ -417,7 +453,7 @@ impl CnnNet {
         if first {
             self.recent_layer2.fill_with_newest();
         }
-        self.layers[2].column(
+        self.layers[2].column_body(
             self.recent_layer2.newest_minus(DILATIONS[2]),
             self.recent_layer2.newest_minus(0),
             &mut self.features,
