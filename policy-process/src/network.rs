@@ -398,6 +398,7 @@ pub(crate) struct CnnNet {
 }
 
 impl CnnNet {
+    #[inline]
     fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         match self.evaluation {
             Evaluation::Incremental => self.step_incremental(x, first),
@@ -611,6 +612,7 @@ impl Network {
     }
 
     /// One control step on a normalized observation; `first` starts an episode.
+    #[inline]
     pub(crate) fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         match self {
             Network::Cnn(net) => net.step(x, first),

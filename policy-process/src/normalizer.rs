@@ -115,14 +115,14 @@ impl Normalizer {
 
     /// Division (not multiplication by a reciprocal) so the result is the one
     /// PyTorch's `(x - mean) / std` gives.
+    #[inline]
     pub fn apply(&self, observation: &[f32; OBS_LEN]) -> [f32; OBS_LEN] {
-        std::array::from_fn(|i| {
-            let scaled = (observation[i] - self.mean[i]) / self.std[i];
-            match self.clip {
-                Some(clip) => scaled.clamp(-clip, clip),
-                None => scaled,
-            }
-        })
+        let scaled: [f32; OBS_LEN] =
+            std::array::from_fn(|i| (observation[i] - self.mean[i]) / self.std[i]);
+        match self.clip {
+            Some(clip) => scaled.map(|v| v.clamp(-clip, clip)),
+            None => scaled,
+        }
     }
 }
 

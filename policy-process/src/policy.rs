@@ -45,6 +45,16 @@ impl fmt::Display for ActError {
 
 impl std::error::Error for ActError {}
 
+/// The index of the first non-finite value. The common all-finite case is one test over
+/// the whole array (vectorized, no branch per element); the index only on the error path.
+#[inline(always)]
+fn first_non_finite<const N: usize>(values: &[f32; N]) -> Option<usize> {
+    if values.iter().fold(true, |finite, v| finite & v.is_finite()) {
+        return None;
+    }
+    values.iter().position(|v| !v.is_finite())
+}
+
 /// Why parameters could not be swapped into a running policy.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SwapError {
@@ -129,15 +139,16 @@ impl Policy {
 
     /// One control step: the newest observation in, 8 actions in [-1, 1] out
     /// (after the action filter, if any).
+    #[inline]
     pub fn act(&mut self, observation: &[f32; OBS_LEN]) -> Result<[f32; JOINT_COUNT], ActError> {
-        if let Some(feature) = observation.iter().position(|v| !v.is_finite()) {
+        if let Some(feature) = first_non_finite(observation) {
             return Err(ActError::NonFiniteObservation {
                 feature,
                 value: observation[feature],
             });
         }
         let normalized = self.normalizer.apply(observation);
-        if let Some(feature) = normalized.iter().position(|v| !v.is_finite()) {
+        if let Some(feature) = first_non_finite(&normalized) {
             return Err(ActError::NonFiniteNormalized { feature });
         }
         let first = !self.episode_started;
@@ -149,7 +160,7 @@ impl Policy {
         }
         let actions = self.network.step(&normalized, first);
         self.episode_started = true;
-        if let Some(joint) = actions.iter().position(|v| !v.is_finite()) {
+        if let Some(joint) = first_non_finite(&actions) {
             return Err(ActError::NonFiniteAction { joint });
         }
         Ok(match &mut self.filter {
