@@ -212,7 +212,6 @@ fn store_prefix(out: &mut [f32], block: &Block) {
 #[derive(Clone, Debug)]
 struct ConvLayer {
     in_channels: usize,
-    out_channels: usize,
     gated: bool,
     /// Blocks per part (filter, gate): out_channels padded to whole LANES.
     part_blocks: usize,
@@ -220,45 +219,68 @@ struct ConvLayer {
     /// (when gated) the gate outputs, each part padded with zero weights.
     weights: Vec<Block>,
     bias: Vec<Block>,
+    /// (lane in `weights` as f32s, index in the layer's PyTorch-order slice), in
+    /// destination order: loading new parameters (every ES episode) is then one
+    /// sequential pass instead of the transposition's index arithmetic.
+    weight_sources: Vec<(u32, u32)>,
+    /// The same for `bias`.
+    bias_sources: Vec<(u32, u32)>,
+    /// Values the layer reads from a flat vector.
+    flat_len: usize,
 }
 
 impl ConvLayer {
     fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
         let part_blocks = blocks_for(out_channels);
         let blocks = part_blocks * if gated { 2 } else { 1 };
+        let (cin, cout) = (in_channels, out_channels);
+        let weight_len = cout * cin * KERNEL_SIZE;
+        let mut weight_sources = Vec::with_capacity(blocks * weight_len);
+        let mut bias_sources = Vec::with_capacity(blocks * cout);
+        let mut cursor = 0;
+        for part in 0..if gated { 2 } else { 1 } {
+            for o in 0..cout {
+                let (block, lane) = (part * part_blocks + o / LANES, o % LANES);
+                for tap in 0..KERNEL_SIZE {
+                    for i in 0..cin {
+                        let destination = ((block * KERNEL_SIZE + tap) * cin + i) * LANES + lane;
+                        let source = cursor + (o * cin + i) * KERNEL_SIZE + tap;
+                        weight_sources.push((destination as u32, source as u32));
+                    }
+                }
+                let bias_source = cursor + weight_len + o;
+                bias_sources.push(((block * LANES + lane) as u32, bias_source as u32));
+            }
+            cursor += weight_len + cout;
+        }
+        weight_sources.sort_unstable();
+        bias_sources.sort_unstable();
         Self {
             in_channels,
-            out_channels,
             gated,
             part_blocks,
             weights: vec![[0.0; LANES]; blocks * KERNEL_SIZE * in_channels],
             bias: vec![[0.0; LANES]; blocks],
+            weight_sources,
+            bias_sources,
+            flat_len: cursor,
         }
     }
 
     /// Reads `filter.weight [out, in, 2]`, `filter.bias`, then the gate pair,
-    /// from the front of `flat`; returns how many values it consumed.
+    /// from the front of `flat`; returns how many values it consumed. Padding
+    /// lanes are never written and stay zero.
     fn load(&mut self, flat: &[f32]) -> usize {
-        let (cin, cout) = (self.in_channels, self.out_channels);
-        let weight_len = cout * cin * KERNEL_SIZE;
-        let mut cursor = 0;
-        let parts = if self.gated { 2 } else { 1 };
-        for part in 0..parts {
-            let torch_weight = &flat[cursor..cursor + weight_len];
-            cursor += weight_len;
-            for o in 0..cout {
-                let (block, lane) = (part * self.part_blocks + o / LANES, o % LANES);
-                for tap in 0..KERNEL_SIZE {
-                    for i in 0..cin {
-                        self.weights[(block * KERNEL_SIZE + tap) * cin + i][lane] =
-                            torch_weight[(o * cin + i) * KERNEL_SIZE + tap];
-                    }
-                }
-                self.bias[block][lane] = flat[cursor + o];
-            }
-            cursor += cout;
+        let flat = &flat[..self.flat_len];
+        let weights = self.weights.as_flattened_mut();
+        for &(destination, source) in &self.weight_sources {
+            weights[destination as usize] = flat[source as usize];
         }
-        cursor
+        let bias = self.bias.as_flattened_mut();
+        for &(destination, source) in &self.bias_sources {
+            bias[destination as usize] = flat[source as usize];
+        }
+        self.flat_len
     }
 
     /// Tap 0 (older) and tap 1 (newer) weight rows of output block `block`.
@@ -755,6 +777,47 @@ mod tests {
                 (y as f64 - expected).abs() < 1e-6,
                 "output {o}: {y} vs {expected}"
             );
+        }
+    }
+
+    #[test]
+    fn loading_places_every_value_by_the_transposition_and_keeps_padding_zero() {
+        for (cin, cout, gated) in [(11, 8, true), (8, 12, true), (12, 8, false), (3, 5, false)] {
+            let parts = if gated { 2 } else { 1 };
+            let len = parts * (cout * cin * KERNEL_SIZE + cout);
+            let first: Vec<f32> = (0..len).map(|i| i as f32 + 1.0).collect();
+            let second: Vec<f32> = (0..len).map(|i| -0.5 * i as f32 - 3.0).collect();
+            let mut layer = ConvLayer::new(cin, cout, gated);
+            assert_eq!(layer.load(&first), len);
+            // Reloading overwrites everything the first vector wrote.
+            assert_eq!(layer.load(&second), len);
+            let part_blocks = blocks_for(cout);
+            for part in 0..parts {
+                let offset = part * (cout * cin * KERNEL_SIZE + cout);
+                for block in 0..part_blocks {
+                    for lane in 0..LANES {
+                        let o = block * LANES + lane;
+                        let b = part * part_blocks + block;
+                        for tap in 0..KERNEL_SIZE {
+                            for i in 0..cin {
+                                let expected = if o < cout {
+                                    second[offset + (o * cin + i) * KERNEL_SIZE + tap]
+                                } else {
+                                    0.0
+                                };
+                                let found = layer.weights[(b * KERNEL_SIZE + tap) * cin + i][lane];
+                                assert_eq!(found, expected, "{cin}x{cout} o {o} tap {tap} i {i}");
+                            }
+                        }
+                        let expected = if o < cout {
+                            second[offset + cout * cin * KERNEL_SIZE + o]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(layer.bias[b][lane], expected, "{cin}x{cout} bias {o}");
+                    }
+                }
+            }
         }
     }
 

@@ -51,13 +51,19 @@ pub(crate) fn check_flat(expected: usize, flat: &[f32]) -> Result<(), FlatError>
             found: flat.len(),
         });
     }
-    match flat.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(FlatError::NonFinite {
-            index,
-            value: flat[index],
-        }),
-        None => Ok(()),
+    // One vectorized pass for the common all-finite case (every ES episode loads a
+    // vector); the index only on the error path.
+    if flat.iter().fold(true, |finite, v| finite & v.is_finite()) {
+        return Ok(());
     }
+    let index = flat
+        .iter()
+        .position(|v| !v.is_finite())
+        .expect("a non-finite value");
+    Err(FlatError::NonFinite {
+        index,
+        value: flat[index],
+    })
 }
 
 /// Everything a blob holds. Always valid: finite weights of the architecture's
