@@ -315,6 +315,83 @@ impl ConvLayer {
         self.column_body(older, newer, out);
     }
 
+    /// Whether `column_pair_body` may evaluate `self` and `other` side by side.
+    fn same_shape(&self, other: &ConvLayer) -> bool {
+        self.in_channels == other.in_channels
+            && self.part_blocks == other.part_blocks
+            && self.gated == other.gated
+            && self.flat_len == other.flat_len
+    }
+
+    /// `column_body` of two layers of the same shape (two networks' weights) in one
+    /// pass, their chains interleaved term by term: each output still sums and
+    /// activates in exactly `column_body`'s order, so both results are bit-identical
+    /// to two separate calls, but the two latency-bound chains overlap instead of
+    /// running one after the other.
+    #[inline(always)]
+    fn column_pair_body(
+        layers: [&ConvLayer; 2],
+        older: [&[f32]; 2],
+        newer: [&[f32]; 2],
+        out: [&mut [f32]; 2],
+    ) {
+        let [a, b] = layers;
+        debug_assert!(a.same_shape(b));
+        let [out_a, out_b] = out;
+        let cin = a.in_channels;
+        let (older_a, older_b) = (&older[0][..cin], &older[1][..cin]);
+        let (newer_a, newer_b) = (&newer[0][..cin], &newer[1][..cin]);
+        let mut activated: [Block; 2] = [[0.0; LANES]; 2];
+        for (block, (out_a, out_b)) in out_a
+            .chunks_mut(LANES)
+            .zip(out_b.chunks_mut(LANES))
+            .enumerate()
+        {
+            let (fa_older, fa_newer) = a.rows(block);
+            let (fb_older, fb_newer) = b.rows(block);
+            let mut f = [a.bias[block], b.bias[block]];
+            let mut f_tap1 = [[0.0; LANES]; 2];
+            if a.gated {
+                let gate_block = a.part_blocks + block;
+                let (ga_older, ga_newer) = a.rows(gate_block);
+                let (gb_older, gb_newer) = b.rows(gate_block);
+                let mut g = [a.bias[gate_block], b.bias[gate_block]];
+                let mut g_tap1 = [[0.0; LANES]; 2];
+                for i in 0..cin {
+                    multiply_add(&mut f[0], &fa_older[i], older_a[i]);
+                    multiply_add(&mut f[1], &fb_older[i], older_b[i]);
+                    multiply_add(&mut f_tap1[0], &fa_newer[i], newer_a[i]);
+                    multiply_add(&mut f_tap1[1], &fb_newer[i], newer_b[i]);
+                    multiply_add(&mut g[0], &ga_older[i], older_a[i]);
+                    multiply_add(&mut g[1], &gb_older[i], older_b[i]);
+                    multiply_add(&mut g_tap1[0], &ga_newer[i], newer_a[i]);
+                    multiply_add(&mut g_tap1[1], &gb_newer[i], newer_b[i]);
+                }
+                for n in 0..2 {
+                    let (f, g) = (add(f[n], f_tap1[n]), add(g[n], g_tap1[n]));
+                    for lane in 0..LANES {
+                        activated[n][lane] = tanh_times_sigmoid(f[lane], g[lane]);
+                    }
+                }
+            } else {
+                for i in 0..cin {
+                    multiply_add(&mut f[0], &fa_older[i], older_a[i]);
+                    multiply_add(&mut f[1], &fb_older[i], older_b[i]);
+                    multiply_add(&mut f_tap1[0], &fa_newer[i], newer_a[i]);
+                    multiply_add(&mut f_tap1[1], &fb_newer[i], newer_b[i]);
+                }
+                for n in 0..2 {
+                    let f = add(f[n], f_tap1[n]);
+                    for lane in 0..LANES {
+                        activated[n][lane] = tanh(f[lane]);
+                    }
+                }
+            }
+            store_prefix(out_a, &activated[0]);
+            store_prefix(out_b, &activated[1]);
+        }
+    }
+
     #[inline(always)]
     fn column_body(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
         let mut activated: Block = [0.0; LANES];
@@ -426,12 +503,117 @@ impl CnnNet {
             Evaluation::Incremental => self.step_incremental(x, first),
             Evaluation::FullWindow => self.step_full(x, first),
         }
+        self.actions()
+    }
+
+    /// The actions from layer 3's column (through the head, if any).
+    #[inline]
+    fn actions(&self) -> [f32; JOINT_COUNT] {
         let mut actions = [0.0; JOINT_COUNT];
         match &self.head {
             Some(head) => head.forward(&self.features, &mut actions),
             None => actions.copy_from_slice(&self.features),
         }
         actions
+    }
+
+    /// Whether `step_pair` may evaluate `self` and `other` together: both incremental,
+    /// with layers of the same shapes (the weights may differ).
+    fn pairable(&self, other: &CnnNet) -> bool {
+        self.evaluation == Evaluation::Incremental
+            && other.evaluation == Evaluation::Incremental
+            && self.features.len() == other.features.len()
+            && self
+                .layers
+                .iter()
+                .zip(&other.layers)
+                .all(|(a, b)| a.same_shape(b))
+    }
+
+    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])` with the two networks'
+    /// columns computed side by side (see `ConvLayer::column_pair_body`); bit-identical
+    /// to the two separate steps.
+    fn step_pair(
+        a: &mut CnnNet,
+        b: &mut CnnNet,
+        x: [&[f32; OBS_LEN]; 2],
+        first: [bool; 2],
+    ) -> [[f32; JOINT_COUNT]; 2] {
+        debug_assert!(a.pairable(b));
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { Self::step_pair_avx2(a, b, x, first) };
+            return [a.actions(), b.actions()];
+        }
+        Self::step_pair_body(a, b, x, first);
+        [a.actions(), b.actions()]
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn step_pair_avx2(a: &mut CnnNet, b: &mut CnnNet, x: [&[f32; OBS_LEN]; 2], first: [bool; 2]) {
+        Self::step_pair_body(a, b, x, first);
+    }
+
+    #[inline(always)]
+    fn step_pair_body(a: &mut CnnNet, b: &mut CnnNet, x: [&[f32; OBS_LEN]; 2], first: [bool; 2]) {
+        a.recent_inputs.advance().copy_from_slice(x[0]);
+        b.recent_inputs.advance().copy_from_slice(x[1]);
+        if first[0] {
+            a.recent_inputs.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_inputs.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[0], &b.layers[0]],
+            [
+                a.recent_inputs.newest_minus(DILATIONS[0]),
+                b.recent_inputs.newest_minus(DILATIONS[0]),
+            ],
+            [
+                a.recent_inputs.newest_minus(0),
+                b.recent_inputs.newest_minus(0),
+            ],
+            [a.recent_layer1.advance(), b.recent_layer1.advance()],
+        );
+        if first[0] {
+            a.recent_layer1.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_layer1.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[1], &b.layers[1]],
+            [
+                a.recent_layer1.newest_minus(DILATIONS[1]),
+                b.recent_layer1.newest_minus(DILATIONS[1]),
+            ],
+            [
+                a.recent_layer1.newest_minus(0),
+                b.recent_layer1.newest_minus(0),
+            ],
+            [a.recent_layer2.advance(), b.recent_layer2.advance()],
+        );
+        if first[0] {
+            a.recent_layer2.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_layer2.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[2], &b.layers[2]],
+            [
+                a.recent_layer2.newest_minus(DILATIONS[2]),
+                b.recent_layer2.newest_minus(DILATIONS[2]),
+            ],
+            [
+                a.recent_layer2.newest_minus(0),
+                b.recent_layer2.newest_minus(0),
+            ],
+            [&mut a.features, &mut b.features],
+        );
     }
 
     /// Detects AVX2 once per step rather than once per layer, and compiles the three
@@ -639,6 +821,33 @@ impl Network {
         match self {
             Network::Cnn(net) => net.step(x, first),
             Network::Mlp(net) => net.step(x, first),
+        }
+    }
+
+    /// Whether [`Network::step_pair`] evaluates `self` and `other` together (two
+    /// incremental CNNs of the same shape) rather than one after the other.
+    pub(crate) fn pairable(&self, other: &Network) -> bool {
+        match (self, other) {
+            (Network::Cnn(a), Network::Cnn(b)) => a.pairable(b),
+            _ => false,
+        }
+    }
+
+    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])`, bit for bit; two
+    /// pairable networks are evaluated side by side, which costs little more than one
+    /// step because a step is bound by its dependency chains, not its instructions.
+    #[inline]
+    pub(crate) fn step_pair(
+        a: &mut Network,
+        b: &mut Network,
+        x: [&[f32; OBS_LEN]; 2],
+        first: [bool; 2],
+    ) -> [[f32; JOINT_COUNT]; 2] {
+        match (a, b) {
+            (Network::Cnn(a), Network::Cnn(b)) if a.pairable(b) => {
+                CnnNet::step_pair(a, b, x, first)
+            }
+            (a, b) => [a.step(x[0], first[0]), b.step(x[1], first[1])],
         }
     }
 

@@ -141,6 +141,47 @@ impl Policy {
     /// (after the action filter, if any).
     #[inline]
     pub fn act(&mut self, observation: &[f32; OBS_LEN]) -> Result<[f32; JOINT_COUNT], ActError> {
+        let normalized = self.normalize(observation)?;
+        let first = self.record(observation);
+        let actions = self.network.step(&normalized, first);
+        self.finish(actions)
+    }
+
+    /// `a.act(observations[0])` and `b.act(observations[1])`, bit for bit (results,
+    /// errors and the state each policy is left in). When both are incremental CNNs of
+    /// the same architecture (the weights may differ) and both observations are valid,
+    /// the two networks are evaluated side by side: a step is bound by the latency of
+    /// its dependency chains, so two interleaved steps cost little more than one. The
+    /// trainer's rollouts step two episodes this way.
+    #[inline]
+    pub fn act_pair(
+        a: &mut Policy,
+        b: &mut Policy,
+        observations: [&[f32; OBS_LEN]; 2],
+    ) -> [Result<[f32; JOINT_COUNT], ActError>; 2] {
+        if !a.network.pairable(&b.network) {
+            return [a.act(observations[0]), b.act(observations[1])];
+        }
+        let (normalized_a, normalized_b) =
+            match (a.normalize(observations[0]), b.normalize(observations[1])) {
+                (Ok(x), Ok(y)) => (x, y),
+                // The rare refused observation: the separate calls give the same
+                // results and leave the same state.
+                _ => return [a.act(observations[0]), b.act(observations[1])],
+            };
+        let first = [a.record(observations[0]), b.record(observations[1])];
+        let [actions_a, actions_b] = Network::step_pair(
+            &mut a.network,
+            &mut b.network,
+            [&normalized_a, &normalized_b],
+            first,
+        );
+        [a.finish(actions_a), b.finish(actions_b)]
+    }
+
+    /// The normalized observation, or why it is refused (the policy is unchanged).
+    #[inline(always)]
+    fn normalize(&self, observation: &[f32; OBS_LEN]) -> Result<[f32; OBS_LEN], ActError> {
         if let Some(feature) = first_non_finite(observation) {
             return Err(ActError::NonFiniteObservation {
                 feature,
@@ -151,6 +192,12 @@ impl Policy {
         if let Some(feature) = first_non_finite(&normalized) {
             return Err(ActError::NonFiniteNormalized { feature });
         }
+        Ok(normalized)
+    }
+
+    /// Stores an accepted observation in the window; whether it starts the episode.
+    #[inline(always)]
+    fn record(&mut self, observation: &[f32; OBS_LEN]) -> bool {
         let first = !self.episode_started;
         if first {
             self.history = [*observation; HISTORY_LEN];
@@ -158,8 +205,13 @@ impl Policy {
             self.history_newest = (self.history_newest + 1) % HISTORY_LEN;
             self.history[self.history_newest] = *observation;
         }
-        let actions = self.network.step(&normalized, first);
         self.episode_started = true;
+        first
+    }
+
+    /// Checks the network's actions and runs them through the action filter.
+    #[inline(always)]
+    fn finish(&mut self, actions: [f32; JOINT_COUNT]) -> Result<[f32; JOINT_COUNT], ActError> {
         if let Some(joint) = first_non_finite(&actions) {
             return Err(ActError::NonFiniteAction { joint });
         }

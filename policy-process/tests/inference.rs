@@ -424,3 +424,64 @@ fn actions_scale_to_velocity_limits() {
     assert_eq!(velocities[2], 0.5 * limits[2]);
     assert_eq!(velocities[7], limits[7]);
 }
+
+/// Bits of an act result, so that equal means bit-identical; errors by their Debug text
+/// (a refused NaN is not equal to itself).
+fn result_bits(result: Result<[f32; JOINT_COUNT], ActError>) -> Result<[u32; JOINT_COUNT], String> {
+    result
+        .map(|actions| actions.map(f32::to_bits))
+        .map_err(|error| format!("{error:?}"))
+}
+
+#[test]
+fn act_pair_equals_two_separate_acts_bit_for_bit() {
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    for architecture in architectures() {
+        // Two weight vectors, normalizers and (for one) an action filter: a pair of ES
+        // perturbations. Every architecture is tried, including pairs that cannot be
+        // evaluated together (the MLP, a full-window CNN), which fall back.
+        let mut first = PolicyParams::initialize(architecture.clone(), 1);
+        let mut second = PolicyParams::initialize(architecture.clone(), 2);
+        first.set_normalizer(random_normalizer(&mut rng));
+        second.set_normalizer(random_normalizer(&mut rng));
+        second.set_action_filter_hz(Some(12.0)).unwrap();
+        for evaluation in [Evaluation::Incremental, Evaluation::FullWindow] {
+            let (mut paired_a, mut paired_b) = (
+                Policy::new(&first),
+                Policy::with_evaluation(&second, evaluation),
+            );
+            let (mut alone_a, mut alone_b) = (paired_a.clone(), paired_b.clone());
+            for step in 0..400 {
+                // Episodes of different lengths, starting at different steps.
+                if step % 97 == 0 {
+                    paired_a.reset();
+                    alone_a.reset();
+                }
+                if step % 41 == 13 {
+                    paired_b.reset();
+                    alone_b.reset();
+                }
+                let mut observations = [random_observation(&mut rng), random_observation(&mut rng)];
+                // Now and then a refused observation in one of the two.
+                if step % 53 == 7 {
+                    observations[step % 2][3] = f32::NAN;
+                }
+                let [a, b] = Policy::act_pair(
+                    &mut paired_a,
+                    &mut paired_b,
+                    [&observations[0], &observations[1]],
+                );
+                assert_eq!(
+                    result_bits(a),
+                    result_bits(alone_a.act(&observations[0])),
+                    "{architecture:?} {evaluation:?} step {step}, first"
+                );
+                assert_eq!(
+                    result_bits(b),
+                    result_bits(alone_b.act(&observations[1])),
+                    "{architecture:?} {evaluation:?} step {step}, second"
+                );
+            }
+        }
+    }
+}
