@@ -128,8 +128,12 @@ fn sim_pool(
     threads: usize,
 ) -> Result<WorkerPool<SimEnvironment>, EnvironmentError> {
     let workers = (0..threads)
-        .map(|_| SimEnvironment::new(config.clone()).map(|env| Worker::new(env, params)))
-        .collect::<Result<Vec<_>, _>>()?;
+        .map(|_| {
+            let first = SimEnvironment::new(config.clone())?;
+            let second = SimEnvironment::new(config.clone())?;
+            Ok(Worker::paired(first, second, params))
+        })
+        .collect::<Result<Vec<_>, EnvironmentError>>()?;
     Ok(WorkerPool::new(workers))
 }
 

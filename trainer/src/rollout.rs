@@ -73,14 +73,21 @@ pub struct EpisodeOutcome {
 }
 
 /// One environment and one policy.
-pub struct Worker<E> {
+struct Lane<E> {
     env: E,
     policy: Policy,
     candidate: Vec<f32>,
 }
 
-impl<E: Environment> Worker<E> {
-    pub fn new(env: E, params: &PolicyParams) -> Self {
+/// An episode a lane is in the middle of.
+struct Running {
+    job: usize,
+    observation: [f64; OBS_LEN],
+    obs_sums: ObsSums,
+}
+
+impl<E: Environment> Lane<E> {
+    fn new(env: E, params: &PolicyParams) -> Self {
         Self {
             env,
             policy: Policy::new(params),
@@ -88,17 +95,7 @@ impl<E: Environment> Worker<E> {
         }
     }
 
-    pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
-        self.env.set_ball(ball)
-    }
-
-    pub fn set_normalizer(&mut self, normalizer: Normalizer) {
-        self.policy.set_normalizer(normalizer);
-    }
-
-    /// Loads `theta + scale * direction` (a zero scale loads theta itself) and ends any
-    /// episode in progress (the next `run_episode` starts one).
-    pub fn load_parameters(&mut self, theta: &[f32], direction: Option<(&[f32], f32)>) {
+    fn load_parameters(&mut self, theta: &[f32], direction: Option<(&[f32], f32)>) {
         // Between episodes: without this the policy would re-derive its
         // caches from the last episode's window for the new weights, work
         // the next reset throws away.
@@ -116,34 +113,53 @@ impl<E: Environment> Worker<E> {
             .expect("ES keeps the parameters finite and of the architecture's length");
     }
 
-    /// Runs one episode with the loaded parameters.
-    pub fn run_episode(
+    /// Resets the environment and the policy for episode `job`.
+    fn start(&mut self, job: usize, episode_seed: u64) -> Result<Running, EnvironmentError> {
+        let observation = self.env.reset(episode_seed)?;
+        self.policy.reset();
+        Ok(Running {
+            job,
+            observation,
+            obs_sums: ObsSums::new(),
+        })
+    }
+
+    /// Counts the current observation into the episode's statistics.
+    fn observe(running: &mut Running) -> Result<[f32; OBS_LEN], EnvironmentError> {
+        running
+            .obs_sums
+            .push(&running.observation)
+            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        Ok(running.observation.map(|v| v as f32))
+    }
+
+    /// Applies the policy's answer; `Ok(false)` once the episode is over.
+    fn advance(
         &mut self,
-        episode_seed: u64,
+        running: &mut Running,
+        actions: Result<[f32; JOINT_COUNT], rally_policy::ActError>,
+    ) -> Result<bool, EnvironmentError> {
+        let actions = actions.map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        match self.env.step(&actions_to_velocities(&actions))? {
+            Some(next) => {
+                running.observation = next;
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    /// The finished episode's outcome.
+    fn outcome(
+        &self,
+        obs_sums: &ObsSums,
         weights: &RewardWeights,
         thresholds: &RewardThresholds,
-    ) -> Result<EpisodeOutcome, EnvironmentError> {
-        let mut obs_sums = ObsSums::new();
-        let mut observation = self.env.reset(episode_seed)?;
-        self.policy.reset();
-        loop {
-            obs_sums
-                .push(&observation)
-                .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
-            let input: [f32; OBS_LEN] = observation.map(|v| v as f32);
-            let actions = self
-                .policy
-                .act(&input)
-                .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
-            match self.env.step(&actions_to_velocities(&actions))? {
-                Some(next) => observation = next,
-                None => break,
-            }
-        }
+    ) -> EpisodeOutcome {
         let trace = self.env.trace();
         let scores = score_episode(&trace, thresholds);
         let terms = scores.terms;
-        Ok(EpisodeOutcome {
+        EpisodeOutcome {
             smoothness: scores.smoothness,
             joint_range: scores.joint_range,
             episode_return: weights.total(&terms),
@@ -156,7 +172,162 @@ impl<E: Environment> Worker<E> {
             invalid_state: trace.invalid_state,
             terms,
             obs_stats: obs_sums.to_stats(),
-        })
+        }
+    }
+}
+
+/// One environment and one policy, or two of each: a paired worker runs two episodes
+/// at a time in lock step and evaluates both policies together
+/// ([`Policy::act_pair`]), because a policy step is bound by the latency of its
+/// dependency chains and two interleaved steps cost little more than one. Every
+/// episode's outcome is the one [`Worker::run_episode`] gives (tests/rollout_pairs.rs).
+pub struct Worker<E> {
+    lanes: Vec<Lane<E>>,
+}
+
+impl<E: Environment> Worker<E> {
+    pub fn new(env: E, params: &PolicyParams) -> Self {
+        Self {
+            lanes: vec![Lane::new(env, params)],
+        }
+    }
+
+    /// A worker that runs two episodes at a time, one in each environment.
+    pub fn paired(first: E, second: E, params: &PolicyParams) -> Self {
+        Self {
+            lanes: vec![Lane::new(first, params), Lane::new(second, params)],
+        }
+    }
+
+    pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
+        for lane in &mut self.lanes {
+            lane.env.set_ball(ball)?;
+        }
+        Ok(())
+    }
+
+    pub fn set_normalizer(&mut self, normalizer: Normalizer) {
+        for lane in &mut self.lanes {
+            lane.policy.set_normalizer(normalizer);
+        }
+    }
+
+    /// Loads `theta + scale * direction` (a zero scale loads theta itself) into the
+    /// first environment's policy and ends any episode in progress (the next
+    /// `run_episode` starts one).
+    pub fn load_parameters(&mut self, theta: &[f32], direction: Option<(&[f32], f32)>) {
+        self.lanes[0].load_parameters(theta, direction);
+    }
+
+    /// Runs one episode with the loaded parameters in the first environment.
+    pub fn run_episode(
+        &mut self,
+        episode_seed: u64,
+        weights: &RewardWeights,
+        thresholds: &RewardThresholds,
+    ) -> Result<EpisodeOutcome, EnvironmentError> {
+        let lane = &mut self.lanes[0];
+        let mut running = lane.start(0, episode_seed)?;
+        loop {
+            let input = Lane::<E>::observe(&mut running)?;
+            let actions = lane.policy.act(&input);
+            if !lane.advance(&mut running, actions)? {
+                break;
+            }
+        }
+        Ok(lane.outcome(&running.obs_sums, weights, thresholds))
+    }
+
+    /// Runs jobs taken from `take` until it returns `None`, two at a time on a paired
+    /// worker; returns (job index, result) in the order they finished.
+    fn run_jobs<'a>(
+        &mut self,
+        take: &dyn Fn() -> Option<(usize, Job)>,
+        failed: &AtomicBool,
+        theta: &[f32],
+        direction: &dyn Fn(usize) -> &'a [f32],
+        weights: &RewardWeights,
+        thresholds: &RewardThresholds,
+    ) -> Vec<(usize, Result<EpisodeOutcome, EnvironmentError>)> {
+        let mut done = Vec::new();
+        // Any failure stops every thread from taking more jobs.
+        let mut record = |index: usize, result: Result<EpisodeOutcome, EnvironmentError>| {
+            if result.is_err() {
+                failed.store(true, Ordering::Relaxed);
+            }
+            done.push((index, result));
+        };
+        if self.lanes.len() == 1 {
+            while let Some((index, job)) = take() {
+                self.load_parameters(theta, job.direction.map(|(k, s)| (direction(k), s)));
+                let result = self.run_episode(job.episode_seed, weights, thresholds);
+                record(index, result);
+            }
+            return done;
+        }
+        let [first, second] = &mut self.lanes[..] else {
+            unreachable!("a worker has one or two lanes")
+        };
+        let mut lanes = [first, second];
+        let mut running: [Option<Running>; 2] = [None, None];
+        loop {
+            for (lane, slot) in lanes.iter_mut().zip(&mut running) {
+                while slot.is_none() {
+                    let Some((index, job)) = take() else { break };
+                    lane.load_parameters(theta, job.direction.map(|(k, s)| (direction(k), s)));
+                    match lane.start(index, job.episode_seed) {
+                        Ok(started) => *slot = Some(started),
+                        Err(error) => record(index, Err(error)),
+                    }
+                }
+            }
+            // The observations the policies see this step (a lane whose statistics
+            // refuse its observation ends with that error and takes no step).
+            let mut inputs: [Option<[f32; OBS_LEN]>; 2] = [None, None];
+            for (input, slot) in inputs.iter_mut().zip(&mut running) {
+                if let Some(current) = slot {
+                    match Lane::<E>::observe(current) {
+                        Ok(x) => *input = Some(x),
+                        Err(error) => {
+                            record(current.job, Err(error));
+                            *slot = None;
+                        }
+                    }
+                }
+            }
+            let [lane_a, lane_b] = &mut lanes;
+            let actions = match (&inputs[0], &inputs[1]) {
+                (Some(a), Some(b)) => {
+                    let [x, y] = Policy::act_pair(&mut lane_a.policy, &mut lane_b.policy, [a, b]);
+                    [Some(x), Some(y)]
+                }
+                (Some(a), None) => [Some(lane_a.policy.act(a)), None],
+                (None, Some(b)) => [None, Some(lane_b.policy.act(b))],
+                (None, None) => {
+                    if running.iter().all(Option::is_none) {
+                        return done;
+                    }
+                    continue;
+                }
+            };
+            for ((lane, slot), actions) in lanes.iter_mut().zip(&mut running).zip(actions) {
+                let (Some(current), Some(actions)) = (slot.as_mut(), actions) else {
+                    continue;
+                };
+                match lane.advance(current, actions) {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        let finished = slot.take().expect("running");
+                        let outcome = lane.outcome(&finished.obs_sums, weights, thresholds);
+                        record(finished.job, Ok(outcome));
+                    }
+                    Err(error) => {
+                        record(current.job, Err(error));
+                        *slot = None;
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -201,21 +372,12 @@ impl<E: Environment> WorkerPool<E> {
     ) -> Result<(), EnvironmentError> {
         let next = AtomicUsize::new(0);
         let failed = AtomicBool::new(false);
+        let take = || {
+            let index = next.fetch_add(1, Ordering::Relaxed);
+            (index < jobs.len() && !failed.load(Ordering::Relaxed)).then(|| (index, jobs[index]))
+        };
         let run_jobs = |worker: &mut Worker<E>| {
-            let mut done = Vec::new();
-            loop {
-                let index = next.fetch_add(1, Ordering::Relaxed);
-                if index >= jobs.len() || failed.load(Ordering::Relaxed) {
-                    return done;
-                }
-                let job = jobs[index];
-                worker.load_parameters(theta, job.direction.map(|(k, s)| (direction(k), s)));
-                let result = worker.run_episode(job.episode_seed, weights, thresholds);
-                if result.is_err() {
-                    failed.store(true, Ordering::Relaxed);
-                }
-                done.push((index, result));
-            }
+            worker.run_jobs(&take, &failed, theta, direction, weights, thresholds)
         };
         let per_thread: Vec<Vec<(usize, Result<EpisodeOutcome, EnvironmentError>)>> =
             if self.workers.len() == 1 {

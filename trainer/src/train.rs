@@ -290,9 +290,10 @@ impl<E: Environment> Trainer<E> {
         let ball = experiment.stages[progress.stage].ball;
         let mut workers = Vec::with_capacity(threads.max(1));
         for _ in 0..threads.max(1) {
-            let mut env = make_env()?;
-            env.set_ball(ball)?;
-            workers.push(Worker::new(env, &template));
+            let (mut first, mut second) = (make_env()?, make_env()?);
+            first.set_ball(ball)?;
+            second.set_ball(ball)?;
+            workers.push(Worker::paired(first, second, &template));
         }
         Ok(Self {
             experiment,
