@@ -141,12 +141,27 @@ fn clamp_keep_nan(x: f32, low: f32, high: f32) -> f32 {
 /// (c_k = 1/k!: `low` holds the c0..c3 terms, the rest is c4..c8 over r^4.)
 #[inline(always)]
 fn exp_reduced(x: f32) -> f32 {
-    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    exp_reduced_scaled(x, x * LOG2_E)
+}
+
+const LOG2_E: f32 = std::f32::consts::LOG2_E;
+
+/// e^(2c), bit for bit `exp_reduced(2.0 * c)`: doubling is exact, so (2c) * LOG2_E and
+/// c * (2 LOG2_E) are the same rounded product, and the latter does not wait for the
+/// doubling (tanh's argument is on the network's critical path).
+#[inline(always)]
+fn exp_of_twice(c: f32) -> f32 {
+    exp_reduced_scaled(2.0 * c, c * (2.0 * LOG2_E))
+}
+
+/// `exp_reduced(x)` given `x_log2e = x * LOG2_E` (however it was rounded to that value).
+#[inline(always)]
+fn exp_reduced_scaled(x: f32, x_log2e: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     // Adding 1.5 * 2^23 rounds to an integer held in the low mantissa bits.
     const ROUNDER: f32 = 12_582_912.0;
-    let shifted = x * LOG2_E + ROUNDER;
+    let shifted = x_log2e + ROUNDER;
     let n = shifted - ROUNDER;
     let n_bits = shifted.to_bits().wrapping_sub(ROUNDER.to_bits());
     let r = (x - n * LN2_HI) - n * LN2_LO;
@@ -163,7 +178,7 @@ fn exp_reduced(x: f32) -> f32 {
 /// tanh(x) = (e^2x - 1) / (e^2x + 1); beyond |x| = 10 it is +-1 in f32.
 #[inline(always)]
 fn tanh(x: f32) -> f32 {
-    let e = exp_reduced(2.0 * clamp_keep_nan(x, -10.0, 10.0));
+    let e = exp_of_twice(clamp_keep_nan(x, -10.0, 10.0));
     (e - 1.0) / (e + 1.0)
 }
 
@@ -171,7 +186,7 @@ fn tanh(x: f32) -> f32 {
 /// g is clamped to +-40, where sigmoid is within 5e-18 of 0 or 1.
 #[inline(always)]
 fn tanh_times_sigmoid(f: f32, g: f32) -> f32 {
-    let e = exp_reduced(2.0 * clamp_keep_nan(f, -10.0, 10.0));
+    let e = exp_of_twice(clamp_keep_nan(f, -10.0, 10.0));
     let d = exp_reduced(-clamp_keep_nan(g, -40.0, 40.0));
     (e - 1.0) / ((e + 1.0) * (1.0 + d))
 }
@@ -934,6 +949,30 @@ mod tests {
             let exact = (x as f64).exp();
             let relative = ((exp_reduced(x) as f64 - exact) / exact).abs();
             assert!(relative < 2.0 * f32::EPSILON as f64, "exp({x}): {relative}");
+        }
+    }
+
+    #[test]
+    fn exp_of_twice_is_exp_of_the_doubled_argument_bit_for_bit() {
+        let arguments = (-2_000_000..=2_000_000)
+            .map(|i| i as f32 * 5e-6)
+            .chain([
+                1e-30,
+                -1e-30,
+                1e-40,
+                -1e-40,
+                f32::MIN_POSITIVE,
+                0.0,
+                -0.0,
+                9.999_999,
+            ])
+            .chain([10.0, -10.0, f32::NAN]);
+        for c in arguments {
+            assert_eq!(
+                exp_of_twice(c).to_bits(),
+                exp_reduced(2.0 * c).to_bits(),
+                "exp(2 * {c:e})"
+            );
         }
     }
 
