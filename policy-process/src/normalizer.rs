@@ -117,12 +117,18 @@ impl Normalizer {
     /// PyTorch's `(x - mean) / std` gives.
     #[inline]
     pub fn apply(&self, observation: &[f32; OBS_LEN]) -> [f32; OBS_LEN] {
-        let scaled: [f32; OBS_LEN] =
-            std::array::from_fn(|i| (observation[i] - self.mean[i]) / self.std[i]);
-        match self.clip {
-            Some(clip) => scaled.map(|v| v.clamp(-clip, clip)),
-            None => scaled,
+        // Loops, not `map`/`from_fn`: LLVM sometimes leaves those as calls that pass
+        // the arrays through memory.
+        let mut scaled = [0.0; OBS_LEN];
+        for i in 0..OBS_LEN {
+            scaled[i] = (observation[i] - self.mean[i]) / self.std[i];
         }
+        if let Some(clip) = self.clip {
+            for v in &mut scaled {
+                *v = v.clamp(-clip, clip);
+            }
+        }
+        scaled
     }
 }
 

@@ -125,15 +125,21 @@ impl<E: Environment> Lane<E> {
     }
 
     /// Counts the current observation into the episode's statistics.
+    #[inline(always)]
     fn observe(running: &mut Running) -> Result<[f32; OBS_LEN], EnvironmentError> {
         running
             .obs_sums
             .push(&running.observation)
             .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
-        Ok(running.observation.map(|v| v as f32))
+        let mut input = [0.0f32; OBS_LEN];
+        for (x, &v) in input.iter_mut().zip(&running.observation) {
+            *x = v as f32;
+        }
+        Ok(input)
     }
 
     /// Applies the policy's answer; `Ok(false)` once the episode is over.
+    #[inline(always)]
     fn advance(
         &mut self,
         running: &mut Running,
