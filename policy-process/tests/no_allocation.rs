@@ -7,7 +7,8 @@ use std::cell::Cell;
 
 use rally_policy::robot::OBS_LEN;
 use rally_policy::{
-    ActionFilter, Architecture, CnnSpec, Evaluation, MlpSpec, ObsStats, Policy, PolicyParams,
+    ActionFilter, Architecture, CnnSpec, Evaluation, MlpSpec, ObsStats, ObsSums, Policy,
+    PolicyParams,
 };
 
 struct CountingAllocator;
@@ -57,6 +58,7 @@ fn act_reset_and_parameter_swaps_never_allocate() {
         let other = PolicyParams::initialize(architecture.clone(), 4);
         for evaluation in [Evaluation::Incremental, Evaluation::FullWindow] {
             let mut policy = Policy::with_evaluation(&params, evaluation);
+            let mut partner = Policy::with_evaluation(&other, evaluation);
             let mut stats = ObsStats::new();
             let mut checksum = 0.0f32;
             let count = allocations_during(|| {
@@ -77,6 +79,20 @@ fn act_reset_and_parameter_swaps_never_allocate() {
                     stats.push(&observation).unwrap();
                     checksum += policy.act(&observation).unwrap().iter().sum::<f32>();
                 }
+                // Two policies stepped together (the trainer's paired rollouts).
+                let mut sums = ObsSums::new();
+                for step in 0..300 {
+                    if step % 70 == 0 {
+                        partner.reset();
+                    }
+                    let observation: [f32; OBS_LEN] =
+                        std::array::from_fn(|i| (step as f32 * 0.02 - i as f32).cos());
+                    sums.push(&observation.map(f64::from)).unwrap();
+                    for result in Policy::act_pair(&mut policy, &mut partner, [&observation; 2]) {
+                        checksum += result.unwrap().iter().sum::<f32>();
+                    }
+                }
+                checksum += sums.to_stats().mean()[0] as f32;
             });
             assert_eq!(
                 count,

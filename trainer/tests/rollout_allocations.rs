@@ -96,3 +96,58 @@ fn episodes_allocate_nothing_after_the_first() {
         "{allocations} allocations over {steps} steps"
     );
 }
+
+#[test]
+fn paired_rollouts_allocate_per_batch_not_per_episode() {
+    use rally_trainer::rollout::{EpisodeOutcome, Job, WorkerPool};
+    let params = PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 3);
+    let env = || {
+        SimEnvironment::new(SimConfig {
+            distribution: BallDistribution::Forehand,
+            ..SimConfig::default()
+        })
+        .unwrap()
+    };
+    let mut pool = WorkerPool::new(vec![Worker::paired(env(), env(), &params)]);
+    let theta = params.flat().to_vec();
+    let direction = vec![0.5f32; theta.len()];
+    let jobs: Vec<Job> = (0..38u64)
+        .map(|i| Job {
+            direction: Some((0, if i % 2 == 0 { 0.1 } else { -0.1 })),
+            episode_seed: 100 + i,
+        })
+        .collect();
+    let weights = RewardWeights {
+        st: 1.0,
+        a: 1.0,
+        ..RewardWeights::default()
+    };
+    let thresholds = RewardThresholds::default();
+    let mut outcomes: Vec<EpisodeOutcome> = Vec::with_capacity(jobs.len());
+    let mut run = |outcomes: &mut Vec<EpisodeOutcome>| {
+        pool.run(
+            &jobs,
+            &theta,
+            &|_| &direction,
+            &weights,
+            &thresholds,
+            outcomes,
+        )
+        .unwrap()
+    };
+    run(&mut outcomes);
+
+    MEASURED.with(|m| m.set(true));
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    run(&mut outcomes);
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+    MEASURED.with(|m| m.set(false));
+    let steps: usize = outcomes.iter().map(|o| o.steps).sum();
+    assert!(steps > 38 * 10, "episodes really ran ({steps} steps)");
+    // The batch's bookkeeping (the finished-job list growing, the result slots): a
+    // handful, far fewer than the 38 episodes.
+    assert!(
+        allocations <= 12,
+        "{allocations} allocations for 38 episodes ({steps} steps)"
+    );
+}
