@@ -350,10 +350,28 @@ impl ConvLayer {
         newer: [&[f32]; 2],
         out: [&mut [f32]; 2],
     ) {
+        // The input widths of the shipped architecture as constants: fully unrolled
+        // inner loops without index checks or counters (the arithmetic is the same).
+        match layers[0].in_channels {
+            8 => Self::column_pair_sized::<8>(layers, older, newer, out),
+            11 => Self::column_pair_sized::<11>(layers, older, newer, out),
+            12 => Self::column_pair_sized::<12>(layers, older, newer, out),
+            _ => Self::column_pair_sized::<0>(layers, older, newer, out),
+        }
+    }
+
+    /// `column_pair_body` for `CIN` inputs (0: as many as the layer has).
+    #[inline(always)]
+    fn column_pair_sized<const CIN: usize>(
+        layers: [&ConvLayer; 2],
+        older: [&[f32]; 2],
+        newer: [&[f32]; 2],
+        out: [&mut [f32]; 2],
+    ) {
         let [a, b] = layers;
         debug_assert!(a.same_shape(b));
         let [out_a, out_b] = out;
-        let cin = a.in_channels;
+        let cin = if CIN == 0 { a.in_channels } else { CIN };
         let (older_a, older_b) = (&older[0][..cin], &older[1][..cin]);
         let (newer_a, newer_b) = (&newer[0][..cin], &newer[1][..cin]);
         let mut activated: [Block; 2] = [[0.0; LANES]; 2];
@@ -364,12 +382,16 @@ impl ConvLayer {
         {
             let (fa_older, fa_newer) = a.rows(block);
             let (fb_older, fb_newer) = b.rows(block);
+            let (fa_older, fa_newer) = (&fa_older[..cin], &fa_newer[..cin]);
+            let (fb_older, fb_newer) = (&fb_older[..cin], &fb_newer[..cin]);
             let mut f = [a.bias[block], b.bias[block]];
             let mut f_tap1 = [[0.0; LANES]; 2];
             if a.gated {
                 let gate_block = a.part_blocks + block;
                 let (ga_older, ga_newer) = a.rows(gate_block);
                 let (gb_older, gb_newer) = b.rows(gate_block);
+                let (ga_older, ga_newer) = (&ga_older[..cin], &ga_newer[..cin]);
+                let (gb_older, gb_newer) = (&gb_older[..cin], &gb_newer[..cin]);
                 let mut g = [a.bias[gate_block], b.bias[gate_block]];
                 let mut g_tap1 = [[0.0; LANES]; 2];
                 for i in 0..cin {
