@@ -229,7 +229,7 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
         }
     }
 
-    let (forehand, backhand) = pose_state_rewards(trace, th);
+    let (forehand, backhand, cpt) = pose_terms(trace, th);
     let side = Side::of_landing_x(trace.landing_x);
     let mean = |sum: f64, count: usize| if count == 0 { 0.0 } else { sum / count as f64 };
     EpisodeScores {
@@ -247,7 +247,7 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
                 Side::Backhand => backhand,
             },
             dcps: scaled_side_advantage(trace, th, forehand, backhand),
-            cpt: conditional_pose_timesteps(trace, th),
+            cpt,
             dtr: distance_to_table(trace.return_table_distance),
             landing_bonus: landing_bonus(trace.success),
         },
@@ -258,6 +258,37 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
         },
         joint_range: range,
     }
+}
+
+/// `pose_state_rewards` and CPT in one pass over the steps up to contact. The minimum
+/// distance is the square root of the minimum squared distance: a correctly rounded
+/// square root is monotonic, so that is bit for bit the minimum of the square roots, with
+/// one root per pose instead of one per step.
+fn pose_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> (f64, f64, f64) {
+    let steps = trace.steps_until_contact();
+    if steps == 0 {
+        return (0.0, 0.0, 0.0);
+    }
+    let squared_distance = |p: &[f64; JOINT_COUNT], pose: &[f64; ARM_JOINTS]| {
+        p[ARM]
+            .iter()
+            .zip(pose)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+    };
+    let (mut nearest_forehand, mut nearest_backhand) = (f64::INFINITY, f64::INFINITY);
+    let (mut in_forehand, mut in_backhand) = (0usize, 0usize);
+    for p in &trace.joint_positions[..steps] {
+        nearest_forehand = nearest_forehand.min(squared_distance(p, &th.forehand_pose));
+        nearest_backhand = nearest_backhand.min(squared_distance(p, &th.backhand_pose));
+        in_forehand += usize::from(in_half(p, &th.forehand_pose));
+        in_backhand += usize::from(in_half(p, &th.backhand_pose));
+    }
+    let forehand = 1.0 - nearest_forehand.sqrt();
+    let backhand = 1.0 - nearest_backhand.sqrt();
+    let fraction = |count: usize| count as f64 / steps as f64;
+    let cpt = scaled_side_advantage(trace, th, fraction(in_forehand), fraction(in_backhand));
+    (forehand, backhand, cpt)
 }
 
 const _: () = assert!(JOINT_COUNT == 8, "largest_and_over reduces 8 lanes");
