@@ -861,8 +861,8 @@ impl Network {
         }
     }
 
-    /// Whether [`Network::step_pair`] evaluates `self` and `other` together (two
-    /// incremental CNNs of the same shape) rather than one after the other.
+    /// Whether [`Network::step_pair`] may evaluate `self` and `other` together (two
+    /// incremental CNNs of the same shape).
     pub(crate) fn pairable(&self, other: &Network) -> bool {
         match (self, other) {
             (Network::Cnn(a), Network::Cnn(b)) => a.pairable(b),
@@ -870,9 +870,9 @@ impl Network {
         }
     }
 
-    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])`, bit for bit; two
-    /// pairable networks are evaluated side by side, which costs little more than one
-    /// step because a step is bound by its dependency chains, not its instructions.
+    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])`, bit for bit, for networks
+    /// the caller found [`Network::pairable`]: evaluated side by side, which costs less
+    /// than two steps because a step is bound by its dependency chains.
     #[inline]
     pub(crate) fn step_pair(
         a: &mut Network,
@@ -880,10 +880,9 @@ impl Network {
         x: [&[f32; OBS_LEN]; 2],
         first: [bool; 2],
     ) -> [[f32; JOINT_COUNT]; 2] {
+        debug_assert!(a.pairable(b));
         match (a, b) {
-            (Network::Cnn(a), Network::Cnn(b)) if a.pairable(b) => {
-                CnnNet::step_pair(a, b, x, first)
-            }
+            (Network::Cnn(a), Network::Cnn(b)) => CnnNet::step_pair(a, b, x, first),
             (a, b) => [a.step(x[0], first[0]), b.step(x[1], first[1])],
         }
     }

@@ -115,7 +115,7 @@ impl Normalizer {
 
     /// Division (not multiplication by a reciprocal) so the result is the one
     /// PyTorch's `(x - mean) / std` gives.
-    #[inline]
+    #[inline(always)]
     pub fn apply(&self, observation: &[f32; OBS_LEN]) -> [f32; OBS_LEN] {
         // Loops, not `map`/`from_fn`: LLVM sometimes leaves those as calls that pass
         // the arrays through memory.
@@ -299,7 +299,7 @@ impl ObsSums {
     }
 
     /// Adds one observation; a non-finite one is refused (nothing is added).
-    #[inline]
+    #[inline(always)]
     pub fn push(&mut self, observation: &[f64; OBS_LEN]) -> Result<(), ObsStatsError> {
         // One vectorizable test on the common path; the position only on the error path.
         if observation
