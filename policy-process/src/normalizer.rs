@@ -319,10 +319,11 @@ impl ObsSums {
             self.shift = *observation;
         }
         self.count += 1;
-        for i in 0..OBS_LEN {
-            let deviation = observation[i] - self.shift[i];
-            self.sum[i] += deviation;
-            self.sum_sq[i] += deviation * deviation;
+        let sums = self.sum.iter_mut().zip(&mut self.sum_sq);
+        for ((sum, sum_sq), (&value, &shift)) in sums.zip(observation.iter().zip(&self.shift)) {
+            let deviation = value - shift;
+            *sum += deviation;
+            *sum_sq += deviation * deviation;
         }
         Ok(())
     }
@@ -391,7 +392,7 @@ mod tests {
     /// several metres) around large offsets, plus one constant feature.
     fn drifting_episode(seed: u64, steps: usize) -> Vec<[f64; OBS_LEN]> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let offset: [f64; OBS_LEN] = std::array::from_fn(|i| rng.random_range(-5.0..5.0));
+        let offset: [f64; OBS_LEN] = std::array::from_fn(|_| rng.random_range(-5.0..5.0));
         let drift: [f64; OBS_LEN] = std::array::from_fn(|i| rng.random_range(-0.1..0.1) * i as f64);
         (0..steps)
             .map(|t| {
