@@ -20,10 +20,15 @@ pub enum Evaluation {
     FullWindow,
 }
 
-/// Fixed number of equally wide columns, oldest first, in one buffer.
+/// Fixed number of equally wide columns in one buffer, used as a ring: a new
+/// step overwrites the oldest slot instead of shifting every column down, so
+/// advancing copies nothing (three histories advance on every CNN step).
 #[derive(Clone, Debug)]
 struct ColumnHistory {
     width: usize,
+    columns: usize,
+    /// Slot of the newest column.
+    newest: usize,
     data: Vec<f32>,
 }
 
@@ -31,43 +36,75 @@ impl ColumnHistory {
     fn new(width: usize, columns: usize) -> Self {
         Self {
             width,
+            columns,
+            newest: columns - 1,
             data: vec![0.0; width * columns],
+        }
+    }
+
+    fn slot(&self, slot: usize) -> &[f32] {
+        &self.data[slot * self.width..(slot + 1) * self.width]
+    }
+
+    /// The slot `lag` columns before the newest (lag < columns), without a
+    /// division: the ring is a handful of columns long.
+    #[inline(always)]
+    fn slot_before_newest(&self, lag: usize) -> usize {
+        debug_assert!(lag < self.columns);
+        if self.newest >= lag {
+            self.newest - lag
+        } else {
+            self.newest + self.columns - lag
         }
     }
 
     /// Column `index`, counted from the oldest.
     fn at(&self, index: usize) -> &[f32] {
-        &self.data[index * self.width..(index + 1) * self.width]
+        self.slot(self.slot_before_newest(self.columns - 1 - index))
     }
 
     fn at_mut(&mut self, index: usize) -> &mut [f32] {
-        &mut self.data[index * self.width..(index + 1) * self.width]
+        let slot = self.slot_before_newest(self.columns - 1 - index);
+        &mut self.data[slot * self.width..(slot + 1) * self.width]
     }
 
     /// Column `lag` steps before the newest.
     fn newest_minus(&self, lag: usize) -> &[f32] {
-        self.at(self.data.len() / self.width - 1 - lag)
+        self.slot(self.slot_before_newest(lag))
     }
 
-    /// Drops the oldest column and returns the (stale) slot of the newest.
+    /// Drops the oldest column and returns its (stale) slot as the newest.
     fn advance(&mut self) -> &mut [f32] {
-        let width = self.width;
-        self.data.copy_within(width.., 0);
-        let start = self.data.len() - width;
-        &mut self.data[start..]
+        self.newest = if self.newest + 1 == self.columns {
+            0
+        } else {
+            self.newest + 1
+        };
+        let start = self.newest * self.width;
+        &mut self.data[start..start + self.width]
     }
 
     /// Copies the newest column into every older one: at an episode's start
     /// the history is the first observation repeated.
     fn fill_with_newest(&mut self) {
-        let split = self.data.len() - self.width;
-        let (older, newest) = self.data.split_at_mut(split);
-        for column in older.chunks_exact_mut(self.width) {
+        let width = self.width;
+        let start = self.newest * width;
+        let (before, rest) = self.data.split_at_mut(start);
+        let (newest, after) = rest.split_at_mut(width);
+        for column in before
+            .chunks_exact_mut(width)
+            .chain(after.chunks_exact_mut(width))
+        {
             column.copy_from_slice(newest);
         }
     }
 
-    fn as_slice(&self) -> &[f32] {
+    /// All columns oldest first, contiguous (the MLP's flattened window): rotates
+    /// the ring in place so that the newest column is the last slot.
+    fn ordered(&mut self) -> &[f32] {
+        let oldest = self.slot_before_newest(self.columns - 1);
+        self.data.rotate_left(oldest * self.width);
+        self.newest = self.columns - 1;
         &self.data
     }
 }
@@ -104,12 +141,27 @@ fn clamp_keep_nan(x: f32, low: f32, high: f32) -> f32 {
 /// (c_k = 1/k!: `low` holds the c0..c3 terms, the rest is c4..c8 over r^4.)
 #[inline(always)]
 fn exp_reduced(x: f32) -> f32 {
-    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    exp_reduced_scaled(x, x * LOG2_E)
+}
+
+const LOG2_E: f32 = std::f32::consts::LOG2_E;
+
+/// e^(2c), bit for bit `exp_reduced(2.0 * c)`: doubling is exact, so (2c) * LOG2_E and
+/// c * (2 LOG2_E) are the same rounded product, and the latter does not wait for the
+/// doubling (tanh's argument is on the network's critical path).
+#[inline(always)]
+fn exp_of_twice(c: f32) -> f32 {
+    exp_reduced_scaled(2.0 * c, c * (2.0 * LOG2_E))
+}
+
+/// `exp_reduced(x)` given `x_log2e = x * LOG2_E` (however it was rounded to that value).
+#[inline(always)]
+fn exp_reduced_scaled(x: f32, x_log2e: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     // Adding 1.5 * 2^23 rounds to an integer held in the low mantissa bits.
     const ROUNDER: f32 = 12_582_912.0;
-    let shifted = x * LOG2_E + ROUNDER;
+    let shifted = x_log2e + ROUNDER;
     let n = shifted - ROUNDER;
     let n_bits = shifted.to_bits().wrapping_sub(ROUNDER.to_bits());
     let r = (x - n * LN2_HI) - n * LN2_LO;
@@ -126,7 +178,7 @@ fn exp_reduced(x: f32) -> f32 {
 /// tanh(x) = (e^2x - 1) / (e^2x + 1); beyond |x| = 10 it is +-1 in f32.
 #[inline(always)]
 fn tanh(x: f32) -> f32 {
-    let e = exp_reduced(2.0 * clamp_keep_nan(x, -10.0, 10.0));
+    let e = exp_of_twice(clamp_keep_nan(x, -10.0, 10.0));
     (e - 1.0) / (e + 1.0)
 }
 
@@ -134,7 +186,7 @@ fn tanh(x: f32) -> f32 {
 /// g is clamped to +-40, where sigmoid is within 5e-18 of 0 or 1.
 #[inline(always)]
 fn tanh_times_sigmoid(f: f32, g: f32) -> f32 {
-    let e = exp_reduced(2.0 * clamp_keep_nan(f, -10.0, 10.0));
+    let e = exp_of_twice(clamp_keep_nan(f, -10.0, 10.0));
     let d = exp_reduced(-clamp_keep_nan(g, -40.0, 40.0));
     (e - 1.0) / ((e + 1.0) * (1.0 + d))
 }
@@ -151,12 +203,30 @@ fn add(a: Block, b: Block) -> Block {
     std::array::from_fn(|lane| a[lane] + b[lane])
 }
 
+/// Writes `block[..out.len()]` into `out` (at most one block) as fixed-size copies: a
+/// loop or a copy of a variable-length prefix becomes a memcpy call per block (LLVM
+/// recognises the loop), ~1.5% of a rollout's time.
+#[inline(always)]
+fn store_prefix(out: &mut [f32], block: &Block) {
+    if let Ok(whole) = <&mut Block>::try_from(&mut *out) {
+        *whole = *block;
+        return;
+    }
+    let (mut out, mut block) = (out, &block[..]);
+    for size in [4, 2, 1] {
+        if out.len() >= size {
+            let (head, tail) = std::mem::take(&mut out).split_at_mut(size);
+            head.copy_from_slice(&block[..size]);
+            (out, block) = (tail, &block[size..]);
+        }
+    }
+}
+
 /// One Conv1d of kernel 2 evaluated at one output position: it sees the input
 /// column `dilation` steps older (tap 0) and the current one (tap 1).
 #[derive(Clone, Debug)]
 struct ConvLayer {
     in_channels: usize,
-    out_channels: usize,
     gated: bool,
     /// Blocks per part (filter, gate): out_channels padded to whole LANES.
     part_blocks: usize,
@@ -164,45 +234,68 @@ struct ConvLayer {
     /// (when gated) the gate outputs, each part padded with zero weights.
     weights: Vec<Block>,
     bias: Vec<Block>,
+    /// (lane in `weights` as f32s, index in the layer's PyTorch-order slice), in
+    /// destination order: loading new parameters (every ES episode) is then one
+    /// sequential pass instead of the transposition's index arithmetic.
+    weight_sources: Vec<(u32, u32)>,
+    /// The same for `bias`.
+    bias_sources: Vec<(u32, u32)>,
+    /// Values the layer reads from a flat vector.
+    flat_len: usize,
 }
 
 impl ConvLayer {
     fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
         let part_blocks = blocks_for(out_channels);
         let blocks = part_blocks * if gated { 2 } else { 1 };
+        let (cin, cout) = (in_channels, out_channels);
+        let weight_len = cout * cin * KERNEL_SIZE;
+        let mut weight_sources = Vec::with_capacity(blocks * weight_len);
+        let mut bias_sources = Vec::with_capacity(blocks * cout);
+        let mut cursor = 0;
+        for part in 0..if gated { 2 } else { 1 } {
+            for o in 0..cout {
+                let (block, lane) = (part * part_blocks + o / LANES, o % LANES);
+                for tap in 0..KERNEL_SIZE {
+                    for i in 0..cin {
+                        let destination = ((block * KERNEL_SIZE + tap) * cin + i) * LANES + lane;
+                        let source = cursor + (o * cin + i) * KERNEL_SIZE + tap;
+                        weight_sources.push((destination as u32, source as u32));
+                    }
+                }
+                let bias_source = cursor + weight_len + o;
+                bias_sources.push(((block * LANES + lane) as u32, bias_source as u32));
+            }
+            cursor += weight_len + cout;
+        }
+        weight_sources.sort_unstable();
+        bias_sources.sort_unstable();
         Self {
             in_channels,
-            out_channels,
             gated,
             part_blocks,
             weights: vec![[0.0; LANES]; blocks * KERNEL_SIZE * in_channels],
             bias: vec![[0.0; LANES]; blocks],
+            weight_sources,
+            bias_sources,
+            flat_len: cursor,
         }
     }
 
     /// Reads `filter.weight [out, in, 2]`, `filter.bias`, then the gate pair,
-    /// from the front of `flat`; returns how many values it consumed.
+    /// from the front of `flat`; returns how many values it consumed. Padding
+    /// lanes are never written and stay zero.
     fn load(&mut self, flat: &[f32]) -> usize {
-        let (cin, cout) = (self.in_channels, self.out_channels);
-        let weight_len = cout * cin * KERNEL_SIZE;
-        let mut cursor = 0;
-        let parts = if self.gated { 2 } else { 1 };
-        for part in 0..parts {
-            let torch_weight = &flat[cursor..cursor + weight_len];
-            cursor += weight_len;
-            for o in 0..cout {
-                let (block, lane) = (part * self.part_blocks + o / LANES, o % LANES);
-                for tap in 0..KERNEL_SIZE {
-                    for i in 0..cin {
-                        self.weights[(block * KERNEL_SIZE + tap) * cin + i][lane] =
-                            torch_weight[(o * cin + i) * KERNEL_SIZE + tap];
-                    }
-                }
-                self.bias[block][lane] = flat[cursor + o];
-            }
-            cursor += cout;
+        let flat = &flat[..self.flat_len];
+        let weights = self.weights.as_flattened_mut();
+        for &(destination, source) in &self.weight_sources {
+            weights[destination as usize] = flat[source as usize];
         }
-        cursor
+        let bias = self.bias.as_flattened_mut();
+        for &(destination, source) in &self.bias_sources {
+            bias[destination as usize] = flat[source as usize];
+        }
+        self.flat_len
     }
 
     /// Tap 0 (older) and tap 1 (newer) weight rows of output block `block`.
@@ -235,6 +328,105 @@ impl ConvLayer {
     #[target_feature(enable = "avx2")]
     fn column_avx2(&self, older: &[f32], newer: &[f32], out: &mut [f32]) {
         self.column_body(older, newer, out);
+    }
+
+    /// Whether `column_pair_body` may evaluate `self` and `other` side by side.
+    fn same_shape(&self, other: &ConvLayer) -> bool {
+        self.in_channels == other.in_channels
+            && self.part_blocks == other.part_blocks
+            && self.gated == other.gated
+            && self.flat_len == other.flat_len
+    }
+
+    /// `column_body` of two layers of the same shape (two networks' weights) in one
+    /// pass, their chains interleaved term by term: each output still sums and
+    /// activates in exactly `column_body`'s order, so both results are bit-identical
+    /// to two separate calls, but the two latency-bound chains overlap instead of
+    /// running one after the other.
+    #[inline(always)]
+    fn column_pair_body(
+        layers: [&ConvLayer; 2],
+        older: [&[f32]; 2],
+        newer: [&[f32]; 2],
+        out: [&mut [f32]; 2],
+    ) {
+        // The input widths of the shipped architecture as constants: fully unrolled
+        // inner loops without index checks or counters (the arithmetic is the same).
+        match layers[0].in_channels {
+            8 => Self::column_pair_sized::<8>(layers, older, newer, out),
+            11 => Self::column_pair_sized::<11>(layers, older, newer, out),
+            12 => Self::column_pair_sized::<12>(layers, older, newer, out),
+            _ => Self::column_pair_sized::<0>(layers, older, newer, out),
+        }
+    }
+
+    /// `column_pair_body` for `CIN` inputs (0: as many as the layer has).
+    #[inline(always)]
+    fn column_pair_sized<const CIN: usize>(
+        layers: [&ConvLayer; 2],
+        older: [&[f32]; 2],
+        newer: [&[f32]; 2],
+        out: [&mut [f32]; 2],
+    ) {
+        let [a, b] = layers;
+        debug_assert!(a.same_shape(b));
+        let [out_a, out_b] = out;
+        let cin = if CIN == 0 { a.in_channels } else { CIN };
+        let (older_a, older_b) = (&older[0][..cin], &older[1][..cin]);
+        let (newer_a, newer_b) = (&newer[0][..cin], &newer[1][..cin]);
+        let mut activated: [Block; 2] = [[0.0; LANES]; 2];
+        for (block, (out_a, out_b)) in out_a
+            .chunks_mut(LANES)
+            .zip(out_b.chunks_mut(LANES))
+            .enumerate()
+        {
+            let (fa_older, fa_newer) = a.rows(block);
+            let (fb_older, fb_newer) = b.rows(block);
+            let (fa_older, fa_newer) = (&fa_older[..cin], &fa_newer[..cin]);
+            let (fb_older, fb_newer) = (&fb_older[..cin], &fb_newer[..cin]);
+            let mut f = [a.bias[block], b.bias[block]];
+            let mut f_tap1 = [[0.0; LANES]; 2];
+            if a.gated {
+                let gate_block = a.part_blocks + block;
+                let (ga_older, ga_newer) = a.rows(gate_block);
+                let (gb_older, gb_newer) = b.rows(gate_block);
+                let (ga_older, ga_newer) = (&ga_older[..cin], &ga_newer[..cin]);
+                let (gb_older, gb_newer) = (&gb_older[..cin], &gb_newer[..cin]);
+                let mut g = [a.bias[gate_block], b.bias[gate_block]];
+                let mut g_tap1 = [[0.0; LANES]; 2];
+                for i in 0..cin {
+                    multiply_add(&mut f[0], &fa_older[i], older_a[i]);
+                    multiply_add(&mut f[1], &fb_older[i], older_b[i]);
+                    multiply_add(&mut f_tap1[0], &fa_newer[i], newer_a[i]);
+                    multiply_add(&mut f_tap1[1], &fb_newer[i], newer_b[i]);
+                    multiply_add(&mut g[0], &ga_older[i], older_a[i]);
+                    multiply_add(&mut g[1], &gb_older[i], older_b[i]);
+                    multiply_add(&mut g_tap1[0], &ga_newer[i], newer_a[i]);
+                    multiply_add(&mut g_tap1[1], &gb_newer[i], newer_b[i]);
+                }
+                for n in 0..2 {
+                    let (f, g) = (add(f[n], f_tap1[n]), add(g[n], g_tap1[n]));
+                    for lane in 0..LANES {
+                        activated[n][lane] = tanh_times_sigmoid(f[lane], g[lane]);
+                    }
+                }
+            } else {
+                for i in 0..cin {
+                    multiply_add(&mut f[0], &fa_older[i], older_a[i]);
+                    multiply_add(&mut f[1], &fb_older[i], older_b[i]);
+                    multiply_add(&mut f_tap1[0], &fa_newer[i], newer_a[i]);
+                    multiply_add(&mut f_tap1[1], &fb_newer[i], newer_b[i]);
+                }
+                for n in 0..2 {
+                    let f = add(f[n], f_tap1[n]);
+                    for lane in 0..LANES {
+                        activated[n][lane] = tanh(f[lane]);
+                    }
+                }
+            }
+            store_prefix(out_a, &activated[0]);
+            store_prefix(out_b, &activated[1]);
+        }
     }
 
     #[inline(always)]
@@ -271,11 +463,7 @@ impl ConvLayer {
                     activated[lane] = tanh(f[lane]);
                 }
             }
-            // Element by element: a copy of a variable-length prefix would be
-            // a memcpy call per block.
-            for (y, &a) in out.iter_mut().zip(&activated) {
-                *y = a;
-            }
+            store_prefix(out, &activated);
         }
     }
 }
@@ -346,11 +534,18 @@ pub(crate) struct CnnNet {
 }
 
 impl CnnNet {
+    #[inline]
     fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         match self.evaluation {
             Evaluation::Incremental => self.step_incremental(x, first),
             Evaluation::FullWindow => self.step_full(x, first),
         }
+        self.actions()
+    }
+
+    /// The actions from layer 3's column (through the head, if any).
+    #[inline]
+    fn actions(&self) -> [f32; JOINT_COUNT] {
         let mut actions = [0.0; JOINT_COUNT];
         match &self.head {
             Some(head) => head.forward(&self.features, &mut actions),
@@ -359,12 +554,132 @@ impl CnnNet {
         actions
     }
 
+    /// Whether `step_pair` may evaluate `self` and `other` together: both incremental,
+    /// with layers of the same shapes (the weights may differ).
+    fn pairable(&self, other: &CnnNet) -> bool {
+        self.evaluation == Evaluation::Incremental
+            && other.evaluation == Evaluation::Incremental
+            && self.features.len() == other.features.len()
+            && self
+                .layers
+                .iter()
+                .zip(&other.layers)
+                .all(|(a, b)| a.same_shape(b))
+    }
+
+    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])` with the two networks'
+    /// columns computed side by side (see `ConvLayer::column_pair_body`); bit-identical
+    /// to the two separate steps.
+    fn step_pair(
+        a: &mut CnnNet,
+        b: &mut CnnNet,
+        x: [&[f32; OBS_LEN]; 2],
+        first: [bool; 2],
+    ) -> [[f32; JOINT_COUNT]; 2] {
+        debug_assert!(a.pairable(b));
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { Self::step_pair_avx2(a, b, x, first) };
+            return [a.actions(), b.actions()];
+        }
+        Self::step_pair_body(a, b, x, first);
+        [a.actions(), b.actions()]
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn step_pair_avx2(a: &mut CnnNet, b: &mut CnnNet, x: [&[f32; OBS_LEN]; 2], first: [bool; 2]) {
+        Self::step_pair_body(a, b, x, first);
+    }
+
+    #[inline(always)]
+    fn step_pair_body(a: &mut CnnNet, b: &mut CnnNet, x: [&[f32; OBS_LEN]; 2], first: [bool; 2]) {
+        a.recent_inputs.advance().copy_from_slice(x[0]);
+        b.recent_inputs.advance().copy_from_slice(x[1]);
+        if first[0] {
+            a.recent_inputs.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_inputs.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[0], &b.layers[0]],
+            [
+                a.recent_inputs.newest_minus(DILATIONS[0]),
+                b.recent_inputs.newest_minus(DILATIONS[0]),
+            ],
+            [
+                a.recent_inputs.newest_minus(0),
+                b.recent_inputs.newest_minus(0),
+            ],
+            [a.recent_layer1.advance(), b.recent_layer1.advance()],
+        );
+        if first[0] {
+            a.recent_layer1.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_layer1.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[1], &b.layers[1]],
+            [
+                a.recent_layer1.newest_minus(DILATIONS[1]),
+                b.recent_layer1.newest_minus(DILATIONS[1]),
+            ],
+            [
+                a.recent_layer1.newest_minus(0),
+                b.recent_layer1.newest_minus(0),
+            ],
+            [a.recent_layer2.advance(), b.recent_layer2.advance()],
+        );
+        if first[0] {
+            a.recent_layer2.fill_with_newest();
+        }
+        if first[1] {
+            b.recent_layer2.fill_with_newest();
+        }
+        ConvLayer::column_pair_body(
+            [&a.layers[2], &b.layers[2]],
+            [
+                a.recent_layer2.newest_minus(DILATIONS[2]),
+                b.recent_layer2.newest_minus(DILATIONS[2]),
+            ],
+            [
+                a.recent_layer2.newest_minus(0),
+                b.recent_layer2.newest_minus(0),
+            ],
+            [&mut a.features, &mut b.features],
+        );
+    }
+
+    /// Detects AVX2 once per step rather than once per layer, and compiles the three
+    /// columns into one function so that the layers' independent chains (tap 0 of a layer
+    /// needs only older columns) overlap in the out-of-order window.
     fn step_incremental(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { self.step_incremental_avx2(x, first) };
+            return;
+        }
+        self.step_incremental_body(x, first);
+    }
+
+    /// See `ConvLayer::column_avx2`: the same operations, so the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn step_incremental_avx2(&mut self, x: &[f32; OBS_LEN], first: bool) {
+        self.step_incremental_body(x, first);
+    }
+
+    #[inline(always)]
+    fn step_incremental_body(&mut self, x: &[f32; OBS_LEN], first: bool) {
         self.recent_inputs.advance().copy_from_slice(x);
         if first {
             self.recent_inputs.fill_with_newest();
         }
-        self.layers[0].column(
+        self.layers[0].column_body(
             self.recent_inputs.newest_minus(DILATIONS[0]),
             self.recent_inputs.newest_minus(0),
             self.recent_layer1.advance(),
@@ -372,7 +687,7 @@ impl CnnNet {
         if first {
             self.recent_layer1.fill_with_newest();
         }
-        self.layers[1].column(
+        self.layers[1].column_body(
             self.recent_layer1.newest_minus(DILATIONS[1]),
             self.recent_layer1.newest_minus(0),
             self.recent_layer2.advance(),
@@ -380,7 +695,7 @@ impl CnnNet {
         if first {
             self.recent_layer2.fill_with_newest();
         }
-        self.layers[2].column(
+        self.layers[2].column_body(
             self.recent_layer2.newest_minus(DILATIONS[2]),
             self.recent_layer2.newest_minus(0),
             &mut self.features,
@@ -434,8 +749,11 @@ impl CnnNet {
 
 /// Copies the newest columns of `source` into all of `target` (same width).
 fn copy_newest(source: &ColumnHistory, target: &mut ColumnHistory) {
-    let start = source.data.len() - target.data.len();
-    target.data.copy_from_slice(&source.data[start..]);
+    for lag in 0..target.columns {
+        let slot = target.slot_before_newest(lag);
+        let width = target.width;
+        target.data[slot * width..(slot + 1) * width].copy_from_slice(source.newest_minus(lag));
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -452,7 +770,7 @@ impl MlpNet {
             self.window.fill_with_newest();
         }
         // Oldest observation first, features within each: PyTorch's flatten of [T, 11].
-        let mut input: &[f32] = self.window.as_slice();
+        let mut input: &[f32] = self.window.ordered();
         for (layer, out) in self.layers.iter().zip(self.activations.iter_mut()) {
             layer.forward(input, out);
             input = out;
@@ -535,10 +853,37 @@ impl Network {
     }
 
     /// One control step on a normalized observation; `first` starts an episode.
+    #[inline]
     pub(crate) fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         match self {
             Network::Cnn(net) => net.step(x, first),
             Network::Mlp(net) => net.step(x, first),
+        }
+    }
+
+    /// Whether [`Network::step_pair`] may evaluate `self` and `other` together (two
+    /// incremental CNNs of the same shape).
+    pub(crate) fn pairable(&self, other: &Network) -> bool {
+        match (self, other) {
+            (Network::Cnn(a), Network::Cnn(b)) => a.pairable(b),
+            _ => false,
+        }
+    }
+
+    /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])`, bit for bit, for networks
+    /// the caller found [`Network::pairable`]: evaluated side by side, which costs less
+    /// than two steps because a step is bound by its dependency chains.
+    #[inline]
+    pub(crate) fn step_pair(
+        a: &mut Network,
+        b: &mut Network,
+        x: [&[f32; OBS_LEN]; 2],
+        first: [bool; 2],
+    ) -> [[f32; JOINT_COUNT]; 2] {
+        debug_assert!(a.pairable(b));
+        match (a, b) {
+            (Network::Cnn(a), Network::Cnn(b)) => CnnNet::step_pair(a, b, x, first),
+            (a, b) => [a.step(x[0], first[0]), b.step(x[1], first[1])],
         }
     }
 
@@ -629,6 +974,30 @@ mod tests {
     }
 
     #[test]
+    fn exp_of_twice_is_exp_of_the_doubled_argument_bit_for_bit() {
+        let arguments = (-2_000_000..=2_000_000)
+            .map(|i| i as f32 * 5e-6)
+            .chain([
+                1e-30,
+                -1e-30,
+                1e-40,
+                -1e-40,
+                f32::MIN_POSITIVE,
+                0.0,
+                -0.0,
+                9.999_999,
+            ])
+            .chain([10.0, -10.0, f32::NAN]);
+        for c in arguments {
+            assert_eq!(
+                exp_of_twice(c).to_bits(),
+                exp_reduced(2.0 * c).to_bits(),
+                "exp(2 * {c:e})"
+            );
+        }
+    }
+
+    #[test]
     fn fast_tanh_and_gate_match_f64_and_keep_nan() {
         let mut worst = 0.0f64;
         for x in activation_arguments() {
@@ -680,6 +1049,47 @@ mod tests {
         }
     }
 
+    #[test]
+    fn loading_places_every_value_by_the_transposition_and_keeps_padding_zero() {
+        for (cin, cout, gated) in [(11, 8, true), (8, 12, true), (12, 8, false), (3, 5, false)] {
+            let parts = if gated { 2 } else { 1 };
+            let len = parts * (cout * cin * KERNEL_SIZE + cout);
+            let first: Vec<f32> = (0..len).map(|i| i as f32 + 1.0).collect();
+            let second: Vec<f32> = (0..len).map(|i| -0.5 * i as f32 - 3.0).collect();
+            let mut layer = ConvLayer::new(cin, cout, gated);
+            assert_eq!(layer.load(&first), len);
+            // Reloading overwrites everything the first vector wrote.
+            assert_eq!(layer.load(&second), len);
+            let part_blocks = blocks_for(cout);
+            for part in 0..parts {
+                let offset = part * (cout * cin * KERNEL_SIZE + cout);
+                for block in 0..part_blocks {
+                    for lane in 0..LANES {
+                        let o = block * LANES + lane;
+                        let b = part * part_blocks + block;
+                        for tap in 0..KERNEL_SIZE {
+                            for i in 0..cin {
+                                let expected = if o < cout {
+                                    second[offset + (o * cin + i) * KERNEL_SIZE + tap]
+                                } else {
+                                    0.0
+                                };
+                                let found = layer.weights[(b * KERNEL_SIZE + tap) * cin + i][lane];
+                                assert_eq!(found, expected, "{cin}x{cout} o {o} tap {tap} i {i}");
+                            }
+                        }
+                        let expected = if o < cout {
+                            second[offset + cout * cin * KERNEL_SIZE + o]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(layer.bias[b][lane], expected, "{cin}x{cout} bias {o}");
+                    }
+                }
+            }
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_avx2_path_is_bit_identical_to_the_baseline_one() {
@@ -721,10 +1131,24 @@ mod tests {
         let mut history = ColumnHistory::new(2, 3);
         history.advance().copy_from_slice(&[1.0, 2.0]);
         history.fill_with_newest();
-        assert_eq!(history.as_slice(), [1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
+        assert_eq!(history.ordered(), [1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
         history.advance().copy_from_slice(&[3.0, 4.0]);
         assert_eq!(history.newest_minus(0), [3.0, 4.0]);
         assert_eq!(history.newest_minus(2), [1.0, 2.0]);
         assert_eq!(history.at(1), [1.0, 2.0]);
+        // Around the ring more than once: still oldest first, newest last.
+        for step in 0..7 {
+            let value = 5.0 + 2.0 * step as f32;
+            history.advance().copy_from_slice(&[value, value + 1.0]);
+            assert_eq!(history.newest_minus(0), [value, value + 1.0]);
+            assert_eq!(history.at(2), [value, value + 1.0]);
+            if step >= 1 {
+                assert_eq!(history.newest_minus(1), [value - 2.0, value - 1.0]);
+                assert_eq!(history.at(1), [value - 2.0, value - 1.0]);
+            }
+        }
+        history.at_mut(0).copy_from_slice(&[-1.0, -2.0]);
+        assert_eq!(history.ordered(), [-1.0, -2.0, 15.0, 16.0, 17.0, 18.0]);
+        assert_eq!(history.newest_minus(0), [17.0, 18.0]);
     }
 }

@@ -45,6 +45,16 @@ impl fmt::Display for ActError {
 
 impl std::error::Error for ActError {}
 
+/// The index of the first non-finite value. The common all-finite case is one test over
+/// the whole array (vectorized, no branch per element); the index only on the error path.
+#[inline(always)]
+fn first_non_finite<const N: usize>(values: &[f32; N]) -> Option<usize> {
+    if values.iter().fold(true, |finite, v| finite & v.is_finite()) {
+        return None;
+    }
+    values.iter().position(|v| !v.is_finite())
+}
+
 /// Why parameters could not be swapped into a running policy.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SwapError {
@@ -80,9 +90,12 @@ pub struct Policy {
     network: Network,
     normalizer: Normalizer,
     filter: Option<ActionFilter>,
-    /// The raw observations of the window, oldest first: lets new weights or a
-    /// new normalizer take over mid-episode as if they had seen the whole window.
+    /// The raw observations of the window: lets new weights or a new normalizer
+    /// take over mid-episode as if they had seen the whole window. A ring (the
+    /// newest in slot `history_newest`), so a step stores one observation
+    /// instead of shifting the whole window.
     history: [[f32; OBS_LEN]; HISTORY_LEN],
+    history_newest: usize,
     episode_started: bool,
 }
 
@@ -102,6 +115,7 @@ impl Policy {
             normalizer: *params.normalizer(),
             filter: params.action_filter(),
             history: [[0.0; OBS_LEN]; HISTORY_LEN],
+            history_newest: 0,
             episode_started: false,
         }
     }
@@ -125,27 +139,80 @@ impl Policy {
 
     /// One control step: the newest observation in, 8 actions in [-1, 1] out
     /// (after the action filter, if any).
+    #[inline]
     pub fn act(&mut self, observation: &[f32; OBS_LEN]) -> Result<[f32; JOINT_COUNT], ActError> {
-        if let Some(feature) = observation.iter().position(|v| !v.is_finite()) {
+        let normalized = self.normalize(observation)?;
+        let first = self.record(observation);
+        let actions = self.network.step(&normalized, first);
+        self.finish(actions)
+    }
+
+    /// `a.act(observations[0])` and `b.act(observations[1])`, bit for bit (results,
+    /// errors and the state each policy is left in). When both are incremental CNNs of
+    /// the same architecture (the weights may differ) and both observations are valid,
+    /// the two networks are evaluated side by side: a step is bound by the latency of
+    /// its dependency chains, so two interleaved steps cost little more than one. The
+    /// trainer's rollouts step two episodes this way.
+    #[inline]
+    pub fn act_pair(
+        a: &mut Policy,
+        b: &mut Policy,
+        observations: [&[f32; OBS_LEN]; 2],
+    ) -> [Result<[f32; JOINT_COUNT], ActError>; 2] {
+        if !a.network.pairable(&b.network) {
+            return [a.act(observations[0]), b.act(observations[1])];
+        }
+        let (normalized_a, normalized_b) =
+            match (a.normalize(observations[0]), b.normalize(observations[1])) {
+                (Ok(x), Ok(y)) => (x, y),
+                // The rare refused observation: the separate calls give the same
+                // results and leave the same state.
+                _ => return [a.act(observations[0]), b.act(observations[1])],
+            };
+        let first = [a.record(observations[0]), b.record(observations[1])];
+        let [actions_a, actions_b] = Network::step_pair(
+            &mut a.network,
+            &mut b.network,
+            [&normalized_a, &normalized_b],
+            first,
+        );
+        [a.finish(actions_a), b.finish(actions_b)]
+    }
+
+    /// The normalized observation, or why it is refused (the policy is unchanged).
+    #[inline(always)]
+    fn normalize(&self, observation: &[f32; OBS_LEN]) -> Result<[f32; OBS_LEN], ActError> {
+        if let Some(feature) = first_non_finite(observation) {
             return Err(ActError::NonFiniteObservation {
                 feature,
                 value: observation[feature],
             });
         }
         let normalized = self.normalizer.apply(observation);
-        if let Some(feature) = normalized.iter().position(|v| !v.is_finite()) {
+        if let Some(feature) = first_non_finite(&normalized) {
             return Err(ActError::NonFiniteNormalized { feature });
         }
+        Ok(normalized)
+    }
+
+    /// Stores an accepted observation in the window; whether it starts the episode.
+    #[inline(always)]
+    fn record(&mut self, observation: &[f32; OBS_LEN]) -> bool {
         let first = !self.episode_started;
         if first {
             self.history = [*observation; HISTORY_LEN];
         } else {
-            self.history.copy_within(1.., 0);
-            self.history[HISTORY_LEN - 1] = *observation;
+            self.history_newest = (self.history_newest + 1) % HISTORY_LEN;
+            self.history[self.history_newest] = *observation;
         }
-        let actions = self.network.step(&normalized, first);
         self.episode_started = true;
-        if let Some(joint) = actions.iter().position(|v| !v.is_finite()) {
+        first
+    }
+
+    /// Checks the network's actions and runs them through the action filter.
+    #[inline(always)]
+    fn finish(&mut self, actions: [f32; JOINT_COUNT]) -> Result<[f32; JOINT_COUNT], ActError> {
+        if let Some(joint) = first_non_finite(&actions) {
             return Err(ActError::NonFiniteAction { joint });
         }
         Ok(match &mut self.filter {
@@ -192,9 +259,11 @@ impl Policy {
 
     fn rebuild_from_history(&mut self) {
         if self.episode_started {
-            let normalized = self
-                .history
-                .map(|observation| self.normalizer.apply(&observation));
+            let oldest = self.history_newest + 1;
+            let normalized: [[f32; OBS_LEN]; HISTORY_LEN] = std::array::from_fn(|t| {
+                self.normalizer
+                    .apply(&self.history[(oldest + t) % HISTORY_LEN])
+            });
             self.network.rebuild(&normalized);
         }
     }

@@ -8,10 +8,10 @@
 
 use serde::{Deserialize, Serialize};
 use shm_schemas::robot::{
-    ACCELERATION_LIMITS, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
+    ACCELERATION_LIMITS, CONTROL_DT, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
 };
 
-use crate::smoothness::{acceleration, jerk};
+use crate::smoothness::{EpisodeSmoothness, JointRange, acceleration, jerk};
 use crate::trace::{EpisodeTrace, Side};
 
 /// Index of J1 (base rotation) and J4 (forearm roll) in the contract's joint order.
@@ -140,6 +140,177 @@ pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms 
     }
 }
 
+/// Everything a rollout derives from a finished episode's trace.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeScores {
+    pub terms: RewardTerms,
+    pub smoothness: EpisodeSmoothness,
+    pub joint_range: JointRange,
+}
+
+/// [`reward_terms`], [`episode_smoothness`](crate::smoothness::episode_smoothness) and
+/// [`JointRange::extend`] over the trace in one pass: the separate definitions take the
+/// finite differences of the velocities four times and walk the positions five times,
+/// which cost a rollout more than 5% of its time. Every value is computed with the same
+/// operations in the same order as those definitions, so the results are bit-identical
+/// (tests/episode_scores.rs compares them on simulated episodes).
+pub fn score_episode(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the running CPU supports AVX2, checked just above.
+        return unsafe { score_episode_avx2(trace, th) };
+    }
+    score_episode_body(trace, th)
+}
+
+/// The same code compiled for 4-wide f64 registers: IEEE operations round the same
+/// whatever the width (no FMA is enabled, and Rust never contracts by itself).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn score_episode_avx2(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    score_episode_body(trace, th)
+}
+
+#[inline(always)]
+fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeScores {
+    let positions = trace.joint_positions;
+    let velocities = trace.joint_velocities;
+    let (n, n_velocities) = (positions.len(), velocities.len());
+    let velocity_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.velocity_fraction * VELOCITY_LIMITS[j]);
+    let acceleration_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.acceleration_fraction * ACCELERATION_LIMITS[j]);
+    let jerk_limit: [f64; JOINT_COUNT] =
+        std::array::from_fn(|j| th.jerk_per_acceleration * ACCELERATION_LIMITS[j]);
+    let (near_lower, near_upper): ([f64; JOINT_COUNT], [f64; JOINT_COUNT]) = {
+        let band = |j: usize| th.joint_limit_margin * (POSITION_UPPER[j] - POSITION_LOWER[j]);
+        (
+            std::array::from_fn(|j| POSITION_LOWER[j] + band(j)),
+            std::array::from_fn(|j| POSITION_UPPER[j] - band(j)),
+        )
+    };
+
+    let (mut bbr, mut ja) = (0usize, 0usize);
+    let mut range = JointRange::default();
+    for p in positions {
+        bbr += usize::from(p[J1].abs() > th.base_rotation_limit);
+        let mut near = false;
+        for j in 0..JOINT_COUNT {
+            near |= p[j] < near_lower[j] || p[j] > near_upper[j];
+        }
+        ja += usize::from(near);
+        range.include(p);
+    }
+
+    // Velocity terms over every step, acceleration from the 2nd, jerk from the 3rd; the
+    // sums start where `Iterator::sum` starts and add in step order. Acceleration and
+    // jerk are the expressions of `smoothness::acceleration` and `smoothness::jerk`.
+    let (mut v_count, mut a_count, mut j_count) = (0usize, 0usize, 0usize);
+    let (mut v_sum, mut a_sum, mut j_sum) = (-0.0f64, -0.0f64, -0.0f64);
+    for (t, v) in velocities.iter().enumerate() {
+        let (largest, over) = largest_and_over(v, &velocity_limit);
+        v_count += usize::from(over);
+        v_sum += largest;
+        if t >= 1 {
+            let previous = &velocities[t - 1];
+            let a: [f64; JOINT_COUNT] = std::array::from_fn(|j| (v[j] - previous[j]) / CONTROL_DT);
+            let (largest, over) = largest_and_over(&a, &acceleration_limit);
+            a_count += usize::from(over);
+            a_sum += largest;
+            if t >= 2 {
+                let before = &velocities[t - 2];
+                let jk: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                    (v[j] - 2.0 * previous[j] + before[j]) / (CONTROL_DT * CONTROL_DT)
+                });
+                let (largest, over) = largest_and_over(&jk, &jerk_limit);
+                j_count += usize::from(over);
+                j_sum += largest;
+            }
+        }
+    }
+
+    let (forehand, backhand, cpt) = pose_terms(trace, th);
+    let side = Side::of_landing_x(trace.landing_x);
+    let mean = |sum: f64, count: usize| if count == 0 { 0.0 } else { sum / count as f64 };
+    EpisodeScores {
+        terms: RewardTerms {
+            st: sparse_task(trace.hit, trace.success),
+            ic: collision_penalty(trace.collision),
+            bbr: fraction_of(bbr, n),
+            ph: paddle_height_penalty(trace.paddle_table_distance, th.paddle_table_min_distance),
+            ja: fraction_of(ja, n),
+            v: fraction_of(v_count, n_velocities),
+            a: fraction_of(a_count, n_velocities.saturating_sub(1)),
+            j: fraction_of(j_count, n_velocities.saturating_sub(2)),
+            cps: match side {
+                Side::Forehand => forehand,
+                Side::Backhand => backhand,
+            },
+            dcps: scaled_side_advantage(trace, th, forehand, backhand),
+            cpt,
+            dtr: distance_to_table(trace.return_table_distance),
+            landing_bonus: landing_bonus(trace.success),
+        },
+        smoothness: EpisodeSmoothness {
+            velocity: mean(v_sum, n_velocities),
+            acceleration: mean(a_sum, n_velocities.saturating_sub(1)),
+            jerk: mean(j_sum, n_velocities.saturating_sub(2)),
+        },
+        joint_range: range,
+    }
+}
+
+/// `pose_state_rewards` and CPT in one pass over the steps up to contact. The minimum
+/// distance is the square root of the minimum squared distance: a correctly rounded
+/// square root is monotonic, so that is bit for bit the minimum of the square roots, with
+/// one root per pose instead of one per step.
+fn pose_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> (f64, f64, f64) {
+    let steps = trace.steps_until_contact();
+    if steps == 0 {
+        return (0.0, 0.0, 0.0);
+    }
+    let squared_distance = |p: &[f64; JOINT_COUNT], pose: &[f64; ARM_JOINTS]| {
+        p[ARM]
+            .iter()
+            .zip(pose)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+    };
+    let (mut nearest_forehand, mut nearest_backhand) = (f64::INFINITY, f64::INFINITY);
+    let (mut in_forehand, mut in_backhand) = (0usize, 0usize);
+    for p in &trace.joint_positions[..steps] {
+        nearest_forehand = nearest_forehand.min(squared_distance(p, &th.forehand_pose));
+        nearest_backhand = nearest_backhand.min(squared_distance(p, &th.backhand_pose));
+        in_forehand += usize::from(in_half(p, &th.forehand_pose));
+        in_backhand += usize::from(in_half(p, &th.backhand_pose));
+    }
+    let forehand = 1.0 - nearest_forehand.sqrt();
+    let backhand = 1.0 - nearest_backhand.sqrt();
+    let fraction = |count: usize| count as f64 / steps as f64;
+    let cpt = scaled_side_advantage(trace, th, fraction(in_forehand), fraction(in_backhand));
+    (forehand, backhand, cpt)
+}
+
+const _: () = assert!(JOINT_COUNT == 8, "largest_and_over reduces 8 lanes");
+
+/// max over the joints of |x_j| (0 for none above 0) and whether any |x_j| exceeds its
+/// limit, as the definitions' `fold(0.0, f64::max)` and `any` compute them. The select
+/// `if x > m` ignores a NaN exactly as `f64::max` does (the running value starts at 0 and
+/// is never NaN) but, unlike `f64::max`, compiles to vector max instructions; a maximum is
+/// exact, so reducing the lanes as a tree gives the same value as the fold.
+#[inline(always)]
+fn largest_and_over(values: &[f64; JOINT_COUNT], limit: &[f64; JOINT_COUNT]) -> (f64, bool) {
+    let select = |m: f64, x: f64| if x > m { x } else { m };
+    let abs: [f64; JOINT_COUNT] = std::array::from_fn(|j| values[j].abs());
+    let mut over = false;
+    for j in 0..JOINT_COUNT {
+        over |= abs[j] > limit[j];
+    }
+    let lanes: [f64; 4] = std::array::from_fn(|j| select(select(0.0, abs[j]), abs[j + 4]));
+    let pairs = [select(lanes[0], lanes[2]), select(lanes[1], lanes[3])];
+    (select(pairs[0], pairs[1]), over)
+}
+
 /// ST: 1 for a hit plus 1 for a success.
 pub fn sparse_task(hit: bool, success: bool) -> f64 {
     f64::from(u8::from(hit)) + f64::from(u8::from(success))
@@ -156,10 +327,15 @@ pub fn collision_penalty(collision: &[bool]) -> f64 {
 
 /// Minus the fraction of `steps` for which `violated` holds (0 for no steps).
 fn violation_fraction(steps: usize, violated: impl Fn(usize) -> bool) -> f64 {
+    fraction_of((0..steps).filter(|&t| violated(t)).count(), steps)
+}
+
+/// Minus `violations` over `steps` (0 for no steps).
+fn fraction_of(violations: usize, steps: usize) -> f64 {
     if steps == 0 {
         return 0.0;
     }
-    -((0..steps).filter(|&t| violated(t)).count() as f64) / steps as f64
+    -(violations as f64) / steps as f64
 }
 
 /// BBR: minus the fraction of steps with |J1| > `limit` (rad).
