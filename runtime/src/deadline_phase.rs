@@ -85,15 +85,7 @@ impl FoldedStalls {
     /// choice meaningful on a busy machine, where random stalls touch most bins once or
     /// twice while a periodic source touches the same bins in every period.
     pub fn quietest_phase(&self) -> PhaseChoice {
-        let n = self.bins.len();
-        let guard = (GUARD_NS / PHASE_BIN_NS) as usize;
-        let near: Vec<u64> = (0..n)
-            .map(|b| {
-                (0..=2 * guard)
-                    .map(|j| u64::from(self.bins[(b + n * (guard / n + 1) + j - guard) % n]))
-                    .sum()
-            })
-            .collect();
+        let near = self.near_counts();
         let fewest = *near.iter().min().expect("at least two bins");
         let (start, len) = longest_circular_run(&near, fewest);
         PhaseChoice {
@@ -101,6 +93,23 @@ impl FoldedStalls {
             stalls_near: fewest,
             stalls: self.stalls,
         }
+    }
+}
+
+impl FoldedStalls {
+    /// Per bin, the counts of every bin within [`GUARD_NS`] of it (circularly).
+    fn near_counts(&self) -> Vec<u64> {
+        let n = self.bins.len();
+        let guard = (GUARD_NS / PHASE_BIN_NS) as usize;
+        // Offset by whole periods so that `b - guard` never goes below zero.
+        let offset = n * (guard / n + 1) - guard;
+        (0..n)
+            .map(|b| {
+                (0..=2 * guard)
+                    .map(|j| u64::from(self.bins[(b + offset + j) % n]))
+                    .sum()
+            })
+            .collect()
     }
 }
 
@@ -148,15 +157,10 @@ pub fn concentration(stalls: &[Stall], origin_ns: u64, period_ns: u64) -> PhaseC
         // A start, not the stretch the stall covers.
         starts.add(origin_ns + stall.start_ns, 0);
     }
-    let n = starts.bins.len();
-    let guard = (GUARD_NS / PHASE_BIN_NS) as usize;
-    let (peak, most) = (0..n)
-        .map(|b| {
-            let near: u64 = (0..=2 * guard)
-                .map(|j| u64::from(starts.bins[(b + n * (guard / n + 1) + j - guard) % n]))
-                .sum();
-            (b, near)
-        })
+    let (peak, most) = starts
+        .near_counts()
+        .into_iter()
+        .enumerate()
         .max_by_key(|&(b, near)| (near, std::cmp::Reverse(b)))
         .expect("at least two bins");
     PhaseConcentration {

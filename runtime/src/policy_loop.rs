@@ -519,31 +519,36 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 self.stats.nan_outputs += 1;
             }
         }
+        self.send_command(CommandFrame {
+            answers_sequence: frame.sequence,
+            param_hash: self.active.param_hash(),
+            receive_ns,
+            send_ns: 0,
+            velocities,
+            last_swap_ns: self.last_swap_ns,
+            flags,
+            reserved: 0,
+        })?;
+        self.stats.answered += 1;
+        self.plan_next_poll(&frame);
+        Ok(PollOutcome::Answered)
+    }
+
+    /// Stamps `command` with the send time and sends it in the loaned sample, then loans the
+    /// next one: with the command out, the loan stays out of the next observation's
+    /// receive-to-send window.
+    fn send_command(&mut self, mut command: CommandFrame) -> Result<(), PolicyServeError> {
         self.loan_ahead()?;
         let sample = self
             .next_command
             .take()
             .expect("loan_ahead leaves a loaned sample");
-        let command = CommandFrame {
-            answers_sequence: frame.sequence,
-            param_hash: self.active.param_hash(),
-            receive_ns,
-            send_ns: monotonic_ns(),
-            velocities,
-            last_swap_ns: self.last_swap_ns,
-            flags,
-            reserved: 0,
-        };
+        command.send_ns = monotonic_ns();
         sample
             .write_payload(command)
             .send()
             .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
-        self.stats.answered += 1;
-        // The simulator has its command: loaning the next sample now keeps the loan out of
-        // the next observation's receive-to-send window.
-        self.loan_ahead()?;
-        self.plan_next_poll(&frame);
-        Ok(PollOutcome::Answered)
+        self.loan_ahead()
     }
 
     /// Answers a rehearsal frame through the same loaned-sample send as a real command, and
@@ -553,26 +558,15 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         frame: &ObservationFrame,
         receive_ns: u64,
     ) -> Result<PollOutcome, PolicyServeError> {
-        self.loan_ahead()?;
-        let sample = self
-            .next_command
-            .take()
-            .expect("loan_ahead leaves a loaned sample");
-        let command = CommandFrame {
+        self.send_command(CommandFrame {
             receive_ns,
-            send_ns: monotonic_ns(),
             ..CommandFrame::safe(
                 frame.sequence,
                 self.active.param_hash(),
                 command_flags::REHEARSAL,
             )
-        };
-        sample
-            .write_payload(command)
-            .send()
-            .map_err(|e| PolicyServeError::Transport(format!("send rehearsal answer: {e:?}")))?;
+        })?;
         self.stats.rehearsals += 1;
-        self.loan_ahead()?;
         // The real observation is due in tens of microseconds: the network's data and code
         // go back into cache now, after the answer, so the rehearsal's round trip is not
         // delayed by it; unless the rehearsal came so late that warming (p99 7.5 us here, up
