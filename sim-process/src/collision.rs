@@ -326,6 +326,11 @@ impl CollisionModel {
             {
                 continue;
             }
+            if self.cull && pair_separated(&segments, pose, first, second) {
+                #[cfg(test)]
+                PAIR_CULLS.with(|count| count.set(count.get() + 1));
+                continue;
+            }
             let (a, b) = segments[first];
             let radius = LINK_RADII[first];
             let (hit, clearance) = if second == PADDLE {
@@ -586,6 +591,83 @@ impl PaddleDisc {
             return (Some(true), f64::NEG_INFINITY);
         }
         (None, f64::NEG_INFINITY)
+    }
+}
+
+/// Room a separation bound must leave beyond the radius sum: far above the rounding of the
+/// bound and of the exact test, so a pair it separates is one the exact test would not
+/// report.
+const SEPARATION_MARGIN: f64 = 1e-9;
+
+/// Whether a lower bound of the distance between the two parts, cheaper than the exact
+/// test (no division or square root), already exceeds their radius sum: the sphere test
+/// bounds both parts by whole-part spheres, which under real strokes overlap on most steps
+/// while the parts stay centimetres apart.
+///
+/// - Against the base column (a vertical segment: J1 turns about its own axis, so both
+///   ends share x and y exactly): for each point of the other segment the nearest column
+///   point is on the axis at the clamped height, so the squared distance is the
+///   horizontal one plus the height beyond the column's ends, and the sum of both minima
+///   over the segment bounds it from below.
+/// - Otherwise: every point of the second part lies within its half length (a link) or
+///   bounding radius (the paddle) of its centre, so the distance from the first segment to
+///   that centre, less that, bounds the distance.
+fn pair_separated(
+    segments: &[(DVec3, DVec3); LINK_COUNT],
+    pose: &ArmPose,
+    first: usize,
+    second: usize,
+) -> bool {
+    let (a, b) = segments[first];
+    let radii = LINK_RADII[first]
+        + if second == PADDLE {
+            0.0
+        } else {
+            LINK_RADII[second]
+        };
+    if first == 0 && second != PADDLE {
+        let (c, d) = segments[second];
+        let reach = radii + SEPARATION_MARGIN;
+        let (low, high) = (a.z.min(b.z), a.z.max(b.z));
+        let vertical = (low - c.z.max(d.z)).max(c.z.min(d.z) - high).max(0.0);
+        let room = reach * reach - vertical * vertical;
+        if room < 0.0 {
+            return true;
+        }
+        // Horizontal distance from the column's axis to the projected segment, squared,
+        // compared without dividing by the projection's squared length.
+        let (wx, wy) = (a.x - c.x, a.y - c.y);
+        let (ex, ey) = (d.x - c.x, d.y - c.y);
+        let along = wx * ex + wy * ey;
+        let length_squared = ex * ex + ey * ey;
+        let to_c = wx * wx + wy * wy;
+        return if along <= 0.0 {
+            to_c > room
+        } else if along >= length_squared {
+            let (fx, fy) = (a.x - d.x, a.y - d.y);
+            fx * fx + fy * fy > room
+        } else {
+            to_c * length_squared - along * along > room * length_squared
+        };
+    }
+    let (centre, extent) = if second == PADDLE {
+        (pose.paddle_centre, paddle_bounding_radius())
+    } else {
+        let (c, d) = segments[second];
+        (0.5 * (c + d), 0.5 * LINK_LENGTHS[second] + SPHERE_MARGIN)
+    };
+    let reach = radii + extent + SEPARATION_MARGIN;
+    let room = reach * reach;
+    let axis = b - a;
+    let offset = centre - a;
+    let along = offset.dot(axis);
+    let length_squared = axis.length_squared();
+    if along <= 0.0 {
+        offset.length_squared() > room
+    } else if along >= length_squared {
+        (centre - b).length_squared() > room
+    } else {
+        offset.length_squared() * length_squared - along * along > room * length_squared
     }
 }
 
@@ -942,6 +1024,7 @@ fn minimise_along_edge(
 #[cfg(test)]
 thread_local! {
     static EDGE_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    static PAIR_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 #[cfg(test)]
@@ -1048,6 +1131,83 @@ mod tests {
                 assert!(((b - a).length() - LINK_LENGTHS[part]).abs() < 1e-12);
             }
         }
+    }
+
+    #[test]
+    fn the_base_column_is_exactly_vertical() {
+        // The column bound of `pair_separated` takes the column's x and y from one end.
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        for _ in 0..10_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let (a, b) = link_segments(&ArmPose::new(&joints))[0];
+            assert_eq!(
+                (a.x.to_bits(), a.y.to_bits()),
+                (b.x.to_bits(), b.y.to_bits())
+            );
+        }
+    }
+
+    /// Strokes through and near self-contact: from poses where a pair touches or nearly
+    /// does, joint steps of up to a control step at the velocity limits, the cached and
+    /// culled model against the one testing every pair exactly.
+    #[test]
+    fn the_pair_bounds_fire_near_contact_and_change_no_report() {
+        use shm_schemas::robot::VELOCITY_LIMITS;
+        let (culled, reference) = (CollisionModel::default(), CollisionModel::without_culling());
+        let paddle = Paddle::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(29);
+        let mut cache = ClearanceCache::default();
+        let before = PAIR_CULLS.with(|count| count.get());
+        let (mut contacts, mut close, mut steps) = (0, 0, 0);
+        let mut starts = 0;
+        while starts < 400 {
+            let mut joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let pose = ArmPose::new(&joints);
+            let nearest = (0..SELF_COLLISION_PAIRS.len())
+                .map(|pair| pair_distance(&pose, &paddle, pair))
+                .fold(f64::INFINITY, f64::min);
+            if nearest > 0.03 {
+                continue;
+            }
+            starts += 1;
+            cache.clear();
+            let rates: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(-1.0..=1.0) * VELOCITY_LIMITS[j]);
+            for _ in 0..60 {
+                for j in 0..JOINT_COUNT {
+                    let jitter = rng.random_range(-0.3..=0.3) * VELOCITY_LIMITS[j];
+                    joints[j] = (joints[j] + 0.01 * (rates[j] + jitter))
+                        .clamp(POSITION_LOWER[j], POSITION_UPPER[j]);
+                }
+                let pose = ArmPose::new(&joints);
+                let a = culled.check_cached(&pose, &paddle, &joints, &mut cache);
+                let b = reference.check(&pose, &paddle);
+                assert_eq!(a.flags, b.flags, "{joints:?}");
+                assert_eq!(
+                    a.paddle_table_distance.to_bits(),
+                    b.paddle_table_distance.to_bits()
+                );
+                steps += 1;
+                contacts += usize::from(b.flags.self_collision);
+                let nearest = (0..SELF_COLLISION_PAIRS.len())
+                    .map(|pair| pair_distance(&pose, &paddle, pair))
+                    .fold(f64::INFINITY, f64::min);
+                close += usize::from(nearest > 0.0 && nearest < 0.01);
+            }
+        }
+        let fired = PAIR_CULLS.with(|count| count.get()) - before;
+        // The comparison covers contacts, near misses and skips by the bounds.
+        assert!(
+            contacts > steps / 20,
+            "{contacts} contacts in {steps} steps"
+        );
+        assert!(close > steps / 50, "{close} near misses in {steps} steps");
+        assert!(
+            fired > steps,
+            "the bounds fired {fired} times in {steps} steps"
+        );
     }
 
     #[test]

@@ -4,11 +4,13 @@
 //! table, where the skipped queries would otherwise run.
 
 use glam::DVec3;
+use rally_sim::collision::CollisionModel;
 use rally_sim::kinematics::{ArmPose, joint_rates_for_paddle_twist};
+use rally_sim::paddle::Paddle;
 use rally_sim::{BallDistribution, SimConfig, World};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use shm_schemas::robot::{JOINT_COUNT, VELOCITY_LIMITS};
+use shm_schemas::robot::{JOINT_COUNT, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS};
 
 #[derive(Clone, Copy, Debug)]
 enum Driver {
@@ -158,4 +160,69 @@ fn a_lower_distance_cap_only_saturates_the_distances() {
     };
     let error = World::new(bad).err().unwrap().to_string();
     assert!(error.contains("paddle_table_distance_cap"), "{error}");
+}
+
+/// Strokes into self-contact, where the shipped policy's forehands spend most steps (the
+/// forearm within centimetres of the base column, the pairs' bounding spheres overlapping):
+/// each episode drives the joints toward a pose where the arm touches itself, sweeping
+/// through near misses and contacts, and both worlds must agree bit for bit.
+#[test]
+fn strokes_into_self_contact_give_bit_identical_episodes() {
+    let config = SimConfig {
+        distribution: BallDistribution::Forehand,
+        time_limit_steps: 150,
+        ..SimConfig::default()
+    };
+    let mut culled = World::new(config.clone()).unwrap();
+    let mut reference = World::new(config).unwrap();
+    reference.set_culling(false);
+    let model = CollisionModel::without_culling();
+    let paddle = Paddle::default();
+    let (mut contact_steps, mut free_steps) = (0, 0);
+    for seed in 0..200u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xf01d);
+        let target: [f64; JOINT_COUNT] = loop {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            if model
+                .check(&ArmPose::new(&joints), &paddle)
+                .flags
+                .self_collision
+            {
+                break joints;
+            }
+        };
+        let gain = rng.random_range(2.0..=8.0);
+        let mut traces = [Vec::new(), Vec::new()];
+        for (world, trace) in [&mut culled, &mut reference].into_iter().zip(&mut traces) {
+            let mut rng = rng.clone();
+            trace.push(format!("{:?}", world.reset(seed).unwrap()));
+            loop {
+                let joints = *world.joints();
+                let command: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
+                    gain * (target[j] - joints[j])
+                        + 0.3 * rng.random_range(-1.0..=1.0) * VELOCITY_LIMITS[j]
+                });
+                let result = world.step(&command);
+                trace.push(format!("{result:?}"));
+                if result.done {
+                    trace.push(format!("{:?}", world.record()));
+                    break;
+                }
+            }
+        }
+        assert_eq!(traces[0].len(), traces[1].len(), "seed {seed}");
+        for (step, (a, b)) in traces[0].iter().zip(&traces[1]).enumerate() {
+            assert_eq!(a, b, "seed {seed}, entry {step}");
+        }
+        for flags in &culled.record().collisions {
+            contact_steps += usize::from(flags.self_collision);
+            free_steps += usize::from(!flags.self_collision);
+        }
+    }
+    // The strokes reach contact and spend time out of it too.
+    assert!(
+        contact_steps > 2_000 && free_steps > 2_000,
+        "{contact_steps} steps in self-contact, {free_steps} free"
+    );
 }
