@@ -628,27 +628,7 @@ fn pair_separated(
     if first == 0 && second != PADDLE {
         let (c, d) = segments[second];
         let reach = radii + SEPARATION_MARGIN;
-        let (low, high) = (a.z.min(b.z), a.z.max(b.z));
-        let vertical = (low - c.z.max(d.z)).max(c.z.min(d.z) - high).max(0.0);
-        let room = reach * reach - vertical * vertical;
-        if room < 0.0 {
-            return true;
-        }
-        // Horizontal distance from the column's axis to the projected segment, squared,
-        // compared without dividing by the projection's squared length.
-        let (wx, wy) = (a.x - c.x, a.y - c.y);
-        let (ex, ey) = (d.x - c.x, d.y - c.y);
-        let along = wx * ex + wy * ey;
-        let length_squared = ex * ex + ey * ey;
-        let to_c = wx * wx + wy * wy;
-        return if along <= 0.0 {
-            to_c > room
-        } else if along >= length_squared {
-            let (fx, fy) = (a.x - d.x, a.y - d.y);
-            fx * fx + fy * fy > room
-        } else {
-            to_c * length_squared - along * along > room * length_squared
-        };
+        return column_separated(a, b, c, d, reach * reach);
     }
     let (centre, extent) = if second == PADDLE {
         (pose.paddle_centre, paddle_bounding_radius())
@@ -657,18 +637,88 @@ fn pair_separated(
         (0.5 * (c + d), 0.5 * LINK_LENGTHS[second] + SPHERE_MARGIN)
     };
     let reach = radii + extent + SEPARATION_MARGIN;
-    let room = reach * reach;
+    point_beyond(centre, a, b, reach * reach)
+}
+
+/// Whether point p is farther than sqrt(room) from segment a-b, the projection parameter
+/// compared against its denominator instead of divided by it.
+fn point_beyond(p: DVec3, a: DVec3, b: DVec3, room: f64) -> bool {
     let axis = b - a;
-    let offset = centre - a;
+    let offset = p - a;
     let along = offset.dot(axis);
     let length_squared = axis.length_squared();
     if along <= 0.0 {
         offset.length_squared() > room
     } else if along >= length_squared {
-        (centre - b).length_squared() > room
+        (p - b).length_squared() > room
     } else {
         offset.length_squared() * length_squared - along * along > room * length_squared
     }
+}
+
+/// Whether segment c-d is farther than sqrt(room) from the vertical column a-b.
+///
+/// First a bound: for each point of c-d the nearest column point is on the axis at the
+/// clamped height, so the squared distance is the horizontal one plus the height beyond
+/// the column's ends, and the sum of both minima bounds it from below. It settles the
+/// column's pairs on most steps; where it does not (the forearm passes the column's top
+/// while dipping below it elsewhere, which real strokes do most of the time within
+/// centimetres), the distance itself: the squared distance over both segment parameters
+/// is convex, so its minimum is the interior critical point's or lies on an edge of the
+/// parameter square, an end of one segment against the other. At an interior critical
+/// point the joining vector is perpendicular to the vertical axis, so horizontal, and to
+/// c-d: the distance is the horizontal one from the axis to the projected line, provided
+/// the projection parameter and the height there lie within both segments. Everything
+/// compares squares, without divisions or square roots.
+fn column_separated(a: DVec3, b: DVec3, c: DVec3, d: DVec3, room: f64) -> bool {
+    let (low, high) = (a.z.min(b.z), a.z.max(b.z));
+    let vertical = (low - c.z.max(d.z)).max(c.z.min(d.z) - high).max(0.0);
+    let horizontal_room = room - vertical * vertical;
+    if horizontal_room < 0.0 {
+        return true;
+    }
+    let (wx, wy) = (a.x - c.x, a.y - c.y);
+    let (ex, ey) = (d.x - c.x, d.y - c.y);
+    let along = wx * ex + wy * ey;
+    let length_squared = ex * ex + ey * ey;
+    let to_c = wx * wx + wy * wy;
+    let horizontal_beyond = if along <= 0.0 {
+        to_c > horizontal_room
+    } else if along >= length_squared {
+        let (fx, fy) = (a.x - d.x, a.y - d.y);
+        fx * fx + fy * fy > horizontal_room
+    } else {
+        to_c * length_squared - along * along > horizontal_room * length_squared
+    };
+    if horizontal_beyond {
+        return true;
+    }
+    // A nearly vertical c-d makes the interior case ill-conditioned; leave it to the
+    // exact test.
+    if length_squared <= 1e-12 {
+        return false;
+    }
+    let beyond_column = |p: DVec3| {
+        let (hx, hy) = (p.x - a.x, p.y - a.y);
+        let above = (p.z - high).max(low - p.z).max(0.0);
+        hx * hx + hy * hy + above * above > room
+    };
+    if !(beyond_column(c) && beyond_column(d)) {
+        return false;
+    }
+    let (bottom, top) = (DVec3::new(a.x, a.y, low), DVec3::new(a.x, a.y, high));
+    if !(point_beyond(bottom, c, d, room) && point_beyond(top, c, d, room)) {
+        return false;
+    }
+    if along > 0.0 && along < length_squared {
+        // Height of c-d at the projection parameter, times the denominator.
+        let height = c.z * length_squared + along * (d.z - c.z);
+        if height > low * length_squared && height < high * length_squared {
+            let cross = wx * ey - wy * ex;
+            return cross * cross > room * length_squared;
+        }
+    }
+    true
 }
 
 /// Distance between segments p1-q1 and p2-q2 (closest points, Ericson,
@@ -1146,6 +1196,48 @@ mod tests {
                 (b.x.to_bits(), b.y.to_bits())
             );
         }
+    }
+
+    /// The column test against the exact segment distance on random segments around a
+    /// column, many of them passing within a few millimetres of its ends, its side or
+    /// above its top: it never separates a pair the exact distance puts within reach, and
+    /// it separates every pair the exact distance puts clearly beyond (it is the distance,
+    /// not only a bound, except for nearly vertical segments).
+    #[test]
+    fn the_column_test_agrees_with_the_segment_distance() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let (a, b) = (DVec3::new(0.3, -1.9, -0.15), DVec3::new(0.3, -1.9, 0.14));
+        let reach: f64 = 0.145;
+        let (mut separated, mut close) = (0, 0);
+        for case in 0..200_000 {
+            // Around the column's side, its top or bottom, in any direction.
+            let anchor = [a, b, 0.5 * (a + b)][case % 3];
+            let offset = DVec3::new(
+                rng.random_range(-0.3..=0.3),
+                rng.random_range(-0.3..=0.3),
+                rng.random_range(-0.3..=0.3),
+            );
+            let direction = DVec3::new(
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+            );
+            let c = anchor + offset;
+            let d = c + direction * rng.random_range(0.05..=0.4);
+            let distance = segment_segment_distance(a, b, c, d);
+            let says = column_separated(a, b, c, d, reach * reach);
+            if says {
+                assert!(distance > reach - 1e-12, "case {case}: {distance}");
+                separated += 1;
+                close += usize::from(distance < reach + 0.005);
+            } else {
+                assert!(distance < reach + 1e-9, "case {case}: missed at {distance}");
+            }
+        }
+        assert!(
+            separated > 50_000 && close > 1_000,
+            "{separated} separated, {close} close"
+        );
     }
 
     /// Strokes through and near self-contact: from poses where a pair touches or nearly
