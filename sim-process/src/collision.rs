@@ -326,6 +326,11 @@ impl CollisionModel {
             {
                 continue;
             }
+            if self.cull && pair_separated(&segments, pose, first, second) {
+                #[cfg(test)]
+                PAIR_CULLS.with(|count| count.set(count.get() + 1));
+                continue;
+            }
             let (a, b) = segments[first];
             let radius = LINK_RADII[first];
             let (hit, clearance) = if second == PADDLE {
@@ -587,6 +592,133 @@ impl PaddleDisc {
         }
         (None, f64::NEG_INFINITY)
     }
+}
+
+/// Room a separation bound must leave beyond the radius sum: far above the rounding of the
+/// bound and of the exact test, so a pair it separates is one the exact test would not
+/// report.
+const SEPARATION_MARGIN: f64 = 1e-9;
+
+/// Whether a lower bound of the distance between the two parts, cheaper than the exact
+/// test (no division or square root), already exceeds their radius sum: the sphere test
+/// bounds both parts by whole-part spheres, which under real strokes overlap on most steps
+/// while the parts stay centimetres apart.
+///
+/// - Against the base column (a vertical segment: J1 turns about its own axis, so both
+///   ends share x and y exactly): for each point of the other segment the nearest column
+///   point is on the axis at the clamped height, so the squared distance is the
+///   horizontal one plus the height beyond the column's ends, and the sum of both minima
+///   over the segment bounds it from below.
+/// - Otherwise: every point of the second part lies within its half length (a link) or
+///   bounding radius (the paddle) of its centre, so the distance from the first segment to
+///   that centre, less that, bounds the distance.
+fn pair_separated(
+    segments: &[(DVec3, DVec3); LINK_COUNT],
+    pose: &ArmPose,
+    first: usize,
+    second: usize,
+) -> bool {
+    let (a, b) = segments[first];
+    let radii = LINK_RADII[first]
+        + if second == PADDLE {
+            0.0
+        } else {
+            LINK_RADII[second]
+        };
+    if first == 0 && second != PADDLE {
+        let (c, d) = segments[second];
+        let reach = radii + SEPARATION_MARGIN;
+        return column_separated(a, b, c, d, reach * reach);
+    }
+    let (centre, extent) = if second == PADDLE {
+        (pose.paddle_centre, paddle_bounding_radius())
+    } else {
+        let (c, d) = segments[second];
+        (0.5 * (c + d), 0.5 * LINK_LENGTHS[second] + SPHERE_MARGIN)
+    };
+    let reach = radii + extent + SEPARATION_MARGIN;
+    point_beyond(centre, a, b, reach * reach)
+}
+
+/// Whether point p is farther than sqrt(room) from segment a-b, the projection parameter
+/// compared against its denominator instead of divided by it.
+fn point_beyond(p: DVec3, a: DVec3, b: DVec3, room: f64) -> bool {
+    let axis = b - a;
+    let offset = p - a;
+    let along = offset.dot(axis);
+    let length_squared = axis.length_squared();
+    if along <= 0.0 {
+        offset.length_squared() > room
+    } else if along >= length_squared {
+        (p - b).length_squared() > room
+    } else {
+        offset.length_squared() * length_squared - along * along > room * length_squared
+    }
+}
+
+/// Whether segment c-d is farther than sqrt(room) from the vertical column a-b.
+///
+/// First a bound: for each point of c-d the nearest column point is on the axis at the
+/// clamped height, so the squared distance is the horizontal one plus the height beyond
+/// the column's ends, and the sum of both minima bounds it from below. It settles the
+/// column's pairs on most steps; where it does not (the forearm passes the column's top
+/// while dipping below it elsewhere, which real strokes do most of the time within
+/// centimetres), the distance itself: the squared distance over both segment parameters
+/// is convex, so its minimum is the interior critical point's or lies on an edge of the
+/// parameter square, an end of one segment against the other. At an interior critical
+/// point the joining vector is perpendicular to the vertical axis, so horizontal, and to
+/// c-d: the distance is the horizontal one from the axis to the projected line, provided
+/// the projection parameter and the height there lie within both segments. Everything
+/// compares squares, without divisions or square roots.
+fn column_separated(a: DVec3, b: DVec3, c: DVec3, d: DVec3, room: f64) -> bool {
+    let (low, high) = (a.z.min(b.z), a.z.max(b.z));
+    let vertical = (low - c.z.max(d.z)).max(c.z.min(d.z) - high).max(0.0);
+    let horizontal_room = room - vertical * vertical;
+    if horizontal_room < 0.0 {
+        return true;
+    }
+    let (wx, wy) = (a.x - c.x, a.y - c.y);
+    let (ex, ey) = (d.x - c.x, d.y - c.y);
+    let along = wx * ex + wy * ey;
+    let length_squared = ex * ex + ey * ey;
+    let to_c = wx * wx + wy * wy;
+    let horizontal_beyond = if along <= 0.0 {
+        to_c > horizontal_room
+    } else if along >= length_squared {
+        let (fx, fy) = (a.x - d.x, a.y - d.y);
+        fx * fx + fy * fy > horizontal_room
+    } else {
+        to_c * length_squared - along * along > horizontal_room * length_squared
+    };
+    if horizontal_beyond {
+        return true;
+    }
+    // A nearly vertical c-d makes the interior case ill-conditioned; leave it to the
+    // exact test.
+    if length_squared <= 1e-12 {
+        return false;
+    }
+    let beyond_column = |p: DVec3| {
+        let (hx, hy) = (p.x - a.x, p.y - a.y);
+        let above = (p.z - high).max(low - p.z).max(0.0);
+        hx * hx + hy * hy + above * above > room
+    };
+    if !(beyond_column(c) && beyond_column(d)) {
+        return false;
+    }
+    let (bottom, top) = (DVec3::new(a.x, a.y, low), DVec3::new(a.x, a.y, high));
+    if !(point_beyond(bottom, c, d, room) && point_beyond(top, c, d, room)) {
+        return false;
+    }
+    if along > 0.0 && along < length_squared {
+        // Height of c-d at the projection parameter, times the denominator.
+        let height = c.z * length_squared + along * (d.z - c.z);
+        if height > low * length_squared && height < high * length_squared {
+            let cross = wx * ey - wy * ex;
+            return cross * cross > room * length_squared;
+        }
+    }
+    true
 }
 
 /// Distance between segments p1-q1 and p2-q2 (closest points, Ericson,
@@ -942,6 +1074,7 @@ fn minimise_along_edge(
 #[cfg(test)]
 thread_local! {
     static EDGE_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    static PAIR_CULLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 #[cfg(test)]
@@ -1048,6 +1181,125 @@ mod tests {
                 assert!(((b - a).length() - LINK_LENGTHS[part]).abs() < 1e-12);
             }
         }
+    }
+
+    #[test]
+    fn the_base_column_is_exactly_vertical() {
+        // The column bound of `pair_separated` takes the column's x and y from one end.
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        for _ in 0..10_000 {
+            let joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let (a, b) = link_segments(&ArmPose::new(&joints))[0];
+            assert_eq!(
+                (a.x.to_bits(), a.y.to_bits()),
+                (b.x.to_bits(), b.y.to_bits())
+            );
+        }
+    }
+
+    /// The column test against the exact segment distance on random segments around a
+    /// column, many of them passing within a few millimetres of its ends, its side or
+    /// above its top: it never separates a pair the exact distance puts within reach, and
+    /// it separates every pair the exact distance puts clearly beyond (it is the distance,
+    /// not only a bound, except for nearly vertical segments).
+    #[test]
+    fn the_column_test_agrees_with_the_segment_distance() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let (a, b) = (DVec3::new(0.3, -1.9, -0.15), DVec3::new(0.3, -1.9, 0.14));
+        let reach: f64 = 0.145;
+        let (mut separated, mut close) = (0, 0);
+        for case in 0..200_000 {
+            // Around the column's side, its top or bottom, in any direction.
+            let anchor = [a, b, 0.5 * (a + b)][case % 3];
+            let offset = DVec3::new(
+                rng.random_range(-0.3..=0.3),
+                rng.random_range(-0.3..=0.3),
+                rng.random_range(-0.3..=0.3),
+            );
+            let direction = DVec3::new(
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+                rng.random_range(-1.0..=1.0),
+            );
+            let c = anchor + offset;
+            let d = c + direction * rng.random_range(0.05..=0.4);
+            let distance = segment_segment_distance(a, b, c, d);
+            let says = column_separated(a, b, c, d, reach * reach);
+            if says {
+                assert!(distance > reach - 1e-12, "case {case}: {distance}");
+                separated += 1;
+                close += usize::from(distance < reach + 0.005);
+            } else {
+                assert!(distance < reach + 1e-9, "case {case}: missed at {distance}");
+            }
+        }
+        assert!(
+            separated > 50_000 && close > 1_000,
+            "{separated} separated, {close} close"
+        );
+    }
+
+    /// Strokes through and near self-contact: from poses where a pair touches or nearly
+    /// does, joint steps of up to a control step at the velocity limits, the cached and
+    /// culled model against the one testing every pair exactly.
+    #[test]
+    fn the_pair_bounds_fire_near_contact_and_change_no_report() {
+        use shm_schemas::robot::VELOCITY_LIMITS;
+        let (culled, reference) = (CollisionModel::default(), CollisionModel::without_culling());
+        let paddle = Paddle::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(29);
+        let mut cache = ClearanceCache::default();
+        let before = PAIR_CULLS.with(|count| count.get());
+        let (mut contacts, mut close, mut steps) = (0, 0, 0);
+        let mut starts = 0;
+        while starts < 400 {
+            let mut joints: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..=POSITION_UPPER[j]));
+            let pose = ArmPose::new(&joints);
+            let nearest = (0..SELF_COLLISION_PAIRS.len())
+                .map(|pair| pair_distance(&pose, &paddle, pair))
+                .fold(f64::INFINITY, f64::min);
+            if nearest > 0.03 {
+                continue;
+            }
+            starts += 1;
+            cache.clear();
+            let rates: [f64; JOINT_COUNT] =
+                std::array::from_fn(|j| rng.random_range(-1.0..=1.0) * VELOCITY_LIMITS[j]);
+            for _ in 0..60 {
+                for j in 0..JOINT_COUNT {
+                    let jitter = rng.random_range(-0.3..=0.3) * VELOCITY_LIMITS[j];
+                    joints[j] = (joints[j] + 0.01 * (rates[j] + jitter))
+                        .clamp(POSITION_LOWER[j], POSITION_UPPER[j]);
+                }
+                let pose = ArmPose::new(&joints);
+                let a = culled.check_cached(&pose, &paddle, &joints, &mut cache);
+                let b = reference.check(&pose, &paddle);
+                assert_eq!(a.flags, b.flags, "{joints:?}");
+                assert_eq!(
+                    a.paddle_table_distance.to_bits(),
+                    b.paddle_table_distance.to_bits()
+                );
+                steps += 1;
+                contacts += usize::from(b.flags.self_collision);
+                let nearest = (0..SELF_COLLISION_PAIRS.len())
+                    .map(|pair| pair_distance(&pose, &paddle, pair))
+                    .fold(f64::INFINITY, f64::min);
+                close += usize::from(nearest > 0.0 && nearest < 0.01);
+            }
+        }
+        let fired = PAIR_CULLS.with(|count| count.get()) - before;
+        // The comparison covers contacts, near misses and skips by the bounds.
+        assert!(
+            contacts > steps / 20,
+            "{contacts} contacts in {steps} steps"
+        );
+        assert!(close > steps / 50, "{close} near misses in {steps} steps");
+        assert!(
+            fired > steps,
+            "the bounds fired {fired} times in {steps} steps"
+        );
     }
 
     #[test]
