@@ -7,8 +7,10 @@
 //! order (bias, then inputs in order), shared by the incremental and the
 //! full-window evaluation, which is why the two give bit-identical results.
 
-use crate::arch::{Architecture, DILATIONS, HISTORY_LEN, KERNEL_SIZE};
+use crate::arch::{Architecture, CnnSpec, DILATIONS, HISTORY_LEN, KERNEL_SIZE};
 use crate::robot::{JOINT_COUNT, OBS_LEN};
+
+mod es;
 
 /// How the CNN evaluates a step. Both give bit-identical actions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -234,18 +236,25 @@ struct ConvLayer {
     /// (when gated) the gate outputs, each part padded with zero weights.
     weights: Vec<Block>,
     bias: Vec<Block>,
-    /// (lane in `weights` as f32s, index in the layer's PyTorch-order slice), in
+    map: LoadMap,
+}
+
+/// Where a conv layer's PyTorch-order parameters go in the padded [block][tap][input]
+/// layout, shared by the generic layers and the fixed-size ones of `es`.
+#[derive(Clone, Debug)]
+struct LoadMap {
+    /// (lane in the weights as f32s, index in the layer's PyTorch-order slice), in
     /// destination order: loading new parameters (every ES episode) is then one
     /// sequential pass instead of the transposition's index arithmetic.
     weight_sources: Vec<(u32, u32)>,
-    /// The same for `bias`.
+    /// The same for the bias.
     bias_sources: Vec<(u32, u32)>,
     /// Values the layer reads from a flat vector.
     flat_len: usize,
 }
 
-impl ConvLayer {
-    fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
+impl LoadMap {
+    fn conv(in_channels: usize, out_channels: usize, gated: bool) -> Self {
         let part_blocks = blocks_for(out_channels);
         let blocks = part_blocks * if gated { 2 } else { 1 };
         let (cin, cout) = (in_channels, out_channels);
@@ -271,11 +280,6 @@ impl ConvLayer {
         weight_sources.sort_unstable();
         bias_sources.sort_unstable();
         Self {
-            in_channels,
-            gated,
-            part_blocks,
-            weights: vec![[0.0; LANES]; blocks * KERNEL_SIZE * in_channels],
-            bias: vec![[0.0; LANES]; blocks],
             weight_sources,
             bias_sources,
             flat_len: cursor,
@@ -283,19 +287,41 @@ impl ConvLayer {
     }
 
     /// Reads `filter.weight [out, in, 2]`, `filter.bias`, then the gate pair,
-    /// from the front of `flat`; returns how many values it consumed. Padding
-    /// lanes are never written and stay zero.
-    fn load(&mut self, flat: &[f32]) -> usize {
+    /// from the front of `flat` into the padded layout; returns how many values
+    /// it consumed. Padding lanes are never written and stay zero.
+    fn load(&self, flat: &[f32], weights: &mut [f32], bias: &mut [f32]) -> usize {
         let flat = &flat[..self.flat_len];
-        let weights = self.weights.as_flattened_mut();
         for &(destination, source) in &self.weight_sources {
             weights[destination as usize] = flat[source as usize];
         }
-        let bias = self.bias.as_flattened_mut();
         for &(destination, source) in &self.bias_sources {
             bias[destination as usize] = flat[source as usize];
         }
         self.flat_len
+    }
+}
+
+impl ConvLayer {
+    fn new(in_channels: usize, out_channels: usize, gated: bool) -> Self {
+        let part_blocks = blocks_for(out_channels);
+        let blocks = part_blocks * if gated { 2 } else { 1 };
+        Self {
+            in_channels,
+            gated,
+            part_blocks,
+            weights: vec![[0.0; LANES]; blocks * KERNEL_SIZE * in_channels],
+            bias: vec![[0.0; LANES]; blocks],
+            map: LoadMap::conv(in_channels, out_channels, gated),
+        }
+    }
+
+    /// See [`LoadMap::load`].
+    fn load(&mut self, flat: &[f32]) -> usize {
+        self.map.load(
+            flat,
+            self.weights.as_flattened_mut(),
+            self.bias.as_flattened_mut(),
+        )
     }
 
     /// Tap 0 (older) and tap 1 (newer) weight rows of output block `block`.
@@ -335,7 +361,7 @@ impl ConvLayer {
         self.in_channels == other.in_channels
             && self.part_blocks == other.part_blocks
             && self.gated == other.gated
-            && self.flat_len == other.flat_len
+            && self.map.flat_len == other.map.flat_len
     }
 
     /// `column_body` of two layers of the same shape (two networks' weights) in one
@@ -785,12 +811,23 @@ impl MlpNet {
 #[derive(Clone, Debug)]
 pub(crate) enum Network {
     Cnn(Box<CnnNet>),
+    /// `CnnSpec::ES` evaluated incrementally, in fixed-size code.
+    Es(Box<es::EsNet>),
     Mlp(MlpNet),
 }
 
 impl Network {
     /// Zero weights; `load` fills them.
     pub(crate) fn new(architecture: &Architecture, evaluation: Evaluation) -> Self {
+        if *architecture == Architecture::Cnn(CnnSpec::ES) && evaluation == Evaluation::Incremental
+        {
+            return Network::Es(Box::new(es::EsNet::new()));
+        }
+        Self::generic(architecture, evaluation)
+    }
+
+    /// The code every architecture can take (the reference the ES path is tested against).
+    pub(crate) fn generic(architecture: &Architecture, evaluation: Evaluation) -> Self {
         match architecture {
             Architecture::Cnn(spec) => {
                 let channels = spec.channels();
@@ -843,6 +880,10 @@ impl Network {
                     cursor += head.load(&flat[cursor..]);
                 }
             }
+            Network::Es(net) => {
+                net.load(flat);
+                cursor = flat.len();
+            }
             Network::Mlp(net) => {
                 for layer in &mut net.layers {
                     cursor += layer.load(&flat[cursor..]);
@@ -857,6 +898,7 @@ impl Network {
     pub(crate) fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         match self {
             Network::Cnn(net) => net.step(x, first),
+            Network::Es(net) => net.step(x, first),
             Network::Mlp(net) => net.step(x, first),
         }
     }
@@ -866,6 +908,7 @@ impl Network {
     pub(crate) fn pairable(&self, other: &Network) -> bool {
         match (self, other) {
             (Network::Cnn(a), Network::Cnn(b)) => a.pairable(b),
+            (Network::Es(_), Network::Es(_)) => true,
             _ => false,
         }
     }
@@ -883,6 +926,7 @@ impl Network {
         debug_assert!(a.pairable(b));
         match (a, b) {
             (Network::Cnn(a), Network::Cnn(b)) => CnnNet::step_pair(a, b, x, first),
+            (Network::Es(a), Network::Es(b)) => es::EsNet::step_pair(a, b, x, first),
             (a, b) => [a.step(x[0], first[0]), b.step(x[1], first[1])],
         }
     }
@@ -892,6 +936,7 @@ impl Network {
     pub(crate) fn rebuild(&mut self, window: &[[f32; OBS_LEN]; HISTORY_LEN]) {
         match self {
             Network::Cnn(net) => net.rebuild(window),
+            Network::Es(net) => net.rebuild(window),
             Network::Mlp(net) => {
                 for (t, observation) in window.iter().enumerate() {
                     net.window.at_mut(t).copy_from_slice(observation);

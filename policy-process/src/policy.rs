@@ -284,3 +284,130 @@ impl Policy {
         self.filter.as_ref()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arch::CnnSpec;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// ES parameters at a random scale (large scales saturate the activations) with a
+    /// random normalizer, clipped or not.
+    fn random_es_params(rng: &mut ChaCha8Rng) -> PolicyParams {
+        let mut params = PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), rng.random());
+        let scale = rng.random_range(0.3f32..6.0);
+        let flat: Vec<f32> = params.flat().iter().map(|w| w * scale).collect();
+        params.set_flat(&flat).unwrap();
+        params.set_normalizer(random_normalizer(rng));
+        params
+    }
+
+    fn random_normalizer(rng: &mut ChaCha8Rng) -> Normalizer {
+        let clip = rng.random_bool(0.5).then_some(3.0);
+        Normalizer::new(
+            std::array::from_fn(|_| rng.random_range(-0.5f32..0.5)),
+            std::array::from_fn(|_| rng.random_range(0.05f32..2.0)),
+            clip,
+        )
+        .unwrap()
+    }
+
+    fn random_observation(rng: &mut ChaCha8Rng) -> [f32; OBS_LEN] {
+        std::array::from_fn(|_| match rng.random_range(0..50) {
+            0 => f32::NAN,
+            1 => rng.random_range(-1e30f32..1e30),
+            _ => rng.random_range(-3.0f32..3.0),
+        })
+    }
+
+    /// A policy on the generic CNN code, whatever `Policy::new` picks for the architecture.
+    fn generic(params: &PolicyParams) -> Policy {
+        let mut policy = Policy::new(params);
+        policy.network = Network::generic(params.architecture(), Evaluation::Incremental);
+        policy.network.load(params.flat());
+        policy
+    }
+
+    fn bits(result: Result<[f32; JOINT_COUNT], ActError>) -> Result<[u32; JOINT_COUNT], String> {
+        result
+            .map(|a| a.map(f32::to_bits))
+            .map_err(|e| e.to_string())
+    }
+
+    /// The fixed-size ES path against the generic column code: single and paired steps,
+    /// episode starts, refused observations and every kind of mid-episode swap.
+    #[test]
+    fn the_fixed_es_path_equals_the_generic_one_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4242);
+        let mut compared = 0usize;
+        for trial in 0..60 {
+            let (params_a, params_b) = (random_es_params(&mut rng), random_es_params(&mut rng));
+            let mut fixed = [Policy::new(&params_a), Policy::new(&params_b)];
+            assert!(fixed.iter().all(|p| matches!(p.network, Network::Es(_))));
+            let mut reference = [generic(&params_a), generic(&params_b)];
+            assert!(
+                reference
+                    .iter()
+                    .all(|p| matches!(p.network, Network::Cnn(_)))
+            );
+            for _episode in 0..4 {
+                for policy in fixed.iter_mut().chain(&mut reference) {
+                    policy.reset();
+                }
+                for step in 0..rng.random_range(1..80) {
+                    let which = rng.random_range(0..2);
+                    match rng.random_range(0..40) {
+                        0 => {
+                            let params = random_es_params(&mut rng);
+                            fixed[which].set_params(&params).unwrap();
+                            reference[which].set_params(&params).unwrap();
+                        }
+                        1 => {
+                            let flat = random_es_params(&mut rng).flat().to_vec();
+                            fixed[which].set_flat(&flat).unwrap();
+                            reference[which].set_flat(&flat).unwrap();
+                        }
+                        2 => {
+                            let normalizer = random_normalizer(&mut rng);
+                            fixed[which].set_normalizer(normalizer);
+                            reference[which].set_normalizer(normalizer);
+                        }
+                        _ => {}
+                    }
+                    let observations = [random_observation(&mut rng), random_observation(&mut rng)];
+                    let (expected, found) = if rng.random_bool(0.7) {
+                        let [ra, rb] = &mut reference;
+                        let [fa, fb] = &mut fixed;
+                        (
+                            Policy::act_pair(ra, rb, [&observations[0], &observations[1]]),
+                            Policy::act_pair(fa, fb, [&observations[0], &observations[1]]),
+                        )
+                    } else {
+                        let single = |policies: &mut [Policy; 2]| {
+                            [
+                                policies[0].act(&observations[0]),
+                                policies[1].act(&observations[1]),
+                            ]
+                        };
+                        (single(&mut reference), single(&mut fixed))
+                    };
+                    for n in 0..2 {
+                        let (expected, found) = (bits(expected[n]), bits(found[n]));
+                        assert_eq!(found, expected, "trial {trial} step {step} policy {n}");
+                        if found
+                            .as_ref()
+                            .is_err_and(|e| e.contains("network overflow"))
+                        {
+                            fixed[n].reset();
+                            reference[n].reset();
+                        }
+                        compared += found.is_ok() as usize;
+                    }
+                }
+            }
+        }
+        // Most steps produced actions (the comparison is not only of refusals).
+        assert!(compared > 60 * 4 * 60, "{compared} actions compared");
+    }
+}
