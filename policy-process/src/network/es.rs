@@ -23,15 +23,6 @@ struct FixedConv<const CIN: usize, const OUT: usize, const BLOCKS: usize, const 
     map: LoadMap,
 }
 
-/// Everything one network's column needs from one layer: weights, the tap-0 and tap-1
-/// input columns, and the slot the outputs go to.
-type ColumnJob<'a, const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool> = (
-    &'a FixedConv<CIN, OUT, BLOCKS, GATED>,
-    &'a [f32; CIN],
-    &'a [f32; CIN],
-    &'a mut [f32; OUT],
-);
-
 impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
     FixedConv<CIN, OUT, BLOCKS, GATED>
 {
@@ -63,25 +54,33 @@ impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
     /// The newest column of `N` networks' layers at once, their chains interleaved
     /// term by term (N = 2: the latency of one overlaps the other's). Each output is
     /// (bias + tap-0 terms in input order) + (0 + tap-1 terms in input order), then the
-    /// activation: exactly `ConvLayer::column_body`.
+    /// activation: exactly `ConvLayer::column_body`. The outputs are returned rather
+    /// than written through references so that the caller needs no array of mutable
+    /// borrows (building one with `array::map` was an out-of-line call per layer).
     #[inline(always)]
-    fn columns<const N: usize>(jobs: [ColumnJob<'_, CIN, OUT, BLOCKS, GATED>; N]) {
+    fn columns<const N: usize>(
+        layers: [&Self; N],
+        older: [&[f32; CIN]; N],
+        newer: [&[f32; CIN]; N],
+    ) -> [[f32; OUT]; N] {
+        let mut out = [[0.0; OUT]; N];
         for block in 0..Self::PART_BLOCKS {
             let gate_block = Self::PART_BLOCKS + block;
-            let mut f: [Block; N] = std::array::from_fn(|n| jobs[n].0.bias[block]);
+            let mut f: [Block; N] = std::array::from_fn(|n| layers[n].bias[block]);
             let mut f_tap1 = [[0.0; LANES]; N];
             let mut activated = [[0.0; LANES]; N];
             if GATED {
-                let mut g: [Block; N] = std::array::from_fn(|n| jobs[n].0.bias[gate_block]);
+                let mut g: [Block; N] = std::array::from_fn(|n| layers[n].bias[gate_block]);
                 let mut g_tap1 = [[0.0; LANES]; N];
                 for i in 0..CIN {
                     for n in 0..N {
-                        let (layer, older, newer, _) = &jobs[n];
-                        let (filter, gate) = (&layer.weights[block], &layer.weights[gate_block]);
-                        multiply_add(&mut f[n], &filter[0][i], older[i]);
-                        multiply_add(&mut f_tap1[n], &filter[1][i], newer[i]);
-                        multiply_add(&mut g[n], &gate[0][i], older[i]);
-                        multiply_add(&mut g_tap1[n], &gate[1][i], newer[i]);
+                        let weights = &layers[n].weights;
+                        let (filter, gate) = (&weights[block], &weights[gate_block]);
+                        let (older, newer) = (older[n][i], newer[n][i]);
+                        multiply_add(&mut f[n], &filter[0][i], older);
+                        multiply_add(&mut f_tap1[n], &filter[1][i], newer);
+                        multiply_add(&mut g[n], &gate[0][i], older);
+                        multiply_add(&mut g_tap1[n], &gate[1][i], newer);
                     }
                 }
                 for n in 0..N {
@@ -93,10 +92,9 @@ impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
             } else {
                 for i in 0..CIN {
                     for n in 0..N {
-                        let (layer, older, newer, _) = &jobs[n];
-                        let filter = &layer.weights[block];
-                        multiply_add(&mut f[n], &filter[0][i], older[i]);
-                        multiply_add(&mut f_tap1[n], &filter[1][i], newer[i]);
+                        let filter = &layers[n].weights[block];
+                        multiply_add(&mut f[n], &filter[0][i], older[n][i]);
+                        multiply_add(&mut f_tap1[n], &filter[1][i], newer[n][i]);
                     }
                 }
                 for n in 0..N {
@@ -109,10 +107,11 @@ impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
             for n in 0..N {
                 // Constant bounds once unrolled: the padding lanes are simply not stored.
                 for lane in 0..LANES.min(OUT - block * LANES) {
-                    jobs[n].3[block * LANES + lane] = activated[n][lane];
+                    out[n][block * LANES + lane] = activated[n][lane];
                 }
             }
         }
+        out
     }
 }
 
@@ -251,7 +250,7 @@ impl EsNet {
 
     #[inline(always)]
     fn steps_body<const N: usize>(
-        mut nets: [&mut EsNet; N],
+        nets: [&mut EsNet; N],
         x: [&[f32; OBS_LEN]; N],
         first: [bool; N],
     ) {
@@ -261,48 +260,36 @@ impl EsNet {
                 nets[n].recent_inputs.fill_with_newest();
             }
         }
-        FixedConv::columns(nets.each_mut().map(|net| {
-            let net = &mut **net;
-            let inputs = &net.recent_inputs;
-            let out = net.recent_layer1.advance();
-            (
-                &net.layer1,
-                inputs.newest_minus(DILATIONS[0]),
-                inputs.newest_minus(0),
-                out,
-            )
-        }));
+        let layer1 = FixedConv::columns::<N>(
+            std::array::from_fn(|n| &nets[n].layer1),
+            std::array::from_fn(|n| nets[n].recent_inputs.newest_minus(DILATIONS[0])),
+            std::array::from_fn(|n| nets[n].recent_inputs.newest_minus(0)),
+        );
         for n in 0..N {
+            *nets[n].recent_layer1.advance() = layer1[n];
             if first[n] {
                 nets[n].recent_layer1.fill_with_newest();
             }
         }
-        FixedConv::columns(nets.each_mut().map(|net| {
-            let net = &mut **net;
-            let inputs = &net.recent_layer1;
-            let out = net.recent_layer2.advance();
-            (
-                &net.layer2,
-                inputs.newest_minus(DILATIONS[1]),
-                inputs.newest_minus(0),
-                out,
-            )
-        }));
+        let layer2 = FixedConv::columns::<N>(
+            std::array::from_fn(|n| &nets[n].layer2),
+            std::array::from_fn(|n| nets[n].recent_layer1.newest_minus(DILATIONS[1])),
+            std::array::from_fn(|n| nets[n].recent_layer1.newest_minus(0)),
+        );
         for n in 0..N {
+            *nets[n].recent_layer2.advance() = layer2[n];
             if first[n] {
                 nets[n].recent_layer2.fill_with_newest();
             }
         }
-        FixedConv::columns(nets.each_mut().map(|net| {
-            let net = &mut **net;
-            let inputs = &net.recent_layer2;
-            (
-                &net.layer3,
-                inputs.newest_minus(DILATIONS[2]),
-                inputs.newest_minus(0),
-                &mut net.features,
-            )
-        }));
+        let features = FixedConv::columns::<N>(
+            std::array::from_fn(|n| &nets[n].layer3),
+            std::array::from_fn(|n| nets[n].recent_layer2.newest_minus(DILATIONS[2])),
+            std::array::from_fn(|n| nets[n].recent_layer2.newest_minus(0)),
+        );
+        for n in 0..N {
+            nets[n].features = features[n];
+        }
     }
 }
 
