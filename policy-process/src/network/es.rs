@@ -12,25 +12,38 @@ use crate::robot::{JOINT_COUNT, OBS_LEN};
 const C1: usize = 8;
 const C2: usize = 12;
 const C3: usize = JOINT_COUNT;
+/// The output widths padded to whole blocks.
+const W1: usize = C1.div_ceil(LANES) * LANES;
+const W2: usize = C2.div_ceil(LANES) * LANES;
+const W3: usize = C3.div_ceil(LANES) * LANES;
 
 /// One conv layer: `OUT` outputs over `CIN` inputs in `BLOCKS` blocks of [tap][input]
 /// weight rows (the filter blocks, then the gate blocks when `GATED`), the layout of
-/// `ConvLayer::weights`, so the same `LoadMap` fills both.
+/// `ConvLayer::weights`, so the same `LoadMap` fills both. Its output columns are
+/// `WIDTH` wide, `OUT` padded to whole blocks: each block is stored as one copy (the
+/// padding lanes hold the activation of 0, which no layer reads).
 #[derive(Clone, Debug)]
-struct FixedConv<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool> {
+struct FixedConv<
+    const CIN: usize,
+    const OUT: usize,
+    const WIDTH: usize,
+    const BLOCKS: usize,
+    const GATED: bool,
+> {
     weights: [[[Block; CIN]; KERNEL_SIZE]; BLOCKS],
     bias: [Block; BLOCKS],
     map: LoadMap,
 }
 
-impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
-    FixedConv<CIN, OUT, BLOCKS, GATED>
+impl<const CIN: usize, const OUT: usize, const WIDTH: usize, const BLOCKS: usize, const GATED: bool>
+    FixedConv<CIN, OUT, WIDTH, BLOCKS, GATED>
 {
     const PART_BLOCKS: usize = if GATED { BLOCKS / 2 } else { BLOCKS };
 
     fn new() -> Self {
         const {
             assert!(Self::PART_BLOCKS == OUT.div_ceil(LANES));
+            assert!(WIDTH == Self::PART_BLOCKS * LANES);
             assert!(BLOCKS == Self::PART_BLOCKS * if GATED { 2 } else { 1 });
         }
         Self {
@@ -62,8 +75,8 @@ impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
         layers: [&Self; N],
         older: [&[f32; CIN]; N],
         newer: [&[f32; CIN]; N],
-    ) -> [[f32; OUT]; N] {
-        let mut out = [[0.0; OUT]; N];
+    ) -> [[f32; WIDTH]; N] {
+        let mut out = [[0.0; WIDTH]; N];
         for block in 0..Self::PART_BLOCKS {
             let gate_block = Self::PART_BLOCKS + block;
             let mut f: [Block; N] = std::array::from_fn(|n| layers[n].bias[block]);
@@ -105,14 +118,18 @@ impl<const CIN: usize, const OUT: usize, const BLOCKS: usize, const GATED: bool>
                 }
             }
             for n in 0..N {
-                // Constant bounds once unrolled: the padding lanes are simply not stored.
-                for lane in 0..LANES.min(OUT - block * LANES) {
-                    out[n][block * LANES + lane] = activated[n][lane];
-                }
+                out[n].as_chunks_mut::<LANES>().0[block] = activated[n];
             }
         }
         out
     }
+}
+
+/// The first `P` values of a padded column (the layer's real outputs).
+#[inline(always)]
+fn first_of<const P: usize, const W: usize>(column: &[f32; W]) -> &[f32; P] {
+    const { assert!(P <= W) };
+    column.first_chunk().expect("P <= W")
 }
 
 /// `ColumnHistory` with constant sizes: `C` columns of `W` values, a ring.
@@ -164,14 +181,14 @@ impl<const W: usize, const C: usize> Ring<W, C> {
 /// every other architecture use `CnnNet`).
 #[derive(Clone, Debug)]
 pub(crate) struct EsNet {
-    layer1: FixedConv<OBS_LEN, C1, { 2 * C1.div_ceil(LANES) }, true>,
-    layer2: FixedConv<C1, C2, { 2 * C2.div_ceil(LANES) }, true>,
-    layer3: FixedConv<C2, C3, { C3.div_ceil(LANES) }, false>,
+    layer1: FixedConv<OBS_LEN, C1, W1, { 2 * W1 / LANES }, true>,
+    layer2: FixedConv<C1, C2, W2, { 2 * W2 / LANES }, true>,
+    layer3: FixedConv<C2, C3, W3, { W3 / LANES }, false>,
     /// Layer i's input keeps its last dilation_i + 1 columns, as in `CnnNet`.
     recent_inputs: Ring<OBS_LEN, { DILATIONS[0] + 1 }>,
-    recent_layer1: Ring<C1, { DILATIONS[1] + 1 }>,
-    recent_layer2: Ring<C2, { DILATIONS[2] + 1 }>,
-    features: [f32; C3],
+    recent_layer1: Ring<W1, { DILATIONS[1] + 1 }>,
+    recent_layer2: Ring<W2, { DILATIONS[2] + 1 }>,
+    features: [f32; W3],
 }
 
 impl EsNet {
@@ -184,7 +201,7 @@ impl EsNet {
             recent_inputs: Ring::new(),
             recent_layer1: Ring::new(),
             recent_layer2: Ring::new(),
-            features: [0.0; C3],
+            features: [0.0; W3],
         }
     }
 
@@ -199,7 +216,7 @@ impl EsNet {
     #[inline]
     pub(crate) fn step(&mut self, x: &[f32; OBS_LEN], first: bool) -> [f32; JOINT_COUNT] {
         Self::steps([self], [x], [first]);
-        self.features
+        *first_of(&self.features)
     }
 
     /// `a.step(x[0], first[0])` and `b.step(x[1], first[1])`, bit for bit, side by side.
@@ -211,7 +228,7 @@ impl EsNet {
         first: [bool; 2],
     ) -> [[f32; JOINT_COUNT]; 2] {
         Self::steps([&mut *a, &mut *b], x, first);
-        [a.features, b.features]
+        [*first_of(&a.features), *first_of(&b.features)]
     }
 
     /// Re-derives the column histories from a window of normalized observations, as if
@@ -273,8 +290,8 @@ impl EsNet {
         }
         let layer2 = FixedConv::columns::<N>(
             std::array::from_fn(|n| &nets[n].layer2),
-            std::array::from_fn(|n| nets[n].recent_layer1.newest_minus(DILATIONS[1])),
-            std::array::from_fn(|n| nets[n].recent_layer1.newest_minus(0)),
+            std::array::from_fn(|n| first_of(nets[n].recent_layer1.newest_minus(DILATIONS[1]))),
+            std::array::from_fn(|n| first_of(nets[n].recent_layer1.newest_minus(0))),
         );
         for n in 0..N {
             *nets[n].recent_layer2.advance() = layer2[n];
@@ -284,8 +301,8 @@ impl EsNet {
         }
         let features = FixedConv::columns::<N>(
             std::array::from_fn(|n| &nets[n].layer3),
-            std::array::from_fn(|n| nets[n].recent_layer2.newest_minus(DILATIONS[2])),
-            std::array::from_fn(|n| nets[n].recent_layer2.newest_minus(0)),
+            std::array::from_fn(|n| first_of(nets[n].recent_layer2.newest_minus(DILATIONS[2]))),
+            std::array::from_fn(|n| first_of(nets[n].recent_layer2.newest_minus(0))),
         );
         for n in 0..N {
             nets[n].features = features[n];
