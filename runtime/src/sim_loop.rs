@@ -277,7 +277,7 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
 pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 2_000;
 
 /// The simulator's default `--phase-calibration-ms`.
-pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 300;
+pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 0;
 
 /// The simulator's default `--rehearsal-lead-us`.
 pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 30;
