@@ -623,12 +623,7 @@ impl CnnNet {
     fn step_pair_body(a: &mut CnnNet, b: &mut CnnNet, x: [&[f32; OBS_LEN]; 2], first: [bool; 2]) {
         a.recent_inputs.advance().copy_from_slice(x[0]);
         b.recent_inputs.advance().copy_from_slice(x[1]);
-        if first[0] {
-            a.recent_inputs.fill_with_newest();
-        }
-        if first[1] {
-            b.recent_inputs.fill_with_newest();
-        }
+        fill_where_started([&mut a.recent_inputs, &mut b.recent_inputs], first);
         ConvLayer::column_pair_body(
             [&a.layers[0], &b.layers[0]],
             [
@@ -641,12 +636,7 @@ impl CnnNet {
             ],
             [a.recent_layer1.advance(), b.recent_layer1.advance()],
         );
-        if first[0] {
-            a.recent_layer1.fill_with_newest();
-        }
-        if first[1] {
-            b.recent_layer1.fill_with_newest();
-        }
+        fill_where_started([&mut a.recent_layer1, &mut b.recent_layer1], first);
         ConvLayer::column_pair_body(
             [&a.layers[1], &b.layers[1]],
             [
@@ -659,12 +649,7 @@ impl CnnNet {
             ],
             [a.recent_layer2.advance(), b.recent_layer2.advance()],
         );
-        if first[0] {
-            a.recent_layer2.fill_with_newest();
-        }
-        if first[1] {
-            b.recent_layer2.fill_with_newest();
-        }
+        fill_where_started([&mut a.recent_layer2, &mut b.recent_layer2], first);
         ConvLayer::column_pair_body(
             [&a.layers[2], &b.layers[2]],
             [
@@ -770,6 +755,16 @@ impl CnnNet {
         copy_newest(&self.window, &mut self.recent_inputs);
         copy_newest(&self.layer1, &mut self.recent_layer1);
         copy_newest(&self.layer2, &mut self.recent_layer2);
+    }
+}
+
+/// At an episode's start the history is the first column repeated (per network of a pair).
+#[inline(always)]
+fn fill_where_started(histories: [&mut ColumnHistory; 2], first: [bool; 2]) {
+    for (history, started) in histories.into_iter().zip(first) {
+        if started {
+            history.fill_with_newest();
+        }
     }
 }
 
