@@ -14,6 +14,12 @@ struct ServedPolicy {
     policy: Policy,
     params: PolicyParams,
     hash: u64,
+    /// A second policy of the same architecture that [`PolicyBackend::warm`] steps on the
+    /// last observation, so that the whole act path (conversion, normalizer, network,
+    /// filter) is in the instruction cache and the branch predictors when the next
+    /// observation comes; the running policy is never stepped outside `act`.
+    understudy: Policy,
+    last_observation: ObservationFrame,
 }
 
 /// Parses and validates a blob and builds the ready-to-act policy (runs on the runtime's
@@ -22,10 +28,13 @@ struct ServedPolicy {
 /// running policy whole.
 fn build(blob: &[u8]) -> Result<ServedPolicy, String> {
     let params = parse_blob(blob).map_err(|e| e.to_string())?;
+    let policy = Policy::new(&params);
     Ok(ServedPolicy {
-        policy: Policy::new(&params),
+        understudy: policy.clone(),
+        policy,
         hash: params.content_hash().as_u64(),
         params,
+        last_observation: ObservationFrame::ZERO,
     })
 }
 
@@ -39,22 +48,8 @@ impl PolicyBackend for ServedPolicy {
     }
 
     fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; JOINT_COUNT]) {
-        let input: [f32; OBS_LEN] = std::array::from_fn(|i| {
-            if i < JOINT_COUNT {
-                observation.joints[i] as f32
-            } else {
-                observation.ball[i - JOINT_COUNT] as f32
-            }
-        });
-        match self.policy.act(&input) {
-            Ok(actions) => *velocities = actions_to_velocities(&actions),
-            Err(_) => {
-                // Non-finite values tell the loop to send the safe command (flagged); the
-                // policy must start afresh after a failed step.
-                *velocities = [f64::NAN; JOINT_COUNT];
-                self.policy.reset();
-            }
-        }
+        act_on(&mut self.policy, observation, velocities);
+        self.last_observation = *observation;
     }
 
     /// Same architecture: the running policy takes the new weights, normalizer and filter
@@ -82,6 +77,37 @@ impl PolicyBackend for ServedPolicy {
     /// any same-architecture swap) the actions that follow are bit-identical. No allocation.
     fn warm(&mut self) {
         let _ = self.policy.set_params(&self.params);
+        let mut velocities = [0.0; JOINT_COUNT];
+        act_on(
+            &mut self.understudy,
+            &self.last_observation,
+            &mut velocities,
+        );
+        std::hint::black_box(velocities);
+    }
+}
+
+/// One step of `policy` on `observation`: NaN velocities (and a reset policy) if the step
+/// was refused, which tells the loop to send the safe command (flagged).
+#[inline(never)]
+fn act_on(
+    policy: &mut Policy,
+    observation: &ObservationFrame,
+    velocities: &mut [f64; JOINT_COUNT],
+) {
+    let input: [f32; OBS_LEN] = std::array::from_fn(|i| {
+        if i < JOINT_COUNT {
+            observation.joints[i] as f32
+        } else {
+            observation.ball[i - JOINT_COUNT] as f32
+        }
+    });
+    match policy.act(&input) {
+        Ok(actions) => *velocities = actions_to_velocities(&actions),
+        Err(_) => {
+            *velocities = [f64::NAN; JOINT_COUNT];
+            policy.reset();
+        }
     }
 }
 
@@ -186,9 +212,17 @@ mod tests {
             plain.reset();
             warmed.reset();
             for step in 0..30 {
+                // A new episode after warming on the last one's observation.
+                if step == 17 {
+                    plain.reset();
+                    warmed.reset();
+                }
                 let mut expected = [0.0; JOINT_COUNT];
                 plain.act(&observation(step), &mut expected);
                 warmed.warm();
+                if step % 3 == 0 {
+                    warmed.warm();
+                }
                 let mut got = [0.0; JOINT_COUNT];
                 warmed.act(&observation(step), &mut got);
                 assert_eq!(

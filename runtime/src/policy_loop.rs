@@ -64,8 +64,12 @@ pub trait PolicyBackend: Send + 'static {
 
     /// Called on the control thread once after each sleep between ticks, a spin window ahead
     /// of the next observation, and after answering each rehearsal frame: bring the data and
-    /// code `act` uses back into this core's caches (other tasks ran here during the sleep). Must leave every later action
-    /// bit-identical, and must not allocate, lock or make syscalls. The default does nothing.
+    /// code `act` uses back into this core's caches (other tasks ran here during the sleep).
+    /// Touching the data is not enough: the first `act` after a sleep cost 2.2 us (p50) with
+    /// its data re-read 30 us before, and 0.23 us when `act`'s own code had also run then
+    /// (`cargo run --release -p rally-benches --bin policy_inference`). Must leave every
+    /// later action bit-identical, and must not allocate, lock or make syscalls. The default
+    /// does nothing.
     fn warm(&mut self) {}
 }
 

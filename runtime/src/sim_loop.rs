@@ -280,7 +280,7 @@ pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 2_000;
 pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 0;
 
 /// The simulator's default `--rehearsal-lead-us`.
-pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 30;
+pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 200;
 
 /// A rehearsal is sent while the simulator spins, so its lead must be shorter than the spin
 /// window (or 0: no rehearsal). `spin_flag` names the window's option in the message.
@@ -345,8 +345,9 @@ pub struct SimLoop<B: SimBackend> {
     observation_ready: Notifier<Ipc>,
     /// Tells whether any policy waits on `observation_ready` (`--wait event`).
     ready_service: ipc::ObservationReadyService,
-    /// The next tick's observation, loaned and written at the end of the previous tick: at
-    /// the deadline only the send time is written before it goes out.
+    /// The next tick's observation, loaned and written ahead of its deadline (lockstep: at
+    /// the end of the previous tick; realtime: while spinning, after the rehearsal): at the
+    /// deadline only the send time is written before it goes out.
     next_observation: Option<SampleMut<Ipc, ObservationFrame, ()>>,
     observation_service: ipc::ObservationService,
     command_service: ipc::CommandService,
@@ -516,7 +517,9 @@ impl<B: SimBackend> SimLoop<B> {
         }
         // After spawning the logger thread, so that it does not inherit pinning and priority.
         self.realtime = realtime::apply(self.args.realtime.request());
-        self.prepare_observation(self.observation_frame())?;
+        if self.args.mode == Mode::Lockstep {
+            self.prepare_observation(self.observation_frame())?;
+        }
         let now = monotonic_ns();
         self.started_ns = now;
         self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
@@ -560,6 +563,7 @@ impl<B: SimBackend> SimLoop<B> {
     /// Allocates nothing unless a fault is recorded for the first time past capacity.
     pub fn tick(&mut self) -> Result<TickOutcome, SimServeError> {
         let sequence = self.sequence;
+        let frame = self.observation_frame();
         let wake = match self.pacer.as_mut() {
             Some(pacer) => {
                 // Once per tick, before the spin: a subscriber that connected since the last
@@ -569,6 +573,8 @@ impl<B: SimBackend> SimLoop<B> {
                     commands: &self.commands,
                     observations: &self.observations,
                     prepared: &mut self.next_observation,
+                    frame,
+                    loan_pending: true,
                     stats: &mut self.stats,
                     rehearse_at_ns: match self.args.rehearsal_lead_us {
                         0 => u64::MAX,
@@ -652,7 +658,8 @@ impl<B: SimBackend> SimLoop<B> {
                 self.next_flags = observation_flags::EPISODE_START;
             }
         }
-        if outcome == TickOutcome::Continue {
+        // A realtime tick loans its sample while spinning before its deadline (`WarmUp`).
+        if outcome == TickOutcome::Continue && self.pacer.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
 
@@ -908,20 +915,29 @@ impl<B: SimBackend> SimLoop<B> {
     }
 }
 
-/// The simulator's work while it spins towards a deadline: touch what publishing at the
-/// deadline touches (the prepared sample), drain commands that arrived too late for their
-/// tick, so that the deadline finds them in cache and the command queue empty, and once, at
-/// `rehearse_at_ns`, rehearse the exchange.
+/// The simulator's work while it spins towards a deadline: once, at `rehearse_at_ns`,
+/// rehearse the exchange; then loan the tick's sample and write its observation; on every
+/// step touch what publishing at the deadline touches (the prepared sample) and drain
+/// commands that arrived too late for their tick, so that the deadline finds them in cache
+/// and the command queue empty.
 ///
 /// Why the rehearsal: after most of a period asleep, the lines and page-table entries the
 /// transport touches on both sides are cold (the host runs other work on the physical cores
 /// while the vCPUs halt), and the first exchange of a tick took several times the hot round
 /// trip. A flagged frame that the policy answers at once without acting runs the same
-/// send and receive paths on both sides a few tens of microseconds before they count.
+/// send and receive paths on both sides before they count.
+///
+/// Why the loan waits for the spin: a sample loaned at the end of the previous tick and
+/// held through the sleep made its own send slow even after a rehearsal (p50 2.2-3.4 us
+/// against 0.8-1.1 us for one loaned in the spin, 2026-12-13, `rally play --throws 10`).
 struct WarmUp<'a> {
     commands: &'a Subscriber<Ipc, CommandFrame, ()>,
     observations: &'a Publisher<Ipc, ObservationFrame, ()>,
     prepared: &'a mut Option<SampleMut<Ipc, ObservationFrame, ()>>,
+    /// The coming tick's observation (all but the send time), written into `prepared` once
+    /// the rehearsal is out.
+    frame: ObservationFrame,
+    loan_pending: bool,
     stats: &'a mut RunStats,
     /// u64::MAX once sent (or when rehearsals are off).
     rehearse_at_ns: u64,
@@ -949,6 +965,15 @@ impl WarmUp<'_> {
         if monotonic_ns() >= self.rehearse_at_ns {
             self.rehearse_at_ns = u64::MAX;
             self.rehearse();
+        }
+        if self.loan_pending && self.rehearse_at_ns == u64::MAX {
+            self.loan_pending = false;
+            // A failed loan is tried again at the deadline, where it fails the tick.
+            if self.prepared.is_none()
+                && let Ok(sample) = self.observations.loan_uninit()
+            {
+                *self.prepared = Some(sample.write_payload(self.frame));
+            }
         }
     }
 

@@ -278,3 +278,100 @@ fn a_nan_world_state_ends_the_episode_with_a_fault() {
         .collect();
     assert_eq!(nan_faults.len(), 3, "{:?}", report.faults);
 }
+
+/// Every observation a realtime simulator publishes is its tick's: the frames seen by a
+/// second subscriber carry consecutive sequence numbers, the episode, the time in the episode
+/// and the start flag of their tick, and the fake world's ball (which moves the same whatever
+/// the commands) where that tick puts it, so no frame is a stale or early copy. Each
+/// rehearsal carries the sequence of the observation that follows it. (The observation's
+/// sample is loaned and written while the simulator spins before the deadline, after the
+/// rehearsal, not at the end of the previous tick.)
+#[test]
+fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
+    use iceoryx2::prelude::*;
+
+    const EPISODES: u64 = 3;
+    const EPISODE_TICKS: u64 = 20;
+    let scratch = Scratch::new("rt-frames");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let instance = scratch.instance_name();
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let service = rally_runtime::ipc::observation_service(&node, &instance).unwrap();
+    let watcher = service.subscriber_builder().create().unwrap();
+    let report = scratch.path_str("r.json");
+    let episode_ticks = EPISODE_TICKS.to_string();
+    let throws = EPISODES.to_string();
+    let mut sim = fake_sim(
+        &scratch,
+        &report,
+        &["--throws", &throws, "--episode-ticks", &episode_ticks],
+    );
+    let mut frames: Vec<ObservationFrame> = Vec::new();
+    let watching = std::time::Instant::now();
+    while frames
+        .last()
+        .is_none_or(|f| f.flags & observation_flags::SHUTDOWN == 0)
+    {
+        assert!(watching.elapsed() < GENEROUS, "no shutdown frame");
+        while let Some(sample) = watcher.receive().unwrap() {
+            frames.push(*sample.payload());
+        }
+        // The service keeps 4 frames per subscriber: 20 ms of them.
+        std::thread::sleep(Duration::from_micros(100));
+    }
+    sim.finish_ok();
+    policy.finish_ok();
+
+    let ticks: Vec<&ObservationFrame> = frames
+        .iter()
+        .filter(|f| f.flags & (observation_flags::REHEARSAL | observation_flags::SHUTDOWN) == 0)
+        .collect();
+    assert_eq!(
+        ticks.len() as u64,
+        EPISODES * EPISODE_TICKS,
+        "one frame per tick"
+    );
+    let mut ball_y = 0.0;
+    for (index, frame) in ticks.iter().enumerate() {
+        let index = index as u64;
+        let tick_in_episode = index % EPISODE_TICKS;
+        assert_eq!(frame.sequence, index);
+        assert_eq!(frame.episode, index / EPISODE_TICKS);
+        assert_eq!(frame.period_us, 10_000);
+        assert_eq!(
+            frame.flags & observation_flags::EPISODE_START != 0,
+            tick_in_episode == 0,
+            "tick {index}"
+        );
+        assert!((frame.sim_time_s - tick_in_episode as f64 * 0.01).abs() < 1e-12);
+        // The fake world: y starts at 2 and moves by -4 m/s x 10 ms per tick.
+        ball_y = if tick_in_episode == 0 {
+            2.0
+        } else {
+            ball_y + -4.0 * 0.01
+        };
+        assert_eq!(frame.ball[1], ball_y, "tick {index}");
+    }
+    assert!(ticks.windows(2).all(|w| w[1].send_ns > w[0].send_ns));
+    let mut rehearsals = 0;
+    for pair in frames.windows(2) {
+        if pair[0].flags & observation_flags::REHEARSAL != 0 {
+            rehearsals += 1;
+            assert_eq!(
+                pair[1].flags & observation_flags::REHEARSAL,
+                0,
+                "two rehearsals in a row"
+            );
+            assert_eq!(
+                pair[0].sequence, pair[1].sequence,
+                "a rehearsal names its tick"
+            );
+        }
+    }
+    assert!(rehearsals > 0, "no rehearsal in {} ticks", ticks.len());
+}

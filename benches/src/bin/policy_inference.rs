@@ -2,6 +2,9 @@
 //! single thread, for the paper's architectures; then the cost of receiving a
 //! new blob (`parse_blob`) and swapping it into a running policy (`set_params`).
 //!
+//! Last, the first step after a sleep like the 100 Hz loop's, with and without the
+//! policy process's warming.
+//!
 //! cargo run --release -p rally-benches --bin policy_inference [-- STEPS]
 //!
 //! Each step is timed on its own (Instant around one act call), so the
@@ -125,6 +128,65 @@ fn measure_swaps(label: &str, architecture: Architecture) {
     );
 }
 
+/// How the control thread prepares for the observation after its sleep between ticks.
+#[derive(Clone, Copy)]
+enum Warming {
+    Nothing,
+    /// `set_params` with the running parameters: re-reads the weights and rebuilds the
+    /// caches (the runtime's warming before 2026-12-13 11:00).
+    Data,
+    /// `set_params` and one step of a second policy of the same architecture (the
+    /// policy process's understudy): `act`'s own code runs too.
+    DataAndCode,
+}
+
+/// The first `act` after what the 100 Hz loop does between ticks: sleep 8 ms, spin 2 ms
+/// (reading only the clock), warm, spin `lead_us`, act. Median and p99 of `ticks`, ns; and
+/// the warming's own cost.
+fn first_act_after_sleep(warming: Warming, lead_us: u64, ticks: usize) -> (u64, u64, u64) {
+    let spin = |micros: u64| {
+        let until = Instant::now() + std::time::Duration::from_micros(micros);
+        while Instant::now() < until {
+            std::hint::spin_loop();
+        }
+    };
+    let params = PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 7);
+    let mut policy = Policy::new(&params);
+    let mut understudy = policy.clone();
+    let inputs = observations(EPISODE_STEPS);
+    let mut firsts = Vec::with_capacity(ticks);
+    let mut warms = Vec::with_capacity(ticks);
+    for tick in 0..ticks {
+        let input = &inputs[tick % EPISODE_STEPS];
+        if tick % EPISODE_STEPS == 0 {
+            policy.reset();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(8));
+        spin(2_000);
+        let warm_start = Instant::now();
+        match warming {
+            Warming::Nothing => {}
+            Warming::Data => policy.set_params(&params).unwrap(),
+            Warming::DataAndCode => {
+                policy.set_params(&params).unwrap();
+                black_box(understudy.act(black_box(input)).ok());
+            }
+        }
+        warms.push(warm_start.elapsed().as_nanos() as u64);
+        spin(lead_us);
+        let start = Instant::now();
+        black_box(policy.act(black_box(input)).unwrap());
+        firsts.push(start.elapsed().as_nanos() as u64);
+    }
+    firsts.sort_unstable();
+    warms.sort_unstable();
+    (
+        percentile(&firsts, 0.5),
+        percentile(&firsts, 0.99),
+        percentile(&warms, 0.5),
+    )
+}
+
 fn main() {
     let steps = match std::env::args().nth(1) {
         None => 200_000,
@@ -194,4 +256,23 @@ fn main() {
     measure_swaps("cnn 8-12-8 (ES)", Architecture::Cnn(CnnSpec::ES));
     measure_swaps("cnn 32-64-32 gated", Architecture::Cnn(ppo_large));
     measure_swaps("mlp 88-50-10-8", Architecture::Mlp(MlpSpec::baseline()));
+
+    const TICKS: usize = 300;
+    println!();
+    println!(
+        "first act after 8 ms asleep + 2 ms spin, cnn 8-12-8 (ES), {TICKS} ticks (run it pinned: taskset -c 1)"
+    );
+    println!(
+        "{:<34} {:>7} {:>9} {:>9} {:>9}",
+        "warming (ns)", "lead us", "act p50", "act p99", "warm p50"
+    );
+    for (label, warming, lead_us) in [
+        ("none", Warming::Nothing, 30),
+        ("data (set_params)", Warming::Data, 30),
+        ("data + code (understudy act)", Warming::DataAndCode, 30),
+        ("data + code (understudy act)", Warming::DataAndCode, 200),
+    ] {
+        let (p50, p99, warm_p50) = first_act_after_sleep(warming, lead_us, TICKS);
+        println!("{label:<34} {lead_us:>7} {p50:>9} {p99:>9} {warm_p50:>9}");
+    }
 }
