@@ -18,5 +18,6 @@ pub mod realtime;
 pub mod report;
 pub mod shutdown;
 pub mod sim_loop;
+pub mod slowest_ticks;
 pub mod stall_probe;
 pub mod swap_slot;

@@ -316,8 +316,10 @@ pub struct PolicyStats {
     pub rehearsals: u64,
 }
 
-/// Time before the predicted observation below which a rehearsal is not followed by warming.
-const WARM_AFTER_REHEARSAL_BUDGET_NS: u64 = 20_000;
+/// Time before the predicted observation below which the policy does not warm up (after its
+/// sleep or a rehearsal): a cold warm-up takes 11-16 us at p50 here (`policy_inference`'s
+/// last table), and an observation that arrives during it waits for it.
+const WARM_BUDGET_NS: u64 = 50_000;
 
 fn is_rehearsal(frame: &ObservationFrame) -> bool {
     frame.flags & observation_flags::REHEARSAL != 0
@@ -412,6 +414,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             cadence: CadencePredictor::default(),
         };
         policy.loan_ahead()?;
+        // The first act of a run otherwise runs its code and touches its pages for the first
+        // time with the first observation waiting (190 us here).
+        policy.active.warm();
         Ok(policy)
     }
 
@@ -464,9 +469,8 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.stats.woke_after_due += u64::from(self.poll_from_ns + delay > self.next_due_ns);
             // Sleep once per tick: polling resumes until the next answer plans the next one.
             self.poll_from_ns = 0;
-            // Re-warming costs microseconds; a policy that woke after the observation was
-            // due answers first.
-            if monotonic_ns() < self.next_due_ns {
+            // A policy that woke (nearly) too late answers first.
+            if monotonic_ns() + WARM_BUDGET_NS < self.next_due_ns {
                 self.active.warm();
             }
             if let Some(sample) = self.next_command.as_mut() {
@@ -571,11 +575,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             )
         })?;
         self.stats.rehearsals += 1;
-        // The real observation is due in tens of microseconds: the network's data and code
-        // go back into cache now, after the answer, so the rehearsal's round trip is not
-        // delayed by it; unless the rehearsal came so late that warming (p99 7.5 us here, up
-        // to 17) could still be running when the observation arrives.
-        if monotonic_ns() + WARM_AFTER_REHEARSAL_BUDGET_NS < self.next_due_ns {
+        // The network's data and code go back into cache after the answer, so that the
+        // rehearsal's round trip is not delayed by it.
+        if monotonic_ns() + WARM_BUDGET_NS < self.next_due_ns {
             self.active.warm();
         }
         Ok(PollOutcome::Rehearsed)

@@ -8,6 +8,7 @@ use shm_schemas::frames::FRAME_JOINT_COUNT;
 use crate::latency::LatencySummary;
 use crate::realtime::RealtimeSetup;
 use crate::sim_loop::Mode;
+use crate::slowest_ticks::SlowTick;
 
 /// Something that went wrong during a run and was handled.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -145,6 +146,10 @@ pub struct RunReport {
     pub faults_dropped: u64,
     /// Latency percentiles, nanoseconds.
     pub latency_ns: LatencySummary,
+    /// The answered ticks with the longest end-to-end times (at most
+    /// [`crate::slowest_ticks::SLOWEST_KEPT`]), slowest first, with each phase's share.
+    #[serde(default)]
+    pub slowest_ticks: Vec<SlowTick>,
     /// Wall time of the run, seconds.
     pub duration_s: f64,
     /// Control period, microseconds.

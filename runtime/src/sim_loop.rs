@@ -30,6 +30,7 @@ use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
 use crate::shutdown;
+use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -279,6 +280,9 @@ pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 2_000;
 /// The simulator's default `--phase-calibration-ms`.
 pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 0;
 
+/// How many of the report's slowest ticks the summary prints.
+const SLOWEST_SHOWN: usize = 10;
+
 /// The simulator's default `--rehearsal-lead-us`.
 pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 200;
 
@@ -353,6 +357,7 @@ pub struct SimLoop<B: SimBackend> {
     command_service: ipc::CommandService,
     pacer: Option<Pacer>,
     latency: LatencySet,
+    slowest: SlowestTicks,
     cadence: Cadence,
     intervals: Option<IntervalLogger>,
     counters: Arc<LoopCounters>,
@@ -451,6 +456,7 @@ impl<B: SimBackend> SimLoop<B> {
             command_service,
             pacer: None,
             latency: LatencySet::default(),
+            slowest: SlowestTicks::default(),
             cadence: Cadence::new(
                 args.period_us * 1000,
                 match args.mode {
@@ -597,7 +603,8 @@ impl<B: SimBackend> SimLoop<B> {
             Some((command, received_ns))
                 if self.cadence.on_time(published_ns, Some(received_ns)) =>
             {
-                self.accept_command(&command, published_ns, received_ns)
+                let lateness_ns = wake.map_or(0, |wake| wake.lateness_ns());
+                self.accept_command(&command, published_ns, received_ns, lateness_ns)
             }
             late_or_none => {
                 // A matching command first seen after the deadline (the simulator was not
@@ -791,21 +798,23 @@ impl<B: SimBackend> SimLoop<B> {
         command: &CommandFrame,
         send_ns: u64,
         receive_ns: u64,
+        tick_lateness_ns: u64,
     ) -> [f64; FRAME_JOINT_COUNT] {
         let sequence = command.answers_sequence;
-        self.record(
-            Metric::ObservationToPolicy,
-            command.receive_ns.saturating_sub(send_ns),
-        );
-        self.record(
-            Metric::Inference,
-            command.send_ns.saturating_sub(command.receive_ns),
-        );
-        self.record(
-            Metric::CommandToSimulator,
-            receive_ns.saturating_sub(command.send_ns),
-        );
-        self.record(Metric::EndToEnd, receive_ns.saturating_sub(send_ns));
+        let tick = SlowTick {
+            tick: sequence,
+            tick_in_episode: self.tick_in_episode,
+            end_to_end_ns: receive_ns.saturating_sub(send_ns),
+            observation_to_policy_ns: command.receive_ns.saturating_sub(send_ns),
+            inference_ns: command.send_ns.saturating_sub(command.receive_ns),
+            command_to_simulator_ns: receive_ns.saturating_sub(command.send_ns),
+            tick_lateness_ns,
+        };
+        self.record(Metric::ObservationToPolicy, tick.observation_to_policy_ns);
+        self.record(Metric::Inference, tick.inference_ns);
+        self.record(Metric::CommandToSimulator, tick.command_to_simulator_ns);
+        self.record(Metric::EndToEnd, tick.end_to_end_ns);
+        self.slowest.offer(tick);
         if let Some(lost_at) = self.stats.lost_since.take() {
             self.push_fault(Fault::PolicyResumed {
                 tick: sequence,
@@ -907,6 +916,7 @@ impl<B: SimBackend> SimLoop<B> {
             faults: std::mem::take(&mut self.faults),
             faults_dropped: stats.faults_dropped,
             latency_ns: self.latency.summary(),
+            slowest_ticks: self.slowest.slowest_first(),
             duration_s: now.saturating_sub(self.started_ns) as f64 / 1e9,
             period_us: self.args.period_us,
             command_deadline_us: self.args.command_deadline_us,
@@ -1030,6 +1040,10 @@ pub fn serve_simulator<B: SimBackend>(
     }
     println!("{}", report.summary_text());
     println!("{}", format_table(report.latency_ns.rows()));
+    let shown = report.slowest_ticks.len().min(SLOWEST_SHOWN);
+    if shown > 0 {
+        println!("{}", slowest_ticks_table(&report.slowest_ticks[..shown]));
+    }
     Ok(report)
 }
 

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use rally_runtime::params::{PublishError, publish_params};
 use rally_runtime::report::Fault;
+use rally_runtime::slowest_ticks::SLOWEST_KEPT;
 use shm_schemas::frames::{InstanceName, ObservationFrame, command_flags, observation_flags};
 use support::*;
 
@@ -71,6 +72,31 @@ fn a_short_realtime_run_writes_every_report_key() {
     assert_eq!(json["latency_ns"]["tick_lateness"]["count"], 60);
     let answered = json["latency_ns"]["end_to_end"]["count"].as_u64().unwrap();
     assert_eq!(answered + json["deadline_misses"].as_u64().unwrap(), 60);
+    // The slowest answered ticks: as many as the report keeps, slowest first, the first one
+    // the histogram's maximum (to its 3 significant digits), each one's phases adding up.
+    let parsed = read_report(&report);
+    let slowest = &parsed.slowest_ticks;
+    assert_eq!(slowest.len() as u64, answered.min(SLOWEST_KEPT as u64));
+    assert!(
+        slowest
+            .windows(2)
+            .all(|w| w[0].end_to_end_ns >= w[1].end_to_end_ns)
+    );
+    let max = parsed.latency_ns.end_to_end.max as f64;
+    assert!(
+        (slowest[0].end_to_end_ns as f64 - max).abs() <= max * 1e-3,
+        "{} vs {max}",
+        slowest[0].end_to_end_ns
+    );
+    for tick in slowest {
+        assert_eq!(
+            tick.observation_to_policy_ns + tick.inference_ns + tick.command_to_simulator_ns,
+            tick.end_to_end_ns,
+            "{tick:?}"
+        );
+        assert_eq!(tick.tick_in_episode, tick.tick % 20, "{tick:?}");
+    }
+    assert!(out.contains("slowest ticks (us)"), "{out}");
     let log_text = std::fs::read_to_string(&log).unwrap();
     assert!(log_text.contains("Tag=end_to_end,"), "{log_text}");
     assert!(log_text.contains("#[StartTime:"), "{log_text}");
