@@ -277,8 +277,12 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
 /// The simulator's default `--spin-window-us`.
 pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 2_000;
 
-/// The simulator's default `--phase-calibration-ms`.
-pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 0;
+/// The simulator's default `--phase-calibration-ms`. On since 2026-12-13 11:20: with the
+/// rehearsal 200 us ahead of the deadline, a timer tick inside that window costs the warm-up
+/// of half the ticks (10 ms mod 4 ms leaves two deadline phases); over ten alternating pairs
+/// of `rally play --throws 10` (11:14-11:18) calibrated runs had end to end p99 median
+/// 15.3 us against 26.2, tick lateness p99 11.5 against 26 us, 28 misses against 42.
+pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 300;
 
 /// How many of the report's slowest ticks the summary prints.
 const SLOWEST_SHOWN: usize = 10;

@@ -221,18 +221,15 @@ fn a_rehearsal_is_answered_at_once_and_changes_no_later_action() {
 
 /// The simulator rehearses before each deadline it reaches in time (and the policy answers);
 /// `--rehearsal-lead-us 0` turns it off; a lead that does not fit in the spin window is
-/// refused. `--phase-calibration-ms` places the deadlines and says where in the report.
+/// refused. The deadline phase is calibrated (300 ms by default, `--phase-calibration-ms 0`
+/// turns it off) and the report says where it put the deadlines.
 #[test]
 fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
     let scratch = Scratch::new("rehearse-rt");
     let blob = scratch.new_blob("p.safetensors", 8);
-    let on = play(
-        &blob,
-        &scratch.path_str("on.json"),
-        &["--throws", "1", "--phase-calibration-ms", "100"],
-    );
-    let phase = on.deadline_phase.expect("calibrated");
-    assert_eq!(phase.calibration_ms, 100);
+    let on = play(&blob, &scratch.path_str("on.json"), &["--throws", "1"]);
+    let phase = on.deadline_phase.expect("calibrated by default");
+    assert_eq!(phase.calibration_ms, 300);
     assert!(phase.phase_us < 10_000.0, "{phase:?}");
     assert!(on.rehearsals > 0, "{} ticks, no rehearsal", on.cycles);
     assert!(on.rehearsals <= on.cycles);
@@ -240,10 +237,17 @@ fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
     let off = play(
         &blob,
         &scratch.path_str("off.json"),
-        &["--throws", "1", "--rehearsal-lead-us", "0"],
+        &[
+            "--throws",
+            "1",
+            "--rehearsal-lead-us",
+            "0",
+            "--phase-calibration-ms",
+            "0",
+        ],
     );
     assert_eq!((off.rehearsals, off.rehearsal_answers), (0, 0));
-    assert_eq!(off.deadline_phase, None, "no calibration by default");
+    assert_eq!(off.deadline_phase, None);
 
     let out = Command::new(binary("rally"))
         .args([
