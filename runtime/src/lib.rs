@@ -15,6 +15,7 @@ pub mod params;
 pub mod pingpong;
 pub mod policy_loop;
 pub mod realtime;
+pub mod rehearsal;
 pub mod report;
 pub mod shutdown;
 pub mod sim_loop;

@@ -28,6 +28,7 @@ use crate::ipc::{self, Ipc, IpcError, Role};
 use crate::latency::{LatencySet, Metric, format_table};
 use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
 use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
 use crate::shutdown;
 use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
@@ -174,11 +175,12 @@ pub struct SimServeArgs {
     /// shows as tick lateness.
     #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     pub spin_window_us: u64,
-    /// Realtime: this long before each deadline, send a rehearsal frame that the policy
-    /// answers at once without acting, so that both sides' transport paths are in cache when
-    /// the real observation goes out (0: no rehearsal). Must be shorter than the spin window.
-    #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
-    pub rehearsal_lead_us: u64,
+    /// Realtime: these many microseconds before each deadline (comma-separated, e.g.
+    /// 200,20), send a rehearsal frame that the policy answers at once without acting, so
+    /// that both sides' transport paths are in cache when the real observation goes out (0:
+    /// no rehearsal). Each must be shorter than the spin window.
+    #[arg(long, default_value_t = RehearsalLeads::DEFAULT, value_parser = RehearsalLeads::parse)]
+    pub rehearsal_lead_us: RehearsalLeads,
     /// Realtime: before the first tick, spin this long on the control thread, fold the
     /// stalls it sees onto one period and put the deadlines where the fewest came near
     /// (0: the first deadline is one period after the start, at whatever phase that is).
@@ -287,25 +289,6 @@ pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 300;
 /// How many of the report's slowest ticks the summary prints.
 const SLOWEST_SHOWN: usize = 10;
 
-/// The simulator's default `--rehearsal-lead-us`.
-pub const DEFAULT_REHEARSAL_LEAD_US: u64 = 200;
-
-/// A rehearsal is sent while the simulator spins, so its lead must be shorter than the spin
-/// window (or 0: no rehearsal). `spin_flag` names the window's option in the message.
-pub fn check_rehearsal_lead(
-    lead_us: u64,
-    spin_window_us: u64,
-    spin_flag: &str,
-) -> Result<(), String> {
-    if lead_us > 0 && lead_us >= spin_window_us {
-        return Err(format!(
-            "--rehearsal-lead-us {lead_us} must be shorter than {spin_flag} {spin_window_us} \
-             (the rehearsal is sent while spinning) or 0"
-        ));
-    }
-    Ok(())
-}
-
 /// Consecutive missed ticks after which the policy counts as lost.
 pub const LOST_AFTER_MISSES: u64 = 2;
 /// While the policy is lost, dead-node cleanup runs every this many ticks.
@@ -394,12 +377,9 @@ impl<B: SimBackend> SimLoop<B> {
                 args.interval_s
             )));
         }
-        check_rehearsal_lead(
-            args.rehearsal_lead_us,
-            args.spin_window_us,
-            "--spin-window-us",
-        )
-        .map_err(SimServeError::InvalidArguments)?;
+        args.rehearsal_lead_us
+            .check_fits(args.spin_window_us, "--spin-window-us")
+            .map_err(SimServeError::InvalidArguments)?;
         if args.command_deadline_us >= args.period_us {
             return Err(SimServeError::InvalidArguments(format!(
                 "--command-deadline-us {} must be shorter than the period ({} us)",
@@ -586,10 +566,12 @@ impl<B: SimBackend> SimLoop<B> {
                     frame,
                     loan_pending: true,
                     stats: &mut self.stats,
-                    rehearse_at_ns: match self.args.rehearsal_lead_us {
-                        0 => u64::MAX,
-                        lead => pacer.next_deadline_ns().saturating_sub(lead * 1000),
-                    },
+                    rehearse_at_ns: rehearsal_times(
+                        &self.args.rehearsal_lead_us,
+                        pacer.next_deadline_ns(),
+                    ),
+                    rehearsals_sent: 0,
+                    rehearsals: self.args.rehearsal_lead_us.as_slice().len(),
                     sequence,
                 };
                 let wake = pacer.wait_warming(|| warm.step());
@@ -929,17 +911,26 @@ impl<B: SimBackend> SimLoop<B> {
     }
 }
 
-/// The simulator's work while it spins towards a deadline: once, at `rehearse_at_ns`,
-/// rehearse the exchange; then loan the tick's sample and write its observation; on every
-/// step touch what publishing at the deadline touches (the prepared sample) and drain
-/// commands that arrived too late for their tick, so that the deadline finds them in cache
-/// and the command queue empty.
+/// The moments of the rehearsals before `deadline_ns`, earliest first.
+fn rehearsal_times(leads: &RehearsalLeads, deadline_ns: u64) -> [u64; MAX_REHEARSALS] {
+    let mut times = [u64::MAX; MAX_REHEARSALS];
+    for (time, lead_us) in times.iter_mut().zip(leads.as_slice()) {
+        *time = deadline_ns.saturating_sub(lead_us * 1000);
+    }
+    times
+}
+
+/// The simulator's work while it spins towards a deadline: at each of `rehearse_at_ns`,
+/// rehearse the exchange; after the first, loan the tick's sample and write its
+/// observation; on every step touch what publishing at the deadline touches (the prepared
+/// sample) and drain commands that arrived too late for their tick, so that the deadline
+/// finds them in cache and the command queue empty.
 ///
-/// Why the rehearsal: after most of a period asleep, the lines and page-table entries the
+/// Why the rehearsals: after most of a period asleep, the lines and page-table entries the
 /// transport touches on both sides are cold (the host runs other work on the physical cores
 /// while the vCPUs halt), and the first exchange of a tick took several times the hot round
 /// trip. A flagged frame that the policy answers at once without acting runs the same
-/// send and receive paths on both sides before they count.
+/// send and receive paths on both sides before they count ([`crate::rehearsal`]).
 ///
 /// Why the loan waits for the spin: a sample loaned at the end of the previous tick and
 /// held through the sleep made its own send slow even after a rehearsal (p50 2.2-3.4 us
@@ -953,8 +944,10 @@ struct WarmUp<'a> {
     frame: ObservationFrame,
     loan_pending: bool,
     stats: &'a mut RunStats,
-    /// u64::MAX once sent (or when rehearsals are off).
-    rehearse_at_ns: u64,
+    /// When to send each rehearsal, earliest first (`rehearsals` of them).
+    rehearse_at_ns: [u64; MAX_REHEARSALS],
+    rehearsals: usize,
+    rehearsals_sent: usize,
     /// The coming tick's.
     sequence: u64,
 }
@@ -976,11 +969,13 @@ impl WarmUp<'_> {
                 self.stats.late_commands += 1;
             }
         }
-        if monotonic_ns() >= self.rehearse_at_ns {
-            self.rehearse_at_ns = u64::MAX;
+        if self.rehearsals_sent < self.rehearsals
+            && monotonic_ns() >= self.rehearse_at_ns[self.rehearsals_sent]
+        {
+            self.rehearsals_sent += 1;
             self.rehearse();
         }
-        if self.loan_pending && self.rehearse_at_ns == u64::MAX {
+        if self.loan_pending && (self.rehearsals_sent > 0 || self.rehearsals == 0) {
             self.loan_pending = false;
             // A failed loan is tried again at the deadline, where it fails the tick.
             if self.prepared.is_none()

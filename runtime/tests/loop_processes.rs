@@ -308,8 +308,8 @@ fn a_nan_world_state_ends_the_episode_with_a_fault() {
 /// Every observation a realtime simulator publishes is its tick's: the frames seen by a
 /// second subscriber carry consecutive sequence numbers, the episode, the time in the episode
 /// and the start flag of their tick, and the fake world's ball (which moves the same whatever
-/// the commands) where that tick puts it, so no frame is a stale or early copy. Each
-/// rehearsal carries the sequence of the observation that follows it. (The observation's
+/// the commands) where that tick puts it, so no frame is a stale or early copy. Each of a
+/// tick's rehearsals carries the sequence of the observation that follows them. (The observation's
 /// sample is loaned and written while the simulator spins before the deadline, after the
 /// rehearsal, not at the end of the previous tick.)
 #[test]
@@ -384,20 +384,33 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
         assert_eq!(frame.ball[1], ball_y, "tick {index}");
     }
     assert!(ticks.windows(2).all(|w| w[1].send_ns > w[0].send_ns));
-    let mut rehearsals = 0;
+    // Rehearsals by default 200 and 20 us before each deadline: at most two before a tick's
+    // frame, each naming that tick.
+    let mut in_a_row = 0;
+    let mut ticks_with_two = 0;
     for pair in frames.windows(2) {
-        if pair[0].flags & observation_flags::REHEARSAL != 0 {
-            rehearsals += 1;
-            assert_eq!(
-                pair[1].flags & observation_flags::REHEARSAL,
-                0,
-                "two rehearsals in a row"
+        if pair[0].flags & observation_flags::REHEARSAL == 0 {
+            continue;
+        }
+        assert_eq!(
+            pair[0].sequence, pair[1].sequence,
+            "a rehearsal names its tick"
+        );
+        if pair[1].flags & observation_flags::REHEARSAL != 0 {
+            in_a_row += 1;
+            assert!(
+                in_a_row < 2,
+                "three rehearsals for tick {}",
+                pair[0].sequence
             );
-            assert_eq!(
-                pair[0].sequence, pair[1].sequence,
-                "a rehearsal names its tick"
-            );
+        } else {
+            ticks_with_two += usize::from(in_a_row == 1);
+            in_a_row = 0;
         }
     }
-    assert!(rehearsals > 0, "no rehearsal in {} ticks", ticks.len());
+    assert!(
+        ticks_with_two > 0,
+        "no tick got both rehearsals in {} ticks",
+        ticks.len()
+    );
 }

@@ -44,6 +44,14 @@ fn bad_input_is_one_line_and_exit_code_2() {
         "core 100000 does not exist",
     );
     refused(&["probe", "--threshold-us", "0"], "--threshold-us");
+    refused(
+        &["play", "--rehearsal-lead-us", "200,x"],
+        "`x` is not a lead in microseconds",
+    );
+    refused(
+        &["bench", "--rehearsal-lead-us", "20,2500"],
+        "--rehearsal-lead-us 2500 must be shorter than --sim-spin-window-us 2000",
+    );
     refused(&["launch"], "unrecognized subcommand");
 }
 

@@ -231,8 +231,14 @@ fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
     let phase = on.deadline_phase.expect("calibrated by default");
     assert_eq!(phase.calibration_ms, 300);
     assert!(phase.phase_us < 10_000.0, "{phase:?}");
-    assert!(on.rehearsals > 0, "{} ticks, no rehearsal", on.cycles);
-    assert!(on.rehearsals <= on.cycles);
+    // Two per tick by default (200 and 20 us ahead), none for a tick woken too late.
+    assert!(
+        on.rehearsals > on.cycles,
+        "{} ticks, {} rehearsals",
+        on.cycles,
+        on.rehearsals
+    );
+    assert!(on.rehearsals <= 2 * on.cycles);
     assert!(on.rehearsal_answers > 0 && on.rehearsal_answers <= on.rehearsals);
     let off = play(
         &blob,

@@ -11,11 +11,11 @@ use rally_runtime::params::{describe_accepted, publish_file};
 use rally_runtime::pingpong;
 use rally_runtime::policy_loop::{DEFAULT_POLICY_SPIN_WINDOW_US, WaitMode, spins_continuously};
 use rally_runtime::realtime::{self, RealtimeRequest};
+use rally_runtime::rehearsal::RehearsalLeads;
 use rally_runtime::report::RunReport;
 use rally_runtime::shutdown;
 use rally_runtime::sim_loop::{
-    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_REHEARSAL_LEAD_US, DEFAULT_SIM_SPIN_WINDOW_US, Mode,
-    check_rehearsal_lead, parse_duration,
+    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration,
 };
 use rally_runtime::stall_probe;
 use shm_schemas::frames::InstanceName;
@@ -82,9 +82,10 @@ struct SetupArgs {
     /// The simulator sleeps until this long before each tick deadline, then spins.
     #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
     sim_spin_window_us: u64,
-    /// The simulator rehearses the exchange this long before each deadline (0: never).
-    #[arg(long, default_value_t = DEFAULT_REHEARSAL_LEAD_US)]
-    rehearsal_lead_us: u64,
+    /// The simulator rehearses the exchange these many microseconds before each deadline
+    /// (comma-separated; 0: never).
+    #[arg(long, default_value_t = RehearsalLeads::DEFAULT, value_parser = RehearsalLeads::parse)]
+    rehearsal_lead_us: RehearsalLeads,
     /// The simulator spins this long before the first tick to place its deadlines away
     /// from periodic stalls (0: no calibration).
     #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
@@ -331,14 +332,17 @@ fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus
     }
 }
 
+/// What no run of `setup` could start with, refused before anything starts.
+fn check_setup(setup: &SetupArgs) -> Result<(), Failure> {
+    setup
+        .rehearsal_lead_us
+        .check_fits(setup.sim_spin_window_us, "--sim-spin-window-us")
+        .map_err(bad_input)
+}
+
 fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
     shutdown::install_handlers();
-    check_rehearsal_lead(
-        setup.rehearsal_lead_us,
-        setup.sim_spin_window_us,
-        "--sim-spin-window-us",
-    )
-    .map_err(bad_input)?;
+    check_setup(setup)?;
     let policy = resolve_policy(setup)?;
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
@@ -493,6 +497,8 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
 
 fn bench(args: BenchArgs) -> Result<(), Failure> {
     shutdown::install_handlers();
+    // Before the floor's minute of measuring, not after it.
+    check_setup(&args.setup)?;
     let instance = instance_of(&args.setup, "bench");
     let floor_instance = InstanceName::new(&format!("{instance}-floor"))
         .map_err(|e| bad_input(format!("instance name: {e}")))?;
