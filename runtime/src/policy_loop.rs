@@ -65,9 +65,9 @@ pub trait PolicyBackend: Send + 'static {
     /// Called on the control thread once after each sleep between ticks, a spin window ahead
     /// of the next observation, and after answering each rehearsal frame: bring the data and
     /// code `act` uses back into this core's caches (other tasks ran here during the sleep).
-    /// Touching the data is not enough: the first `act` after a sleep cost 2.2 us (p50) with
-    /// its data re-read 30 us before, and 0.23 us when `act`'s own code had also run then
-    /// (`cargo run --release -p rally-benches --bin policy_inference`). Must leave every
+    /// Touching the data is not enough: the first `act` after a sleep cost 2.6-3.2 us (p50)
+    /// with its data re-read 30 us before, and 0.23 us when `act`'s own code had also run
+    /// then (`policy_inference`'s last table, `taskset -c 1`, two runs). Must leave every
     /// later action bit-identical, and must not allocate, lock or make syscalls. The default
     /// does nothing.
     fn warm(&mut self) {}
@@ -317,7 +317,7 @@ pub struct PolicyStats {
 }
 
 /// Time before the predicted observation below which the policy does not warm up (after its
-/// sleep or a rehearsal): a cold warm-up takes 11-16 us at p50 here (`policy_inference`'s
+/// sleep or a rehearsal): a cold warm-up takes 10-16 us at p50 here (`policy_inference`'s
 /// last table), and an observation that arrives during it waits for it.
 const WARM_BUDGET_NS: u64 = 50_000;
 
