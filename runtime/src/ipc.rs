@@ -158,8 +158,13 @@ struct CleanerShared {
 }
 
 /// How often the cleaner looks for a request; a dead peer is cleaned within this after the
-/// control thread asks.
-const CLEANER_POLL: std::time::Duration = std::time::Duration::from_millis(5);
+/// control thread asks. Slow on purpose: every wake-up of a helper thread is a timer
+/// interrupt, and here a VM exit, on one of the two loop cores. With this cleaner, the
+/// policy's parameter thread and the launcher polling every 5-10 ms (~500 wake-ups a
+/// second), six alternating pairs of `rally play --throws 10` (12:12-12:15) gave end to end
+/// p99 median 20.6 us and tick lateness p99 median 247 us, against 16.2 and 14.4 us with all
+/// three at 100 ms.
+const CLEANER_POLL: std::time::Duration = std::time::Duration::from_millis(100);
 
 impl DeadNodeCleaner {
     /// Starts the cleaner thread (under the normal scheduler and affinity of the caller, so

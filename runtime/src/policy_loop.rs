@@ -350,6 +350,11 @@ pub struct PolicyLoop<B: PolicyBackend> {
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
 
+/// How often the parameter thread looks for a blob. Blobs are rare, and each wake-up is a
+/// timer interrupt (a VM exit here) on a loop core (see `ipc::DeadNodeCleaner`'s poll): a
+/// blob waits up to this long before validation starts.
+const PARAMS_POLL: Duration = Duration::from_millis(50);
+
 impl<B: PolicyBackend> PolicyLoop<B> {
     /// Creates the node and ports (refusing to start if another policy process is alive on
     /// the instance) and starts the parameter thread, which validates blobs with `validate`.
@@ -692,8 +697,7 @@ where
                 let request = match server.receive() {
                     Ok(Some(request)) => request,
                     Ok(None) => {
-                        // Blobs are rare; a 5 ms poll keeps this thread's wake-ups few.
-                        std::thread::sleep(Duration::from_millis(5));
+                        std::thread::sleep(PARAMS_POLL);
                         continue;
                     }
                     Err(e) => {

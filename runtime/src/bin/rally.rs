@@ -328,9 +328,13 @@ fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus
         if timeout.is_some_and(|t| started.elapsed() > t) {
             return None;
         }
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(CHILD_POLL);
     }
 }
+
+/// How often the launcher looks at its children. Each wake-up is a timer interrupt (a VM exit
+/// here) on a loop core, where the launcher runs too (see `ipc::DeadNodeCleaner`'s poll).
+const CHILD_POLL: Duration = Duration::from_millis(100);
 
 /// What no run of `setup` could start with, refused before anything starts.
 fn check_setup(setup: &SetupArgs) -> Result<(), Failure> {
