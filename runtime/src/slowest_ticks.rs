@@ -6,8 +6,9 @@
 
 use serde::{Deserialize, Serialize};
 
-/// How many of the slowest ticks a run keeps.
-pub const SLOWEST_KEPT: usize = 20;
+/// How many of the slowest ticks a run keeps: enough that a 30 s `rally bench` loop's p99
+/// (its 30th slowest tick) and its neighbours are among them.
+pub const SLOWEST_KEPT: usize = 64;
 
 /// One answered tick's latencies, nanoseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
