@@ -108,7 +108,7 @@ impl IntervalLogger {
                         status,
                         run_start_ns,
                     };
-                    write_intervals(sink, &to_writer, &from_writer, &stop)
+                    write_intervals(sink, &to_writer, &from_writer, &stop, writer_poll(interval))
                 })
                 .map_err(|e| IntervalLogError::Create(path.clone(), e))?
         };
@@ -221,11 +221,19 @@ fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u6
     );
 }
 
+/// How often the writer looks for a finished interval: half an interval, at most 100 ms.
+/// Each wake-up is a timer interrupt (a VM exit here) on a loop core (see
+/// `ipc::DeadNodeCleaner`'s poll), so it does not wake more often than the intervals need.
+fn writer_poll(interval: Duration) -> Duration {
+    (interval / 2).clamp(Duration::from_millis(1), Duration::from_millis(100))
+}
+
 fn write_intervals(
     sink: Sink<'_>,
     inbox: &SwapSlot<IntervalBatch>,
     outbox: &SwapSlot<IntervalBatch>,
     stop: &AtomicBool,
+    poll: Duration,
 ) -> Result<(), IntervalLogError> {
     let write_err = |e: String| IntervalLogError::Write(sink.path.to_path_buf(), e);
     let mut out = sink.file.map(BufWriter::new);
@@ -266,7 +274,7 @@ fn write_intervals(
         } else if stop.load(Ordering::Acquire) {
             break;
         } else {
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(poll);
         }
     }
     drop(log);
