@@ -553,9 +553,10 @@ impl<B: SimBackend> SimLoop<B> {
     /// Allocates nothing unless a fault is recorded for the first time past capacity.
     pub fn tick(&mut self) -> Result<TickOutcome, SimServeError> {
         let sequence = self.sequence;
-        let frame = self.observation_frame();
-        let wake = match self.pacer.as_mut() {
-            Some(pacer) => {
+        // Realtime only: a lockstep tick's sample was prepared at the end of the previous one.
+        let frame = self.pacer.is_some().then(|| self.observation_frame());
+        let wake = match (self.pacer.as_mut(), frame) {
+            (Some(pacer), Some(frame)) => {
                 // Once per tick, before the spin: a subscriber that connected since the last
                 // tick (a restarted policy) is mapped now, not inside the spin or the send.
                 let _ = self.observations.update_connections();
@@ -571,14 +572,13 @@ impl<B: SimBackend> SimLoop<B> {
                         pacer.next_deadline_ns(),
                     ),
                     rehearsals_sent: 0,
-                    rehearsals: self.args.rehearsal_lead_us.as_slice().len(),
                     sequence,
                 };
                 let wake = pacer.wait_warming(|| warm.step());
                 self.record(Metric::TickLateness, wake.lateness_ns());
                 Some(wake)
             }
-            None => None,
+            _ => None,
         };
 
         let published_ns = self.publish_prepared()?;
@@ -944,9 +944,8 @@ struct WarmUp<'a> {
     frame: ObservationFrame,
     loan_pending: bool,
     stats: &'a mut RunStats,
-    /// When to send each rehearsal, earliest first (`rehearsals` of them).
+    /// When to send each rehearsal, earliest first; u64::MAX past the last one.
     rehearse_at_ns: [u64; MAX_REHEARSALS],
-    rehearsals: usize,
     rehearsals_sent: usize,
     /// The coming tick's.
     sequence: u64,
@@ -969,13 +968,16 @@ impl WarmUp<'_> {
                 self.stats.late_commands += 1;
             }
         }
-        if self.rehearsals_sent < self.rehearsals
-            && monotonic_ns() >= self.rehearse_at_ns[self.rehearsals_sent]
+        if self
+            .rehearse_at_ns
+            .get(self.rehearsals_sent)
+            .is_some_and(|&at| at != u64::MAX && monotonic_ns() >= at)
         {
             self.rehearsals_sent += 1;
             self.rehearse();
         }
-        if self.loan_pending && (self.rehearsals_sent > 0 || self.rehearsals == 0) {
+        let no_rehearsals = self.rehearse_at_ns[0] == u64::MAX;
+        if self.loan_pending && (self.rehearsals_sent > 0 || no_rehearsals) {
             self.loan_pending = false;
             // A failed loan is tried again at the deadline, where it fails the tick.
             if self.prepared.is_none()
