@@ -35,6 +35,12 @@ enum Cmd {
     Policy {
         #[command(flatten)]
         serve: PolicyServeArgs,
+        /// Answer every tick whose sequence number is a multiple of this (tick 0 excepted)
+        /// only after sleeping `--slow-act-ms` in act: a policy too slow for its deadline.
+        #[arg(long)]
+        slow_act_every: Option<u64>,
+        #[arg(long, default_value_t = 3)]
+        slow_act_ms: u64,
     },
 }
 
@@ -90,10 +96,14 @@ const MAGIC: &[u8; 8] = b"FAKEPOL1";
 struct FakePolicy {
     gains: [f64; FRAME_JOINT_COUNT],
     hash: u64,
+    slow_act: Option<(u64, std::time::Duration)>,
 }
 
 impl FakePolicy {
-    fn from_blob(blob: &[u8]) -> Result<Self, String> {
+    fn from_blob(
+        blob: &[u8],
+        slow_act: Option<(u64, std::time::Duration)>,
+    ) -> Result<Self, String> {
         let expected = MAGIC.len() + 8 * FRAME_JOINT_COUNT;
         if blob.len() < MAGIC.len() || &blob[..MAGIC.len()] != MAGIC {
             return Err("not a fake policy blob (bad magic)".into());
@@ -112,7 +122,11 @@ impl FakePolicy {
         let hash = blob.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
             (h ^ u64::from(*b)).wrapping_mul(0x100_0000_01b3)
         });
-        Ok(Self { gains, hash })
+        Ok(Self {
+            gains,
+            hash,
+            slow_act,
+        })
     }
 }
 
@@ -124,6 +138,12 @@ impl PolicyBackend for FakePolicy {
     fn reset(&mut self) {}
 
     fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+        if let Some((every, pause)) = self.slow_act
+            && observation.sequence > 0
+            && observation.sequence.is_multiple_of(every)
+        {
+            std::thread::sleep(pause);
+        }
         for (i, v) in velocities.iter_mut().enumerate() {
             *v = self.gains[i] * (observation.ball[i % 3] - observation.joints[i]);
         }
@@ -155,12 +175,23 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Cmd::Policy { serve } => match serve_policy(&serve, FakePolicy::from_blob) {
-            Ok(_) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("fake policy: {e}");
-                ExitCode::from(if e.is_bad_input() { 2 } else { 1 })
+        Cmd::Policy {
+            serve,
+            slow_act_every,
+            slow_act_ms,
+        } => {
+            let slow_act = slow_act_every
+                .filter(|&every| every > 0)
+                .map(|every| (every, std::time::Duration::from_millis(slow_act_ms)));
+            match serve_policy(&serve, move |blob: &[u8]| {
+                FakePolicy::from_blob(blob, slow_act)
+            }) {
+                Ok(_) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("fake policy: {e}");
+                    ExitCode::from(if e.is_bad_input() { 2 } else { 1 })
+                }
             }
-        },
+        }
     }
 }

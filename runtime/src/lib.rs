@@ -10,6 +10,7 @@ pub mod deadline_phase;
 pub mod interval_log;
 pub mod ipc;
 pub mod latency;
+pub mod misses;
 pub mod pacer;
 pub mod params;
 pub mod pingpong;

@@ -321,6 +321,53 @@ pub struct PolicyStats {
 /// last table), and an observation that arrives during it waits for it.
 const WARM_BUDGET_NS: u64 = 50_000;
 
+/// When the control thread last looked for an observation and found none, or was due to:
+/// what each command's `poll_gap_ns` is measured from.
+///
+/// An empty poll is known to have looked no earlier than the clock read before it, so that
+/// read is the one kept: a thread stopped in the middle of an empty receive reads the clock
+/// only after it runs again, and that read would hide the stop. After a sleep the thread was
+/// due to look at the planned wake-up, so a late wake-up counts as not looking. An answer
+/// does not count as looking: an observation that arrived while an earlier one was being
+/// answered shows that answer in its gap.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PollWatch {
+    looked_ns: u64,
+    last_read_ns: u64,
+}
+
+impl PollWatch {
+    /// A watch whose thread last read the clock at `now_ns`.
+    pub fn starting_at(now_ns: u64) -> Self {
+        Self {
+            looked_ns: now_ns,
+            last_read_ns: now_ns,
+        }
+    }
+
+    /// A poll found nothing, and the clock read after it says `now_ns`.
+    #[inline]
+    pub fn polled_empty(&mut self, now_ns: u64) {
+        self.looked_ns = self.last_read_ns;
+        self.last_read_ns = now_ns;
+    }
+
+    /// The thread slept and was due to look again at `planned_ns`.
+    #[inline]
+    pub fn slept_until(&mut self, planned_ns: u64) {
+        self.looked_ns = planned_ns;
+        self.last_read_ns = planned_ns;
+    }
+
+    /// The gap before a receipt at `receive_ns`, ns (saturating at `u32::MAX`, 4.3 s).
+    #[inline]
+    pub fn gap_ns(&self, receive_ns: u64) -> u32 {
+        receive_ns
+            .saturating_sub(self.looked_ns)
+            .min(u64::from(u32::MAX)) as u32
+    }
+}
+
 fn is_rehearsal(frame: &ObservationFrame) -> bool {
     frame.flags & observation_flags::REHEARSAL != 0
 }
@@ -346,6 +393,7 @@ pub struct PolicyLoop<B: PolicyBackend> {
     poll_from_ns: u64,
     next_due_ns: u64,
     cadence: CadencePredictor,
+    poll_watch: PollWatch,
 }
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
@@ -417,11 +465,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             poll_from_ns: 0,
             next_due_ns: 0,
             cadence: CadencePredictor::default(),
+            poll_watch: PollWatch::default(),
         };
         policy.loan_ahead()?;
         // The first act of a run otherwise runs its code and touches its pages for the first
         // time with the first observation waiting (190 us here).
         policy.active.warm();
+        policy.poll_watch = PollWatch::starting_at(monotonic_ns());
         Ok(policy)
     }
 
@@ -472,6 +522,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.stats.sleeps += 1;
             self.stats.max_wake_delay_ns = self.stats.max_wake_delay_ns.max(delay);
             self.stats.woke_after_due += u64::from(self.poll_from_ns + delay > self.next_due_ns);
+            self.poll_watch.slept_until(self.poll_from_ns);
             // Sleep once per tick: polling resumes until the next answer plans the next one.
             self.poll_from_ns = 0;
             // A policy that woke (nearly) too late answers first.
@@ -485,13 +536,19 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         }
         self.install_pending();
         let mut latest = None;
+        let mut poll_gap_ns = 0;
         loop {
             match self.observations.receive() {
                 Ok(Some(sample)) => {
-                    if latest.is_some_and(|(frame, _)| !is_rehearsal(&frame)) {
-                        self.stats.skipped_observations += 1;
+                    let receive_ns = monotonic_ns();
+                    match latest {
+                        None => poll_gap_ns = self.poll_watch.gap_ns(receive_ns),
+                        Some((frame, _)) if !is_rehearsal(&frame) => {
+                            self.stats.skipped_observations += 1;
+                        }
+                        Some(_) => {}
                     }
-                    latest = Some((*sample.payload(), monotonic_ns()));
+                    latest = Some((*sample.payload(), receive_ns));
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -510,7 +567,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             return Ok(PollOutcome::Shutdown);
         }
         if is_rehearsal(&frame) {
-            return self.answer_rehearsal(&frame, receive_ns);
+            return self.answer_rehearsal(&frame, receive_ns, poll_gap_ns);
         }
         if frame.flags & observation_flags::EPISODE_START != 0 {
             self.active.reset();
@@ -540,7 +597,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             velocities,
             last_swap_ns: self.last_swap_ns,
             flags,
-            reserved: 0,
+            poll_gap_ns,
         })?;
         self.stats.answered += 1;
         self.plan_next_poll(&frame);
@@ -570,9 +627,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         &mut self,
         frame: &ObservationFrame,
         receive_ns: u64,
+        poll_gap_ns: u32,
     ) -> Result<PollOutcome, PolicyServeError> {
         self.send_command(CommandFrame {
             receive_ns,
+            poll_gap_ns,
             ..CommandFrame::safe(
                 frame.sequence,
                 self.active.param_hash(),
@@ -630,6 +689,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             core::hint::spin_loop();
         }
         let now = monotonic_ns();
+        self.poll_watch.polled_empty(now);
         if now.saturating_sub(self.last_activity_ns) < self.silence_check_ns {
             return Ok(PollOutcome::Idle);
         }
@@ -855,6 +915,28 @@ mod tests {
 
     const P: u64 = 10_000_000;
     const T0: u64 = 1_000_000_000_000;
+
+    #[test]
+    fn the_poll_gap_runs_from_before_the_last_empty_poll_or_from_the_planned_wake_up() {
+        let mut watch = PollWatch::starting_at(T0);
+        watch.polled_empty(T0 + 100);
+        watch.polled_empty(T0 + 200);
+        // The empty poll that ended at T0 + 200 looked after T0 + 100.
+        assert_eq!(watch.gap_ns(T0 + 300), 200);
+        // Stopped inside an empty poll begun after T0 + 200: its clock read (T0 + 5 ms)
+        // comes after the stop, which the gap still shows.
+        watch.polled_empty(T0 + 5_000_000);
+        assert_eq!(watch.gap_ns(T0 + 5_000_100), 5_000_100 - 200);
+        // Slept until T0 + 8 ms, but received only at T0 + 12.8 ms: 4.8 ms not looking.
+        watch.slept_until(T0 + 8_000_000);
+        assert_eq!(watch.gap_ns(T0 + 12_800_000), 4_800_000);
+        watch.polled_empty(T0 + 12_900_000);
+        assert_eq!(watch.gap_ns(T0 + 13_000_000), 5_000_000);
+        // A receipt before the planned wake-up (a clock read of another core) is no gap.
+        assert_eq!(watch.gap_ns(T0 + 7_000_000), 0);
+        // Saturates rather than wraps.
+        assert_eq!(watch.gap_ns(T0 + 10_000_000_000), u32::MAX);
+    }
 
     #[test]
     fn the_next_observation_is_predicted_on_the_deadline_grid_not_from_a_late_frame() {

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
 
 use crate::latency::LatencySummary;
+use crate::misses::{MissCauseCounts, MissedTick};
 use crate::realtime::RealtimeSetup;
 use crate::sim_loop::Mode;
 use crate::slowest_ticks::SlowTick;
@@ -150,6 +151,13 @@ pub struct RunReport {
     /// [`crate::slowest_ticks::SLOWEST_KEPT`]), slowest first, with each phase's share.
     #[serde(default)]
     pub slowest_ticks: Vec<SlowTick>,
+    /// `deadline_misses` by cause ([`crate::misses::MissCause`]): whose failure each was.
+    #[serde(default)]
+    pub miss_causes: MissCauseCounts,
+    /// The first [`crate::misses::MISSES_KEPT`] misses, in tick order, each with its cause and
+    /// its late answer's times.
+    #[serde(default)]
+    pub misses: Vec<MissedTick>,
     /// Wall time of the run, seconds.
     pub duration_s: f64,
     /// Control period, microseconds.
@@ -180,6 +188,7 @@ impl RunReport {
         format!(
             "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
              deadline misses {}, late commands {}, parameter swaps {}, faults {}, rehearsals {} ({} answered)\n\
+             misses by cause: {}\n\
              cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
              policy hash {}, command stream hash {}",
             match self.mode {
@@ -198,6 +207,7 @@ impl RunReport {
             self.faults.len() as u64 + self.faults_dropped,
             self.rehearsals,
             self.rehearsal_answers,
+            self.miss_causes.summary(),
             self.late_wakeups,
             self.overrun_ticks,
             self.skipped_periods,

@@ -26,6 +26,7 @@ use crate::deadline_phase;
 use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
 use crate::ipc::{self, Ipc, IpcError, Role};
 use crate::latency::{LatencySet, Metric, format_table};
+use crate::misses::MissLog;
 use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
@@ -345,6 +346,7 @@ pub struct SimLoop<B: SimBackend> {
     pacer: Option<Pacer>,
     latency: LatencySet,
     slowest: SlowestTicks,
+    misses: MissLog,
     cadence: Cadence,
     intervals: Option<IntervalLogger>,
     counters: Arc<LoopCounters>,
@@ -441,6 +443,7 @@ impl<B: SimBackend> SimLoop<B> {
             pacer: None,
             latency: LatencySet::default(),
             slowest: SlowestTicks::default(),
+            misses: MissLog::default(),
             cadence: Cadence::new(
                 args.period_us * 1000,
                 match args.mode {
@@ -567,6 +570,7 @@ impl<B: SimBackend> SimLoop<B> {
                     frame,
                     loan_pending: true,
                     stats: &mut self.stats,
+                    misses: &mut self.misses,
                     rehearse_at_ns: rehearsal_times(
                         &self.args.rehearsal_lead_us,
                         pacer.next_deadline_ns(),
@@ -596,6 +600,13 @@ impl<B: SimBackend> SimLoop<B> {
                 // A matching command first seen after the deadline (the simulator was not
                 // running when it arrived) is too late for this tick as well.
                 self.stats.late_commands += u64::from(late_or_none.is_some());
+                self.misses.missed(
+                    sequence,
+                    published_ns,
+                    command_deadline,
+                    wake.map_or(0, |wake| wake.lateness_ns()),
+                    late_or_none.as_ref().map(|(command, _)| command),
+                );
                 self.count_miss(sequence);
                 SAFE_VELOCITIES
             }
@@ -766,6 +777,7 @@ impl<B: SimBackend> SimLoop<B> {
                         return Ok(Some((command, receive_ns)));
                     } else {
                         self.stats.late_commands += 1;
+                        self.misses.late_answer(&command);
                     }
                 }
                 Ok(None) => {
@@ -903,6 +915,8 @@ impl<B: SimBackend> SimLoop<B> {
             faults_dropped: stats.faults_dropped,
             latency_ns: self.latency.summary(),
             slowest_ticks: self.slowest.slowest_first(),
+            miss_causes: self.misses.counts(),
+            misses: self.misses.kept().to_vec(),
             duration_s: now.saturating_sub(self.started_ns) as f64 / 1e9,
             period_us: self.args.period_us,
             command_deadline_us: self.args.command_deadline_us,
@@ -944,6 +958,7 @@ struct WarmUp<'a> {
     frame: ObservationFrame,
     loan_pending: bool,
     stats: &'a mut RunStats,
+    misses: &'a mut MissLog,
     /// When to send each rehearsal, earliest first; u64::MAX past the last one.
     rehearse_at_ns: [u64; MAX_REHEARSALS],
     rehearsals_sent: usize,
@@ -966,6 +981,7 @@ impl WarmUp<'_> {
                 self.stats.rehearsal_answers += 1;
             } else {
                 self.stats.late_commands += 1;
+                self.misses.late_answer(sample.payload());
             }
         }
         if self

@@ -75,6 +75,8 @@ fn a_short_realtime_run_writes_every_report_key() {
     // The slowest answered ticks: as many as the report keeps, slowest first, the first one
     // the histogram's maximum (to its 3 significant digits), each one's phases adding up.
     let parsed = read_report(&report);
+    check_miss_accounting(&parsed);
+    assert!(out.contains("misses by cause:"), "{out}");
     let slowest = &parsed.slowest_ticks;
     assert_eq!(slowest.len() as u64, answered.min(SLOWEST_KEPT as u64));
     assert!(
@@ -412,5 +414,158 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
         ticks_with_two > 0,
         "no tick got both rehearsals in {} ticks",
         ticks.len()
+    );
+}
+
+#[test]
+fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
+    use rally_runtime::misses::MissCause;
+
+    const EVERY: u64 = 20;
+    const SLOW_MS: u64 = 8;
+    let scratch = Scratch::new("slow-act");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let every = EVERY.to_string();
+    let slow_ms = SLOW_MS.to_string();
+    let mut policy = fake_policy(
+        &scratch,
+        &blob,
+        &["--slow-act-every", &every, "--slow-act-ms", &slow_ms],
+    );
+    let report = scratch.path_str("r.json");
+    let mut sim = fake_sim(
+        &scratch,
+        &report,
+        &["--throws", "4", "--episode-ticks", "50"],
+    );
+    let (out, _) = sim.finish_ok();
+    policy.finish_ok();
+    let report = read_report(&report);
+    check_miss_accounting(&report);
+    assert!(out.contains("misses by cause:"), "{out}");
+
+    // Ticks 20, 40, ... 180 sleep 8 ms in act against a 2 ms budget: each is a miss whose
+    // answer came back late. The answer's own time (>= 8 ms) is the policy's, unless the
+    // observation itself waited longer still (a loaded machine), so nearly all are blamed on
+    // the policy's slowness.
+    let slowed: Vec<u64> = (1..200 / EVERY).map(|k| k * EVERY).collect();
+    let mut blamed = 0;
+    for tick in &slowed {
+        let missed = report
+            .misses
+            .iter()
+            .find(|m| m.tick == *tick)
+            .unwrap_or_else(|| panic!("slowed tick {tick} is not a miss: {:?}", report.misses));
+        let inference = missed
+            .inference_ns
+            .unwrap_or_else(|| panic!("tick {tick}'s late answer was not matched: {missed:?}"));
+        assert!(inference >= SLOW_MS * 1_000_000, "{missed:?}");
+        blamed += usize::from(missed.cause == MissCause::PolicySlow);
+    }
+    assert!(
+        blamed * 2 > slowed.len(),
+        "{blamed} of {} slowed ticks blamed on the policy: {:?}",
+        slowed.len(),
+        report.misses
+    );
+    assert!(report.miss_causes.policy_slow >= blamed as u64);
+}
+
+#[test]
+fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
+    use iceoryx2::prelude::*;
+    use rally_runtime::misses::MissCause;
+    use shm_schemas::frames::CommandFrame;
+
+    const STOP: Duration = Duration::from_millis(300);
+    let scratch = Scratch::new("sigstop");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let commands = rally_runtime::ipc::command_service(&node, &instance).unwrap();
+    let watcher = commands.subscriber_builder().create().unwrap();
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let report = scratch.path_str("r.json");
+    let mut monitor = observation_monitor(&instance);
+    let mut sim = fake_sim(&scratch, &report, &["--throws", "0", "--duration", "3s"]);
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 50),
+        "the loop did not start"
+    );
+    let mut seen: Vec<CommandFrame> = Vec::new();
+    let drain = |seen: &mut Vec<CommandFrame>| {
+        while let Some(sample) = watcher.receive().unwrap() {
+            seen.push(*sample.payload());
+        }
+    };
+    drain(&mut seen);
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(policy.pid(), libc::SIGSTOP) };
+    let stopped_at = monitor();
+    std::thread::sleep(STOP);
+    drain(&mut seen);
+    let before = seen.len();
+    unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
+    let watching = std::time::Instant::now();
+    while watching.elapsed() < Duration::from_secs(1) {
+        drain(&mut seen);
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    sim.finish_ok();
+    policy.finish_ok();
+    let report = read_report(&report);
+    check_miss_accounting(&report);
+
+    // The stop is at least 300 ms without looking: the first observation the policy took
+    // after it carries that gap (or, if it was stopped in the middle of an answer, that
+    // answer left with the stop in its own time).
+    let after = &seen[before..];
+    let long_gap = after
+        .iter()
+        .any(|c| u128::from(c.poll_gap_ns) >= STOP.as_nanos() * 8 / 10);
+    let long_answer = after
+        .iter()
+        .any(|c| u128::from(c.send_ns - c.receive_ns) >= STOP.as_nanos() * 8 / 10);
+    assert!(
+        long_gap || long_answer,
+        "no command after the stop shows it: {:?}",
+        after
+            .iter()
+            .take(8)
+            .map(|c| (
+                c.answers_sequence,
+                c.flags,
+                c.poll_gap_ns,
+                c.send_ns - c.receive_ns
+            ))
+            .collect::<Vec<_>>()
+    );
+    // The outage's misses: ticks without an answer, and at most the one the policy took up
+    // again late (not polling) or was stopped in (slow).
+    let outage: Vec<_> = report
+        .misses
+        .iter()
+        .filter(|m| m.tick > stopped_at && m.tick < stopped_at + 25)
+        .collect();
+    assert!(
+        outage.len() >= 20,
+        "{} misses in the stop: {outage:?}",
+        outage.len()
+    );
+    let answered = outage
+        .iter()
+        .filter(|m| m.cause != MissCause::NoAnswer)
+        .count();
+    assert!(answered <= 2, "{outage:?}");
+    assert!(
+        outage.iter().all(|m| matches!(
+            m.cause,
+            MissCause::NoAnswer | MissCause::PolicyNotPolling | MissCause::PolicySlow
+        )),
+        "{outage:?}"
     );
 }

@@ -17,7 +17,7 @@ use core::fmt;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of the frame layouts below. Bump on any layout or meaning change.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Joints carried by the frames (equals `robot::JOINT_COUNT`, asserted below; spelled out
 /// here so that the frame layout is visibly fixed in this file).
@@ -61,7 +61,7 @@ pub mod command_flags {
 /// What the simulator tells the policy each tick.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v1::ObservationFrame")]
+#[type_name("rally::v2::ObservationFrame")]
 pub struct ObservationFrame {
     /// Tick number since the simulator started; strictly increasing across episodes.
     pub sequence: u64,
@@ -86,7 +86,7 @@ pub struct ObservationFrame {
 /// What the policy answers.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v1::CommandFrame")]
+#[type_name("rally::v2::CommandFrame")]
 pub struct CommandFrame {
     /// The [`ObservationFrame::sequence`] this command answers.
     pub answers_sequence: u64,
@@ -103,8 +103,12 @@ pub struct CommandFrame {
     pub last_swap_ns: u64,
     /// [`command_flags`] bits.
     pub flags: u32,
-    /// Explicit padding so that the layout has no implicit holes.
-    pub reserved: u32,
+    /// How long before receiving the observation the policy's control thread had last looked
+    /// for one, or was due to wake up and look, ns (saturating). A polling thread looks every
+    /// ~100 ns: a gap of milliseconds is a thread that was not running when the observation
+    /// may have arrived, which is how the simulator tells a stopped core from slow code
+    /// (`rally_runtime::misses`). Until schema 2 this was padding.
+    pub poll_gap_ns: u32,
 }
 
 /// Capacity of [`ParamVerdict::reason`].
@@ -113,7 +117,7 @@ pub const VERDICT_REASON_BYTES: usize = 240;
 /// The policy's answer to a parameter blob.
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v1::ParamVerdict")]
+#[type_name("rally::v2::ParamVerdict")]
 pub struct ParamVerdict {
     /// 1 if the blob was validated and swapped in, 0 if it was rejected.
     pub accepted: u32,
@@ -220,7 +224,7 @@ impl CommandFrame {
             velocities: SAFE_VELOCITIES,
             last_swap_ns: 0,
             flags: command_flags::SAFE_COMMAND | extra_flags,
-            reserved: 0,
+            poll_gap_ns: 0,
         }
     }
 }

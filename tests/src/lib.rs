@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
 use rally_runtime::ipc::{self, Ipc, Role};
+use rally_runtime::misses::{MISSES_KEPT, MissCause, MissedTick};
 use rally_runtime::report::{Fault, RunReport};
 use rally_runtime::sim_loop::LOST_AFTER_MISSES;
 use shm_schemas::frames::{CommandFrame, InstanceName, ObservationFrame};
@@ -298,7 +299,65 @@ pub fn check_killed_policy_resumed(report: &RunReport) -> u64 {
         report.cycles > lost_tick + 50,
         "the simulator kept its clock"
     );
+    // A dead policy answers nothing: every miss of the outage after the ones that declared
+    // it lost (it may have been killed while answering one of them) has no answer, but for
+    // the restarted policy's first answers, which may come late while its ports connect.
+    check_miss_accounting(report);
+    let outage: Vec<&MissedTick> = report
+        .misses
+        .iter()
+        .filter(|m| m.tick > lost_tick && m.tick + 3 < resumed_tick)
+        .collect();
+    assert!(
+        outage.len() >= 45,
+        "{} misses listed in the outage",
+        outage.len()
+    );
+    assert!(
+        outage.iter().all(|m| m.cause == MissCause::NoAnswer),
+        "{outage:?}"
+    );
     resumed_tick
+}
+
+/// The misses of `report` add up: every miss has one cause, the first ones are listed in
+/// tick order, and each listed cause follows from its own times (the classification rule of
+/// `rally_runtime::misses`, re-derived from the report alone).
+pub fn check_miss_accounting(report: &RunReport) {
+    assert_eq!(
+        report.miss_causes.total(),
+        report.deadline_misses,
+        "{:?}",
+        report.miss_causes
+    );
+    assert_eq!(
+        report.misses.len() as u64,
+        report.deadline_misses.min(MISSES_KEPT as u64)
+    );
+    assert!(report.misses.windows(2).all(|w| w[0].tick < w[1].tick));
+    for missed in &report.misses {
+        assert_eq!(cause_from_times(missed), missed.cause, "{missed:?}");
+    }
+}
+
+fn cause_from_times(missed: &MissedTick) -> MissCause {
+    let (Some(wait), Some(answering), Some(sent_late), Some(gap)) = (
+        missed.observation_to_policy_ns,
+        missed.inference_ns,
+        missed.sent_after_deadline_ns,
+        missed.poll_gap_ns,
+    ) else {
+        return MissCause::NoAnswer;
+    };
+    if sent_late <= 0 {
+        MissCause::SimulatorLate
+    } else if answering > wait {
+        MissCause::PolicySlow
+    } else if u64::from(gap) >= wait / 2 {
+        MissCause::PolicyNotPolling
+    } else {
+        MissCause::ObservationDelivery
+    }
 }
 
 /// No dead iceoryx2 node of `role` on `instance` is left behind.
@@ -336,6 +395,8 @@ pub fn assert_every_report_key(json: &serde_json::Value) {
         "policy_hash",
         "faults",
         "latency_ns",
+        "miss_causes",
+        "misses",
     ] {
         assert!(json.get(key).is_some(), "report lacks {key}: {json}");
     }

@@ -466,8 +466,12 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         let _ = std::fs::remove_file(&plan.report);
     }
     eprintln!(
-        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses",
-        report.throws, report.success_rate, report.hit_rate, report.deadline_misses
+        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses ({})",
+        report.throws,
+        report.success_rate,
+        report.hit_rate,
+        report.deadline_misses,
+        report.miss_causes.summary()
     );
     Ok(())
 }
@@ -485,10 +489,11 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
-        "rally: soak of {:.0} s: {} cycles, {} deadline misses, end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "rally: soak of {:.0} s: {} cycles, {} deadline misses ({}), end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.duration_s,
         report.cycles,
         report.deadline_misses,
+        report.miss_causes.summary(),
         micros(report.latency_ns.end_to_end.p99),
         micros(report.latency_ns.tick_lateness.p99),
         micros(report.latency_ns.tick_lateness.max),
@@ -590,9 +595,10 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         }
     );
     println!(
-        "deadline misses: {} in {} ticks; cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "deadline misses: {} in {} ticks ({}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.deadline_misses,
         report.cycles,
+        report.miss_causes.summary(),
         report.late_wakeups,
         report.overrun_ticks,
         report.skipped_periods

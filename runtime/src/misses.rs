@@ -1,0 +1,396 @@
+//! Why each deadline miss happened. A miss count says how often the loop failed; a soak on a
+//! shared machine also needs to know whose failure it was: the policy's code, the transport,
+//! or a core that the machine took away. Each miss is put in one [`MissCause`] from what the
+//! two processes stamped on their frames, so no cause is guessed from timing alone:
+//!
+//! - the observation's send time (simulator clock) and the command's receive and send times
+//!   (policy clock; both are `CLOCK_MONOTONIC`, one clock for all cores);
+//! - the command's `poll_gap_ns`: how long before receiving the observation the policy had
+//!   last looked for one (or was due to wake up and look). A normal poll loop looks every
+//!   ~100 ns; a gap of milliseconds is its thread not running.
+//!
+//! A late command is usually read one step after its tick was judged (by the next tick's
+//! spin or wait), so a miss is first logged as [`MissCause::NoAnswer`] and re-classified when
+//! its answer turns up.
+
+use serde::{Deserialize, Serialize};
+use shm_schemas::frames::CommandFrame;
+
+/// How many misses a run's report lists one by one (all are counted by cause): more than any
+/// 10-minute soak on the project's VM has had (at most 86).
+pub const MISSES_KEPT: usize = 256;
+
+/// Why a tick's command was not in the simulator's hands by its command deadline.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissCause {
+    /// No answer to the tick ever arrived (the policy was dead, stopped or lost, or answered
+    /// only a newer observation).
+    #[default]
+    NoAnswer,
+    /// The command left the policy before the deadline: the simulator read it late (its own
+    /// core was not running).
+    SimulatorLate,
+    /// The observation arrived while the policy was not polling (its core was taken away, or
+    /// its wake-up came late) and waited there for most of its delay.
+    PolicyNotPolling,
+    /// The observation took longer to reach a polling policy than the policy took to answer:
+    /// the transport's delay.
+    ObservationDelivery,
+    /// The policy saw the observation and its answer left after the deadline: its
+    /// computation, or its core stopped in the middle of it.
+    PolicySlow,
+}
+
+impl MissCause {
+    /// Every cause, in report order.
+    pub const ALL: [MissCause; 5] = [
+        MissCause::NoAnswer,
+        MissCause::SimulatorLate,
+        MissCause::PolicyNotPolling,
+        MissCause::ObservationDelivery,
+        MissCause::PolicySlow,
+    ];
+
+    /// The cause's report key.
+    pub fn key(self) -> &'static str {
+        match self {
+            MissCause::NoAnswer => "no_answer",
+            MissCause::SimulatorLate => "simulator_late",
+            MissCause::PolicyNotPolling => "policy_not_polling",
+            MissCause::ObservationDelivery => "observation_delivery",
+            MissCause::PolicySlow => "policy_slow",
+        }
+    }
+}
+
+/// Classifies the late answer `command` to an observation published at `published_ns`
+/// whose command deadline was `deadline_ns`.
+pub fn classify_late_answer(
+    published_ns: u64,
+    deadline_ns: u64,
+    command: &CommandFrame,
+) -> MissCause {
+    if command.send_ns <= deadline_ns {
+        return MissCause::SimulatorLate;
+    }
+    let observation_wait = command.receive_ns.saturating_sub(published_ns);
+    let answering = command.send_ns.saturating_sub(command.receive_ns);
+    if answering > observation_wait {
+        MissCause::PolicySlow
+    } else if u64::from(command.poll_gap_ns) >= observation_wait / 2 {
+        MissCause::PolicyNotPolling
+    } else {
+        MissCause::ObservationDelivery
+    }
+}
+
+/// Misses counted by cause (the report's `miss_causes`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MissCauseCounts {
+    pub no_answer: u64,
+    pub simulator_late: u64,
+    pub policy_not_polling: u64,
+    pub observation_delivery: u64,
+    pub policy_slow: u64,
+}
+
+impl MissCauseCounts {
+    fn slot(&mut self, cause: MissCause) -> &mut u64 {
+        match cause {
+            MissCause::NoAnswer => &mut self.no_answer,
+            MissCause::SimulatorLate => &mut self.simulator_late,
+            MissCause::PolicyNotPolling => &mut self.policy_not_polling,
+            MissCause::ObservationDelivery => &mut self.observation_delivery,
+            MissCause::PolicySlow => &mut self.policy_slow,
+        }
+    }
+
+    /// The count of `cause`.
+    pub fn get(&self, cause: MissCause) -> u64 {
+        match cause {
+            MissCause::NoAnswer => self.no_answer,
+            MissCause::SimulatorLate => self.simulator_late,
+            MissCause::PolicyNotPolling => self.policy_not_polling,
+            MissCause::ObservationDelivery => self.observation_delivery,
+            MissCause::PolicySlow => self.policy_slow,
+        }
+    }
+
+    /// All misses.
+    pub fn total(&self) -> u64 {
+        MissCause::ALL.iter().map(|&cause| self.get(cause)).sum()
+    }
+
+    /// "12 policy not polling, 3 no answer" (causes with no miss left out; "none" if empty).
+    pub fn summary(&self) -> String {
+        let parts: Vec<String> = MissCause::ALL
+            .iter()
+            .filter(|&&cause| self.get(cause) > 0)
+            .map(|&cause| format!("{} {}", self.get(cause), cause.key().replace('_', " ")))
+            .collect();
+        if parts.is_empty() {
+            "none".into()
+        } else {
+            parts.join(", ")
+        }
+    }
+}
+
+/// One missed tick, nanoseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MissedTick {
+    /// The tick's sequence number.
+    pub tick: u64,
+    pub cause: MissCause,
+    /// Realtime: the simulator's wake-up minus the tick's deadline (0 in lockstep).
+    pub tick_lateness_ns: u64,
+    /// The late answer, if one arrived: observation publish -> policy receive, policy
+    /// receive -> command send, and command send -> command deadline (negative: sent in
+    /// time), and the policy's poll gap before it received the observation.
+    pub observation_to_policy_ns: Option<u64>,
+    pub inference_ns: Option<u64>,
+    pub sent_after_deadline_ns: Option<i64>,
+    pub poll_gap_ns: Option<u32>,
+}
+
+/// The misses of a run: counted by cause, the first [`MISSES_KEPT`] listed. Allocation-free.
+#[derive(Debug, Clone)]
+pub struct MissLog {
+    kept: [MissedTick; MISSES_KEPT],
+    len: usize,
+    counts: MissCauseCounts,
+    /// The latest miss still waiting for its answer: (tick, publish time, command deadline,
+    /// index in `kept` if kept).
+    awaiting_answer: Option<(u64, u64, u64, Option<usize>)>,
+}
+
+impl Default for MissLog {
+    fn default() -> Self {
+        Self {
+            kept: [MissedTick::default(); MISSES_KEPT],
+            len: 0,
+            counts: MissCauseCounts::default(),
+            awaiting_answer: None,
+        }
+    }
+}
+
+impl MissLog {
+    /// Logs a miss of `tick` (published at `published_ns`, due by `deadline_ns`), with its
+    /// late answer if the simulator already holds it.
+    pub fn missed(
+        &mut self,
+        tick: u64,
+        published_ns: u64,
+        deadline_ns: u64,
+        tick_lateness_ns: u64,
+        late_answer: Option<&CommandFrame>,
+    ) {
+        let index = (self.len < MISSES_KEPT).then(|| {
+            self.kept[self.len] = MissedTick {
+                tick,
+                tick_lateness_ns,
+                ..MissedTick::default()
+            };
+            self.len += 1;
+            self.len - 1
+        });
+        *self.counts.slot(MissCause::NoAnswer) += 1;
+        self.awaiting_answer = Some((tick, published_ns, deadline_ns, index));
+        if let Some(command) = late_answer {
+            self.late_answer(command);
+        }
+    }
+
+    /// A command that came after its tick's deadline: if it answers the latest miss, that
+    /// miss gets its cause. Returns whether it did.
+    pub fn late_answer(&mut self, command: &CommandFrame) -> bool {
+        let Some((tick, published_ns, deadline_ns, index)) = self.awaiting_answer else {
+            return false;
+        };
+        if command.answers_sequence != tick {
+            return false;
+        }
+        self.awaiting_answer = None;
+        let cause = classify_late_answer(published_ns, deadline_ns, command);
+        *self.counts.slot(MissCause::NoAnswer) -= 1;
+        *self.counts.slot(cause) += 1;
+        if let Some(i) = index {
+            let missed = &mut self.kept[i];
+            missed.cause = cause;
+            missed.observation_to_policy_ns = Some(command.receive_ns.saturating_sub(published_ns));
+            missed.inference_ns = Some(command.send_ns.saturating_sub(command.receive_ns));
+            missed.sent_after_deadline_ns = Some(command.send_ns as i64 - deadline_ns as i64);
+            missed.poll_gap_ns = Some(command.poll_gap_ns);
+        }
+        true
+    }
+
+    /// Misses by cause.
+    pub fn counts(&self) -> MissCauseCounts {
+        self.counts
+    }
+
+    /// The listed misses, in tick order.
+    pub fn kept(&self) -> &[MissedTick] {
+        &self.kept[..self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shm_schemas::frames::command_flags;
+
+    const US: u64 = 1_000;
+    const MS: u64 = 1_000_000;
+    /// Published at 100 ms with a 2 ms budget.
+    const PUBLISHED: u64 = 100 * MS;
+    const DEADLINE: u64 = PUBLISHED + 2 * MS;
+
+    fn answer(tick: u64, receive_ns: u64, send_ns: u64, poll_gap_ns: u32) -> CommandFrame {
+        CommandFrame {
+            receive_ns,
+            send_ns,
+            poll_gap_ns,
+            ..CommandFrame::safe(tick, 0, command_flags::SAFE_COMMAND)
+        }
+    }
+
+    #[test]
+    fn an_answer_sent_in_time_but_read_late_is_the_simulators() {
+        let command = answer(7, PUBLISHED + 2 * US, DEADLINE - 1, 100);
+        assert_eq!(
+            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            MissCause::SimulatorLate
+        );
+    }
+
+    #[test]
+    fn an_observation_that_waited_through_the_policys_absence_is_not_polling() {
+        // Not polling for 4.8 ms, the observation seen 3 ms after its publish.
+        let command = answer(
+            7,
+            PUBLISHED + 3 * MS,
+            PUBLISHED + 3 * MS + 2 * US,
+            4_800_000,
+        );
+        assert_eq!(
+            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            MissCause::PolicyNotPolling
+        );
+    }
+
+    #[test]
+    fn a_late_observation_reaching_a_polling_policy_is_the_transports() {
+        let command = answer(7, PUBLISHED + 3 * MS, PUBLISHED + 3 * MS + 2 * US, 150);
+        assert_eq!(
+            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            MissCause::ObservationDelivery
+        );
+    }
+
+    #[test]
+    fn an_answer_that_took_longer_than_the_observations_wait_is_the_policys() {
+        let command = answer(7, PUBLISHED + 2 * US, PUBLISHED + 3 * MS, 4_800_000);
+        assert_eq!(
+            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            MissCause::PolicySlow
+        );
+    }
+
+    #[test]
+    fn a_miss_waits_for_its_own_answer_and_is_reclassified_once() {
+        let mut log = MissLog::default();
+        log.missed(7, PUBLISHED, DEADLINE, 3 * US, None);
+        assert_eq!(log.counts().no_answer, 1);
+        // An answer to another tick changes nothing.
+        assert!(!log.late_answer(&answer(6, PUBLISHED, PUBLISHED + 3 * MS, 0)));
+        assert_eq!(log.kept()[0].cause, MissCause::NoAnswer);
+
+        let slow = answer(7, PUBLISHED + 2 * US, PUBLISHED + 3 * MS, 200);
+        assert!(log.late_answer(&slow));
+        // A second copy of the answer is not counted again.
+        assert!(!log.late_answer(&slow));
+        let counts = log.counts();
+        assert_eq!(
+            (counts.no_answer, counts.policy_slow, counts.total()),
+            (0, 1, 1)
+        );
+        let missed = log.kept()[0];
+        assert_eq!(missed.tick, 7);
+        assert_eq!(missed.cause, MissCause::PolicySlow);
+        assert_eq!(missed.tick_lateness_ns, 3 * US);
+        assert_eq!(missed.observation_to_policy_ns, Some(2 * US));
+        assert_eq!(missed.inference_ns, Some(3 * MS - 2 * US));
+        assert_eq!(missed.sent_after_deadline_ns, Some(MS as i64));
+        assert_eq!(missed.poll_gap_ns, Some(200));
+    }
+
+    #[test]
+    fn only_the_latest_miss_can_still_be_answered() {
+        let mut log = MissLog::default();
+        log.missed(7, PUBLISHED, DEADLINE, 0, None);
+        log.missed(8, PUBLISHED + 10 * MS, DEADLINE + 10 * MS, 0, None);
+        assert!(!log.late_answer(&answer(
+            7,
+            PUBLISHED + 3 * MS,
+            PUBLISHED + 3 * MS,
+            4 * MS as u32
+        )));
+        assert_eq!(log.counts().no_answer, 2);
+    }
+
+    #[test]
+    fn a_miss_with_its_answer_in_hand_is_classified_at_once() {
+        let mut log = MissLog::default();
+        let in_time = answer(9, PUBLISHED + 2 * US, PUBLISHED + 4 * US, 100);
+        log.missed(9, PUBLISHED, DEADLINE, 0, Some(&in_time));
+        assert_eq!(log.counts().simulator_late, 1);
+        assert_eq!(
+            log.kept()[0].sent_after_deadline_ns,
+            Some(-((2 * MS - 4 * US) as i64))
+        );
+    }
+
+    #[test]
+    fn misses_past_the_list_are_still_counted_and_classified() {
+        let mut log = MissLog::default();
+        for tick in 0..MISSES_KEPT as u64 + 10 {
+            let published = PUBLISHED + tick * 10 * MS;
+            log.missed(tick, published, published + 2 * MS, 0, None);
+        }
+        let last = MISSES_KEPT as u64 + 9;
+        let published = PUBLISHED + last * 10 * MS;
+        assert!(log.late_answer(&answer(last, published + 2 * US, published + 3 * MS, 0)));
+        assert_eq!(log.kept().len(), MISSES_KEPT);
+        let counts = log.counts();
+        assert_eq!(counts.total(), MISSES_KEPT as u64 + 10);
+        assert_eq!(counts.policy_slow, 1);
+        assert_eq!(
+            counts.summary(),
+            format!("{} no answer, 1 policy slow", MISSES_KEPT + 9)
+        );
+    }
+
+    #[test]
+    fn causes_have_distinct_keys_in_report_order() {
+        let keys: Vec<&str> = MissCause::ALL.iter().map(|c| c.key()).collect();
+        assert_eq!(
+            keys,
+            [
+                "no_answer",
+                "simulator_late",
+                "policy_not_polling",
+                "observation_delivery",
+                "policy_slow"
+            ]
+        );
+        for cause in MissCause::ALL {
+            let json = serde_json::to_string(&cause).unwrap();
+            assert_eq!(json, format!("\"{}\"", cause.key()));
+        }
+        assert_eq!(MissCauseCounts::default().summary(), "none");
+    }
+}
