@@ -28,8 +28,8 @@ pub enum MissCause {
     /// only a newer observation).
     #[default]
     NoAnswer,
-    /// The command left the policy before the deadline: the simulator read it late (its own
-    /// core was not running).
+    /// The simulator's own core stopped: the command left the policy before the deadline but
+    /// was read after it, or the observation's send itself took most of its wait.
     SimulatorLate,
     /// The observation arrived while the policy was not polling (its core was taken away, or
     /// its wake-up came late) and waited there for most of its delay.
@@ -64,20 +64,30 @@ impl MissCause {
     }
 }
 
-/// Classifies the late answer `command` to an observation published at `published_ns`
-/// whose command deadline was `deadline_ns`.
-pub fn classify_late_answer(
-    published_ns: u64,
-    deadline_ns: u64,
-    command: &CommandFrame,
-) -> MissCause {
-    if command.send_ns <= deadline_ns {
+/// The simulator's side of a missed tick: when its observation was stamped, how long the
+/// send took after the stamp, and the command deadline.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MissedPublish {
+    pub published_ns: u64,
+    pub send_took_ns: u64,
+    pub deadline_ns: u64,
+}
+
+/// Classifies the late answer `command` to the observation of `publish`. The rules, in
+/// order: an answer sent in time was read late by the simulator; an answer that took longer
+/// than the observation's wait was the policy's; a wait mostly spent in the simulator's own
+/// send was the simulator's core; one mostly spent while the policy was not polling was the
+/// policy's core; the rest is the transport's.
+pub fn classify_late_answer(publish: &MissedPublish, command: &CommandFrame) -> MissCause {
+    if command.send_ns <= publish.deadline_ns {
         return MissCause::SimulatorLate;
     }
-    let observation_wait = command.receive_ns.saturating_sub(published_ns);
+    let observation_wait = command.receive_ns.saturating_sub(publish.published_ns);
     let answering = command.send_ns.saturating_sub(command.receive_ns);
     if answering > observation_wait {
         MissCause::PolicySlow
+    } else if publish.send_took_ns >= observation_wait / 2 {
+        MissCause::SimulatorLate
     } else if u64::from(command.poll_gap_ns) >= observation_wait / 2 {
         MissCause::PolicyNotPolling
     } else {
@@ -145,6 +155,9 @@ pub struct MissedTick {
     pub cause: MissCause,
     /// Realtime: the simulator's wake-up minus the tick's deadline (0 in lockstep).
     pub tick_lateness_ns: u64,
+    /// From the observation's send stamp to the return of its send.
+    #[serde(default)]
+    pub send_took_ns: u64,
     /// The late answer, if one arrived: observation publish -> policy receive, policy
     /// receive -> command send, and command send -> command deadline (negative: sent in
     /// time), and the policy's poll gap before it received the observation.
@@ -160,9 +173,9 @@ pub struct MissLog {
     kept: [MissedTick; MISSES_KEPT],
     len: usize,
     counts: MissCauseCounts,
-    /// The latest miss still waiting for its answer: (tick, publish time, command deadline,
-    /// index in `kept` if kept).
-    awaiting_answer: Option<(u64, u64, u64, Option<usize>)>,
+    /// The latest miss still waiting for its answer: its tick, its publish and its index in
+    /// `kept` if kept.
+    awaiting_answer: Option<(u64, MissedPublish, Option<usize>)>,
 }
 
 impl Default for MissLog {
@@ -177,27 +190,35 @@ impl Default for MissLog {
 }
 
 impl MissLog {
-    /// Logs a miss of `tick` (published at `published_ns`, due by `deadline_ns`), with its
-    /// late answer if the simulator already holds it.
+    /// Logs a miss of `tick` (stamped at `published_ns`, its send returned at
+    /// `send_returned_ns`, due by `deadline_ns`), with its late answer if the simulator
+    /// already holds it.
     pub fn missed(
         &mut self,
         tick: u64,
         published_ns: u64,
+        send_returned_ns: u64,
         deadline_ns: u64,
         tick_lateness_ns: u64,
         late_answer: Option<&CommandFrame>,
     ) {
+        let publish = MissedPublish {
+            published_ns,
+            send_took_ns: send_returned_ns.saturating_sub(published_ns),
+            deadline_ns,
+        };
         let index = (self.len < MISSES_KEPT).then(|| {
             self.kept[self.len] = MissedTick {
                 tick,
                 tick_lateness_ns,
+                send_took_ns: publish.send_took_ns,
                 ..MissedTick::default()
             };
             self.len += 1;
             self.len - 1
         });
         *self.counts.slot(MissCause::NoAnswer) += 1;
-        self.awaiting_answer = Some((tick, published_ns, deadline_ns, index));
+        self.awaiting_answer = Some((tick, publish, index));
         if let Some(command) = late_answer {
             self.late_answer(command);
         }
@@ -206,14 +227,19 @@ impl MissLog {
     /// A command that came after its tick's deadline: if it answers the latest miss, that
     /// miss gets its cause. Returns whether it did.
     pub fn late_answer(&mut self, command: &CommandFrame) -> bool {
-        let Some((tick, published_ns, deadline_ns, index)) = self.awaiting_answer else {
+        let Some((tick, publish, index)) = self.awaiting_answer else {
             return false;
         };
         if command.answers_sequence != tick {
             return false;
         }
         self.awaiting_answer = None;
-        let cause = classify_late_answer(published_ns, deadline_ns, command);
+        let cause = classify_late_answer(&publish, command);
+        let MissedPublish {
+            published_ns,
+            deadline_ns,
+            ..
+        } = publish;
         *self.counts.slot(MissCause::NoAnswer) -= 1;
         *self.counts.slot(cause) += 1;
         if let Some(i) = index {
@@ -248,6 +274,12 @@ mod tests {
     /// Published at 100 ms with a 2 ms budget.
     const PUBLISHED: u64 = 100 * MS;
     const DEADLINE: u64 = PUBLISHED + 2 * MS;
+    /// Its send returned 300 ns after the stamp.
+    const SENT_AT_ONCE: MissedPublish = MissedPublish {
+        published_ns: PUBLISHED,
+        send_took_ns: 300,
+        deadline_ns: DEADLINE,
+    };
 
     fn answer(tick: u64, receive_ns: u64, send_ns: u64, poll_gap_ns: u32) -> CommandFrame {
         CommandFrame {
@@ -262,7 +294,7 @@ mod tests {
     fn an_answer_sent_in_time_but_read_late_is_the_simulators() {
         let command = answer(7, PUBLISHED + 2 * US, DEADLINE - 1, 100);
         assert_eq!(
-            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            classify_late_answer(&SENT_AT_ONCE, &command),
             MissCause::SimulatorLate
         );
     }
@@ -277,8 +309,32 @@ mod tests {
             4_800_000,
         );
         assert_eq!(
-            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            classify_late_answer(&SENT_AT_ONCE, &command),
             MissCause::PolicyNotPolling
+        );
+    }
+
+    #[test]
+    fn an_observation_whose_own_send_took_its_wait_is_the_simulators() {
+        // Stamped, then the simulator's core stopped 4 ms inside the send, with the policy
+        // polling all along.
+        let stalled_send = MissedPublish {
+            send_took_ns: 4 * MS,
+            ..SENT_AT_ONCE
+        };
+        let command = answer(
+            7,
+            PUBLISHED + 4 * MS + 2 * US,
+            PUBLISHED + 4 * MS + 4 * US,
+            150,
+        );
+        assert_eq!(
+            classify_late_answer(&stalled_send, &command),
+            MissCause::SimulatorLate
+        );
+        assert_eq!(
+            classify_late_answer(&SENT_AT_ONCE, &command),
+            MissCause::ObservationDelivery
         );
     }
 
@@ -286,7 +342,7 @@ mod tests {
     fn a_late_observation_reaching_a_polling_policy_is_the_transports() {
         let command = answer(7, PUBLISHED + 3 * MS, PUBLISHED + 3 * MS + 2 * US, 150);
         assert_eq!(
-            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            classify_late_answer(&SENT_AT_ONCE, &command),
             MissCause::ObservationDelivery
         );
     }
@@ -295,7 +351,7 @@ mod tests {
     fn an_answer_that_took_longer_than_the_observations_wait_is_the_policys() {
         let command = answer(7, PUBLISHED + 2 * US, PUBLISHED + 3 * MS, 4_800_000);
         assert_eq!(
-            classify_late_answer(PUBLISHED, DEADLINE, &command),
+            classify_late_answer(&SENT_AT_ONCE, &command),
             MissCause::PolicySlow
         );
     }
@@ -303,7 +359,7 @@ mod tests {
     #[test]
     fn a_miss_waits_for_its_own_answer_and_is_reclassified_once() {
         let mut log = MissLog::default();
-        log.missed(7, PUBLISHED, DEADLINE, 3 * US, None);
+        log.missed(7, PUBLISHED, PUBLISHED + 300, DEADLINE, 3 * US, None);
         assert_eq!(log.counts().no_answer, 1);
         // An answer to another tick changes nothing.
         assert!(!log.late_answer(&answer(6, PUBLISHED, PUBLISHED + 3 * MS, 0)));
@@ -322,6 +378,7 @@ mod tests {
         assert_eq!(missed.tick, 7);
         assert_eq!(missed.cause, MissCause::PolicySlow);
         assert_eq!(missed.tick_lateness_ns, 3 * US);
+        assert_eq!(missed.send_took_ns, 300);
         assert_eq!(missed.observation_to_policy_ns, Some(2 * US));
         assert_eq!(missed.inference_ns, Some(3 * MS - 2 * US));
         assert_eq!(missed.sent_after_deadline_ns, Some(MS as i64));
@@ -331,8 +388,15 @@ mod tests {
     #[test]
     fn only_the_latest_miss_can_still_be_answered() {
         let mut log = MissLog::default();
-        log.missed(7, PUBLISHED, DEADLINE, 0, None);
-        log.missed(8, PUBLISHED + 10 * MS, DEADLINE + 10 * MS, 0, None);
+        log.missed(7, PUBLISHED, PUBLISHED + 300, DEADLINE, 0, None);
+        log.missed(
+            8,
+            PUBLISHED + 10 * MS,
+            PUBLISHED + 10 * MS + 300,
+            DEADLINE + 10 * MS,
+            0,
+            None,
+        );
         assert!(!log.late_answer(&answer(
             7,
             PUBLISHED + 3 * MS,
@@ -346,7 +410,7 @@ mod tests {
     fn a_miss_with_its_answer_in_hand_is_classified_at_once() {
         let mut log = MissLog::default();
         let in_time = answer(9, PUBLISHED + 2 * US, PUBLISHED + 4 * US, 100);
-        log.missed(9, PUBLISHED, DEADLINE, 0, Some(&in_time));
+        log.missed(9, PUBLISHED, PUBLISHED + 300, DEADLINE, 0, Some(&in_time));
         assert_eq!(log.counts().simulator_late, 1);
         assert_eq!(
             log.kept()[0].sent_after_deadline_ns,
@@ -359,7 +423,14 @@ mod tests {
         let mut log = MissLog::default();
         for tick in 0..MISSES_KEPT as u64 + 10 {
             let published = PUBLISHED + tick * 10 * MS;
-            log.missed(tick, published, published + 2 * MS, 0, None);
+            log.missed(
+                tick,
+                published,
+                published + 300,
+                published + 2 * MS,
+                0,
+                None,
+            );
         }
         let last = MISSES_KEPT as u64 + 9;
         let published = PUBLISHED + last * 10 * MS;

@@ -134,10 +134,14 @@ pub struct PolicyServeArgs {
     pub realtime: RealtimeArgs,
 }
 
-/// The policy's default `--spin-window-us`: 2 ms of polling before each predicted
-/// observation (20 % of a 100 Hz period) absorbed every policy wake-up delay measured on the
-/// project's VM, where 0.5 ms did not.
-pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 2_000;
+/// The policy's default `--spin-window-us`: 4 ms of polling before each predicted
+/// observation (40 % of a 100 Hz period), since 2026-12-13 13:40. This VM delays a halted
+/// vCPU's timer wake-up by ~4.1 ms several times a minute: with 2 ms such a policy woke
+/// ~2.1 ms after its observation and missed (the misses' poll gaps of 4.07-4.18 ms), with
+/// 4 ms it wakes in time. Three alternating pairs of 2-minute `rally soak` (13:15-13:27):
+/// 4 / 3 / 4 misses against 25 / 9 / 35 with 2 ms, end to end p99 10.2 / 6.6 / 5.6 us
+/// against 11.0 / 11.0 / 17.3. 0.5 ms, the default before 2026-12-13, missed more still.
+pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 4_000;
 
 /// Whether a policy with this `--spin-window-us` polls all the time against a simulator of
 /// `period_us` (it never sleeps between ticks).

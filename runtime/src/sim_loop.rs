@@ -277,8 +277,13 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The simulator's default `--spin-window-us`.
-pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 2_000;
+/// The simulator's default `--spin-window-us`: 4 ms (40 % of its core), since 2026-12-13
+/// 13:40. This VM delays a halted vCPU's timer wake-up by ~4.1 ms several times a minute (the
+/// policy's poll gaps in `misses` show it); a simulator that wakes that late skips its
+/// rehearsals. Three alternating pairs of `rally bench` with the policy at 4 ms (13:28-13:32):
+/// end to end p99 4.73 / 4.98 / 4.75 us (bound met 3 of 3) and 0 / 0 / 2 misses, against
+/// 4.27 / 5.34 / 5.58 us (met 2 of 3) and 1 / 4 / 1 with 2 ms.
+pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 4_000;
 
 /// The simulator's default `--phase-calibration-ms`. On since 2026-12-13 11:20: with the
 /// rehearsal 200 us ahead of the deadline, a timer tick inside that window costs the warm-up
@@ -585,7 +590,7 @@ impl<B: SimBackend> SimLoop<B> {
             _ => None,
         };
 
-        let published_ns = self.publish_prepared()?;
+        let (published_ns, send_returned_ns) = self.publish_prepared()?;
         let command_deadline = self.cadence.command_deadline(published_ns);
         let answer = self.await_command(sequence, command_deadline)?;
         let received_ns = answer.map(|(_, received_ns)| received_ns);
@@ -603,6 +608,7 @@ impl<B: SimBackend> SimLoop<B> {
                 self.misses.missed(
                     sequence,
                     published_ns,
+                    send_returned_ns,
                     command_deadline,
                     wake.map_or(0, |wake| wake.lateness_ns()),
                     late_or_none.as_ref().map(|(command, _)| command),
@@ -735,8 +741,10 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(())
     }
 
-    /// Stamps the prepared observation with the send time and sends it; returns that time.
-    fn publish_prepared(&mut self) -> Result<u64, SimServeError> {
+    /// Stamps the prepared observation with the send time and sends it; returns that time and
+    /// when the send returned (a miss whose observation took milliseconds to go out was the
+    /// simulator's core stopping in the send, not the transport: `misses`).
+    fn publish_prepared(&mut self) -> Result<(u64, u64), SimServeError> {
         if self.next_observation.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
@@ -749,6 +757,7 @@ impl<B: SimBackend> SimLoop<B> {
         sample
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
+        let send_returned_ns = monotonic_ns();
         // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
         // to its wait timeout, so it is not an error of the tick. Without a listener it is
         // skipped: iceoryx2's notify refreshes its listener list and walks every listener
@@ -758,7 +767,7 @@ impl<B: SimBackend> SimLoop<B> {
         if self.ready_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.observation_ready.notify();
         }
-        Ok(send_ns)
+        Ok((send_ns, send_returned_ns))
     }
 
     fn await_command(

@@ -314,9 +314,18 @@ fn a_nan_world_state_ends_the_episode_with_a_fault() {
 /// tick's rehearsals carries the sequence of the observation that follows them. (The observation's
 /// sample is loaned and written while the simulator spins before the deadline, after the
 /// rehearsal, not at the end of the previous tick.)
+/// A node of the test's own, to watch an instance's frames with a second subscriber.
+fn watcher_node(instance: &InstanceName) -> iceoryx2::node::Node<iceoryx2::prelude::ipc::Service> {
+    use iceoryx2::prelude::*;
+    NodeBuilder::new()
+        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap()
+}
+
 #[test]
 fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
-    use iceoryx2::prelude::*;
 
     const EPISODES: u64 = 3;
     const EPISODE_TICKS: u64 = 20;
@@ -324,11 +333,7 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
     let blob = write_fake_blob(&scratch, "p.bin", 0.5);
     let mut policy = fake_policy(&scratch, &blob, &[]);
     let instance = scratch.instance_name();
-    let node = NodeBuilder::new()
-        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
+    let node = watcher_node(&instance);
     let service = rally_runtime::ipc::observation_service(&node, &instance).unwrap();
     let watcher = service.subscriber_builder().create().unwrap();
     let report = scratch.path_str("r.json");
@@ -473,7 +478,6 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
 
 #[test]
 fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
-    use iceoryx2::prelude::*;
     use rally_runtime::misses::MissCause;
     use shm_schemas::frames::CommandFrame;
 
@@ -481,11 +485,7 @@ fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
     let scratch = Scratch::new("sigstop");
     let blob = write_fake_blob(&scratch, "p.bin", 0.5);
     let instance = scratch.instance_name();
-    let node = NodeBuilder::new()
-        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
+    let node = watcher_node(&instance);
     let commands = rally_runtime::ipc::command_service(&node, &instance).unwrap();
     let watcher = commands.subscriber_builder().create().unwrap();
     let mut policy = fake_policy(&scratch, &blob, &[]);

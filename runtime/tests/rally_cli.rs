@@ -49,8 +49,8 @@ fn bad_input_is_one_line_and_exit_code_2() {
         "`x` is not a lead in microseconds",
     );
     refused(
-        &["bench", "--rehearsal-lead-us", "20,2500"],
-        "--rehearsal-lead-us 2500 must be shorter than --sim-spin-window-us 2000",
+        &["bench", "--rehearsal-lead-us", "20,4500"],
+        "--rehearsal-lead-us 4500 must be shorter than --sim-spin-window-us 4000",
     );
     refused(&["launch"], "unrecognized subcommand");
 }

@@ -353,6 +353,8 @@ fn cause_from_times(missed: &MissedTick) -> MissCause {
         MissCause::SimulatorLate
     } else if answering > wait {
         MissCause::PolicySlow
+    } else if missed.send_took_ns >= wait / 2 {
+        MissCause::SimulatorLate
     } else if u64::from(gap) >= wait / 2 {
         MissCause::PolicyNotPolling
     } else {
