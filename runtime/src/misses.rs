@@ -167,15 +167,23 @@ pub struct MissedTick {
     pub poll_gap_ns: Option<u32>,
 }
 
+/// How many of the latest misses can still be matched with a late answer. A policy that was
+/// stopped or slow answers its backlog in order, so an answer can come after one or more later
+/// ticks were judged (seen in CI: the answer to a tick after the next tick had missed too).
+pub const MISSES_AWAITING: usize = 8;
+
+/// A miss still waiting for its answer: its tick, its publish and its index in `kept` if kept.
+type AwaitingAnswer = Option<(u64, MissedPublish, Option<usize>)>;
+
 /// The misses of a run: counted by cause, the first [`MISSES_KEPT`] listed. Allocation-free.
 #[derive(Debug, Clone)]
 pub struct MissLog {
     kept: [MissedTick; MISSES_KEPT],
     len: usize,
     counts: MissCauseCounts,
-    /// The latest miss still waiting for its answer: its tick, its publish and its index in
-    /// `kept` if kept.
-    awaiting_answer: Option<(u64, MissedPublish, Option<usize>)>,
+    /// The latest [`MISSES_AWAITING`] misses still waiting for their answers, at
+    /// `tick % MISSES_AWAITING`.
+    awaiting_answer: [AwaitingAnswer; MISSES_AWAITING],
 }
 
 impl Default for MissLog {
@@ -184,7 +192,7 @@ impl Default for MissLog {
             kept: [MissedTick::default(); MISSES_KEPT],
             len: 0,
             counts: MissCauseCounts::default(),
-            awaiting_answer: None,
+            awaiting_answer: [None; MISSES_AWAITING],
         }
     }
 }
@@ -218,22 +226,23 @@ impl MissLog {
             self.len - 1
         });
         *self.counts.slot(MissCause::NoAnswer) += 1;
-        self.awaiting_answer = Some((tick, publish, index));
+        self.awaiting_answer[awaiting_slot(tick)] = Some((tick, publish, index));
         if let Some(command) = late_answer {
             self.late_answer(command);
         }
     }
 
-    /// A command that came after its tick's deadline: if it answers the latest miss, that
-    /// miss gets its cause. Returns whether it did.
+    /// A command that came after its tick's deadline: if it answers one of the latest
+    /// [`MISSES_AWAITING`] misses, that miss gets its cause. Returns whether it did.
     pub fn late_answer(&mut self, command: &CommandFrame) -> bool {
-        let Some((tick, publish, index)) = self.awaiting_answer else {
+        let slot = &mut self.awaiting_answer[awaiting_slot(command.answers_sequence)];
+        let Some((tick, publish, index)) = *slot else {
             return false;
         };
         if command.answers_sequence != tick {
             return false;
         }
-        self.awaiting_answer = None;
+        *slot = None;
         let cause = classify_late_answer(&publish, command);
         let MissedPublish {
             published_ns,
@@ -262,6 +271,10 @@ impl MissLog {
     pub fn kept(&self) -> &[MissedTick] {
         &self.kept[..self.len]
     }
+}
+
+fn awaiting_slot(tick: u64) -> usize {
+    (tick % MISSES_AWAITING as u64) as usize
 }
 
 #[cfg(test)]
@@ -386,24 +399,34 @@ mod tests {
     }
 
     #[test]
-    fn only_the_latest_miss_can_still_be_answered() {
+    fn a_late_answer_finds_any_of_the_latest_misses_but_not_older_ones() {
         let mut log = MissLog::default();
-        log.missed(7, PUBLISHED, PUBLISHED + 300, DEADLINE, 0, None);
-        log.missed(
-            8,
-            PUBLISHED + 10 * MS,
-            PUBLISHED + 10 * MS + 300,
-            DEADLINE + 10 * MS,
-            0,
-            None,
-        );
-        assert!(!log.late_answer(&answer(
-            7,
-            PUBLISHED + 3 * MS,
-            PUBLISHED + 3 * MS,
-            4 * MS as u32
-        )));
-        assert_eq!(log.counts().no_answer, 2);
+        let publish_of = |tick: u64| PUBLISHED + tick * 10 * MS;
+        for tick in 0..=MISSES_AWAITING as u64 + 2 {
+            let published = publish_of(tick);
+            log.missed(
+                tick,
+                published,
+                published + 300,
+                published + 2 * MS,
+                0,
+                None,
+            );
+        }
+        let slow_answer = |tick: u64| {
+            let published = publish_of(tick);
+            answer(tick, published + 2 * US, published + 12 * MS, 100)
+        };
+        // Tick 3 was judged, then 4..=10 missed too: its answer still finds it.
+        assert!(log.late_answer(&slow_answer(3)));
+        // Tick 2 is MISSES_AWAITING misses back: its slot belongs to tick 10 now.
+        assert!(!log.late_answer(&slow_answer(2)));
+        assert!(log.late_answer(&slow_answer(10)));
+        let counts = log.counts();
+        assert_eq!(counts.policy_slow, 2);
+        assert_eq!(counts.no_answer, MISSES_AWAITING as u64 + 1);
+        assert_eq!(log.kept()[3].cause, MissCause::PolicySlow);
+        assert_eq!(log.kept()[2].cause, MissCause::NoAnswer);
     }
 
     #[test]

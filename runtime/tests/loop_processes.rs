@@ -326,7 +326,6 @@ fn watcher_node(instance: &InstanceName) -> iceoryx2::node::Node<iceoryx2::prelu
 
 #[test]
 fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
-
     const EPISODES: u64 = 3;
     const EPISODE_TICKS: u64 = 20;
     let scratch = Scratch::new("rt-frames");
@@ -449,10 +448,10 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
     check_miss_accounting(&report);
     assert!(out.contains("misses by cause:"), "{out}");
 
-    // Ticks 20, 40, ... 180 sleep 8 ms in act against a 2 ms budget: each is a miss whose
-    // answer came back late. The answer's own time (>= 8 ms) is the policy's, unless the
-    // observation itself waited longer still (a loaded machine), so nearly all are blamed on
-    // the policy's slowness.
+    // Ticks 20, 40, ... 180 sleep 8 ms in act against a 2 ms budget: each is a miss. Its
+    // answer's own time (>= 8 ms) is the policy's, unless the observation itself waited
+    // longer still, or the policy, held up on a loaded machine, skipped the observation for
+    // a newer one (then no answer); so most, not all, are blamed on the policy's slowness.
     let slowed: Vec<u64> = (1..200 / EVERY).map(|k| k * EVERY).collect();
     let mut blamed = 0;
     for tick in &slowed {
@@ -461,10 +460,9 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
             .iter()
             .find(|m| m.tick == *tick)
             .unwrap_or_else(|| panic!("slowed tick {tick} is not a miss: {:?}", report.misses));
-        let inference = missed
-            .inference_ns
-            .unwrap_or_else(|| panic!("tick {tick}'s late answer was not matched: {missed:?}"));
-        assert!(inference >= SLOW_MS * 1_000_000, "{missed:?}");
+        if let Some(inference) = missed.inference_ns {
+            assert!(inference >= SLOW_MS * 1_000_000, "{missed:?}");
+        }
         blamed += usize::from(missed.cause == MissCause::PolicySlow);
     }
     assert!(

@@ -257,8 +257,10 @@ pub fn observation_monitor(instance: &InstanceName) -> impl FnMut() -> u64 + use
 
 /// The checks of a run in which the policy was killed (after answering) and restarted: the
 /// loss was noticed at the 2nd consecutive miss, the simulator kept its clock and counted the
-/// misses, and the restarted policy resumed. Returns the tick at which it resumed.
-pub fn check_killed_policy_resumed(report: &RunReport) -> u64 {
+/// misses, the ticks between the kill (`killed_at`) and the restart (`restarted_at`) are all
+/// misses without an answer, and the restarted policy resumed. Returns the tick at which it
+/// resumed.
+pub fn check_killed_policy_resumed(report: &RunReport, killed_at: u64, restarted_at: u64) -> u64 {
     // The outage of the kill is the loss whose resumption came 50 or more ticks later
     // (a loaded machine may add short losses of its own before or after it).
     let resumed = report
@@ -299,20 +301,23 @@ pub fn check_killed_policy_resumed(report: &RunReport) -> u64 {
         report.cycles > lost_tick + 50,
         "the simulator kept its clock"
     );
-    // A dead policy answers nothing: every miss of the outage after the ones that declared
-    // it lost (it may have been killed while answering one of them) has no answer, but for
-    // the restarted policy's first answers, which may come late while its ports connect.
+    // A dead policy answers nothing: every tick published after it had died (`killed_at`,
+    // the latest tick seen once the kill had been reaped) and before the restart was
+    // launched (`restarted_at`) is a miss without an answer. The restarted policy's first
+    // answers may come late while it starts and its ports connect.
     check_miss_accounting(report);
     let outage: Vec<&MissedTick> = report
         .misses
         .iter()
-        .filter(|m| m.tick > lost_tick && m.tick + 3 < resumed_tick)
+        .filter(|m| m.tick > killed_at && m.tick <= restarted_at)
         .collect();
-    assert!(
-        outage.len() >= 45,
-        "{} misses listed in the outage",
-        outage.len()
-    );
+    if report.misses.len() < MISSES_KEPT {
+        assert_eq!(
+            outage.len() as u64,
+            restarted_at - killed_at,
+            "every tick between the kill and the restart is a miss"
+        );
+    }
     assert!(
         outage.iter().all(|m| m.cause == MissCause::NoAnswer),
         "{outage:?}"
@@ -568,7 +573,7 @@ pub fn check_a_killed_policy_is_replaced(
     sim.finish_ok();
     restarted.finish_ok();
 
-    let resumed_tick = check_killed_policy_resumed(&read_report(&report));
+    let resumed_tick = check_killed_policy_resumed(&read_report(&report), killed_at, restarted_at);
     assert_no_dead_node(Role::Policy, &scratch.instance_name());
     resumed_tick.saturating_sub(restarted_at)
 }
