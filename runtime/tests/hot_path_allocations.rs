@@ -95,6 +95,14 @@ impl SimBackend for LineWorld {
     }
 }
 
+thread_local! {
+    /// Set on a policy thread: `act` sleeps `SLOW_ACT` on every tick whose sequence number is a
+    /// multiple of this (0: never), so that its answers miss their deadlines. Per thread, so
+    /// tests run as threads of one process do not see each other's.
+    static SLOW_ACT_EVERY: Cell<u64> = const { Cell::new(0) };
+}
+const SLOW_ACT: Duration = Duration::from_millis(3);
+
 /// A gain with episode state; gains of the same sign count as "the same architecture" and are
 /// adopted in place, a change of sign replaces the backend.
 struct GainPolicy {
@@ -111,6 +119,10 @@ impl PolicyBackend for GainPolicy {
     }
     fn act(&mut self, obs: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
         self.ticks += 1;
+        let every = SLOW_ACT_EVERY.with(Cell::get);
+        if every > 0 && obs.sequence.is_multiple_of(every) {
+            std::thread::sleep(SLOW_ACT);
+        }
         for (i, v) in velocities.iter_mut().enumerate() {
             *v = self.gain * (obs.ball[i % 3] - obs.joints[i]);
         }
@@ -174,6 +186,7 @@ fn iceoryx2_events_per_send(instance: &InstanceName) -> u64 {
 }
 
 /// What one counted run saw.
+#[derive(Debug)]
 struct CountedRun {
     ticks: u64,
     per_send: u64,
@@ -183,11 +196,12 @@ struct CountedRun {
     /// Rehearsal frames the simulator sent in the window (realtime only).
     rehearsals: u64,
     deadline_misses: u64,
+    policy_slow_misses: u64,
 }
 
 #[test]
 fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
-    let run = counted_run("lockstep", 300, 4000);
+    let run = counted_run("lockstep", 300, 4000, 0);
     // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
@@ -199,12 +213,28 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
 /// must allocate nothing either.
 #[test]
 fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
-    let run = counted_run("realtime", 20, 120);
+    let run = counted_run("realtime", 20, 120, 0);
     // On a loaded machine some ticks miss (their command comes too late or is not counted
     // because the window opened mid-poll); most must still be answered and counted.
     assert_allocations_are_only_sends(&run, 60);
     // The rehearsals before the deadlines (and the policy's answers) were in the window.
     assert!(run.rehearsals > 0, "no rehearsal in {} ticks", run.ticks);
+}
+
+/// A miss, and its late answer matched to it and classified (`rally_runtime::misses`), are on
+/// the simulator's tick path too: a policy that sleeps 3 ms in act every 10th tick makes a
+/// dozen of them inside the counted window.
+#[test]
+fn missed_ticks_and_their_late_answers_allocate_nothing() {
+    let run = counted_run("realtime", 20, 120, 10);
+    assert!(
+        run.deadline_misses >= 10,
+        "{} misses in {} ticks",
+        run.deadline_misses,
+        run.ticks
+    );
+    assert!(run.policy_slow_misses >= 5, "{run:?}");
+    assert_allocations_are_only_sends(&run, 60);
 }
 
 fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
@@ -237,8 +267,14 @@ fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
 
 /// Runs both loops in this process over real iceoryx2 ports in `mode`, counting the control
 /// threads' allocator events over `counted_ticks` ticks (or longer, until both parameter
-/// swaps were answered) after `warmup_ticks`.
-fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun {
+/// swaps were answered) after `warmup_ticks`; the policy is slow every `slow_act_every`th
+/// tick (0: never, [`SLOW_ACT_EVERY`]).
+fn counted_run(
+    mode: &str,
+    warmup_ticks: u64,
+    counted_ticks: u64,
+    slow_act_every: u64,
+) -> CountedRun {
     let instance = format!("alloc-{mode}-{}", std::process::id());
     let per_send =
         iceoryx2_events_per_send(&InstanceName::new(&format!("{instance}-base")).unwrap());
@@ -278,6 +314,7 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
     let policy_thread = {
         let counting_window = counting_window.clone();
         std::thread::spawn(move || {
+            SLOW_ACT_EVERY.with(|every| every.set(slow_act_every));
             let initial = gain_from_blob(&std::fs::read(&policy_args.policy).unwrap()).unwrap();
             let mut policy = PolicyLoop::new(&policy_args, initial, gain_from_blob).unwrap();
             let mut counted_polls = 0u64;
@@ -376,5 +413,6 @@ fn counted_run(mode: &str, warmup_ticks: u64, counted_ticks: u64) -> CountedRun 
         counted_polls,
         rehearsals,
         deadline_misses: report.deadline_misses,
+        policy_slow_misses: report.miss_causes.policy_slow,
     }
 }
