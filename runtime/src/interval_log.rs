@@ -52,6 +52,8 @@ pub struct LoopCounters {
     pub cycles: AtomicU64,
     /// Deadline misses.
     pub misses: AtomicU64,
+    /// Deadline misses by cause, in [`crate::misses::MissCause::ALL`]'s order.
+    pub miss_causes: [AtomicU64; 5],
     /// Episodes finished.
     pub throws: AtomicU64,
 }
@@ -209,10 +211,17 @@ fn resident_memory_mib() -> f64 {
 fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u64) {
     let p99 = |m| crate::latency::micros(batch.set.histogram(m).value_at_quantile(0.99));
     eprintln!(
-        "[{:>7.1} s] cycles {} misses {} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
+        "[{:>7.1} s] cycles {} misses {} ({}) throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
         batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
         counters.cycles.load(Ordering::Relaxed),
         counters.misses.load(Ordering::Relaxed),
+        crate::misses::MissCauseCounts::from_array(
+            counters
+                .miss_causes
+                .each_ref()
+                .map(|c| c.load(Ordering::Relaxed))
+        )
+        .summary(),
         counters.throws.load(Ordering::Relaxed),
         batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
         p99(Metric::EndToEnd),
@@ -254,7 +263,12 @@ fn write_intervals(
     };
     loop {
         if let Some(mut batch) = inbox.take() {
-            if let Some(counters) = &sink.status {
+            // The closing batch of a run that ended on an interval boundary holds no tick.
+            let empty = batch.set.histogram(Metric::TickLateness).is_empty()
+                && batch.set.histogram(Metric::EndToEnd).is_empty();
+            if let Some(counters) = &sink.status
+                && !empty
+            {
                 print_status(counters, &batch, sink.run_start_ns);
             }
             if let Some(log) = log.as_mut() {

@@ -127,6 +127,20 @@ impl MissCauseCounts {
         }
     }
 
+    /// The counts in [`MissCause::ALL`]'s order.
+    pub fn to_array(&self) -> [u64; 5] {
+        MissCause::ALL.map(|cause| self.get(cause))
+    }
+
+    /// Counts given in [`MissCause::ALL`]'s order.
+    pub fn from_array(counts: [u64; 5]) -> Self {
+        let mut all = Self::default();
+        for (cause, count) in MissCause::ALL.into_iter().zip(counts) {
+            *all.slot(cause) = count;
+        }
+        all
+    }
+
     /// All misses.
     pub fn total(&self) -> u64 {
         MissCause::ALL.iter().map(|&cause| self.get(cause)).sum()
@@ -486,5 +500,8 @@ mod tests {
             assert_eq!(json, format!("\"{}\"", cause.key()));
         }
         assert_eq!(MissCauseCounts::default().summary(), "none");
+        let counts = MissCauseCounts::from_array([1, 2, 3, 4, 5]);
+        assert_eq!((counts.no_answer, counts.policy_slow), (1, 5));
+        assert_eq!(counts.to_array(), [1, 2, 3, 4, 5]);
     }
 }

@@ -695,6 +695,14 @@ impl<B: SimBackend> SimLoop<B> {
         self.counters
             .misses
             .store(self.cadence.deadline_misses, Ordering::Relaxed);
+        for (counter, count) in self
+            .counters
+            .miss_causes
+            .iter()
+            .zip(self.misses.counts().to_array())
+        {
+            counter.store(count, Ordering::Relaxed);
+        }
         self.counters
             .throws
             .store(self.stats.throws, Ordering::Relaxed);

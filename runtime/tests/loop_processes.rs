@@ -440,13 +440,27 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
     let mut sim = fake_sim(
         &scratch,
         &report,
-        &["--throws", "4", "--episode-ticks", "50"],
+        &[
+            "--throws",
+            "4",
+            "--episode-ticks",
+            "50",
+            "--status",
+            "--interval-s",
+            "0.5",
+        ],
     );
-    let (out, _) = sim.finish_ok();
+    let (out, err) = sim.finish_ok();
     policy.finish_ok();
     let report = read_report(&report);
     check_miss_accounting(&report);
     assert!(out.contains("misses by cause:"), "{out}");
+    // The status line counts the misses by cause as they come.
+    assert!(
+        err.lines()
+            .any(|line| line.contains("] cycles") && line.contains("policy slow)")),
+        "{err}"
+    );
 
     // Ticks 20, 40, ... 180 sleep 8 ms in act against a 2 ms budget: each is a miss. Its
     // answer's own time (>= 8 ms) is the policy's, unless the observation itself waited
