@@ -123,7 +123,7 @@ pub struct PolicyServeArgs {
     #[arg(long, default_value_t = 100)]
     pub silence_check_ms: u64,
     /// Spin mode, realtime simulator: sleep after each answer until this long before the next
-    /// observation is due (predicted from the simulator's cadence), then poll; 0, or half the
+    /// observation is due (one period after the last one's deadline), then poll; 0, or half the
     /// period or more, polls all the time. A SCHED_FIFO thread that never sleeps is
     /// throttled by the kernel (kernel.sched_rt_runtime_us) and starves the core's other
     /// tasks; one that sleeps must wake early enough to absorb its wake-up latency, which on
@@ -149,57 +149,21 @@ pub fn spins_continuously(spin_window_us: u64, period_us: u64) -> bool {
     spin_window_us == 0 || 2 * spin_window_us >= period_us
 }
 
-/// Predicts when a wall-clock-paced simulator publishes its next observation. The
-/// simulator's deadlines are `start + k * period` (absolute, skipped periods keep the grid)
-/// and it publishes a few hundred nanoseconds after a deadline unless it woke late, never
-/// before. So the grid is anchored on a send time and a late frame does not move it:
-/// predicting from the last frame's send time alone would carry that tick's lateness into
-/// the next wake-up, and the policy would sleep through an on-time observation.
+/// When a wall-clock-paced simulator publishes the observation after `frame`: one period
+/// after `frame`'s deadline (`ObservationFrame::deadline_ns`), however late `frame` itself
+/// went out. None for a frame without a deadline or a period (lockstep, or a hand-made frame):
+/// the policy then polls all the time.
 ///
-/// A frame more than half a period "early" on the grid is ambiguous: the tick was late by
-/// more than half a period, or the anchor itself was a late frame. The prediction then
-/// stays on the grid (the earlier of the two readings, so the policy at worst polls longer),
-/// and the grid moves to such a frame only when the next frame confirms it.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CadencePredictor {
-    /// A send time on the simulator's grid.
-    anchor_ns: u64,
-    period_ns: u64,
-    last_sequence: u64,
-    /// The previous frame was more than half a period early on the grid.
-    unconfirmed_early: bool,
-    tracking: bool,
-}
-
-impl CadencePredictor {
-    /// Takes frame `sequence`, sent at `send_ns` by a simulator of period `period_ns`, and
-    /// returns when the next observation is due.
-    pub fn next_due(&mut self, sequence: u64, send_ns: u64, period_ns: u64) -> u64 {
-        let continues =
-            self.tracking && period_ns == self.period_ns && sequence > self.last_sequence;
-        self.last_sequence = sequence;
-        if !continues || send_ns < self.anchor_ns {
-            // A new simulator (or a restarted one): start on this frame.
-            *self = Self {
-                anchor_ns: send_ns,
-                period_ns,
-                last_sequence: sequence,
-                unconfirmed_early: false,
-                tracking: true,
-            };
-        }
-        let mut excess = (send_ns - self.anchor_ns) % period_ns;
-        let early = excess > period_ns / 2;
-        if early && self.unconfirmed_early {
-            // Two frames in a row early on the grid: the anchor was a late frame.
-            self.anchor_ns = send_ns;
-            excess = 0;
-            self.unconfirmed_early = false;
-        } else {
-            self.unconfirmed_early = early;
-        }
-        send_ns - excess + period_ns
-    }
+/// Until 2026-12-13 14:40 the policy predicted this from the frames' send times on a grid it
+/// anchored itself. Two ticks in a row sent more than half a period late (the host stopping
+/// the simulator's vCPU) moved that anchor onto the late phase: the next, on-time observation
+/// was predicted milliseconds after it came, the policy slept through it, and the miss looked
+/// like `observation_delivery` (a polling policy that had not seen a sent frame). With the
+/// deadline in the frame there is nothing to guess: skipped periods only make the
+/// prediction early, and an early prediction only makes the policy poll longer.
+pub fn next_observation_due(frame: &ObservationFrame) -> Option<u64> {
+    let period_ns = u64::from(frame.period_us) * 1000;
+    (frame.deadline_ns != 0 && period_ns != 0).then(|| frame.deadline_ns + period_ns)
 }
 
 /// Why `policy-process serve` stopped with an error.
@@ -396,7 +360,6 @@ pub struct PolicyLoop<B: PolicyBackend> {
     spin_window_ns: u64,
     poll_from_ns: u64,
     next_due_ns: u64,
-    cadence: CadencePredictor,
     poll_watch: PollWatch,
 }
 
@@ -468,7 +431,6 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             },
             poll_from_ns: 0,
             next_due_ns: 0,
-            cadence: CadencePredictor::default(),
             poll_watch: PollWatch::default(),
         };
         policy.loan_ahead()?;
@@ -626,7 +588,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     }
 
     /// Answers a rehearsal frame through the same loaned-sample send as a real command, and
-    /// nothing else: the network, the history and the cadence prediction are untouched.
+    /// nothing else: the network, the history and the plan of the next poll are untouched.
     fn answer_rehearsal(
         &mut self,
         frame: &ObservationFrame,
@@ -651,18 +613,18 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         Ok(PollOutcome::Rehearsed)
     }
 
-    /// In spin mode with a wall-clock-paced simulator, the next observation is due on the
-    /// simulator's deadline grid ([`CadencePredictor`]): poll from `spin_window` before that.
+    /// In spin mode with a wall-clock-paced simulator, the next observation is due one period
+    /// after this one's deadline ([`next_observation_due`]): poll from `spin_window` before
+    /// that.
     fn plan_next_poll(&mut self, frame: &ObservationFrame) {
-        let period_ns = u64::from(frame.period_us) * 1000;
-        if period_ns == 0 || self.spin_window_ns == 0 {
+        let due = next_observation_due(frame);
+        let (Some(due), false) = (due, self.spin_window_ns == 0) else {
             self.poll_from_ns = 0;
             return;
-        }
-        self.next_due_ns = self
-            .cadence
-            .next_due(frame.sequence, frame.send_ns, period_ns);
-        self.poll_from_ns = if spins_continuously(self.spin_window_ns / 1000, period_ns / 1000) {
+        };
+        let period_us = u64::from(frame.period_us);
+        self.next_due_ns = due;
+        self.poll_from_ns = if spins_continuously(self.spin_window_ns / 1000, period_us) {
             0
         } else {
             self.next_due_ns - self.spin_window_ns
@@ -942,66 +904,38 @@ mod tests {
         assert_eq!(watch.gap_ns(T0 + 10_000_000_000), u32::MAX);
     }
 
-    #[test]
-    fn the_next_observation_is_predicted_on_the_deadline_grid_not_from_a_late_frame() {
-        let mut cadence = CadencePredictor::default();
-        assert_eq!(cadence.next_due(0, T0 + 300, P), T0 + 300 + P);
-        assert_eq!(cadence.next_due(1, T0 + P + 400, P), T0 + 2 * P + 300);
-        // Tick 2 went out 3 ms late: tick 3 is still due on the grid.
-        assert_eq!(
-            cadence.next_due(2, T0 + 2 * P + 3_000_000, P),
-            T0 + 3 * P + 300
-        );
-        // Skipped ticks (a gap in the sequence) keep the grid.
-        assert_eq!(cadence.next_due(7, T0 + 7 * P + 900, P), T0 + 8 * P + 300);
-    }
-
-    #[test]
-    fn a_tick_more_than_half_a_period_late_does_not_make_the_policy_sleep_through_the_next() {
-        let mut cadence = CadencePredictor::default();
-        cadence.next_due(0, T0 + 200, P);
-        // Tick 1 went out 6 ms late (more than half a period): tick 2 is due on the grid,
-        // not 6 ms after it.
-        assert_eq!(cadence.next_due(1, T0 + P + 6_000_000, P), T0 + 2 * P + 200);
-        // Tick 2 on time: the grid has not moved.
-        assert_eq!(cadence.next_due(2, T0 + 2 * P + 200, P), T0 + 3 * P + 200);
-        // Two late ticks in a row (each 6 ms) and then an on-time one: the prediction never
-        // lies after the true deadline.
-        cadence.next_due(3, T0 + 3 * P + 6_000_000, P);
-        let due = cadence.next_due(4, T0 + 4 * P + 6_000_000, P);
-        assert!(due <= T0 + 5 * P + 6_000_000, "{due}");
-        let due = cadence.next_due(5, T0 + 5 * P + 200, P);
-        assert!(due <= T0 + 6 * P + 200, "{due}");
-    }
-
-    #[test]
-    fn a_late_anchor_is_corrected_by_two_earlier_frames_and_a_restart_starts_afresh() {
-        let mut cadence = CadencePredictor::default();
-        // The first frame went out 3 ms late; the simulator's grid is T0 + k P.
-        cadence.next_due(0, T0 + 3_000_000, P);
-        // The first on-time frame is ambiguous: the prediction stays on the (late) grid
-        // point, which is earlier than the true next deadline, so the policy polls longer.
-        assert_eq!(cadence.next_due(1, T0 + P, P), T0 + P + 3_000_000);
-        // The second confirms it: the grid moves to the on-time frames.
-        assert_eq!(cadence.next_due(2, T0 + 2 * P, P), T0 + 3 * P);
-        assert_eq!(cadence.next_due(3, T0 + 3 * P + 150, P), T0 + 4 * P);
-        // A simulator restarted on the instance begins at sequence 0 again, on its own grid.
-        assert_eq!(cadence.next_due(0, T0 + 500 * P + 7, P), T0 + 501 * P + 7);
-    }
-
-    #[test]
-    fn a_consistently_late_simulator_is_answered_from_the_grid_never_after_it() {
-        let mut cadence = CadencePredictor::default();
-        cadence.next_due(0, T0, P);
-        // Every frame from tick 1 on comes 4 ms late: the policy keeps waking for the grid
-        // (polling 4 ms longer), so the first on-time frame after them is not slept through.
-        for k in 1..200 {
-            assert_eq!(
-                cadence.next_due(k, T0 + k * P + 4_000_000, P),
-                T0 + (k + 1) * P
-            );
+    fn frame(deadline_ns: u64, send_ns: u64, period_us: u32) -> ObservationFrame {
+        ObservationFrame {
+            deadline_ns,
+            send_ns,
+            period_us,
+            ..ObservationFrame::ZERO
         }
-        assert_eq!(cadence.next_due(200, T0 + 200 * P, P), T0 + 201 * P);
+    }
+
+    #[test]
+    fn the_next_observation_is_due_a_period_after_this_ones_deadline_however_late_it_was_sent() {
+        assert_eq!(
+            next_observation_due(&frame(T0, T0 + 300, 10_000)),
+            Some(T0 + P)
+        );
+        // Sent 6 ms late (the host stopped the simulator), twice in a row: the next one is
+        // still due on the grid. (The send-time predictor of before 14:40 expected it 6 ms
+        // late here, and the policy slept through it.)
+        assert_eq!(
+            next_observation_due(&frame(T0 + P, T0 + P + 6_000_000, 10_000)),
+            Some(T0 + 2 * P)
+        );
+        assert_eq!(
+            next_observation_due(&frame(T0 + 2 * P, T0 + 2 * P + 6_000_000, 10_000)),
+            Some(T0 + 3 * P)
+        );
+    }
+
+    #[test]
+    fn without_a_deadline_or_a_period_nothing_is_predicted() {
+        assert_eq!(next_observation_due(&frame(0, T0, 10_000)), None);
+        assert_eq!(next_observation_due(&frame(T0, T0, 0)), None);
     }
 
     #[test]

@@ -590,7 +590,8 @@ impl<B: SimBackend> SimLoop<B> {
             _ => None,
         };
 
-        let (published_ns, send_returned_ns) = self.publish_prepared()?;
+        let (published_ns, send_returned_ns) =
+            self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
         let command_deadline = self.cadence.command_deadline(published_ns);
         let answer = self.await_command(sequence, command_deadline)?;
         let received_ns = answer.map(|(_, received_ns)| received_ns);
@@ -723,6 +724,7 @@ impl<B: SimBackend> SimLoop<B> {
             episode: self.episode,
             sim_time_s: self.tick_in_episode as f64 * self.args.period_us as f64 * 1e-6,
             send_ns: 0,
+            deadline_ns: 0,
             joints: self.state.joints,
             ball: self.state.ball,
             flags: self.next_flags,
@@ -749,10 +751,11 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(())
     }
 
-    /// Stamps the prepared observation with the send time and sends it; returns that time and
-    /// when the send returned (a miss whose observation took milliseconds to go out was the
-    /// simulator's core stopping in the send, not the transport: `misses`).
-    fn publish_prepared(&mut self) -> Result<(u64, u64), SimServeError> {
+    /// Stamps the prepared observation with its tick's deadline (0 in lockstep) and the send
+    /// time and sends it; returns that time and when the send returned (a miss whose
+    /// observation took milliseconds to go out was the simulator's core stopping in the send,
+    /// not the transport: `misses`).
+    fn publish_prepared(&mut self, deadline_ns: u64) -> Result<(u64, u64), SimServeError> {
         if self.next_observation.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
@@ -761,7 +764,9 @@ impl<B: SimBackend> SimLoop<B> {
             .take()
             .expect("prepare_observation leaves a loaned sample");
         let send_ns = monotonic_ns();
-        sample.payload_mut().send_ns = send_ns;
+        let payload = sample.payload_mut();
+        payload.deadline_ns = deadline_ns;
+        payload.send_ns = send_ns;
         sample
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
@@ -892,7 +897,7 @@ impl<B: SimBackend> SimLoop<B> {
             ..ObservationFrame::ZERO
         };
         self.prepare_observation(shutdown_frame)?;
-        self.publish_prepared()?;
+        self.publish_prepared(0)?;
         let now = monotonic_ns();
         if let Some(intervals) = self.intervals.take() {
             intervals.finish(now).map_err(SimServeError::IntervalLog)?;

@@ -390,6 +390,18 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
         assert_eq!(frame.ball[1], ball_y, "tick {index}");
     }
     assert!(ticks.windows(2).all(|w| w[1].send_ns > w[0].send_ns));
+    // Each frame carries its deadline on the simulator's grid, goes out at or after it, and
+    // the deadlines are whole periods apart (more than one after a skipped period).
+    for frame in &ticks {
+        assert!(
+            frame.deadline_ns > 0 && frame.send_ns >= frame.deadline_ns,
+            "{frame:?}"
+        );
+    }
+    for pair in ticks.windows(2) {
+        let apart = pair[1].deadline_ns - pair[0].deadline_ns;
+        assert!(apart >= 10_000_000 && apart % 10_000_000 == 0, "{apart} ns");
+    }
     // Rehearsals by default 200 and 20 us before each deadline: at most two before a tick's
     // frame, each naming that tick.
     let mut in_a_row = 0;

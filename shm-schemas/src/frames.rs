@@ -17,7 +17,7 @@ use core::fmt;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of the frame layouts below. Bump on any layout or meaning change.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// Joints carried by the frames (equals `robot::JOINT_COUNT`, asserted below; spelled out
 /// here so that the frame layout is visibly fixed in this file).
@@ -61,7 +61,7 @@ pub mod command_flags {
 /// What the simulator tells the policy each tick.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v2::ObservationFrame")]
+#[type_name("rally::v3::ObservationFrame")]
 pub struct ObservationFrame {
     /// Tick number since the simulator started; strictly increasing across episodes.
     pub sequence: u64,
@@ -71,6 +71,12 @@ pub struct ObservationFrame {
     pub sim_time_s: f64,
     /// `CLOCK_MONOTONIC` ns just before the frame was sent.
     pub send_ns: u64,
+    /// The tick's deadline on the simulator's grid (`CLOCK_MONOTONIC` ns), which the frame
+    /// goes out at or after, never before; 0 in lockstep (schema 3). The next observation is
+    /// due one period (or, after skipped periods, a whole number of periods) later, however
+    /// late this one was sent, so a policy that sleeps between ticks plans from this rather
+    /// than from `send_ns`.
+    pub deadline_ns: u64,
     /// Joint positions in the contract's order (m for the linear axes, rad for J1..J6).
     pub joints: [f64; FRAME_JOINT_COUNT],
     /// Ball position (m, world frame).
@@ -86,7 +92,7 @@ pub struct ObservationFrame {
 /// What the policy answers.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v2::CommandFrame")]
+#[type_name("rally::v3::CommandFrame")]
 pub struct CommandFrame {
     /// The [`ObservationFrame::sequence`] this command answers.
     pub answers_sequence: u64,
@@ -107,7 +113,7 @@ pub struct CommandFrame {
     /// for one, or was due to wake up and look, ns (saturating). A polling thread looks every
     /// ~100 ns: a gap of milliseconds is a thread that was not running when the observation
     /// may have arrived, which is how the simulator tells a stopped core from slow code
-    /// (`rally_runtime::misses`). Until schema 2 this was padding.
+    /// (`rally_runtime::misses`). Before schema 2 this was padding.
     pub poll_gap_ns: u32,
 }
 
@@ -117,7 +123,7 @@ pub const VERDICT_REASON_BYTES: usize = 240;
 /// The policy's answer to a parameter blob.
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("rally::v2::ParamVerdict")]
+#[type_name("rally::v3::ParamVerdict")]
 pub struct ParamVerdict {
     /// 1 if the blob was validated and swapped in, 0 if it was rejected.
     pub accepted: u32,
@@ -197,6 +203,7 @@ impl ObservationFrame {
         episode: 0,
         sim_time_s: 0.0,
         send_ns: 0,
+        deadline_ns: 0,
         joints: [0.0; FRAME_JOINT_COUNT],
         ball: [0.0; 3],
         flags: 0,
@@ -334,7 +341,7 @@ impl fmt::Display for InstanceName {
 
 // The layouts are part of the wire contract: a change here must bump SCHEMA_VERSION.
 const _: () = {
-    assert!(core::mem::size_of::<ObservationFrame>() == 128);
+    assert!(core::mem::size_of::<ObservationFrame>() == 136);
     assert!(core::mem::align_of::<ObservationFrame>() == 8);
     assert!(core::mem::size_of::<CommandFrame>() == 112);
     assert!(core::mem::align_of::<CommandFrame>() == 8);
