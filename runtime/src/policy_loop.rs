@@ -617,13 +617,12 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     /// after this one's deadline ([`next_observation_due`]): poll from `spin_window` before
     /// that.
     fn plan_next_poll(&mut self, frame: &ObservationFrame) {
-        let due = next_observation_due(frame);
-        let (Some(due), false) = (due, self.spin_window_ns == 0) else {
+        let Some(due) = next_observation_due(frame).filter(|_| self.spin_window_ns != 0) else {
             self.poll_from_ns = 0;
             return;
         };
-        let period_us = u64::from(frame.period_us);
         self.next_due_ns = due;
+        let period_us = u64::from(frame.period_us);
         self.poll_from_ns = if spins_continuously(self.spin_window_ns / 1000, period_us) {
             0
         } else {
