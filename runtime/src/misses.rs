@@ -308,6 +308,24 @@ mod tests {
         deadline_ns: DEADLINE,
     };
 
+    /// Tick `tick` of a run whose ticks go out every 10 ms from `PUBLISHED`.
+    fn published_at(tick: u64) -> u64 {
+        PUBLISHED + tick * 10 * MS
+    }
+
+    /// Logs a miss of `tick` (sent 300 ns after its stamp, due 2 ms later), no answer yet.
+    fn miss_without_answer(log: &mut MissLog, tick: u64) {
+        let published = published_at(tick);
+        log.missed(
+            tick,
+            published,
+            published + 300,
+            published + 2 * MS,
+            0,
+            None,
+        );
+    }
+
     fn answer(tick: u64, receive_ns: u64, send_ns: u64, poll_gap_ns: u32) -> CommandFrame {
         CommandFrame {
             receive_ns,
@@ -415,20 +433,11 @@ mod tests {
     #[test]
     fn a_late_answer_finds_any_of_the_latest_misses_but_not_older_ones() {
         let mut log = MissLog::default();
-        let publish_of = |tick: u64| PUBLISHED + tick * 10 * MS;
         for tick in 0..=MISSES_AWAITING as u64 + 2 {
-            let published = publish_of(tick);
-            log.missed(
-                tick,
-                published,
-                published + 300,
-                published + 2 * MS,
-                0,
-                None,
-            );
+            miss_without_answer(&mut log, tick);
         }
         let slow_answer = |tick: u64| {
-            let published = publish_of(tick);
+            let published = published_at(tick);
             answer(tick, published + 2 * US, published + 12 * MS, 100)
         };
         // Tick 3 was judged, then 4..=10 missed too: its answer still finds it.
@@ -459,18 +468,10 @@ mod tests {
     fn misses_past_the_list_are_still_counted_and_classified() {
         let mut log = MissLog::default();
         for tick in 0..MISSES_KEPT as u64 + 10 {
-            let published = PUBLISHED + tick * 10 * MS;
-            log.missed(
-                tick,
-                published,
-                published + 300,
-                published + 2 * MS,
-                0,
-                None,
-            );
+            miss_without_answer(&mut log, tick);
         }
         let last = MISSES_KEPT as u64 + 9;
-        let published = PUBLISHED + last * 10 * MS;
+        let published = published_at(last);
         assert!(log.late_answer(&answer(last, published + 2 * US, published + 3 * MS, 0)));
         assert_eq!(log.kept().len(), MISSES_KEPT);
         let counts = log.counts();
