@@ -53,7 +53,7 @@ pub struct LoopCounters {
     /// Deadline misses.
     pub misses: AtomicU64,
     /// Deadline misses by cause, in [`crate::misses::MissCause::ALL`]'s order.
-    pub miss_causes: [AtomicU64; 5],
+    pub miss_causes: [AtomicU64; crate::misses::CAUSE_COUNT],
     /// Episodes finished.
     pub throws: AtomicU64,
 }

@@ -42,9 +42,12 @@ pub enum MissCause {
     PolicySlow,
 }
 
+/// How many causes there are.
+pub const CAUSE_COUNT: usize = 5;
+
 impl MissCause {
     /// Every cause, in report order.
-    pub const ALL: [MissCause; 5] = [
+    pub const ALL: [MissCause; CAUSE_COUNT] = [
         MissCause::NoAnswer,
         MissCause::SimulatorLate,
         MissCause::PolicyNotPolling,
@@ -128,12 +131,12 @@ impl MissCauseCounts {
     }
 
     /// The counts in [`MissCause::ALL`]'s order.
-    pub fn to_array(&self) -> [u64; 5] {
+    pub fn to_array(&self) -> [u64; CAUSE_COUNT] {
         MissCause::ALL.map(|cause| self.get(cause))
     }
 
     /// Counts given in [`MissCause::ALL`]'s order.
-    pub fn from_array(counts: [u64; 5]) -> Self {
+    pub fn from_array(counts: [u64; CAUSE_COUNT]) -> Self {
         let mut all = Self::default();
         for (cause, count) in MissCause::ALL.into_iter().zip(counts) {
             *all.slot(cause) = count;
