@@ -82,6 +82,7 @@ fn bytes_round_trip_exactly() {
 fn files_round_trip_for_every_architecture() {
     let dir = std::env::temp_dir().join(format!("rally-policy-blobs-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
+    let _remove = RemoveDir(dir.clone());
     let architectures = [
         Architecture::Cnn(CnnSpec::ES),
         Architecture::Cnn(CnnSpec::new(&[16, 32, 16], &[true; 3]).unwrap()),
@@ -95,7 +96,15 @@ fn files_round_trip_for_every_architecture() {
         params.save(&path).unwrap();
         assert_eq!(load(&path).unwrap(), params);
     }
-    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Removes the directory on drop, so a failing assertion does not leave it behind.
+struct RemoveDir(std::path::PathBuf);
+
+impl Drop for RemoveDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 #[test]

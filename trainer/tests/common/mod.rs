@@ -146,10 +146,29 @@ rewards = {{ dtr = 1.0, st = 0.5, v = 0.1 }}
     Experiment::parse(&source, std::path::Path::new("toy.toml")).unwrap()
 }
 
+/// A test's scratch directory; removed on drop, so a test that panics leaves nothing in
+/// the temp dir either (only a killed test process does).
+pub struct ScratchDir(std::path::PathBuf);
+
+impl std::ops::Deref for ScratchDir {
+    type Target = std::path::Path;
+
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// A fresh, empty directory under the system temp dir.
-pub fn scratch_dir(name: &str) -> std::path::PathBuf {
+pub fn scratch_dir(name: &str) -> ScratchDir {
     let dir = std::env::temp_dir().join(format!("rally-trainer-{name}-{}", std::process::id()));
+    // A killed run with a reused pid may have left one behind.
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    ScratchDir(dir)
 }
