@@ -56,6 +56,8 @@ pub struct LoopCounters {
     pub miss_causes: [AtomicU64; crate::misses::CAUSE_COUNT],
     /// Episodes finished.
     pub throws: AtomicU64,
+    /// Ticks the hot standby answered for the policy.
+    pub standby_answers: AtomicU64,
 }
 
 struct IntervalBatch {
@@ -211,7 +213,7 @@ fn resident_memory_mib() -> f64 {
 fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u64) {
     let p99 = |m| crate::latency::micros(batch.set.histogram(m).value_at_quantile(0.99));
     eprintln!(
-        "[{:>7.1} s] cycles {} misses {} ({}) throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
+        "[{:>7.1} s] cycles {} misses {} ({}){} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
         batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
         counters.cycles.load(Ordering::Relaxed),
         counters.misses.load(Ordering::Relaxed),
@@ -222,6 +224,10 @@ fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u6
                 .map(|c| c.load(Ordering::Relaxed))
         )
         .summary(),
+        match counters.standby_answers.load(Ordering::Relaxed) {
+            0 => String::new(),
+            n => format!(" standby answered {n}"),
+        },
         counters.throws.load(Ordering::Relaxed),
         batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
         p99(Metric::EndToEnd),

@@ -16,6 +16,8 @@ pub type ObservationService =
 /// The command publish-subscribe service.
 pub type CommandService =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, CommandFrame, ()>;
+/// An event service (observation ready, standby wake, standby answered).
+pub type EventService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
 /// The "observation ready" event service.
 pub type ObservationReadyService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
 /// The parameter-blob request-response service.
@@ -31,6 +33,11 @@ pub enum Role {
     Policy,
     /// The policy process's parameter-validation thread.
     PolicyParams,
+    /// The hot-standby policy process's control thread (`policy-process serve --standby`;
+    /// one per instance).
+    Standby,
+    /// The standby's parameter-validation thread.
+    StandbyParams,
     /// A client that publishes parameter blobs.
     ParamPublisher,
     /// The ping-pong benchmark's processes.
@@ -43,6 +50,8 @@ impl Role {
             Role::Simulator => "sim",
             Role::Policy => "policy",
             Role::PolicyParams => "policy-params",
+            Role::Standby => "standby",
+            Role::StandbyParams => "standby-params",
             Role::ParamPublisher => "param-publisher",
             Role::PingPong => "pingpong",
         }
@@ -110,6 +119,7 @@ impl fmt::Display for IpcError {
                 match role {
                     Role::Simulator => "simulator",
                     Role::Policy => "policy process",
+                    Role::Standby => "standby policy process",
                     other => other.label(),
                 }
             ),
@@ -328,7 +338,23 @@ pub fn command_service(
     node: &Node<Ipc>,
     instance: &InstanceName,
 ) -> Result<CommandService, IpcError> {
-    let (text, name) = service_name(instance, Channel::Command)?;
+    command_channel_service(node, instance, Channel::Command)
+}
+
+/// The hot standby's command service, with the settings of [`command_service`].
+pub fn standby_command_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+) -> Result<CommandService, IpcError> {
+    command_channel_service(node, instance, Channel::StandbyCommand)
+}
+
+fn command_channel_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+    channel: Channel,
+) -> Result<CommandService, IpcError> {
+    let (text, name) = service_name(instance, channel)?;
     node.service_builder(&name)
         .publish_subscribe::<CommandFrame>()
         .max_publishers(2)
@@ -345,7 +371,17 @@ pub fn observation_ready_service(
     node: &Node<Ipc>,
     instance: &InstanceName,
 ) -> Result<ObservationReadyService, IpcError> {
-    let (text, name) = service_name(instance, Channel::ObservationReady)?;
+    event_service(node, instance, Channel::ObservationReady)
+}
+
+/// One of the instance's event services: two notifiers, so that a restarted process can
+/// connect before its dead predecessor's port has been cleaned up.
+pub fn event_service(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+    channel: Channel,
+) -> Result<EventService, IpcError> {
+    let (text, name) = service_name(instance, channel)?;
     node.service_builder(&name)
         .event()
         .max_notifiers(2)
@@ -354,12 +390,14 @@ pub fn observation_ready_service(
         .map_err(|e| service_error(&text, e))
 }
 
-/// The parameter-blob service (`[u8]` request, [`ParamVerdict`] response).
+/// The parameter-blob service (`[u8]` request, [`ParamVerdict`] response) of the policy
+/// ([`Channel::Params`]) or of its hot standby ([`Channel::StandbyParams`]).
 pub fn params_service(
     node: &Node<Ipc>,
     instance: &InstanceName,
+    channel: Channel,
 ) -> Result<ParamsService, IpcError> {
-    let (text, name) = service_name(instance, Channel::Params)?;
+    let (text, name) = service_name(instance, channel)?;
     node.service_builder(&name)
         .request_response::<[u8], ParamVerdict>()
         .max_servers(2)

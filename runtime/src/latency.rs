@@ -27,17 +27,21 @@ pub enum Metric {
     TickLateness,
     /// Time the policy's control thread spent installing new parameters.
     ParamSwap,
+    /// Observation send -> the hot standby's command at the simulator, on the ticks it
+    /// answered (`--standby-after-us`).
+    StandbyEndToEnd,
 }
 
 impl Metric {
     /// Every metric, in table order.
-    pub const ALL: [Metric; 6] = [
+    pub const ALL: [Metric; 7] = [
         Metric::ObservationToPolicy,
         Metric::Inference,
         Metric::CommandToSimulator,
         Metric::EndToEnd,
         Metric::TickLateness,
         Metric::ParamSwap,
+        Metric::StandbyEndToEnd,
     ];
 
     /// The metric's key in JSON reports and its tag in interval logs.
@@ -49,6 +53,7 @@ impl Metric {
             Metric::EndToEnd => "end_to_end",
             Metric::TickLateness => "tick_lateness",
             Metric::ParamSwap => "param_swap",
+            Metric::StandbyEndToEnd => "standby_end_to_end",
         }
     }
 
@@ -104,6 +109,7 @@ impl LatencySet {
             end_to_end: of(Metric::EndToEnd),
             tick_lateness: of(Metric::TickLateness),
             param_swap: of(Metric::ParamSwap),
+            standby_end_to_end: of(Metric::StandbyEndToEnd),
         }
     }
 }
@@ -163,11 +169,14 @@ pub struct LatencySummary {
     pub tick_lateness: Percentiles,
     /// See [`Metric::ParamSwap`].
     pub param_swap: Percentiles,
+    /// See [`Metric::StandbyEndToEnd`].
+    #[serde(default)]
+    pub standby_end_to_end: Percentiles,
 }
 
 impl LatencySummary {
     /// Rows in [`Metric::ALL`] order.
-    pub fn rows(&self) -> [(&'static str, Percentiles); 6] {
+    pub fn rows(&self) -> [(&'static str, Percentiles); Metric::ALL.len()] {
         [
             (
                 Metric::ObservationToPolicy.key(),
@@ -178,6 +187,7 @@ impl LatencySummary {
             (Metric::EndToEnd.key(), self.end_to_end),
             (Metric::TickLateness.key(), self.tick_lateness),
             (Metric::ParamSwap.key(), self.param_swap),
+            (Metric::StandbyEndToEnd.key(), self.standby_end_to_end),
         ]
     }
 }

@@ -22,4 +22,5 @@ pub mod shutdown;
 pub mod sim_loop;
 pub mod slowest_ticks;
 pub mod stall_probe;
+pub mod standby;
 pub mod swap_slot;

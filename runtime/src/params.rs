@@ -74,6 +74,24 @@ pub fn publish_params(
     blob: &[u8],
     timeout: Duration,
 ) -> Result<ParamVerdict, PublishError> {
+    publish_params_on(instance, Channel::Params, blob, timeout)
+}
+
+/// Whether a hot-standby policy process (`policy-process serve --standby`) serves `instance`.
+pub fn standby_serves(instance: &InstanceName) -> Result<bool, PublishError> {
+    let node = ipc::create_node(Role::ParamPublisher, instance)?;
+    let service = ipc::params_service(&node, instance, Channel::StandbyParams)?;
+    Ok(service.dynamic_config().number_of_servers() > 0)
+}
+
+/// [`publish_params`] on the parameter service of `channel`: [`Channel::Params`] (the
+/// policy) or [`Channel::StandbyParams`] (its hot standby).
+pub fn publish_params_on(
+    instance: &InstanceName,
+    channel: Channel,
+    blob: &[u8],
+    timeout: Duration,
+) -> Result<ParamVerdict, PublishError> {
     if blob.len() > MAX_PARAM_BLOB_BYTES {
         return Err(PublishError::TooLarge { len: blob.len() });
     }
@@ -81,7 +99,7 @@ pub fn publish_params(
     let timeout_ns = timeout.as_nanos() as u64;
     let waited = || monotonic_ns().saturating_sub(started) as f64 / 1e9;
     let node = ipc::create_node(Role::ParamPublisher, instance)?;
-    let service = ipc::params_service(&node, instance)?;
+    let service = ipc::params_service(&node, instance, channel)?;
     while service.dynamic_config().number_of_servers() == 0 {
         if monotonic_ns().saturating_sub(started) > timeout_ns {
             return Err(PublishError::NoPolicy {
@@ -95,7 +113,7 @@ pub fn publish_params(
         .client_builder()
         .initial_max_slice_len(MAX_PARAM_BLOB_BYTES)
         .create()
-        .map_err(|e| ipc::port_error(instance, Channel::Params, "client", e))?;
+        .map_err(|e| ipc::port_error(instance, channel, "client", e))?;
     let request = client
         .loan_slice_uninit(blob.len())
         .map_err(|e| PublishError::Transport(format!("loan request: {e:?}")))?;
@@ -128,6 +146,14 @@ pub enum PublishFileError {
     },
     /// The blob was delivered and the policy process refused it; its old parameters stay.
     Rejected(ParamVerdict),
+    /// The policy process took the blob but its hot standby refused it (they validate alike,
+    /// so this means the two run different builds): the standby keeps its old parameters.
+    StandbyRejected {
+        /// The policy's verdict.
+        policy: Box<ParamVerdict>,
+        /// The standby's.
+        standby: Box<ParamVerdict>,
+    },
     /// The blob could not be delivered.
     Publish(PublishError),
 }
@@ -140,6 +166,7 @@ impl PublishFileError {
             self,
             Self::Unreadable { .. }
                 | Self::Rejected(_)
+                | Self::StandbyRejected { .. }
                 | Self::Publish(PublishError::TooLarge { .. })
         )
     }
@@ -157,6 +184,13 @@ impl fmt::Display for PublishFileError {
                 verdict.reason(),
                 verdict.active_hash
             ),
+            Self::StandbyRejected { policy, standby } => write!(
+                f,
+                "the policy process activated {:016x}, but its hot standby rejected the blob: {} (parameters {:016x} remain active there)",
+                policy.active_hash,
+                standby.reason(),
+                standby.active_hash
+            ),
             Self::Publish(e) => e.fmt(f),
         }
     }
@@ -164,32 +198,68 @@ impl fmt::Display for PublishFileError {
 
 impl std::error::Error for PublishFileError {}
 
-/// Reads the blob at `path`, sends it to the policy process of `instance` and returns the
-/// verdict of an accepted blob; a refused blob is [`PublishFileError::Rejected`]. This is
-/// `rally publish` and `trainer publish`.
+/// The verdicts on one published blob: the policy's, and its hot standby's if one serves
+/// the instance.
+#[derive(Debug, Clone, Copy)]
+pub struct Published {
+    pub policy: ParamVerdict,
+    pub standby: Option<ParamVerdict>,
+}
+
+/// Reads the blob at `path`, sends it to the policy process of `instance` and, once that
+/// accepted it, to the instance's hot standby if one serves it; returns the verdicts of an
+/// accepted blob. A blob the policy refuses goes no further ([`PublishFileError::Rejected`]),
+/// so both keep the same parameters. This is `rally publish` and `trainer publish`.
 pub fn publish_file(
     instance: &InstanceName,
     path: &std::path::Path,
     timeout: Duration,
-) -> Result<ParamVerdict, PublishFileError> {
+) -> Result<Published, PublishFileError> {
     let blob = std::fs::read(path).map_err(|error| PublishFileError::Unreadable {
         path: path.to_path_buf(),
         error,
     })?;
-    let verdict = publish_params(instance, &blob, timeout).map_err(PublishFileError::Publish)?;
-    if verdict.is_accepted() {
-        Ok(verdict)
+    let policy = publish_params(instance, &blob, timeout).map_err(PublishFileError::Publish)?;
+    if !policy.is_accepted() {
+        return Err(PublishFileError::Rejected(policy));
+    }
+    if !standby_serves(instance).map_err(PublishFileError::Publish)? {
+        return Ok(Published {
+            policy,
+            standby: None,
+        });
+    }
+    let standby = publish_params_on(instance, Channel::StandbyParams, &blob, timeout)
+        .map_err(PublishFileError::Publish)?;
+    if standby.is_accepted() {
+        Ok(Published {
+            policy,
+            standby: Some(standby),
+        })
     } else {
-        Err(PublishFileError::Rejected(verdict))
+        Err(PublishFileError::StandbyRejected {
+            policy: Box::new(policy),
+            standby: Box::new(standby),
+        })
     }
 }
 
-/// The line a command prints for an accepted blob.
-pub fn describe_accepted(verdict: &ParamVerdict) -> String {
-    format!(
-        "accepted: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
-        verdict.active_hash,
-        verdict.swap_ns,
-        crate::latency::micros(verdict.request_to_swap_ns)
-    )
+/// What a command prints for an accepted blob (a second line for the hot standby).
+pub fn describe_accepted(published: &Published) -> String {
+    let line = |who: &str, verdict: &ParamVerdict| {
+        format!(
+            "accepted{who}: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
+            verdict.active_hash,
+            verdict.swap_ns,
+            crate::latency::micros(verdict.request_to_swap_ns)
+        )
+    };
+    match &published.standby {
+        None => line("", &published.policy),
+        Some(standby) => format!(
+            "{}\n{}",
+            line("", &published.policy),
+            line(" by the hot standby", standby)
+        ),
+    }
 }

@@ -20,6 +20,7 @@ use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -130,6 +131,14 @@ pub struct PolicyServeArgs {
     /// a kernel without preemption (preempt=none) or in a VM reaches milliseconds.
     #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US)]
     pub spin_window_us: u64,
+    /// Run as the instance's hot standby instead of its policy: answer every observation, in
+    /// order, on the standby's own command service when the simulator wakes it (after the
+    /// policy's answer, to keep the same history; at once when the policy is late), so that
+    /// a simulator started with `--standby-after-us` has an answer when the policy's core is
+    /// taken away. Meant for the simulator's core at a lower SCHED_FIFO priority than the
+    /// simulator; it always waits on its event (`--wait` and `--spin-window-us` do not apply).
+    #[arg(long)]
+    pub standby: bool,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -348,6 +357,10 @@ pub struct PolicyLoop<B: PolicyBackend> {
     commands: Publisher<Ipc, CommandFrame, ()>,
     next_command: Option<SampleMutUninit<Ipc, MaybeUninit<CommandFrame>, ()>>,
     listener: Option<Listener<Ipc>>,
+    /// The standby's "answered" event (`--standby`): the simulator blocks on it when the
+    /// policy is late, which is what lets the standby run on the simulator's core.
+    answered: Option<Notifier<Ipc>>,
+    standby: bool,
     active: B,
     exchange: Arc<ParamExchange<B>>,
     params_thread: Option<JoinHandle<()>>,
@@ -378,11 +391,32 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
     {
         let instance = &args.instance;
-        let node = ipc::create_node(Role::Policy, instance)?;
+        let (role, params_role, command_channel, wake_channel, params_channel) = if args.standby {
+            (
+                Role::Standby,
+                Role::StandbyParams,
+                Channel::StandbyCommand,
+                Channel::StandbyWake,
+                Channel::StandbyParams,
+            )
+        } else {
+            (
+                Role::Policy,
+                Role::PolicyParams,
+                Channel::Command,
+                Channel::ObservationReady,
+                Channel::Params,
+            )
+        };
+        let node = ipc::create_node(role, instance)?;
         ipc::cleanup_dead_nodes(&node);
-        ipc::ensure_sole(Role::Policy, instance, &node)?;
+        ipc::ensure_sole(role, instance, &node)?;
         let observation_service = ipc::observation_service(&node, instance)?;
-        let command_service = ipc::command_service(&node, instance)?;
+        let command_service = if args.standby {
+            ipc::standby_command_service(&node, instance)?
+        } else {
+            ipc::command_service(&node, instance)?
+        };
         let observations = observation_service
             .subscriber_builder()
             .create()
@@ -390,17 +424,32 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         let commands = command_service
             .publisher_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::Command, "publisher", e))?;
-        let listener = match args.wait {
+            .map_err(|e| ipc::port_error(instance, command_channel, "publisher", e))?;
+        let wait = if args.standby {
+            WaitMode::Event
+        } else {
+            args.wait
+        };
+        let listener = match wait {
             WaitMode::Spin => None,
             WaitMode::Event => Some(
-                ipc::observation_ready_service(&node, instance)?
+                ipc::event_service(&node, instance, wake_channel)?
                     .listener_builder()
                     .create()
-                    .map_err(|e| {
-                        ipc::port_error(instance, Channel::ObservationReady, "listener", e)
-                    })?,
+                    .map_err(|e| ipc::port_error(instance, wake_channel, "listener", e))?,
             ),
+        };
+        let answered = if args.standby {
+            Some(
+                ipc::event_service(&node, instance, Channel::StandbyAnswered)?
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| {
+                        ipc::port_error(instance, Channel::StandbyAnswered, "notifier", e)
+                    })?,
+            )
+        } else {
+            None
         };
         let exchange = Arc::new(ParamExchange {
             ready: SwapSlot::new(),
@@ -408,7 +457,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             active_hash: AtomicU64::new(initial.param_hash()),
             stop: AtomicBool::new(false),
         });
-        let params_thread = spawn_params_thread(instance.clone(), exchange.clone(), validate)?;
+        let params_thread = spawn_params_thread(
+            instance.clone(),
+            params_role,
+            params_channel,
+            exchange.clone(),
+            validate,
+        )?;
         let mut policy = Self {
             node,
             observation_service,
@@ -416,6 +471,8 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             commands,
             next_command: None,
             listener,
+            answered,
+            standby: args.standby,
             active: initial,
             exchange,
             params_thread: Some(params_thread),
@@ -425,7 +482,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             last_activity_ns: monotonic_ns(),
             simulator_seen: false,
             stats: PolicyStats::default(),
-            spin_window_ns: match args.wait {
+            spin_window_ns: match wait {
                 WaitMode::Spin => args.spin_window_us * 1000,
                 WaitMode::Event => 0,
             },
@@ -507,6 +564,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             match self.observations.receive() {
                 Ok(Some(sample)) => {
                     let receive_ns = monotonic_ns();
+                    let frame = *sample.payload();
+                    // Rehearsals warm the policy's path; the standby is not on it.
+                    if self.standby && is_rehearsal(&frame) {
+                        continue;
+                    }
                     match latest {
                         None => poll_gap_ns = self.poll_watch.gap_ns(receive_ns),
                         Some((frame, _)) if !is_rehearsal(&frame) => {
@@ -514,7 +576,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                         }
                         Some(_) => {}
                     }
-                    latest = Some((*sample.payload(), receive_ns));
+                    latest = Some((frame, receive_ns));
+                    // The standby acts on every observation, in order, so that its history
+                    // is the whole stream when it has to answer; the policy acts on the
+                    // newest only.
+                    if self.standby {
+                        break;
+                    }
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -538,7 +606,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         if frame.flags & observation_flags::EPISODE_START != 0 {
             self.active.reset();
         }
-        let mut flags = 0;
+        let mut flags = if self.standby {
+            command_flags::STANDBY
+        } else {
+            0
+        };
         if self.swapped_since_last_command {
             flags |= command_flags::PARAMS_SWAPPED;
             self.swapped_since_last_command = false;
@@ -565,6 +637,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             flags,
             poll_gap_ns,
         })?;
+        if let Some(answered) = &self.answered {
+            // A failed notify leaves a waiting simulator to its command deadline: a miss it
+            // counts, not an error here.
+            let _ = answered.notify();
+        }
         self.stats.answered += 1;
         self.plan_next_poll(&frame);
         Ok(PollOutcome::Answered)
@@ -687,6 +764,8 @@ impl<B: PolicyBackend> Drop for PolicyLoop<B> {
 
 fn spawn_params_thread<B, V>(
     instance: InstanceName,
+    role: Role,
+    channel: Channel,
     exchange: Arc<ParamExchange<B>>,
     mut validate: V,
 ) -> Result<JoinHandle<()>, PolicyServeError>
@@ -700,12 +779,12 @@ where
         .name("policy-params".into())
         .spawn(move || {
             let setup = (|| {
-                let node = ipc::create_node(Role::PolicyParams, &instance)?;
-                let service = ipc::params_service(&node, &instance)?;
+                let node = ipc::create_node(role, &instance)?;
+                let service = ipc::params_service(&node, &instance, channel)?;
                 let server = service
                     .server_builder()
                     .create()
-                    .map_err(|e| ipc::port_error(&instance, Channel::Params, "server", e))?;
+                    .map_err(|e| ipc::port_error(&instance, channel, "server", e))?;
                 Ok((node, service, server))
             })();
             let (_node, _service, server) = match setup {
@@ -827,10 +906,15 @@ where
         eprintln!("policy-process: warning: {warning}");
     }
     eprintln!(
-        "policy-process: instance {}, parameters {:016x}, waiting with {:?} ({setup})",
+        "policy-process: {}instance {}, parameters {:016x}, waiting with {:?} ({setup})",
+        if args.standby { "hot standby, " } else { "" },
         args.instance,
         policy.active_hash(),
-        args.wait
+        if args.standby {
+            WaitMode::Event
+        } else {
+            args.wait
+        }
     );
     let give_up = monotonic_ns() + (args.connect_timeout_s.max(0.0) * 1e9) as u64;
     let exit = loop {

@@ -122,6 +122,16 @@ pub struct RunReport {
     pub rehearsals: u64,
     #[serde(default)]
     pub rehearsal_answers: u64,
+    /// Ticks the hot standby answered in time because the policy had not
+    /// (`--standby-after-us`): not deadline misses, since the robot had a command.
+    #[serde(default)]
+    pub standby_answers: u64,
+    /// Why the policy missed those ticks ([`crate::misses::MissCause`]), and the first
+    /// [`crate::misses::MISSES_KEPT`] of them.
+    #[serde(default)]
+    pub standby_covered_causes: MissCauseCounts,
+    #[serde(default)]
+    pub standby_covered: Vec<MissedTick>,
     /// Commands with non-finite velocities (replaced by the safe command).
     pub invalid_commands: u64,
     /// Tick deadlines that got no tick because the loop was more than a period behind
@@ -183,12 +193,25 @@ impl RunReport {
             .map_err(|e| format!("report {} is malformed: {e}", path.display()))
     }
 
+    /// "; the hot standby answered 3 ticks the policy missed (3 policy not polling)", or
+    /// nothing if it answered none.
+    pub fn standby_note(&self) -> String {
+        if self.standby_answers == 0 {
+            return String::new();
+        }
+        format!(
+            "; the hot standby answered {} ticks the policy missed ({})",
+            self.standby_answers,
+            self.standby_covered_causes.summary()
+        )
+    }
+
     /// A few human-readable lines.
     pub fn summary_text(&self) -> String {
         format!(
             "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
              deadline misses {}, late commands {}, parameter swaps {}, faults {}, rehearsals {} ({} answered)\n\
-             misses by cause: {}\n\
+             misses by cause: {}{}\n\
              cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
              policy hash {}, command stream hash {}",
             match self.mode {
@@ -208,6 +231,7 @@ impl RunReport {
             self.rehearsals,
             self.rehearsal_answers,
             self.miss_causes.summary(),
+            self.standby_note(),
             self.late_wakeups,
             self.overrun_ticks,
             self.skipped_periods,

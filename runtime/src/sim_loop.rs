@@ -33,6 +33,7 @@ use crate::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
 use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
 use crate::shutdown;
 use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
+use crate::standby::StandbyLink;
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -187,6 +188,12 @@ pub struct SimServeArgs {
     /// (0: the first deadline is one period after the start, at whatever phase that is).
     #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
     pub phase_calibration_ms: u64,
+    /// Realtime: accept a hot standby's answer (`policy-process serve --standby`, on this
+    /// core at a lower SCHED_FIFO priority) for a tick whose policy command has not come this
+    /// long after its observation went out; must be shorter than --command-deadline-us.
+    /// Without it no standby is used.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub standby_after_us: Option<u64>,
     /// Lockstep: a command not received within this long is a miss.
     #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub lockstep_timeout_ms: u64,
@@ -320,6 +327,7 @@ struct RunStats {
     late_commands: u64,
     rehearsals: u64,
     rehearsal_answers: u64,
+    standby_answers: u64,
     invalid_commands: u64,
     param_swaps: u64,
     consecutive_misses: u64,
@@ -352,6 +360,10 @@ pub struct SimLoop<B: SimBackend> {
     latency: LatencySet,
     slowest: SlowestTicks,
     misses: MissLog,
+    /// The hot standby, with `--standby-after-us`.
+    standby: Option<StandbyLink>,
+    /// The ticks the standby answered: the policy's misses that the robot did not see.
+    covered: MissLog,
     cadence: Cadence,
     intervals: Option<IntervalLogger>,
     counters: Arc<LoopCounters>,
@@ -387,6 +399,19 @@ impl<B: SimBackend> SimLoop<B> {
         args.rehearsal_lead_us
             .check_fits(args.spin_window_us, "--spin-window-us")
             .map_err(SimServeError::InvalidArguments)?;
+        if let Some(after) = args.standby_after_us {
+            if args.mode == Mode::Lockstep {
+                return Err(SimServeError::InvalidArguments(
+                    "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer".into(),
+                ));
+            }
+            if after >= args.command_deadline_us {
+                return Err(SimServeError::InvalidArguments(format!(
+                    "--standby-after-us {after} must be shorter than --command-deadline-us {}",
+                    args.command_deadline_us
+                )));
+            }
+        }
         if args.command_deadline_us >= args.period_us {
             return Err(SimServeError::InvalidArguments(format!(
                 "--command-deadline-us {} must be shorter than the period ({} us)",
@@ -421,6 +446,10 @@ impl<B: SimBackend> SimLoop<B> {
             .notifier_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
+        let standby = args
+            .standby_after_us
+            .map(|after_us| StandbyLink::open(&node, instance, after_us * 1000))
+            .transpose()?;
         let state = backend
             .reset(episode_seed(args.seed, 0))
             .map_err(SimServeError::Backend)?;
@@ -449,6 +478,8 @@ impl<B: SimBackend> SimLoop<B> {
             latency: LatencySet::default(),
             slowest: SlowestTicks::default(),
             misses: MissLog::default(),
+            standby,
+            covered: MissLog::default(),
             cadence: Cadence::new(
                 args.period_us * 1000,
                 match args.mode {
@@ -576,6 +607,7 @@ impl<B: SimBackend> SimLoop<B> {
                     loan_pending: true,
                     stats: &mut self.stats,
                     misses: &mut self.misses,
+                    covered: &mut self.covered,
                     rehearse_at_ns: rehearsal_times(
                         &self.args.rehearsal_lead_us,
                         pacer.next_deadline_ns(),
@@ -593,11 +625,42 @@ impl<B: SimBackend> SimLoop<B> {
         let (published_ns, send_returned_ns) =
             self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
         let command_deadline = self.cadence.command_deadline(published_ns);
-        let answer = self.await_command(sequence, command_deadline)?;
+        if let Some(standby) = self.standby.as_mut() {
+            standby.new_tick();
+        }
+        let answer = self.await_command(sequence, published_ns, command_deadline)?;
         let received_ns = answer.map(|(_, received_ns)| received_ns);
         let velocities = match answer {
             Some((command, received_ns))
-                if self.cadence.on_time(published_ns, Some(received_ns)) =>
+                if command.flags & command_flags::STANDBY != 0
+                    && self.cadence.on_time(published_ns, Some(received_ns)) =>
+            {
+                self.stats.standby_answers += 1;
+                self.record(
+                    Metric::StandbyEndToEnd,
+                    received_ns.saturating_sub(published_ns),
+                );
+                // The policy missed the tick all the same: logged where its late answer will
+                // explain it, and counted towards its loss.
+                self.covered.missed(
+                    sequence,
+                    published_ns,
+                    send_returned_ns,
+                    command_deadline,
+                    wake.map_or(0, |wake| wake.lateness_ns()),
+                    None,
+                );
+                self.count_miss(sequence);
+                if command.velocities.iter().all(|v| v.is_finite()) {
+                    command.velocities
+                } else {
+                    self.stats.invalid_commands += 1;
+                    SAFE_VELOCITIES
+                }
+            }
+            Some((command, received_ns))
+                if command.flags & command_flags::STANDBY == 0
+                    && self.cadence.on_time(published_ns, Some(received_ns)) =>
             {
                 let lateness_ns = wake.map_or(0, |wake| wake.lateness_ns());
                 self.accept_command(&command, published_ns, received_ns, lateness_ns)
@@ -612,12 +675,19 @@ impl<B: SimBackend> SimLoop<B> {
                     send_returned_ns,
                     command_deadline,
                     wake.map_or(0, |wake| wake.lateness_ns()),
-                    late_or_none.as_ref().map(|(command, _)| command),
+                    late_or_none
+                        .as_ref()
+                        .map(|(command, _)| command)
+                        .filter(|command| command.flags & command_flags::STANDBY == 0),
                 );
                 self.count_miss(sequence);
                 SAFE_VELOCITIES
             }
         };
+        // The standby reads every observation, the answered ones while this core sleeps.
+        if let Some(standby) = self.standby.as_mut() {
+            standby.wake();
+        }
         if let Some(lost_at) = self.stats.lost_since
             && (sequence - lost_at).is_multiple_of(CLEANUP_EVERY_TICKS)
         {
@@ -707,6 +777,9 @@ impl<B: SimBackend> SimLoop<B> {
         self.counters
             .throws
             .store(self.stats.throws, Ordering::Relaxed);
+        self.counters
+            .standby_answers
+            .store(self.stats.standby_answers, Ordering::Relaxed);
         if let Some(intervals) = self.intervals.as_mut() {
             intervals.rotate_if_due(finished_ns);
         }
@@ -783,10 +856,42 @@ impl<B: SimBackend> SimLoop<B> {
         Ok((send_ns, send_returned_ns))
     }
 
+    /// Spins for the policy's answer to `sequence` until `deadline_ns`; with a connected
+    /// standby, only until `--standby-after-us` after `published_ns`, and then waits for
+    /// whichever of the two answers first ([`SimLoop::await_either`]).
     fn await_command(
         &mut self,
         sequence: u64,
+        published_ns: u64,
         deadline_ns: u64,
+    ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
+        let standby_from_ns = match &self.standby {
+            Some(standby) if self.pacer.is_some() && standby.connected() => {
+                Some(published_ns + standby.after_ns)
+            }
+            _ => None,
+        };
+        let spin_until_ns = standby_from_ns.map_or(deadline_ns, |at| at.min(deadline_ns));
+        loop {
+            if let Some(answer) = self.take_policy_answer(sequence)? {
+                return Ok(Some(answer));
+            }
+            if monotonic_ns() >= spin_until_ns {
+                break;
+            }
+            core::hint::spin_loop();
+        }
+        match standby_from_ns {
+            Some(_) => self.await_either(sequence, deadline_ns),
+            None => Ok(None),
+        }
+    }
+
+    /// The policy's answer to `sequence` if it is waiting, with its receive time; answers
+    /// to rehearsals and to earlier ticks are counted on the way.
+    fn take_policy_answer(
+        &mut self,
+        sequence: u64,
     ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
         loop {
             match self.commands.receive() {
@@ -799,17 +904,45 @@ impl<B: SimBackend> SimLoop<B> {
                         return Ok(Some((command, receive_ns)));
                     } else {
                         self.stats.late_commands += 1;
-                        self.misses.late_answer(&command);
+                        late_answer(&mut self.misses, &mut self.covered, &command);
                     }
                 }
-                Ok(None) => {
-                    if monotonic_ns() >= deadline_ns {
-                        return Ok(None);
-                    }
-                    core::hint::spin_loop();
-                }
+                Ok(None) => return Ok(None),
                 Err(e) => return Err(SimServeError::Transport(format!("receive command: {e:?}"))),
             }
+        }
+    }
+
+    /// The policy is late: wake the standby and block on its answer (which is what gives it
+    /// this core) until `deadline_ns`, looking at the policy's commands between waits. The
+    /// policy's answer is taken if it is there first.
+    fn await_either(
+        &mut self,
+        sequence: u64,
+        deadline_ns: u64,
+    ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
+        let Some(standby) = self.standby.as_mut() else {
+            return Ok(None);
+        };
+        standby.wake();
+        loop {
+            if let Some(answer) = self.take_policy_answer(sequence)? {
+                return Ok(Some(answer));
+            }
+            let standby = self.standby.as_mut().expect("checked above");
+            if let Some(command) = standby
+                .take_answer(sequence)
+                .map_err(SimServeError::Transport)?
+            {
+                return Ok(Some((command, monotonic_ns())));
+            }
+            let now = monotonic_ns();
+            if now >= deadline_ns {
+                return Ok(None);
+            }
+            standby
+                .wait_answered(Duration::from_nanos(deadline_ns - now))
+                .map_err(SimServeError::Transport)?;
         }
     }
 
@@ -926,6 +1059,9 @@ impl<B: SimBackend> SimLoop<B> {
             deadline_phase: self.deadline_phase,
             rehearsals: stats.rehearsals,
             rehearsal_answers: stats.rehearsal_answers,
+            standby_answers: stats.standby_answers,
+            standby_covered_causes: self.covered.counts(),
+            standby_covered: self.covered.kept().to_vec(),
             invalid_commands: stats.invalid_commands,
             skipped_periods: self.cadence.skipped_periods,
             overrun_ticks: self.cadence.overrun_ticks,
@@ -944,6 +1080,14 @@ impl<B: SimBackend> SimLoop<B> {
             command_deadline_us: self.args.command_deadline_us,
             realtime: RealtimeReport::from(&self.realtime),
         })
+    }
+}
+
+/// A policy command that came after its tick's deadline: it explains that tick's miss, or the
+/// policy's miss on a tick the standby answered.
+fn late_answer(misses: &mut MissLog, covered: &mut MissLog, command: &CommandFrame) {
+    if !misses.late_answer(command) {
+        covered.late_answer(command);
     }
 }
 
@@ -981,6 +1125,7 @@ struct WarmUp<'a> {
     loan_pending: bool,
     stats: &'a mut RunStats,
     misses: &'a mut MissLog,
+    covered: &'a mut MissLog,
     /// When to send each rehearsal, earliest first; u64::MAX past the last one.
     rehearse_at_ns: [u64; MAX_REHEARSALS],
     rehearsals_sent: usize,
@@ -1003,7 +1148,7 @@ impl WarmUp<'_> {
                 self.stats.rehearsal_answers += 1;
             } else {
                 self.stats.late_commands += 1;
-                self.misses.late_answer(sample.payload());
+                late_answer(self.misses, self.covered, sample.payload());
             }
         }
         if self

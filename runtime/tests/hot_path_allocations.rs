@@ -197,11 +197,15 @@ struct CountedRun {
     rehearsals: u64,
     deadline_misses: u64,
     policy_slow_misses: u64,
+    /// With a hot standby: the ticks it answered, and its thread's allocator events and
+    /// answered polls in the window.
+    standby_answers: u64,
+    standby: Option<(u64, u64)>,
 }
 
 #[test]
 fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
-    let run = counted_run("lockstep", 300, 4000, 0);
+    let run = counted_run("lockstep", 300, 4000, 0, false);
     // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
@@ -213,7 +217,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
 /// must allocate nothing either.
 #[test]
 fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
-    let run = counted_run("realtime", 20, 120, 0);
+    let run = counted_run("realtime", 20, 120, 0, false);
     // On a loaded machine some ticks miss (their command comes too late or is not counted
     // because the window opened mid-poll); most must still be answered and counted.
     assert_allocations_are_only_sends(&run, 60);
@@ -226,7 +230,7 @@ fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
 /// dozen of them inside the counted window.
 #[test]
 fn missed_ticks_and_their_late_answers_allocate_nothing() {
-    let run = counted_run("realtime", 20, 120, 10);
+    let run = counted_run("realtime", 20, 120, 10, false);
     assert!(
         run.deadline_misses >= 10,
         "{} misses in {} ticks",
@@ -235,6 +239,26 @@ fn missed_ticks_and_their_late_answers_allocate_nothing() {
     );
     assert!(run.policy_slow_misses >= 5, "{run:?}");
     assert_allocations_are_only_sends(&run, 60);
+}
+
+/// The hot standby's paths (`--standby-after-us`): the simulator's wake-up of the standby on
+/// every tick, and on the policy's slow ticks its wait for the standby's answer (a blocking
+/// event wait) and the standby's answer; the standby's own polls. A policy that sleeps 3 ms
+/// every 10th tick leaves 20 ticks to the standby inside the counted window.
+#[test]
+fn ticks_the_hot_standby_answers_allocate_nothing() {
+    let run = counted_run("realtime", 20, 200, 10, true);
+    // Most of the 20 slow ticks; with other tests' processes spinning on both cores (no
+    // SCHED_FIFO here) the standby is not always given the core in time (4 of 12 seen).
+    assert!(run.standby_answers >= 3, "{run:?}");
+    assert_allocations_are_only_sends(&run, 60);
+    let (standby_allocations, standby_polls) = run.standby.expect("a standby ran");
+    // The standby reads every observation: most ticks of the window were answered by it.
+    assert!(standby_polls >= 60, "{run:?}");
+    assert!(
+        standby_allocations.abs_diff(standby_polls * run.per_send) < run.per_send,
+        "standby polls allocated beyond iceoryx2's sends: {standby_allocations} events in {standby_polls} answered polls"
+    );
 }
 
 fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
@@ -274,8 +298,13 @@ fn counted_run(
     warmup_ticks: u64,
     counted_ticks: u64,
     slow_act_every: u64,
+    with_standby: bool,
 ) -> CountedRun {
-    let instance = format!("alloc-{mode}-{}", std::process::id());
+    let instance = format!(
+        "alloc-{mode}-{}{}",
+        std::process::id(),
+        if with_standby { "-standby" } else { "" }
+    );
     let per_send =
         iceoryx2_events_per_send(&InstanceName::new(&format!("{instance}-base")).unwrap());
     assert!(
@@ -287,7 +316,7 @@ fn counted_run(
     let blob_path = dir.join("gain.bin");
     std::fs::write(&blob_path, 0.5f64.to_le_bytes()).unwrap();
 
-    let sim_args = SimCli::parse_from([
+    let mut sim_cli = vec![
         "sim",
         "--instance",
         &instance,
@@ -297,9 +326,12 @@ fn counted_run(
         "100000",
         "--no-fifo",
         "--no-mlock",
-    ])
-    .args;
-    let policy_args = PolicyCli::parse_from([
+    ];
+    if with_standby {
+        sim_cli.extend(["--standby-after-us", "500"]);
+    }
+    let sim_args = SimCli::parse_from(sim_cli).args;
+    let policy_cli = [
         "policy",
         "--instance",
         &instance,
@@ -307,43 +339,28 @@ fn counted_run(
         blob_path.to_str().unwrap(),
         "--no-fifo",
         "--no-mlock",
-    ])
-    .args;
+    ];
+    let policy_args = PolicyCli::parse_from(policy_cli).args;
 
     let counting_window = Arc::new(AtomicBool::new(false));
-    let policy_thread = {
-        let counting_window = counting_window.clone();
-        std::thread::spawn(move || {
-            SLOW_ACT_EVERY.with(|every| every.set(slow_act_every));
-            let initial = gain_from_blob(&std::fs::read(&policy_args.policy).unwrap()).unwrap();
-            let mut policy = PolicyLoop::new(&policy_args, initial, gain_from_blob).unwrap();
-            let mut counted_polls = 0u64;
-            let mut allocations = 0u64;
-            loop {
-                let window = counting_window.load(Ordering::Acquire);
-                let before = events();
-                COUNT_THIS_THREAD.with(|c| c.set(window));
-                let outcome = policy.poll().unwrap();
-                COUNT_THIS_THREAD.with(|c| c.set(false));
-                if window {
-                    allocations += events() - before;
-                    counted_polls += u64::from(matches!(
-                        outcome,
-                        PollOutcome::Answered | PollOutcome::Rehearsed
-                    ));
-                }
-                if outcome == PollOutcome::Shutdown {
-                    return (
-                        allocations,
-                        counted_polls,
-                        policy.stats(),
-                        policy.active_hash(),
-                    );
-                }
-            }
-        })
-    };
+    let policy_thread = spawn_counted_policy(policy_args, counting_window.clone(), slow_act_every);
+    let standby_thread = with_standby.then(|| {
+        let standby_args = PolicyCli::parse_from(policy_cli.iter().chain(&["--standby"])).args;
+        spawn_counted_policy(standby_args, counting_window.clone(), 0)
+    });
 
+    if with_standby {
+        // The simulator only waits for a standby it sees connected.
+        let instance = InstanceName::new(&instance).unwrap();
+        let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+        let service = ipc::standby_command_service(&node, &instance).unwrap();
+        while iceoryx2::service::port_factory::PortFactory::dynamic_config(&service)
+            .number_of_publishers()
+            == 0
+        {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
     let mut sim = SimLoop::new(
         &sim_args,
         LineWorld {
@@ -396,6 +413,10 @@ fn counted_run(
 
     let report = sim.finish().unwrap();
     let (policy_allocations, counted_polls, stats, active_hash) = policy_thread.join().unwrap();
+    let standby = standby_thread.map(|thread| {
+        let (allocations, polls, _, _) = thread.join().unwrap();
+        (allocations, polls)
+    });
     std::fs::remove_dir_all(&dir).unwrap();
 
     for verdict in verdicts {
@@ -414,5 +435,46 @@ fn counted_run(
         rehearsals,
         deadline_misses: report.deadline_misses,
         policy_slow_misses: report.miss_causes.policy_slow,
+        standby_answers: report.standby_answers,
+        standby,
     }
+}
+
+/// A policy loop (the policy, or with `--standby` its hot standby) on a thread of its own,
+/// counting its allocator events and answered polls while `counting_window` is set; it is
+/// slow every `slow_act_every`th tick ([`SLOW_ACT_EVERY`]).
+fn spawn_counted_policy(
+    args: PolicyServeArgs,
+    counting_window: Arc<AtomicBool>,
+    slow_act_every: u64,
+) -> std::thread::JoinHandle<(u64, u64, rally_runtime::policy_loop::PolicyStats, u64)> {
+    std::thread::spawn(move || {
+        SLOW_ACT_EVERY.with(|every| every.set(slow_act_every));
+        let initial = gain_from_blob(&std::fs::read(&args.policy).unwrap()).unwrap();
+        let mut policy = PolicyLoop::new(&args, initial, gain_from_blob).unwrap();
+        let mut counted_polls = 0u64;
+        let mut allocations = 0u64;
+        loop {
+            let window = counting_window.load(Ordering::Acquire);
+            let before = events();
+            COUNT_THIS_THREAD.with(|c| c.set(window));
+            let outcome = policy.poll().unwrap();
+            COUNT_THIS_THREAD.with(|c| c.set(false));
+            if window {
+                allocations += events() - before;
+                counted_polls += u64::from(matches!(
+                    outcome,
+                    PollOutcome::Answered | PollOutcome::Rehearsed
+                ));
+            }
+            if outcome == PollOutcome::Shutdown {
+                return (
+                    allocations,
+                    counted_polls,
+                    policy.stats(),
+                    policy.active_hash(),
+                );
+            }
+        }
+    })
 }

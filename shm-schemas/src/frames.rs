@@ -56,6 +56,8 @@ pub mod command_flags {
     pub const PARAMS_SWAPPED: u32 = 1 << 3;
     /// The answer to a [`super::observation_flags::REHEARSAL`] frame: never applied.
     pub const REHEARSAL: u32 = 1 << 4;
+    /// Sent by the hot-standby policy (`policy-process serve --standby`), not the primary.
+    pub const STANDBY: u32 = 1 << 5;
 }
 
 /// What the simulator tells the policy each tick.
@@ -247,6 +249,17 @@ pub enum Channel {
     Command,
     /// Request-response: `[u8]` parameter blob -> [`ParamVerdict`].
     Params,
+    /// Publish-subscribe of [`CommandFrame`] from the hot-standby policy (flagged
+    /// [`command_flags::STANDBY`]), which answers a tick the policy has not answered in time.
+    StandbyCommand,
+    /// Event, simulator -> standby: an observation is waiting to be read (after the policy's
+    /// answer, so that the standby keeps the same history, or at once when the policy is late).
+    StandbyWake,
+    /// Event, standby -> simulator: the standby has published its command.
+    StandbyAnswered,
+    /// The standby's own parameter service (the same request and verdict as [`Channel::Params`]),
+    /// so that a publisher can tell the two verdicts apart.
+    StandbyParams,
 }
 
 impl Channel {
@@ -256,6 +269,10 @@ impl Channel {
             Channel::ObservationReady => "observation-ready",
             Channel::Command => "command",
             Channel::Params => "params",
+            Channel::StandbyCommand => "standby-command",
+            Channel::StandbyWake => "standby-wake",
+            Channel::StandbyAnswered => "standby-answered",
+            Channel::StandbyParams => "standby-params",
         }
     }
 }

@@ -93,6 +93,12 @@ struct SetupArgs {
     /// Command deadline after each observation's publish time, microseconds.
     #[arg(long, default_value_t = 2_000)]
     command_deadline_us: u64,
+    /// Realtime: also start a hot-standby policy process on the simulator's core, one
+    /// SCHED_FIFO priority below the simulator, which answers a tick that the policy has not
+    /// answered this many microseconds after its observation went out (e.g. 500; 0: no
+    /// standby). It covers the ticks whose policy core the machine stops.
+    #[arg(long, default_value_t = 0)]
+    standby_after_us: u64,
     /// Write an HdrHistogram interval log here.
     #[arg(long)]
     interval_log: Option<PathBuf>,
@@ -337,16 +343,34 @@ fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus
 const CHILD_POLL: Duration = Duration::from_millis(100);
 
 /// What no run of `setup` could start with, refused before anything starts.
-fn check_setup(setup: &SetupArgs) -> Result<(), Failure> {
+fn check_setup(setup: &SetupArgs, mode: Mode) -> Result<(), Failure> {
+    if setup.standby_after_us != 0 {
+        if mode == Mode::Lockstep {
+            return Err(bad_input(
+                "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer",
+            ));
+        }
+        if setup.standby_after_us >= setup.command_deadline_us {
+            return Err(bad_input(format!(
+                "--standby-after-us {} must be shorter than --command-deadline-us {}",
+                setup.standby_after_us, setup.command_deadline_us
+            )));
+        }
+    }
     setup
         .rehearsal_lead_us
         .check_fits(setup.sim_spin_window_us, "--sim-spin-window-us")
         .map_err(bad_input)
 }
 
+/// The simulator's SCHED_FIFO priority (sim-process's default) and the hot standby's, below it
+/// on the same core so that it runs only while the simulator sleeps or waits for it.
+const SIM_FIFO_PRIORITY: i32 = 80;
+const STANDBY_FIFO_PRIORITY: i32 = SIM_FIFO_PRIORITY - 1;
+
 fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
     shutdown::install_handlers();
-    check_setup(setup)?;
+    check_setup(setup, plan.mode)?;
     let policy = resolve_policy(setup)?;
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
@@ -378,6 +402,24 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
         policy_cmd.arg("--no-fifo");
     }
 
+    let standby_cmd = (setup.standby_after_us != 0).then(|| {
+        let mut cmd = Command::new(&policy_bin);
+        cmd.args([
+            "serve",
+            "--standby",
+            "--instance",
+            instance.as_str(),
+            "--policy",
+        ])
+        .arg(&policy)
+        .args(["--core", &setup.sim_core.to_string()])
+        .args(["--fifo-priority", &STANDBY_FIFO_PRIORITY.to_string()]);
+        if setup.no_fifo {
+            cmd.arg("--no-fifo");
+        }
+        cmd
+    });
+
     let mut sim_cmd = Command::new(&sim_bin);
     sim_cmd
         .args(["serve", "--instance", instance.as_str()])
@@ -391,6 +433,7 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
         .args(["--throws", &plan.throws.to_string()])
         .args(["--seed", &setup.seed.to_string()])
         .args(["--core", &setup.sim_core.to_string()])
+        .args(["--fifo-priority", &SIM_FIFO_PRIORITY.to_string()])
         .args([
             "--command-deadline-us",
             &setup.command_deadline_us.to_string(),
@@ -415,6 +458,9 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
     if setup.no_fifo {
         sim_cmd.arg("--no-fifo");
     }
+    if setup.standby_after_us != 0 {
+        sim_cmd.args(["--standby-after-us", &setup.standby_after_us.to_string()]);
+    }
 
     let _ = std::fs::remove_file(&plan.report);
     eprintln!("rally: instance {instance}, policy {}", policy.display());
@@ -431,16 +477,32 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
             .spawn()
             .map_err(|e| failed(format!("cannot start {}: {e}", sim_bin.display())))?,
     ));
+    if let Some(mut cmd) = standby_cmd {
+        children.0.push((
+            "standby policy-process",
+            cmd.spawn()
+                .map_err(|e| failed(format!("cannot start {}: {e}", policy_bin.display())))?,
+        ));
+    }
     let sim_status = wait_child(&mut children.0[1].1, None)
         .ok_or_else(|| failed("sim-process did not finish"))?;
-    let policy_status = wait_child(&mut children.0[0].1, Some(Duration::from_secs(5)));
+    let mut policy_statuses: Vec<(&str, Option<ExitStatus>)> = Vec::new();
+    for (name, child) in children
+        .0
+        .iter_mut()
+        .filter(|(name, _)| *name != "sim-process")
+    {
+        policy_statuses.push((name, wait_child(child, Some(Duration::from_secs(5)))));
+    }
     if !sim_status.success() {
         return Err(failed(format!("sim-process failed ({sim_status})")));
     }
-    match policy_status {
-        Some(status) if status.success() => {}
-        Some(status) => eprintln!("rally: warning: policy-process ended with {status}"),
-        None => eprintln!("rally: warning: policy-process did not exit after the run; killed it"),
+    for (name, status) in policy_statuses {
+        match status {
+            Some(status) if status.success() => {}
+            Some(status) => eprintln!("rally: warning: {name} ended with {status}"),
+            None => eprintln!("rally: warning: {name} did not exit after the run; killed it"),
+        }
     }
     RunReport::read_json(&plan.report).map_err(failed)
 }
@@ -466,12 +528,13 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         let _ = std::fs::remove_file(&plan.report);
     }
     eprintln!(
-        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses ({})",
+        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses ({}){}",
         report.throws,
         report.success_rate,
         report.hit_rate,
         report.deadline_misses,
-        report.miss_causes.summary()
+        report.miss_causes.summary(),
+        report.standby_note()
     );
     Ok(())
 }
@@ -489,11 +552,12 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
-        "rally: soak of {:.0} s: {} cycles, {} deadline misses ({}), end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "rally: soak of {:.0} s: {} cycles, {} deadline misses ({}{}), end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.duration_s,
         report.cycles,
         report.deadline_misses,
         report.miss_causes.summary(),
+        report.standby_note(),
         micros(report.latency_ns.end_to_end.p99),
         micros(report.latency_ns.tick_lateness.p99),
         micros(report.latency_ns.tick_lateness.max),
@@ -507,7 +571,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
 fn bench(args: BenchArgs) -> Result<(), Failure> {
     shutdown::install_handlers();
     // Before the floor's minute of measuring, not after it.
-    check_setup(&args.setup)?;
+    check_setup(&args.setup, Mode::Realtime)?;
     let instance = instance_of(&args.setup, "bench");
     let floor_instance = InstanceName::new(&format!("{instance}-floor"))
         .map_err(|e| bad_input(format!("instance name: {e}")))?;
@@ -595,10 +659,11 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         }
     );
     println!(
-        "deadline misses: {} in {} ticks ({}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "deadline misses: {} in {} ticks ({}{}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.deadline_misses,
         report.cycles,
         report.miss_causes.summary(),
+        report.standby_note(),
         report.late_wakeups,
         report.overrun_ticks,
         report.skipped_periods

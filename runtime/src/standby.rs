@@ -1,0 +1,127 @@
+//! The simulator's link to a hot-standby policy (`policy-process serve --standby`): a second
+//! answerer on the simulator's own core for the ticks whose policy core the machine has
+//! taken away.
+//!
+//! Why: on a VM (this project's machine among them) the host stops a vCPU for 2-20 ms
+//! several times a minute. A 2 ms command deadline cannot absorb a stop of the policy's core,
+//! however the policy waits, so every such stop was a missed tick and the safe command. The
+//! standby runs on the other core, which the host rarely stops at the same time.
+//!
+//! How it stays out of the way: the standby sleeps on an event at a lower SCHED_FIFO priority
+//! than the simulator on the same core. After each tick's answer the simulator wakes it
+//! ([`StandbyLink::wake`]; one notify, outside the end-to-end window) and it reads the
+//! observation while the simulator sleeps, so that its history is the whole stream. Only when
+//! the policy has not answered `--standby-after-us` after the observation went out does the
+//! simulator wake it at once and block on its "answered" event: blocking is what lets the
+//! standby run on this core. Those ticks alone make syscalls beyond the transport's spin.
+
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schemas::frames::{Channel, CommandFrame, InstanceName, command_flags};
+
+use crate::ipc::{self, Ipc, IpcError};
+
+/// How long one blocking wait for the standby lasts at most: the simulator looks at the
+/// policy's command service between two waits, so a policy answer that comes while the
+/// standby is slow is taken within this.
+const STANDBY_WAIT_SLICE: Duration = Duration::from_micros(200);
+
+/// The simulator's ports to the hot standby.
+pub struct StandbyLink {
+    commands: Subscriber<Ipc, CommandFrame, ()>,
+    command_service: ipc::CommandService,
+    wake: Notifier<Ipc>,
+    wake_service: ipc::EventService,
+    answered: Listener<Ipc>,
+    /// How long after the observation's send the policy has before the standby is asked.
+    pub after_ns: u64,
+    /// Whether this tick's observation has been announced to the standby.
+    woken: bool,
+}
+
+impl StandbyLink {
+    /// Opens the standby's services on `instance` (a standby may connect at any time).
+    pub fn open(
+        node: &Node<Ipc>,
+        instance: &InstanceName,
+        after_ns: u64,
+    ) -> Result<Self, IpcError> {
+        let command_service = ipc::standby_command_service(node, instance)?;
+        let commands = command_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyCommand, "subscriber", e))?;
+        let wake_service = ipc::event_service(node, instance, Channel::StandbyWake)?;
+        let wake = wake_service
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyWake, "notifier", e))?;
+        let answered = ipc::event_service(node, instance, Channel::StandbyAnswered)?
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, "listener", e))?;
+        Ok(Self {
+            commands,
+            command_service,
+            wake,
+            wake_service,
+            answered,
+            after_ns,
+            woken: false,
+        })
+    }
+
+    /// Whether a standby is connected (it publishes commands). Without one the simulator
+    /// does not block: nothing would wake it before the deadline.
+    pub fn connected(&self) -> bool {
+        self.command_service.dynamic_config().number_of_publishers() > 0
+    }
+
+    /// A new tick: its observation has not been announced yet.
+    pub fn new_tick(&mut self) {
+        self.woken = false;
+    }
+
+    /// Announces the tick's observation to the standby, once per tick. Skipped without a
+    /// listener (iceoryx2's notify walks every listener slot, 1.5 us here); a failed notify
+    /// only leaves the standby to its wait timeout.
+    pub fn wake(&mut self) {
+        if !self.woken && self.wake_service.dynamic_config().number_of_listeners() > 0 {
+            let _ = self.wake.notify();
+        }
+        self.woken = true;
+    }
+
+    /// The standby's answer to `sequence` if it has come; older answers (to ticks the
+    /// policy answered) are dropped.
+    pub fn take_answer(&mut self, sequence: u64) -> Result<Option<CommandFrame>, String> {
+        loop {
+            match self.commands.receive() {
+                Ok(Some(sample)) => {
+                    let command = *sample.payload();
+                    if command.answers_sequence == sequence
+                        && command.flags & command_flags::STANDBY != 0
+                    {
+                        return Ok(Some(command));
+                    }
+                }
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(format!("receive standby command: {e:?}")),
+            }
+        }
+    }
+
+    /// Blocks until the standby says it answered, for at most `remaining` (and at most a
+    /// slice, see [`STANDBY_WAIT_SLICE`]). Notifications of earlier answers are consumed
+    /// with it: the caller looks at the commands themselves.
+    pub fn wait_answered(&self, remaining: Duration) -> Result<(), String> {
+        self.answered
+            .timed_wait(|_| {}, remaining.min(STANDBY_WAIT_SLICE))
+            .map(|_| ())
+            .map_err(|e| format!("wait for the standby: {e:?}"))
+    }
+}

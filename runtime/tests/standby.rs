@@ -1,0 +1,288 @@
+//! The hot standby (`policy-process serve --standby`, `sim-process serve --standby-after-us`)
+//! in real processes over real iceoryx2 (the fake backends of `examples/fake_node.rs`): it
+//! answers the ticks of a stopped policy, its answers are accounted apart from the policy's,
+//! it follows the policy's parameters, and the options that cannot work are refused.
+
+mod support;
+
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+use rally_runtime::misses::MissCause;
+use rally_runtime::report::Fault;
+use shm_schemas::frames::{CommandFrame, InstanceName, command_flags};
+use support::*;
+
+fn watcher_node(instance: &InstanceName) -> Node<ipc::Service> {
+    NodeBuilder::new()
+        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap()
+}
+
+/// Everything waiting on `subscriber`.
+fn drain(
+    subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, CommandFrame, ()>,
+    seen: &mut Vec<CommandFrame>,
+) {
+    while let Some(sample) = subscriber.receive().unwrap() {
+        seen.push(*sample.payload());
+    }
+}
+
+#[test]
+fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accounted() {
+    const STOP: Duration = Duration::from_millis(300);
+    const STOP_TICKS: u64 = 30;
+    let scratch = Scratch::new("standby-stop");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    let node = watcher_node(&instance);
+    let standby_commands = rally_runtime::ipc::standby_command_service(&node, &instance)
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let mut standby = fake_policy(&scratch, &blob, &["--standby"]);
+    let mut seen = Vec::new();
+    assert!(
+        wait_for(GENEROUS, || {
+            drain(&standby_commands, &mut seen);
+            rally_runtime::ipc::standby_command_service(&node, &instance)
+                .unwrap()
+                .dynamic_config()
+                .number_of_publishers()
+                > 0
+        }),
+        "the standby did not connect"
+    );
+    let report = scratch.path_str("r.json");
+    let mut monitor = observation_monitor(&instance);
+    let mut sim = fake_sim(
+        &scratch,
+        &report,
+        &[
+            "--throws",
+            "0",
+            "--duration",
+            "3s",
+            "--standby-after-us",
+            "500",
+        ],
+    );
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 50),
+        "the loop did not start"
+    );
+    drain(&standby_commands, &mut seen);
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(policy.pid(), libc::SIGSTOP) };
+    let stopped_at = monitor();
+    std::thread::sleep(STOP);
+    unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
+    let resumed_at = monitor();
+    sim.finish_ok();
+    policy.finish_ok();
+    let (_, standby_err) = standby.finish_ok();
+    drain(&standby_commands, &mut seen);
+    let report = read_report(&report);
+    check_miss_accounting(&report);
+
+    // The standby answered every observation, each flagged as its own.
+    assert!(!seen.is_empty());
+    assert!(
+        seen.iter()
+            .all(|c| c.flags & command_flags::STANDBY != 0 && c.param_hash != 0),
+        "{:?}",
+        &seen[..seen.len().min(4)]
+    );
+    assert!(standby_err.contains("hot standby"), "{standby_err}");
+    let answered: u64 = standby_err
+        .split(" answered, ")
+        .next()
+        .and_then(|head| head.rsplit('(').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no answer count in {standby_err}"));
+    assert!(
+        answered >= report.cycles * 9 / 10,
+        "{answered} of {}",
+        report.cycles
+    );
+
+    // The stop's ticks went to the standby. Not all of them: under the normal scheduler
+    // (the tests' `--no-fifo`), with other tests' processes spinning on both cores, the
+    // simulator's wait hands the core to whoever is runnable, and two suites run at once
+    // (8 such processes) left the standby 14 of 27 in time. Pinned and under SCHED_FIFO (the
+    // launcher's set-up) it takes nearly all (docs/RUNTIME.md, "The hot standby").
+    let in_stop = |tick: u64| tick > stopped_at + 1 && tick < resumed_at.saturating_sub(1);
+    let stop_ticks = (stopped_at + 2..resumed_at.saturating_sub(1)).count() as u64;
+    assert!(stop_ticks >= 20, "{stopped_at}..{resumed_at}");
+    let covered: Vec<_> = report
+        .standby_covered
+        .iter()
+        .filter(|m| in_stop(m.tick))
+        .collect();
+    let missed = report.misses.iter().filter(|m| in_stop(m.tick)).count() as u64;
+    assert!(
+        covered.len() as u64 >= stop_ticks / 3,
+        "the standby answered {} of the {stop_ticks} ticks of the stop ({missed} missed)",
+        covered.len()
+    );
+    // Each stopped tick was the standby's or a miss, or (if this test's own thread was held
+    // up before reading the tick the stop began at) answered just before the stop.
+    assert!(covered.len() as u64 + missed <= stop_ticks);
+    // The policy's misses on those ticks are explained like any other.
+    assert_eq!(
+        report.standby_covered_causes.total(),
+        report.standby_answers
+    );
+    assert!(report.standby_answers >= covered.len() as u64);
+    assert!(covered.iter().all(|m| matches!(
+        m.cause,
+        MissCause::NoAnswer | MissCause::PolicyNotPolling | MissCause::PolicySlow
+    )));
+    // The robot kept its commands, but the policy's loss and return are on record (a busy
+    // machine may have held the policy up just before the stop too).
+    assert!(
+        report
+            .faults
+            .iter()
+            .any(|f| matches!(f, Fault::PolicyLost { tick, .. } if *tick < resumed_at)),
+        "{:?}",
+        report.faults
+    );
+    assert!(
+        report.faults.iter().any(
+            |f| matches!(f, Fault::PolicyResumed { tick, .. } if *tick > stopped_at + STOP_TICKS / 2)
+        ),
+        "{:?}",
+        report.faults
+    );
+    let standby_latency = report.latency_ns.standby_end_to_end;
+    assert_eq!(standby_latency.count, report.standby_answers);
+    // Asked 500 us after the observation went out, and answered within the deadline.
+    assert!(standby_latency.p50 >= 500_000, "{standby_latency:?}");
+    assert!(standby_latency.max <= 2_000_000, "{standby_latency:?}");
+    assert!(report.latency_ns.end_to_end.count + report.standby_answers <= report.cycles);
+}
+
+#[test]
+fn a_blob_reaches_the_standby_only_once_the_policy_accepted_it() {
+    let scratch = Scratch::new("standby-swap");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    let node = watcher_node(&instance);
+    let standby_commands = rally_runtime::ipc::standby_command_service(&node, &instance)
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    let report = scratch.path_str("r.json");
+    let mut monitor = observation_monitor(&instance);
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let mut standby = fake_policy(&scratch, &blob, &["--standby"]);
+    let mut sim = fake_sim(
+        &scratch,
+        &report,
+        &[
+            "--throws",
+            "0",
+            "--duration",
+            "4s",
+            "--standby-after-us",
+            "500",
+        ],
+    );
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 50),
+        "the loop did not start"
+    );
+    let mut seen = Vec::new();
+    let standby_hash = |seen: &mut Vec<CommandFrame>| {
+        drain(&standby_commands, seen);
+        seen.last().map(|c| c.param_hash)
+    };
+    let original = standby_hash(&mut seen).expect("the standby answers");
+
+    let publish = |path: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_rally"))
+            .args(["publish", "--instance", &scratch.instance, "--params", path])
+            .output()
+            .unwrap()
+    };
+    let corrupt = scratch.path_str("corrupt.bin");
+    std::fs::write(&corrupt, b"garbage").unwrap();
+    let out = publish(&corrupt);
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("rejected"), "{stderr}");
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(standby_hash(&mut seen), Some(original));
+
+    let good = write_fake_blob(&scratch, "good.bin", 0.25);
+    let out = publish(&good);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 2, "{stdout}");
+    assert!(lines[0].starts_with("accepted: parameters "), "{stdout}");
+    assert!(
+        lines[1].starts_with("accepted by the hot standby: parameters "),
+        "{stdout}"
+    );
+    let new_hash = &lines[0]["accepted: parameters ".len()..][..16];
+    assert!(lines[1].contains(new_hash), "{stdout}");
+    assert!(
+        wait_for(GENEROUS, || standby_hash(&mut seen)
+            .is_some_and(|h| format!("{h:016x}") == new_hash)),
+        "the standby's commands do not carry {new_hash}"
+    );
+
+    sim.finish_ok();
+    policy.finish_ok();
+    standby.finish_ok();
+    // (Not `assert_one_swap_to`: four processes that spin under the normal scheduler on two
+    // cores miss ticks in a realtime run, whatever the swap does.)
+    let report = read_report(&report);
+    assert_eq!(report.param_swaps, 1);
+    assert_eq!(report.policy_hash.as_deref(), Some(new_hash));
+    assert_eq!(report.latency_ns.param_swap.count, 1);
+}
+
+#[test]
+fn a_standby_that_cannot_work_is_refused_with_one_line() {
+    let scratch = Scratch::new("standby-refusals");
+    let report = scratch.path_str("r.json");
+    let cases: [(&[&str], &str); 2] = [
+        (
+            &["--mode", "lockstep", "--standby-after-us", "500"],
+            "--standby-after-us is for realtime runs",
+        ),
+        (
+            &["--standby-after-us", "2000"],
+            "--standby-after-us 2000 must be shorter than --command-deadline-us 2000",
+        ),
+    ];
+    for (extra, expected) in cases {
+        let (status, _, err) = Proc::sim(&scratch, &report, extra).finish(GENEROUS);
+        assert_eq!(status.code(), Some(2), "{extra:?}: {err}");
+        assert!(err.contains(expected), "{extra:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_rally"))
+            .arg("play")
+            .args(extra)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "rally play {extra:?}: {err}");
+        assert!(err.contains(expected), "rally play {extra:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+    }
+}
