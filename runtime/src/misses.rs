@@ -201,20 +201,38 @@ pub struct MissLog {
     /// The latest [`MISSES_AWAITING`] misses still waiting for their answers, at
     /// `tick % MISSES_AWAITING`.
     awaiting_answer: [AwaitingAnswer; MISSES_AWAITING],
+    /// Late answers sent no later than this after their deadline are counted apart
+    /// ([`MissLog::answered_within_grace`]).
+    grace_ns: u64,
+    answered_within_grace: u64,
 }
 
 impl Default for MissLog {
     fn default() -> Self {
+        Self::with_grace(0)
+    }
+}
+
+impl MissLog {
+    /// A log that also counts the late answers sent within `grace_ns` after their deadline.
+    /// The standby's log uses it: its ticks' deadline is the hand-over to the standby, and
+    /// an answer sent before the command deadline would have been in time without it.
+    pub fn with_grace(grace_ns: u64) -> Self {
         Self {
             kept: [MissedTick::default(); MISSES_KEPT],
             len: 0,
             counts: MissCauseCounts::default(),
             awaiting_answer: [None; MISSES_AWAITING],
+            grace_ns,
+            answered_within_grace: 0,
         }
     }
-}
 
-impl MissLog {
+    /// Late answers that left within the grace after their deadline.
+    pub fn answered_within_grace(&self) -> u64 {
+        self.answered_within_grace
+    }
+
     /// Logs a miss of `tick` (stamped at `published_ns`, its send returned at
     /// `send_returned_ns`, due by `deadline_ns`), with its late answer if the simulator
     /// already holds it.
@@ -261,6 +279,8 @@ impl MissLog {
         }
         *slot = None;
         let cause = classify_late_answer(&publish, command);
+        self.answered_within_grace +=
+            u64::from(command.send_ns <= publish.deadline_ns.saturating_add(self.grace_ns));
         let MissedPublish {
             published_ns,
             deadline_ns,
@@ -336,6 +356,39 @@ mod tests {
             poll_gap_ns,
             ..CommandFrame::safe(tick, 0, command_flags::SAFE_COMMAND)
         }
+    }
+
+    #[test]
+    fn late_answers_within_the_grace_are_counted_apart() {
+        // The standby's log: deadline = the hand-over 0.5 ms after the publish, grace up to
+        // the 2 ms command deadline.
+        let mut log = MissLog::with_grace(3 * MS / 2);
+        for tick in 0..3 {
+            let published = published_at(tick);
+            log.missed(
+                tick,
+                published,
+                published + 300,
+                published + MS / 2,
+                0,
+                None,
+            );
+        }
+        // Tick 0 answered 1 ms after the publish (after the hand-over, within the grace),
+        // tick 1 at 2.1 ms (after the command deadline), tick 2 never.
+        let at = |tick, after_ns| published_at(tick) + after_ns;
+        assert!(log.late_answer(&answer(0, at(0, 990 * US), at(0, MS), 700_000)));
+        assert!(log.late_answer(&answer(
+            1,
+            at(1, 2 * MS),
+            at(1, 2 * MS + 100 * US),
+            1_800_000
+        )));
+        assert_eq!(log.answered_within_grace(), 1);
+        // Each still gets its cause against the hand-over.
+        assert_eq!(log.counts().policy_not_polling, 2);
+        assert_eq!(log.counts().no_answer, 1);
+        assert_eq!(MissLog::default().answered_within_grace(), 0);
     }
 
     #[test]

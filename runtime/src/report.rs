@@ -126,7 +126,13 @@ pub struct RunReport {
     /// (`--standby-after-us`): not deadline misses, since the robot had a command.
     #[serde(default)]
     pub standby_answers: u64,
-    /// Why the policy missed those ticks ([`crate::misses::MissCause`]), and the first
+    /// Of those, the ticks whose policy answer had not left by the command deadline: the
+    /// misses the standby prevented (on the others the policy was later than the hand-over
+    /// but would have been in time).
+    #[serde(default)]
+    pub standby_rescued: u64,
+    /// Why the policy was later than the hand-over to the standby on those ticks (the
+    /// hand-over is their deadline here; [`crate::misses::MissCause`]), and the first
     /// [`crate::misses::MISSES_KEPT`] of them.
     #[serde(default)]
     pub standby_covered_causes: MissCauseCounts,
@@ -193,16 +199,18 @@ impl RunReport {
             .map_err(|e| format!("report {} is malformed: {e}", path.display()))
     }
 
-    /// "; the hot standby answered 3 ticks the policy missed (3 policy not polling)", or
+    /// "; the hot standby answered 3 ticks ... (3 policy not polling), 2 of which it would have
+    /// missed", or
     /// nothing if it answered none.
     pub fn standby_note(&self) -> String {
         if self.standby_answers == 0 {
             return String::new();
         }
         format!(
-            "; the hot standby answered {} ticks the policy missed ({})",
+            "; the hot standby answered {} ticks the policy had not answered in time for the hand-over ({}), {} of which it would have missed",
             self.standby_answers,
-            self.standby_covered_causes.summary()
+            self.standby_covered_causes.summary(),
+            self.standby_rescued
         )
     }
 

@@ -479,7 +479,11 @@ impl<B: SimBackend> SimLoop<B> {
             slowest: SlowestTicks::default(),
             misses: MissLog::default(),
             standby,
-            covered: MissLog::default(),
+            covered: MissLog::with_grace(
+                args.command_deadline_us
+                    .saturating_sub(args.standby_after_us.unwrap_or(0))
+                    * 1000,
+            ),
             cadence: Cadence::new(
                 args.period_us * 1000,
                 match args.mode {
@@ -640,13 +644,18 @@ impl<B: SimBackend> SimLoop<B> {
                     Metric::StandbyEndToEnd,
                     received_ns.saturating_sub(published_ns),
                 );
-                // The policy missed the tick all the same: logged where its late answer will
-                // explain it, and counted towards its loss.
+                // The policy missed the tick all the same: logged, with the hand-over as its
+                // deadline, where its late answer will explain it, and counted towards its
+                // loss.
+                let handed_over_ns = self
+                    .standby
+                    .as_ref()
+                    .map_or(command_deadline, |standby| published_ns + standby.after_ns);
                 self.covered.missed(
                     sequence,
                     published_ns,
                     send_returned_ns,
-                    command_deadline,
+                    handed_over_ns,
                     wake.map_or(0, |wake| wake.lateness_ns()),
                     None,
                 );
@@ -1060,6 +1069,7 @@ impl<B: SimBackend> SimLoop<B> {
             rehearsals: stats.rehearsals,
             rehearsal_answers: stats.rehearsal_answers,
             standby_answers: stats.standby_answers,
+            standby_rescued: stats.standby_answers - self.covered.answered_within_grace(),
             standby_covered_causes: self.covered.counts(),
             standby_covered: self.covered.kept().to_vec(),
             invalid_commands: stats.invalid_commands,

@@ -70,6 +70,8 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
             "3s",
             "--standby-after-us",
             "500",
+            "--command-deadline-us",
+            "8000",
         ],
     );
     assert!(
@@ -111,11 +113,12 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
         report.cycles
     );
 
-    // The stop's ticks went to the standby. Not all of them: under the normal scheduler
-    // (the tests' `--no-fifo`), with other tests' processes spinning on both cores, the
-    // simulator's wait hands the core to whoever is runnable, and two suites run at once
-    // (8 such processes) left the standby 14 of 27 in time. Pinned and under SCHED_FIFO (the
-    // launcher's set-up) it takes nearly all (docs/RUNTIME.md, "The hot standby").
+    // The stop's ticks went to the standby. Under the normal scheduler (the tests'
+    // `--no-fifo`), with other tests' processes spinning on both cores, the simulator's wait
+    // hands the core to whoever the scheduler picks, and with the 2 ms deadline the standby
+    // was in time for only 6-14 of 27 ticks in one run of four; the 8 ms deadline here
+    // leaves it 7.5 ms to be given a core. Pinned and under SCHED_FIFO (the launcher's
+    // set-up) it answers in ~0.1 ms (docs/RUNTIME.md, "The hot standby").
     let in_stop = |tick: u64| tick > stopped_at + 1 && tick < resumed_at.saturating_sub(1);
     let stop_ticks = (stopped_at + 2..resumed_at.saturating_sub(1)).count() as u64;
     assert!(stop_ticks >= 20, "{stopped_at}..{resumed_at}");
@@ -126,7 +129,7 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
         .collect();
     let missed = report.misses.iter().filter(|m| in_stop(m.tick)).count() as u64;
     assert!(
-        covered.len() as u64 >= stop_ticks / 3,
+        covered.len() as u64 >= stop_ticks * 2 / 3,
         "the standby answered {} of the {stop_ticks} ticks of the stop ({missed} missed)",
         covered.len()
     );
@@ -139,6 +142,14 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
         report.standby_answers
     );
     assert!(report.standby_answers >= covered.len() as u64);
+    // A stopped policy had no answer out by the command deadline: each of those was a miss
+    // prevented.
+    assert!(
+        report.standby_rescued >= covered.len() as u64,
+        "{}",
+        report.standby_rescued
+    );
+    assert!(report.standby_rescued <= report.standby_answers);
     assert!(covered.iter().all(|m| matches!(
         m.cause,
         MissCause::NoAnswer | MissCause::PolicyNotPolling | MissCause::PolicySlow
@@ -164,7 +175,7 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
     assert_eq!(standby_latency.count, report.standby_answers);
     // Asked 500 us after the observation went out, and answered within the deadline.
     assert!(standby_latency.p50 >= 500_000, "{standby_latency:?}");
-    assert!(standby_latency.max <= 2_000_000, "{standby_latency:?}");
+    assert!(standby_latency.max <= 8_000_000, "{standby_latency:?}");
     assert!(report.latency_ns.end_to_end.count + report.standby_answers <= report.cycles);
 }
 
