@@ -199,15 +199,15 @@ impl RunReport {
             .map_err(|e| format!("report {} is malformed: {e}", path.display()))
     }
 
-    /// "; the hot standby answered 3 ticks ... (3 policy not polling), 2 of which it would have
-    /// missed", or
+    /// "; the hot standby answered 3 ticks ... (3 policy not polling); without it 2 would have
+    /// been misses", or
     /// nothing if it answered none.
     pub fn standby_note(&self) -> String {
         if self.standby_answers == 0 {
             return String::new();
         }
         format!(
-            "; the hot standby answered {} ticks the policy had not answered in time for the hand-over ({}), {} of which it would have missed",
+            "; the hot standby answered {} ticks the policy had not answered by the hand-over ({}); without it {} would have been misses",
             self.standby_answers,
             self.standby_covered_causes.summary(),
             self.standby_rescued
