@@ -291,6 +291,10 @@ pub struct PolicyStats {
     pub event_timeouts: u64,
     /// Rehearsal frames answered (not counted in `answered`).
     pub rehearsals: u64,
+    /// Checks whether the simulator is still alive, after `--silence-check-ms` without an
+    /// observation (off the tick path: there is no loop then; it lists and cleans nodes,
+    /// which allocates).
+    pub silence_checks: u64,
 }
 
 /// Time before the predicted observation below which the policy does not warm up (after its
@@ -361,6 +365,9 @@ pub struct PolicyLoop<B: PolicyBackend> {
     /// policy is late, which is what lets the standby run on the simulator's core.
     answered: Option<Notifier<Ipc>>,
     standby: bool,
+    /// The standby's last wake handed a tick over ([`crate::standby::HAND_OVER_EVENT_ID`]):
+    /// say when each answer is out until the queue is empty.
+    handed_over: bool,
     active: B,
     exchange: Arc<ParamExchange<B>>,
     params_thread: Option<JoinHandle<()>>,
@@ -473,6 +480,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             listener,
             answered,
             standby: args.standby,
+            handed_over: false,
             active: initial,
             exchange,
             params_thread: Some(params_thread),
@@ -637,9 +645,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             flags,
             poll_gap_ns,
         })?;
-        if let Some(answered) = &self.answered {
-            // A failed notify leaves a waiting simulator to its command deadline: a miss it
-            // counts, not an error here.
+        if let Some(answered) = self.answered.as_ref().filter(|_| self.handed_over) {
+            // A failed notify leaves the waiting simulator to its next look (200 us at most),
+            // not an error here.
             let _ = answered.notify();
         }
         self.stats.answered += 1;
@@ -720,11 +728,21 @@ impl<B: PolicyBackend> PolicyLoop<B> {
 
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {
         if let Some(listener) = &self.listener {
-            // Any activation means "look again"; the ids carry nothing.
+            // Any activation means "look again"; for the standby, the hand-over id also
+            // means "say when the answer is out".
             let mut notified = false;
+            let mut handed_over = false;
             listener
-                .timed_wait(|_| notified = true, EVENT_WAIT)
+                .timed_wait(
+                    |activation| {
+                        notified = true;
+                        handed_over |=
+                            activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
+                    },
+                    EVENT_WAIT,
+                )
                 .map_err(|e| PolicyServeError::Transport(format!("wait for event: {e:?}")))?;
+            self.handed_over = handed_over;
             self.stats.event_waits += 1;
             self.stats.event_timeouts += u64::from(!notified);
         } else {
@@ -737,6 +755,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         }
         // Silence: this is off the tick path (no observation is waiting to be answered).
         self.last_activity_ns = now;
+        self.stats.silence_checks += 1;
         ipc::cleanup_dead_nodes(&self.node);
         let publishers = self
             .observation_service

@@ -933,7 +933,7 @@ impl<B: SimBackend> SimLoop<B> {
         let Some(standby) = self.standby.as_mut() else {
             return Ok(None);
         };
-        standby.wake();
+        standby.hand_over();
         loop {
             if let Some(answer) = self.take_policy_answer(sequence)? {
                 return Ok(Some(answer));

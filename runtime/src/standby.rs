@@ -25,6 +25,13 @@ use shm_schemas::frames::{Channel, CommandFrame, InstanceName, command_flags};
 
 use crate::ipc::{self, Ipc, IpcError};
 
+/// The event id of a `standby-wake` that hands the tick over: the standby raises
+/// `standby-answered` only after such a wake. Were it to raise it after every answer, the
+/// simulator, which waits on it only on handed-over ticks, would find hundreds of stale
+/// notifications queued in the event's socket and drain them, one receive each, before it
+/// could block (the plain wake is id 0).
+pub const HAND_OVER_EVENT_ID: usize = 1;
+
 /// How long one blocking wait for the standby lasts at most: the simulator looks at the
 /// policy's command service between two waits, so a policy answer that comes while the
 /// standby is slow is taken within this.
@@ -86,12 +93,24 @@ impl StandbyLink {
         self.woken = false;
     }
 
-    /// Announces the tick's observation to the standby, once per tick. Skipped without a
-    /// listener (iceoryx2's notify walks every listener slot, 1.5 us here); a failed notify
-    /// only leaves the standby to its wait timeout.
+    /// Announces the tick's observation to the standby, once per tick (or hands it over,
+    /// [`StandbyLink::hand_over`]). Skipped without a listener (iceoryx2's notify walks every
+    /// listener slot, 1.5 us here); a failed notify only leaves the standby to its wait
+    /// timeout.
     pub fn wake(&mut self) {
         if !self.woken && self.wake_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.wake.notify();
+        }
+        self.woken = true;
+    }
+
+    /// Hands the tick over: wakes the standby with [`HAND_OVER_EVENT_ID`], so that it says
+    /// when its answer is out.
+    pub fn hand_over(&mut self) {
+        if !self.woken {
+            let _ = self
+                .wake
+                .notify_with_custom_event_id(EventId::new(HAND_OVER_EVENT_ID));
         }
         self.woken = true;
     }

@@ -457,10 +457,15 @@ fn spawn_counted_policy(
         loop {
             let window = counting_window.load(Ordering::Acquire);
             let before = events();
+            let silence_checks = policy.stats().silence_checks;
             COUNT_THIS_THREAD.with(|c| c.set(window));
             let outcome = policy.poll().unwrap();
             COUNT_THIS_THREAD.with(|c| c.set(false));
-            if window {
+            // A poll that found no observation for 100 ms checked whether the simulator
+            // still lives (listing and cleaning nodes allocates): not a tick's path, since
+            // no loop was running. On a loaded machine (other tests' processes spinning)
+            // the in-process simulator was once held up that long inside the window.
+            if window && policy.stats().silence_checks == silence_checks {
                 allocations += events() - before;
                 counted_polls += u64::from(matches!(
                     outcome,
