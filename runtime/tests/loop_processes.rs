@@ -314,16 +314,6 @@ fn a_nan_world_state_ends_the_episode_with_a_fault() {
 /// tick's rehearsals carries the sequence of the observation that follows them. (The observation's
 /// sample is loaned and written while the simulator spins before the deadline, after the
 /// rehearsal, not at the end of the previous tick.)
-/// A node of the test's own, to watch an instance's frames with a second subscriber.
-fn watcher_node(instance: &InstanceName) -> iceoryx2::node::Node<iceoryx2::prelude::ipc::Service> {
-    use iceoryx2::prelude::*;
-    NodeBuilder::new()
-        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap()
-}
-
 #[test]
 fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
     const EPISODES: u64 = 3;

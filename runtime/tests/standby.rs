@@ -10,24 +10,60 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use rally_runtime::misses::MissCause;
 use rally_runtime::report::Fault;
-use shm_schemas::frames::{CommandFrame, InstanceName, command_flags};
+use shm_schemas::frames::{CommandFrame, command_flags};
 use support::*;
 
-fn watcher_node(instance: &InstanceName) -> Node<ipc::Service> {
-    NodeBuilder::new()
-        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap()
-}
+type CommandSubscriber = iceoryx2::port::subscriber::Subscriber<ipc::Service, CommandFrame, ()>;
 
 /// Everything waiting on `subscriber`.
-fn drain(
-    subscriber: &iceoryx2::port::subscriber::Subscriber<ipc::Service, CommandFrame, ()>,
-    seen: &mut Vec<CommandFrame>,
-) {
+fn drain(subscriber: &CommandSubscriber, seen: &mut Vec<CommandFrame>) {
     while let Some(sample) = subscriber.receive().unwrap() {
         seen.push(*sample.payload());
+    }
+}
+
+/// A policy and its hot standby (fake backends, the same blob) on a test's instance, with a
+/// second subscriber to the standby's commands; the standby is connected on return, so a
+/// simulator started next hands ticks over from its first.
+struct PolicyWithStandby {
+    scratch: Scratch,
+    policy: Proc,
+    standby: Proc,
+    standby_commands: CommandSubscriber,
+    _node: Node<ipc::Service>,
+}
+
+impl PolicyWithStandby {
+    fn start(test: &str) -> Self {
+        let scratch = Scratch::new(test);
+        let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+        let instance = scratch.instance_name();
+        let node = watcher_node(&instance);
+        let service = rally_runtime::ipc::standby_command_service(&node, &instance).unwrap();
+        let standby_commands = service.subscriber_builder().create().unwrap();
+        let policy = fake_policy(&scratch, &blob, &[]);
+        let standby = fake_policy(&scratch, &blob, &["--standby"]);
+        assert!(
+            wait_for(GENEROUS, || service.dynamic_config().number_of_publishers()
+                > 0),
+            "the standby did not connect"
+        );
+        Self {
+            scratch,
+            policy,
+            standby,
+            standby_commands,
+            _node: node,
+        }
+    }
+
+    /// A realtime fake simulator of `scratch`'s instance with `--standby-after-us 500` and
+    /// `extra`, writing `r.json`; returns it and the report's path.
+    fn sim_of(scratch: &Scratch, extra: &[&str]) -> (Proc, String) {
+        let report = scratch.path_str("r.json");
+        let mut args = vec!["--throws", "0", "--standby-after-us", "500"];
+        args.extend(extra);
+        (fake_sim(scratch, &report, &args), report)
     }
 }
 
@@ -35,44 +71,18 @@ fn drain(
 fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accounted() {
     const STOP: Duration = Duration::from_millis(300);
     const STOP_TICKS: u64 = 30;
-    let scratch = Scratch::new("standby-stop");
-    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
-    let instance = scratch.instance_name();
-    let node = watcher_node(&instance);
-    let standby_commands = rally_runtime::ipc::standby_command_service(&node, &instance)
-        .unwrap()
-        .subscriber_builder()
-        .create()
-        .unwrap();
-    let mut policy = fake_policy(&scratch, &blob, &[]);
-    let mut standby = fake_policy(&scratch, &blob, &["--standby"]);
+    let PolicyWithStandby {
+        scratch,
+        mut policy,
+        mut standby,
+        standby_commands,
+        _node,
+    } = PolicyWithStandby::start("standby-stop");
     let mut seen = Vec::new();
-    assert!(
-        wait_for(GENEROUS, || {
-            drain(&standby_commands, &mut seen);
-            rally_runtime::ipc::standby_command_service(&node, &instance)
-                .unwrap()
-                .dynamic_config()
-                .number_of_publishers()
-                > 0
-        }),
-        "the standby did not connect"
-    );
-    let report = scratch.path_str("r.json");
-    let mut monitor = observation_monitor(&instance);
-    let mut sim = fake_sim(
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    let (mut sim, report) = PolicyWithStandby::sim_of(
         &scratch,
-        &report,
-        &[
-            "--throws",
-            "0",
-            "--duration",
-            "3s",
-            "--standby-after-us",
-            "500",
-            "--command-deadline-us",
-            "8000",
-        ],
+        &["--duration", "3s", "--command-deadline-us", "8000"],
     );
     assert!(
         wait_for(GENEROUS, || monitor() >= 50),
@@ -181,31 +191,15 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
 
 #[test]
 fn a_blob_reaches_the_standby_only_once_the_policy_accepted_it() {
-    let scratch = Scratch::new("standby-swap");
-    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
-    let instance = scratch.instance_name();
-    let node = watcher_node(&instance);
-    let standby_commands = rally_runtime::ipc::standby_command_service(&node, &instance)
-        .unwrap()
-        .subscriber_builder()
-        .create()
-        .unwrap();
-    let report = scratch.path_str("r.json");
-    let mut monitor = observation_monitor(&instance);
-    let mut policy = fake_policy(&scratch, &blob, &[]);
-    let mut standby = fake_policy(&scratch, &blob, &["--standby"]);
-    let mut sim = fake_sim(
-        &scratch,
-        &report,
-        &[
-            "--throws",
-            "0",
-            "--duration",
-            "4s",
-            "--standby-after-us",
-            "500",
-        ],
-    );
+    let PolicyWithStandby {
+        scratch,
+        mut policy,
+        mut standby,
+        standby_commands,
+        _node,
+    } = PolicyWithStandby::start("standby-swap");
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    let (mut sim, report) = PolicyWithStandby::sim_of(&scratch, &["--duration", "4s"]);
     assert!(
         wait_for(GENEROUS, || monitor() >= 50),
         "the loop did not start"

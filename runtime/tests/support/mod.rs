@@ -31,3 +31,15 @@ pub fn fake_sim(scratch: &Scratch, report: &str, extra: &[&str]) -> Proc {
 pub fn fake_policy(scratch: &Scratch, blob: &str, extra: &[&str]) -> Proc {
     Proc::serve(FAKE_NODE, "policy", scratch, ("--policy", blob), extra)
 }
+
+/// A node of the test's own, to watch an instance's frames with a second subscriber.
+pub fn watcher_node(
+    instance: &shm_schemas::frames::InstanceName,
+) -> iceoryx2::node::Node<iceoryx2::prelude::ipc::Service> {
+    use iceoryx2::prelude::*;
+    NodeBuilder::new()
+        .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap()
+}
