@@ -182,6 +182,9 @@ pub struct MissedTick {
     pub inference_ns: Option<u64>,
     pub sent_after_deadline_ns: Option<i64>,
     pub poll_gap_ns: Option<u32>,
+    /// The tick was handed over to the hot standby, which did not answer in time either.
+    #[serde(default)]
+    pub handed_over: bool,
 }
 
 /// How many of the latest misses can still be matched with a late answer. A policy that was
@@ -297,6 +300,15 @@ impl MissLog {
             missed.poll_gap_ns = Some(command.poll_gap_ns);
         }
         true
+    }
+
+    /// Marks the miss of `tick`, just logged, as handed over to the hot standby.
+    pub fn handed_over(&mut self, tick: u64) {
+        if let Some(missed) = self.kept[..self.len].last_mut()
+            && missed.tick == tick
+        {
+            missed.handed_over = true;
+        }
     }
 
     /// Misses by cause.

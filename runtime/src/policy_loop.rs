@@ -19,7 +19,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use clap::{Args, ValueEnum};
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -732,16 +732,21 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             // means "say when the answer is out".
             let mut notified = false;
             let mut handed_over = false;
-            listener
-                .timed_wait(
-                    |activation| {
-                        notified = true;
-                        handed_over |=
-                            activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
-                    },
-                    EVENT_WAIT,
-                )
-                .map_err(|e| PolicyServeError::Transport(format!("wait for event: {e:?}")))?;
+            let waited = listener.timed_wait(
+                |activation| {
+                    notified = true;
+                    handed_over |= activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
+                },
+                EVENT_WAIT,
+            );
+            // A signal during the wait (SIGCONT after a stop, say) only ends it early.
+            if let Err(e) = waited
+                && e != ListenerWaitError::InterruptSignal
+            {
+                return Err(PolicyServeError::Transport(format!(
+                    "wait for event: {e:?}"
+                )));
+            }
             self.handed_over = handed_over;
             self.stats.event_waits += 1;
             self.stats.event_timeouts += u64::from(!notified);

@@ -126,6 +126,10 @@ pub struct RunReport {
     /// (`--standby-after-us`): not deadline misses, since the robot had a command.
     #[serde(default)]
     pub standby_answers: u64,
+    /// Ticks handed over to the standby (the policy had not answered by the hand-over and the
+    /// standby was answering); those it did not answer in time are deadline misses.
+    #[serde(default)]
+    pub standby_hand_overs: u64,
     /// Of those, the ticks whose policy answer had not left by the command deadline: the
     /// misses the standby prevented (on the others the policy was later than the hand-over
     /// but would have been in time).

@@ -612,6 +612,7 @@ impl<B: SimBackend> SimLoop<B> {
                     stats: &mut self.stats,
                     misses: &mut self.misses,
                     covered: &mut self.covered,
+                    standby: self.standby.as_mut(),
                     rehearse_at_ns: rehearsal_times(
                         &self.args.rehearsal_lead_us,
                         pacer.next_deadline_ns(),
@@ -689,6 +690,9 @@ impl<B: SimBackend> SimLoop<B> {
                         .map(|(command, _)| command)
                         .filter(|command| command.flags & command_flags::STANDBY == 0),
                 );
+                if self.standby.as_ref().is_some_and(StandbyLink::handed_over) {
+                    self.misses.handed_over(sequence);
+                }
                 self.count_miss(sequence);
                 SAFE_VELOCITIES
             }
@@ -875,7 +879,7 @@ impl<B: SimBackend> SimLoop<B> {
         deadline_ns: u64,
     ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
         let standby_from_ns = match &self.standby {
-            Some(standby) if self.pacer.is_some() && standby.connected() => {
+            Some(standby) if self.pacer.is_some() && standby.answering(sequence) => {
                 Some(published_ns + standby.after_ns)
             }
             _ => None,
@@ -1069,6 +1073,10 @@ impl<B: SimBackend> SimLoop<B> {
             rehearsals: stats.rehearsals,
             rehearsal_answers: stats.rehearsal_answers,
             standby_answers: stats.standby_answers,
+            standby_hand_overs: self
+                .standby
+                .as_ref()
+                .map_or(0, |standby| standby.hand_overs),
             standby_rescued: stats.standby_answers - self.covered.answered_within_grace(),
             standby_covered_causes: self.covered.counts(),
             standby_covered: self.covered.kept().to_vec(),
@@ -1136,6 +1144,7 @@ struct WarmUp<'a> {
     stats: &'a mut RunStats,
     misses: &'a mut MissLog,
     covered: &'a mut MissLog,
+    standby: Option<&'a mut StandbyLink>,
     /// When to send each rehearsal, earliest first; u64::MAX past the last one.
     rehearse_at_ns: [u64; MAX_REHEARSALS],
     rehearsals_sent: usize,
@@ -1160,6 +1169,9 @@ impl WarmUp<'_> {
                 self.stats.late_commands += 1;
                 late_answer(self.misses, self.covered, sample.payload());
             }
+        }
+        if let Some(standby) = self.standby.as_mut() {
+            standby.note_answers();
         }
         if self
             .rehearse_at_ns

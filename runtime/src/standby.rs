@@ -17,7 +17,7 @@
 
 use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -31,6 +31,11 @@ use crate::ipc::{self, Ipc, IpcError};
 /// notifications queued in the event's socket and drain them, one receive each, before it
 /// could block (the plain wake is id 0).
 pub const HAND_OVER_EVENT_ID: usize = 1;
+
+/// A standby counts as answering while its newest answer is to one of this many latest
+/// observations: it answers every observation while the simulator sleeps, so a standby that
+/// has not is stopped or dead, and waiting for it would only delay a late policy answer.
+const ANSWERING_WITHIN_TICKS: u64 = 3;
 
 /// How long one blocking wait for the standby lasts at most: the simulator looks at the
 /// policy's command service between two waits, so a policy answer that comes while the
@@ -46,8 +51,14 @@ pub struct StandbyLink {
     answered: Listener<Ipc>,
     /// How long after the observation's send the policy has before the standby is asked.
     pub after_ns: u64,
-    /// Whether this tick's observation has been announced to the standby.
+    /// Whether this tick's observation has been announced to the standby, and whether it
+    /// was handed over.
     woken: bool,
+    handed_over: bool,
+    /// The newest observation the standby has answered.
+    last_answered: Option<u64>,
+    /// Ticks handed over to it.
+    pub hand_overs: u64,
 }
 
 impl StandbyLink {
@@ -79,18 +90,42 @@ impl StandbyLink {
             answered,
             after_ns,
             woken: false,
+            handed_over: false,
+            last_answered: None,
+            hand_overs: 0,
         })
     }
 
-    /// Whether a standby is connected (it publishes commands). Without one the simulator
-    /// does not block: nothing would wake it before the deadline.
-    pub fn connected(&self) -> bool {
-        self.command_service.dynamic_config().number_of_publishers() > 0
+    /// Whether a standby is there to hand tick `sequence` over to: connected, and it has
+    /// answered one of the last [`ANSWERING_WITHIN_TICKS`] observations. Without one the
+    /// simulator does not block: nothing would wake it before the deadline.
+    pub fn answering(&self, sequence: u64) -> bool {
+        self.last_answered
+            .is_some_and(|last| last + ANSWERING_WITHIN_TICKS >= sequence)
+            && self.command_service.dynamic_config().number_of_publishers() > 0
+    }
+
+    /// Reads the standby's answers to the ticks the policy answered (called while the
+    /// simulator spins before a deadline, off the end-to-end path): they say it is alive.
+    pub fn note_answers(&mut self) {
+        while let Ok(Some(sample)) = self.commands.receive() {
+            self.saw_answer(sample.payload().answers_sequence);
+        }
+    }
+
+    fn saw_answer(&mut self, sequence: u64) {
+        self.last_answered = Some(self.last_answered.map_or(sequence, |s| s.max(sequence)));
     }
 
     /// A new tick: its observation has not been announced yet.
     pub fn new_tick(&mut self) {
         self.woken = false;
+        self.handed_over = false;
+    }
+
+    /// Whether this tick was handed over to the standby.
+    pub fn handed_over(&self) -> bool {
+        self.handed_over
     }
 
     /// Announces the tick's observation to the standby, once per tick (or hands it over,
@@ -107,6 +142,8 @@ impl StandbyLink {
     /// Hands the tick over: wakes the standby with [`HAND_OVER_EVENT_ID`], so that it says
     /// when its answer is out.
     pub fn hand_over(&mut self) {
+        self.hand_overs += 1;
+        self.handed_over = true;
         if !self.woken {
             let _ = self
                 .wake
@@ -122,6 +159,7 @@ impl StandbyLink {
             match self.commands.receive() {
                 Ok(Some(sample)) => {
                     let command = *sample.payload();
+                    self.saw_answer(command.answers_sequence);
                     if command.answers_sequence == sequence
                         && command.flags & command_flags::STANDBY != 0
                     {
@@ -138,9 +176,13 @@ impl StandbyLink {
     /// slice, see [`STANDBY_WAIT_SLICE`]). Notifications of earlier answers are consumed
     /// with it: the caller looks at the commands themselves.
     pub fn wait_answered(&self, remaining: Duration) -> Result<(), String> {
-        self.answered
+        match self
+            .answered
             .timed_wait(|_| {}, remaining.min(STANDBY_WAIT_SLICE))
-            .map(|_| ())
-            .map_err(|e| format!("wait for the standby: {e:?}"))
+        {
+            // A signal during the wait only ends it early.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(format!("wait for the standby: {e:?}")),
+        }
     }
 }

@@ -388,7 +388,9 @@ fn counted_run(
                 let verdict =
                     publish_params(&instance, &gain.to_le_bytes(), Duration::from_secs(10))
                         .unwrap();
-                std::thread::sleep(Duration::from_millis(20));
+                // Ten ticks with these parameters, so that the report sees them in an
+                // answered command even when a slow policy (or a busy machine) misses some.
+                std::thread::sleep(Duration::from_millis(100));
                 verdict
             })
         })

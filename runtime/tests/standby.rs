@@ -35,13 +35,18 @@ struct PolicyWithStandby {
 
 impl PolicyWithStandby {
     fn start(test: &str) -> Self {
+        Self::start_with(test, &[])
+    }
+
+    /// With `policy_extra` given to the policy (not the standby).
+    fn start_with(test: &str, policy_extra: &[&str]) -> Self {
         let scratch = Scratch::new(test);
         let blob = write_fake_blob(&scratch, "p.bin", 0.5);
         let instance = scratch.instance_name();
         let node = watcher_node(&instance);
         let service = rally_runtime::ipc::standby_command_service(&node, &instance).unwrap();
         let standby_commands = service.subscriber_builder().create().unwrap();
-        let policy = fake_policy(&scratch, &blob, &[]);
+        let policy = fake_policy(&scratch, &blob, policy_extra);
         let standby = fake_policy(&scratch, &blob, &["--standby"]);
         assert!(
             wait_for(GENEROUS, || service.dynamic_config().number_of_publishers()
@@ -290,4 +295,69 @@ fn a_standby_that_cannot_work_is_refused_with_one_line() {
         assert!(err.contains(expected), "rally play {extra:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{err}");
     }
+}
+
+#[test]
+fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
+    // The policy answers every 20th tick 9 ms late, so each of those is handed over; the
+    // standby is stopped for 1 s (five of them) in the middle of a 4 s run.
+    let PolicyWithStandby {
+        scratch,
+        mut policy,
+        mut standby,
+        _node,
+        ..
+    } = PolicyWithStandby::start_with(
+        "standby-stopped",
+        &["--slow-act-every", "20", "--slow-act-ms", "9"],
+    );
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    let (mut sim, report) = PolicyWithStandby::sim_of(
+        &scratch,
+        &["--duration", "4s", "--command-deadline-us", "8000"],
+    );
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 120),
+        "the loop did not start"
+    );
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(standby.pid(), libc::SIGSTOP) };
+    let stopped_at = monitor();
+    std::thread::sleep(Duration::from_secs(1));
+    let resumed_at = monitor();
+    unsafe { libc::kill(standby.pid(), libc::SIGCONT) };
+    sim.finish_ok();
+    policy.finish_ok();
+    standby.finish_ok();
+    let report = read_report(&report);
+    check_miss_accounting(&report);
+
+    // Once the stopped standby's silence showed (3 ticks), no tick went to it: the stop's
+    // misses were the policy's own, not waits for nobody. Its slow ticks (every 20th) are
+    // misses there.
+    let in_stop = |tick: u64| tick > stopped_at + 4 && tick < resumed_at;
+    let missed_in_stop: Vec<_> = report.misses.iter().filter(|m| in_stop(m.tick)).collect();
+    assert!(
+        missed_in_stop.len() >= 3,
+        "{stopped_at}..{resumed_at}: {missed_in_stop:?}"
+    );
+    assert!(
+        missed_in_stop.iter().all(|m| !m.handed_over),
+        "{missed_in_stop:?}"
+    );
+    // Before and after the stop it took slow ticks, and a miss it was handed is marked so.
+    let answered_outside = report
+        .standby_covered
+        .iter()
+        .filter(|m| !in_stop(m.tick))
+        .count();
+    assert!(answered_outside >= 5, "{answered_outside} answered");
+    assert!(report.standby_covered.iter().all(|m| !in_stop(m.tick)));
+    // Every hand-over was answered by the standby, missed (and marked), or answered by the
+    // policy after all.
+    assert!(
+        report.standby_hand_overs
+            >= report.standby_answers
+                + report.misses.iter().filter(|m| m.handed_over).count() as u64
+    );
 }
