@@ -143,6 +143,17 @@ pub struct PolicyServeArgs {
     pub realtime: RealtimeArgs,
 }
 
+impl PolicyServeArgs {
+    /// How the loop waits: the standby always on its event.
+    pub fn effective_wait(&self) -> WaitMode {
+        if self.standby {
+            WaitMode::Event
+        } else {
+            self.wait
+        }
+    }
+}
+
 /// The policy's default `--spin-window-us`: 4 ms of polling before each predicted
 /// observation (40 % of a 100 Hz period), since 2026-12-13 13:40. This VM delays a halted
 /// vCPU's timer wake-up by ~4.1 ms several times a minute: with 2 ms such a policy woke
@@ -432,11 +443,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             .publisher_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, command_channel, "publisher", e))?;
-        let wait = if args.standby {
-            WaitMode::Event
-        } else {
-            args.wait
-        };
+        let wait = args.effective_wait();
         let listener = match wait {
             WaitMode::Spin => None,
             WaitMode::Event => Some(
@@ -934,11 +941,7 @@ where
         if args.standby { "hot standby, " } else { "" },
         args.instance,
         policy.active_hash(),
-        if args.standby {
-            WaitMode::Event
-        } else {
-            args.wait
-        }
+        args.effective_wait()
     );
     let give_up = monotonic_ns() + (args.connect_timeout_s.max(0.0) * 1e9) as u64;
     let exit = loop {

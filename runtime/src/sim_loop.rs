@@ -661,12 +661,7 @@ impl<B: SimBackend> SimLoop<B> {
                     None,
                 );
                 self.count_miss(sequence);
-                if command.velocities.iter().all(|v| v.is_finite()) {
-                    command.velocities
-                } else {
-                    self.stats.invalid_commands += 1;
-                    SAFE_VELOCITIES
-                }
+                self.finite_velocities(&command)
             }
             Some((command, received_ns))
                 if command.flags & command_flags::STANDBY == 0
@@ -998,6 +993,11 @@ impl<B: SimBackend> SimLoop<B> {
             Some(_) => {}
             None => self.stats.active_hash = Some(command.param_hash),
         }
+        self.finite_velocities(command)
+    }
+
+    /// `command`'s velocities, or the safe command (counted) if any is not finite.
+    fn finite_velocities(&mut self, command: &CommandFrame) -> [f64; FRAME_JOINT_COUNT] {
         if command.velocities.iter().all(|v| v.is_finite()) {
             command.velocities
         } else {

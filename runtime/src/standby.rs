@@ -45,7 +45,8 @@ const STANDBY_WAIT_SLICE: Duration = Duration::from_micros(200);
 /// The simulator's ports to the hot standby.
 pub struct StandbyLink {
     commands: Subscriber<Ipc, CommandFrame, ()>,
-    command_service: ipc::CommandService,
+    /// Kept for the run, like the simulator's own services.
+    _command_service: ipc::CommandService,
     wake: Notifier<Ipc>,
     wake_service: ipc::EventService,
     answered: Listener<Ipc>,
@@ -84,7 +85,7 @@ impl StandbyLink {
             .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, "listener", e))?;
         Ok(Self {
             commands,
-            command_service,
+            _command_service: command_service,
             wake,
             wake_service,
             answered,
@@ -96,13 +97,13 @@ impl StandbyLink {
         })
     }
 
-    /// Whether a standby is there to hand tick `sequence` over to: connected, and it has
-    /// answered one of the last [`ANSWERING_WITHIN_TICKS`] observations. Without one the
-    /// simulator does not block: nothing would wake it before the deadline.
+    /// Whether a standby is there to hand tick `sequence` over to: it has answered one of
+    /// the last [`ANSWERING_WITHIN_TICKS`] observations (a dead or stopped one has not, so no
+    /// shared-memory port count is read here, inside the end-to-end window). Without one the
+    /// simulator does not block: nothing would answer before the deadline.
     pub fn answering(&self, sequence: u64) -> bool {
         self.last_answered
             .is_some_and(|last| last + ANSWERING_WITHIN_TICKS >= sequence)
-            && self.command_service.dynamic_config().number_of_publishers() > 0
     }
 
     /// Reads the standby's answers to the ticks the policy answered (called while the
