@@ -586,6 +586,11 @@ impl<B: SimBackend> SimLoop<B> {
         self.stats.rehearsals
     }
 
+    /// Parameter swaps seen so far: changes of the active hash in the policy's answers.
+    pub fn param_swaps_seen(&self) -> u64 {
+        self.stats.param_swaps
+    }
+
     /// What [`SimLoop::start`] obtained from the scheduler.
     pub fn realtime_setup(&self) -> &RealtimeSetup {
         &self.realtime

@@ -13,7 +13,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use clap::Parser;
@@ -379,18 +379,28 @@ fn counted_run(
     }
 
     counting_window.store(true, Ordering::Release);
+    let swaps_seen = Arc::new(AtomicU64::new(0));
     let publisher = {
         let instance = InstanceName::new(&instance).unwrap();
+        let swaps_seen = swaps_seen.clone();
         std::thread::spawn(move || {
             // Let the counted window get going before the swaps land in it.
             std::thread::sleep(Duration::from_millis(20));
+            let mut published = 0;
             [2.0f64, -1.0].map(|gain| {
                 let verdict =
                     publish_params(&instance, &gain.to_le_bytes(), Duration::from_secs(10))
                         .unwrap();
-                // Ten ticks with these parameters, so that the report sees them in an
-                // answered command even when a slow policy (or a busy machine) misses some.
-                std::thread::sleep(Duration::from_millis(100));
+                published += 1;
+                // The next blob waits until the simulator has seen these parameters in an
+                // answered command, however many ticks a slow policy (or a busy machine)
+                // misses first: a fixed pause once let both swaps fall between two answers.
+                let waited = std::time::Instant::now();
+                while swaps_seen.load(Ordering::Acquire) < published
+                    && waited.elapsed() < Duration::from_secs(10)
+                {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
                 verdict
             })
         })
@@ -399,11 +409,12 @@ fn counted_run(
     let before = events();
     COUNT_THIS_THREAD.with(|c| c.set(true));
     let mut ticks = 0;
-    // An accepted blob is installed at the policy's next poll, so the counted window runs
-    // a few ticks past the second verdict.
+    // The publisher finishes once this loop has seen both swaps answered (or gave up), and
+    // the counted window runs a few ticks past that.
     let mut ticks_after_verdicts = 0;
     while ticks < counted_ticks || ticks_after_verdicts < 3 {
         assert_eq!(sim.tick().unwrap(), TickOutcome::Continue);
+        swaps_seen.store(sim.param_swaps_seen(), Ordering::Release);
         ticks += 1;
         ticks_after_verdicts += u64::from(publisher.is_finished());
     }
@@ -427,7 +438,11 @@ fn counted_run(
     assert_eq!(stats.swaps, 2, "{stats:?} after {ticks} ticks");
     assert_eq!(stats.swaps_in_place, 1);
     assert_eq!(active_hash, (-1.0f64).to_bits());
-    assert_eq!(report.param_swaps, 2);
+    assert_eq!(
+        report.param_swaps, 2,
+        "swaps seen in answered commands over {ticks} ticks with {} deadline misses",
+        report.deadline_misses
+    );
     CountedRun {
         ticks,
         per_send,

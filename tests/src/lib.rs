@@ -213,9 +213,22 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
-        if let Some(child) = self.child.as_mut() {
-            let _ = child.kill();
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
+        let _ = child.kill();
+        // A test that failed while this process was still held shows what the process said
+        // (or that it had died, and how): the failure may be this process's doing.
+        if !std::thread::panicking() {
             let _ = child.wait();
+        } else if let Ok(out) = child.wait_with_output() {
+            eprintln!(
+                "--- {} ({}) said:\nstdout:\n{}\nstderr:\n{}",
+                self.name,
+                out.status,
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
         }
     }
 }
