@@ -3,6 +3,7 @@
 //! dead-node cleanup.
 
 use std::fmt;
+use std::path::Path;
 
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
@@ -136,6 +137,9 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
     // iceoryx2 warns on stderr that it runs with its built-in default config; that is the
     // intended set-up, so only its errors are shown.
     set_log_level(LogLevel::Error);
+    // Creating a node cleans up dead nodes (iceoryx2's default), which must not meet an
+    // orphaned segment.
+    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
     let name = role.node_name(instance);
     let node_name = NodeName::new(&name).map_err(|e| IpcError::Node(format!("{e:?}")))?;
     NodeBuilder::new()
@@ -147,7 +151,54 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
 
 /// Removes the resources of dead nodes (of any instance) and returns how many were removed.
 pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
+    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
     node.try_cleanup_dead_nodes().cleanups
+}
+
+/// Where iceoryx2's POSIX shared-memory segments live on Linux.
+pub const SHARED_MEMORY_DIR: &str = "/dev/shm";
+
+/// How long an iceoryx2 segment may stay empty before it counts as orphaned. iceoryx2 sizes a
+/// segment microseconds after creating it, so one still empty after this long was left by a
+/// process that died in between.
+pub const ORPHANED_SEGMENT_AGE: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Removes the iceoryx2 segments in `dir` (named with iceoryx2's prefix) that are empty and
+/// older than `min_age`; returns how many.
+///
+/// iceoryx2 0.10 waits forever to open an empty segment: its shared-memory open retries
+/// "mapping size is zero" without looking at its timeout. A dead-node cleanup opens the
+/// dynamic configuration of every service the dead node was in, and creating a node runs one,
+/// so a process killed between creating a segment and sizing it made every later process
+/// that reached that dead node hang: seen here as a test that hung for 45 minutes inside
+/// `NodeBuilder::create` and a policy process that never connected. An orphan is what a
+/// killed process leaves, so removing it loses nothing.
+pub fn remove_orphaned_segments(dir: &Path, min_age: std::time::Duration) -> usize {
+    let prefix = Config::global_config().global.prefix.to_string();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let now = std::time::SystemTime::now();
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        if !entry.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        let Ok(meta) = entry.metadata() else { continue };
+        let old_enough = meta
+            .modified()
+            .ok()
+            .and_then(|modified| now.duration_since(modified).ok())
+            .is_some_and(|age| age >= min_age);
+        if meta.is_file()
+            && meta.len() == 0
+            && old_enough
+            && std::fs::remove_file(entry.path()).is_ok()
+        {
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// Removes dead nodes' resources on a thread of its own, for a control thread that must not
@@ -233,6 +284,7 @@ impl Drop for DeadNodeCleaner {
 
 /// [`cleanup_dead_nodes`] without a node of one's own: what [`DeadNodeCleaner`]'s thread runs.
 pub fn cleanup_dead_nodes_of(config: &Config) -> u64 {
+    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
     let mut cleaned = 0;
     let _ = Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(dead) = state
@@ -418,5 +470,47 @@ pub fn port_error(
         service: instance.service_name(channel),
         port,
         reason: format!("{e:?}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, SystemTime};
+
+    #[test]
+    fn only_empty_old_segments_with_the_iceoryx2_prefix_are_orphans() {
+        let dir = std::env::temp_dir().join(format!("rally-orphans-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let prefix = Config::global_config().global.prefix.to_string();
+        let long_ago = SystemTime::now() - Duration::from_secs(60);
+        let make = |name: &str, bytes: &[u8], modified: SystemTime| {
+            let path = dir.join(name);
+            std::fs::write(&path, bytes).unwrap();
+            std::fs::File::options()
+                .write(true)
+                .open(&path)
+                .unwrap()
+                .set_modified(modified)
+                .unwrap();
+            path
+        };
+        let orphan = make(&format!("{prefix}a.dynamic"), b"", long_ago);
+        // Being created right now: sized within microseconds.
+        let fresh = make(&format!("{prefix}b.dynamic"), b"", SystemTime::now());
+        let sized = make(&format!("{prefix}c.dynamic"), b"state", long_ago);
+        let foreign = make("other.dynamic", b"", long_ago);
+
+        assert_eq!(remove_orphaned_segments(&dir, Duration::from_secs(5)), 1);
+        assert!(!orphan.exists());
+        assert!(fresh.exists() && sized.exists() && foreign.exists());
+        // Once aged, the empty one goes too; nothing else ever does.
+        assert_eq!(remove_orphaned_segments(&dir, Duration::ZERO), 1);
+        assert!(!fresh.exists() && sized.exists() && foreign.exists());
+        assert_eq!(
+            remove_orphaned_segments(&dir.join("missing"), Duration::ZERO),
+            0
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -104,6 +104,72 @@ fn a_short_realtime_run_writes_every_report_key() {
     assert!(log_text.contains("#[StartTime:"), "{log_text}");
 }
 
+/// A process killed between creating a shared-memory segment and sizing it leaves an empty
+/// segment, which iceoryx2 0.10 waits forever to open; every node creation cleans up dead
+/// nodes and so opens the dead node's services. Made here from a real dead node: a killed
+/// policy whose observation service's dynamic configuration is emptied and aged, as the
+/// killed creator would have left it. A new node must still be created (the orphan removed),
+/// where without the removal its creation hung (45 minutes before it was found).
+#[test]
+fn an_orphaned_empty_segment_of_a_dead_node_does_not_hang_node_creation() {
+    use iceoryx2::service::port_factory::PortFactory;
+    use rally_runtime::ipc::{self, Role, SHARED_MEMORY_DIR};
+
+    let scratch = Scratch::new("orphan");
+    let instance = scratch.instance_name();
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let service_id = {
+        let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+        let service = ipc::observation_service(&node, &instance).unwrap();
+        assert!(
+            wait_for(GENEROUS, || service
+                .dynamic_config()
+                .number_of_subscribers()
+                > 0),
+            "the policy did not subscribe"
+        );
+        // iceoryx2 shows the id in hex and names the segment with it in decimal.
+        u128::from_str_radix(&service.unique_service_id().to_string(), 16).unwrap()
+        // This process's mapping goes with the node, before the segment is emptied.
+    };
+    policy.kill9();
+
+    let suffix = format!("_{service_id}.dynamic");
+    let dynamic_configs: Vec<_> = std::fs::read_dir(SHARED_MEMORY_DIR)
+        .unwrap()
+        .flatten()
+        .map(|entry| entry.path())
+        .filter(|path| path.to_string_lossy().ends_with(&suffix))
+        .collect();
+    assert_eq!(dynamic_configs.len(), 1, "{dynamic_configs:?}");
+    let segment = &dynamic_configs[0];
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(segment)
+        .unwrap();
+    file.set_len(0).unwrap();
+    file.set_modified(std::time::SystemTime::now() - Duration::from_secs(60))
+        .unwrap();
+    drop(file);
+
+    let (done, created) = std::sync::mpsc::channel();
+    let other = InstanceName::new(&format!("{}-after", scratch.instance)).unwrap();
+    std::thread::spawn(move || {
+        let _ = done.send(ipc::create_node(Role::PingPong, &other).map(drop));
+    });
+    let outcome = created.recv_timeout(GENEROUS);
+    assert!(
+        matches!(outcome, Ok(Ok(()))),
+        "creating a node beside an orphaned empty segment gave {outcome:?} (a timeout is the hang)"
+    );
+    assert!(
+        !segment.exists(),
+        "the orphan {} is still there",
+        segment.display()
+    );
+}
+
 #[test]
 fn a_killed_policy_is_noticed_safe_commanded_cleaned_up_and_a_restart_resumes() {
     let scratch = Scratch::new("kill");
