@@ -139,7 +139,7 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
     set_log_level(LogLevel::Error);
     // Creating a node cleans up dead nodes (iceoryx2's default), which must not meet an
     // orphaned segment.
-    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
+    remove_orphans();
     let name = role.node_name(instance);
     let node_name = NodeName::new(&name).map_err(|e| IpcError::Node(format!("{e:?}")))?;
     NodeBuilder::new()
@@ -151,7 +151,7 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
 
 /// Removes the resources of dead nodes (of any instance) and returns how many were removed.
 pub fn cleanup_dead_nodes(node: &Node<Ipc>) -> u64 {
-    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
+    remove_orphans();
     node.try_cleanup_dead_nodes().cleanups
 }
 
@@ -162,6 +162,12 @@ pub const SHARED_MEMORY_DIR: &str = "/dev/shm";
 /// segment microseconds after creating it, so one still empty after this long was left by a
 /// process that died in between.
 pub const ORPHANED_SEGMENT_AGE: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// [`remove_orphaned_segments`] in iceoryx2's shared-memory directory, with
+/// [`ORPHANED_SEGMENT_AGE`]: what Rally runs before it creates a node or cleans up dead ones.
+pub fn remove_orphans() -> usize {
+    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE)
+}
 
 /// Removes the iceoryx2 segments in `dir` (named with iceoryx2's prefix) that are empty and
 /// older than `min_age`; returns how many.
@@ -284,7 +290,7 @@ impl Drop for DeadNodeCleaner {
 
 /// [`cleanup_dead_nodes`] without a node of one's own: what [`DeadNodeCleaner`]'s thread runs.
 pub fn cleanup_dead_nodes_of(config: &Config) -> u64 {
-    remove_orphaned_segments(Path::new(SHARED_MEMORY_DIR), ORPHANED_SEGMENT_AGE);
+    remove_orphans();
     let mut cleaned = 0;
     let _ = Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(dead) = state

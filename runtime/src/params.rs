@@ -145,7 +145,7 @@ pub enum PublishFileError {
         error: std::io::Error,
     },
     /// The blob was delivered and the policy process refused it; its old parameters stay.
-    Rejected(ParamVerdict),
+    Rejected(Box<ParamVerdict>),
     /// The policy process took the blob but its hot standby refused it (they validate alike,
     /// so this means the two run different builds): the standby keeps its old parameters.
     StandbyRejected {
@@ -221,7 +221,7 @@ pub fn publish_file(
     })?;
     let policy = publish_params(instance, &blob, timeout).map_err(PublishFileError::Publish)?;
     if !policy.is_accepted() {
-        return Err(PublishFileError::Rejected(policy));
+        return Err(PublishFileError::Rejected(Box::new(policy)));
     }
     if !standby_serves(instance).map_err(PublishFileError::Publish)? {
         return Ok(Published {

@@ -37,12 +37,8 @@ pub fn watcher_node(
     instance: &shm_schemas::frames::InstanceName,
 ) -> iceoryx2::node::Node<iceoryx2::prelude::ipc::Service> {
     use iceoryx2::prelude::*;
-    use rally_runtime::ipc::{ORPHANED_SEGMENT_AGE, SHARED_MEMORY_DIR, remove_orphaned_segments};
     // As `ipc::create_node` does: creating a node cleans up dead nodes.
-    remove_orphaned_segments(
-        std::path::Path::new(SHARED_MEMORY_DIR),
-        ORPHANED_SEGMENT_AGE,
-    );
+    rally_runtime::ipc::remove_orphans();
     NodeBuilder::new()
         .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
         .signal_handling_mode(SignalHandlingMode::Disabled)
