@@ -622,6 +622,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.active.reset();
         }
         let mut flags = if self.standby {
+            self.collect_hand_over()?;
             command_flags::STANDBY
         } else {
             0
@@ -730,6 +731,32 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                     .map_err(|e| PolicyServeError::Transport(format!("loan command: {e:?}")))?,
             );
         }
+        Ok(())
+    }
+
+    /// The standby, about to answer: a hand-over raised after its last wait returned is
+    /// still pending (the observation can be read before the wake that hands its tick over
+    /// is, when the standby's wait ended on a timeout or a signal as its core came back from
+    /// a stop). Without this look the answer would go out unannounced and the simulator,
+    /// blocked on "answered", would find it only when its wait slice ran out, which on a
+    /// halted vCPU took 6-7 ms (2026-12-13 20:05: every SIGSTOP of both cores cost a miss).
+    /// One non-blocking receive, on the standby's own path only.
+    fn collect_hand_over(&mut self) -> Result<(), PolicyServeError> {
+        let Some(listener) = &self.listener else {
+            return Ok(());
+        };
+        let mut handed_over = false;
+        let tried = listener.try_wait(|activation| {
+            handed_over |= activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
+        });
+        if let Err(e) = tried
+            && e != ListenerWaitError::InterruptSignal
+        {
+            return Err(PolicyServeError::Transport(format!(
+                "look for a hand-over: {e:?}"
+            )));
+        }
+        self.handed_over |= handed_over;
         Ok(())
     }
 

@@ -665,6 +665,7 @@ impl<B: SimBackend> SimLoop<B> {
                     wake.map_or(0, |wake| wake.lateness_ns()),
                     None,
                 );
+                self.covered.handed_over(sequence);
                 self.count_miss(sequence);
                 self.finite_velocities(&command)
             }

@@ -165,6 +165,7 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
         report.standby_rescued
     );
     assert!(report.standby_rescued <= report.standby_answers);
+    assert!(covered.iter().all(|m| m.handed_over));
     assert!(covered.iter().all(|m| matches!(
         m.cause,
         MissCause::NoAnswer | MissCause::PolicyNotPolling | MissCause::PolicySlow
@@ -360,4 +361,132 @@ fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
             >= report.standby_answers
                 + report.misses.iter().filter(|m| m.handed_over).count() as u64
     );
+}
+
+/// A standby backend that answers with its sequence number, so each answer says which
+/// observation it was to.
+struct EchoPolicy;
+
+impl rally_runtime::policy_loop::PolicyBackend for EchoPolicy {
+    fn param_hash(&self) -> u64 {
+        7
+    }
+    fn reset(&mut self) {}
+    fn act(
+        &mut self,
+        observation: &shm_schemas::frames::ObservationFrame,
+        velocities: &mut [f64; shm_schemas::frames::FRAME_JOINT_COUNT],
+    ) {
+        velocities.fill(observation.sequence as f64);
+    }
+}
+
+#[derive(clap::Parser)]
+struct StandbyCli {
+    #[command(flatten)]
+    args: rally_runtime::policy_loop::PolicyServeArgs,
+}
+
+/// The race a stop of both cores set up (2026-12-13 20:05, every SIGSTOP of the simulator,
+/// the policy and the standby together cost a miss): the standby's wait ended on its timeout
+/// or the signal, the simulator published its late tick and handed it over while the
+/// standby was not running, and the standby then read the observation before the wake that
+/// handed it over. It answered in time but unannounced, and the simulator, blocked on
+/// "answered", woke only when its wait slice ran out, 6-7 ms later on this VM's halted
+/// vCPU. Driven here in-process, one poll at a time, so the order is the race's.
+#[test]
+fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
+    use clap::Parser;
+    use rally_runtime::ipc::{self, Role};
+    use rally_runtime::policy_loop::{PolicyLoop, PollOutcome};
+    use rally_runtime::standby::HAND_OVER_EVENT_ID;
+    use shm_schemas::frames::{Channel, ObservationFrame};
+
+    let scratch = Scratch::new("standby-race");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    let args = StandbyCli::parse_from([
+        "standby",
+        "--instance",
+        &scratch.instance,
+        "--policy",
+        &blob,
+        "--no-fifo",
+        "--no-mlock",
+        "--standby",
+    ])
+    .args;
+    let mut standby = PolicyLoop::new(&args, EchoPolicy, |_| Err("no blobs here".into())).unwrap();
+
+    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+    let observations = ipc::observation_service(&node, &instance)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let wake = ipc::event_service(&node, &instance, Channel::StandbyWake)
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    let answered = ipc::event_service(&node, &instance, Channel::StandbyAnswered)
+        .unwrap()
+        .listener_builder()
+        .create()
+        .unwrap();
+    let commands = ipc::standby_command_service(&node, &instance)
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    let publish = |sequence: u64| {
+        observations
+            .loan_uninit()
+            .unwrap()
+            .write_payload(ObservationFrame {
+                sequence,
+                ..ObservationFrame::ZERO
+            })
+            .send()
+            .unwrap();
+    };
+    let announcements = || answered.try_wait(|_| {}).unwrap();
+    let answer_to = |sequence: u64| {
+        let mut last = None;
+        while let Some(sample) = commands.receive().unwrap() {
+            last = Some(*sample.payload());
+        }
+        let command = last.expect("the standby answered");
+        assert_eq!(command.answers_sequence, sequence);
+        assert_eq!(command.velocities[0], sequence as f64);
+    };
+
+    // An ordinary tick: announced to the standby with the plain wake, answered in silence
+    // (the simulator is not waiting for it).
+    publish(1);
+    wake.notify().unwrap();
+    assert_eq!(standby.poll().unwrap(), PollOutcome::Answered);
+    answer_to(1);
+    assert_eq!(announcements(), 0);
+
+    // The race: the observation and then its hand-over are both waiting when the standby
+    // next looks, and it reads the observation first.
+    publish(2);
+    wake.notify_with_custom_event_id(EventId::new(HAND_OVER_EVENT_ID))
+        .unwrap();
+    assert_eq!(standby.poll().unwrap(), PollOutcome::Answered);
+    answer_to(2);
+    assert!(
+        announcements() >= 1,
+        "the answer to a handed-over tick went out unannounced"
+    );
+
+    // The hand-over ends when the standby has answered all there was: the next plain tick
+    // is silent again.
+    assert_eq!(standby.poll().unwrap(), PollOutcome::Idle);
+    publish(3);
+    wake.notify().unwrap();
+    assert_eq!(standby.poll().unwrap(), PollOutcome::Answered);
+    answer_to(3);
+    assert_eq!(announcements(), 0);
 }
