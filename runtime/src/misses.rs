@@ -182,9 +182,14 @@ pub struct MissedTick {
     pub inference_ns: Option<u64>,
     pub sent_after_deadline_ns: Option<i64>,
     pub poll_gap_ns: Option<u32>,
-    /// The tick was handed over to the hot standby, which did not answer in time either.
+    /// The tick was handed over to the hot standby (in `misses`: it did not answer in time
+    /// either; in `standby_covered`: it did).
     #[serde(default)]
     pub handed_over: bool,
+    /// With a hot standby: the newest observation it had been seen to answer when the tick
+    /// was decided, which says why a tick was not handed over (more than 3 behind).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standby_last_answered: Option<u64>,
 }
 
 /// How many of the latest misses can still be matched with a late answer. A policy that was
@@ -302,12 +307,14 @@ impl MissLog {
         true
     }
 
-    /// Marks the miss of `tick`, just logged, as handed over to the hot standby.
-    pub fn handed_over(&mut self, tick: u64) {
+    /// Adds the hot standby's part to the miss of `tick`, just logged: whether the tick was
+    /// handed over to it, and the newest observation it had answered.
+    pub fn note_standby(&mut self, tick: u64, handed_over: bool, last_answered: Option<u64>) {
         if let Some(missed) = self.kept[..self.len].last_mut()
             && missed.tick == tick
         {
-            missed.handed_over = true;
+            missed.handed_over = handed_over;
+            missed.standby_last_answered = last_answered;
         }
     }
 

@@ -386,6 +386,9 @@ pub struct PolicyLoop<B: PolicyBackend> {
     swapped_since_last_command: bool,
     silence_check_ns: u64,
     last_activity_ns: u64,
+    /// When the loop last looked for an observation (or received one): the silence clock
+    /// runs only while the loop runs ([`UNCOUNTED_GAP`]).
+    last_look_ns: u64,
     simulator_seen: bool,
     stats: PolicyStats,
     spin_window_ns: u64,
@@ -395,6 +398,14 @@ pub struct PolicyLoop<B: PolicyBackend> {
 }
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
+
+/// A gap between two looks for an observation longer than this (twice the longest wait
+/// between looks, [`EVENT_WAIT`]) is a stop of this thread, and does not count as the
+/// simulator's silence. The host stops both vCPUs for ~100 ms every ~120 s: counted, that
+/// ran the policy's and the standby's silence checks (listing and cleaning nodes, tens of
+/// ms) just as the simulator came back, and its next 1-6 ticks were misses (soak of
+/// 2026-12-13 20:08, ticks 11852-11857; 110 ms SIGSTOPs of all three processes, 20:20).
+const UNCOUNTED_GAP: Duration = Duration::from_millis(20);
 
 /// How often the parameter thread looks for a blob. Blobs are rare, and each wake-up is a
 /// timer interrupt (a VM exit here) on a loop core (see `ipc::DeadNodeCleaner`'s poll): a
@@ -495,6 +506,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             swapped_since_last_command: false,
             silence_check_ns: args.silence_check_ms.max(1) * 1_000_000,
             last_activity_ns: monotonic_ns(),
+            last_look_ns: monotonic_ns(),
             simulator_seen: false,
             stats: PolicyStats::default(),
             spin_window_ns: match wait {
@@ -612,6 +624,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         };
         self.simulator_seen = true;
         self.last_activity_ns = receive_ns;
+        self.last_look_ns = receive_ns;
         if frame.flags & observation_flags::SHUTDOWN != 0 {
             return Ok(PollOutcome::Shutdown);
         }
@@ -789,6 +802,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         }
         let now = monotonic_ns();
         self.poll_watch.polled_empty(now);
+        let gap = now.saturating_sub(self.last_look_ns);
+        self.last_look_ns = now;
+        if gap > UNCOUNTED_GAP.as_nanos() as u64 {
+            // This thread did not run (its core was stopped): no time for the simulator to
+            // have been silent in.
+            self.last_activity_ns = self.last_activity_ns.saturating_add(gap).min(now);
+        }
         if now.saturating_sub(self.last_activity_ns) < self.silence_check_ns {
             return Ok(PollOutcome::Idle);
         }

@@ -228,6 +228,12 @@ pub enum SimServeError {
         /// The timeout, seconds.
         timeout_s: f64,
     },
+    /// `--standby-after-us` was given and no hot standby connected within the connect
+    /// timeout (the policy did).
+    StandbyNeverConnected {
+        /// The timeout, seconds.
+        timeout_s: f64,
+    },
     /// The simulator's world produced an error.
     Backend(String),
     /// Sending or receiving a frame failed.
@@ -246,6 +252,10 @@ impl std::fmt::Display for SimServeError {
             Self::PolicyNeverConnected { timeout_s } => write!(
                 f,
                 "no policy process connected within {timeout_s} s (start `policy-process serve` with the same --instance)"
+            ),
+            Self::StandbyNeverConnected { timeout_s } => write!(
+                f,
+                "no hot standby connected within {timeout_s} s (start `policy-process serve --standby` with the same --instance, or leave out --standby-after-us)"
             ),
             Self::Backend(e) => write!(f, "simulator error: {e}"),
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
@@ -508,7 +518,9 @@ impl<B: SimBackend> SimLoop<B> {
         })
     }
 
-    /// Waits until a policy process subscribes to observations and publishes commands.
+    /// Waits until a policy process subscribes to observations and publishes commands, and
+    /// with `--standby-after-us` until the hot standby is connected too (so that it can be
+    /// handed the first ticks).
     pub fn wait_for_policy(&self) -> Result<(), SimServeError> {
         let give_up = monotonic_ns() + (self.args.connect_timeout_s.max(0.0) * 1e9) as u64;
         loop {
@@ -518,15 +530,19 @@ impl<B: SimBackend> SimLoop<B> {
                 .number_of_subscribers()
                 > 0;
             let publishing = self.command_service.dynamic_config().number_of_publishers() > 0;
-            if subscribed && publishing {
+            let standby = self.standby.as_ref().is_none_or(StandbyLink::is_connected);
+            if subscribed && publishing && standby {
                 return Ok(());
             }
             if shutdown::requested() {
                 return Ok(());
             }
             if monotonic_ns() > give_up {
-                return Err(SimServeError::PolicyNeverConnected {
-                    timeout_s: self.args.connect_timeout_s,
+                let timeout_s = self.args.connect_timeout_s;
+                return Err(if subscribed && publishing {
+                    SimServeError::StandbyNeverConnected { timeout_s }
+                } else {
+                    SimServeError::PolicyNeverConnected { timeout_s }
                 });
             }
             std::thread::sleep(Duration::from_millis(1));
@@ -665,7 +681,10 @@ impl<B: SimBackend> SimLoop<B> {
                     wake.map_or(0, |wake| wake.lateness_ns()),
                     None,
                 );
-                self.covered.handed_over(sequence);
+                if let Some(standby) = self.standby.as_ref() {
+                    self.covered
+                        .note_standby(sequence, true, standby.last_answered());
+                }
                 self.count_miss(sequence);
                 self.finite_velocities(&command)
             }
@@ -691,8 +710,12 @@ impl<B: SimBackend> SimLoop<B> {
                         .map(|(command, _)| command)
                         .filter(|command| command.flags & command_flags::STANDBY == 0),
                 );
-                if self.standby.as_ref().is_some_and(StandbyLink::handed_over) {
-                    self.misses.handed_over(sequence);
+                if let Some(standby) = self.standby.as_ref() {
+                    self.misses.note_standby(
+                        sequence,
+                        standby.handed_over(),
+                        standby.last_answered(),
+                    );
                 }
                 self.count_miss(sequence);
                 SAFE_VELOCITIES
@@ -880,24 +903,40 @@ impl<B: SimBackend> SimLoop<B> {
         deadline_ns: u64,
     ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
         let standby_from_ns = match &self.standby {
-            Some(standby) if self.pacer.is_some() && standby.answering(sequence) => {
-                Some(published_ns + standby.after_ns)
-            }
+            Some(standby) if self.pacer.is_some() => Some(published_ns + standby.after_ns),
             _ => None,
         };
-        let spin_until_ns = standby_from_ns.map_or(deadline_ns, |at| at.min(deadline_ns));
+        if let Some(at) = standby_from_ns {
+            if let Some(answer) = self.spin_for_policy(sequence, at.min(deadline_ns))? {
+                return Ok(Some(answer));
+            }
+            // Whether the standby is answering is judged from its answers read now, on the
+            // late path: those read in the spin before the deadline can be ticks old when
+            // the simulator woke too late for a spin (two late wake-ups in a row had left
+            // a live standby 4 behind, 2026-12-13 19:12, tick 44279).
+            let standby = self.standby.as_mut().expect("standby_from_ns needs one");
+            standby.note_answers_keeping(sequence);
+            if standby.answering(sequence) {
+                return self.await_either(sequence, deadline_ns);
+            }
+        }
+        self.spin_for_policy(sequence, deadline_ns)
+    }
+
+    /// Spins for the policy's answer to `sequence` until `until_ns`.
+    fn spin_for_policy(
+        &mut self,
+        sequence: u64,
+        until_ns: u64,
+    ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
         loop {
             if let Some(answer) = self.take_policy_answer(sequence)? {
                 return Ok(Some(answer));
             }
-            if monotonic_ns() >= spin_until_ns {
-                break;
+            if monotonic_ns() >= until_ns {
+                return Ok(None);
             }
             core::hint::spin_loop();
-        }
-        match standby_from_ns {
-            Some(_) => self.await_either(sequence, deadline_ns),
-            None => Ok(None),
         }
     }
 
@@ -1227,8 +1266,14 @@ pub fn serve_simulator<B: SimBackend>(
     shutdown::install_handlers();
     let mut sim = SimLoop::new(args, backend)?;
     eprintln!(
-        "sim-process: instance {} ({:?}), waiting for the policy process",
-        args.instance, args.mode
+        "sim-process: instance {} ({:?}), waiting for the policy process{}",
+        args.instance,
+        args.mode,
+        if args.standby_after_us.is_some() {
+            " and its hot standby"
+        } else {
+            ""
+        }
     );
     sim.wait_for_policy()?;
     sim.start()?;

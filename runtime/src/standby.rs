@@ -46,7 +46,7 @@ const STANDBY_WAIT_SLICE: Duration = Duration::from_micros(200);
 pub struct StandbyLink {
     commands: Subscriber<Ipc, CommandFrame, ()>,
     /// Kept for the run, like the simulator's own services.
-    _command_service: ipc::CommandService,
+    command_service: ipc::CommandService,
     wake: Notifier<Ipc>,
     wake_service: ipc::EventService,
     answered: Listener<Ipc>,
@@ -58,6 +58,9 @@ pub struct StandbyLink {
     handed_over: bool,
     /// The newest observation the standby has answered.
     last_answered: Option<u64>,
+    /// Its answer to the current tick, if [`StandbyLink::note_answers_keeping`] read it
+    /// before the hand-over.
+    early_answer: Option<CommandFrame>,
     /// Ticks handed over to it.
     pub hand_overs: u64,
 }
@@ -85,7 +88,7 @@ impl StandbyLink {
             .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, "listener", e))?;
         Ok(Self {
             commands,
-            _command_service: command_service,
+            command_service,
             wake,
             wake_service,
             answered,
@@ -93,6 +96,7 @@ impl StandbyLink {
             woken: false,
             handed_over: false,
             last_answered: None,
+            early_answer: None,
             hand_overs: 0,
         })
     }
@@ -100,10 +104,22 @@ impl StandbyLink {
     /// Whether a standby is there to hand tick `sequence` over to: it has answered one of
     /// the last [`ANSWERING_WITHIN_TICKS`] observations (a dead or stopped one has not, so no
     /// shared-memory port count is read here, inside the end-to-end window). Without one the
-    /// simulator does not block: nothing would answer before the deadline.
+    /// simulator does not block: nothing would answer before the deadline. The first ticks,
+    /// before it can have answered anything, are its too: the simulator starts its clock
+    /// only once the standby is connected ([`StandbyLink::is_connected`]), and a policy
+    /// whose first poll came 6 ms late had cost the first tick of a soak (2026-12-13 19:12).
     pub fn answering(&self, sequence: u64) -> bool {
-        self.last_answered
-            .is_some_and(|last| last + ANSWERING_WITHIN_TICKS >= sequence)
+        match self.last_answered {
+            Some(last) => last + ANSWERING_WITHIN_TICKS >= sequence,
+            None => sequence < ANSWERING_WITHIN_TICKS,
+        }
+    }
+
+    /// Whether a standby process is connected: it publishes commands and waits for wakes
+    /// (its listener is the last port it creates).
+    pub fn is_connected(&self) -> bool {
+        self.command_service.dynamic_config().number_of_publishers() > 0
+            && self.wake_service.dynamic_config().number_of_listeners() > 0
     }
 
     /// Reads the standby's answers to the ticks the policy answered (called while the
@@ -111,6 +127,19 @@ impl StandbyLink {
     pub fn note_answers(&mut self) {
         while let Ok(Some(sample)) = self.commands.receive() {
             self.saw_answer(sample.payload().answers_sequence);
+        }
+    }
+
+    /// Reads the standby's answers as [`StandbyLink::note_answers`] does, keeping one to
+    /// `sequence` for [`StandbyLink::take_answer`] (a standby that is not pinned below the
+    /// simulator can answer a tick before it is handed over).
+    pub fn note_answers_keeping(&mut self, sequence: u64) {
+        while let Ok(Some(sample)) = self.commands.receive() {
+            let command = *sample.payload();
+            self.saw_answer(command.answers_sequence);
+            if command.answers_sequence == sequence {
+                self.early_answer = Some(command);
+            }
         }
     }
 
@@ -122,11 +151,17 @@ impl StandbyLink {
     pub fn new_tick(&mut self) {
         self.woken = false;
         self.handed_over = false;
+        self.early_answer = None;
     }
 
     /// Whether this tick was handed over to the standby.
     pub fn handed_over(&self) -> bool {
         self.handed_over
+    }
+
+    /// The newest observation the standby has been seen to answer.
+    pub fn last_answered(&self) -> Option<u64> {
+        self.last_answered
     }
 
     /// Announces the tick's observation to the standby, once per tick (or hands it over,
@@ -156,6 +191,13 @@ impl StandbyLink {
     /// The standby's answer to `sequence` if it has come; older answers (to ticks the
     /// policy answered) are dropped.
     pub fn take_answer(&mut self, sequence: u64) -> Result<Option<CommandFrame>, String> {
+        if let Some(command) = self
+            .early_answer
+            .take()
+            .filter(|c| c.answers_sequence == sequence && c.flags & command_flags::STANDBY != 0)
+        {
+            return Ok(Some(command));
+        }
         loop {
             match self.commands.receive() {
                 Ok(Some(sample)) => {

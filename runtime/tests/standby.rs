@@ -382,7 +382,7 @@ impl rally_runtime::policy_loop::PolicyBackend for EchoPolicy {
 }
 
 #[derive(clap::Parser)]
-struct StandbyCli {
+struct PolicyCli {
     #[command(flatten)]
     args: rally_runtime::policy_loop::PolicyServeArgs,
 }
@@ -405,7 +405,7 @@ fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
     let scratch = Scratch::new("standby-race");
     let blob = write_fake_blob(&scratch, "p.bin", 0.5);
     let instance = scratch.instance_name();
-    let args = StandbyCli::parse_from([
+    let args = PolicyCli::parse_from([
         "standby",
         "--instance",
         &scratch.instance,
@@ -489,4 +489,194 @@ fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
     assert_eq!(standby.poll().unwrap(), PollOutcome::Answered);
     answer_to(3);
     assert_eq!(announcements(), 0);
+}
+
+#[test]
+fn a_policy_stopped_before_the_first_tick_has_it_handed_to_the_standby() {
+    // Before it has answered anything the standby is handed the first ticks: the simulator
+    // started its clock only once it was connected. A soak (19:12) had lost tick 0 to a
+    // policy whose first poll came 6 ms late, with the standby there and idle.
+    let PolicyWithStandby {
+        scratch,
+        mut policy,
+        mut standby,
+        _node,
+        ..
+    } = PolicyWithStandby::start("standby-first");
+    // Stopped once its ports are up, so that the simulator starts.
+    let commands = rally_runtime::ipc::command_service(&_node, &scratch.instance_name()).unwrap();
+    assert!(
+        wait_for(GENEROUS, || commands
+            .dynamic_config()
+            .number_of_publishers()
+            > 0),
+        "the policy did not connect"
+    );
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(policy.pid(), libc::SIGSTOP) };
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    let (mut sim, report) = PolicyWithStandby::sim_of(
+        &scratch,
+        &["--duration", "2s", "--command-deadline-us", "8000"],
+    );
+    // Resumed in the run, so that it sees its simulator and the end of the run.
+    let resumed = wait_for(GENEROUS, || monitor() >= 20);
+    unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
+    assert!(resumed, "the loop did not start");
+    sim.finish_ok();
+    policy.finish_ok();
+    standby.finish_ok();
+    let report = read_report(&report);
+    check_miss_accounting(&report);
+    // Tick 0 was handed over; whether the standby then made the deadline is up to the
+    // scheduler (the tests run without SCHED_FIFO), so either record may hold it.
+    let tick_0 = report
+        .standby_covered
+        .iter()
+        .chain(&report.misses)
+        .find(|m| m.tick == 0)
+        .unwrap_or_else(|| panic!("tick 0 neither covered nor missed: {report:?}"));
+    assert!(tick_0.handed_over, "{tick_0:?}");
+    assert!(report.standby_answers >= 5, "{}", report.standby_answers);
+}
+
+#[test]
+fn a_standby_that_never_connects_is_reported_in_one_line() {
+    let scratch = Scratch::new("standby-absent");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let report = scratch.path_str("r.json");
+    let (status, _, err) = fake_sim(
+        &scratch,
+        &report,
+        &["--standby-after-us", "500", "--connect-timeout-s", "1"],
+    )
+    .finish(GENEROUS);
+    assert!(!status.success());
+    // After the line that says what it waits for, the error in one line.
+    let lines: Vec<_> = err.trim().lines().collect();
+    assert_eq!(lines.len(), 2, "{err}");
+    assert!(
+        lines[0].contains("waiting for the policy process and its hot standby"),
+        "{err}"
+    );
+    assert!(
+        lines[1].contains("no hot standby connected within 1 s"),
+        "{err}"
+    );
+    // The policy sees its simulator gone and exits cleanly.
+    policy.finish_ok();
+}
+
+/// The silence clock (after 100 ms without an observation the policy checks whether its
+/// simulator still lives, listing and cleaning nodes) runs only while the loop runs. The
+/// host stops both vCPUs for ~100 ms every ~120 s; counted, that stop ran the policy's and
+/// the standby's checks just as the simulator came back, and cost 1-6 ticks each time
+/// (soak of 2026-12-13 20:08). In-process: a thread that does not poll for 150 ms is
+/// what a stopped core looks like to the loop.
+#[test]
+fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
+    use clap::Parser;
+    use rally_runtime::ipc::{self, Role};
+    use rally_runtime::policy_loop::{PolicyLoop, PollOutcome};
+    use shm_schemas::frames::ObservationFrame;
+
+    let scratch = Scratch::new("policy-silence");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    let args = PolicyCli::parse_from([
+        "policy",
+        "--instance",
+        &scratch.instance,
+        "--policy",
+        &blob,
+        "--no-fifo",
+        "--no-mlock",
+        "--silence-check-ms",
+        "100",
+    ])
+    .args;
+    let mut policy = PolicyLoop::new(&args, EchoPolicy, |_| Err("no blobs here".into())).unwrap();
+    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+    let observations = ipc::observation_service(&node, &instance)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    observations
+        .loan_uninit()
+        .unwrap()
+        .write_payload(ObservationFrame {
+            sequence: 1,
+            ..ObservationFrame::ZERO
+        })
+        .send()
+        .unwrap();
+    assert!(wait_for(GENEROUS, || policy.poll().unwrap() == PollOutcome::Answered));
+    let checks = policy.stats().silence_checks;
+
+    // Stopped for 150 ms right after an answer: no silence to check.
+    std::thread::sleep(Duration::from_millis(150));
+    assert_eq!(policy.poll().unwrap(), PollOutcome::Idle);
+    assert_eq!(
+        policy.stats().silence_checks,
+        checks,
+        "a stop of the policy's own thread was taken for the simulator's silence"
+    );
+
+    // Polling through 100 ms of silence still checks (the simulator is alive: its
+    // publisher is there).
+    assert!(wait_for(GENEROUS, || {
+        assert_eq!(policy.poll().unwrap(), PollOutcome::Idle);
+        policy.stats().silence_checks > checks
+    }));
+}
+
+/// The simulator judges whether its standby is answering from the answers it reads on the
+/// late path itself, not only from those read in the spin before a deadline, which a
+/// simulator that woke too late skips (two such wake-ups in a row had left a live standby
+/// 4 behind and its tick unanswered, 2026-12-13 19:12, tick 44279); and an answer read there
+/// to the tick itself is kept for the hand-over.
+#[test]
+fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept() {
+    use rally_runtime::ipc::{self, Role};
+    use rally_runtime::standby::StandbyLink;
+
+    let scratch = Scratch::new("standby-refresh");
+    let instance = scratch.instance_name();
+    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+    let mut link = StandbyLink::open(&node, &instance, 500_000).unwrap();
+    let answers = ipc::standby_command_service(&node, &instance)
+        .unwrap()
+        .publisher_builder()
+        .create()
+        .unwrap();
+    let answer = |sequence: u64| {
+        answers
+            .loan_uninit()
+            .unwrap()
+            .write_payload(CommandFrame::safe(sequence, 7, command_flags::STANDBY))
+            .send()
+            .unwrap();
+    };
+    link.note_answers();
+    assert!(link.answering(0), "the first ticks are the standby's");
+    assert!(!link.answering(10));
+
+    // Answers to ticks 1-5 arrive; nothing has read them yet.
+    for sequence in 1..=5 {
+        answer(sequence);
+    }
+    assert!(!link.answering(6));
+    link.note_answers_keeping(6);
+    assert_eq!(link.last_answered(), Some(5));
+    assert!(link.answering(6));
+
+    // An answer to the tick itself, read before the hand-over, is the hand-over's answer.
+    link.new_tick();
+    answer(6);
+    link.note_answers_keeping(6);
+    let kept = link.take_answer(6).unwrap().expect("the kept answer");
+    assert_eq!(kept.answers_sequence, 6);
+    assert!(link.take_answer(6).unwrap().is_none());
 }
