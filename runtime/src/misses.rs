@@ -190,6 +190,13 @@ pub struct MissedTick {
     /// was decided, which says why a tick was not handed over (more than 3 behind).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub standby_last_answered: Option<u64>,
+    /// A handed-over tick's late answer from the standby, if it came: observation publish
+    /// -> standby receive, and standby send -> command deadline (negative: sent in time,
+    /// read late). Says whether the standby was given its core late or was slow.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standby_observation_to_standby_ns: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standby_sent_after_deadline_ns: Option<i64>,
 }
 
 /// How many of the latest misses can still be matched with a late answer. A policy that was
@@ -209,6 +216,10 @@ pub struct MissLog {
     /// The latest [`MISSES_AWAITING`] misses still waiting for their answers, at
     /// `tick % MISSES_AWAITING`.
     awaiting_answer: [AwaitingAnswer; MISSES_AWAITING],
+    /// The same for the hot standby's late answers to handed-over ticks.
+    awaiting_standby: [AwaitingAnswer; MISSES_AWAITING],
+    /// The latest miss's tick and publish.
+    last_missed: (u64, MissedPublish),
     /// Late answers sent no later than this after their deadline are counted apart
     /// ([`MissLog::answered_within_grace`]).
     grace_ns: u64,
@@ -231,6 +242,8 @@ impl MissLog {
             len: 0,
             counts: MissCauseCounts::default(),
             awaiting_answer: [None; MISSES_AWAITING],
+            awaiting_standby: [None; MISSES_AWAITING],
+            last_missed: (u64::MAX, MissedPublish::default()),
             grace_ns,
             answered_within_grace: 0,
         }
@@ -270,6 +283,8 @@ impl MissLog {
         });
         *self.counts.slot(MissCause::NoAnswer) += 1;
         self.awaiting_answer[awaiting_slot(tick)] = Some((tick, publish, index));
+        self.awaiting_standby[awaiting_slot(tick)] = None;
+        self.last_missed = (tick, publish);
         if let Some(command) = late_answer {
             self.late_answer(command);
         }
@@ -308,13 +323,41 @@ impl MissLog {
     }
 
     /// Adds the hot standby's part to the miss of `tick`, just logged: whether the tick was
-    /// handed over to it, and the newest observation it had answered.
+    /// handed over to it, and the newest observation it had answered. A handed-over miss
+    /// waits for the standby's late answer ([`MissLog::late_standby_answer`]).
     pub fn note_standby(&mut self, tick: u64, handed_over: bool, last_answered: Option<u64>) {
         if let Some(missed) = self.kept[..self.len].last_mut()
             && missed.tick == tick
         {
             missed.handed_over = handed_over;
             missed.standby_last_answered = last_answered;
+        }
+        let (last_tick, publish) = self.last_missed;
+        let index = self.kept[..self.len]
+            .last()
+            .filter(|missed| missed.tick == tick)
+            .map(|_| self.len - 1);
+        self.awaiting_standby[awaiting_slot(tick)] =
+            (handed_over && last_tick == tick).then_some((tick, publish, index));
+    }
+
+    /// A late answer of the hot standby: if it answers one of the latest handed-over misses,
+    /// that miss records when the standby received the observation and sent its answer.
+    pub fn late_standby_answer(&mut self, command: &CommandFrame) {
+        let slot = &mut self.awaiting_standby[awaiting_slot(command.answers_sequence)];
+        let Some((tick, publish, index)) = *slot else {
+            return;
+        };
+        if command.answers_sequence != tick {
+            return;
+        }
+        *slot = None;
+        if let Some(i) = index {
+            let missed = &mut self.kept[i];
+            missed.standby_observation_to_standby_ns =
+                Some(command.receive_ns.saturating_sub(publish.published_ns));
+            missed.standby_sent_after_deadline_ns =
+                Some(command.send_ns as i64 - publish.deadline_ns as i64);
         }
     }
 

@@ -915,7 +915,7 @@ impl<B: SimBackend> SimLoop<B> {
             // the simulator woke too late for a spin (two late wake-ups in a row had left
             // a live standby 4 behind, 2026-12-13 19:12, tick 44279).
             let standby = self.standby.as_mut().expect("standby_from_ns needs one");
-            standby.note_answers_keeping(sequence);
+            standby.note_answers(sequence, &mut self.misses);
             if standby.answering(sequence) {
                 return self.await_either(sequence, deadline_ns);
             }
@@ -984,7 +984,7 @@ impl<B: SimBackend> SimLoop<B> {
             }
             let standby = self.standby.as_mut().expect("checked above");
             if let Some(command) = standby
-                .take_answer(sequence)
+                .take_answer(sequence, &mut self.misses)
                 .map_err(SimServeError::Transport)?
             {
                 return Ok(Some((command, monotonic_ns())));
@@ -1216,7 +1216,7 @@ impl WarmUp<'_> {
             }
         }
         if let Some(standby) = self.standby.as_mut() {
-            standby.note_answers();
+            standby.note_answers(self.sequence, self.misses);
         }
         if self
             .rehearse_at_ns

@@ -24,6 +24,7 @@ use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, command_flags};
 
 use crate::ipc::{self, Ipc, IpcError};
+use crate::misses::MissLog;
 
 /// The event id of a `standby-wake` that hands the tick over: the standby raises
 /// `standby-answered` only after such a wake. Were it to raise it after every answer, the
@@ -122,29 +123,30 @@ impl StandbyLink {
             && self.wake_service.dynamic_config().number_of_listeners() > 0
     }
 
-    /// Reads the standby's answers to the ticks the policy answered (called while the
-    /// simulator spins before a deadline, off the end-to-end path): they say it is alive.
-    pub fn note_answers(&mut self) {
-        while let Ok(Some(sample)) = self.commands.receive() {
-            self.saw_answer(sample.payload().answers_sequence);
-        }
-    }
-
-    /// Reads the standby's answers as [`StandbyLink::note_answers`] does, keeping one to
-    /// `sequence` for [`StandbyLink::take_answer`] (a standby that is not pinned below the
-    /// simulator can answer a tick before it is handed over).
-    pub fn note_answers_keeping(&mut self, sequence: u64) {
+    /// Reads the standby's answers, which say it is alive: called while the simulator spins
+    /// before a deadline (off the end-to-end path) and on the late path before a hand-over.
+    /// An answer to `current` is kept for [`StandbyLink::take_answer`] (a standby that is not
+    /// pinned below the simulator can answer a tick before it is handed over); a late one
+    /// to a handed-over miss goes to `misses`.
+    pub fn note_answers(&mut self, current: u64, misses: &mut MissLog) {
         while let Ok(Some(sample)) = self.commands.receive() {
             let command = *sample.payload();
-            self.saw_answer(command.answers_sequence);
-            if command.answers_sequence == sequence {
+            if self.saw_answer(&command, current, misses) {
                 self.early_answer = Some(command);
             }
         }
     }
 
-    fn saw_answer(&mut self, sequence: u64) {
+    /// Notes `command`; returns whether it is the standby's answer to `current`.
+    fn saw_answer(&mut self, command: &CommandFrame, current: u64, misses: &mut MissLog) -> bool {
+        let sequence = command.answers_sequence;
         self.last_answered = Some(self.last_answered.map_or(sequence, |s| s.max(sequence)));
+        if sequence == current {
+            command.flags & command_flags::STANDBY != 0
+        } else {
+            misses.late_standby_answer(command);
+            false
+        }
     }
 
     /// A new tick: its observation has not been announced yet.
@@ -189,12 +191,17 @@ impl StandbyLink {
     }
 
     /// The standby's answer to `sequence` if it has come; older answers (to ticks the
-    /// policy answered) are dropped.
-    pub fn take_answer(&mut self, sequence: u64) -> Result<Option<CommandFrame>, String> {
+    /// policy answered, or late ones to handed-over misses, which go to `misses`) are
+    /// dropped.
+    pub fn take_answer(
+        &mut self,
+        sequence: u64,
+        misses: &mut MissLog,
+    ) -> Result<Option<CommandFrame>, String> {
         if let Some(command) = self
             .early_answer
             .take()
-            .filter(|c| c.answers_sequence == sequence && c.flags & command_flags::STANDBY != 0)
+            .filter(|c| c.answers_sequence == sequence)
         {
             return Ok(Some(command));
         }
@@ -202,10 +209,7 @@ impl StandbyLink {
             match self.commands.receive() {
                 Ok(Some(sample)) => {
                     let command = *sample.payload();
-                    self.saw_answer(command.answers_sequence);
-                    if command.answers_sequence == sequence
-                        && command.flags & command_flags::STANDBY != 0
-                    {
+                    if self.saw_answer(&command, sequence, misses) {
                         return Ok(Some(command));
                     }
                 }

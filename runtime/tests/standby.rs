@@ -635,11 +635,13 @@ fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
 /// The simulator judges whether its standby is answering from the answers it reads on the
 /// late path itself, not only from those read in the spin before a deadline, which a
 /// simulator that woke too late skips (two such wake-ups in a row had left a live standby
-/// 4 behind and its tick unanswered, 2026-12-13 19:12, tick 44279); and an answer read there
-/// to the tick itself is kept for the hand-over.
+/// 4 behind and its tick unanswered, 2026-12-13 19:12, tick 44279); an answer read there
+/// to the tick itself is kept for the hand-over, and a late one to a handed-over miss says
+/// when the standby got the observation.
 #[test]
 fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept() {
     use rally_runtime::ipc::{self, Role};
+    use rally_runtime::misses::MissLog;
     use rally_runtime::standby::StandbyLink;
 
     let scratch = Scratch::new("standby-refresh");
@@ -651,32 +653,49 @@ fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept
         .publisher_builder()
         .create()
         .unwrap();
-    let answer = |sequence: u64| {
+    let answer = |sequence: u64, receive_ns: u64, send_ns: u64| {
         answers
             .loan_uninit()
             .unwrap()
-            .write_payload(CommandFrame::safe(sequence, 7, command_flags::STANDBY))
+            .write_payload(CommandFrame {
+                receive_ns,
+                send_ns,
+                ..CommandFrame::safe(sequence, 7, command_flags::STANDBY)
+            })
             .send()
             .unwrap();
     };
-    link.note_answers();
+    let mut misses = MissLog::default();
+    link.note_answers(0, &mut misses);
     assert!(link.answering(0), "the first ticks are the standby's");
     assert!(!link.answering(10));
 
-    // Answers to ticks 1-5 arrive; nothing has read them yet.
+    // Tick 3 was handed over and missed (published at 1 ms, due at 3 ms); the answers to
+    // ticks 1-5 arrive, the one to 3 received at 4 ms and sent at 4.1 ms; nothing has read
+    // them yet.
+    misses.missed(3, 1_000_000, 1_001_000, 3_000_000, 0, None);
+    misses.note_standby(3, true, Some(2));
     for sequence in 1..=5 {
-        answer(sequence);
+        answer(sequence, 4_000_000, 4_100_000);
     }
     assert!(!link.answering(6));
-    link.note_answers_keeping(6);
+    link.note_answers(6, &mut misses);
     assert_eq!(link.last_answered(), Some(5));
     assert!(link.answering(6));
+    let missed = misses.kept()[0];
+    assert!(missed.handed_over);
+    assert_eq!(missed.standby_last_answered, Some(2));
+    assert_eq!(missed.standby_observation_to_standby_ns, Some(3_000_000));
+    assert_eq!(missed.standby_sent_after_deadline_ns, Some(1_100_000));
 
     // An answer to the tick itself, read before the hand-over, is the hand-over's answer.
     link.new_tick();
-    answer(6);
-    link.note_answers_keeping(6);
-    let kept = link.take_answer(6).unwrap().expect("the kept answer");
+    answer(6, 0, 0);
+    link.note_answers(6, &mut misses);
+    let kept = link
+        .take_answer(6, &mut misses)
+        .unwrap()
+        .expect("the kept answer");
     assert_eq!(kept.answers_sequence, 6);
-    assert!(link.take_answer(6).unwrap().is_none());
+    assert!(link.take_answer(6, &mut misses).unwrap().is_none());
 }
