@@ -24,11 +24,20 @@ fn blob_hash_prefix(scratch: &Scratch, blob: &str) -> String {
 }
 
 fn play(blob: &str, report: &str, extra: &[&str]) -> rally_runtime::report::RunReport {
+    play_with_stderr(blob, report, extra).0
+}
+
+/// `rally play`'s report and what it and its children printed on stderr.
+fn play_with_stderr(
+    blob: &str,
+    report: &str,
+    extra: &[&str],
+) -> (rally_runtime::report::RunReport, String) {
     let mut args = vec!["play", "--policy", blob, "--report", report, "--no-fifo"];
     args.extend(extra);
     let mut rally = Proc::spawn("rally", &args);
-    rally.finish_ok();
-    read_report(report)
+    let (_, stderr) = rally.finish_ok();
+    (read_report(report), stderr)
 }
 
 #[test]
@@ -36,13 +45,25 @@ fn rally_play_runs_a_short_realtime_session_and_reports_every_key() {
     let scratch = Scratch::new("play-rt");
     let blob = scratch.new_blob("p.safetensors", 1);
     let report_path = scratch.path_str("r.json");
-    let report = play(&blob, &report_path, &["--throws", "2", "--wait", "event"]);
+    let (report, stderr) =
+        play_with_stderr(&blob, &report_path, &["--throws", "2", "--wait", "event"]);
     assert_eq!(report.throws, 2);
     assert!(report.cycles > 0);
     assert_eq!(
-        report.latency_ns.end_to_end.count + report.deadline_misses,
+        report.latency_ns.end_to_end.count + report.standby_answers + report.deadline_misses,
         report.cycles,
-        "every tick is either answered or a miss"
+        "every tick is answered by the policy or its hot standby, or a miss"
+    );
+    // `rally play` starts the hot standby by default (realtime), and it ran to the end.
+    assert!(stderr.contains("policy-process: hot standby"), "{stderr}");
+    assert_eq!(
+        stderr.matches("policy-process: simulator finished").count(),
+        2,
+        "{stderr}"
+    );
+    assert_eq!(
+        report.latency_ns.standby_end_to_end.count,
+        report.standby_answers
     );
     assert_eq!(report.latency_ns.tick_lateness.count, report.cycles);
     assert_eq!(report.policy_hash, Some(blob_hash_prefix(&scratch, &blob)));

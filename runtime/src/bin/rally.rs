@@ -95,10 +95,11 @@ struct SetupArgs {
     command_deadline_us: u64,
     /// Realtime: also start a hot-standby policy process on the simulator's core, one
     /// SCHED_FIFO priority below the simulator, which answers a tick that the policy has not
-    /// answered this many microseconds after its observation went out (e.g. 500; 0: no
-    /// standby). It covers the ticks whose policy core the machine stops.
-    #[arg(long, default_value_t = 0)]
-    standby_after_us: u64,
+    /// answered this many microseconds after its observation went out (0: no standby). It
+    /// covers the ticks whose policy core the machine stops. [default: 500 for realtime
+    /// `play` and `soak`; 0 for `bench`, which measures the loop alone, and for lockstep]
+    #[arg(long)]
+    standby_after_us: Option<u64>,
     /// Write an HdrHistogram interval log here.
     #[arg(long)]
     interval_log: Option<PathBuf>,
@@ -300,6 +301,8 @@ const PERIOD_US: u64 = 10_000;
 
 struct RunPlan {
     mode: Mode,
+    /// `--standby-after-us`, resolved (0: no standby).
+    standby_after_us: u64,
     throws: u64,
     duration: Option<Duration>,
     status_every_s: Option<f64>,
@@ -342,18 +345,33 @@ fn wait_child(child: &mut Child, timeout: Option<Duration>) -> Option<ExitStatus
 /// here) on a loop core, where the launcher runs too (see `ipc::DeadNodeCleaner`'s poll).
 const CHILD_POLL: Duration = Duration::from_millis(100);
 
+/// The hot standby's `--standby-after-us` for a run in `mode`: as given, or the command's
+/// `default` in realtime (0: none). The default yields to a command deadline it does not fit.
+fn standby_after_us(setup: &SetupArgs, mode: Mode, default: u64) -> u64 {
+    match setup.standby_after_us {
+        Some(given) => given,
+        None if mode == Mode::Realtime && default < setup.command_deadline_us => default,
+        None => 0,
+    }
+}
+
+/// The default `--standby-after-us` of `rally play` and `rally soak`. Ten-minute soaks of
+/// 2026-12-13, with the standby against without it in the minutes between: 6, 6, 8, 3, 3,
+/// 16, 9 and 0 misses against 39, 67, 35 and 46 (docs/RUNTIME.md, "The hot standby").
+const DEFAULT_STANDBY_AFTER_US: u64 = 500;
+
 /// What no run of `setup` could start with, refused before anything starts.
-fn check_setup(setup: &SetupArgs, mode: Mode) -> Result<(), Failure> {
-    if setup.standby_after_us != 0 {
+fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(), Failure> {
+    if standby_after_us != 0 {
         if mode == Mode::Lockstep {
             return Err(bad_input(
                 "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer",
             ));
         }
-        if setup.standby_after_us >= setup.command_deadline_us {
+        if standby_after_us >= setup.command_deadline_us {
             return Err(bad_input(format!(
                 "--standby-after-us {} must be shorter than --command-deadline-us {}",
-                setup.standby_after_us, setup.command_deadline_us
+                standby_after_us, setup.command_deadline_us
             )));
         }
     }
@@ -370,7 +388,7 @@ const STANDBY_FIFO_PRIORITY: i32 = SIM_FIFO_PRIORITY - 1;
 
 fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
     shutdown::install_handlers();
-    check_setup(setup, plan.mode)?;
+    check_setup(setup, plan.mode, plan.standby_after_us)?;
     let policy = resolve_policy(setup)?;
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
@@ -402,7 +420,7 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
         policy_cmd.arg("--no-fifo");
     }
 
-    let standby_cmd = (setup.standby_after_us != 0).then(|| {
+    let standby_cmd = (plan.standby_after_us != 0).then(|| {
         let mut cmd = Command::new(&policy_bin);
         cmd.args([
             "serve",
@@ -458,8 +476,8 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
     if setup.no_fifo {
         sim_cmd.arg("--no-fifo");
     }
-    if setup.standby_after_us != 0 {
-        sim_cmd.args(["--standby-after-us", &setup.standby_after_us.to_string()]);
+    if plan.standby_after_us != 0 {
+        sim_cmd.args(["--standby-after-us", &plan.standby_after_us.to_string()]);
     }
 
     let _ = std::fs::remove_file(&plan.report);
@@ -516,6 +534,7 @@ fn report_path(given: &Option<PathBuf>, prefix: &str) -> PathBuf {
 fn play(args: PlayArgs) -> Result<(), Failure> {
     let plan = RunPlan {
         mode: args.mode,
+        standby_after_us: standby_after_us(&args.setup, args.mode, DEFAULT_STANDBY_AFTER_US),
         throws: args.throws,
         duration: None,
         status_every_s: None,
@@ -545,6 +564,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
     }
     let plan = RunPlan {
         mode: Mode::Realtime,
+        standby_after_us: standby_after_us(&args.setup, Mode::Realtime, DEFAULT_STANDBY_AFTER_US),
         throws: 0,
         duration: Some(args.duration),
         status_every_s: Some(args.status_every_s),
@@ -571,7 +591,8 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
 fn bench(args: BenchArgs) -> Result<(), Failure> {
     shutdown::install_handlers();
     // Before the floor's minute of measuring, not after it.
-    check_setup(&args.setup, Mode::Realtime)?;
+    let standby_after_us = standby_after_us(&args.setup, Mode::Realtime, 0);
+    check_setup(&args.setup, Mode::Realtime, standby_after_us)?;
     let instance = instance_of(&args.setup, "bench");
     let floor_instance = InstanceName::new(&format!("{instance}-floor"))
         .map_err(|e| bad_input(format!("instance name: {e}")))?;
@@ -618,6 +639,7 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
 
     let plan = RunPlan {
         mode: Mode::Realtime,
+        standby_after_us,
         throws: 0,
         duration: Some(args.loop_duration),
         status_every_s: None,
