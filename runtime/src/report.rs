@@ -210,11 +210,15 @@ impl RunReport {
         if self.standby_answers == 0 {
             return String::new();
         }
+        let plural =
+            |n: u64, one: &'static str, many: &'static str| if n == 1 { one } else { many };
         format!(
-            "; the hot standby answered {} ticks the policy had not answered by the hand-over ({}); without it {} would have been misses",
+            "; the hot standby answered {} {} the policy had not answered by the hand-over ({}); without it {} would have been {}",
             self.standby_answers,
+            plural(self.standby_answers, "tick", "ticks"),
             self.standby_covered_causes.summary(),
-            self.standby_rescued
+            self.standby_rescued,
+            plural(self.standby_rescued, "a miss", "misses")
         )
     }
 
