@@ -387,6 +387,70 @@ struct PolicyCli {
     args: rally_runtime::policy_loop::PolicyServeArgs,
 }
 
+type ObservationPublisher =
+    iceoryx2::port::publisher::Publisher<ipc::Service, shm_schemas::frames::ObservationFrame, ()>;
+
+/// An in-process policy loop over [`EchoPolicy`] (`policy-process serve` with `extra`) on a
+/// test's instance, driven one poll at a time, and a node of the test's own with the
+/// instance's observation publisher: the test plays the simulator.
+struct InProcessPolicy {
+    scratch: Scratch,
+    policy: rally_runtime::policy_loop::PolicyLoop<EchoPolicy>,
+    node: Node<ipc::Service>,
+    observations: ObservationPublisher,
+}
+
+impl InProcessPolicy {
+    fn start(test: &str, extra: &[&str]) -> Self {
+        use clap::Parser;
+        use rally_runtime::ipc::{self, Role};
+
+        let scratch = Scratch::new(test);
+        let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+        let instance = scratch.instance_name();
+        let mut cli = vec![
+            "policy",
+            "--instance",
+            &scratch.instance,
+            "--policy",
+            &blob,
+            "--no-fifo",
+            "--no-mlock",
+        ];
+        cli.extend(extra);
+        let args = PolicyCli::parse_from(cli).args;
+        let policy = rally_runtime::policy_loop::PolicyLoop::new(&args, EchoPolicy, |_| {
+            Err("no blobs here".into())
+        })
+        .unwrap();
+        let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+        let observations = ipc::observation_service(&node, &instance)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        Self {
+            scratch,
+            policy,
+            node,
+            observations,
+        }
+    }
+}
+
+/// Sends the observation of tick `sequence` on `observations`.
+fn publish_observation(observations: &ObservationPublisher, sequence: u64) {
+    observations
+        .loan_uninit()
+        .unwrap()
+        .write_payload(shm_schemas::frames::ObservationFrame {
+            sequence,
+            ..shm_schemas::frames::ObservationFrame::ZERO
+        })
+        .send()
+        .unwrap();
+}
+
 /// The race a stop of both cores set up (2026-12-13 20:05, every SIGSTOP of the simulator,
 /// the policy and the standby together cost a miss): the standby's wait ended on its timeout
 /// or the signal, the simulator published its late tick and handed it over while the
@@ -396,34 +460,18 @@ struct PolicyCli {
 /// vCPU. Driven here in-process, one poll at a time, so the order is the race's.
 #[test]
 fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
-    use clap::Parser;
-    use rally_runtime::ipc::{self, Role};
-    use rally_runtime::policy_loop::{PolicyLoop, PollOutcome};
+    use rally_runtime::ipc;
+    use rally_runtime::policy_loop::PollOutcome;
     use rally_runtime::standby::HAND_OVER_EVENT_ID;
-    use shm_schemas::frames::{Channel, ObservationFrame};
+    use shm_schemas::frames::Channel;
 
-    let scratch = Scratch::new("standby-race");
-    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let InProcessPolicy {
+        scratch,
+        policy: mut standby,
+        node,
+        observations,
+    } = InProcessPolicy::start("standby-race", &["--standby"]);
     let instance = scratch.instance_name();
-    let args = PolicyCli::parse_from([
-        "standby",
-        "--instance",
-        &scratch.instance,
-        "--policy",
-        &blob,
-        "--no-fifo",
-        "--no-mlock",
-        "--standby",
-    ])
-    .args;
-    let mut standby = PolicyLoop::new(&args, EchoPolicy, |_| Err("no blobs here".into())).unwrap();
-
-    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
-    let observations = ipc::observation_service(&node, &instance)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
     let wake = ipc::event_service(&node, &instance, Channel::StandbyWake)
         .unwrap()
         .notifier_builder()
@@ -439,17 +487,7 @@ fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
         .subscriber_builder()
         .create()
         .unwrap();
-    let publish = |sequence: u64| {
-        observations
-            .loan_uninit()
-            .unwrap()
-            .write_payload(ObservationFrame {
-                sequence,
-                ..ObservationFrame::ZERO
-            })
-            .send()
-            .unwrap();
-    };
+    let publish = |sequence: u64| publish_observation(&observations, sequence);
     let announcements = || answered.try_wait(|_| {}).unwrap();
     let answer_to = |sequence: u64| {
         let mut last = None;
@@ -576,42 +614,14 @@ fn a_standby_that_never_connects_is_reported_in_one_line() {
 /// what a stopped core looks like to the loop.
 #[test]
 fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
-    use clap::Parser;
-    use rally_runtime::ipc::{self, Role};
-    use rally_runtime::policy_loop::{PolicyLoop, PollOutcome};
-    use shm_schemas::frames::ObservationFrame;
+    use rally_runtime::policy_loop::PollOutcome;
 
-    let scratch = Scratch::new("policy-silence");
-    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
-    let instance = scratch.instance_name();
-    let args = PolicyCli::parse_from([
-        "policy",
-        "--instance",
-        &scratch.instance,
-        "--policy",
-        &blob,
-        "--no-fifo",
-        "--no-mlock",
-        "--silence-check-ms",
-        "100",
-    ])
-    .args;
-    let mut policy = PolicyLoop::new(&args, EchoPolicy, |_| Err("no blobs here".into())).unwrap();
-    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
-    let observations = ipc::observation_service(&node, &instance)
-        .unwrap()
-        .publisher_builder()
-        .create()
-        .unwrap();
-    observations
-        .loan_uninit()
-        .unwrap()
-        .write_payload(ObservationFrame {
-            sequence: 1,
-            ..ObservationFrame::ZERO
-        })
-        .send()
-        .unwrap();
+    let InProcessPolicy {
+        mut policy,
+        observations,
+        ..
+    } = InProcessPolicy::start("policy-silence", &["--silence-check-ms", "100"]);
+    publish_observation(&observations, 1);
     assert!(wait_for(GENEROUS, || policy.poll().unwrap() == PollOutcome::Answered));
     let checks = policy.stats().silence_checks;
 
