@@ -357,7 +357,7 @@ fn standby_after_us(setup: &SetupArgs, mode: Mode, default: u64) -> u64 {
 
 /// The default `--standby-after-us` of `rally play` and `rally soak`. Ten-minute soaks of
 /// 2026-12-13, with the standby against without it in the minutes between: 6, 6, 8, 3, 3,
-/// 16, 9, 0 and 9 misses against 39, 67, 35, 46 and 56 (docs/RUNTIME.md, "The hot standby").
+/// 16, 9, 0, 9 and 10 misses against 39, 67, 35, 46 and 56 (docs/RUNTIME.md, "The hot standby").
 const DEFAULT_STANDBY_AFTER_US: u64 = 500;
 
 /// What no run of `setup` could start with, refused before anything starts.
