@@ -59,7 +59,7 @@ pub struct StandbyLink {
     handed_over: bool,
     /// The newest observation the standby has answered.
     last_answered: Option<u64>,
-    /// Its answer to the current tick, if [`StandbyLink::note_answers_keeping`] read it
+    /// Its answer to the current tick, if [`StandbyLink::note_answers`] read it
     /// before the hand-over.
     early_answer: Option<CommandFrame>,
     /// Ticks handed over to it.
