@@ -21,6 +21,7 @@ use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 
 use crate::latency::{LatencySet, Metric};
+use crate::steal::{CpuSteal, StealSnapshot, steal_summary};
 use crate::swap_slot::SwapSlot;
 
 /// Why an interval log could not be written.
@@ -210,10 +211,15 @@ fn resident_memory_mib() -> f64 {
     (pages * page) as f64 / (1024.0 * 1024.0)
 }
 
-fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u64) {
+fn print_status(
+    counters: &LoopCounters,
+    batch: &IntervalBatch,
+    run_start_ns: u64,
+    steal_since_last: &[CpuSteal],
+) {
     let p99 = |m| crate::latency::micros(batch.set.histogram(m).value_at_quantile(0.99));
     eprintln!(
-        "[{:>7.1} s] cycles {} misses {} ({}){} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us | rss {:.1} MiB",
+        "[{:>7.1} s] cycles {} misses {} ({}){} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us, host steal {} | rss {:.1} MiB",
         batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
         counters.cycles.load(Ordering::Relaxed),
         counters.misses.load(Ordering::Relaxed),
@@ -232,6 +238,7 @@ fn print_status(counters: &LoopCounters, batch: &IntervalBatch, run_start_ns: u6
         batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
         p99(Metric::EndToEnd),
         p99(Metric::TickLateness),
+        steal_summary(steal_since_last, None),
         resident_memory_mib(),
     );
 }
@@ -267,6 +274,7 @@ fn write_intervals(
         ),
         None => None,
     };
+    let mut steal_at_last_status = StealSnapshot::read();
     loop {
         if let Some(mut batch) = inbox.take() {
             // The closing batch of a run that ended on an interval boundary holds no tick.
@@ -275,7 +283,14 @@ fn write_intervals(
             if let Some(counters) = &sink.status
                 && !empty
             {
-                print_status(counters, &batch, sink.run_start_ns);
+                let steal_now = StealSnapshot::read();
+                print_status(
+                    counters,
+                    &batch,
+                    sink.run_start_ns,
+                    &steal_now.since(&steal_at_last_status),
+                );
+                steal_at_last_status = steal_now;
             }
             if let Some(log) = log.as_mut() {
                 let start = Duration::from_nanos(batch.start_ns.saturating_sub(sink.run_start_ns));

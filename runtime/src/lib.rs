@@ -23,4 +23,5 @@ pub mod sim_loop;
 pub mod slowest_ticks;
 pub mod stall_probe;
 pub mod standby;
+pub mod steal;
 pub mod swap_slot;

@@ -10,6 +10,7 @@ use crate::misses::{MissCauseCounts, MissedTick};
 use crate::realtime::RealtimeSetup;
 use crate::sim_loop::Mode;
 use crate::slowest_ticks::SlowTick;
+use crate::steal::{CpuSteal, steal_summary};
 
 /// Something that went wrong during a run and was handled.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -186,6 +187,10 @@ pub struct RunReport {
     pub command_deadline_us: u64,
     /// The simulator's scheduling.
     pub realtime: RealtimeReport,
+    /// The hypervisor's steal time of each CPU over the run (/proc/stat, 10 ms resolution;
+    /// empty where the kernel reports none): time the host did not run a vCPU that had work.
+    #[serde(default)]
+    pub host_steal: Vec<CpuSteal>,
 }
 
 impl RunReport {
@@ -229,6 +234,7 @@ impl RunReport {
              deadline misses {}, late commands {}, parameter swaps {}, faults {}, rehearsals {} ({} answered)\n\
              misses by cause: {}{}\n\
              cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
+             host steal: {}\n\
              policy hash {}, command stream hash {}",
             match self.mode {
                 Mode::Realtime => "realtime",
@@ -251,6 +257,7 @@ impl RunReport {
             self.late_wakeups,
             self.overrun_ticks,
             self.skipped_periods,
+            steal_summary(&self.host_steal, Some(self.duration_s)),
             self.policy_hash.as_deref().unwrap_or("-"),
             self.command_stream_hash,
         )

@@ -34,6 +34,7 @@ use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, Strea
 use crate::shutdown;
 use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::standby::StandbyLink;
+use crate::steal::StealSnapshot;
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -389,6 +390,8 @@ pub struct SimLoop<B: SimBackend> {
     started_ns: u64,
     stop_at_ns: Option<u64>,
     deadline_phase: Option<DeadlinePhaseReport>,
+    /// Read when the clock starts; the report gives the steal since.
+    steal_at_start: StealSnapshot,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -515,6 +518,7 @@ impl<B: SimBackend> SimLoop<B> {
             started_ns: 0,
             stop_at_ns: None,
             deadline_phase: None,
+            steal_at_start: StealSnapshot::default(),
         })
     }
 
@@ -571,6 +575,7 @@ impl<B: SimBackend> SimLoop<B> {
         }
         let now = monotonic_ns();
         self.started_ns = now;
+        self.steal_at_start = StealSnapshot::read();
         self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
         if self.args.mode == Mode::Realtime {
             let period = self.args.period_us * 1000;
@@ -1142,6 +1147,7 @@ impl<B: SimBackend> SimLoop<B> {
             period_us: self.args.period_us,
             command_deadline_us: self.args.command_deadline_us,
             realtime: RealtimeReport::from(&self.realtime),
+            host_steal: StealSnapshot::read().since(&self.steal_at_start),
         })
     }
 }

@@ -20,6 +20,7 @@ use crate::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
 use crate::deadline_phase::{PhaseConcentration, concentration};
 use crate::latency::Percentiles;
 use crate::realtime::{self, RealtimeRequest};
+use crate::steal::steal_ns_of;
 
 /// A stretch of time one probe thread did not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -174,32 +175,6 @@ pub fn intervals_between(stalls: &[Stall], min_ns: u64) -> Vec<u64> {
         .map(|s| s.start_ns)
         .collect();
     starts.windows(2).map(|w| w[1] - w[0]).collect()
-}
-
-/// Per-CPU steal time in nanoseconds from the text of /proc/stat (`cpuN` lines; the 8th
-/// number is steal, in USER_HZ ticks).
-pub fn parse_steal_ns(proc_stat: &str, user_hz: u64) -> Vec<(usize, u64)> {
-    proc_stat
-        .lines()
-        .filter_map(|line| {
-            let rest = line.strip_prefix("cpu")?;
-            let (index, fields) = rest.split_once(' ')?;
-            let cpu: usize = index.parse().ok()?;
-            let steal: u64 = fields.split_whitespace().nth(7)?.parse().ok()?;
-            Some((cpu, steal * (NANOS_PER_SECOND / user_hz.max(1))))
-        })
-        .collect()
-}
-
-/// The steal time of `cpu` now, if the kernel reports it.
-pub fn steal_ns_of(cpu: usize) -> Option<u64> {
-    // SAFETY: sysconf has no preconditions.
-    let user_hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
-    let text = std::fs::read_to_string("/proc/stat").ok()?;
-    parse_steal_ns(&text, user_hz)
-        .into_iter()
-        .find(|(c, _)| *c == cpu)
-        .map(|(_, steal)| steal)
 }
 
 /// One second of the run in which some CPU's steal time rose.
@@ -530,22 +505,6 @@ mod tests {
         ];
         assert_eq!(intervals_between(&stalls, 1_000), vec![120_000, 120_005]);
         assert!(intervals_between(&stalls, 5_000).is_empty());
-    }
-
-    #[test]
-    fn steal_is_read_per_cpu_from_proc_stat() {
-        let text = "cpu  3118228 4984 123641 693960 4566 0 1464 4934 0 0\n\
-                    cpu0 1506274 2309 59558 401385 1219 0 299 2523 0 0\n\
-                    cpu1 1611954 2675 64083 292574 3347 0 1164 2411 0 0\n\
-                    intr 12345\n";
-        assert_eq!(
-            parse_steal_ns(text, 100),
-            vec![(0, 25_230_000_000), (1, 24_110_000_000)]
-        );
-        assert!(
-            parse_steal_ns("cpu0 1 2 3\n", 100).is_empty(),
-            "too few fields"
-        );
     }
 
     #[test]

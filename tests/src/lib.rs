@@ -417,6 +417,7 @@ pub fn assert_every_report_key(json: &serde_json::Value) {
         "latency_ns",
         "miss_causes",
         "misses",
+        "host_steal",
     ] {
         assert!(json.get(key).is_some(), "report lacks {key}: {json}");
     }

@@ -72,6 +72,23 @@ fn rally_play_runs_a_short_realtime_session_and_reports_every_key() {
         serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
     assert_every_report_key(&json);
     assert!(json["faults"].is_array());
+    // The host's steal over the run, one entry per CPU the kernel counts it for.
+    let now = rally_runtime::steal::StealSnapshot::read();
+    let cpus_with_steal = now.since(&now);
+    assert_eq!(
+        report.host_steal.len(),
+        cpus_with_steal.len(),
+        "{:?}",
+        report.host_steal
+    );
+    assert!(
+        report
+            .host_steal
+            .iter()
+            .all(|cpu| cpu.steal_ms >= 0.0 && cpu.steal_ms <= report.duration_s * 1e3),
+        "{:?}",
+        report.host_steal
+    );
 }
 
 #[test]

@@ -18,6 +18,7 @@ use rally_runtime::sim_loop::{
     DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration,
 };
 use rally_runtime::stall_probe;
+use rally_runtime::steal::{StealSnapshot, steal_summary};
 use shm_schemas::frames::InstanceName;
 
 #[derive(Parser)]
@@ -572,7 +573,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
-        "rally: soak of {:.0} s: {} cycles, {} deadline misses ({}{}), end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "rally: soak of {:.0} s: {} cycles, {} deadline misses ({}{}), end-to-end p99 {} us, tick lateness p99 {} us (max {} us), {} late wake-ups, {} overrun ticks, {} skipped periods; host steal {}",
         report.duration_s,
         report.cycles,
         report.deadline_misses,
@@ -583,7 +584,8 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
         micros(report.latency_ns.tick_lateness.max),
         report.late_wakeups,
         report.overrun_ticks,
-        report.skipped_periods
+        report.skipped_periods,
+        steal_summary(&report.host_steal, Some(report.duration_s))
     );
     Ok(())
 }
@@ -612,6 +614,8 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
             .spawn()
             .map_err(|e| failed(format!("cannot start the echo process: {e}")))?,
     )]);
+    let steal_before_floor = StealSnapshot::read();
+    let floor_started = Instant::now();
     // The pinger runs on a helper thread so that the launcher's own affinity stays untouched.
     let pinger = {
         let floor_instance = floor_instance.clone();
@@ -633,6 +637,10 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         .join()
         .map_err(|_| failed("the ping-pong thread panicked"))?
         .map_err(|e| failed(e.to_string()))?;
+    // The floor and the loop run minutes apart on a shared host: a bound missed in a minute
+    // the host took much more from the loop than from the floor says more about the host.
+    let floor_steal = StealSnapshot::read().since(&steal_before_floor);
+    let floor_s = floor_started.elapsed().as_secs_f64();
     let _ = wait_child(&mut echo.0[0].1, Some(Duration::from_secs(2)));
     drop(echo);
     let floor = Percentiles::of(&floor);
@@ -689,6 +697,13 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         report.late_wakeups,
         report.overrun_ticks,
         report.skipped_periods
+    );
+    println!(
+        "host steal: floor ({:.1} s) {}; loop ({:.1} s) {}",
+        floor_s,
+        steal_summary(&floor_steal, Some(floor_s)),
+        report.duration_s,
+        steal_summary(&report.host_steal, Some(report.duration_s))
     );
     Ok(())
 }
