@@ -6,8 +6,10 @@
 //! the writer handed back, so the loop neither allocates nor does file I/O. If the writer is
 //! still busy with the previous interval, the current one simply grows until it is free.
 //!
-//! The same thread prints the optional status line of long runs (`rally soak`): counters come
-//! from [`LoopCounters`], which the loop updates with relaxed atomic stores.
+//! The same thread prints the optional status line of long runs (`rally soak`) and keeps an
+//! [`IntervalRecord`] of every interval for the run's report: counters come from
+//! [`LoopCounters`], which the loop updates with relaxed atomic stores, and the host's steal
+//! time from /proc/stat, read here rather than on the loop's thread.
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
@@ -19,6 +21,8 @@ use std::time::{Duration, SystemTime};
 
 use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+
+use serde::{Deserialize, Serialize};
 
 use crate::latency::{LatencySet, Metric};
 use crate::steal::{CpuSteal, StealSnapshot, steal_summary};
@@ -61,6 +65,23 @@ pub struct LoopCounters {
     pub standby_answers: AtomicU64,
 }
 
+/// One interval of a run, as the report's `intervals` gives it: where in a long run the misses
+/// came, and what the host took from each CPU at the same time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IntervalRecord {
+    /// End of the interval, seconds after the run started.
+    pub end_s: f64,
+    pub length_s: f64,
+    /// Ticks and deadline misses in the interval.
+    pub cycles: u64,
+    pub deadline_misses: u64,
+    /// p99 of the ticks in the interval (0 if none).
+    pub end_to_end_p99_ns: u64,
+    pub tick_lateness_p99_ns: u64,
+    /// The hypervisor's steal time of each CPU since the previous interval's record.
+    pub host_steal: Vec<CpuSteal>,
+}
+
 struct IntervalBatch {
     start_ns: u64,
     end_ns: u64,
@@ -73,20 +94,21 @@ pub struct IntervalLogger {
     to_writer: Arc<SwapSlot<IntervalBatch>>,
     from_writer: Arc<SwapSlot<IntervalBatch>>,
     stop: Arc<AtomicBool>,
-    writer: Option<JoinHandle<Result<(), IntervalLogError>>>,
+    writer: Option<JoinHandle<Result<Vec<IntervalRecord>, IntervalLogError>>>,
     interval_ns: u64,
 }
 
 impl IntervalLogger {
-    /// Creates the log at `path` (if given) and starts the writer thread, which also prints a
-    /// status line per interval to stderr if `status` is given. Interval timestamps in the
-    /// log are seconds since `run_start_ns` (CLOCK_MONOTONIC), which the log's BaseTime maps
-    /// to wall time.
+    /// Creates the log at `path` (if given) and starts the writer thread, which keeps a record
+    /// of each interval from `counters` and also prints it as a status line to stderr if
+    /// `print_status`. Interval timestamps in the log are seconds since `run_start_ns`
+    /// (CLOCK_MONOTONIC), which the log's BaseTime maps to wall time.
     pub fn create(
         path: Option<&Path>,
         interval: Duration,
         run_start_ns: u64,
-        status: Option<Arc<LoopCounters>>,
+        counters: Arc<LoopCounters>,
+        print_status: bool,
     ) -> Result<Self, IntervalLogError> {
         let file = path
             .map(|p| File::create(p).map_err(|e| IntervalLogError::Create(p.into(), e)))
@@ -110,7 +132,8 @@ impl IntervalLogger {
                     let sink = Sink {
                         file,
                         path: &thread_path,
-                        status,
+                        counters,
+                        print_status,
                         run_start_ns,
                     };
                     write_intervals(sink, &to_writer, &from_writer, &stop, writer_poll(interval))
@@ -160,14 +183,15 @@ impl IntervalLogger {
         }
     }
 
-    /// Writes the last interval, stops the writer thread and reports any write error.
-    pub fn finish(mut self, now_ns: u64) -> Result<(), IntervalLogError> {
+    /// Writes the last interval, stops the writer thread and gives the record of every
+    /// interval, or the write error.
+    pub fn finish(mut self, now_ns: u64) -> Result<Vec<IntervalRecord>, IntervalLogError> {
         self.flush_and_stop(now_ns)
     }
 
-    fn flush_and_stop(&mut self, now_ns: u64) -> Result<(), IntervalLogError> {
+    fn flush_and_stop(&mut self, now_ns: u64) -> Result<Vec<IntervalRecord>, IntervalLogError> {
         let Some(writer) = self.writer.take() else {
-            return Ok(());
+            return Ok(Vec::new());
         };
         if let Some(mut last) = self.current.take() {
             // Wait until the writer is done with the previous interval (off the hot path).
@@ -196,7 +220,8 @@ impl Drop for IntervalLogger {
 struct Sink<'p> {
     file: Option<File>,
     path: &'p Path,
-    status: Option<Arc<LoopCounters>>,
+    counters: Arc<LoopCounters>,
+    print_status: bool,
     run_start_ns: u64,
 }
 
@@ -211,16 +236,10 @@ fn resident_memory_mib() -> f64 {
     (pages * page) as f64 / (1024.0 * 1024.0)
 }
 
-fn print_status(
-    counters: &LoopCounters,
-    batch: &IntervalBatch,
-    run_start_ns: u64,
-    steal_since_last: &[CpuSteal],
-) {
-    let p99 = |m| crate::latency::micros(batch.set.histogram(m).value_at_quantile(0.99));
+fn print_status(counters: &LoopCounters, record: &IntervalRecord) {
     eprintln!(
         "[{:>7.1} s] cycles {} misses {} ({}){} throws {} | last {:.1} s: end-to-end p99 {} us, tick lateness p99 {} us, host steal {} | rss {:.1} MiB",
-        batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
+        record.end_s,
         counters.cycles.load(Ordering::Relaxed),
         counters.misses.load(Ordering::Relaxed),
         crate::misses::MissCauseCounts::from_array(
@@ -235,12 +254,53 @@ fn print_status(
             n => format!(" standby answered {n}"),
         },
         counters.throws.load(Ordering::Relaxed),
-        batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
-        p99(Metric::EndToEnd),
-        p99(Metric::TickLateness),
-        steal_summary(steal_since_last, None),
+        record.length_s,
+        crate::latency::micros(record.end_to_end_p99_ns),
+        crate::latency::micros(record.tick_lateness_p99_ns),
+        steal_summary(&record.host_steal, None),
         resident_memory_mib(),
     );
+}
+
+/// Keeps the counters' values at the previous interval's end, so that a record gives the
+/// interval's own.
+struct IntervalRecorder {
+    cycles: u64,
+    misses: u64,
+    steal: StealSnapshot,
+}
+
+impl IntervalRecorder {
+    fn new() -> Self {
+        Self {
+            cycles: 0,
+            misses: 0,
+            steal: StealSnapshot::read(),
+        }
+    }
+
+    fn record(
+        &mut self,
+        counters: &LoopCounters,
+        batch: &IntervalBatch,
+        run_start_ns: u64,
+    ) -> IntervalRecord {
+        let p99 = |m| batch.set.histogram(m).value_at_quantile(0.99);
+        let cycles = counters.cycles.load(Ordering::Relaxed);
+        let misses = counters.misses.load(Ordering::Relaxed);
+        let steal = StealSnapshot::read();
+        let record = IntervalRecord {
+            end_s: batch.end_ns.saturating_sub(run_start_ns) as f64 / 1e9,
+            length_s: batch.end_ns.saturating_sub(batch.start_ns) as f64 / 1e9,
+            cycles: cycles.saturating_sub(self.cycles),
+            deadline_misses: misses.saturating_sub(self.misses),
+            end_to_end_p99_ns: p99(Metric::EndToEnd),
+            tick_lateness_p99_ns: p99(Metric::TickLateness),
+            host_steal: steal.since(&self.steal),
+        };
+        (self.cycles, self.misses, self.steal) = (cycles, misses, steal);
+        record
+    }
 }
 
 /// How often the writer looks for a finished interval: half an interval, at most 100 ms.
@@ -256,7 +316,7 @@ fn write_intervals(
     outbox: &SwapSlot<IntervalBatch>,
     stop: &AtomicBool,
     poll: Duration,
-) -> Result<(), IntervalLogError> {
+) -> Result<Vec<IntervalRecord>, IntervalLogError> {
     let write_err = |e: String| IntervalLogError::Write(sink.path.to_path_buf(), e);
     let mut out = sink.file.map(BufWriter::new);
     let mut serializer = V2DeflateSerializer::new();
@@ -274,23 +334,19 @@ fn write_intervals(
         ),
         None => None,
     };
-    let mut steal_at_last_status = StealSnapshot::read();
+    let mut recorder = IntervalRecorder::new();
+    let mut records = Vec::new();
     loop {
         if let Some(mut batch) = inbox.take() {
             // The closing batch of a run that ended on an interval boundary holds no tick.
             let empty = batch.set.histogram(Metric::TickLateness).is_empty()
                 && batch.set.histogram(Metric::EndToEnd).is_empty();
-            if let Some(counters) = &sink.status
-                && !empty
-            {
-                let steal_now = StealSnapshot::read();
-                print_status(
-                    counters,
-                    &batch,
-                    sink.run_start_ns,
-                    &steal_now.since(&steal_at_last_status),
-                );
-                steal_at_last_status = steal_now;
+            if !empty {
+                let record = recorder.record(&sink.counters, &batch, sink.run_start_ns);
+                if sink.print_status {
+                    print_status(&sink.counters, &record);
+                }
+                records.push(record);
             }
             if let Some(log) = log.as_mut() {
                 let start = Duration::from_nanos(batch.start_ns.saturating_sub(sink.run_start_ns));
@@ -313,10 +369,10 @@ fn write_intervals(
         }
     }
     drop(log);
-    match out {
-        Some(mut out) => out.flush().map_err(|e| write_err(e.to_string())),
-        None => Ok(()),
+    if let Some(mut out) = out {
+        out.flush().map_err(|e| write_err(e.to_string()))?;
     }
+    Ok(records)
 }
 
 #[cfg(test)]
@@ -332,8 +388,15 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("run.hlog");
         let start = monotonic_ns();
-        let mut logger =
-            IntervalLogger::create(Some(&path), Duration::from_millis(1), start, None).unwrap();
+        let counters = Arc::new(LoopCounters::default());
+        let mut logger = IntervalLogger::create(
+            Some(&path),
+            Duration::from_millis(1),
+            start,
+            counters.clone(),
+            false,
+        )
+        .unwrap();
         let mut expected_total = 0u64;
         for round in 0..3u64 {
             for v in 0..100u64 {
@@ -341,10 +404,22 @@ mod tests {
                 expected_total += 1;
             }
             logger.record(Metric::TickLateness, 5000 + round);
+            counters.cycles.fetch_add(1, Ordering::Relaxed);
+            counters.misses.fetch_add(round, Ordering::Relaxed);
             std::thread::sleep(Duration::from_millis(30));
             logger.rotate_if_due(monotonic_ns());
         }
-        logger.finish(monotonic_ns()).unwrap();
+        let records = logger.finish(monotonic_ns()).unwrap();
+        // One record per interval, each with the interval's own counts (the counters are
+        // cumulative), whichever rotation the writer caught the counters at.
+        assert!(!records.is_empty() && records.len() <= 4, "{records:?}");
+        assert_eq!(records.iter().map(|r| r.cycles).sum::<u64>(), 3);
+        assert_eq!(
+            records.iter().map(|r| r.deadline_misses).sum::<u64>(),
+            0 + 1 + 2
+        );
+        assert!(records.windows(2).all(|w| w[0].end_s <= w[1].end_s));
+        assert!(records.iter().any(|r| r.tick_lateness_p99_ns >= 5000));
 
         let text = std::fs::read(&path).unwrap();
         let mut end_to_end = 0u64;

@@ -5,6 +5,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
 
+use crate::interval_log::IntervalRecord;
 use crate::latency::LatencySummary;
 use crate::misses::{MissCauseCounts, MissedTick};
 use crate::realtime::RealtimeSetup;
@@ -191,6 +192,10 @@ pub struct RunReport {
     /// empty where the kernel reports none): time the host did not run a vCPU that had work.
     #[serde(default)]
     pub host_steal: Vec<CpuSteal>,
+    /// Every interval of a run with a status line or an interval log (`--interval-s`; empty
+    /// otherwise): its ticks, misses, p99s and the host's steal.
+    #[serde(default)]
+    pub intervals: Vec<IntervalRecord>,
 }
 
 impl RunReport {

@@ -6,7 +6,7 @@ mod support;
 use std::time::Duration;
 
 use rally_runtime::params::{PublishError, publish_params};
-use rally_runtime::report::Fault;
+use rally_runtime::report::{Fault, RunReport};
 use rally_runtime::slowest_ticks::SLOWEST_KEPT;
 use shm_schemas::frames::{InstanceName, ObservationFrame, command_flags, observation_flags};
 use support::*;
@@ -37,6 +37,35 @@ fn lockstep_runs_with_the_same_seed_give_the_same_command_stream() {
     assert_eq!(first.command_stream_hash, second.command_stream_hash);
     assert_eq!(first.hits, second.hits);
     assert_ne!(first.command_stream_hash, other.command_stream_hash);
+}
+
+/// The report's interval records account for every tick and every miss of the run, in
+/// order, each with the host's steal of every CPU the run's total gives.
+fn check_interval_records(report: &RunReport) {
+    let intervals = &report.intervals;
+    assert!(!intervals.is_empty());
+    assert_eq!(
+        intervals.iter().map(|i| i.cycles).sum::<u64>(),
+        report.cycles,
+        "{intervals:?}"
+    );
+    assert_eq!(
+        intervals.iter().map(|i| i.deadline_misses).sum::<u64>(),
+        report.deadline_misses,
+        "{intervals:?}"
+    );
+    assert!(intervals.windows(2).all(|w| w[0].end_s < w[1].end_s));
+    assert!(intervals.iter().all(|i| i.length_s > 0.0));
+    for interval in intervals {
+        assert_eq!(
+            interval
+                .host_steal
+                .iter()
+                .map(|s| s.cpu)
+                .collect::<Vec<_>>(),
+            report.host_steal.iter().map(|s| s.cpu).collect::<Vec<_>>()
+        );
+    }
 }
 
 #[test]
@@ -76,6 +105,7 @@ fn a_short_realtime_run_writes_every_report_key() {
     // the histogram's maximum (to its 3 significant digits), each one's phases adding up.
     let parsed = read_report(&report);
     check_miss_accounting(&parsed);
+    check_interval_records(&parsed);
     assert!(out.contains("misses by cause:"), "{out}");
     let slowest = &parsed.slowest_ticks;
     assert_eq!(slowest.len() as u64, answered.min(SLOWEST_KEPT as u64));
@@ -522,12 +552,24 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
     policy.finish_ok();
     let report = read_report(&report);
     check_miss_accounting(&report);
+    check_interval_records(&report);
     assert!(out.contains("misses by cause:"), "{out}");
-    // The status line counts the misses by cause as they come.
+    // The status line counts the misses by cause as they come, next to the host's steal.
     assert!(
         err.lines()
             .any(|line| line.contains("] cycles") && line.contains("policy slow)")),
         "{err}"
+    );
+    assert!(
+        err.lines()
+            .filter(|line| line.contains("] cycles"))
+            .all(|line| line.contains(", host steal ")),
+        "{err}"
+    );
+    assert!(
+        report.intervals.iter().any(|i| i.deadline_misses > 0),
+        "the slowed ticks' misses are in some interval: {:?}",
+        report.intervals
     );
 
     // Ticks 20, 40, ... 180 sleep 8 ms in act against a 2 ms budget: each is a miss. Its
