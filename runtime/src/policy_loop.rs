@@ -372,6 +372,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     commands: Publisher<Ipc, CommandFrame, ()>,
     next_command: Option<SampleMutUninit<Ipc, MaybeUninit<CommandFrame>, ()>>,
     listener: Option<Listener<Ipc>>,
+    /// What the scheduler granted this thread (applied while the loop is created).
+    realtime: RealtimeSetup,
     /// The standby's "answered" event (`--standby`): the simulator blocks on it when the
     /// policy is late, which is what lets the standby run on the simulator's core.
     answered: Option<Notifier<Ipc>>,
@@ -414,7 +416,8 @@ const PARAMS_POLL: Duration = Duration::from_millis(50);
 
 impl<B: PolicyBackend> PolicyLoop<B> {
     /// Creates the node and ports (refusing to start if another policy process is alive on
-    /// the instance) and starts the parameter thread, which validates blobs with `validate`.
+    /// the instance), starts the parameter thread, which validates blobs with `validate`, and
+    /// applies `args.realtime` to the calling thread, which is to run the loop.
     pub fn new<V>(args: &PolicyServeArgs, initial: B, validate: V) -> Result<Self, PolicyServeError>
     where
         V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
@@ -450,20 +453,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             .subscriber_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, Channel::Observation, "subscriber", e))?;
-        let commands = command_service
-            .publisher_builder()
-            .create()
-            .map_err(|e| ipc::port_error(instance, command_channel, "publisher", e))?;
         let wait = args.effective_wait();
-        let listener = match wait {
-            WaitMode::Spin => None,
-            WaitMode::Event => Some(
-                ipc::event_service(&node, instance, wake_channel)?
-                    .listener_builder()
-                    .create()
-                    .map_err(|e| ipc::port_error(instance, wake_channel, "listener", e))?,
-            ),
-        };
         let answered = if args.standby {
             Some(
                 ipc::event_service(&node, instance, Channel::StandbyAnswered)?
@@ -489,6 +479,25 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             exchange.clone(),
             validate,
         )?;
+        // After spawning the parameter thread, so that it keeps the default scheduling; and
+        // before the ports the simulator waits for (the command publisher, and the standby's
+        // wake listener), so that a connected peer is a pinned, locked one: a standby pinned
+        // to the simulator's core only after the simulator's 300 ms of spinning calibration
+        // was still setting up when handed tick 0 (2026-12-13 22:30).
+        let realtime = realtime::apply(args.realtime.request());
+        let listener = match wait {
+            WaitMode::Spin => None,
+            WaitMode::Event => Some(
+                ipc::event_service(&node, instance, wake_channel)?
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| ipc::port_error(instance, wake_channel, "listener", e))?,
+            ),
+        };
+        let commands = command_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| ipc::port_error(instance, command_channel, "publisher", e))?;
         let mut policy = Self {
             node,
             observation_service,
@@ -516,6 +525,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             poll_from_ns: 0,
             next_due_ns: 0,
             poll_watch: PollWatch::default(),
+            realtime,
         };
         policy.loan_ahead()?;
         // The first act of a run otherwise runs its code and touches its pages for the first
@@ -523,6 +533,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         policy.active.warm();
         policy.poll_watch = PollWatch::starting_at(monotonic_ns());
         Ok(policy)
+    }
+
+    /// What the scheduler granted the thread that created the loop.
+    pub fn realtime_setup(&self) -> &RealtimeSetup {
+        &self.realtime
     }
 
     /// Hash of the running parameters.
@@ -977,9 +992,8 @@ where
     let initial =
         validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(args.policy.clone(), e))?;
     drop(blob);
-    // Spawns the parameter thread before pinning, so that it keeps the default scheduling.
     let mut policy = PolicyLoop::new(args, initial, validate)?;
-    let setup = realtime::apply(args.realtime.request());
+    let setup = policy.realtime_setup().clone();
     for warning in &setup.warnings {
         eprintln!("policy-process: warning: {warning}");
     }

@@ -709,3 +709,93 @@ fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept
     assert_eq!(kept.answers_sequence, 6);
     assert!(link.take_answer(6, &mut misses).unwrap().is_none());
 }
+
+/// The CPUs thread `tid` may run on.
+fn affinity_of(tid: libc::pid_t) -> Vec<usize> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set, and the size passed is its own.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        assert_eq!(
+            libc::sched_getaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &mut set),
+            0
+        );
+        (0..libc::CPU_SETSIZE as usize)
+            .filter(|&cpu| libc::CPU_ISSET(cpu, &set))
+            .collect()
+    }
+}
+
+/// The simulator starts its clock once the standby's command publisher and wake listener
+/// exist, so by then the standby's thread must be pinned (and locked and SCHED_FIFO where
+/// granted): a standby that pinned itself after its ports were up was still setting up when
+/// handed tick 0, starved by the simulator's 300 ms of calibration on its core (2026-12-13
+/// 22:30). Watched from another thread: the moment the publisher shows, the thread that
+/// creates the loop must already be on its one core.
+#[test]
+fn a_standby_is_pinned_before_the_simulator_can_see_it() {
+    use clap::Parser;
+    use rally_runtime::ipc::{self, Role};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
+
+    let scratch = Scratch::new("standby-pinned-first");
+    let blob = write_fake_blob(&scratch, "p.bin", 0.5);
+    let instance = scratch.instance_name();
+    // SAFETY: gettid has no preconditions.
+    let allowed = affinity_of(unsafe { libc::gettid() });
+    assert!(allowed.len() >= 2, "needs two CPUs: {allowed:?}");
+    let core = *allowed.last().unwrap();
+    let core_text = core.to_string();
+    let args = PolicyCli::parse_from([
+        "policy",
+        "--instance",
+        &scratch.instance,
+        "--policy",
+        &blob,
+        "--standby",
+        "--core",
+        &core_text,
+        "--no-fifo",
+        "--no-mlock",
+    ])
+    .args;
+
+    let node = ipc::create_node(Role::PingPong, &instance).unwrap();
+    let standby_commands = ipc::standby_command_service(&node, &instance).unwrap();
+    let tid = Arc::new(AtomicI32::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+    let standby = {
+        let (tid, done) = (tid.clone(), done.clone());
+        std::thread::spawn(move || {
+            // SAFETY: gettid has no preconditions.
+            tid.store(unsafe { libc::gettid() }, Ordering::Release);
+            let policy = rally_runtime::policy_loop::PolicyLoop::new(&args, EchoPolicy, |_| {
+                Err("no blobs here".into())
+            })
+            .unwrap();
+            while !done.load(Ordering::Acquire) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            drop(policy);
+        })
+    };
+    let give_up = std::time::Instant::now() + GENEROUS;
+    let seen_on = loop {
+        let tid = tid.load(Ordering::Acquire);
+        if tid != 0 && standby_commands.dynamic_config().number_of_publishers() > 0 {
+            break affinity_of(tid);
+        }
+        assert!(
+            std::time::Instant::now() < give_up,
+            "the standby never published"
+        );
+        std::hint::spin_loop();
+    };
+    done.store(true, Ordering::Release);
+    standby.join().unwrap();
+    assert_eq!(
+        seen_on,
+        vec![core],
+        "the standby's publisher was up before its thread was pinned to core {core}"
+    );
+}
