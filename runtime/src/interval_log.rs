@@ -414,10 +414,8 @@ mod tests {
         // cumulative), whichever rotation the writer caught the counters at.
         assert!(!records.is_empty() && records.len() <= 4, "{records:?}");
         assert_eq!(records.iter().map(|r| r.cycles).sum::<u64>(), 3);
-        assert_eq!(
-            records.iter().map(|r| r.deadline_misses).sum::<u64>(),
-            0 + 1 + 2
-        );
+        // 0, 1 and 2 misses added in the three rounds.
+        assert_eq!(records.iter().map(|r| r.deadline_misses).sum::<u64>(), 3);
         assert!(records.windows(2).all(|w| w[0].end_s <= w[1].end_s));
         assert!(records.iter().any(|r| r.tick_lateness_p99_ns >= 5000));
 

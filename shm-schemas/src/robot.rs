@@ -66,6 +66,6 @@ mod tests {
         for joint in [2, 3, 5, 6, 7] {
             assert_eq!(POSITION_LOWER[joint], -POSITION_UPPER[joint]);
         }
-        assert!(POSITION_LOWER[4] < -POSITION_UPPER[4]);
+        const { assert!(POSITION_LOWER[4] < -POSITION_UPPER[4]) };
     }
 }

@@ -284,6 +284,8 @@ fn solve6(mut matrix: [[f64; 6]; 6], mut rhs: [f64; 6]) -> Option<[f64; 6]> {
         rhs.swap(column, pivot);
         for row in column + 1..6 {
             let factor = matrix[row][column] / matrix[column][column];
+            // Two rows of one matrix: an index reads both without splitting the borrow.
+            #[allow(clippy::needless_range_loop)]
             for k in column..6 {
                 matrix[row][k] -= factor * matrix[column][k];
             }

@@ -38,7 +38,7 @@ enum Command {
     /// Full-episode throughput with a fixed joint-velocity pattern.
     Bench(BenchArgs),
     /// Serve the 100 Hz loop over shared memory (owns the clock).
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
 }
 
 #[derive(Clone, Copy, ValueEnum)]

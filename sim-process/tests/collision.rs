@@ -106,7 +106,7 @@ fn segment_table_distance_matches_parry() {
 fn random_pose(rng: &mut ChaCha8Rng, case: usize) -> [f64; JOINT_COUNT] {
     let mut joints: [f64; JOINT_COUNT] =
         std::array::from_fn(|j| rng.random_range(POSITION_LOWER[j]..POSITION_UPPER[j]));
-    if case % 2 == 0 {
+    if case.is_multiple_of(2) {
         let mut near = CENTRAL_POSE;
         near[1] = rng.random_range(-1.75..-1.55);
         near[3] = rng.random_range(0.6..1.9);

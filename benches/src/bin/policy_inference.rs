@@ -50,7 +50,7 @@ fn measure(label: &str, architecture: Architecture, evaluation: Evaluation, step
     let mut policy = Policy::with_evaluation(&params, evaluation);
     let inputs = observations(4096);
     let mut step = |index: usize| {
-        if index % EPISODE_STEPS == 0 {
+        if index.is_multiple_of(EPISODE_STEPS) {
             policy.reset();
         }
         black_box(

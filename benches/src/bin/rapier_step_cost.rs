@@ -71,8 +71,10 @@ impl Scene {
             paddle,
             &mut bodies,
         );
-        let mut parameters = IntegrationParameters::default();
-        parameters.dt = PHYSICS_DT;
+        let parameters = IntegrationParameters {
+            dt: PHYSICS_DT,
+            ..IntegrationParameters::default()
+        };
         Scene {
             pipeline: PhysicsPipeline::new(),
             parameters,
