@@ -661,7 +661,7 @@ impl<B: SimBackend> SimLoop<B> {
             self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
         let command_deadline = self.cadence.command_deadline(published_ns);
         if let Some(standby) = self.standby.as_mut() {
-            standby.new_tick();
+            standby.new_tick(wake.map_or(0, |wake| wake.lateness_ns()));
         }
         let answer = self.await_command(sequence, published_ns, command_deadline)?;
         let received_ns = answer.map(|(_, received_ns)| received_ns);

@@ -33,10 +33,60 @@ use crate::misses::MissLog;
 /// could block (the plain wake is id 0).
 pub const HAND_OVER_EVENT_ID: usize = 1;
 
-/// A standby counts as answering while its newest answer is to one of this many latest
-/// observations: it answers every observation while the simulator sleeps, so a standby that
-/// has not is stopped or dead, and waiting for it would only delay a late policy answer.
+/// A standby counts as answering while at most this many ticks that gave it its chance have
+/// gone by since its newest answer: it answers every observation while the simulator
+/// sleeps, so a standby that has not is stopped or dead, and waiting for it would only delay
+/// a late policy answer.
 const ANSWERING_WITHIN_TICKS: u64 = 3;
+
+/// A tick the simulator woke this late gave the standby no chance: the simulator's core,
+/// which is the standby's, was stopped, or the simulator was catching up without sleeping.
+/// The standby's silence over such ticks says nothing of it, and right after them is when
+/// the policy's core, stopped by the same host, needs it (soaks of 2026-12-13 21:14-23:05:
+/// 1-2 misses a run not handed over to a standby 4-7 ticks behind, the simulator 1.8-10.6 ms
+/// late).
+pub const NO_CHANCE_LATENESS_NS: u64 = 1_000_000;
+
+/// Whether the standby keeps up: its newest answer, and which of the latest ticks gave it
+/// no chance to answer ([`NO_CHANCE_LATENESS_NS`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StandbyLiveness {
+    last_answered: Option<u64>,
+    /// Bit i: the tick i before the current one woke too late to give the standby a chance.
+    no_chance: u64,
+}
+
+impl StandbyLiveness {
+    /// A new tick, and whether the simulator woke for it too late to have let the standby
+    /// run before it.
+    pub fn new_tick(&mut self, woke_too_late: bool) {
+        self.no_chance = (self.no_chance << 1) | u64::from(woke_too_late);
+    }
+
+    /// The standby answered observation `sequence`.
+    pub fn answered(&mut self, sequence: u64) {
+        self.last_answered = Some(self.last_answered.map_or(sequence, |s| s.max(sequence)));
+    }
+
+    pub fn last_answered(&self) -> Option<u64> {
+        self.last_answered
+    }
+
+    /// Whether tick `sequence` (the current one) may be handed over: at most
+    /// [`ANSWERING_WITHIN_TICKS`] ticks that gave the standby its chance since its newest
+    /// answer (before any answer: since the start), and none more than 63 ticks back.
+    pub fn answering(&self, sequence: u64) -> bool {
+        let since = match self.last_answered {
+            Some(last) => sequence.saturating_sub(last),
+            None => sequence + 1,
+        };
+        if since >= u64::BITS as u64 {
+            return false;
+        }
+        let excused = (self.no_chance & ((1u64 << since) - 1)).count_ones() as u64;
+        since - excused <= ANSWERING_WITHIN_TICKS
+    }
+}
 
 /// How long one blocking wait for the standby lasts at most: the simulator looks at the
 /// policy's command service between two waits, so a policy answer that comes while the
@@ -57,8 +107,8 @@ pub struct StandbyLink {
     /// was handed over.
     woken: bool,
     handed_over: bool,
-    /// The newest observation the standby has answered.
-    last_answered: Option<u64>,
+    /// The standby's newest answer, and the ticks that gave it no chance.
+    liveness: StandbyLiveness,
     /// Its answer to the current tick, if [`StandbyLink::note_answers`] read it
     /// before the hand-over.
     early_answer: Option<CommandFrame>,
@@ -96,24 +146,22 @@ impl StandbyLink {
             after_ns,
             woken: false,
             handed_over: false,
-            last_answered: None,
+            liveness: StandbyLiveness::default(),
             early_answer: None,
             hand_overs: 0,
         })
     }
 
     /// Whether a standby is there to hand tick `sequence` over to: it has answered one of
-    /// the last [`ANSWERING_WITHIN_TICKS`] observations (a dead or stopped one has not, so no
-    /// shared-memory port count is read here, inside the end-to-end window). Without one the
-    /// simulator does not block: nothing would answer before the deadline. The first ticks,
-    /// before it can have answered anything, are its too: the simulator starts its clock
-    /// only once the standby is connected ([`StandbyLink::is_connected`]), and a policy
-    /// whose first poll came 6 ms late had cost the first tick of a soak (2026-12-13 19:12).
+    /// the last [`ANSWERING_WITHIN_TICKS`] observations, not counting the ticks that gave
+    /// it no chance ([`StandbyLiveness`]; a dead or stopped one has not, so no shared-memory
+    /// port count is read here, inside the end-to-end window). Without one the simulator
+    /// does not block: nothing would answer before the deadline. The first ticks, before it
+    /// can have answered anything, are its too: the simulator starts its clock only once the
+    /// standby is connected ([`StandbyLink::is_connected`]), and a policy whose first poll
+    /// came 6 ms late had cost the first tick of a soak (2026-12-13 19:12).
     pub fn answering(&self, sequence: u64) -> bool {
-        match self.last_answered {
-            Some(last) => last + ANSWERING_WITHIN_TICKS >= sequence,
-            None => sequence < ANSWERING_WITHIN_TICKS,
-        }
+        self.liveness.answering(sequence)
     }
 
     /// Whether a standby process is connected: it publishes commands and waits for wakes
@@ -140,7 +188,7 @@ impl StandbyLink {
     /// Notes `command`; returns whether it is the standby's answer to `current`.
     fn saw_answer(&mut self, command: &CommandFrame, current: u64, misses: &mut MissLog) -> bool {
         let sequence = command.answers_sequence;
-        self.last_answered = Some(self.last_answered.map_or(sequence, |s| s.max(sequence)));
+        self.liveness.answered(sequence);
         if sequence == current {
             command.flags & command_flags::STANDBY != 0
         } else {
@@ -149,8 +197,10 @@ impl StandbyLink {
         }
     }
 
-    /// A new tick: its observation has not been announced yet.
-    pub fn new_tick(&mut self) {
+    /// A new tick: its observation has not been announced yet; the simulator woke for it
+    /// `lateness_ns` after its deadline.
+    pub fn new_tick(&mut self, lateness_ns: u64) {
+        self.liveness.new_tick(lateness_ns >= NO_CHANCE_LATENESS_NS);
         self.woken = false;
         self.handed_over = false;
         self.early_answer = None;
@@ -163,7 +213,7 @@ impl StandbyLink {
 
     /// The newest observation the standby has been seen to answer.
     pub fn last_answered(&self) -> Option<u64> {
-        self.last_answered
+        self.liveness.last_answered()
     }
 
     /// Announces the tick's observation to the standby, once per tick (or hands it over,
@@ -231,5 +281,63 @@ impl StandbyLink {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(format!("wait for the standby: {e:?}")),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn liveness(last_answered: Option<u64>, late_ticks: &[bool]) -> StandbyLiveness {
+        let mut liveness = StandbyLiveness::default();
+        if let Some(last) = last_answered {
+            liveness.answered(last);
+        }
+        for &late in late_ticks {
+            liveness.new_tick(late);
+        }
+        liveness
+    }
+
+    #[test]
+    fn on_time_ticks_count_as_before() {
+        let on_time = liveness(Some(10), &[false; 8]);
+        assert!(on_time.answering(10), "an answer to the tick itself");
+        assert!(on_time.answering(13), "3 ticks since its answer");
+        assert!(
+            !on_time.answering(14),
+            "4 ticks since its answer: stopped or dead"
+        );
+        let never = liveness(None, &[false; 3]);
+        assert!(
+            never.answering(0) && never.answering(2),
+            "the first ticks are its"
+        );
+        assert!(!never.answering(3));
+    }
+
+    #[test]
+    fn ticks_that_gave_the_standby_no_chance_do_not_count_against_it() {
+        // Answered tick 10; ticks 11-14 woke too late (the shared core stopped), 15 and 16
+        // on time: 6 behind, but only 2 of those ticks let it run.
+        let after_a_stop = liveness(Some(10), &[false, true, true, true, true, false, false]);
+        assert!(after_a_stop.answering(16));
+        // A standby stopped on its own while the simulator runs on time is left out as
+        // before, whatever came before.
+        let stopped_alone = liveness(Some(10), &[true, true, false, false, false, false]);
+        assert!(!stopped_alone.answering(14));
+        let late_start = liveness(None, &[true, true, false, false, false]);
+        assert!(
+            late_start.answering(4)
+                && !liveness(None, &[true, false, false, false, false]).answering(4)
+        );
+    }
+
+    #[test]
+    fn a_standby_silent_for_64_ticks_is_not_answering_however_late_they_were() {
+        let gone = liveness(Some(0), &[true; 70]);
+        assert!(gone.answering(63));
+        assert!(!gone.answering(64));
+        assert!(!gone.answering(u64::MAX));
     }
 }

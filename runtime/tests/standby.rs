@@ -699,7 +699,7 @@ fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept
     assert_eq!(missed.standby_sent_after_deadline_ns, Some(1_100_000));
 
     // An answer to the tick itself, read before the hand-over, is the hand-over's answer.
-    link.new_tick();
+    link.new_tick(0);
     answer(6, 0, 0);
     link.note_answers(6, &mut misses);
     let kept = link
