@@ -23,7 +23,7 @@ use shm_schemas::frames::{
 use crate::cadence::{Cadence, TickTimes};
 use crate::clock::monotonic_ns;
 use crate::deadline_phase;
-use crate::interval_log::{IntervalLogError, IntervalLogger, IntervalRecord, LoopCounters};
+use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
 use crate::ipc::{self, Ipc, IpcError, Role};
 use crate::latency::{LatencySet, Metric, format_table};
 use crate::misses::MissLog;
@@ -392,8 +392,6 @@ pub struct SimLoop<B: SimBackend> {
     deadline_phase: Option<DeadlinePhaseReport>,
     /// Read when the clock starts; the report gives the steal since.
     steal_at_start: StealSnapshot,
-    /// The interval logger's records, once it has finished.
-    interval_records: Vec<IntervalRecord>,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -521,7 +519,6 @@ impl<B: SimBackend> SimLoop<B> {
             stop_at_ns: None,
             deadline_phase: None,
             steal_at_start: StealSnapshot::default(),
-            interval_records: Vec::new(),
         })
     }
 
@@ -1099,9 +1096,10 @@ impl<B: SimBackend> SimLoop<B> {
         self.prepare_observation(shutdown_frame)?;
         self.publish_prepared(0)?;
         let now = monotonic_ns();
-        if let Some(intervals) = self.intervals.take() {
-            self.interval_records = intervals.finish(now).map_err(SimServeError::IntervalLog)?;
-        }
+        let intervals = match self.intervals.take() {
+            Some(logger) => logger.finish(now).map_err(SimServeError::IntervalLog)?,
+            None => Vec::new(),
+        };
         let stats = &self.stats;
         let rate = |n: u64| {
             if stats.throws == 0 {
@@ -1152,7 +1150,7 @@ impl<B: SimBackend> SimLoop<B> {
             command_deadline_us: self.args.command_deadline_us,
             realtime: RealtimeReport::from(&self.realtime),
             host_steal: StealSnapshot::read().since(&self.steal_at_start),
-            intervals: std::mem::take(&mut self.interval_records),
+            intervals,
         })
     }
 }

@@ -20,7 +20,7 @@ use crate::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
 use crate::deadline_phase::{PhaseConcentration, concentration};
 use crate::latency::Percentiles;
 use crate::realtime::{self, RealtimeRequest};
-use crate::steal::steal_ns_of;
+use crate::steal::StealSnapshot;
 
 /// A stretch of time one probe thread did not run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -177,6 +177,12 @@ pub fn intervals_between(stalls: &[Stall], min_ns: u64) -> Vec<u64> {
     starts.windows(2).map(|w| w[1] - w[0]).collect()
 }
 
+/// Each of `cores`' steal time now (0 where not reported), from one read of /proc/stat.
+fn steal_of(cores: &[usize]) -> Vec<u64> {
+    let now = StealSnapshot::read();
+    cores.iter().map(|&c| now.cpu_ns(c).unwrap_or(0)).collect()
+}
+
 /// One second of the run in which some CPU's steal time rose.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct StealSample {
@@ -317,7 +323,7 @@ pub fn run(
     scheduling: ProbeScheduling,
 ) -> Result<ProbeReport, ProbeError> {
     let ids = core_ids(cores)?;
-    let steal_at_start: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+    let steal_at_start: Vec<u64> = steal_of(cores);
     let origin = monotonic_ns();
     let end = origin + duration.as_nanos() as u64;
     let (recorders, steal) = std::thread::scope(|scope| {
@@ -371,7 +377,7 @@ pub fn run(
                 std::thread::sleep(Duration::from_secs(1).min(Duration::from_nanos(
                     end.saturating_sub(monotonic_ns()).max(1),
                 )));
-                let now: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+                let now: Vec<u64> = steal_of(cores);
                 if now.iter().zip(&previous).any(|(n, p)| n > p) {
                     samples.push(StealSample {
                         at_s: (monotonic_ns() - origin) as f64 / 1e9,
@@ -398,7 +404,7 @@ pub fn run(
         (recorders, steal)
     });
     let (recorders, steal) = (recorders?, steal?);
-    let steal_at_end: Vec<u64> = cores.iter().map(|&c| steal_ns_of(c).unwrap_or(0)).collect();
+    let steal_at_end: Vec<u64> = steal_of(cores);
     let core_reports: Vec<CoreReport> = recorders
         .iter()
         .zip(cores)

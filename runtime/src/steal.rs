@@ -69,11 +69,6 @@ impl StealSnapshot {
     }
 }
 
-/// The steal time of `cpu` now, if the kernel reports it.
-pub fn steal_ns_of(cpu: usize) -> Option<u64> {
-    StealSnapshot::read().cpu_ns(cpu)
-}
-
 /// One CPU's steal time over a stretch of a run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CpuSteal {
