@@ -187,7 +187,8 @@ pub struct MissedTick {
     #[serde(default)]
     pub handed_over: bool,
     /// With a hot standby: the newest observation it had been seen to answer when the tick
-    /// was decided, which says why a tick was not handed over (more than 3 behind).
+    /// was decided, which says why a tick was not handed over (too far behind, counting the
+    /// ticks that gave it its chance: `standby::StandbyLiveness`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub standby_last_answered: Option<u64>,
     /// A handed-over tick's late answer from the standby, if it came: observation publish

@@ -165,7 +165,7 @@ impl StandbyLink {
     }
 
     /// Whether a standby process is connected: it publishes commands and waits for wakes
-    /// (its listener is the last port it creates).
+    /// (ports it creates only once pinned and locked, `PolicyLoop::new`).
     pub fn is_connected(&self) -> bool {
         self.command_service.dynamic_config().number_of_publishers() > 0
             && self.wake_service.dynamic_config().number_of_listeners() > 0
