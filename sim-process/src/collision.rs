@@ -43,8 +43,13 @@ use crate::table::{TABLE_HALF_LENGTH, TABLE_HALF_WIDTH, TABLE_THICKNESS, distanc
 pub const PADDLE_TABLE_DISTANCE_CAP: f64 = 0.25;
 
 /// Capsule radii of base column, upper arm, forearm, wrist and handle.
-const LINK_RADII: [f64; LINK_COUNT] = [0.09, 0.065, 0.055, 0.045, 0.015];
-const LINK_COUNT: usize = 5;
+pub(crate) const LINK_RADII: [f64; LINK_COUNT] = [0.09, 0.065, 0.055, 0.045, 0.015];
+pub(crate) const LINK_COUNT: usize = 5;
+/// For each link of [`link_segments`], the revolute joints that move it: J1..J(n).
+pub(crate) const LINK_MOVED_BY: [usize; LINK_COUNT] = [1, 2, 4, 5, 6];
+/// Link names in [`link_segments`] order, for reports.
+pub const LINK_NAMES: [&str; LINK_COUNT] =
+    ["base_column", "upper_arm", "forearm", "wrist", "handle"];
 const PADDLE: usize = LINK_COUNT;
 /// Pairs that can touch without sharing a joint: (link, link or PADDLE).
 const SELF_COLLISION_PAIRS: [(usize, usize); 8] = [
@@ -201,7 +206,13 @@ impl Default for CollisionModel {
     }
 }
 
-fn link_segments(pose: &ArmPose) -> [(DVec3, DVec3); LINK_COUNT] {
+/// The arm's links as capsules (segment end points and radius), in [`LINK_NAMES`] order.
+pub fn link_capsules(pose: &ArmPose) -> [(DVec3, DVec3, f64); LINK_COUNT] {
+    let segments = link_segments(pose);
+    std::array::from_fn(|link| (segments[link].0, segments[link].1, LINK_RADII[link]))
+}
+
+pub(crate) fn link_segments(pose: &ArmPose) -> [(DVec3, DVec3); LINK_COUNT] {
     let origins = &pose.joint_origins;
     let handle_end =
         pose.flange_position + pose.flange_rotation.x_axis * (PADDLE_OFFSET - PADDLE_RADIUS);

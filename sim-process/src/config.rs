@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::motor::MotorConfig;
 use crate::throws::{BallDistribution, ThrowRanges};
 
 /// Longest observation or action delay, in control steps, that the
@@ -38,6 +39,14 @@ pub struct SimConfig {
     pub paddle_tangential: f64,
     /// Ratio of outgoing to incoming speed across the net plane.
     pub net_restitution: f64,
+    /// Whether the ball collides with the arm's links (off only to reproduce runs of the
+    /// first releases, where it passed through them).
+    pub ball_arm_contact: bool,
+    /// Ratio of outgoing to incoming normal speed relative to an arm link (Rally's
+    /// choice, docs/SIMULATOR.md); links are frictionless.
+    pub arm_restitution: f64,
+    /// How commanded joint velocities become motion (docs/SIMULATOR.md, "The motor model").
+    pub motor: MotorConfig,
     /// Optional quadratic air drag (off by default, as in the paper).
     pub drag: DragConfig,
     /// Which throws `World::reset` samples.
@@ -70,6 +79,9 @@ impl Default for SimConfig {
             paddle_restitution: 0.78,
             paddle_tangential: 1.0,
             net_restitution: 0.2,
+            ball_arm_contact: true,
+            arm_restitution: 0.7,
+            motor: MotorConfig::default(),
             drag: DragConfig::default(),
             distribution: BallDistribution::Full,
             throw_ranges: ThrowRanges::default(),
@@ -149,6 +161,29 @@ pub struct Disturbances {
     pub max_action_delay_steps: usize,
 }
 
+impl Disturbances {
+    /// The paper's randomness injection at the magnitudes Rally evaluates with (the paper
+    /// gives none; docs/SIMULATOR.md, "Disturbances"): ball position noise uniform in
+    /// +-1 cm per coordinate each step, and per episode a ball-observation delay of 0-2
+    /// steps (0-20 ms), a robot-observation delay of 0-1 step and an action delay of 0-1
+    /// step.
+    pub fn paper() -> Disturbances {
+        Disturbances {
+            ball_noise: 0.01,
+            max_ball_delay_steps: 2,
+            max_robot_delay_steps: 1,
+            max_action_delay_steps: 1,
+        }
+    }
+
+    pub fn any(&self) -> bool {
+        self.ball_noise > 0.0
+            || self.max_ball_delay_steps > 0
+            || self.max_robot_delay_steps > 0
+            || self.max_action_delay_steps > 0
+    }
+}
+
 /// Why a configuration was refused.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ConfigError {
@@ -184,6 +219,8 @@ pub enum ConfigError {
     NotFinite { field: &'static str, value: f64 },
     /// A value that must be finite and non-negative is not.
     Negative { field: &'static str, value: f64 },
+    /// The motor model's settings (the message names the field).
+    Motor(String),
 }
 
 impl std::fmt::Display for ConfigError {
@@ -219,6 +256,7 @@ impl std::fmt::Display for ConfigError {
             ConfigError::Negative { field, value } => {
                 write!(f, "config: {field} must be finite and >= 0, got {value}")
             }
+            ConfigError::Motor(message) => write!(f, "config: {message}"),
         }
     }
 }
@@ -269,6 +307,27 @@ fn delay(field: &'static str, value: usize) -> Result<(), ConfigError> {
 }
 
 impl SimConfig {
+    /// The robot of Rally's first releases: commands realised instantly and the ball
+    /// passing through the arm's links. Only for reproducing their runs.
+    pub fn first_release_robot(mut self) -> SimConfig {
+        self.motor = MotorConfig::kinematic();
+        self.ball_arm_contact = false;
+        self
+    }
+
+    /// One line naming the robot model, for reports and checkpoints.
+    pub fn robot_model(&self) -> String {
+        format!(
+            "motor {}; ball-arm contact {}",
+            self.motor.describe(),
+            if self.ball_arm_contact {
+                format!("on (restitution {})", self.arm_restitution)
+            } else {
+                "off".into()
+            }
+        )
+    }
+
     /// Checks every value; `World::new` and `ThrowSampler::new` call this.
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("gravity", self.gravity)?;
@@ -280,6 +339,8 @@ impl SimConfig {
         fraction("paddle_restitution", self.paddle_restitution)?;
         fraction("paddle_tangential", self.paddle_tangential)?;
         fraction("net_restitution", self.net_restitution)?;
+        fraction("arm_restitution", self.arm_restitution)?;
+        self.motor.validate().map_err(ConfigError::Motor)?;
         positive("drag.drag_coefficient", self.drag.drag_coefficient)?;
         positive("drag.air_density", self.drag.air_density)?;
         if self.drag.substeps == 0 {

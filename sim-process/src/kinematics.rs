@@ -202,8 +202,19 @@ impl ArmPose {
     /// Velocity of a point rigidly attached to the paddle, for joint
     /// velocities `rates`.
     pub fn point_velocity(&self, point: DVec3, rates: &[f64; JOINT_COUNT]) -> DVec3 {
+        self.point_velocity_moved_by(point, rates, 6)
+    }
+
+    /// Velocity of a point rigidly attached to a link that the linear axes and the first
+    /// `revolute` joints J1..J(revolute) move (6: the paddle).
+    pub fn point_velocity_moved_by(
+        &self,
+        point: DVec3,
+        rates: &[f64; JOINT_COUNT],
+        revolute: usize,
+    ) -> DVec3 {
         let mut velocity = DVec3::new(rates[0], rates[1], 0.0);
-        for joint in 0..6 {
+        for joint in 0..revolute {
             let lever = point - self.joint_origins[joint];
             velocity += rates[joint + 2] * self.joint_axes[joint].cross(lever);
         }

@@ -15,8 +15,10 @@ pub mod bench;
 pub mod collision;
 pub mod command;
 pub mod config;
+pub mod contact;
 pub mod disturbance;
 pub mod kinematics;
+pub mod motor;
 pub mod paddle;
 pub mod table;
 pub mod throws;
@@ -25,9 +27,11 @@ pub mod world;
 pub use ball::BallState;
 pub use collision::CollisionFlags;
 pub use config::{ConfigError, Disturbances, DragConfig, InitialPose, PosePerturbation, SimConfig};
+pub use motor::{MotorConfig, MotorModel, Servo, StepMotion};
 pub use throws::{
     BallDistribution, DistributionError, Throw, ThrowError, ThrowRanges, ThrowSampler,
 };
 pub use world::{
-    BallEvent, EpisodeRecord, Observation, StepEvents, StepResult, Termination, World, WorldError,
+    BallEvent, EpisodeRecord, Observation, ReturnRules, StepEvents, StepResult, Termination, World,
+    WorldError,
 };

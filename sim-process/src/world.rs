@@ -11,16 +11,15 @@ use glam::DVec3;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use shm_schemas::robot::{
-    CONTROL_DT, JOINT_COUNT, OBS_LEN, POSITION_LOWER, POSITION_UPPER, VELOCITY_LIMITS,
-};
+use shm_schemas::robot::{CONTROL_DT, JOINT_COUNT, OBS_LEN, POSITION_LOWER, POSITION_UPPER};
 
 use crate::ball::{BallState, Flight};
 use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel};
 use crate::config::{ConfigError, InitialPose, SimConfig};
+use crate::contact::{RobotContact, RobotPart, RobotShape, outgoing_velocity};
 use crate::disturbance::{DelayLine, EpisodeDelays, ball_noise};
 use crate::kinematics::{ArmPose, CENTRAL_POSE, FOREHAND_POSE};
-use crate::paddle::{Paddle, joints_at, outgoing_velocity};
+use crate::motor::{Servo, StepMotion};
 use crate::table::{
     FLOOR_Z, NET_HALF_THICKNESS, NET_HALF_WIDTH, NET_HEIGHT, distance_to_opponent_surface,
     over_table,
@@ -52,6 +51,8 @@ pub enum BallEvent {
     Net,
     Paddle,
     Floor,
+    /// The ball touched an arm link (not a hit).
+    Arm,
 }
 
 impl BallEvent {
@@ -62,6 +63,7 @@ impl BallEvent {
             BallEvent::Net => "net",
             BallEvent::Paddle => "paddle",
             BallEvent::Floor => "floor",
+            BallEvent::Arm => "arm",
         }
     }
 
@@ -94,6 +96,20 @@ impl StepEvents {
     /// The event that happened first in the step.
     pub fn first(&self) -> Option<BallEvent> {
         self.first
+    }
+
+    /// Every event of the step, in `BallEvent` order.
+    pub fn all(&self) -> impl Iterator<Item = BallEvent> + '_ {
+        [
+            BallEvent::TableRobot,
+            BallEvent::TableOpponent,
+            BallEvent::Net,
+            BallEvent::Paddle,
+            BallEvent::Floor,
+            BallEvent::Arm,
+        ]
+        .into_iter()
+        .filter(|event| self.contains(*event))
     }
 
     /// Name of the first event, or "none".
@@ -160,8 +176,21 @@ pub struct EpisodeRecord {
     pub initial_joints: [f64; JOINT_COUNT],
     /// The paddle touched the ball.
     pub hit: bool,
-    /// Hit, and the first bounce after the hit was on the opponent's half.
+    /// Hit, and the first bounce after the hit was on the opponent's half (the paper's
+    /// success).
     pub success: bool,
+    /// A return by the rules: the ball bounced exactly once on the robot's half and
+    /// touched nothing else before the hit, and after the hit its first contact was the
+    /// opponent's half (no volley, no double bounce, no net or arm first, no second hit).
+    pub legal_success: bool,
+    /// Ball-link contacts over the episode (none of them a hit).
+    pub arm_contacts: u32,
+    /// Paddle contacts on the blade's rim rather than a face.
+    pub rim_hits: u32,
+    /// The rules of a return, followed event by event.
+    pub rules: ReturnRules,
+    /// The largest realised |acceleration| / limit over all joints and steps.
+    pub max_acceleration_ratio: f64,
     /// Control step (1-based: the step during which it happened) of the
     /// first paddle contact.
     pub contact_step: Option<usize>,
@@ -183,7 +212,11 @@ pub struct EpisodeRecord {
     pub termination: Termination,
     /// Per control step, after the step.
     pub joint_positions: Vec<[f64; JOINT_COUNT]>,
+    /// The realised velocities at each step's end (the servo's, not the command).
     pub joint_velocities: Vec<[f64; JOINT_COUNT]>,
+    /// The commanded velocities of each step, clamped to the velocity limits (a
+    /// non-finite command recorded as the zero command that replaced it).
+    pub commands: Vec<[f64; JOINT_COUNT]>,
     pub ball_positions: Vec<DVec3>,
     pub paddle_table_distances: Vec<f64>,
     pub collisions: Vec<CollisionFlags>,
@@ -202,6 +235,11 @@ impl EpisodeRecord {
             initial_joints: [0.0; JOINT_COUNT],
             hit: false,
             success: false,
+            legal_success: false,
+            arm_contacts: 0,
+            rim_hits: 0,
+            rules: ReturnRules::default(),
+            max_acceleration_ratio: 0.0,
             contact_step: None,
             min_return_distance: None,
             min_paddle_table_distance: distance_cap,
@@ -214,6 +252,7 @@ impl EpisodeRecord {
             termination: Termination::Running,
             joint_positions: Vec::with_capacity(steps),
             joint_velocities: Vec::with_capacity(steps),
+            commands: Vec::with_capacity(steps),
             ball_positions: Vec::with_capacity(steps),
             paddle_table_distances: Vec::with_capacity(steps),
             collisions: Vec::with_capacity(steps),
@@ -228,6 +267,11 @@ impl EpisodeRecord {
         self.initial_joints = joints;
         self.hit = false;
         self.success = false;
+        self.legal_success = false;
+        self.arm_contacts = 0;
+        self.rim_hits = 0;
+        self.rules = ReturnRules::default();
+        self.max_acceleration_ratio = 0.0;
         self.contact_step = None;
         self.min_return_distance = None;
         self.min_paddle_table_distance = self.distance_cap;
@@ -239,6 +283,7 @@ impl EpisodeRecord {
         self.termination = Termination::Running;
         self.joint_positions.clear();
         self.joint_velocities.clear();
+        self.commands.clear();
         self.ball_positions.clear();
         self.paddle_table_distances.clear();
         self.collisions.clear();
@@ -250,10 +295,61 @@ impl EpisodeRecord {
         self.joint_positions.len()
     }
 
+    fn note_event(&mut self, event: BallEvent) {
+        self.rules.note(event);
+        self.legal_success = self.rules.legal();
+    }
+
     fn note_return_distance(&mut self, ball_centre: DVec3, ball_radius: f64) {
         let distance = (distance_to_opponent_surface(ball_centre) - ball_radius).max(0.0);
         let best = self.min_return_distance.get_or_insert(distance);
         *best = best.min(distance);
+    }
+}
+
+/// The rules of a legal return, followed one ball event at a time: before the first paddle
+/// contact the ball bounces exactly once on the robot's half and touches nothing else (no
+/// volley, no double bounce, no arm or net); the first contact after that hit is the
+/// opponent's half (no net first, no arm, no second hit, no floor).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReturnRules {
+    /// Table bounces on the robot's half before the first hit.
+    pub robot_bounces_before_hit: u32,
+    /// Whether anything but the robot's half of the table touched the ball before the hit.
+    pub touched_before_hit: bool,
+    pub hit: bool,
+    /// The first contact after the first hit.
+    pub first_event_after_hit: Option<BallEvent>,
+}
+
+impl ReturnRules {
+    pub fn note(&mut self, event: BallEvent) {
+        if !self.hit {
+            match event {
+                BallEvent::TableRobot => self.robot_bounces_before_hit += 1,
+                BallEvent::Paddle => self.hit = true,
+                _ => self.touched_before_hit = true,
+            }
+        } else if self.first_event_after_hit.is_none() {
+            self.first_event_after_hit = Some(event);
+        }
+    }
+
+    /// Whether the events so far make a legal return.
+    pub fn legal(&self) -> bool {
+        self.hit
+            && self.robot_bounces_before_hit == 1
+            && !self.touched_before_hit
+            && self.first_event_after_hit == Some(BallEvent::TableOpponent)
+    }
+
+    /// The rules applied to a whole sequence of events.
+    pub fn of(events: impl IntoIterator<Item = BallEvent>) -> ReturnRules {
+        let mut rules = ReturnRules::default();
+        for event in events {
+            rules.note(event);
+        }
+        rules
     }
 }
 
@@ -280,7 +376,11 @@ pub struct World {
     config: SimConfig,
     flight: Flight,
     sampler: ThrowSampler,
-    paddle: Paddle,
+    robot: RobotShape,
+    servo: Servo,
+    /// The current step's joint motion (rewritten in place by each step).
+    motion: StepMotion,
+    acceleration_limits: [f64; JOINT_COUNT],
     collision: CollisionModel,
     clearances: ClearanceCache,
     joints: [f64; JOINT_COUNT],
@@ -324,7 +424,10 @@ impl World {
         Ok(World {
             flight,
             sampler,
-            paddle: Paddle::default(),
+            robot: RobotShape::new(config.ball_arm_contact),
+            servo: Servo::new(config.motor),
+            motion: StepMotion::at_rest(&CENTRAL_POSE),
+            acceleration_limits: config.motor.acceleration_limits(),
             collision: CollisionModel::default()
                 .with_distance_cap(config.paddle_table_distance_cap),
             clearances: ClearanceCache::default(),
@@ -398,6 +501,8 @@ impl World {
             *position = (base[joint] + offset).clamp(POSITION_LOWER[joint], POSITION_UPPER[joint]);
         }
         self.pose = ArmPose::new(&self.joints);
+        self.servo.reset();
+        self.motion.rest_at(&self.joints);
         self.clearances.clear();
         self.ball = BallState {
             position: throw.position,
@@ -420,6 +525,17 @@ impl World {
     /// The record of the current (or last) episode.
     pub fn record(&self) -> &EpisodeRecord {
         &self.record
+    }
+
+    /// The joint motion of the last step (at rest before the first): the servo's exact
+    /// trajectory, for checks that sample within a step.
+    pub fn motion(&self) -> &StepMotion {
+        &self.motion
+    }
+
+    /// The robot's shape for ball contacts.
+    pub fn robot(&self) -> &RobotShape {
+        &self.robot
     }
 
     pub fn joints(&self) -> &[f64; JOINT_COUNT] {
@@ -451,30 +567,40 @@ impl World {
         let commanded: [f64; JOINT_COUNT] = if invalid_command {
             [0.0; JOINT_COUNT]
         } else {
-            std::array::from_fn(|j| command[j].clamp(-VELOCITY_LIMITS[j], VELOCITY_LIMITS[j]))
+            std::array::from_fn(|j| {
+                command[j].clamp(
+                    -shm_schemas::robot::VELOCITY_LIMITS[j],
+                    shm_schemas::robot::VELOCITY_LIMITS[j],
+                )
+            })
         };
         self.actions.push(commanded);
         let applied = self.actions.delayed(self.delays.action);
 
-        let start = self.joints;
-        let end: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
-            (start[j] + applied[j] * CONTROL_DT).clamp(POSITION_LOWER[j], POSITION_UPPER[j])
-        });
-        // The velocity actually realised over the step once limits bite.
-        let rates: [f64; JOINT_COUNT] = std::array::from_fn(|j| (end[j] - start[j]) / CONTROL_DT);
-
-        let events = self.advance_ball(&start, &rates);
-        self.joints = end;
+        // world -> motion: the servo plans the step's exact joint motion.
+        self.servo.step(&self.joints, &applied, &mut self.motion);
+        let events = self.advance_ball();
+        self.joints = *self.motion.end_positions();
         self.steps_taken += 1;
+        let mut ratio: f64 = 0.0;
+        for (peak, limit) in self
+            .motion
+            .peak_accelerations()
+            .iter()
+            .zip(&self.acceleration_limits)
+        {
+            ratio = ratio.max(peak / limit);
+        }
 
         self.pose.set(&self.joints);
         let report = self.collision.check_cached(
             &self.pose,
-            &self.paddle,
+            self.robot.paddle(),
             &self.joints,
             &mut self.clearances,
         );
         let record = &mut self.record;
+        record.max_acceleration_ratio = record.max_acceleration_ratio.max(ratio);
         record.invalid_command |= invalid_command;
         record.table_collision |= report.flags.table;
         record.self_collision |= report.flags.self_collision;
@@ -490,7 +616,8 @@ impl World {
             record.termination = Termination::TimeLimit;
         }
         record.joint_positions.push(self.joints);
-        record.joint_velocities.push(rates);
+        record.joint_velocities.push(*self.motion.end_velocities());
+        record.commands.push(commanded);
         record.ball_positions.push(self.ball.position);
         record
             .paddle_table_distances
@@ -523,12 +650,9 @@ impl World {
         }
     }
 
-    /// Carries the ball through one control step from event to event.
-    fn advance_ball(
-        &mut self,
-        start: &[f64; JOINT_COUNT],
-        rates: &[f64; JOINT_COUNT],
-    ) -> StepEvents {
+    /// Carries the ball through one control step from event to event, the robot moving
+    /// along `self.motion`.
+    fn advance_ball(&mut self) -> StepEvents {
         let radius = self.config.ball_radius;
         let mut events = StepEvents::default();
         if !self.ball.is_finite() {
@@ -582,28 +706,31 @@ impl World {
                     }
                 }
             }
-            let paddle_horizon = earliest.map_or(horizon, |(tau, _)| tau);
-            // `self.pose` is still the pose of `start`, which is where a
-            // search from the step's beginning starts (start + rates * 0).
+            let robot_horizon = earliest.map_or(horizon, |(tau, _)| tau);
+            // `self.pose` is still the pose at the step's start, which is where a
+            // search from the step's beginning starts.
             let later_pose;
             let search_pose = if elapsed == 0.0 {
                 &self.pose
             } else {
-                later_pose = ArmPose::new(&joints_at(start, rates, elapsed));
+                later_pose = ArmPose::new(&self.motion.positions_at(elapsed));
                 &later_pose
             };
-            let contact = self.paddle.find_contact(
+            let contact: Option<RobotContact> = self.robot.find_contact(
                 &self.flight,
                 state,
                 radius,
                 elapsed,
-                paddle_horizon,
-                start,
-                rates,
+                robot_horizon,
+                &self.motion,
                 search_pose,
             );
             if let Some(contact) = &contact {
-                earliest = Some((contact.time - elapsed, BallEvent::Paddle));
+                let event = match contact.part {
+                    RobotPart::Paddle { .. } => BallEvent::Paddle,
+                    RobotPart::Link(_) => BallEvent::Arm,
+                };
+                earliest = Some((contact.time - elapsed, event));
             }
             let flown = earliest.map_or(horizon, |(tau, _)| tau);
             if self.record.hit {
@@ -619,11 +746,14 @@ impl World {
                 continue;
             };
             let mut after = match &contact {
-                Some(contact) if event == BallEvent::Paddle => contact.ball,
+                Some(contact) if matches!(event, BallEvent::Paddle | BallEvent::Arm) => {
+                    contact.ball
+                }
                 _ => self.flight.advance(state, tau),
             };
             elapsed += tau;
             events.insert(event);
+            self.record.note_event(event);
             match event {
                 BallEvent::TableRobot | BallEvent::TableOpponent => {
                     after.velocity.x *= self.config.table_tangential;
@@ -647,6 +777,13 @@ impl World {
                     }
                     self.record.termination = Termination::Floor;
                 }
+                BallEvent::Arm => {
+                    if let Some(contact) = &contact {
+                        after.velocity =
+                            outgoing_velocity(contact, self.config.arm_restitution, 1.0);
+                    }
+                    self.record.arm_contacts += 1;
+                }
                 BallEvent::Paddle => {
                     if let Some(contact) = &contact {
                         after.velocity = outgoing_velocity(
@@ -654,6 +791,9 @@ impl World {
                             self.config.paddle_restitution,
                             self.config.paddle_tangential,
                         );
+                        if matches!(contact.part, RobotPart::Paddle { rim: true }) {
+                            self.record.rim_hits += 1;
+                        }
                     }
                     self.record.hit = true;
                     self.record.contact_step.get_or_insert(self.steps_taken + 1);
@@ -666,5 +806,34 @@ impl World {
             self.record.termination = Termination::InvalidBallState;
         }
         events
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use BallEvent::*;
+
+    #[test]
+    fn a_legal_return_is_one_bounce_a_hit_and_the_opponents_half_first() {
+        assert!(ReturnRules::of([TableRobot, Paddle, TableOpponent]).legal());
+        let illegal: [&[BallEvent]; 9] = [
+            &[Paddle, TableOpponent],                         // volley
+            &[TableRobot, TableRobot, Paddle, TableOpponent], // double bounce
+            &[TableRobot, Paddle, Net, TableOpponent],        // net first
+            &[TableRobot, Paddle, Arm, TableOpponent],        // off the arm
+            &[TableRobot, Arm, Paddle, TableOpponent],        // arm before the hit
+            &[TableRobot, Paddle, Paddle, TableOpponent],     // double hit
+            &[TableRobot, Paddle, TableRobot],                // lands on its own half
+            &[TableRobot, Paddle, Floor],                     // long
+            &[TableRobot, Net, Paddle, TableOpponent],        // net before the hit
+        ];
+        for events in illegal {
+            assert!(
+                !ReturnRules::of(events.iter().copied()).legal(),
+                "{events:?}"
+            );
+        }
+        assert!(!ReturnRules::of([TableRobot, Paddle]).legal());
     }
 }

@@ -187,3 +187,73 @@ fn the_closed_form_check_gives_parrys_flags_and_paddle_table_distance() {
     assert!(self_collision > 5_000, "{self_collision}");
     assert!(within_cap > 20_000, "{within_cap}");
 }
+
+/// The ball-robot gap of the contact search (paddle cylinder and link capsules) against
+/// parry's exact distances on random poses, with balls near every part.
+#[test]
+fn the_ball_robot_gap_matches_parrys_distances_to_every_part() {
+    use rally_sim::collision::{LINK_NAMES, link_capsules};
+    use rally_sim::contact::{RobotPart, RobotShape};
+    use rapier3d_f64::parry::shape::{Ball, Capsule, Cylinder};
+    let robot = RobotShape::new(true);
+    let radius = 0.02;
+    let ball = Ball::new(radius);
+    let cylinder = Cylinder::new(0.5 * PADDLE_THICKNESS, PADDLE_RADIUS);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut per_part = [0usize; LINK_NAMES.len() + 1];
+    for case in 0..20_000 {
+        let joints = random_pose(&mut rng, case);
+        let pose = ArmPose::new(&joints);
+        let capsules = link_capsules(&pose);
+        // A ball within 15 cm of a random part's reference point.
+        let anchor = match case % 6 {
+            5 => pose.paddle_centre,
+            link => {
+                let (a, b, _) = capsules[link];
+                a + (b - a) * rng.random_range(0.0..1.0)
+            }
+        };
+        let offset = DVec3::new(
+            rng.random_range(-0.15..0.15),
+            rng.random_range(-0.15..0.15),
+            rng.random_range(-0.15..0.15),
+        );
+        let centre = anchor + offset;
+        let ball_pose = Pose::from_translation(centre);
+        let mut parry_best = (f64::INFINITY, usize::MAX);
+        for (link, (a, b, r)) in capsules.iter().enumerate() {
+            let capsule = Capsule::new(*a, *b, *r);
+            let distance = parry_distance(&capsule, &Pose::IDENTITY, &ball, &ball_pose);
+            if distance < parry_best.0 {
+                parry_best = (distance, link);
+            }
+        }
+        let paddle_pose = Pose::from_parts(
+            pose.paddle_centre,
+            rapier3d_f64::parry::math::Rot3::from_mat3(&pose.flange_rotation),
+        );
+        let paddle = parry_distance(&cylinder, &paddle_pose, &ball, &ball_pose);
+        if paddle < parry_best.0 {
+            parry_best = (paddle, LINK_NAMES.len());
+        }
+        let (gap, part) = robot.gap(&pose, centre, radius);
+        // parry reports 0 for overlapping shapes; the search's gap goes negative.
+        assert!(
+            (gap.max(0.0) - parry_best.0).abs() < 1e-7,
+            "case {case}: gap {gap} vs parry {parry_best:?}"
+        );
+        if parry_best.0 > 1e-6 {
+            let index = match part {
+                RobotPart::Link(link) => link,
+                RobotPart::Paddle { .. } => LINK_NAMES.len(),
+            };
+            let second = if index == parry_best.1 { 0.0 } else { 1.0 };
+            assert!(
+                second == 0.0 || (gap - parry_best.0).abs() < 1e-7,
+                "case {case}: part"
+            );
+            per_part[index] += 1;
+        }
+    }
+    assert!(per_part.iter().all(|&count| count > 100), "{per_part:?}");
+}

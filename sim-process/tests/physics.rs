@@ -4,7 +4,6 @@
 use glam::DVec3;
 use rally_sim::config::PosePerturbation;
 use rally_sim::kinematics::{ArmPose, CENTRAL_POSE};
-use rally_sim::paddle::Paddle;
 use rally_sim::{BallDistribution, BallEvent, InitialPose, SimConfig, Termination, Throw, World};
 use shm_schemas::robot::{CONTROL_DT, JOINT_COUNT, VELOCITY_LIMITS};
 
@@ -151,8 +150,11 @@ fn ball_against_a_still_paddle_reverses_and_scales_its_normal_velocity() {
 
 #[test]
 fn ball_against_a_moving_paddle_follows_the_relative_velocity_law() {
+    // The kinematic model moves the paddle at the commanded speed from the first step,
+    // which is what this test of the contact law needs.
     let config = SimConfig {
         paddle_tangential: 0.5,
+        motor: rally_sim::MotorConfig::kinematic(),
         ..still_config(CENTRAL_POSE)
     };
     let paddle_speed = -1.5;
@@ -170,33 +172,62 @@ fn ball_against_a_moving_paddle_follows_the_relative_velocity_law() {
     assert!((after.y - 0.4).abs() < 1e-9, "{after}");
 }
 
-/// Brute-force check of one step without a reported contact: sampled
-/// densely, the ball must never overlap the paddle.
-fn overlaps_during_step(
-    before: rally_sim::BallState,
-    joints_before: &[f64; JOINT_COUNT],
-    joints_after: &[f64; JOINT_COUNT],
-) -> bool {
-    let paddle = Paddle::default();
+/// Brute-force check of one step without a reported contact: sampled densely along the
+/// step's exact joint motion, the ball must never overlap the robot (paddle or links).
+fn overlaps_during_step(world: &World, before: rally_sim::BallState) -> Option<String> {
     const SAMPLES: usize = 4000;
-    (0..=SAMPLES).any(|sample| {
-        let fraction = sample as f64 / SAMPLES as f64;
-        let t = fraction * CONTROL_DT;
-        let joints: [f64; JOINT_COUNT] = std::array::from_fn(|j| {
-            joints_before[j] + fraction * (joints_after[j] - joints_before[j])
-        });
+    let motion = world.motion();
+    (0..=SAMPLES).find_map(|sample| {
+        let t = sample as f64 / SAMPLES as f64 * CONTROL_DT;
         let centre = before.position + before.velocity * t + 0.5 * DVec3::new(0.0, 0.0, -G) * t * t;
-        let (distance, _, _) = paddle.closest(&ArmPose::new(&joints), centre);
-        distance < R
+        let pose = ArmPose::new(&motion.positions_at(t));
+        let (gap, part) = world.robot().gap(&pose, centre, R);
+        (gap < 0.0).then(|| format!("{part:?} overlapped by {:.2e} m at t {t:.5}", -gap))
     })
 }
 
-#[test]
-fn a_nine_metre_per_second_ball_never_tunnels_through_a_paddle_at_full_speed() {
-    let pose = ArmPose::new(&CENTRAL_POSE);
-    // The x axis alone into the ball, and every joint at its velocity limit
-    // in both directions: the paddle sweeps through the ball's path at the
-    // robot's top speeds (several m/s at the rim).
+/// Shoots `speed` m/s balls at `target` (from 0.45 m away along +x) while the robot runs
+/// `rates` from rest, and checks every step without a contact for overlaps. Returns the
+/// contacts by kind (paddle, arm).
+fn shoot_through_sweeps(
+    config: &SimConfig,
+    rate_sets: &[[f64; JOINT_COUNT]],
+    targets: &[DVec3],
+    speed: f64,
+) -> (usize, usize) {
+    let (mut paddle, mut arm) = (0, 0);
+    for (set, rates) in rate_sets.iter().enumerate() {
+        for (index, target) in targets.iter().enumerate() {
+            let mut world = World::new(config.clone()).unwrap();
+            let start = *target + DVec3::new(-0.45, 0.0, 0.0);
+            world.reset_with_throw(0, throw(start, DVec3::new(speed, 0.0, 0.0)));
+            for _ in 0..12 {
+                let before = world.ball();
+                let result = world.step(rates);
+                if result.events.contains(BallEvent::Paddle) {
+                    paddle += 1;
+                    break;
+                }
+                if result.events.contains(BallEvent::Arm) {
+                    arm += 1;
+                    break;
+                }
+                if let Some(overlap) = overlaps_during_step(&world, before) {
+                    panic!("rate set {set}, target {index}: the ball passed through: {overlap}");
+                }
+                if result.done {
+                    break;
+                }
+            }
+        }
+    }
+    (paddle, arm)
+}
+
+fn full_speed_rate_sets() -> Vec<[f64; JOINT_COUNT]> {
+    // The x axis alone into the ball, and every joint at its velocity limit in both
+    // directions: the robot sweeps through the ball's path at its top speeds (several m/s
+    // at the paddle's rim).
     let mut rate_sets = Vec::new();
     let mut x_only = [0.0; JOINT_COUNT];
     x_only[0] = -VELOCITY_LIMITS[0];
@@ -207,32 +238,88 @@ fn a_nine_metre_per_second_ball_never_tunnels_through_a_paddle_at_full_speed() {
             |j| if j % 2 == 0 { sign } else { -sign } * VELOCITY_LIMITS[j],
         ));
     }
-    let mut contacts = 0;
-    for (set, rates) in rate_sets.iter().enumerate() {
-        for offset in [-0.06, -0.03, 0.0, 0.03, 0.06] {
-            let mut world = World::new(still_config(CENTRAL_POSE)).unwrap();
-            let start = pose.paddle_centre + DVec3::new(-0.45, 0.0, 0.012 + offset);
-            world.reset_with_throw(0, throw(start, DVec3::new(9.0, 0.0, 0.0)));
-            for _ in 0..10 {
-                let (before, joints_before) = (world.ball(), *world.joints());
-                let result = world.step(rates);
-                if result.events.contains(BallEvent::Paddle) {
-                    contacts += 1;
-                    break;
-                }
-                assert!(
-                    !overlaps_during_step(before, &joints_before, world.joints()),
-                    "rate set {set}, offset {offset}: the ball passed through the paddle"
-                );
-                if result.done {
-                    break;
-                }
-            }
+    rate_sets
+}
+
+#[test]
+fn a_nine_metre_per_second_ball_never_tunnels_through_a_paddle_at_full_speed() {
+    let pose = ArmPose::new(&CENTRAL_POSE);
+    let targets: Vec<DVec3> = [-0.06, -0.03, 0.0, 0.03, 0.06]
+        .iter()
+        .map(|offset| pose.paddle_centre + DVec3::new(0.0, 0.0, 0.012 + offset))
+        .collect();
+    // The kinematic model moves at the full velocity limits from the first step (the
+    // fastest sweeps); the servo accelerates at its limits (curved joint paths).
+    let kinematic = SimConfig {
+        motor: rally_sim::MotorConfig::kinematic(),
+        ..still_config(CENTRAL_POSE)
+    };
+    let (paddle, _) = shoot_through_sweeps(&kinematic, &full_speed_rate_sets(), &targets, 9.0);
+    // The x-axis sweep meets every ball head on (closing at 11 m/s, 11 cm per step
+    // against a 15 mm paddle).
+    assert!(paddle >= 5, "only {paddle} contacts");
+    let (paddle, arm) = shoot_through_sweeps(
+        &still_config(CENTRAL_POSE),
+        &full_speed_rate_sets(),
+        &targets,
+        9.0,
+    );
+    assert!(paddle + arm >= 5, "servo: only {paddle} + {arm} contacts");
+}
+
+#[test]
+fn the_fastest_balls_never_tunnel_through_the_arms_links() {
+    // Balls at 11 m/s (faster than any accepted throw: vy >= -8.5 m/s and a drop of under
+    // 1.5 m) aimed at the middle and both ends of every link, the arm sweeping at full speed.
+    let pose = ArmPose::new(&CENTRAL_POSE);
+    let mut targets = Vec::new();
+    let origins = pose.joint_origins;
+    for (a, b) in [
+        (origins[0], origins[1]),
+        (origins[1], origins[2]),
+        (origins[3], origins[4]),
+        (origins[4], origins[5]),
+    ] {
+        for fraction in [0.1, 0.5, 0.9] {
+            targets.push(a + (b - a) * fraction);
         }
     }
-    // The x-axis sweep meets every ball head on (closing at 11 m/s, 11 cm
-    // per step against a 15 mm paddle).
-    assert!(contacts >= 5, "only {contacts} contacts");
+    let kinematic = SimConfig {
+        motor: rally_sim::MotorConfig::kinematic(),
+        ..still_config(CENTRAL_POSE)
+    };
+    let (_, arm) = shoot_through_sweeps(&kinematic, &full_speed_rate_sets(), &targets, 11.0);
+    assert!(arm >= targets.len(), "only {arm} link contacts");
+    let (paddle, arm) = shoot_through_sweeps(
+        &still_config(CENTRAL_POSE),
+        &full_speed_rate_sets(),
+        &targets,
+        11.0,
+    );
+    assert!(
+        arm >= targets.len(),
+        "servo: only {arm} link contacts ({paddle} paddle)"
+    );
+    // Without ball-arm contact (the first releases' robot) the same balls pass through.
+    let ghost = SimConfig {
+        ball_arm_contact: false,
+        ..kinematic
+    };
+    let mut world = World::new(ghost).unwrap();
+    let target = targets[4];
+    world.reset_with_throw(
+        0,
+        throw(
+            target + DVec3::new(-0.45, 0.0, 0.0),
+            DVec3::new(11.0, 0.0, 0.0),
+        ),
+    );
+    let mut touched = false;
+    for _ in 0..10 {
+        let result = world.step(&[0.0; JOINT_COUNT]);
+        touched |= result.events.contains(BallEvent::Arm);
+    }
+    assert!(!touched && world.record().arm_contacts == 0);
 }
 
 #[test]
@@ -342,4 +429,64 @@ fn a_returned_ball_that_misses_records_how_close_it_came() {
     assert!(record.hit && !record.success);
     let distance = record.min_return_distance.unwrap();
     assert!(distance > 0.1, "{distance}");
+}
+
+#[test]
+fn a_volley_succeeds_by_the_papers_rule_but_is_not_a_legal_return() {
+    // The returned-ball construction above meets the paddle before any bounce.
+    let mut pose = CENTRAL_POSE;
+    pose[2] = std::f64::consts::FRAC_PI_2;
+    let paddle = ArmPose::new(&pose);
+    let mut world = World::new(still_config(pose)).unwrap();
+    let vz0 = 2.0 + G * 0.1;
+    let start = paddle.paddle_centre + DVec3::new(0.0, 0.6, -(vz0 * 0.1 - 0.5 * G * 0.01));
+    world.reset_with_throw(0, throw(start, DVec3::new(0.0, -6.0, vz0)));
+    while !world.step(&[0.0; JOINT_COUNT]).done {}
+    let record = world.record();
+    assert!(record.hit && record.success);
+    assert_eq!(record.rules.robot_bounces_before_hit, 0);
+    assert!(!record.legal_success);
+}
+
+#[test]
+fn a_ball_that_bounces_once_then_is_returned_to_the_opponents_half_is_a_legal_return() {
+    let mut pose = CENTRAL_POSE;
+    pose[2] = std::f64::consts::FRAC_PI_2;
+    let paddle = ArmPose::new(&pose);
+    let config = SimConfig {
+        ball_arm_contact: false,
+        ..still_config(pose)
+    };
+    let mut world = World::new(config.clone()).unwrap();
+    // Bounce 0.7 m in front of the paddle (on the table: the paddle is 0.63 m behind the end
+    // line), then rise into its centre.
+    let bounce = DVec3::new(paddle.paddle_centre.x, paddle.paddle_centre.y + 0.7, R);
+    let vy_in: f64 = -10.0;
+    let vy_out = vy_in * config.table_tangential;
+    let rise = 0.7 / -vy_out;
+    let vz_out = (paddle.paddle_centre.z - R + 0.5 * G * rise * rise) / rise;
+    let vz_in = -vz_out / config.table_restitution;
+    let before = 0.2;
+    let v0 = DVec3::new(0.0, vy_in, vz_in + G * before);
+    let start = bounce - v0 * before + DVec3::new(0.0, 0.0, 0.5 * G * before * before);
+    world.reset_with_throw(0, throw(start, v0));
+    while !world.step(&[0.0; JOINT_COUNT]).done {}
+    let record = world.record();
+    let events: Vec<_> = record
+        .events
+        .iter()
+        .filter(|e| !e.is_empty())
+        .map(|e| e.name())
+        .collect();
+    assert_eq!(
+        record.rules.robot_bounces_before_hit, 1,
+        "{:?} {events:?} paddle {}",
+        record.rules, paddle.paddle_centre
+    );
+    assert!(record.hit && record.success, "{:?}", record.termination);
+    assert!(record.legal_success);
+    assert_eq!(
+        record.rules.first_event_after_hit,
+        Some(BallEvent::TableOpponent)
+    );
 }

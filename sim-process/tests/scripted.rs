@@ -121,11 +121,65 @@ fn command(plan: &Plan, now: f64, joints: &[f64; JOINT_COUNT]) -> [f64; JOINT_CO
     })
 }
 
+/// (hits, returns) of the scripted hitter over `episodes` throws.
+fn scripted_returns(config: &SimConfig, episodes: usize) -> (usize, usize, usize) {
+    let mut world = World::new(config.clone()).unwrap();
+    let (mut planned, mut hits, mut successes) = (0, 0, 0);
+    for seed in 0..episodes as u64 {
+        world.reset(seed).unwrap();
+        let throw = world.record().throw;
+        let Some(plan) = plan(config, &throw, world.joints()) else {
+            continue;
+        };
+        planned += 1;
+        let mut step = 0;
+        loop {
+            let joints = *world.joints();
+            let rates = command(&plan, step as f64 * CONTROL_DT, &joints);
+            step += 1;
+            if world.step(&rates).done {
+                break;
+            }
+        }
+        hits += world.record().hit as usize;
+        successes += world.record().success as usize;
+    }
+    (planned, hits, successes)
+}
+
+/// The plan assumes commands are realised at once (the kinematic model). The servo lags a
+/// changed command by up to |dv| / A, so the same script still meets nearly every ball but
+/// with a paddle velocity short of the planned one: it must hit most throws and return a
+/// good share.
+#[test]
+fn the_scripted_hitter_meets_most_throws_through_the_servo() {
+    for distribution in [BallDistribution::Full, BallDistribution::Forehand] {
+        let config = SimConfig {
+            distribution,
+            ..SimConfig::default()
+        };
+        let episodes = 100;
+        let (planned, hits, successes) = scripted_returns(&config, episodes);
+        eprintln!(
+            "scripted hitter through the servo, {distribution}: planned {planned}, hit {hits}, returned {successes} of {episodes}"
+        );
+        assert!(
+            hits * 10 >= episodes * 8,
+            "{distribution}: hit only {hits} of {episodes}"
+        );
+        assert!(
+            successes * 10 >= episodes * 3,
+            "{distribution}: returned only {successes}"
+        );
+    }
+}
+
 #[test]
 fn a_scripted_hitter_returns_most_throws() {
     for distribution in [BallDistribution::Full, BallDistribution::Forehand] {
         let config = SimConfig {
             distribution,
+            motor: rally_sim::MotorConfig::kinematic(),
             ..SimConfig::default()
         };
         let mut world = World::new(config.clone()).unwrap();

@@ -1,11 +1,16 @@
 //! World behaviour through the public API: determinism, command handling,
 //! limits, disturbances, collisions.
 
+use rally_sim::MotorConfig;
 use rally_sim::command::fixed_pattern;
 use rally_sim::config::PosePerturbation;
 use rally_sim::kinematics::CENTRAL_POSE;
-use rally_sim::{Disturbances, EpisodeRecord, InitialPose, SimConfig, Termination, World};
-use shm_schemas::robot::{CONTROL_DT, JOINT_COUNT, POSITION_UPPER, VELOCITY_LIMITS};
+use rally_sim::{
+    BallEvent, Disturbances, EpisodeRecord, InitialPose, SimConfig, Termination, World,
+};
+use shm_schemas::robot::{
+    ACCELERATION_LIMITS, CONTROL_DT, JOINT_COUNT, POSITION_UPPER, VELOCITY_LIMITS,
+};
 
 fn run_episode(world: &mut World, seed: u64) -> (Vec<[f32; 11]>, EpisodeRecord) {
     let mut observations = vec![world.reset(seed).unwrap().to_f32()];
@@ -53,18 +58,59 @@ fn the_same_seed_gives_a_bit_identical_episode_and_different_seeds_differ() {
     }
 }
 
-#[test]
-fn commands_are_clamped_to_the_velocity_limits_and_positions_to_the_joint_limits() {
-    let config = SimConfig {
+fn central_still(motor: MotorConfig) -> SimConfig {
+    SimConfig {
         initial_pose: InitialPose::Central,
         pose_perturbation: PosePerturbation {
             linear: 0.0,
             angular: 0.0,
         },
         time_limit_steps: 300,
+        motor,
         ..SimConfig::default()
-    };
-    let mut world = World::new(config).unwrap();
+    }
+}
+
+#[test]
+fn the_servo_reaches_a_clamped_command_within_the_acceleration_limit_and_stops_at_limits() {
+    let mut world = World::new(central_still(MotorConfig::default())).unwrap();
+    world.reset(3).unwrap();
+    let command = [100.0; JOINT_COUNT];
+    world.step(&command);
+    let record = world.record();
+    for joint in 0..JOINT_COUNT {
+        // From rest, one step at the full acceleration limit (A dt is below every
+        // velocity limit); the command is recorded clamped to the velocity limit.
+        let velocity = record.joint_velocities[0][joint];
+        let reached = ACCELERATION_LIMITS[joint] * CONTROL_DT;
+        assert!(
+            (velocity - reached).abs() < 1e-9,
+            "joint {joint}: {velocity}"
+        );
+        assert_eq!(record.commands[0][joint], VELOCITY_LIMITS[joint]);
+        let expected = CENTRAL_POSE[joint] + 0.5 * reached * CONTROL_DT;
+        assert!((record.joint_positions[0][joint] - expected).abs() < 1e-9);
+    }
+    while !world.step(&command).done {}
+    let record = world.record();
+    let last = record.joint_positions.last().unwrap();
+    for joint in 0..JOINT_COUNT {
+        assert!(last[joint] <= POSITION_UPPER[joint]);
+        for pair in record.joint_velocities.windows(2) {
+            let acceleration = (pair[1][joint] - pair[0][joint]).abs() / CONTROL_DT;
+            assert!(acceleration <= ACCELERATION_LIMITS[joint] * (1.0 + 1e-9));
+        }
+    }
+    assert!(record.max_acceleration_ratio <= 1.0 + 1e-12);
+    assert!(record.max_acceleration_ratio > 0.99);
+    // J2 (index 3) runs into its upper limit within the episode, braked to rest on it.
+    assert!((last[3] - POSITION_UPPER[3]).abs() < 1e-9, "{}", last[3]);
+    assert!(record.joint_velocities.last().unwrap()[3].abs() < 1e-9);
+}
+
+#[test]
+fn the_kinematic_model_realises_commands_at_once_and_clamps_positions() {
+    let mut world = World::new(central_still(MotorConfig::kinematic())).unwrap();
     world.reset(3).unwrap();
     let command = [100.0; JOINT_COUNT];
     world.step(&command);
@@ -79,6 +125,8 @@ fn commands_are_clamped_to_the_velocity_limits_and_positions_to_the_joint_limits
         let position = record.joint_positions[0][joint];
         assert!((position - expected.min(POSITION_UPPER[joint])).abs() < 1e-9);
     }
+    // Unbounded acceleration: the first step's jump is 100x the velocity limit per second.
+    assert!(world.record().max_acceleration_ratio > 10.0);
     while !world.step(&command).done {}
     let last = world.record().joint_positions.last().unwrap();
     for joint in 0..JOINT_COUNT {
@@ -163,6 +211,9 @@ fn an_action_delay_applies_each_command_that_many_steps_later() {
             max_action_delay_steps: 6,
             ..Disturbances::default()
         },
+        // The kinematic model realises each applied command exactly, so the delay can be
+        // read off the realised velocities.
+        motor: MotorConfig::kinematic(),
         ..SimConfig::default()
     };
     let mut world = World::new(config).unwrap();
@@ -394,12 +445,20 @@ fn fine_drag_substeps_give_the_same_episode_as_coarse_ones_up_to_integration_err
         assert_ne!(b.termination, Termination::InvalidBallState);
         assert_eq!(a.termination, b.termination);
         assert_eq!(a.steps(), b.steps());
-        let gap = a
-            .ball_positions
-            .iter()
-            .zip(&b.ball_positions)
-            .map(|(p, q)| (*p - *q).length())
-            .fold(0.0, f64::max);
-        assert!(gap < 1e-6, "seed {seed}: {gap}");
+        // Up to the first robot contact the two differ by integration error only; a
+        // contact is located to the contact search's tolerance (1e-5 m), which then
+        // carries into the flight after it.
+        let touched = |record: &EpisodeRecord, step: usize| {
+            record.events[step].contains(BallEvent::Paddle)
+                || record.events[step].contains(BallEvent::Arm)
+        };
+        let first_contact = (0..a.steps())
+            .find(|&step| touched(&a, step) || touched(&b, step))
+            .unwrap_or(a.steps());
+        for (step, (p, q)) in a.ball_positions.iter().zip(&b.ball_positions).enumerate() {
+            let gap = (*p - *q).length();
+            let bound = if step < first_contact { 1e-6 } else { 1e-4 };
+            assert!(gap < bound, "seed {seed} step {step}: {gap}");
+        }
     }
 }

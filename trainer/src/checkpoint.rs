@@ -40,6 +40,10 @@ pub struct Checkpoint {
     /// Wall time so far over all sessions, seconds.
     pub wall_s: f64,
     pub best: Option<BestPolicy>,
+    /// The robot model the run trains on (`SimConfig::robot_model`). Absent in checkpoints
+    /// of the first releases, whose robot was kinematic with no ball-arm contact.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_model: Option<String>,
     /// Missed-throw replay seeds of the current stage (absent when the stage has none).
     #[serde(default, skip_serializing_if = "ReplayBuffer::is_empty")]
     pub replay: ReplayBuffer,
@@ -151,6 +155,7 @@ mod tests {
                 check_hit: 0.9,
                 hash: "ab".into(),
             }),
+            robot_model: Some("motor servo; ball-arm contact on".into()),
             replay: crate::replay::ReplayBuffer {
                 seeds: vec![u64::MAX >> 1, 3, 0x7FFF_0000_1234_5678],
                 next: 1,

@@ -12,21 +12,34 @@ use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, WorkerP
 use crate::seeds;
 use crate::smoothness::JointRange;
 use crate::trace::Side;
+use shm_schemas::robot::CONTROL_DT;
 
-/// Rates are fractions in [0, 1]; `jerk`, `accel`, `vel` are per-step maxima over joints
-/// averaged over each episode's steps and then over episodes (m/s^3 or rad/s^3, m/s^2 or
-/// rad/s^2, m/s or rad/s); `joint_range` is the sum over joints of max - min position over
-/// all episodes (m for the linear axes plus rad for J1..J6). Side rates are `None` when no
-/// throw went to that side.
+/// Rates are fractions in [0, 1]. `jerk`, `accel`, `vel` and `joint_range` are the paper's
+/// J, A, V and JR in the reading that reproduces its Random-8-12-8 rows (docs/TRAINER.md,
+/// "The paper's metrics"): per control step the maximum over the 8 joints of |v|,
+/// |a| = |dv| / dt, and |da| (the step's change of that acceleration, i.e. jerk x dt),
+/// averaged over each episode's steps and then over episodes; `joint_range` is the sum over
+/// joints of max - min position over all episodes (m for the linear axes plus rad for
+/// J1..J6). `jerk_si` is J in rad/s^3 (|da| / dt). Side rates are `None` when no throw
+/// went to that side.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct EvalReport {
     pub episodes: usize,
     pub success: f64,
     pub hit: f64,
+    /// Returns by the rules (`rally_sim::EpisodeRecord::legal_success`).
+    pub legal_success: f64,
     pub jerk: f64,
+    pub jerk_si: f64,
     pub accel: f64,
     pub vel: f64,
     pub joint_range: f64,
+    /// The largest realised |acceleration| / limit over all joints, steps and episodes
+    /// (at most 1 with the motor model on).
+    pub max_accel_ratio: f64,
+    /// Ball-link contacts over all episodes, and the episodes that had one.
+    pub arm_contacts: u64,
+    pub arm_contact_episodes: usize,
     pub success_forehand: Option<f64>,
     pub hit_forehand: Option<f64>,
     pub success_backhand: Option<f64>,
@@ -135,7 +148,15 @@ pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
         episodes: n,
         success: mean(&|o| f64::from(u8::from(o.success))),
         hit: mean(&|o| f64::from(u8::from(o.hit))),
-        jerk: mean(&|o| o.smoothness.jerk),
+        legal_success: mean(&|o| f64::from(u8::from(o.legal_success))),
+        jerk: mean(&|o| o.smoothness.jerk) * CONTROL_DT,
+        jerk_si: mean(&|o| o.smoothness.jerk),
+        max_accel_ratio: outcomes
+            .iter()
+            .map(|o| o.max_acceleration_ratio)
+            .fold(0.0, f64::max),
+        arm_contacts: outcomes.iter().map(|o| u64::from(o.arm_contacts)).sum(),
+        arm_contact_episodes: outcomes.iter().filter(|o| o.arm_contacts > 0).count(),
         accel: mean(&|o| o.smoothness.acceleration),
         vel: mean(&|o| o.smoothness.velocity),
         joint_range: range.sum_of_ranges(),
@@ -214,10 +235,10 @@ impl EvalReport {
         out
     }
 
-    /// The paper's table row (rates in %).
+    /// The paper's table row (rates in %), legal S, and the robot's honesty figures.
     pub fn table(&self) -> String {
         format!(
-            "{:>6} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n{:>6} {:>6} {:>8.1} {:>8.2} {:>6.2} {:>6.2} {:>6} {:>6} {:>6} {:>6}\n",
+            "{:>6} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}\n{:>6} {:>6} {:>8.2} {:>8.2} {:>6.2} {:>6.2} {:>6} {:>6} {:>6} {:>6} {:>7}\nmax acceleration / limit {:.3}; ball-arm contacts {} in {} episodes\n",
             "S",
             "H",
             "J",
@@ -228,6 +249,7 @@ impl EvalReport {
             "H-F",
             "S-B",
             "H-B",
+            "legal S",
             percent(Some(self.success)),
             percent(Some(self.hit)),
             self.jerk,
@@ -238,6 +260,10 @@ impl EvalReport {
             percent(self.hit_forehand),
             percent(self.success_backhand),
             percent(self.hit_backhand),
+            percent(Some(self.legal_success)),
+            self.max_accel_ratio,
+            self.arm_contacts,
+            self.arm_contact_episodes,
         )
     }
 }
@@ -270,6 +296,9 @@ mod tests {
             episode_return: 0.0,
             hit,
             success,
+            legal_success: success,
+            arm_contacts: 0,
+            max_acceleration_ratio: 0.0,
             steps: 10,
             landing_x,
             landing_y,
@@ -300,7 +329,8 @@ mod tests {
         assert_eq!(r.hit, 0.75);
         assert_eq!(r.vel, 3.0);
         assert_eq!(r.accel, 6.0);
-        assert_eq!(r.jerk, 9.0);
+        assert_eq!(r.jerk_si, 9.0);
+        assert!((r.jerk - 0.09).abs() < 1e-15);
         // J1 spans -0.5..1.0 over all episodes.
         assert_eq!(r.joint_range, 1.5);
         assert_eq!((r.forehand_episodes, r.backhand_episodes), (2, 2));

@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod es;
 pub mod eval;
+pub mod export;
 pub mod metrics_log;
 pub mod plot;
 pub mod replay;

@@ -55,11 +55,36 @@ enum Command {
         /// Also print S and H by throw parameter (landing x, landing y, vy) bins.
         #[arg(long)]
         breakdown: bool,
-        /// Take the simulator settings (disturbances) from this experiment file.
+        /// Take the simulator settings (disturbances, motor model) from this experiment file.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Evaluate under the paper's randomness injection (ball noise, observation and
+        /// action delays; magnitudes in docs/SIMULATOR.md), replacing any disturbances.
+        #[arg(long)]
+        disturbed: bool,
         #[arg(long, default_value_t = 0)]
         threads: usize,
+    },
+    /// Export whole evaluation episodes as CSV, one row per control step (the episodes
+    /// `trainer eval` runs for the same --seed).
+    Rollout {
+        #[arg(long)]
+        params: PathBuf,
+        /// forehand | full | range:A,B
+        #[arg(long, default_value = "forehand")]
+        dist: BallDistribution,
+        #[arg(long)]
+        episodes: usize,
+        #[arg(long)]
+        seed: u64,
+        #[arg(long)]
+        output: PathBuf,
+        /// Take the simulator settings from this experiment file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Under the paper's randomness injection, as `trainer eval --disturbed`.
+        #[arg(long)]
+        disturbed: bool,
     },
     /// Draw a run's training curves (SVG).
     Plot {
@@ -249,23 +274,14 @@ fn train(
     ))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn evaluate(
-    params: &Path,
+/// The simulator an evaluation runs: an experiment's `[simulator]` table or the defaults,
+/// with the wanted ball distribution, and the paper's disturbances when asked.
+fn evaluation_sim_config(
     dist: BallDistribution,
-    episodes: usize,
-    seed: u64,
-    json: bool,
-    breakdown: bool,
     config: Option<&Path>,
-    threads: usize,
-) -> Result<String, Failure> {
-    if episodes == 0 {
-        return Err(bad_input("--episodes must be at least 1"));
-    }
-    let policy =
-        rally_policy::load(params).map_err(|e| bad_input(format!("{}: {e}", params.display())))?;
-    let sim_config = match config {
+    disturbed: bool,
+) -> Result<SimConfig, Failure> {
+    let mut sim_config = match config {
         Some(path) => Experiment::load(path)
             .map_err(bad_input)?
             .sim_config(dist)
@@ -275,6 +291,45 @@ fn evaluate(
             ..SimConfig::default()
         },
     };
+    if disturbed {
+        sim_config.disturbances = rally_sim::Disturbances::paper();
+    }
+    Ok(sim_config)
+}
+
+/// Largest episode count `eval` and `rollout` accept (an evaluation is a few thousand).
+const MAX_EPISODES: usize = 10_000_000;
+
+fn load_policy(params: &Path) -> Result<PolicyParams, Failure> {
+    rally_policy::load(params).map_err(|e| bad_input(format!("{}: {e}", params.display())))
+}
+
+fn check_episodes(episodes: usize) -> Result<(), Failure> {
+    if episodes == 0 || episodes > MAX_EPISODES {
+        return Err(bad_input(format!(
+            "--episodes must be in 1..={MAX_EPISODES}, got {episodes}"
+        )));
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    params: &Path,
+    dist: BallDistribution,
+    episodes: usize,
+    seed: u64,
+    json: bool,
+    breakdown: bool,
+    config: Option<&Path>,
+    disturbed: bool,
+    threads: usize,
+) -> Result<String, Failure> {
+    check_episodes(episodes)?;
+    let policy = load_policy(params)?;
+    let sim_config = evaluation_sim_config(dist, config, disturbed)?;
+    let robot = sim_config.robot_model();
+    let disturbances = sim_config.disturbances;
     let mut pool = sim_pool(sim_config, &policy, thread_count(threads)).map_err(bad_input)?;
     let report = eval::evaluate(&mut pool, &policy, episodes, seed).map_err(failed)?;
     if json {
@@ -282,11 +337,14 @@ fn evaluate(
         value["dist"] = dist.to_string().into();
         value["seed"] = seed.into();
         value["policy_hash"] = policy.content_hash().to_string().into();
+        value["robot_model"] = robot.into();
+        value["disturbances"] = serde_json::to_value(disturbances).expect("serializes");
         Ok(value.to_string())
     } else {
         Ok(format!(
-            "policy {} on {dist}, {episodes} episodes, eval seed {seed}\n{}{}",
+            "policy {} on {dist}, {episodes} episodes, eval seed {seed}{}\nrobot: {robot}\n{}{}",
             policy.content_hash(),
+            if disturbed { ", disturbed" } else { "" },
             report.table(),
             if breakdown {
                 format!("\n{}", report.throw_table())
@@ -314,6 +372,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             json,
             breakdown,
             config,
+            disturbed,
             threads,
         } => evaluate(
             &params,
@@ -323,8 +382,40 @@ fn run(cli: Cli) -> Result<String, Failure> {
             json,
             breakdown,
             config.as_deref(),
+            disturbed,
             threads,
         ),
+        Command::Rollout {
+            params,
+            dist,
+            episodes,
+            seed,
+            output,
+            config,
+            disturbed,
+        } => {
+            check_episodes(episodes)?;
+            let policy = load_policy(&params)?;
+            let sim_config = evaluation_sim_config(dist, config.as_deref(), disturbed)?;
+            let env = SimEnvironment::new(sim_config).map_err(bad_input)?;
+            let mut worker = Worker::new(env, &policy);
+            let file = std::fs::File::create(&output)
+                .map_err(|e| bad_input(format!("--output {}: {e}", output.display())))?;
+            let mut writer = std::io::BufWriter::new(file);
+            let outcomes = rally_trainer::export::export_episodes(
+                &mut worker,
+                &policy,
+                episodes,
+                seed,
+                &mut writer,
+            )
+            .map_err(failed)?;
+            let rows: usize = outcomes.iter().map(|o| o.steps).sum();
+            Ok(format!(
+                "wrote {} ({episodes} episodes, {rows} rows)",
+                output.display()
+            ))
+        }
         Command::Plot { run, output } => {
             let metrics = read_metrics(&run.join("metrics.jsonl")).map_err(bad_input)?;
             let output = output.unwrap_or_else(|| run.join("curves.svg"));

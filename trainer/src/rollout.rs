@@ -58,6 +58,10 @@ pub struct EpisodeOutcome {
     pub episode_return: f64,
     pub hit: bool,
     pub success: bool,
+    /// See [`EpisodeTrace`]: the return by the rules, link contacts, the acceleration peak.
+    pub legal_success: bool,
+    pub arm_contacts: u32,
+    pub max_acceleration_ratio: f64,
     pub steps: usize,
     pub landing_x: f64,
     /// See [`EpisodeTrace`]: where the throw lands and how fast it starts along y.
@@ -171,6 +175,9 @@ impl<E: Environment> Lane<E> {
             episode_return: weights.total(&terms),
             hit: trace.hit,
             success: trace.success,
+            legal_success: trace.legal_success,
+            arm_contacts: trace.arm_contacts,
+            max_acceleration_ratio: trace.max_acceleration_ratio,
             steps: trace.steps(),
             landing_x: trace.landing_x,
             landing_y: trace.landing_y,
@@ -203,6 +210,11 @@ impl<E: Environment> Worker<E> {
         Self {
             lanes: vec![Lane::new(first, params), Lane::new(second, params)],
         }
+    }
+
+    /// The first lane's environment (the one [`Worker::run_episode`] uses).
+    pub fn environment(&self) -> &E {
+        &self.lanes[0].env
     }
 
     pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {

@@ -25,6 +25,15 @@ fn flatten(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
 }
 
 impl SimEnvironment {
+    /// The simulator's record of the current (or last) episode.
+    pub fn record(&self) -> &rally_sim::EpisodeRecord {
+        self.world.record()
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
     pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
         let world =
             World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;
@@ -75,6 +84,9 @@ impl Environment for SimEnvironment {
             collision: &self.collision,
             hit: record.hit,
             success: record.success && !invalid_state,
+            legal_success: record.legal_success && !invalid_state,
+            arm_contacts: record.arm_contacts,
+            max_acceleration_ratio: record.max_acceleration_ratio,
             // The record counts steps from 1; the trace indexes them from 0.
             contact_step: record.contact_step.map(|step| step.saturating_sub(1)),
             return_table_distance: record.min_return_distance,

@@ -35,6 +35,13 @@ pub struct EpisodeTrace<'a> {
     pub collision: &'a [bool],
     pub hit: bool,
     pub success: bool,
+    /// A return by the rules (one bounce on the robot's half, then the opponent's half
+    /// first; `rally_sim::EpisodeRecord::legal_success`).
+    pub legal_success: bool,
+    /// Ball-link contacts in the episode.
+    pub arm_contacts: u32,
+    /// Largest realised |acceleration| / limit over joints and steps.
+    pub max_acceleration_ratio: f64,
     /// The control step at which the paddle touched the ball.
     pub contact_step: Option<usize>,
     /// Minimum distance between the returned ball and the opponent's table surface (m);

@@ -251,6 +251,30 @@ impl<E: Environment> Trainer<E> {
                     ),
                 });
             }
+            let robot = experiment
+                .sim_config(experiment.stages[0].ball)
+                .map_err(|message| TrainError::RunDirectory {
+                    path: run_dir.to_owned(),
+                    message: format!("simulator: {message}"),
+                })?
+                .robot_model();
+            let first_release = rally_sim::SimConfig::default()
+                .first_release_robot()
+                .robot_model();
+            let made_with = checkpoint.robot_model.as_deref().unwrap_or(&first_release);
+            if made_with != robot {
+                let hint = if checkpoint.robot_model.is_none() {
+                    " (a checkpoint of the first releases: continue it with [simulator] motor = { model = \"kinematic\" } and ball_arm_contact = false)"
+                } else {
+                    ""
+                };
+                return Err(TrainError::RunDirectory {
+                    path: latest,
+                    message: format!(
+                        "checkpoint was made with robot model \"{made_with}\", the experiment uses \"{robot}\"{hint}"
+                    ),
+                });
+            }
             if checkpoint.stage >= experiment.stages.len() {
                 return Err(TrainError::RunDirectory {
                     path: latest,
@@ -279,6 +303,15 @@ impl<E: Environment> Trainer<E> {
                 episodes: 0,
                 wall_s: 0.0,
                 best: None,
+                robot_model: Some(
+                    experiment
+                        .sim_config(experiment.stages[0].ball)
+                        .map_err(|message| TrainError::RunDirectory {
+                            path: run_dir.to_owned(),
+                            message: format!("simulator: {message}"),
+                        })?
+                        .robot_model(),
+                ),
                 replay: ReplayBuffer::default(),
             }
         };
