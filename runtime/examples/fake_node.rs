@@ -87,6 +87,7 @@ impl SimBackend for FakeWorld {
         EpisodeOutcome {
             hit,
             success: hit && self.state.joints[1] > 0.0,
+            legal_success: false,
         }
     }
 }

@@ -97,6 +97,9 @@ pub struct RunReport {
     pub mode: Mode,
     /// Run seed.
     pub seed: u64,
+    /// The simulated robot's model, as the simulator describes it (motor model, contacts).
+    #[serde(default)]
+    pub robot_model: String,
     /// Ticks run.
     pub cycles: u64,
     /// Episodes finished.
@@ -107,6 +110,12 @@ pub struct RunReport {
     pub successes: u64,
     /// successes / throws.
     pub success_rate: f64,
+    /// Episodes returned by the rules (one bounce, then the opponent's half first).
+    #[serde(default)]
+    pub legal_successes: u64,
+    /// legal_successes / throws.
+    #[serde(default)]
+    pub legal_success_rate: f64,
     /// hits / throws.
     pub hit_rate: f64,
     /// Ticks whose matching command the simulator had not received by the command deadline
@@ -235,7 +244,7 @@ impl RunReport {
     /// A few human-readable lines.
     pub fn summary_text(&self) -> String {
         format!(
-            "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}\n\
+            "{} run on instance {}: {} cycles in {:.1} s, {} throws, hit rate {:.3}, success rate {:.3}, legal {:.3}\n\
              deadline misses {}, late commands {}, parameter swaps {}, faults {}, rehearsals {} ({} answered)\n\
              misses by cause: {}{}\n\
              cadence: {} late wake-ups (>= the command budget), {} overrun ticks, {} skipped periods\n\
@@ -251,6 +260,7 @@ impl RunReport {
             self.throws,
             self.hit_rate,
             self.success_rate,
+            self.legal_success_rate,
             self.deadline_misses,
             self.late_commands,
             self.param_swaps,

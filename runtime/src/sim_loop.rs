@@ -68,6 +68,9 @@ pub struct EpisodeOutcome {
     pub hit: bool,
     /// The returned ball landed on the opponent's side.
     pub success: bool,
+    /// A return by the rules (one bounce on the robot's half, then the opponent's half
+    /// first).
+    pub legal_success: bool,
 }
 
 /// A world the serve loop can drive. `step` is called once per tick and must not allocate,
@@ -80,6 +83,11 @@ pub trait SimBackend {
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
     /// The outcome of the episode that just ended.
     fn episode_outcome(&self) -> EpisodeOutcome;
+    /// One line naming the world's model, for the run report (called once, off the hot
+    /// path).
+    fn model_description(&self) -> String {
+        String::new()
+    }
 }
 
 /// How the simulator paces ticks.
@@ -335,6 +343,7 @@ struct RunStats {
     throws: u64,
     hits: u64,
     successes: u64,
+    legal_successes: u64,
     late_commands: u64,
     rehearsals: u64,
     rehearsal_answers: u64,
@@ -770,6 +779,7 @@ impl<B: SimBackend> SimLoop<B> {
             self.stats.throws += 1;
             self.stats.hits += u64::from(result.hit);
             self.stats.successes += u64::from(result.success);
+            self.stats.legal_successes += u64::from(result.legal_success);
             self.episode += 1;
             self.tick_in_episode = 0;
             if self.args.throws != 0 && self.stats.throws >= self.args.throws {
@@ -1113,11 +1123,14 @@ impl<B: SimBackend> SimLoop<B> {
             instance: self.args.instance.to_string(),
             mode: self.args.mode,
             seed: self.args.seed,
+            robot_model: self.backend.model_description(),
             cycles: stats.cycles,
             throws: stats.throws,
             hits: stats.hits,
             successes: stats.successes,
             success_rate: rate(stats.successes),
+            legal_successes: stats.legal_successes,
+            legal_success_rate: rate(stats.legal_successes),
             hit_rate: rate(stats.hits),
             deadline_misses: self.cadence.deadline_misses,
             late_commands: stats.late_commands,

@@ -91,6 +91,7 @@ impl SimBackend for LineWorld {
         EpisodeOutcome {
             hit: self.state.joints[0] > 0.0,
             success: false,
+            legal_success: false,
         }
     }
 }

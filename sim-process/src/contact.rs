@@ -25,6 +25,8 @@ pub const CONTACT_TOLERANCE: f64 = 1e-5;
 /// Bound on advancement iterations for one search. Each iteration either closes a positive
 /// gap geometrically or steps past a separating contact, so real searches stay far below.
 const MAX_ADVANCEMENT_ITERATIONS: usize = 100_000;
+/// Every link's bit.
+const ALL_LINKS: u8 = 0b1_1111;
 /// Covers the rounding of the link segments' lengths in the bounding spheres.
 const SPHERE_MARGIN: f64 = 1e-9;
 
@@ -85,11 +87,13 @@ impl RobotShape {
 
     /// The smallest ball-surface gap over the robot's parts at `pose`, with its part, the
     /// closest surface point and the outward normal there.
+    /// Only the links whose bit is set in `links` are looked at (the paddle always is).
     fn nearest(
         &self,
         pose: &ArmPose,
         centre: DVec3,
         radius: f64,
+        links: u8,
     ) -> (f64, RobotPart, DVec3, DVec3) {
         let mut best = (
             f64::INFINITY,
@@ -97,8 +101,11 @@ impl RobotShape {
             DVec3::ZERO,
             DVec3::Z,
         );
-        if self.links {
+        if links != 0 {
             for (link, (a, b)) in link_segments(pose).into_iter().enumerate() {
+                if links & (1 << link) == 0 {
+                    continue;
+                }
                 let (gap, point, normal) = capsule_gap(a, b, LINK_RADII[link], centre, radius);
                 if gap < best.0 {
                     best = (gap, RobotPart::Link(link), point, normal);
@@ -120,20 +127,32 @@ impl RobotShape {
     /// The smallest gap between a ball (centre, radius) and the robot's surface at `pose`
     /// (negative when they overlap), and the part it is to.
     pub fn gap(&self, pose: &ArmPose, centre: DVec3, radius: f64) -> (f64, RobotPart) {
-        let (gap, part, _, _) = self.nearest(pose, centre, radius);
+        let links = if self.links { ALL_LINKS } else { 0 };
+        let (gap, part, _, _) = self.nearest(pose, centre, radius, links);
         (gap, part)
     }
 
-    /// Lower bound of the gap from the parts' bounding spheres (cheap cull).
-    fn sphere_gap(&self, pose: &ArmPose, centre: DVec3, radius: f64) -> f64 {
-        let mut gap = (centre - pose.paddle_centre).length() - paddle_bounding_radius() - radius;
+    /// Which parts the ball could reach within `reach` (m) of relative motion, by their
+    /// bounding spheres: whether the paddle can, and a bit per link that can.
+    fn reachable_parts(
+        &self,
+        pose: &ArmPose,
+        centre: DVec3,
+        radius: f64,
+        reach: f64,
+    ) -> (bool, u8) {
+        let paddle =
+            (centre - pose.paddle_centre).length() - paddle_bounding_radius() - radius <= reach;
+        let mut links = 0u8;
         if self.links {
             for (link, (a, b)) in link_segments(pose).into_iter().enumerate() {
-                let reach = 0.5 * (b - a).length() + LINK_RADII[link] + SPHERE_MARGIN;
-                gap = gap.min((centre - 0.5 * (a + b)).length() - reach - radius);
+                let extent = 0.5 * (b - a).length() + LINK_RADII[link] + SPHERE_MARGIN;
+                if (centre - 0.5 * (a + b)).length() - extent - radius <= reach {
+                    links |= 1 << link;
+                }
             }
         }
-        gap
+        (paddle, links)
     }
 
     /// Velocity of `point`, attached to `part`, for joint velocities `rates`.
@@ -167,7 +186,11 @@ impl RobotShape {
         start_pose: &ArmPose,
     ) -> Option<RobotContact> {
         let bound = flight.speed_bound(ball, horizon) + self.speed_bound(motion.peak_speeds());
-        if self.sphere_gap(start_pose, ball.position, ball_radius) > bound * horizon {
+        // A part beyond `bound * horizon` at the start cannot be reached within the search;
+        // the others are searched (the paddle always, cheaply culled in `nearest`).
+        let (paddle, links) =
+            self.reachable_parts(start_pose, ball.position, ball_radius, bound * horizon);
+        if !paddle && links == 0 {
             return None;
         }
         let mut tau = 0.0;
@@ -180,7 +203,7 @@ impl RobotShape {
                 moved = ArmPose::new(&motion.positions_at(start + tau));
                 &moved
             };
-            let (gap, part, point, normal) = self.nearest(pose, state.position, ball_radius);
+            let (gap, part, point, normal) = self.nearest(pose, state.position, ball_radius, links);
             if gap <= CONTACT_TOLERANCE {
                 let rates = motion.velocities_at(start + tau);
                 let surface_velocity = self.surface_velocity(pose, part, point, &rates);

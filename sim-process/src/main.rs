@@ -79,6 +79,10 @@ struct BenchArgs {
     seconds: f64,
     #[arg(long, default_value_t = 1, allow_hyphen_values = true, value_parser = clap::value_parser!(u32).range(1..=1024))]
     threads: u32,
+    /// Also run the first releases' robot (kinematic, no ball-arm contact), alternating
+    /// with today's three times, and print both medians and their ratio.
+    #[arg(long)]
+    compare_first_release: bool,
 }
 
 fn parse_throw(text: &str) -> Result<[f64; 6], String> {
@@ -253,8 +257,31 @@ fn throws(args: &ThrowsArgs) -> Result<String, Failure> {
 }
 
 fn bench(args: &BenchArgs) -> Result<String, Failure> {
-    let report = bench::run(&SimConfig::default(), args.seconds, args.threads as usize)?;
-    Ok(format!("{}\n", serde_json::to_string(&report)?))
+    let threads = args.threads as usize;
+    if !args.compare_first_release {
+        let report = bench::run(&SimConfig::default(), args.seconds, threads)?;
+        return Ok(format!("{}\n", serde_json::to_string(&report)?));
+    }
+    let (mut honest, mut first) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        let old = SimConfig::default().first_release_robot();
+        first.push(bench::run(&old, args.seconds, threads)?.control_steps_per_s);
+        honest.push(bench::run(&SimConfig::default(), args.seconds, threads)?.control_steps_per_s);
+    }
+    let ratios: Vec<f64> = honest.iter().zip(&first).map(|(h, f)| h / f).collect();
+    let median = |values: &[f64]| {
+        let mut sorted = values.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        sorted[sorted.len() / 2]
+    };
+    let report = serde_json::json!({
+        "threads": threads,
+        "control_steps_per_s": median(&honest),
+        "first_release_control_steps_per_s": median(&first),
+        "ratio_per_pair": ratios,
+        "median_ratio": median(&ratios),
+    });
+    Ok(format!("{report}\n"))
 }
 
 /// Clap's usage error as one line: its first paragraph (which names the

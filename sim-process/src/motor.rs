@@ -344,6 +344,8 @@ impl StepMotion {
 pub struct Servo {
     config: MotorConfig,
     acceleration_limits: [f64; JOINT_COUNT],
+    /// 1 / the acceleration limits (a step's planning multiplies instead of dividing).
+    inverse_limits: [f64; JOINT_COUNT],
     velocities: [f64; JOINT_COUNT],
     references: [f64; JOINT_COUNT],
     accelerations: [f64; JOINT_COUNT],
@@ -351,8 +353,10 @@ pub struct Servo {
 
 impl Servo {
     pub fn new(config: MotorConfig) -> Servo {
+        let acceleration_limits = config.acceleration_limits();
         Servo {
-            acceleration_limits: config.acceleration_limits(),
+            inverse_limits: acceleration_limits.map(|limit| 1.0 / limit),
+            acceleration_limits,
             config,
             velocities: [0.0; JOINT_COUNT],
             references: [0.0; JOINT_COUNT],
@@ -439,7 +443,7 @@ impl Servo {
                 positions[j],
                 self.velocities[j],
                 reference,
-                limit,
+                (limit, self.inverse_limits[j]),
                 j,
             );
             let peaks = segments.peaks();
@@ -500,7 +504,7 @@ impl Servo {
                         position,
                         velocity,
                         end_velocity,
-                        limit,
+                        (limit, self.inverse_limits[j]),
                         j,
                     );
                     acceleration = (velocity - before) / h;
@@ -538,7 +542,7 @@ impl<'a> SegmentWriter<'a> {
         (self.count, self.peak_speed, self.peak_acceleration)
     }
 
-    #[inline]
+    #[inline(always)]
     fn push(&mut self, segment: Segment) {
         self.peak_speed = self.peak_speed.max(segment.velocity.abs());
         self.peak_acceleration = self.peak_acceleration.max(segment.acceleration.abs());
@@ -563,10 +567,11 @@ fn finish_joint(
 }
 
 /// Plans `duration` seconds of joint `j` from (position, velocity), heading for `reference`
-/// at the full acceleration `limit` and holding it once reached, with the target lowered
+/// at the full acceleration limit (given with its inverse) and holding it once reached, with the target lowered
 /// (raised) so that the end state is stoppable before the upper (lower) position limit.
 /// Appends one or two segments starting at `start`; returns the end state.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn plan_interval(
     segments: &mut SegmentWriter,
     start: f64,
@@ -574,7 +579,7 @@ fn plan_interval(
     position: f64,
     velocity: f64,
     reference: f64,
-    limit: f64,
+    (limit, inverse): (f64, f64),
     j: usize,
 ) -> (f64, f64) {
     let reach = limit * duration;
@@ -584,14 +589,14 @@ fn plan_interval(
     // Far from both limits (the common case) neither can bind: the fastest reachable
     // speed covers at most `fastest * duration` and stops within fastest^2 / 2A.
     let fastest = velocity.abs() + reach;
-    let worst_travel = fastest * (duration + fastest / (2.0 * limit));
+    let worst_travel = fastest * (duration + 0.5 * fastest * inverse);
     if upper.min(lower) <= worst_travel {
         target = target.min(largest_stoppable_target(upper, velocity, limit, duration));
         target = target.max(-largest_stoppable_target(lower, -velocity, limit, duration));
         target = target.clamp(velocity - reach, velocity + reach);
     }
     let change = target - velocity;
-    let ramp = (change.abs() / limit).min(duration);
+    let ramp = (change.abs() * inverse).min(duration);
     if ramp >= duration {
         let segment = Segment {
             start,

@@ -44,11 +44,16 @@ impl SimBackend for WorldBackend {
         }
     }
 
+    fn model_description(&self) -> String {
+        self.world.config().robot_model()
+    }
+
     fn episode_outcome(&self) -> EpisodeOutcome {
         let record = self.world.record();
         EpisodeOutcome {
             hit: record.hit,
             success: record.success,
+            legal_success: record.legal_success,
         }
     }
 }

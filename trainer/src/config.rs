@@ -103,6 +103,10 @@ pub struct Stage {
     /// Override of `es.repeats` in this stage.
     #[serde(default)]
     pub repeats: Option<usize>,
+    /// Overrides of `[rewards]` thresholds in this stage (a later stage can tighten the
+    /// style limits); `paddle_table_min_distance` stays the experiment's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thresholds: Option<toml::Table>,
     /// Missed-throw replay in this stage (absent = every episode is a fresh throw).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay: Option<ReplayConfig>,
@@ -236,6 +240,21 @@ impl Experiment {
     /// defaults, with the stage's ball distribution, and paddle-table distances computed
     /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
     /// `paddle_table_distance_cap` itself.
+    /// The reward thresholds in force in stage `stage`: the experiment's `[rewards]` with the
+    /// stage's `thresholds` over them.
+    pub fn stage_thresholds(&self, stage: usize) -> Result<RewardThresholds, String> {
+        let Some(overrides) = self.stages.get(stage).and_then(|s| s.thresholds.as_ref()) else {
+            return Ok(self.rewards.clone());
+        };
+        let mut table = toml::Table::try_from(&self.rewards).map_err(|e| e.to_string())?;
+        for (key, value) in overrides {
+            table.insert(key.clone(), value.clone());
+        }
+        table
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))
+    }
+
     pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, String> {
         let mut config: SimConfig = self
             .simulator
@@ -358,46 +377,20 @@ impl Experiment {
             return fail("training.check_episodes", "must be >= 1, got 0".into());
         }
 
-        let r = &self.rewards;
-        for (name, value) in [
-            ("base_rotation_limit", r.base_rotation_limit),
-            ("paddle_table_min_distance", r.paddle_table_min_distance),
-            ("joint_limit_margin", r.joint_limit_margin),
-            ("velocity_fraction", r.velocity_fraction),
-            ("acceleration_fraction", r.acceleration_fraction),
-            ("jerk_per_acceleration", r.jerk_per_acceleration),
-            ("pose_centre_width", r.pose_centre_width),
-        ] {
-            if !(value > 0.0 && value.is_finite()) {
-                return fail(
-                    &format!("rewards.{name}"),
-                    format!("must be > 0, got {value}"),
-                );
-            }
-        }
-        if r.joint_limit_margin >= 0.5 {
-            return fail(
-                "rewards.joint_limit_margin",
-                format!("must be < 0.5 of the range, got {}", r.joint_limit_margin),
-            );
-        }
-        // CPT tells the halves apart by the signs of J1 and J4 in the two reference poses.
-        for (name, index) in [("J1", 0), ("J4", 3)] {
-            if r.forehand_pose[index] * r.backhand_pose[index] >= 0.0 {
-                return fail(
-                    "rewards.backhand_pose",
-                    format!(
-                        "{name} must have the opposite sign of rewards.forehand_pose's (nonzero) {name}"
-                    ),
-                );
-            }
-        }
-        for (name, pose) in [
-            ("forehand_pose", &r.forehand_pose),
-            ("backhand_pose", &r.backhand_pose),
-        ] {
-            if let Some(j) = pose.iter().position(|v| !v.is_finite()) {
-                return fail(&format!("rewards.{name}[{j}]"), "must be finite".into());
+        validate_thresholds(&self.rewards, "rewards")?;
+        for (i, stage) in self.stages.iter().enumerate() {
+            if let Some(table) = &stage.thresholds {
+                let at = format!("stages[{i}].thresholds");
+                if table.contains_key("paddle_table_min_distance") {
+                    return fail(
+                        &format!("{at}.paddle_table_min_distance"),
+                        "is the experiment's (the simulator's distance cap follows it)".into(),
+                    );
+                }
+                let merged = self
+                    .stage_thresholds(i)
+                    .map_err(|message| (at.clone(), message))?;
+                validate_thresholds(&merged, &at)?;
             }
         }
 
@@ -470,6 +463,7 @@ impl Experiment {
                 ("cpt", w.cpt),
                 ("dtr", w.dtr),
                 ("landing_bonus", w.landing_bonus),
+                ("jw", w.jw),
             ] {
                 if !(value >= 0.0 && value.is_finite()) {
                     return fail(
@@ -481,6 +475,66 @@ impl Experiment {
         }
         Ok(())
     }
+}
+
+/// Checks one set of reward thresholds; `prefix` names where they came from.
+fn validate_thresholds(r: &RewardThresholds, prefix: &str) -> Result<(), (String, String)> {
+    let fail = |field: &str, message: String| Err((field.to_string(), message));
+    for (name, value) in [
+        ("base_rotation_limit", r.base_rotation_limit),
+        ("paddle_table_min_distance", r.paddle_table_min_distance),
+        ("joint_limit_margin", r.joint_limit_margin),
+        ("velocity_fraction", r.velocity_fraction),
+        ("acceleration_fraction", r.acceleration_fraction),
+        ("jerk_per_acceleration", r.jerk_per_acceleration),
+        ("pose_centre_width", r.pose_centre_width),
+    ] {
+        if !(value > 0.0 && value.is_finite()) {
+            return fail(
+                &format!("{prefix}.{name}"),
+                format!("must be > 0, got {value}"),
+            );
+        }
+    }
+    if r.joint_limit_margin >= 0.5 {
+        return fail(
+            &format!("{prefix}.joint_limit_margin"),
+            format!("must be < 0.5 of the range, got {}", r.joint_limit_margin),
+        );
+    }
+    // CPT tells the halves apart by the signs of J1 and J4 in the two reference poses.
+    for (name, index) in [("J1", 0), ("J4", 3)] {
+        if r.forehand_pose[index] * r.backhand_pose[index] >= 0.0 {
+            return fail(
+                &format!("{prefix}.backhand_pose"),
+                format!("{name} must have the opposite sign of forehand_pose's (nonzero) {name}"),
+            );
+        }
+    }
+    for (name, pose) in [
+        ("forehand_pose", &r.forehand_pose),
+        ("backhand_pose", &r.backhand_pose),
+    ] {
+        if let Some(j) = pose.iter().position(|v| !v.is_finite()) {
+            return fail(&format!("{prefix}.{name}[{j}]"), "must be finite".into());
+        }
+    }
+
+    for (name, values) in [
+        ("window_centre", &r.window_centre),
+        ("window_half_width", &r.window_half_width),
+    ] {
+        if let Some(j) = values.iter().position(|v| !v.is_finite()) {
+            return fail(&format!("{prefix}.{name}[{j}]"), "must be finite".into());
+        }
+    }
+    if let Some(j) = r.window_half_width.iter().position(|&v| v <= 0.0) {
+        return fail(
+            &format!("{prefix}.window_half_width[{j}]"),
+            "must be > 0".into(),
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -638,6 +692,47 @@ rewards = { st = 1.0 }
             message.contains("[es]") && message.contains("repeats"),
             "{message}"
         );
+    }
+
+    #[test]
+    fn a_stage_overrides_thresholds_and_bad_overrides_name_the_stage() {
+        let tightened = GOOD.replace(
+            "name = \"two\"\nball = \"forehand\"",
+            "name = \"two\"\nball = \"forehand\"\nthresholds = { acceleration_fraction = 0.2, window_half_width = [0.5, 0.1, 0.6, 0.5, 0.5, 0.6, 0.6, 0.8] }",
+        );
+        let e = parse(&tightened).unwrap();
+        assert_eq!(e.stage_thresholds(0).unwrap(), e.rewards);
+        let two = e.stage_thresholds(1).unwrap();
+        assert_eq!(two.acceleration_fraction, 0.2);
+        assert_eq!(two.window_half_width[1], 0.1);
+        // Everything else is the experiment's.
+        assert_eq!(two.paddle_table_min_distance, 0.04);
+        assert_eq!(two.velocity_fraction, e.rewards.velocity_fraction);
+        for (bad, field) in [
+            (
+                "thresholds = { acceleration_fraction = -1.0 }",
+                "stages[1].thresholds.acceleration_fraction",
+            ),
+            (
+                "thresholds = { paddle_table_min_distance = 0.1 }",
+                "stages[1].thresholds.paddle_table_min_distance",
+            ),
+            (
+                "thresholds = { velocity_fractoin = 0.1 }",
+                "velocity_fractoin",
+            ),
+            (
+                "thresholds = { window_half_width = [0.5, 0.0, 0.6, 0.5, 0.5, 0.6, 0.6, 0.8] }",
+                "window_half_width[1]",
+            ),
+        ] {
+            let text = GOOD.replace(
+                "name = \"two\"\nball = \"forehand\"",
+                &format!("name = \"two\"\nball = \"forehand\"\n{bad}"),
+            );
+            let error = parse(&text).unwrap_err();
+            assert!(error.contains(field), "{field}: {error}");
+        }
     }
 
     #[test]

@@ -104,6 +104,10 @@ enum Command {
         params: Option<PathBuf>,
         #[arg(long, default_value = "forehand")]
         dist: BallDistribution,
+        /// Also run the first releases' robot (kinematic, no ball-arm contact),
+        /// alternating with today's three times, and print both medians and their ratio.
+        #[arg(long)]
+        compare_first_release: bool,
     },
     /// Send a policy blob to a running policy process and report whether it was accepted.
     Publish {
@@ -427,6 +431,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             threads,
             params,
             dist,
+            compare_first_release,
         } => {
             if !(seconds > 0.0 && seconds.is_finite()) {
                 return Err(bad_input(format!("--seconds must be > 0, got {seconds}")));
@@ -449,9 +454,35 @@ fn run(cli: Cli) -> Result<String, Failure> {
                 },
                 &rally_trainer::rewards::RewardThresholds::default(),
             );
-            let mut pool = sim_pool(config, &policy, thread_count(threads)).map_err(bad_input)?;
-            let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
-            Ok(serde_json::to_string(&report).expect("report serializes"))
+            let threads = thread_count(threads);
+            let mut pool = sim_pool(config.clone(), &policy, threads).map_err(bad_input)?;
+            if !compare_first_release {
+                let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
+                return Ok(serde_json::to_string(&report).expect("report serializes"));
+            }
+            let mut old_pool =
+                sim_pool(config.first_release_robot(), &policy, threads).map_err(bad_input)?;
+            let (mut honest, mut first) = (Vec::new(), Vec::new());
+            for _ in 0..3 {
+                let old = bench::bench(&mut old_pool, &policy, seconds).map_err(failed)?;
+                first.push(old.control_steps_per_s);
+                let new = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
+                honest.push(new.control_steps_per_s);
+            }
+            let ratios: Vec<f64> = honest.iter().zip(&first).map(|(h, f)| h / f).collect();
+            let median = |values: &[f64]| {
+                let mut sorted = values.to_vec();
+                sorted.sort_by(f64::total_cmp);
+                sorted[sorted.len() / 2]
+            };
+            Ok(serde_json::json!({
+                "threads": threads,
+                "control_steps_per_s": median(&honest),
+                "first_release_control_steps_per_s": median(&first),
+                "ratio_per_pair": ratios,
+                "median_ratio": median(&ratios),
+            })
+            .to_string())
         }
         Command::Publish {
             params,

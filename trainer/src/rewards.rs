@@ -44,6 +44,12 @@ pub struct RewardThresholds {
     /// forehand and backhand halves for CPT.
     pub forehand_pose: [f64; ARM_JOINTS],
     pub backhand_pose: [f64; ARM_JOINTS],
+    /// JW (Rally's, not the paper's): the centre of the joint window, all 8 joints (m, rad);
+    /// the simulator's forehand start pose by default.
+    pub window_centre: [f64; JOINT_COUNT],
+    /// JW: the window's half-width per joint (m, rad); a step with any joint outside
+    /// centre +- half-width is in violation. Wide (never binding) by default.
+    pub window_half_width: [f64; JOINT_COUNT],
 }
 
 impl Default for RewardThresholds {
@@ -56,6 +62,8 @@ impl Default for RewardThresholds {
             acceleration_fraction: 1.0,
             jerk_per_acceleration: 20.0,
             pose_centre_width: 0.3,
+            window_centre: rally_sim::kinematics::FOREHAND_POSE,
+            window_half_width: [100.0; JOINT_COUNT],
             forehand_pose: FOREHAND_POSE,
             backhand_pose: BACKHAND_POSE,
         }
@@ -98,6 +106,9 @@ pub struct RewardTerms {
     pub dtr: f64,
     /// Extra reward for a success (the paper's landing bonus).
     pub landing_bonus: f64,
+    /// JW (Rally's): the fraction of steps with a joint outside its window around the
+    /// window centre; compacts the strokes (the JR column).
+    pub jw: f64,
 }
 
 /// The weight of every term (a curriculum stage's `rewards`); absent terms are off.
@@ -119,6 +130,7 @@ impl RewardTerms {
             + self.cpt * t.cpt
             + self.dtr * t.dtr
             + self.landing_bonus * t.landing_bonus
+            + self.jw * t.jw
     }
 }
 
@@ -137,7 +149,15 @@ pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms 
         cpt: conditional_pose_timesteps(trace, th),
         dtr: distance_to_table(trace.return_table_distance),
         landing_bonus: landing_bonus(trace.success),
+        jw: joint_window_penalty(trace.joint_positions, th),
     }
+}
+
+pub fn joint_window_penalty(positions: &[[f64; JOINT_COUNT]], th: &RewardThresholds) -> f64 {
+    violation_fraction(positions.len(), |t| {
+        (0..JOINT_COUNT)
+            .any(|j| (positions[t][j] - th.window_centre[j]).abs() > th.window_half_width[j])
+    })
 }
 
 /// Everything a rollout derives from a finished episode's trace.
@@ -190,7 +210,7 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
         )
     };
 
-    let (mut bbr, mut ja) = (0usize, 0usize);
+    let (mut bbr, mut ja, mut jw) = (0usize, 0usize, 0usize);
     let mut range = JointRange::default();
     for p in positions {
         bbr += usize::from(p[J1].abs() > th.base_rotation_limit);
@@ -199,6 +219,11 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
             near |= p[j] < near_lower[j] || p[j] > near_upper[j];
         }
         ja += usize::from(near);
+        let mut outside = false;
+        for j in 0..JOINT_COUNT {
+            outside |= (p[j] - th.window_centre[j]).abs() > th.window_half_width[j];
+        }
+        jw += usize::from(outside);
         range.include(p);
     }
 
@@ -250,6 +275,7 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
             cpt,
             dtr: distance_to_table(trace.return_table_distance),
             landing_bonus: landing_bonus(trace.success),
+            jw: fraction_of(jw, n),
         },
         smoothness: EpisodeSmoothness {
             velocity: mean(v_sum, n_velocities),

@@ -429,12 +429,15 @@ impl<E: Environment> Trainer<E> {
             worker.set_normalizer(frozen);
         }
         let perturbations = self.pipeline.perturbations(es, key, state.theta.len());
+        let thresholds = experiment
+            .stage_thresholds(self.progress.stage)
+            .map_err(TrainError::Policy)?;
         self.pool.run(
             &self.jobs,
             &state.theta,
             &|k| perturbations.direction(k),
             &stage.rewards,
-            &experiment.rewards,
+            &thresholds,
             &mut self.outcomes,
         )?;
 
@@ -560,12 +563,16 @@ impl<E: Environment> Trainer<E> {
         let params = policy_params(experiment, &self.template, &self.progress.es)?;
         self.set_normalizer(*params.normalizer());
         let stage = &self.experiment.stages[self.progress.stage];
+        let thresholds = self
+            .experiment
+            .stage_thresholds(self.progress.stage)
+            .map_err(TrainError::Policy)?;
         self.pool.run(
             &self.jobs,
             &self.progress.es.theta,
             &|_| &[],
             &stage.rewards,
-            &self.experiment.rewards,
+            &thresholds,
             &mut self.outcomes,
         )?;
         let summary = summarize(&self.outcomes);

@@ -35,6 +35,7 @@ fn threshold_sets() -> Vec<RewardThresholds> {
             velocity_fraction: 0.2,
             acceleration_fraction: 0.05,
             jerk_per_acceleration: 1.0,
+            window_half_width: [0.2; 8],
             ..default.clone()
         },
         RewardThresholds {
@@ -43,6 +44,7 @@ fn threshold_sets() -> Vec<RewardThresholds> {
             velocity_fraction: 0.5,
             acceleration_fraction: 0.3,
             jerk_per_acceleration: 5.0,
+            window_half_width: [0.5, 0.1, 0.6, 0.5, 0.5, 0.6, 0.6, 0.8],
             ..default
         },
     ]
@@ -57,6 +59,7 @@ struct Seen {
     v: bool,
     a: bool,
     j: bool,
+    jw: bool,
 }
 
 fn partial(value: f64) -> bool {
@@ -116,18 +119,20 @@ fn single_pass_scores_equal_the_per_term_definitions_bit_for_bit() {
                     seen.v |= partial(terms.v);
                     seen.a |= partial(terms.a);
                     seen.j |= partial(terms.j);
+                    seen.jw |= partial(terms.jw);
                 }
             }
         }
     }
     assert_eq!(episodes, 72);
     assert!(
-        seen.bbr && seen.ja && seen.v && seen.a && seen.j,
-        "some per-step term never had a partial count: bbr {} ja {} v {} a {} j {}",
+        seen.bbr && seen.ja && seen.v && seen.a && seen.j && seen.jw,
+        "some per-step term never had a partial count: bbr {} ja {} v {} a {} j {} jw {}",
         seen.bbr,
         seen.ja,
         seen.v,
         seen.a,
-        seen.j
+        seen.j,
+        seen.jw
     );
 }

@@ -65,6 +65,7 @@ fn episodes_allocate_nothing_after_the_first() {
         cpt: 1.0,
         dtr: 1.0,
         landing_bonus: 1.0,
+        jw: 1.0,
     };
     let thresholds = RewardThresholds::default();
     let theta = params.flat().to_vec();

@@ -548,9 +548,10 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         let _ = std::fs::remove_file(&plan.report);
     }
     eprintln!(
-        "rally: {} throws, success rate {:.3}, hit rate {:.3}, {} deadline misses ({}){}",
+        "rally: {} throws, success rate {:.3} (legal {:.3}), hit rate {:.3}, {} deadline misses ({}){}",
         report.throws,
         report.success_rate,
+        report.legal_success_rate,
         report.hit_rate,
         report.deadline_misses,
         report.miss_causes.summary(),
