@@ -3,4 +3,5 @@
 //! This crate depends on nothing of ours: it is the only place where the
 //! simulator and the policy meet.
 pub mod frames;
-pub mod robot;
+/// The robot contract, from `rally-contract` (which depends on nothing).
+pub use rally_contract::robot;

@@ -12,7 +12,9 @@ use rally_trainer::metrics_log::{UpdateMetrics, read_metrics};
 use rally_trainer::rollout::{EnvironmentError, Worker, WorkerPool};
 use rally_trainer::sim_env::SimEnvironment;
 use rally_trainer::train::{RunEnd, Trainer, initial_params};
-use rally_trainer::{bench, eval, plot, signal};
+use rally_trainer::{bench, eval, plot};
+
+mod signal;
 
 #[derive(Parser)]
 #[command(name = "trainer", about = "Rally's ES trainer", version)]

@@ -1,6 +1,7 @@
 //! The `trainer` binary: bad input gives exit code 2 and a one-line message; train, eval,
 //! plot and resume work end to end on the real simulator.
 
+#[path = "../lib/tests/common/mod.rs"]
 mod common;
 
 use std::path::Path;

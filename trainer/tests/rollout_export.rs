@@ -2,6 +2,7 @@
 //! figures recomputed from the rows equal the evaluation's), bad arguments exit 2 with one
 //! line, and checkpoints refuse a robot model other than their own.
 
+#[path = "../lib/tests/common/mod.rs"]
 mod common;
 
 use std::collections::BTreeMap;

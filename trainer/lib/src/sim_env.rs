@@ -1,0 +1,99 @@
+//! The simulator as the trainer's [`Environment`].
+
+use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
+use rally_sim::{BallDistribution, SimConfig, Termination, World};
+
+use crate::rollout::{Environment, EnvironmentError};
+use crate::trace::EpisodeTrace;
+
+pub struct SimEnvironment {
+    config: SimConfig,
+    world: World,
+    /// Per-step "touched itself or the table", kept here because the record stores both
+    /// flags separately; capacity for a whole episode is reserved once.
+    collision: Vec<bool>,
+}
+
+fn flatten(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
+    std::array::from_fn(|i| {
+        if i < JOINT_COUNT {
+            observation.joints[i]
+        } else {
+            observation.ball[i - JOINT_COUNT]
+        }
+    })
+}
+
+impl SimEnvironment {
+    /// The simulator's record of the current (or last) episode.
+    pub fn record(&self) -> &rally_sim::EpisodeRecord {
+        self.world.record()
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.config
+    }
+
+    pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
+        let world =
+            World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;
+        Ok(Self {
+            collision: Vec::with_capacity(config.time_limit_steps + 1),
+            config,
+            world,
+        })
+    }
+}
+
+impl Environment for SimEnvironment {
+    fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
+        if self.config.distribution != ball {
+            let mut config = self.config.clone();
+            config.distribution = ball;
+            *self = SimEnvironment::new(config)?;
+        }
+        Ok(())
+    }
+
+    fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError> {
+        let observation = self
+            .world
+            .reset(episode_seed)
+            .map_err(|e| EnvironmentError::Reset(e.to_string()))?;
+        self.collision.clear();
+        Ok(flatten(&observation))
+    }
+
+    fn step(
+        &mut self,
+        velocities: &[f64; JOINT_COUNT],
+    ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
+        let result = self.world.step(velocities);
+        self.collision
+            .push(result.collisions.table || result.collisions.self_collision);
+        Ok((!result.done).then(|| flatten(&result.observation)))
+    }
+
+    fn trace(&self) -> EpisodeTrace<'_> {
+        let record = self.world.record();
+        let invalid_state = record.termination == Termination::InvalidBallState;
+        EpisodeTrace {
+            joint_positions: &record.joint_positions,
+            joint_velocities: &record.joint_velocities,
+            paddle_table_distance: &record.paddle_table_distances,
+            collision: &self.collision,
+            hit: record.hit,
+            success: record.success && !invalid_state,
+            legal_success: record.legal_success && !invalid_state,
+            arm_contacts: record.arm_contacts,
+            max_acceleration_ratio: record.max_acceleration_ratio,
+            // The record counts steps from 1; the trace indexes them from 0.
+            contact_step: record.contact_step.map(|step| step.saturating_sub(1)),
+            return_table_distance: record.min_return_distance,
+            landing_x: record.throw.target.x,
+            landing_y: record.throw.target.y,
+            throw_vy: record.throw.velocity.y,
+            invalid_state,
+        }
+    }
+}
