@@ -66,9 +66,10 @@ pub trait PolicyBackend: Send + 'static {
     /// Called on the control thread once after each sleep between ticks, a spin window ahead
     /// of the next observation, and after answering each rehearsal frame: bring the data and
     /// code `act` uses back into this core's caches (other tasks ran here during the sleep).
-    /// Touching the data is not enough: the first `act` after a sleep cost 2.6-3.2 us (p50)
-    /// with its data re-read 30 us before, and 0.23 us when `act`'s own code had also run
-    /// then (`policy_inference`'s last table, `taskset -c 1`, two runs). Must leave every
+    /// Touching the data is not enough: the first `act` after a sleep stays several times
+    /// slower than a hot one with its data re-read shortly before, and only comes close to
+    /// hot when `act`'s own code has also run then (`policy_inference`'s last table measures
+    /// both). Must leave every
     /// later action bit-identical, and must not allocate, lock or make syscalls. The default
     /// does nothing.
     fn warm(&mut self) {}
@@ -155,12 +156,10 @@ impl PolicyServeArgs {
 }
 
 /// The policy's default `--spin-window-us`: 4 ms of polling before each predicted
-/// observation (40 % of a 100 Hz period), since 2026-12-13 13:40. This VM delays a halted
-/// vCPU's timer wake-up by ~4.1 ms several times a minute: with 2 ms such a policy woke
-/// ~2.1 ms after its observation and missed (the misses' poll gaps of 4.07-4.18 ms), with
-/// 4 ms it wakes in time. Three alternating pairs of 2-minute `rally soak` (13:15-13:27):
-/// 4 / 3 / 4 misses against 25 / 9 / 35 with 2 ms, end to end p99 10.2 / 6.6 / 5.6 us
-/// against 11.0 / 11.0 / 17.3. 0.5 ms, the default before 2026-12-13, missed more still.
+/// observation (40 % of a 100 Hz period). The window must exceed the host's late timer
+/// wake-up of a halted vCPU (about 4.1 ms on the project's VM, several times a minute), or
+/// the policy wakes after its observation and misses (such misses show poll gaps just over
+/// that delay); shorter windows miss more. See docs/decisions/0004-spin-windows.md.
 pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 4_000;
 
 /// Whether a policy with this `--spin-window-us` polls all the time against a simulator of
@@ -174,8 +173,8 @@ pub fn spins_continuously(spin_window_us: u64, period_us: u64) -> bool {
 /// went out. None for a frame without a deadline or a period (lockstep, or a hand-made frame):
 /// the policy then polls all the time.
 ///
-/// Until 2026-12-13 14:40 the policy predicted this from the frames' send times on a grid it
-/// anchored itself. Two ticks in a row sent more than half a period late (the host stopping
+/// The policy used to predict this from the frames' send times on a grid it anchored
+/// itself. Two ticks in a row sent more than half a period late (the host stopping
 /// the simulator's vCPU) moved that anchor onto the late phase: the next, on-time observation
 /// was predicted milliseconds after it came, the policy slept through it, and the miss looked
 /// like `observation_delivery` (a polling policy that had not seen a sent frame). With the
@@ -309,8 +308,9 @@ pub struct PolicyStats {
 }
 
 /// Time before the predicted observation below which the policy does not warm up (after its
-/// sleep or a rehearsal): a cold warm-up takes 10-16 us at p50 here (`policy_inference`'s
-/// last table), and an observation that arrives during it waits for it.
+/// sleep or a rehearsal): a cold warm-up takes over ten microseconds (`policy_inference`'s
+/// last table measures it), and an observation that arrives during it waits for it, so the
+/// budget leaves a wide margin over that cost.
 const WARM_BUDGET_NS: u64 = 50_000;
 
 /// When the control thread last looked for an observation and found none, or was due to:
@@ -403,10 +403,10 @@ const EVENT_WAIT: Duration = Duration::from_millis(10);
 
 /// A gap between two looks for an observation longer than this (twice the longest wait
 /// between looks, [`EVENT_WAIT`]) is a stop of this thread, and does not count as the
-/// simulator's silence. The host stops both vCPUs for ~100 ms every ~120 s: counted, that
-/// ran the policy's and the standby's silence checks (listing and cleaning nodes, tens of
-/// ms) just as the simulator came back, and its next 1-6 ticks were misses (soak of
-/// 2026-12-13 20:08, ticks 11852-11857; 110 ms SIGSTOPs of all three processes, 20:20).
+/// simulator's silence. The project's VM host stops both vCPUs for about 100 ms every
+/// couple of minutes: counted, such a stop ran the policy's and the standby's silence checks
+/// (listing and cleaning nodes, tens of ms) just as the simulator came back, and its next
+/// few ticks were misses (SIGSTOPs of all three processes longer than this reproduce it).
 const UNCOUNTED_GAP: Duration = Duration::from_millis(20);
 
 /// How often the parameter thread looks for a blob. Blobs are rare, and each wake-up is a
@@ -483,7 +483,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         // before the ports the simulator waits for (the command publisher, and the standby's
         // wake listener), so that a connected peer is a pinned, locked one: a standby pinned
         // to the simulator's core only after the simulator's 300 ms of spinning calibration
-        // was still setting up when handed tick 0 (2026-12-13 22:30).
+        // was still setting up when handed tick 0.
         let realtime = realtime::apply(args.realtime.request());
         let listener = match wait {
             WaitMode::Spin => None,
@@ -529,7 +529,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         };
         policy.loan_ahead()?;
         // The first act of a run otherwise runs its code and touches its pages for the first
-        // time with the first observation waiting (190 us here).
+        // time with the first observation waiting (hundreds of microseconds, cold).
         policy.active.warm();
         policy.poll_watch = PollWatch::starting_at(monotonic_ns());
         Ok(policy)
@@ -767,7 +767,8 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     /// is, when the standby's wait ended on a timeout or a signal as its core came back from
     /// a stop). Without this look the answer would go out unannounced and the simulator,
     /// blocked on "answered", would find it only when its wait slice ran out, which on a
-    /// halted vCPU took 6-7 ms (2026-12-13 20:05: every SIGSTOP of both cores cost a miss).
+    /// halted vCPU takes milliseconds, past the deadline (without it every stop of both
+    /// cores cost a miss).
     /// One non-blocking receive, on the standby's own path only.
     fn collect_hand_over(&mut self) -> Result<(), PolicyServeError> {
         let Some(listener) = &self.listener else {
@@ -1091,8 +1092,8 @@ mod tests {
             Some(T0 + P)
         );
         // Sent 6 ms late (the host stopped the simulator), twice in a row: the next one is
-        // still due on the grid. (The send-time predictor of before 14:40 expected it 6 ms
-        // late here, and the policy slept through it.)
+        // still due on the grid. (The earlier send-time predictor expected it 6 ms late
+        // here, and the policy slept through it.)
         assert_eq!(
             next_observation_due(&frame(T0 + P, T0 + P + 6_000_000, 10_000)),
             Some(T0 + 2 * P)

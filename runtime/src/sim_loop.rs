@@ -303,19 +303,18 @@ pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The simulator's default `--spin-window-us`: 4 ms (40 % of its core), since 2026-12-13
-/// 13:40. This VM delays a halted vCPU's timer wake-up by ~4.1 ms several times a minute (the
-/// policy's poll gaps in `misses` show it); a simulator that wakes that late skips its
-/// rehearsals. Three alternating pairs of `rally bench` with the policy at 4 ms (13:28-13:32):
-/// end to end p99 4.73 / 4.98 / 4.75 us (bound met 3 of 3) and 0 / 0 / 2 misses, against
-/// 4.27 / 5.34 / 5.58 us (met 2 of 3) and 1 / 4 / 1 with 2 ms.
+/// The simulator's default `--spin-window-us`: 4 ms (40 % of its core). The window must
+/// exceed the host's late timer wake-up of a halted vCPU (about 4.1 ms on the project's VM,
+/// several times a minute; the policy's poll gaps in `misses` show it), or the simulator
+/// wakes after its rehearsals were due and skips them; see
+/// docs/decisions/0004-spin-windows.md.
 pub const DEFAULT_SIM_SPIN_WINDOW_US: u64 = 4_000;
 
-/// The simulator's default `--phase-calibration-ms`. On since 2026-12-13 11:20: with the
-/// rehearsal 200 us ahead of the deadline, a timer tick inside that window costs the warm-up
-/// of half the ticks (10 ms mod 4 ms leaves two deadline phases); over ten alternating pairs
-/// of `rally play --throws 10` (11:14-11:18) calibrated runs had end to end p99 median
-/// 15.3 us against 26.2, tick lateness p99 11.5 against 26 us, 28 misses against 42.
+/// The simulator's default `--phase-calibration-ms`. With the rehearsal 200 us ahead of the
+/// deadline, a timer tick inside that window costs the warm-up of half the ticks (10 ms mod
+/// 4 ms leaves two deadline phases); calibrating puts the deadlines where the fewest stalls
+/// came near, which lowers the end-to-end tail, tick lateness and misses (figures in
+/// the dated log in docs/measurements/).
 pub const DEFAULT_PHASE_CALIBRATION_MS: u64 = 300;
 
 /// How many of the report's slowest ticks the summary prints.
@@ -900,9 +899,9 @@ impl<B: SimBackend> SimLoop<B> {
         // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
         // to its wait timeout, so it is not an error of the tick. Without a listener it is
         // skipped: iceoryx2's notify refreshes its listener list and walks every listener
-        // slot on each call, 1.5 us on average here, during which the command cannot be
-        // received (a listener that connects later is picked up by the first notify after
-        // it is counted).
+        // slot on each call (about 1.5 us on the project's VM), during which the command
+        // cannot be received (a listener that connects later is picked up by the first
+        // notify after it is counted).
         if self.ready_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.observation_ready.notify();
         }
@@ -928,8 +927,9 @@ impl<B: SimBackend> SimLoop<B> {
             }
             // Whether the standby is answering is judged from its answers read now, on the
             // late path: those read in the spin before the deadline can be ticks old when
-            // the simulator woke too late for a spin (two late wake-ups in a row had left
-            // a live standby 4 behind, 2026-12-13 19:12, tick 44279).
+            // the simulator woke too late for a spin (two late wake-ups in a row can leave a
+            // live standby's answers read in the spin several ticks behind, and its tick
+            // unanswered).
             let standby = self.standby.as_mut().expect("standby_from_ns needs one");
             standby.note_answers(sequence, &mut self.misses);
             if standby.answering(sequence) {
@@ -1198,8 +1198,8 @@ fn rehearsal_times(leads: &RehearsalLeads, deadline_ns: u64) -> [u64; MAX_REHEAR
 /// send and receive paths on both sides before they count ([`crate::rehearsal`]).
 ///
 /// Why the loan waits for the spin: a sample loaned at the end of the previous tick and
-/// held through the sleep made its own send slow even after a rehearsal (p50 2.2-3.4 us
-/// against 0.8-1.1 us for one loaned in the spin, 2026-12-13, `rally play --throws 10`).
+/// held through the sleep made its own send slow even after a rehearsal (several times the
+/// send of one loaned in the spin; figures in the dated log in docs/measurements/).
 struct WarmUp<'a> {
     commands: &'a Subscriber<Ipc, CommandFrame, ()>,
     observations: &'a Publisher<Ipc, ObservationFrame, ()>,

@@ -42,9 +42,9 @@ const ANSWERING_WITHIN_TICKS: u64 = 3;
 /// A tick the simulator woke this late gave the standby no chance: the simulator's core,
 /// which is the standby's, was stopped, or the simulator was catching up without sleeping.
 /// The standby's silence over such ticks says nothing of it, and right after them is when
-/// the policy's core, stopped by the same host, needs it (soaks of 2026-12-13 21:14-23:05:
-/// 1-2 misses a run not handed over to a standby 4-7 ticks behind, the simulator 1.8-10.6 ms
-/// late).
+/// the policy's core, stopped by the same host, needs it: counting them, a standby left a
+/// few ticks behind by the stop was taken for dead and the tick after it not handed over.
+/// 1 ms is far above the simulator's usual lateness and below that of such a stop.
 pub const NO_CHANCE_LATENESS_NS: u64 = 1_000_000;
 
 /// Whether the standby keeps up: its newest answer, and which of the latest ticks gave it
@@ -158,8 +158,8 @@ impl StandbyLink {
     /// port count is read here, inside the end-to-end window). Without one the simulator
     /// does not block: nothing would answer before the deadline. The first ticks, before it
     /// can have answered anything, are its too: the simulator starts its clock only once the
-    /// standby is connected ([`StandbyLink::is_connected`]), and a policy whose first poll
-    /// came 6 ms late had cost the first tick of a soak (2026-12-13 19:12).
+    /// standby is connected ([`StandbyLink::is_connected`]), since a policy whose first poll
+    /// comes late would otherwise cost the first tick of a run.
     pub fn answering(&self, sequence: u64) -> bool {
         self.liveness.answering(sequence)
     }
@@ -218,8 +218,8 @@ impl StandbyLink {
 
     /// Announces the tick's observation to the standby, once per tick (or hands it over,
     /// [`StandbyLink::hand_over`]). Skipped without a listener (iceoryx2's notify walks every
-    /// listener slot, 1.5 us here); a failed notify only leaves the standby to its wait
-    /// timeout.
+    /// listener slot, about 1.5 us on the project's VM); a failed notify only leaves the
+    /// standby to its wait timeout.
     pub fn wake(&mut self) {
         if !self.woken && self.wake_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.wake.notify();

@@ -131,9 +131,9 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
     // The stop's ticks went to the standby. Under the normal scheduler (the tests'
     // `--no-fifo`), with other tests' processes spinning on both cores, the simulator's wait
     // hands the core to whoever the scheduler picks, and with the 2 ms deadline the standby
-    // was in time for only 6-14 of 27 ticks in one run of four; the 8 ms deadline here
-    // leaves it 7.5 ms to be given a core. Pinned and under SCHED_FIFO (the launcher's
-    // set-up) it answers in ~0.1 ms (docs/RUNTIME.md, "The hot standby").
+    // can be late for many of the stop's ticks; the 8 ms deadline here leaves it 7.5 ms to
+    // be given a core. Pinned and under SCHED_FIFO (the launcher's set-up) it answers within
+    // a fraction of a millisecond (docs/RUNTIME.md, "The hot standby").
     let in_stop = |tick: u64| tick > stopped_at + 1 && tick < resumed_at.saturating_sub(1);
     let stop_ticks = (stopped_at + 2..resumed_at.saturating_sub(1)).count() as u64;
     assert!(stop_ticks >= 20, "{stopped_at}..{resumed_at}");
@@ -451,13 +451,13 @@ fn publish_observation(observations: &ObservationPublisher, sequence: u64) {
         .unwrap();
 }
 
-/// The race a stop of both cores set up (2026-12-13 20:05, every SIGSTOP of the simulator,
+/// The race a stop of both cores sets up (before the fix, every SIGSTOP of the simulator,
 /// the policy and the standby together cost a miss): the standby's wait ended on its timeout
 /// or the signal, the simulator published its late tick and handed it over while the
 /// standby was not running, and the standby then read the observation before the wake that
 /// handed it over. It answered in time but unannounced, and the simulator, blocked on
-/// "answered", woke only when its wait slice ran out, 6-7 ms later on this VM's halted
-/// vCPU. Driven here in-process, one poll at a time, so the order is the race's.
+/// "answered", woke only when its wait slice ran out, milliseconds later on a halted vCPU,
+/// past the deadline. Driven here in-process, one poll at a time, so the order is the race's.
 #[test]
 fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
     use rally_runtime::ipc;
@@ -532,8 +532,8 @@ fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
 #[test]
 fn a_policy_stopped_before_the_first_tick_has_it_handed_to_the_standby() {
     // Before it has answered anything the standby is handed the first ticks: the simulator
-    // started its clock only once it was connected. A soak (19:12) had lost tick 0 to a
-    // policy whose first poll came 6 ms late, with the standby there and idle.
+    // starts its clock only once it is connected, or a policy whose first poll comes late
+    // loses tick 0 with the standby there and idle.
     let PolicyWithStandby {
         scratch,
         mut policy,
@@ -608,9 +608,9 @@ fn a_standby_that_never_connects_is_reported_in_one_line() {
 
 /// The silence clock (after 100 ms without an observation the policy checks whether its
 /// simulator still lives, listing and cleaning nodes) runs only while the loop runs. The
-/// host stops both vCPUs for ~100 ms every ~120 s; counted, that stop ran the policy's and
-/// the standby's checks just as the simulator came back, and cost 1-6 ticks each time
-/// (soak of 2026-12-13 20:08). In-process: a thread that does not poll for 150 ms is
+/// project's VM host stops both vCPUs for about 100 ms every couple of minutes; counted, such
+/// a stop ran the policy's and the standby's checks just as the simulator came back, and
+/// cost the next few ticks each time. In-process: a thread that does not poll for 150 ms is
 /// what a stopped core looks like to the loop.
 #[test]
 fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
@@ -644,8 +644,8 @@ fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
 
 /// The simulator judges whether its standby is answering from the answers it reads on the
 /// late path itself, not only from those read in the spin before a deadline, which a
-/// simulator that woke too late skips (two such wake-ups in a row had left a live standby
-/// 4 behind and its tick unanswered, 2026-12-13 19:12, tick 44279); an answer read there
+/// simulator that woke too late skips (two such wake-ups in a row can leave a live standby
+/// several ticks behind and its tick unanswered); an answer read there
 /// to the tick itself is kept for the hand-over, and a late one to a handed-over miss says
 /// when the standby got the observation.
 #[test]
@@ -728,8 +728,8 @@ fn affinity_of(tid: libc::pid_t) -> Vec<usize> {
 /// The simulator starts its clock once the standby's command publisher and wake listener
 /// exist, so by then the standby's thread must be pinned (and locked and SCHED_FIFO where
 /// granted): a standby that pinned itself after its ports were up was still setting up when
-/// handed tick 0, starved by the simulator's 300 ms of calibration on its core (2026-12-13
-/// 22:30). Watched from another thread: the moment the publisher shows, the thread that
+/// handed tick 0, starved by the simulator's 300 ms of calibration on its core. Watched
+/// from another thread: the moment the publisher shows, the thread that
 /// creates the loop must already be on its one core.
 #[test]
 fn a_standby_is_pinned_before_the_simulator_can_see_it() {

@@ -88,6 +88,11 @@ enum Command {
         #[arg(long)]
         disturbed: bool,
     },
+    /// Run, follow and tabulate a suite of experiments (e.g. experiments/paper).
+    Suite {
+        #[command(subcommand)]
+        command: SuiteCommand,
+    },
     /// Draw a run's training curves (SVG).
     Plot {
         run: PathBuf,
@@ -123,6 +128,171 @@ enum Command {
         #[arg(long, default_value_t = 10.0)]
         timeout_s: f64,
     },
+}
+
+#[derive(clap::Args)]
+struct SuiteSelection {
+    /// The folder of experiment files (and paper-values.toml).
+    folder: PathBuf,
+    /// Seeds per experiment (default: each file's [suite] seeds, else 1).
+    #[arg(long)]
+    seeds: Option<usize>,
+    /// Only experiments whose name matches (`*` matches anything).
+    #[arg(long)]
+    only: Option<String>,
+    /// Where the runs live (default: FOLDER/runs).
+    #[arg(long)]
+    runs: Option<PathBuf>,
+}
+
+impl SuiteSelection {
+    fn plan(&self) -> Result<Vec<rally_trainer::suite::SuiteRun>, Failure> {
+        if let Some(seeds) = self.seeds
+            && !(1..=100).contains(&seeds)
+        {
+            return Err(bad_input(format!(
+                "--seeds must be in 1..=100, got {seeds}"
+            )));
+        }
+        let runs = self
+            .runs
+            .clone()
+            .unwrap_or_else(|| self.folder.join("runs"));
+        rally_trainer::suite::plan(&self.folder, &runs, self.seeds, self.only.as_deref())
+            .map_err(bad_input)
+    }
+}
+
+#[derive(Subcommand)]
+enum SuiteCommand {
+    /// Run every unfinished run to its end, resuming those with a checkpoint.
+    Run {
+        #[command(flatten)]
+        selection: SuiteSelection,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// What is done, what is left, and the estimated time left.
+    Status {
+        #[command(flatten)]
+        selection: SuiteSelection,
+    },
+    /// Evaluate every finished run and write the results page beside the paper's tables.
+    Table {
+        #[command(flatten)]
+        selection: SuiteSelection,
+        #[arg(long, value_enum, default_value_t = TableFormat::Md)]
+        format: TableFormat,
+        /// The page (Markdown; with --format json the JSON goes to stdout as well).
+        #[arg(long, default_value = "docs/RESULTS.md")]
+        output: PathBuf,
+        #[arg(long, default_value_t = rally_trainer::suite::EVAL_EPISODES)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TableFormat {
+    Md,
+    Json,
+}
+
+fn suite(command: SuiteCommand) -> Result<String, Failure> {
+    use rally_trainer::suite::{self, Progress};
+    match command {
+        SuiteCommand::Run { selection, threads } => {
+            let plan = selection.plan()?;
+            let stop = signal::install_sigint_handler();
+            let mut last_line = std::time::Instant::now();
+            let end = suite::run_suite(&plan, thread_count(threads), stop, &mut |progress| {
+                match progress {
+                    Progress::Started {
+                        index,
+                        of,
+                        run,
+                        update,
+                    } => println!(
+                        "suite: run {} of {of}: {} from update {update} of {}",
+                        index + 1,
+                        run.label(),
+                        run.experiment.training.updates
+                    ),
+                    Progress::Update { run, metrics } => {
+                        if last_line.elapsed().as_secs_f64() >= 10.0 {
+                            last_line = std::time::Instant::now();
+                            let check = metrics
+                                .check_success
+                                .map(|s| format!(", check success {:.1}%", 100.0 * s))
+                                .unwrap_or_default();
+                            println!(
+                                "  {}: update {} of {}, {:.0} ep/s, success {:.1}%, hit {:.1}%{check}",
+                                run.label(),
+                                metrics.update,
+                                run.experiment.training.updates,
+                                metrics.episodes_per_s,
+                                100.0 * metrics.success,
+                                100.0 * metrics.hit
+                            );
+                        }
+                    }
+                    Progress::Finished {
+                        index,
+                        of,
+                        run,
+                        wall_s,
+                    } => println!(
+                        "suite: run {} of {of}: {} finished ({:.0} s in all)",
+                        index + 1,
+                        run.label(),
+                        wall_s
+                    ),
+                }
+            })
+            .map_err(failed)?;
+            let status = suite::status(&plan).map_err(failed)?;
+            Ok(match end {
+                RunEnd::Finished => format!(
+                    "{status}
+suite finished"
+                ),
+                RunEnd::Interrupted => format!(
+                    "{status}
+suite interrupted, checkpoint written"
+                ),
+            })
+        }
+        SuiteCommand::Status { selection } => suite::status(&selection.plan()?).map_err(failed),
+        SuiteCommand::Table {
+            selection,
+            format,
+            output,
+            episodes,
+            threads,
+        } => {
+            check_episodes(episodes)?;
+            let plan = selection.plan()?;
+            let paper = suite::PaperTables::load(&selection.folder.join(suite::PAPER_VALUES))
+                .map_err(bad_input)?;
+            if let Some(parent) = output.parent()
+                && !parent.as_os_str().is_empty()
+                && !parent.is_dir()
+            {
+                return Err(bad_input(format!(
+                    "--output {}: no such directory",
+                    output.display()
+                )));
+            }
+            let tables =
+                suite::write_results_page(&plan, &paper, thread_count(threads), episodes, &output)
+                    .map_err(failed)?;
+            Ok(match format {
+                TableFormat::Md => format!("wrote {}", output.display()),
+                TableFormat::Json => serde_json::to_string(&tables).expect("serializes"),
+            })
+        }
+    }
 }
 
 /// A failure and its exit code: 2 for bad input, 1 for failures while working.
@@ -422,6 +592,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
                 output.display()
             ))
         }
+        Command::Suite { command } => suite(command),
         Command::Plot { run, output } => {
             let metrics = read_metrics(&run.join("metrics.jsonl")).map_err(bad_input)?;
             let output = output.unwrap_or_else(|| run.join("curves.svg"));

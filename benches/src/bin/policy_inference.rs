@@ -133,16 +133,18 @@ fn measure_swaps(label: &str, architecture: Architecture) {
 enum Warming {
     Nothing,
     /// `set_params` with the running parameters: re-reads the weights and rebuilds the
-    /// caches (the runtime's warming before 2026-12-13 11:00).
+    /// caches (the runtime's earlier warming, which left `act`'s code cold).
     Data,
     /// `set_params` and one step of a second policy of the same architecture (the
     /// policy process's understudy): `act`'s own code runs too.
     DataAndCode,
 }
 
-/// The first `act` after what the 100 Hz loop does between ticks: sleep 8 ms, spin 2 ms
-/// (reading only the clock), warm, spin `lead_us`, act. Median and p99 of `ticks`, ns; and
-/// the warming's own cost.
+/// The first `act` after a pause like the 100 Hz loop's between ticks: sleep 8 ms, spin 2 ms
+/// (reading only the clock; the loop's default spin window is 4 ms,
+/// docs/decisions/0004-spin-windows.md, but what matters here is the sleep that leaves the
+/// caches cold), warm, spin `lead_us`, act. Median and p99 of `ticks`, ns; and the warming's
+/// own cost.
 fn first_act_after_sleep(warming: Warming, lead_us: u64, ticks: usize) -> (u64, u64, u64) {
     let spin = |micros: u64| {
         let until = Instant::now() + std::time::Duration::from_micros(micros);

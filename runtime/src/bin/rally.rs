@@ -356,9 +356,12 @@ fn standby_after_us(setup: &SetupArgs, mode: Mode, default: u64) -> u64 {
     }
 }
 
-/// The default `--standby-after-us` of `rally play` and `rally soak`. Ten-minute soaks of
-/// 2026-12-13, with the standby against without it in the minutes between: 6, 6, 8, 3, 3,
-/// 16, 9, 0, 9 and 10 misses against 39, 67, 35, 46 and 56 (docs/RUNTIME.md, "The hot standby").
+/// The default `--standby-after-us` of `rally play` and `rally soak`. The host stops one
+/// vCPU for milliseconds several times a minute, and the 2 ms deadline cannot be kept through
+/// a stop of the core that must answer; a standby on the other core that takes over a tick
+/// the policy has not answered 500 us after its publish leaves itself time to answer before
+/// the deadline, and covers most such ticks at a small cost to end to end. See
+/// docs/decisions/0005-hot-standby.md (and docs/RUNTIME.md, "The hot standby").
 const DEFAULT_STANDBY_AFTER_US: u64 = 500;
 
 /// What no run of `setup` could start with, refused before anything starts.

@@ -29,6 +29,24 @@ pub struct Experiment {
     #[serde(default)]
     pub rewards: RewardThresholds,
     pub stages: Vec<Stage>,
+    /// How `trainer suite` runs this experiment (absent: as the suite's `--seeds` says).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub suite: Option<SuiteSettings>,
+}
+
+/// An experiment's `[suite]` table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SuiteSettings {
+    /// Seeds the suite runs of it (run k uses the experiment's seed + k).
+    pub seeds: usize,
+    /// Where it comes in the suite: lower first, then by file name (default 100).
+    #[serde(default = "default_suite_order")]
+    pub order: u32,
+}
+
+fn default_suite_order() -> u32 {
+    100
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -389,6 +407,14 @@ impl Experiment {
             return fail("training.check_episodes", "must be >= 1, got 0".into());
         }
 
+        if let Some(suite) = &self.suite
+            && !(1..=100).contains(&suite.seeds)
+        {
+            return fail(
+                "suite.seeds",
+                format!("must be in 1..=100, got {}", suite.seeds),
+            );
+        }
         validate_thresholds(&self.rewards, "rewards")?;
         for (i, stage) in self.stages.iter().enumerate() {
             if let Some(table) = &stage.thresholds {

@@ -17,6 +17,7 @@ pub mod rollout;
 pub mod seeds;
 pub mod sim_env;
 pub mod smoothness;
+pub mod suite;
 pub mod trace;
 pub mod train;
 

@@ -1,0 +1,855 @@
+//! `trainer suite`: every experiment of a folder, each over its seeds, run to the end one
+//! after another and resumable at any point (each run checkpoints every few seconds); its
+//! status with the time left; and the results page that sets the finished runs beside the
+//! paper's tables.
+//!
+//! Layout: the folder holds experiment files (`*.toml`) and `paper-values.toml` (the
+//! paper's tables, [`PaperTables`]). Run k of experiment NAME trains with the experiment's
+//! seed + k in `RUNS/NAME/seed-k/` (a normal run directory: `trainer train --resume` works
+//! on it), and leaves `final.safetensors` there when it finishes.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use rally_policy::PolicyParams;
+use rally_sim::{Disturbances, SimConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::Checkpoint;
+use crate::config::Experiment;
+use crate::eval::{EvalReport, evaluate};
+use crate::metrics_log::{UpdateMetrics, read_metrics};
+use crate::rollout::{EnvironmentError, Worker, WorkerPool};
+use crate::sim_env::SimEnvironment;
+use crate::train::{RunEnd, Trainer, initial_params};
+
+/// The file of the paper's tables in a suite folder.
+pub const PAPER_VALUES: &str = "paper-values.toml";
+/// The experiment name a table row uses for untrained policies (the initial policies of the
+/// first experiment of the suite that the row's table lists, seed by seed).
+pub const RANDOM_ROW: &str = "random";
+/// What the results page evaluates every finished run on.
+pub const EVAL_EPISODES: usize = 2500;
+pub const EVAL_SEED: u64 = 4242;
+
+/// Why a suite could not be planned, run or tabulated; one line naming the file.
+#[derive(Debug)]
+pub enum SuiteError {
+    Folder {
+        path: PathBuf,
+        message: String,
+    },
+    Experiment(String),
+    Train {
+        run: String,
+        message: String,
+    },
+    Eval {
+        run: String,
+        message: String,
+    },
+    Io {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+}
+
+impl std::fmt::Display for SuiteError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SuiteError::Folder { path, message } => write!(f, "{}: {message}", path.display()),
+            SuiteError::Experiment(message) => write!(f, "{message}"),
+            SuiteError::Train { run, message } => write!(f, "run {run}: {message}"),
+            SuiteError::Eval { run, message } => write!(f, "evaluating {run}: {message}"),
+            SuiteError::Io { path, error } => write!(f, "{}: {error}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for SuiteError {}
+
+/// One run of the suite: an experiment at one of its seeds.
+#[derive(Clone, Debug)]
+pub struct SuiteRun {
+    /// The experiment with the run's seed.
+    pub experiment: Experiment,
+    pub file: PathBuf,
+    pub seed_index: usize,
+    pub dir: PathBuf,
+}
+
+impl SuiteRun {
+    /// `NAME/seed-K`.
+    pub fn label(&self) -> String {
+        format!("{}/seed-{}", self.experiment.name, self.seed_index)
+    }
+
+    pub fn final_policy(&self) -> PathBuf {
+        self.dir.join("final.safetensors")
+    }
+}
+
+/// Where a run stands.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RunState {
+    NotStarted,
+    InProgress { update: u64, wall_s: f64 },
+    Finished { wall_s: f64, episodes: u64 },
+}
+
+/// Whether `pattern` (`*` matches any run of characters) matches all of `name`.
+pub fn matches(pattern: &str, name: &str) -> bool {
+    let parts: Vec<&str> = pattern.split('*').collect();
+    if parts.len() == 1 {
+        return pattern == name;
+    }
+    let mut rest = name;
+    for (index, part) in parts.iter().enumerate() {
+        if index == 0 {
+            let Some(after) = rest.strip_prefix(part) else {
+                return false;
+            };
+            rest = after;
+        } else if index == parts.len() - 1 {
+            return rest.ends_with(part);
+        } else {
+            let Some(at) = rest.find(part) else {
+                return false;
+            };
+            rest = &rest[at + part.len()..];
+        }
+    }
+    true
+}
+
+/// The experiment files of `folder` (every `*.toml` but [`PAPER_VALUES`]), sorted.
+pub fn experiment_files(folder: &Path) -> Result<Vec<PathBuf>, SuiteError> {
+    let entries = std::fs::read_dir(folder).map_err(|error| SuiteError::Io {
+        path: folder.to_owned(),
+        error,
+    })?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .filter(|path| {
+            path.extension().is_some_and(|ext| ext == "toml")
+                && path.file_name().is_some_and(|name| name != PAPER_VALUES)
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(SuiteError::Folder {
+            path: folder.to_owned(),
+            message: "holds no experiment files (*.toml)".into(),
+        });
+    }
+    Ok(files)
+}
+
+/// Every run of the suite in `folder`, in order: by the experiments' `[suite] order`, then
+/// file name, seeds 0.. of each.
+/// `seeds` overrides each experiment's `[suite] seeds` (1 without either); `only` keeps the
+/// experiments whose name matches the pattern.
+pub fn plan(
+    folder: &Path,
+    runs: &Path,
+    seeds: Option<usize>,
+    only: Option<&str>,
+) -> Result<Vec<SuiteRun>, SuiteError> {
+    let mut plan = Vec::new();
+    let mut names = std::collections::BTreeMap::new();
+    let mut experiments = experiment_files(folder)?
+        .into_iter()
+        .map(|file| {
+            Experiment::load(&file)
+                .map(|experiment| (file, experiment))
+                .map_err(|e| SuiteError::Experiment(e.to_string()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    experiments.sort_by_key(|(file, e)| (e.suite.as_ref().map_or(100, |s| s.order), file.clone()));
+    for (file, experiment) in experiments {
+        if let Some(other) = names.insert(experiment.name.clone(), file.clone()) {
+            return Err(SuiteError::Folder {
+                path: file,
+                message: format!(
+                    "experiment name \"{}\" is also {}'s",
+                    experiment.name,
+                    other.display()
+                ),
+            });
+        }
+        if only.is_some_and(|pattern| !matches(pattern, &experiment.name)) {
+            continue;
+        }
+        let count = seeds
+            .or(experiment.suite.as_ref().map(|s| s.seeds))
+            .unwrap_or(1);
+        for seed_index in 0..count {
+            let mut run = experiment.clone();
+            run.seed = experiment.seed.wrapping_add(seed_index as u64);
+            plan.push(SuiteRun {
+                dir: runs
+                    .join(&experiment.name)
+                    .join(format!("seed-{seed_index}")),
+                experiment: run,
+                file: file.clone(),
+                seed_index,
+            });
+        }
+    }
+    if plan.is_empty() {
+        return Err(SuiteError::Folder {
+            path: folder.to_owned(),
+            message: format!("no experiment matches --only {}", only.unwrap_or_default()),
+        });
+    }
+    Ok(plan)
+}
+
+/// Reads where `run` stands from its checkpoint.
+pub fn state(run: &SuiteRun) -> Result<RunState, SuiteError> {
+    let latest = run.dir.join("checkpoints/latest.json");
+    if !latest.exists() {
+        return Ok(RunState::NotStarted);
+    }
+    let checkpoint = Checkpoint::load(&latest).map_err(|e| SuiteError::Train {
+        run: run.label(),
+        message: e.to_string(),
+    })?;
+    if checkpoint.es.update >= run.experiment.training.updates && run.final_policy().exists() {
+        Ok(RunState::Finished {
+            wall_s: checkpoint.wall_s,
+            episodes: checkpoint.episodes,
+        })
+    } else {
+        Ok(RunState::InProgress {
+            update: checkpoint.es.update,
+            wall_s: checkpoint.wall_s,
+        })
+    }
+}
+
+/// The environments of a run's workers.
+fn environment_factory(
+    experiment: &Experiment,
+) -> impl Fn() -> Result<SimEnvironment, EnvironmentError> + '_ {
+    move || {
+        let ball = experiment.stages[0].ball;
+        SimEnvironment::new(
+            experiment
+                .sim_config(ball)
+                .map_err(EnvironmentError::Config)?,
+        )
+    }
+}
+
+/// What [`run_suite`] reports as it goes.
+pub enum Progress<'a> {
+    /// A run (index, of) starts or resumes at `update`.
+    Started {
+        index: usize,
+        of: usize,
+        run: &'a SuiteRun,
+        update: u64,
+    },
+    Update {
+        run: &'a SuiteRun,
+        metrics: &'a UpdateMetrics,
+    },
+    Finished {
+        index: usize,
+        of: usize,
+        run: &'a SuiteRun,
+        wall_s: f64,
+    },
+}
+
+/// Runs every unfinished run of `plan` to its end, one after another, resuming those with a
+/// checkpoint; returns `Interrupted` as soon as `stop` interrupts one (its checkpoint is
+/// written), `Finished` when all are done.
+pub fn run_suite(
+    plan: &[SuiteRun],
+    threads: usize,
+    stop: &AtomicBool,
+    on_progress: &mut dyn FnMut(Progress),
+) -> Result<RunEnd, SuiteError> {
+    for (index, run) in plan.iter().enumerate() {
+        let resume = match state(run)? {
+            RunState::Finished { .. } => continue,
+            RunState::NotStarted => false,
+            RunState::InProgress { .. } => true,
+        };
+        let train = |message: String| SuiteError::Train {
+            run: run.label(),
+            message,
+        };
+        let make = environment_factory(&run.experiment);
+        let mut trainer = Trainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
+            .map_err(|e| train(e.to_string()))?;
+        on_progress(Progress::Started {
+            index,
+            of: plan.len(),
+            run,
+            update: trainer.state().update,
+        });
+        let end = trainer
+            .run(None, stop, &mut |metrics| {
+                on_progress(Progress::Update { run, metrics })
+            })
+            .map_err(|e| train(e.to_string()))?;
+        if end == RunEnd::Interrupted {
+            return Ok(RunEnd::Interrupted);
+        }
+        let latest = run.dir.join("checkpoints/latest.safetensors");
+        std::fs::copy(&latest, run.final_policy()).map_err(|error| SuiteError::Io {
+            path: run.final_policy(),
+            error,
+        })?;
+        on_progress(Progress::Finished {
+            index,
+            of: plan.len(),
+            run,
+            wall_s: trainer.progress().wall_s,
+        });
+    }
+    Ok(RunEnd::Finished)
+}
+
+/// One line per run, and the estimated time left: the remaining updates at the mean wall
+/// time per update of the runs with any progress (or "unknown" before the first).
+pub fn status(plan: &[SuiteRun]) -> Result<String, SuiteError> {
+    let mut lines = Vec::new();
+    let (mut done_updates, mut done_wall, mut left_updates) = (0u64, 0.0, 0u64);
+    let mut finished = 0;
+    for run in plan {
+        let total = run.experiment.training.updates;
+        let line = match state(run)? {
+            RunState::NotStarted => {
+                left_updates += total;
+                "not started".to_string()
+            }
+            RunState::InProgress { update, wall_s } => {
+                done_updates += update;
+                done_wall += wall_s;
+                left_updates += total.saturating_sub(update);
+                format!("in progress: update {update} of {total}, {:.0} s", wall_s)
+            }
+            RunState::Finished { wall_s, episodes } => {
+                finished += 1;
+                done_updates += total;
+                done_wall += wall_s;
+                format!(
+                    "finished: {total} updates, {episodes} episodes, {:.0} s",
+                    wall_s
+                )
+            }
+        };
+        lines.push(format!("{:<40} {line}", run.label()));
+    }
+    let left = if done_updates > 0 {
+        let seconds = left_updates as f64 * done_wall / done_updates as f64;
+        format!("about {:.1} h at the rate so far", seconds / 3600.0)
+    } else {
+        "time left unknown until a run has started".into()
+    };
+    lines.push(format!(
+        "{finished} of {} runs finished; {left_updates} updates left, {left}",
+        plan.len()
+    ));
+    Ok(lines.join("\n"))
+}
+
+/// The paper's tables (`paper-values.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTables {
+    pub tables: Vec<PaperTable>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable {
+    pub id: String,
+    pub title: String,
+    /// Column names in `values` order: S, H (%), J, A, V, JR.
+    pub columns: Vec<String>,
+    pub rows: Vec<PaperRow>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperRow {
+    pub row: String,
+    /// The suite experiment (its `name`) that reproduces the row, or [`RANDOM_ROW`].
+    pub experiment: String,
+    /// For a [`RANDOM_ROW`]: the experiment whose untrained initial policies (one per seed)
+    /// the row evaluates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_of: Option<String>,
+    pub values: Vec<f64>,
+}
+
+impl PaperTables {
+    pub fn load(path: &Path) -> Result<PaperTables, SuiteError> {
+        let text = std::fs::read_to_string(path).map_err(|error| SuiteError::Io {
+            path: path.to_owned(),
+            error,
+        })?;
+        let tables: PaperTables = toml::from_str(&text).map_err(|e| SuiteError::Folder {
+            path: path.to_owned(),
+            message: e.message().trim().replace('\n', " "),
+        })?;
+        for table in &tables.tables {
+            for row in &table.rows {
+                if row.values.len() != table.columns.len() {
+                    return Err(SuiteError::Folder {
+                        path: path.to_owned(),
+                        message: format!(
+                            "table {} row \"{}\": {} values for {} columns",
+                            table.id,
+                            row.row,
+                            row.values.len(),
+                            table.columns.len()
+                        ),
+                    });
+                }
+            }
+        }
+        Ok(tables)
+    }
+}
+
+/// A finished run's evaluation (clean and disturbed), cached in the run directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    pub label: String,
+    pub policy_hash: String,
+    pub episodes_trained: u64,
+    pub wall_s: f64,
+    pub eval_episodes: usize,
+    pub eval_seed: u64,
+    pub success: f64,
+    pub hit: f64,
+    pub legal_success: f64,
+    pub jerk: f64,
+    pub accel: f64,
+    pub vel: f64,
+    pub joint_range: f64,
+    pub disturbed_success: f64,
+    pub disturbed_hit: f64,
+}
+
+fn evaluate_policy(
+    experiment: &Experiment,
+    policy: &PolicyParams,
+    disturbed: bool,
+    threads: usize,
+    episodes: usize,
+) -> Result<EvalReport, String> {
+    let last = experiment.stages.len() - 1;
+    let mut config: SimConfig = experiment.sim_config(experiment.stages[last].ball)?;
+    if disturbed {
+        config.disturbances = Disturbances::paper();
+    }
+    let workers = (0..threads.max(1))
+        .map(|_| {
+            Ok(Worker::paired(
+                SimEnvironment::new(config.clone())?,
+                SimEnvironment::new(config.clone())?,
+                policy,
+            ))
+        })
+        .collect::<Result<Vec<_>, EnvironmentError>>()
+        .map_err(|e| e.to_string())?;
+    let mut pool = WorkerPool::new(workers);
+    evaluate(&mut pool, policy, episodes, EVAL_SEED).map_err(|e| e.to_string())
+}
+
+fn result_of(
+    label: String,
+    policy: &PolicyParams,
+    clean: &EvalReport,
+    disturbed: &EvalReport,
+    episodes_trained: u64,
+    wall_s: f64,
+) -> RunResult {
+    RunResult {
+        label,
+        policy_hash: policy.content_hash().to_string(),
+        episodes_trained,
+        wall_s,
+        eval_episodes: clean.episodes,
+        eval_seed: EVAL_SEED,
+        success: clean.success,
+        hit: clean.hit,
+        legal_success: clean.legal_success,
+        jerk: clean.jerk,
+        accel: clean.accel,
+        vel: clean.vel,
+        joint_range: clean.joint_range,
+        disturbed_success: disturbed.success,
+        disturbed_hit: disturbed.hit,
+    }
+}
+
+/// The evaluation of a finished run: read from `RUN/eval.json` when it was made of the
+/// same final policy with the same episodes, else computed and written there.
+pub fn run_result(
+    run: &SuiteRun,
+    threads: usize,
+    episodes: usize,
+) -> Result<Option<RunResult>, SuiteError> {
+    let RunState::Finished {
+        wall_s,
+        episodes: trained,
+    } = state(run)?
+    else {
+        return Ok(None);
+    };
+    let eval_error = |message: String| SuiteError::Eval {
+        run: run.label(),
+        message,
+    };
+    let policy = rally_policy::load(run.final_policy()).map_err(|e| eval_error(e.to_string()))?;
+    let cache = run.dir.join("eval.json");
+    if let Ok(text) = std::fs::read_to_string(&cache)
+        && let Ok(cached) = serde_json::from_str::<RunResult>(&text)
+        && cached.policy_hash == policy.content_hash().to_string()
+        && cached.eval_episodes == episodes
+        && cached.eval_seed == EVAL_SEED
+    {
+        return Ok(Some(cached));
+    }
+    let clean =
+        evaluate_policy(&run.experiment, &policy, false, threads, episodes).map_err(eval_error)?;
+    let disturbed =
+        evaluate_policy(&run.experiment, &policy, true, threads, episodes).map_err(eval_error)?;
+    let result = result_of(run.label(), &policy, &clean, &disturbed, trained, wall_s);
+    let text = serde_json::to_string_pretty(&result).expect("serializes");
+    std::fs::write(&cache, text).map_err(|error| SuiteError::Io { path: cache, error })?;
+    Ok(Some(result))
+}
+
+/// The untrained (initial) policies of `experiment` at `seeds` seeds, evaluated.
+pub fn random_results(
+    experiment: &Experiment,
+    seeds: usize,
+    threads: usize,
+    episodes: usize,
+) -> Result<Vec<RunResult>, SuiteError> {
+    (0..seeds)
+        .map(|k| {
+            let mut seeded = experiment.clone();
+            seeded.seed = experiment.seed.wrapping_add(k as u64);
+            let label = format!("{RANDOM_ROW}/seed-{k}");
+            let eval_error = |message: String| SuiteError::Eval {
+                run: label.clone(),
+                message,
+            };
+            let policy = initial_params(&seeded).map_err(|e| eval_error(e.to_string()))?;
+            let clean =
+                evaluate_policy(&seeded, &policy, false, threads, episodes).map_err(eval_error)?;
+            let disturbed =
+                evaluate_policy(&seeded, &policy, true, threads, episodes).map_err(eval_error)?;
+            Ok(result_of(
+                label.clone(),
+                &policy,
+                &clean,
+                &disturbed,
+                0,
+                0.0,
+            ))
+        })
+        .collect()
+}
+
+/// Mean and range of one figure over a row's seeds.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Spread {
+    pub mean: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Spread {
+    pub fn of(values: &[f64]) -> Option<Spread> {
+        if values.is_empty() {
+            return None;
+        }
+        let mean = values.iter().sum::<f64>() / values.len() as f64;
+        let min = values.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        Some(Spread { mean, min, max })
+    }
+
+    fn text(&self, seeds: usize, decimals: usize) -> String {
+        if seeds > 1 {
+            format!(
+                "{:.*} ({:.*}-{:.*})",
+                decimals, self.mean, decimals, self.min, decimals, self.max
+            )
+        } else {
+            format!("{:.*}", decimals, self.mean)
+        }
+    }
+}
+
+/// One table row of the results: the paper's values and Rally's over the finished seeds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ResultRow {
+    pub row: String,
+    pub experiment: String,
+    pub paper: Vec<f64>,
+    /// S, H, J, A, V, JR over the seeds (rates in %); empty when none has finished.
+    pub rally: Vec<Spread>,
+    pub legal_success: Option<Spread>,
+    pub disturbed_success: Option<Spread>,
+    pub episodes: Option<Spread>,
+    pub wall_h: Option<Spread>,
+    pub seeds_finished: usize,
+    pub seeds_planned: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ResultTable {
+    pub id: String,
+    pub title: String,
+    pub columns: Vec<String>,
+    pub rows: Vec<ResultRow>,
+}
+
+/// Sets `results` (by experiment name) beside the paper's tables.
+pub fn result_tables(
+    paper: &PaperTables,
+    results: &std::collections::BTreeMap<String, Vec<RunResult>>,
+    planned: &std::collections::BTreeMap<String, usize>,
+) -> Vec<ResultTable> {
+    paper
+        .tables
+        .iter()
+        .map(|table| ResultTable {
+            id: table.id.clone(),
+            title: table.title.clone(),
+            columns: table.columns.clone(),
+            rows: table
+                .rows
+                .iter()
+                .map(|row| {
+                    let runs = results.get(&row.experiment).map_or(&[][..], |r| &r[..]);
+                    let column = |f: fn(&RunResult) -> f64| {
+                        Spread::of(&runs.iter().map(f).collect::<Vec<_>>())
+                    };
+                    let figures: [fn(&RunResult) -> f64; 6] = [
+                        |r| 100.0 * r.success,
+                        |r| 100.0 * r.hit,
+                        |r| r.jerk,
+                        |r| r.accel,
+                        |r| r.vel,
+                        |r| r.joint_range,
+                    ];
+                    ResultRow {
+                        row: row.row.clone(),
+                        experiment: row.experiment.clone(),
+                        paper: row.values.clone(),
+                        rally: figures.iter().filter_map(|f| column(*f)).collect(),
+                        legal_success: column(|r| 100.0 * r.legal_success),
+                        disturbed_success: column(|r| 100.0 * r.disturbed_success),
+                        episodes: column(|r| r.episodes_trained as f64 / 1e6),
+                        wall_h: column(|r| r.wall_s / 3600.0),
+                        seeds_finished: runs.len(),
+                        seeds_planned: planned.get(&row.experiment).copied().unwrap_or(0),
+                    }
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// The results page in Markdown: per table, the paper's value beside Rally's for each
+/// column (Rally's as mean (min-max) over the finished seeds), then legal S, disturbed S,
+/// episodes and wall time; rows with no finished run say so.
+pub fn markdown(
+    tables: &[ResultTable],
+    protocol: &str,
+    episodes: usize,
+    curves: &std::collections::BTreeMap<String, String>,
+) -> String {
+    let mut out = format!(
+        "# Results: the paper's tables, reproduced on Rally\n\n\
+         Generated by `trainer suite table experiments/paper` from the finished runs of the \
+         suite (every figure measured; edit the suite, not this page). Each Rally cell is \
+         the mean over the row's finished seeds, with their range in brackets; every run \
+         is evaluated on {episodes} throws whose seeds training never used (evaluation seed \
+         {EVAL_SEED}), clean and under the paper's disturbances (`trainer eval --disturbed`).\n\n"
+    );
+    out += protocol;
+    out += "\n";
+    for table in tables {
+        out += &format!("\n## {}\n\n| row |", table.title);
+        for column in &table.columns {
+            out += &format!(" {column} paper | {column} Rally |");
+        }
+        out += " legal S | disturbed S | episodes (M) | wall (h) | seeds |\n|---|";
+        for _ in &table.columns {
+            out += "---|---|";
+        }
+        out += "---|---|---|---|---|\n";
+        for row in &table.rows {
+            out += &format!("| {} |", row.row);
+            for (index, paper) in row.paper.iter().enumerate() {
+                let decimals = if index < 2 { 1 } else { 2 };
+                let rally = row.rally.get(index).map_or_else(
+                    || "not run yet".into(),
+                    |s| s.text(row.seeds_finished, decimals),
+                );
+                out += &format!(" {paper} | {rally} |");
+            }
+            let cell = |spread: &Option<Spread>, decimals: usize| {
+                spread.map_or_else(|| "-".into(), |s| s.text(row.seeds_finished, decimals))
+            };
+            out += &format!(
+                " {} | {} | {} | {} | {} of {} |\n",
+                cell(&row.legal_success, 1),
+                cell(&row.disturbed_success, 1),
+                cell(&row.episodes, 1),
+                cell(&row.wall_h, 2),
+                row.seeds_finished,
+                row.seeds_planned
+            );
+        }
+        if let Some(svg) = curves.get(&table.id) {
+            out += &format!("\n![training curves, {}]({svg})\n", table.title);
+        }
+    }
+    out
+}
+
+/// The check success over training of every run of the experiments a table names, for its
+/// curves: (row, [(episodes in millions, mean check success %)]).
+pub fn table_curves(
+    table: &PaperTable,
+    plan: &[SuiteRun],
+) -> Result<Vec<(String, Vec<(f64, f64)>)>, SuiteError> {
+    let mut curves = Vec::new();
+    for row in &table.rows {
+        let mut by_update: std::collections::BTreeMap<u64, (f64, f64, usize)> = Default::default();
+        for run in plan.iter().filter(|r| r.experiment.name == row.experiment) {
+            let path = run.dir.join("metrics.jsonl");
+            if !path.exists() {
+                continue;
+            }
+            let metrics = read_metrics(&path).map_err(|e| SuiteError::Eval {
+                run: run.label(),
+                message: e.to_string(),
+            })?;
+            for m in metrics {
+                if let Some(check) = m.check_success {
+                    let entry = by_update.entry(m.update).or_default();
+                    entry.0 += m.episodes as f64 / 1e6;
+                    entry.1 += 100.0 * check;
+                    entry.2 += 1;
+                }
+            }
+        }
+        if !by_update.is_empty() {
+            let points = by_update
+                .values()
+                .map(|&(episodes, check, n)| (episodes / n as f64, check / n as f64))
+                .collect();
+            curves.push((row.row.clone(), points));
+        }
+    }
+    Ok(curves)
+}
+
+/// Every finished run's result (by experiment name, in seed order), the random rows'
+/// untrained policies, and how many seeds each experiment plans.
+#[allow(clippy::type_complexity)]
+pub fn collect_results(
+    plan: &[SuiteRun],
+    paper: &PaperTables,
+    threads: usize,
+    episodes: usize,
+) -> Result<
+    (
+        std::collections::BTreeMap<String, Vec<RunResult>>,
+        std::collections::BTreeMap<String, usize>,
+    ),
+    SuiteError,
+> {
+    let mut results: std::collections::BTreeMap<String, Vec<RunResult>> = Default::default();
+    let mut planned: std::collections::BTreeMap<String, usize> = Default::default();
+    for run in plan {
+        *planned.entry(run.experiment.name.clone()).or_default() += 1;
+        if let Some(result) = run_result(run, threads, episodes)? {
+            results
+                .entry(run.experiment.name.clone())
+                .or_default()
+                .push(result);
+        }
+    }
+    for row in paper.tables.iter().flat_map(|t| &t.rows) {
+        if row.experiment != RANDOM_ROW || results.contains_key(RANDOM_ROW) {
+            continue;
+        }
+        let Some(name) = &row.initial_of else {
+            continue;
+        };
+        let Some(first) = plan.iter().find(|r| &r.experiment.name == name) else {
+            continue;
+        };
+        let seeds = planned.get(name).copied().unwrap_or(1);
+        let mut base = first.experiment.clone();
+        base.seed = first.experiment.seed.wrapping_sub(first.seed_index as u64);
+        planned.insert(RANDOM_ROW.into(), seeds);
+        results.insert(
+            RANDOM_ROW.into(),
+            random_results(&base, seeds, threads, episodes)?,
+        );
+    }
+    Ok((results, planned))
+}
+
+/// The protocol paragraph of the results page.
+pub const PROTOCOL: &str = "**Protocol** (experiments/paper/README.md): the paper's budget \
+of 15,000 updates of 1,500 episodes (125 antithetic pairs x 6 repeats; 22.5M episodes, the \
+paper's 22.7M), every direction kept, standardized returns, state normalization, plain \
+gradient ascent at one step size and one sigma for every row, the paper's reward sets \
+(sparse = ST; shaped = ST, IC, BBR, PH, V, A, J, JA) at one set of weights and thresholds, \
+no replay and no snapshot picking: the final policy is the result. The robot is Rally's \
+physically honest one (acceleration-limited servos, ball-arm contact); J, A, V and JR are \
+in the reading calibrated on the paper's random rows (docs/TRAINER.md).\n";
+
+/// Writes the results page (`output`, Markdown) and one SVG of training curves per table
+/// (`table-ID.svg` next to it, linked from the page); returns the tables.
+pub fn write_results_page(
+    plan: &[SuiteRun],
+    paper: &PaperTables,
+    threads: usize,
+    episodes: usize,
+    output: &Path,
+) -> Result<Vec<ResultTable>, SuiteError> {
+    let (results, planned) = collect_results(plan, paper, threads, episodes)?;
+    let tables = result_tables(paper, &results, &planned);
+    let folder = output.parent().unwrap_or(Path::new("."));
+    let mut svgs = std::collections::BTreeMap::new();
+    for table in &paper.tables {
+        let curves = table_curves(table, plan)?;
+        if curves.is_empty() {
+            continue;
+        }
+        let name = format!("results-table-{}.svg", table.id);
+        crate::plot::plot_table_curves(&table.title, &curves, &folder.join(&name)).map_err(
+            |e| SuiteError::Folder {
+                path: folder.join(&name),
+                message: e.to_string(),
+            },
+        )?;
+        svgs.insert(table.id.clone(), name);
+    }
+    let page = markdown(&tables, PROTOCOL, episodes, &svgs);
+    std::fs::write(output, page).map_err(|error| SuiteError::Io {
+        path: output.to_owned(),
+        error,
+    })?;
+    Ok(tables)
+}
