@@ -765,13 +765,8 @@ mod tests {
             assert_within_limits(&motion, &limits);
             // The realised velocity changed by no more than the limit allows.
             joints = *motion.end_positions();
-            for j in 0..JOINT_COUNT {
-                let p = motion.positions_at(CONTROL_DT)[j];
-                assert!(
-                    (p - joints[j]).abs() < 1e-9,
-                    "end position {p} vs {}",
-                    joints[j]
-                );
+            for (p, end) in motion.positions_at(CONTROL_DT).iter().zip(&joints) {
+                assert!((p - end).abs() < 1e-9, "end position {p} vs {end}");
             }
         }
     }

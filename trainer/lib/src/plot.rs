@@ -152,6 +152,52 @@ pub fn plot_curves(metrics: &[UpdateMetrics], output: &Path) -> Result<(), PlotE
     Ok(())
 }
 
+/// One line per row of a suite table: the mean check success (%) of the row's runs against
+/// training episodes (millions), for docs/RESULTS.md.
+pub fn plot_table_curves(
+    title: &str,
+    curves: &[(String, Vec<(f64, f64)>)],
+    output: &Path,
+) -> Result<(), PlotError> {
+    let longest = curves
+        .iter()
+        .flat_map(|(_, points)| points.iter().map(|p| p.0))
+        .fold(0.0f64, f64::max);
+    if curves.is_empty() || longest <= 0.0 {
+        return Err(PlotError::Empty);
+    }
+    let root = SVGBackend::new(output, (900, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..longest, 0.0..100.0)
+        .map_err(|e| draw(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("training episodes (millions)")
+        .y_desc("check success (%)")
+        .draw()
+        .map_err(|e| draw(&e))?;
+    for (index, (row, points)) in curves.iter().enumerate() {
+        let color = Palette99::pick(index).to_rgba();
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), color))
+            .map_err(|e| draw(&e))?
+            .label(row.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| draw(&e))?;
+    root.present().map_err(|e| draw(&e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,50 +246,4 @@ mod tests {
         ));
         assert!(matches!(plot_curves(&[], &path), Err(PlotError::Empty)));
     }
-}
-
-/// One line per row of a suite table: the mean check success (%) of the row's runs against
-/// training episodes (millions), for docs/RESULTS.md.
-pub fn plot_table_curves(
-    title: &str,
-    curves: &[(String, Vec<(f64, f64)>)],
-    output: &Path,
-) -> Result<(), PlotError> {
-    let longest = curves
-        .iter()
-        .flat_map(|(_, points)| points.iter().map(|p| p.0))
-        .fold(0.0f64, f64::max);
-    if curves.is_empty() || longest <= 0.0 {
-        return Err(PlotError::Empty);
-    }
-    let root = SVGBackend::new(output, (900, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| draw(&e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..longest, 0.0..100.0)
-        .map_err(|e| draw(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("training episodes (millions)")
-        .y_desc("check success (%)")
-        .draw()
-        .map_err(|e| draw(&e))?;
-    for (index, (row, points)) in curves.iter().enumerate() {
-        let color = Palette99::pick(index).to_rgba();
-        chart
-            .draw_series(LineSeries::new(points.iter().copied(), color))
-            .map_err(|e| draw(&e))?
-            .label(row.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| draw(&e))?;
-    root.present().map_err(|e| draw(&e))
 }

@@ -247,8 +247,9 @@ fn score_episode_body(trace: &EpisodeTrace, th: &RewardThresholds) -> EpisodeSco
         }
         ja += usize::from(near);
         let mut outside = false;
-        for j in 0..JOINT_COUNT {
-            outside |= (p[j] - th.window_centre[j]).abs() > th.window_half_width[j];
+        for ((x, centre), half_width) in p.iter().zip(&th.window_centre).zip(&th.window_half_width)
+        {
+            outside |= (x - centre).abs() > *half_width;
         }
         jw += usize::from(outside);
         range.include(p);

@@ -723,12 +723,12 @@ pub fn markdown(
     out
 }
 
+/// One curve per table row: its name and (episodes in millions, mean check success %).
+pub type Curves = Vec<(String, Vec<(f64, f64)>)>;
+
 /// The check success over training of every run of the experiments a table names, for its
-/// curves: (row, [(episodes in millions, mean check success %)]).
-pub fn table_curves(
-    table: &PaperTable,
-    plan: &[SuiteRun],
-) -> Result<Vec<(String, Vec<(f64, f64)>)>, SuiteError> {
+/// curves.
+pub fn table_curves(table: &PaperTable, plan: &[SuiteRun]) -> Result<Curves, SuiteError> {
     let mut curves = Vec::new();
     for row in &table.rows {
         let mut by_update: std::collections::BTreeMap<u64, (f64, f64, usize)> = Default::default();

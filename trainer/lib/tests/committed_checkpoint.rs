@@ -1,4 +1,4 @@
-//! The committed forehand checkpoint (policies/checkpoint/) still loads as it was written:
+//! The committed checkpoint of the first releases' forehand run (policies/legacy-kinematic/) still loads as it was written:
 //! the observation statistics come back bit for bit and freeze into the very normalizer the
 //! training run stored next to them, so `--resume` continues that run exactly.
 
@@ -10,7 +10,7 @@ use rally_trainer::train::{initial_params, normalizer, policy_params};
 use serde_json::Value;
 
 fn policies() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../policies")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../policies/legacy-kinematic")
 }
 
 fn f64_bits(values: &Value) -> Vec<u64> {

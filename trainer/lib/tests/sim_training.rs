@@ -93,9 +93,10 @@ fn simulator_runs_are_reproducible_across_threads_and_resume() {
     );
 }
 
-/// The shipped policy's episodes with the simulator's default paddle-table cap and with the
-/// cap the trainer uses (its PH threshold) have the same rewards, bit for bit: lowering the
-/// cap only saturates distances the PH penalty does not look at.
+/// The episodes of the shipped policy and of the first releases' one with the simulator's
+/// default paddle-table cap and with the cap the trainer uses (its PH threshold) have the
+/// same rewards, bit for bit: lowering the cap only saturates distances the PH penalty does
+/// not look at.
 #[test]
 fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
     use rally_sim::{BallDistribution, SimConfig};
@@ -103,10 +104,18 @@ fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
     use rally_trainer::rewards::{RewardThresholds, RewardWeights};
     use rally_trainer::rollout::{Job, Worker, WorkerPool};
 
-    let policy = rally_policy::load(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../policies/default.safetensors"),
-    )
-    .unwrap();
+    let policies = [
+        "default.safetensors",
+        "legacy-kinematic/forehand.safetensors",
+    ]
+    .map(|file| {
+        rally_policy::load(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../policies")
+                .join(file),
+        )
+        .unwrap()
+    });
     let thresholds = RewardThresholds::default();
     let weights = RewardWeights {
         st: 1.0,
@@ -127,7 +136,7 @@ fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
             episode_seed: rally_trainer::seeds::check_episode(91, i, 0),
         })
         .collect();
-    let run = |config: SimConfig| {
+    let run = |policy: &rally_policy::PolicyParams, config: SimConfig| {
         let env = SimEnvironment::new(config).unwrap();
         let mut worker = Worker::new(env, &policy);
         worker.set_normalizer(*policy.normalizer());
@@ -144,16 +153,19 @@ fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
         .unwrap();
         outcomes
     };
-    let (with_exact, with_cap) = (run(exact), run(capped));
-    assert_eq!(with_exact.len(), jobs.len());
+    let mut penalised = 0;
+    for policy in &policies {
+        let (with_exact, with_cap) = (run(policy, exact.clone()), run(policy, capped.clone()));
+        assert_eq!(with_exact.len(), jobs.len());
+        penalised += with_exact.iter().filter(|o| o.terms.ph < 0.0).count();
+        for (a, b) in with_exact.iter().zip(&with_cap) {
+            assert_eq!(a.episode_return.to_bits(), b.episode_return.to_bits());
+            assert_eq!(a.terms, b.terms);
+            assert_eq!((a.hit, a.success, a.steps), (b.hit, b.success, b.steps));
+        }
+    }
     // The comparison covers episodes where the paddle came below the threshold (PH fired),
     // the case a wrong cap would change.
-    let penalised = with_exact.iter().filter(|o| o.terms.ph < 0.0).count();
     assert!(penalised > 0, "no episode came within the PH threshold");
-    for (a, b) in with_exact.iter().zip(&with_cap) {
-        assert_eq!(a.episode_return.to_bits(), b.episode_return.to_bits());
-        assert_eq!(a.terms, b.terms);
-        assert_eq!((a.hit, a.success, a.steps), (b.hit, b.success, b.steps));
-    }
     // (sim-process/tests/culling.rs checks the saturated distances step by step.)
 }
