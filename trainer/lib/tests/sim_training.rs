@@ -138,7 +138,7 @@ fn capping_paddle_table_distances_at_the_ph_threshold_changes_no_reward() {
         .collect();
     let run = |policy: &rally_policy::PolicyParams, config: SimConfig| {
         let env = SimEnvironment::new(config).unwrap();
-        let mut worker = Worker::new(env, &policy);
+        let mut worker = Worker::new(env, policy);
         worker.set_normalizer(*policy.normalizer());
         let mut pool = WorkerPool::new(vec![worker]);
         let mut outcomes = Vec::new();
