@@ -266,3 +266,84 @@ fn bad_input_is_one_line_and_exit_code_2() {
     assert_bad_input(&new_blob("cnn", "1", &[], unwritable), "cannot write");
     assert_bad_input(&run(&["frobnicate"]), "frobnicate");
 }
+
+/// Runs the binary, killing it (and failing) if it has not exited after 10 s.
+fn run_within_10_s(args: &[&str]) -> Output {
+    let mut child = binary()
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > std::time::Duration::from_secs(10) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("policy-process {args:?} blocked for 10 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn what_is_not_a_regular_file_is_refused_without_blocking_or_reading_it() {
+    let scratch = Scratch::new("fifo");
+    let fifo = scratch.path("blob.fifo");
+    let made = Command::new("mkfifo").arg(&fifo).status().unwrap();
+    assert!(made.success());
+    assert_bad_input(
+        &run_within_10_s(&["inspect", text(&fifo)]),
+        "not a regular file (a FIFO)",
+    );
+    assert_bad_input(
+        &run_within_10_s(&["infer", "--params", text(&fifo), "--input", "x.csv"]),
+        "not a regular file (a FIFO)",
+    );
+    assert_bad_input(
+        &run_within_10_s(&["inspect", "/dev/zero"]),
+        "cannot read /dev/zero: not a regular file (a character device)",
+    );
+    assert_bad_input(
+        &run_within_10_s(&["inspect", text(&scratch.0)]),
+        "not a regular file (a directory)",
+    );
+    let serve = run_within_10_s(&["serve", "--instance", "cli-fifo", "--policy", text(&fifo)]);
+    assert_bad_input(&serve, "not a regular file (a FIFO)");
+    let serve = run_within_10_s(&["serve", "--instance", "cli-fifo", "--policy", "/dev/zero"]);
+    assert_bad_input(&serve, "not a regular file (a character device)");
+}
+
+#[test]
+fn serve_refuses_a_connect_timeout_that_does_not_fit() {
+    let scratch = Scratch::new("timeout");
+    let blob = scratch.path("p.safetensors");
+    create("cnn", "1", &[], &blob);
+    for timeout in ["NaN", "1e300", "0"] {
+        assert_bad_input(
+            &run_within_10_s(&[
+                "serve",
+                "--instance",
+                "cli-timeout",
+                "--policy",
+                text(&blob),
+                "--connect-timeout-s",
+                timeout,
+            ]),
+            "invalid arguments: --connect-timeout-s must be positive and at most 3600 seconds",
+        );
+    }
+    assert_bad_input(
+        &run(&[
+            "serve",
+            "--instance",
+            "x",
+            "--policy",
+            "p",
+            "--spin-window-us",
+            "2000000",
+        ]),
+        "--spin-window-us",
+    );
+}

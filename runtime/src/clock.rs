@@ -55,3 +55,42 @@ pub fn spin_until_ns(deadline_ns: u64) -> u64 {
         core::hint::spin_loop();
     }
 }
+
+/// The longest value an option in seconds takes (`--timeout-s`, `--connect-timeout-s`,
+/// `--interval-s`, `--status-every-s`): one hour. Waits and intervals longer than that are
+/// typing errors, and the wait deadlines are computed in nanoseconds on this clock.
+pub const MAX_SECONDS_OPTION: f64 = 3600.0;
+
+/// `seconds` of the option `flag` as a [`std::time::Duration`], refused (naming the flag, the
+/// value and the bound) unless it is a number in (0, [`MAX_SECONDS_OPTION`]]: NaN, infinite
+/// and huge values would otherwise panic in `Duration::from_secs_f64` or overflow a deadline.
+pub fn seconds_option(flag: &str, seconds: f64) -> Result<std::time::Duration, String> {
+    if seconds.is_finite() && seconds > 0.0 && seconds <= MAX_SECONDS_OPTION {
+        Ok(std::time::Duration::from_secs_f64(seconds))
+    } else {
+        Err(format!(
+            "{flag} must be positive and at most {MAX_SECONDS_OPTION} seconds, got {seconds:?}"
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seconds_options_are_bounded() {
+        assert_eq!(
+            seconds_option("--timeout-s", 2.5),
+            Ok(std::time::Duration::from_millis(2500))
+        );
+        assert!(seconds_option("--timeout-s", 3600.0).is_ok());
+        for bad in [0.0, -1.0, 3600.5, 1e300, f64::NAN, f64::INFINITY] {
+            let message = seconds_option("--timeout-s", bad).unwrap_err();
+            assert!(
+                message.starts_with("--timeout-s must be positive and at most 3600 seconds, got"),
+                "{message}"
+            );
+        }
+    }
+}

@@ -146,7 +146,96 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| IpcError::Node(e.to_string()))
+        .map_err(|e| IpcError::Node(format!("{e}{}", permission_hint())))
+}
+
+/// Best effort, after a failed node creation (iceoryx2 says only `InternalError`): if
+/// iceoryx2's directories (its root path, `/tmp/iceoryx2`, and the node and service
+/// directories in it) or its segments in [`SHARED_MEMORY_DIR`] belong to another user and
+/// this process cannot write them, says so and whose they are; else nothing.
+fn permission_hint() -> String {
+    use std::os::unix::ffi::OsStrExt;
+    use std::os::unix::fs::MetadataExt;
+    let global = &Config::global_config().global;
+    let prefix = global.prefix.to_string();
+    let mut paths: Vec<std::path::PathBuf> = [
+        global.root_path().to_string(),
+        global.node_dir().to_string(),
+        global.service_dir().to_string(),
+    ]
+    .into_iter()
+    .map(Into::into)
+    .collect();
+    if let Ok(entries) = std::fs::read_dir(SHARED_MEMORY_DIR) {
+        paths.extend(
+            entries
+                .flatten()
+                .filter(|e| e.file_name().as_bytes().starts_with(prefix.as_bytes()))
+                .map(|e| e.path()),
+        );
+    }
+    // SAFETY: geteuid cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let foreign: Vec<(std::path::PathBuf, u32)> = paths
+        .into_iter()
+        .filter_map(|path| {
+            let owner = std::fs::metadata(&path).ok()?.uid();
+            (owner != me && !writable(&path)).then_some((path, owner))
+        })
+        .collect();
+    foreign_owner_hint(me, &foreign).unwrap_or_default()
+}
+
+/// Whether this process may write `path` (access(2) with W_OK).
+fn writable(path: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let Ok(path) = std::ffi::CString::new(path.as_os_str().as_bytes()) else {
+        return false;
+    };
+    // SAFETY: a valid NUL-terminated path.
+    unsafe { libc::access(path.as_ptr(), libc::W_OK) == 0 }
+}
+
+/// The hint of [`permission_hint`] for a process running as `me` that cannot write the
+/// `foreign` paths (with their owners), or None if there are none.
+fn foreign_owner_hint(me: u32, foreign: &[(std::path::PathBuf, u32)]) -> Option<String> {
+    let (first, owner) = foreign.first()?;
+    let mut owners: Vec<u32> = foreign.iter().map(|(_, uid)| *uid).collect();
+    owners.sort_unstable();
+    owners.dedup();
+    let others = if foreign.len() > 1 {
+        format!(" (and {} more of iceoryx2's files)", foreign.len() - 1)
+    } else {
+        String::new()
+    };
+    let owners = owners
+        .iter()
+        .map(|uid| user_label(*uid))
+        .collect::<Vec<_>>()
+        .join(", ");
+    Some(format!(
+        "; this may be a permission problem: {}{others} belongs to {} and this process runs as {}, who cannot write it (iceoryx2's files in /tmp/iceoryx2 and its shared-memory segments in {SHARED_MEMORY_DIR} must be writable by every Rally process: run them all as one user, or have {owners} remove the old ones)",
+        first.display(),
+        user_label(*owner),
+        user_label(me),
+    ))
+}
+
+/// `name (uid N)` from /etc/passwd, or `uid N`.
+fn user_label(uid: u32) -> String {
+    let name = std::fs::read_to_string("/etc/passwd")
+        .ok()
+        .and_then(|text| {
+            text.lines().find_map(|line| {
+                let mut fields = line.split(':');
+                let name = fields.next()?;
+                (fields.nth(1)?.parse::<u32>().ok()? == uid).then(|| name.to_string())
+            })
+        });
+    match name {
+        Some(name) => format!("{name} (uid {uid})"),
+        None => format!("uid {uid}"),
+    }
 }
 
 /// Removes the resources of dead nodes (of any instance) and returns how many were removed.
@@ -483,6 +572,35 @@ pub fn port_error(
 mod tests {
     use super::*;
     use std::time::{Duration, SystemTime};
+
+    #[test]
+    fn a_node_creation_failure_names_the_files_of_another_user() {
+        assert_eq!(foreign_owner_hint(1000, &[]), None);
+        let hint = foreign_owner_hint(
+            4_000_000_001,
+            &[
+                ("/tmp/iceoryx2".into(), 4_000_000_000),
+                ("/dev/shm/iox2_x.dynamic".into(), 4_000_000_000),
+            ],
+        )
+        .unwrap();
+        assert!(
+            hint.starts_with(
+                "; this may be a permission problem: /tmp/iceoryx2 (and 1 more of iceoryx2's files) belongs to uid 4000000000 and this process runs as uid 4000000001, who cannot write it"
+            ),
+            "{hint}"
+        );
+        assert!(
+            hint.contains("have uid 4000000000 remove the old ones"),
+            "{hint}"
+        );
+        assert!(!hint.contains('\n'));
+        // The configuration's root path is the one the message names.
+        assert_eq!(
+            Config::global_config().global.root_path().to_string(),
+            "/tmp/iceoryx2/"
+        );
+    }
 
     #[test]
     fn only_empty_old_segments_with_the_iceoryx2_prefix_are_orphans() {

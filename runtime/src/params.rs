@@ -198,6 +198,66 @@ impl fmt::Display for PublishFileError {
 
 impl std::error::Error for PublishFileError {}
 
+/// Reads the parameter blob file at `path`, of at most `limit` bytes. What is not a regular
+/// file (a FIFO, a device such as /dev/zero, a directory) is refused before it is read, and
+/// never blocks: the type is checked before the file is opened, and the file is opened with
+/// `O_NONBLOCK` and checked again, so a FIFO swapped in between does not block either. A
+/// larger file is refused by its size, and at most `limit + 1` bytes are ever read (a file
+/// that grows while it is read is refused too). The errors say what is wrong in their
+/// message (`cannot read PATH: ...` once shown with the path).
+pub fn read_blob_file(path: &std::path::Path, limit: usize) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    check_regular(&std::fs::metadata(path)?, limit)?;
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)?;
+    let size = check_regular(&file.metadata()?, limit)?;
+    let mut bytes = Vec::with_capacity(size as usize);
+    file.take(limit as u64 + 1).read_to_end(&mut bytes)?;
+    if bytes.len() > limit {
+        return Err(too_large(bytes.len() as u64, limit));
+    }
+    Ok(bytes)
+}
+
+/// The size of a regular file of at most `limit` bytes, or why the file is refused.
+fn check_regular(metadata: &std::fs::Metadata, limit: usize) -> std::io::Result<u64> {
+    use std::os::unix::fs::FileTypeExt;
+    let kind = metadata.file_type();
+    if !kind.is_file() {
+        let what = if kind.is_fifo() {
+            "a FIFO"
+        } else if kind.is_char_device() {
+            "a character device"
+        } else if kind.is_block_device() {
+            "a block device"
+        } else if kind.is_socket() {
+            "a socket"
+        } else if kind.is_dir() {
+            "a directory"
+        } else {
+            "an unknown kind of file"
+        };
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("not a regular file ({what})"),
+        ));
+    }
+    if metadata.len() > limit as u64 {
+        return Err(too_large(metadata.len(), limit));
+    }
+    Ok(metadata.len())
+}
+
+fn too_large(size: u64, limit: usize) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::FileTooLarge,
+        format!("the file is {size} bytes, a parameter blob is at most {limit}"),
+    )
+}
+
 /// The verdicts on one published blob: the policy's, and its hot standby's if one serves
 /// the instance.
 #[derive(Debug, Clone, Copy)]
@@ -215,9 +275,11 @@ pub fn publish_file(
     path: &std::path::Path,
     timeout: Duration,
 ) -> Result<Published, PublishFileError> {
-    let blob = std::fs::read(path).map_err(|error| PublishFileError::Unreadable {
-        path: path.to_path_buf(),
-        error,
+    let blob = read_blob_file(path, MAX_PARAM_BLOB_BYTES).map_err(|error| {
+        PublishFileError::Unreadable {
+            path: path.to_path_buf(),
+            error,
+        }
     })?;
     let policy = publish_params(instance, &blob, timeout).map_err(PublishFileError::Publish)?;
     if !policy.is_accepted() {

@@ -26,8 +26,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use shm_schemas::frames::{
-    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, ParamVerdict,
-    SAFE_VELOCITIES, command_flags, observation_flags,
+    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, MAX_PARAM_BLOB_BYTES, ObservationFrame,
+    ParamVerdict, SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
 use crate::clock::{monotonic_ns, sleep_until_ns};
@@ -122,7 +122,7 @@ pub struct PolicyServeArgs {
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout_s: f64,
     /// After this long without an observation, check whether the simulator is still alive.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(0..=3_600_000))]
     pub silence_check_ms: u64,
     /// Spin mode, realtime simulator: sleep after each answer until this long before the next
     /// observation is due (one period after the last one's deadline), then poll; 0, or half the
@@ -130,7 +130,7 @@ pub struct PolicyServeArgs {
     /// throttled by the kernel (kernel.sched_rt_runtime_us) and starves the core's other
     /// tasks; one that sleeps must wake early enough to absorb its wake-up latency, which on
     /// a kernel without preemption (preempt=none) or in a VM reaches milliseconds.
-    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US)]
+    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=MAX_SPIN_WINDOW_US))]
     pub spin_window_us: u64,
     /// Run as the instance's hot standby instead of its policy: answer every observation, in
     /// order, on the standby's own command service when the simulator wakes it (after the
@@ -145,6 +145,14 @@ pub struct PolicyServeArgs {
 }
 
 impl PolicyServeArgs {
+    /// Every check of the options that needs no blob and no shared memory, as the message
+    /// of [`PolicyServeError::InvalidArguments`]. [`serve_policy`] runs it first; `rally` runs
+    /// it on the options it is about to pass, before it starts anything.
+    pub fn check(&self) -> Result<(), String> {
+        crate::clock::seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
+        Ok(())
+    }
+
     /// How the loop waits: the standby always on its event.
     pub fn effective_wait(&self) -> WaitMode {
         if self.standby {
@@ -161,6 +169,10 @@ impl PolicyServeArgs {
 /// the policy wakes after its observation and misses (such misses show poll gaps just over
 /// that delay); shorter windows miss more. See docs/decisions/0004-spin-windows.md.
 pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 4_000;
+
+/// The longest `--spin-window-us` (of either serve loop): the longest period the simulator
+/// runs (1 s); a window of half the period or more already polls all the time.
+pub const MAX_SPIN_WINDOW_US: u64 = 1_000_000;
 
 /// Whether a policy with this `--spin-window-us` polls all the time against a simulator of
 /// `period_us` (it never sleeps between ticks).
@@ -188,6 +200,8 @@ pub fn next_observation_due(frame: &ObservationFrame) -> Option<u64> {
 /// Why `policy-process serve` stopped with an error.
 #[derive(Debug)]
 pub enum PolicyServeError {
+    /// Options out of range or contradicting each other.
+    InvalidArguments(String),
     /// The initial parameter blob could not be read.
     ReadPolicy(PathBuf, std::io::Error),
     /// The initial parameter blob was rejected.
@@ -206,6 +220,7 @@ pub enum PolicyServeError {
 impl std::fmt::Display for PolicyServeError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
+            Self::InvalidArguments(e) => write!(f, "invalid arguments: {e}"),
             Self::ReadPolicy(path, e) => {
                 write!(f, "cannot read the policy {}: {e}", path.display())
             }
@@ -235,7 +250,8 @@ impl PolicyServeError {
     pub fn is_bad_input(&self) -> bool {
         matches!(
             self,
-            Self::ReadPolicy(..)
+            Self::InvalidArguments(_)
+                | Self::ReadPolicy(..)
                 | Self::InvalidPolicy(..)
                 | Self::Ipc(IpcError::AlreadyRunning { .. })
         )
@@ -988,7 +1004,8 @@ where
     V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
 {
     shutdown::install_handlers();
-    let blob = std::fs::read(&args.policy)
+    args.check().map_err(PolicyServeError::InvalidArguments)?;
+    let blob = crate::params::read_blob_file(&args.policy, MAX_PARAM_BLOB_BYTES)
         .map_err(|e| PolicyServeError::ReadPolicy(args.policy.clone(), e))?;
     let initial =
         validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(args.policy.clone(), e))?;

@@ -279,6 +279,23 @@ impl RunReport {
     }
 }
 
+/// Refuses an output file (`--report`, `--interval-log`) that could not be written at the
+/// end of a run: one in a directory that does not exist, or a path that is a directory.
+/// Checked before the run, so a typing error does not cost the run.
+pub fn check_output_path(flag: &str, path: &Path) -> Result<(), String> {
+    if path.is_dir() {
+        return Err(format!("{flag} {} is a directory", path.display()));
+    }
+    match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => Err(format!(
+            "{flag} {}: the directory {} does not exist",
+            path.display(),
+            dir.display()
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// A 64-bit hash as 16 hex digits.
 pub fn hex_hash(hash: u64) -> String {
     format!("{hash:016x}")

@@ -30,7 +30,9 @@ use crate::misses::MissLog;
 use crate::pacer::Pacer;
 use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
-use crate::report::{DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, hex_hash};
+use crate::report::{
+    DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, check_output_path, hex_hash,
+};
 use crate::shutdown;
 use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::standby::StandbyLink;
@@ -129,7 +131,16 @@ impl RealtimeArgs {
     }
 }
 
-/// Parses durations like `10m`, `30s`, `1.5h`, `250ms` or a plain number of seconds.
+/// The longest run a `--duration` asks for (`sim-process serve`, `rally soak`, `rally
+/// probe`, `rally bench --loop-duration`): 30 days.
+pub const MAX_RUN_DURATION: Duration = Duration::from_secs(30 * 24 * 3600);
+
+/// The shortest: 1 ms (a shorter value would round to nothing on its way to a child
+/// process, which would then refuse it).
+pub const MIN_RUN_DURATION: Duration = Duration::from_millis(1);
+
+/// Parses durations like `10m`, `30s`, `1.5h`, `250ms` or a plain number of seconds, from
+/// [`MIN_RUN_DURATION`] to [`MAX_RUN_DURATION`].
 pub fn parse_duration(text: &str) -> Result<Duration, String> {
     let text = text.trim();
     let split = text
@@ -152,6 +163,16 @@ pub fn parse_duration(text: &str) -> Result<Duration, String> {
     };
     if !seconds.is_finite() || seconds <= 0.0 {
         return Err(format!("the duration {text:?} must be positive"));
+    }
+    if seconds > MAX_RUN_DURATION.as_secs_f64() {
+        return Err(format!(
+            "the duration {text:?} is longer than 30 days, the longest run this takes"
+        ));
+    }
+    if seconds < MIN_RUN_DURATION.as_secs_f64() {
+        return Err(format!(
+            "the duration {text:?} is shorter than 1 ms, the shortest run this takes"
+        ));
     }
     Ok(Duration::from_secs_f64(seconds))
 }
@@ -184,7 +205,7 @@ pub struct SimServeArgs {
     /// Realtime: sleep until this long before each deadline, then spin (keeping the next
     /// observation's sample and the ports in cache). A wake-up that comes later than this
     /// shows as tick lateness.
-    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
+    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=crate::policy_loop::MAX_SPIN_WINDOW_US))]
     pub spin_window_us: u64,
     /// Realtime: these many microseconds before each deadline (comma-separated, e.g.
     /// 200,20), send a rehearsal frame that the policy answers at once without acting, so
@@ -204,7 +225,7 @@ pub struct SimServeArgs {
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub standby_after_us: Option<u64>,
     /// Lockstep: a command not received within this long is a miss.
-    #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..=3_600_000))]
     pub lockstep_timeout_ms: u64,
     /// How long to wait for the policy process to connect before the first tick.
     #[arg(long, default_value_t = 30.0)]
@@ -224,6 +245,60 @@ pub struct SimServeArgs {
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
+
+impl SimServeArgs {
+    /// Every check of the options that needs no world and no shared memory, as the message
+    /// of [`SimServeError::InvalidArguments`]. [`SimLoop::new`] runs it first; `rally` runs it
+    /// on the options it is about to pass, before it starts anything.
+    pub fn check(&self) -> Result<(), String> {
+        if self.throws == 0 && self.duration.is_none() {
+            return Err(
+                "--throws 0 needs --duration: a run with neither limit would never end".into(),
+            );
+        }
+        let interval = crate::clock::seconds_option("--interval-s", self.interval_s)?;
+        if interval < Duration::from_micros(self.period_us) {
+            return Err(format!(
+                "--interval-s {:?} is shorter than the period ({} us)",
+                self.interval_s, self.period_us
+            ));
+        }
+        crate::clock::seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
+        self.rehearsal_lead_us
+            .check_fits(self.spin_window_us, "--spin-window-us")?;
+        if let Some(after) = self.standby_after_us {
+            if self.mode == Mode::Lockstep {
+                return Err(
+                    "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer".into(),
+                );
+            }
+            if after >= self.command_deadline_us {
+                return Err(format!(
+                    "--standby-after-us {after} must be shorter than --command-deadline-us {}",
+                    self.command_deadline_us
+                ));
+            }
+        }
+        if self.command_deadline_us >= self.period_us {
+            return Err(format!(
+                "--command-deadline-us {} must be shorter than the period ({} us)",
+                self.command_deadline_us, self.period_us
+            ));
+        }
+        if let Some(path) = &self.report {
+            check_output_path("--report", path)?;
+        }
+        if let Some(path) = &self.interval_log {
+            check_output_path("--interval-log", path)?;
+        }
+        Ok(())
+    }
+}
+
+/// How the line `sim-process serve` prints once its policy process (and hot standby)
+/// connected and its loop starts begins: `rally` watches for it, since a policy process that
+/// exits before it ends the launch.
+pub const RUNNING_LINE: &str = "sim-process: running";
 
 /// Why `sim-process serve` stopped with an error.
 #[derive(Debug)]
@@ -406,39 +481,7 @@ impl<B: SimBackend> SimLoop<B> {
     /// Creates the node and ports, refusing to start if another simulator is alive on the
     /// instance, and resets the world for the first episode.
     pub fn new(args: &SimServeArgs, mut backend: B) -> Result<Self, SimServeError> {
-        if args.throws == 0 && args.duration.is_none() {
-            return Err(SimServeError::InvalidArguments(
-                "--throws 0 needs --duration: a run with neither limit would never end".into(),
-            ));
-        }
-        if !(args.interval_s.is_finite() && args.interval_s > 0.0) {
-            return Err(SimServeError::InvalidArguments(format!(
-                "--interval-s must be positive, got {}",
-                args.interval_s
-            )));
-        }
-        args.rehearsal_lead_us
-            .check_fits(args.spin_window_us, "--spin-window-us")
-            .map_err(SimServeError::InvalidArguments)?;
-        if let Some(after) = args.standby_after_us {
-            if args.mode == Mode::Lockstep {
-                return Err(SimServeError::InvalidArguments(
-                    "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer".into(),
-                ));
-            }
-            if after >= args.command_deadline_us {
-                return Err(SimServeError::InvalidArguments(format!(
-                    "--standby-after-us {after} must be shorter than --command-deadline-us {}",
-                    args.command_deadline_us
-                )));
-            }
-        }
-        if args.command_deadline_us >= args.period_us {
-            return Err(SimServeError::InvalidArguments(format!(
-                "--command-deadline-us {} must be shorter than the period ({} us)",
-                args.command_deadline_us, args.period_us
-            )));
-        }
+        args.check().map_err(SimServeError::InvalidArguments)?;
         let instance = &args.instance;
         let node = ipc::create_node(Role::Simulator, instance)?;
         ipc::cleanup_dead_nodes(&node);
@@ -1302,7 +1345,7 @@ pub fn serve_simulator<B: SimBackend>(
     for warning in &sim.realtime_setup().warnings {
         eprintln!("sim-process: warning: {warning}");
     }
-    eprintln!("sim-process: running ({})", sim.realtime_setup());
+    eprintln!("{RUNNING_LINE} ({})", sim.realtime_setup());
     if let Some(phase) = sim.deadline_phase {
         eprintln!(
             "sim-process: deadlines at {:.0} us mod the period, where {} of the {} stalls seen in \
@@ -1347,6 +1390,17 @@ mod tests {
                 .contains("unknown duration unit")
         );
         assert!(parse_duration("0s").unwrap_err().contains("positive"));
+        assert_eq!(parse_duration("720h"), Ok(MAX_RUN_DURATION));
+        assert_eq!(parse_duration("1ms"), Ok(MIN_RUN_DURATION));
+        for huge in ["720.001h", "99999999999999999999999h", "3000000s"] {
+            let message = parse_duration(huge).unwrap_err();
+            assert!(message.contains("longer than 30 days"), "{huge}: {message}");
+        }
+        assert!(
+            parse_duration("0.0000000001s")
+                .unwrap_err()
+                .contains("shorter than 1 ms")
+        );
     }
 
     #[test]

@@ -196,3 +196,50 @@ fn out_of_range_values_are_refused() {
         "--format",
     );
 }
+
+#[test]
+fn serve_refuses_durations_and_timeouts_that_do_not_fit() {
+    fn serve<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+        [&["serve", "--instance", "cli-bounds"][..], extra].concat()
+    }
+    assert_bad_input(
+        &serve(&["--duration", "99999999999999999999999h"]),
+        "longer than 30 days",
+    );
+    for timeout in ["NaN", "1e300", "0"] {
+        assert_bad_input(
+            &serve(&["--connect-timeout-s", timeout]),
+            "--connect-timeout-s must be positive and at most 3600 seconds",
+        );
+    }
+    assert_bad_input(
+        &serve(&["--interval-s", "1e300", "--status"]),
+        "--interval-s must be positive and at most 3600 seconds",
+    );
+}
+
+#[test]
+fn serve_refuses_a_report_it_could_not_write_before_it_waits_for_a_policy() {
+    let started = std::time::Instant::now();
+    assert_bad_input(
+        &[
+            "serve",
+            "--instance",
+            "cli-report",
+            "--report",
+            "/nonexistent-sim-dir/report.json",
+        ],
+        "--report /nonexistent-sim-dir/report.json: the directory /nonexistent-sim-dir does not exist",
+    );
+    assert_bad_input(
+        &[
+            "serve",
+            "--instance",
+            "cli-report",
+            "--interval-log",
+            "/nonexistent-sim-dir/log.hlog",
+        ],
+        "--interval-log /nonexistent-sim-dir/log.hlog: the directory",
+    );
+    assert!(started.elapsed() < std::time::Duration::from_secs(10));
+}

@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use rally_policy::PolicyParams;
 use rally_sim::{BallDistribution, SimConfig};
-use rally_trainer::config::Experiment;
+use rally_trainer::config::{Experiment, MAX_THREADS, MAX_UPDATES};
 use rally_trainer::metrics_log::{UpdateMetrics, read_metrics};
 use rally_trainer::rollout::{EnvironmentError, Worker, WorkerPool};
 use rally_trainer::sim_env::SimEnvironment;
@@ -203,52 +203,51 @@ fn suite(command: SuiteCommand) -> Result<String, Failure> {
     use rally_trainer::suite::{self, Progress};
     match command {
         SuiteCommand::Run { selection, threads } => {
+            let threads = thread_count(threads)?;
             let plan = selection.plan()?;
             let stop = signal::install_sigint_handler();
             let mut last_line = std::time::Instant::now();
-            let end = suite::run_suite(&plan, thread_count(threads), stop, &mut |progress| {
-                match progress {
-                    Progress::Started {
-                        index,
-                        of,
-                        run,
-                        update,
-                    } => println!(
-                        "suite: run {} of {of}: {} from update {update} of {}",
-                        index + 1,
-                        run.label(),
-                        run.experiment.training.updates
-                    ),
-                    Progress::Update { run, metrics } => {
-                        if last_line.elapsed().as_secs_f64() >= 10.0 {
-                            last_line = std::time::Instant::now();
-                            let check = metrics
-                                .check_success
-                                .map(|s| format!(", check success {:.1}%", 100.0 * s))
-                                .unwrap_or_default();
-                            println!(
-                                "  {}: update {} of {}, {:.0} ep/s, success {:.1}%, hit {:.1}%{check}",
-                                run.label(),
-                                metrics.update,
-                                run.experiment.training.updates,
-                                metrics.episodes_per_s,
-                                100.0 * metrics.success,
-                                100.0 * metrics.hit
-                            );
-                        }
+            let end = suite::run_suite(&plan, threads, stop, &mut |progress| match progress {
+                Progress::Started {
+                    index,
+                    of,
+                    run,
+                    update,
+                } => println!(
+                    "suite: run {} of {of}: {} from update {update} of {}",
+                    index + 1,
+                    run.label(),
+                    run.experiment.training.updates
+                ),
+                Progress::Update { run, metrics } => {
+                    if last_line.elapsed().as_secs_f64() >= 10.0 {
+                        last_line = std::time::Instant::now();
+                        let check = metrics
+                            .check_success
+                            .map(|s| format!(", check success {:.1}%", 100.0 * s))
+                            .unwrap_or_default();
+                        println!(
+                            "  {}: update {} of {}, {:.0} ep/s, success {:.1}%, hit {:.1}%{check}",
+                            run.label(),
+                            metrics.update,
+                            run.experiment.training.updates,
+                            metrics.episodes_per_s,
+                            100.0 * metrics.success,
+                            100.0 * metrics.hit
+                        );
                     }
-                    Progress::Finished {
-                        index,
-                        of,
-                        run,
-                        wall_s,
-                    } => println!(
-                        "suite: run {} of {of}: {} finished ({:.0} s in all)",
-                        index + 1,
-                        run.label(),
-                        wall_s
-                    ),
                 }
+                Progress::Finished {
+                    index,
+                    of,
+                    run,
+                    wall_s,
+                } => println!(
+                    "suite: run {} of {of}: {} finished ({:.0} s in all)",
+                    index + 1,
+                    run.label(),
+                    wall_s
+                ),
             })
             .map_err(failed)?;
             let status = suite::status(&plan).map_err(failed)?;
@@ -272,6 +271,7 @@ suite interrupted, checkpoint written"
             threads,
         } => {
             check_episodes(episodes)?;
+            let threads = thread_count(threads)?;
             let plan = selection.plan()?;
             let paper = suite::PaperTables::load(&selection.folder.join(suite::PAPER_VALUES))
                 .map_err(bad_input)?;
@@ -284,9 +284,8 @@ suite interrupted, checkpoint written"
                     output.display()
                 )));
             }
-            let tables =
-                suite::write_results_page(&plan, &paper, thread_count(threads), episodes, &output)
-                    .map_err(failed)?;
+            let tables = suite::write_results_page(&plan, &paper, threads, episodes, &output)
+                .map_err(failed)?;
             Ok(match format {
                 TableFormat::Md => format!("wrote {}", output.display()),
                 TableFormat::Json => serde_json::to_string(&tables).expect("serializes"),
@@ -315,12 +314,20 @@ fn failed(message: impl std::fmt::Display) -> Failure {
     }
 }
 
-fn thread_count(requested: usize) -> usize {
-    if requested > 0 {
+/// The worker threads of `--threads` (0 = one per core), refused above
+/// [`MAX_THREADS`]: each thread is a stack and two simulators, and a few thousand of them
+/// exhaust the process's memory maps before the first rollout.
+fn thread_count(requested: usize) -> Result<usize, Failure> {
+    if requested > MAX_THREADS {
+        return Err(bad_input(format!(
+            "--threads must be at most {MAX_THREADS} (0 = one per core), got {requested}"
+        )));
+    }
+    Ok(if requested > 0 {
         requested
     } else {
         std::thread::available_parallelism().map_or(1, |n| n.get())
-    }
+    })
 }
 
 fn sim_pool(
@@ -394,8 +401,19 @@ fn train(
     threads: Option<usize>,
     updates: Option<u64>,
 ) -> Result<String, Failure> {
+    if let Some(threads) = threads {
+        thread_count(threads)?;
+    }
+    if let Some(n) = updates
+        && n > MAX_UPDATES
+    {
+        return Err(bad_input(format!(
+            "--updates must be at most {MAX_UPDATES}, got {n}"
+        )));
+    }
     let experiment = Experiment::load(config).map_err(bad_input)?;
-    let threads = thread_count(threads.unwrap_or(experiment.training.threads));
+    // The experiment's own `training.threads` was bounded when it was validated.
+    let threads = thread_count(threads.unwrap_or(experiment.training.threads))?;
     let sim = experiment.clone();
     let make = move || {
         let ball = sim.stages[0].ball;
@@ -502,11 +520,12 @@ fn evaluate(
     threads: usize,
 ) -> Result<String, Failure> {
     check_episodes(episodes)?;
+    let threads = thread_count(threads)?;
     let policy = load_policy(params)?;
     let sim_config = evaluation_sim_config(dist, config, disturbed)?;
     let robot = sim_config.robot_model();
     let disturbances = sim_config.disturbances;
-    let mut pool = sim_pool(sim_config, &policy, thread_count(threads)).map_err(bad_input)?;
+    let mut pool = sim_pool(sim_config, &policy, threads).map_err(bad_input)?;
     let report = eval::evaluate(&mut pool, &policy, episodes, seed).map_err(failed)?;
     if json {
         let mut value = serde_json::to_value(&report).expect("report serializes");
@@ -606,9 +625,14 @@ fn run(cli: Cli) -> Result<String, Failure> {
             dist,
             compare_first_release,
         } => {
-            if !(seconds > 0.0 && seconds.is_finite()) {
-                return Err(bad_input(format!("--seconds must be > 0, got {seconds}")));
+            // As `sim-process bench` takes it: a benchmark of more than an hour is a typing
+            // error, and one of 1e300 s would never end.
+            if !(seconds > 0.0 && seconds <= MAX_BENCH_SECONDS) {
+                return Err(bad_input(format!(
+                    "--seconds must be in (0, {MAX_BENCH_SECONDS}], got {seconds:?}"
+                )));
             }
+            let threads = thread_count(threads)?;
             let policy = match params {
                 Some(path) => rally_policy::load(&path)
                     .map_err(|e| bad_input(format!("{}: {e}", path.display())))?,
@@ -627,7 +651,6 @@ fn run(cli: Cli) -> Result<String, Failure> {
                 },
                 &rally_trainer::rewards::RewardThresholds::default(),
             );
-            let threads = thread_count(threads);
             let mut pool = sim_pool(config.clone(), &policy, threads).map_err(bad_input)?;
             if !compare_first_release {
                 let report = bench::bench(&mut pool, &policy, seconds).map_err(failed)?;
@@ -662,12 +685,8 @@ fn run(cli: Cli) -> Result<String, Failure> {
             instance,
             timeout_s,
         } => {
-            if !(timeout_s.is_finite() && timeout_s > 0.0) {
-                return Err(bad_input(format!(
-                    "--timeout-s must be > 0, got {timeout_s}"
-                )));
-            }
-            let timeout = std::time::Duration::from_secs_f64(timeout_s);
+            let timeout = rally_runtime::clock::seconds_option("--timeout-s", timeout_s)
+                .map_err(bad_input)?;
             match rally_runtime::params::publish_file(&instance, &params, timeout) {
                 Ok(verdict) => Ok(rally_runtime::params::describe_accepted(&verdict)),
                 Err(e) if e.is_bad_input() => Err(bad_input(e)),
@@ -677,12 +696,44 @@ fn run(cli: Cli) -> Result<String, Failure> {
     }
 }
 
+/// The longest `trainer bench --seconds` (per measurement), as `sim-process bench`'s.
+const MAX_BENCH_SECONDS: f64 = 3600.0;
+
 /// The policy `trainer bench` rolls out without --params: the ES architecture initialized
 /// as a training run would be.
 const DEFAULT_BENCH_EXPERIMENT: &str = include_str!("../../experiments/forehand.toml");
 
+/// Clap's usage error as one line: its first paragraph, which names the problem and the
+/// arguments (a missing argument is on the lines after the first), without the usage and
+/// help hints (as `sim-process` does).
+fn one_line(error: &clap::Error) -> String {
+    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        return "a subcommand is required (see trainer --help)".to_string();
+    }
+    let rendered = error.render().to_string();
+    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
+    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
+    if words.is_empty() {
+        "invalid arguments".to_string()
+    } else {
+        words.join(" ").trim_start_matches("error: ").to_string()
+    }
+}
+
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(error) if !error.use_stderr() => {
+            // --help and --version.
+            print!("{error}");
+            return ExitCode::SUCCESS;
+        }
+        Err(error) => {
+            eprintln!("trainer: {}", one_line(&error));
+            return ExitCode::from(2);
+        }
+    };
+    match run(cli) {
         Ok(text) => {
             println!("{text}");
             ExitCode::SUCCESS

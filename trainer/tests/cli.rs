@@ -198,3 +198,132 @@ fn train_resume_eval_and_plot_end_to_end() {
             .starts_with("<svg")
     );
 }
+
+#[test]
+fn a_publish_timeout_that_does_not_fit_is_refused() {
+    for timeout in ["1e300", "NaN", "0"] {
+        assert_bad_input(
+            &trainer(&[
+                "publish",
+                "--params",
+                "p.safetensors",
+                "--instance",
+                "x",
+                "--timeout-s",
+                timeout,
+            ]),
+            "--timeout-s must be positive and at most 3600 seconds",
+        );
+    }
+}
+
+#[test]
+fn a_thread_count_that_cannot_be_started_is_refused() {
+    let dir = scratch("threads");
+    let config = write(&dir, "small.toml", SMALL);
+    let out = dir.join("run");
+    let out = out.to_str().unwrap();
+    let junk = write(&dir, "junk.safetensors", "not a blob");
+    for args in [
+        vec![
+            "eval",
+            "--params",
+            &junk,
+            "--seed",
+            "1",
+            "--threads",
+            "100000",
+        ],
+        vec![
+            "train",
+            "--config",
+            &config,
+            "--out",
+            out,
+            "--threads",
+            "100000",
+        ],
+        vec!["bench", "--seconds", "1", "--threads", "100000"],
+    ] {
+        assert_bad_input(
+            &trainer(&args),
+            "--threads must be at most 256 (0 = one per core), got 100000",
+        );
+    }
+    assert!(!dir.join("run").exists(), "nothing was started");
+    let many = write(
+        &dir,
+        "many.toml",
+        &SMALL.replace("threads = 2", "threads = 100000"),
+    );
+    assert_bad_input(
+        &trainer(&["train", "--config", &many, "--out", out]),
+        "training.threads: must be at most 256",
+    );
+    assert_bad_input(
+        &trainer(&[
+            "train",
+            "--config",
+            &config,
+            "--out",
+            out,
+            "--updates",
+            "18446744073709551615",
+        ]),
+        "--updates must be at most 100000000",
+    );
+}
+
+#[test]
+fn an_experiment_whose_counts_cannot_be_allocated_is_refused() {
+    let dir = scratch("counts");
+    let out = dir.join("run");
+    let out = out.to_str().unwrap();
+    for (from, to, expected) in [
+        (
+            "directions = 4",
+            "directions = 4000000000000",
+            "es.directions: must be in 1..=100000, got 4000000000000",
+        ),
+        (
+            "check_episodes = 8",
+            "check_episodes = 4000000000",
+            "training.check_episodes: must be in 1..=1000000",
+        ),
+    ] {
+        let config = write(&dir, "huge.toml", &SMALL.replace(from, to));
+        assert_bad_input(
+            &trainer(&["train", "--config", &config, "--out", out]),
+            expected,
+        );
+    }
+}
+
+#[test]
+fn bench_seconds_are_capped_like_the_simulator_s() {
+    for seconds in ["1e300", "3601", "NaN", "0"] {
+        assert_bad_input(
+            &trainer(&["bench", "--seconds", seconds]),
+            "--seconds must be in (0, 3600]",
+        );
+    }
+}
+
+#[test]
+fn argument_errors_name_the_argument_on_one_line() {
+    let out = trainer(&["eval"]);
+    assert_bad_input(
+        &out,
+        "the following required arguments were not provided: --params <PARAMS> --seed <SEED>",
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).starts_with("trainer: "));
+    assert_bad_input(
+        &trainer(&["eval", "--params", "p", "--seed", "1", "--dist", "sideways"]),
+        "'--dist <DIST>'",
+    );
+    assert_bad_input(
+        &trainer(&["frobnicate"]),
+        "unrecognized subcommand 'frobnicate'",
+    );
+    assert_bad_input(&trainer(&[]), "a subcommand is required");
+}

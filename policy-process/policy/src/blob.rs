@@ -538,15 +538,29 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
     Ok(params)
 }
 
-/// Reads and parses a blob file, refusing one over MAX_BLOB_BYTES before reading it.
+/// Reads and parses a blob file, refusing one over MAX_BLOB_BYTES before reading it, and
+/// what is not a regular file (a FIFO, a device, a directory) before opening it, so that a
+/// FIFO does not block and a device is not read without end.
 pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
     let path = path.as_ref();
     let io_error = |e: std::io::Error| BlobError::Io {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
+    let not_regular = |kind: &str| BlobError::Io {
+        path: path.to_path_buf(),
+        message: format!("not a regular file ({kind})"),
+    };
+    if let Some(kind) = not_a_regular_file(&std::fs::metadata(path).map_err(io_error)?) {
+        return Err(not_regular(kind));
+    }
     let file = File::open(path).map_err(io_error)?;
-    let size = file.metadata().map_err(io_error)?.len();
+    let metadata = file.metadata().map_err(io_error)?;
+    // Replaced between the two looks: refused all the same.
+    if let Some(kind) = not_a_regular_file(&metadata) {
+        return Err(not_regular(kind));
+    }
+    let size = metadata.len();
     if size > MAX_BLOB_BYTES as u64 {
         return Err(BlobError::TooLarge {
             size,
@@ -560,6 +574,27 @@ pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
         .read_to_end(&mut bytes)
         .map_err(io_error)?;
     parse_blob(&bytes)
+}
+
+/// What a file that is not a regular file is (None for a regular file).
+fn not_a_regular_file(metadata: &std::fs::Metadata) -> Option<&'static str> {
+    use std::os::unix::fs::FileTypeExt;
+    let kind = metadata.file_type();
+    if kind.is_file() {
+        None
+    } else if kind.is_fifo() {
+        Some("a FIFO")
+    } else if kind.is_char_device() {
+        Some("a character device")
+    } else if kind.is_block_device() {
+        Some("a block device")
+    } else if kind.is_socket() {
+        Some("a socket")
+    } else if kind.is_dir() {
+        Some("a directory")
+    } else {
+        Some("an unknown kind of file")
+    }
 }
 
 fn f32_bytes(values: &[f32]) -> Vec<u8> {

@@ -1,25 +1,34 @@
 //! `rally`: starts the simulator and the policy process on their cores and collects the run
 //! report. It links neither: it finds `sim-process` and `policy-process` next to itself.
 
+use std::ffi::OsString;
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitCode, ExitStatus};
+use std::process::{Child, ChildStderr, Command, ExitCode, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
+use rally_runtime::clock::seconds_option;
 use rally_runtime::latency::{Percentiles, format_table, micros};
-use rally_runtime::params::{describe_accepted, publish_file};
+use rally_runtime::params::{describe_accepted, publish_file, read_blob_file};
 use rally_runtime::pingpong;
-use rally_runtime::policy_loop::{DEFAULT_POLICY_SPIN_WINDOW_US, WaitMode, spins_continuously};
+use rally_runtime::policy_loop::{
+    DEFAULT_POLICY_SPIN_WINDOW_US, MAX_SPIN_WINDOW_US, PolicyServeArgs, WaitMode,
+    spins_continuously,
+};
 use rally_runtime::realtime::{self, RealtimeRequest};
 use rally_runtime::rehearsal::RehearsalLeads;
-use rally_runtime::report::RunReport;
+use rally_runtime::report::{RunReport, check_output_path};
 use rally_runtime::shutdown;
 use rally_runtime::sim_loop::{
-    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, Mode, parse_duration,
+    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, Mode, RUNNING_LINE, SimServeArgs,
+    parse_duration,
 };
 use rally_runtime::stall_probe;
 use rally_runtime::steal::{StealSnapshot, steal_summary};
-use shm_schemas::frames::InstanceName;
+use shm_schemas::frames::{InstanceName, MAX_PARAM_BLOB_BYTES};
 
 #[derive(Parser)]
 #[command(
@@ -78,10 +87,10 @@ struct SetupArgs {
     policy_no_fifo: bool,
     /// Spin mode: the policy sleeps between ticks until this long before the next
     /// observation is due, then polls; 0 or half the period or more polls all the time.
-    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US)]
+    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=MAX_SPIN_WINDOW_US))]
     policy_spin_window_us: u64,
     /// The simulator sleeps until this long before each tick deadline, then spins.
-    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US)]
+    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=MAX_SPIN_WINDOW_US))]
     sim_spin_window_us: u64,
     /// The simulator rehearses the exchange these many microseconds before each deadline
     /// (comma-separated; 0: never).
@@ -91,8 +100,9 @@ struct SetupArgs {
     /// from periodic stalls (0: no calibration).
     #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
     phase_calibration_ms: u64,
-    /// Command deadline after each observation's publish time, microseconds.
-    #[arg(long, default_value_t = 2_000)]
+    /// Command deadline after each observation's publish time, microseconds (shorter than
+    /// the 10 ms period).
+    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..PERIOD_US))]
     command_deadline_us: u64,
     /// Realtime: also start a hot-standby policy process on the simulator's core, one
     /// SCHED_FIFO priority below the simulator, which answers a tick that the policy has not
@@ -218,6 +228,23 @@ fn failed(message: impl Into<String>) -> Failure {
     }
 }
 
+/// Clap's usage error as one line: its first paragraph, which names the problem and the
+/// arguments (a missing argument is on the lines after the first), without the usage and
+/// help hints (as `sim-process` does).
+fn one_line(error: &clap::Error) -> String {
+    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+        return "a subcommand is required (see rally --help)".to_string();
+    }
+    let rendered = error.render().to_string();
+    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
+    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
+    if words.is_empty() {
+        "invalid arguments".to_string()
+    } else {
+        words.join(" ").trim_start_matches("error: ").to_string()
+    }
+}
+
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
@@ -227,12 +254,7 @@ fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
         Err(error) => {
-            let rendered = error.render().to_string();
-            let line = rendered
-                .lines()
-                .next()
-                .unwrap_or("error: invalid arguments");
-            eprintln!("rally: {}", line.trim_start_matches("error: "));
+            eprintln!("rally: {}", one_line(&error));
             return ExitCode::from(2);
         }
     };
@@ -275,7 +297,11 @@ fn default_policy() -> PathBuf {
 
 fn resolve_policy(setup: &SetupArgs) -> Result<PathBuf, Failure> {
     let path = setup.policy.clone().unwrap_or_else(default_policy);
-    if path.is_file() {
+    if path.exists() {
+        // What the policy processes will read, read the same way (no FIFO, no device, at
+        // most the blob limit), so that they do not start only to refuse it.
+        read_blob_file(&path, MAX_PARAM_BLOB_BYTES)
+            .map_err(|e| bad_input(format!("cannot read the policy {}: {e}", path.display())))?;
         Ok(path)
     } else if setup.policy.is_some() {
         Err(bad_input(format!(
@@ -310,15 +336,124 @@ struct RunPlan {
     report: PathBuf,
 }
 
+/// A child process of the launcher. Its standard error, if piped, is passed on line by line
+/// by a thread that keeps the last line: the child's reason when it fails.
+struct Launched {
+    name: &'static str,
+    child: Child,
+    last_line: Arc<Mutex<String>>,
+    tee: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Launched {
+    /// Starts `command` with its standard error passed on through the launcher's; with
+    /// `running`, sets it once the child prints [`RUNNING_LINE`] (the simulator's loop runs).
+    fn spawn(
+        name: &'static str,
+        command: &mut Command,
+        running: Option<Arc<AtomicBool>>,
+    ) -> Result<Self, Failure> {
+        let mut child = command
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| failed(format!("cannot start {name}: {e}")))?;
+        let last_line = Arc::new(Mutex::new(String::new()));
+        let tee = child.stderr.take().map(|stderr| {
+            let last_line = last_line.clone();
+            std::thread::spawn(move || pass_on(stderr, &last_line, running.as_deref()))
+        });
+        Ok(Self {
+            name,
+            child,
+            last_line,
+            tee,
+        })
+    }
+
+    /// Starts `command` with the launcher's standard error.
+    fn spawn_inheriting(name: &'static str, command: &mut Command) -> Result<Self, Failure> {
+        let child = command
+            .spawn()
+            .map_err(|e| failed(format!("cannot start {name}: {e}")))?;
+        Ok(Self {
+            name,
+            child,
+            last_line: Arc::default(),
+            tee: None,
+        })
+    }
+
+    /// The child's reason for an exit: the last line it wrote to standard error, without its
+    /// own prefix. Call once it has exited (waits for the end of its standard error).
+    fn reason(&mut self) -> String {
+        if let Some(tee) = self.tee.take() {
+            let _ = tee.join();
+        }
+        let line = self
+            .last_line
+            .lock()
+            .map(|line| line.clone())
+            .unwrap_or_default();
+        let binary = self.name.rsplit(' ').next().unwrap_or(self.name);
+        let line = line.strip_prefix(&format!("{binary}: ")).unwrap_or(&line);
+        let line = line.strip_prefix("error: ").unwrap_or(line);
+        if line.is_empty() {
+            "it printed no reason".to_string()
+        } else {
+            line.to_string()
+        }
+    }
+
+    /// The failure of a child that ended with `status`: exit code 2 (bad input) if the
+    /// child's was 2, else 1, and the child's reason.
+    fn failure(&mut self, status: ExitStatus, when: &str) -> Failure {
+        Failure {
+            code: if status.code() == Some(2) { 2 } else { 1 },
+            message: {
+                let reason = self.reason();
+                format!("{} {when} ({status}): {reason}", self.name)
+            },
+        }
+    }
+}
+
+/// Copies `stderr` to the launcher's standard error line by line, keeping the last non-empty
+/// line in `last_line` and setting `running` at the simulator's [`RUNNING_LINE`].
+fn pass_on(stderr: ChildStderr, last_line: &Mutex<String>, running: Option<&AtomicBool>) {
+    let mut reader = BufReader::new(stderr);
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        match reader.read_until(b'\n', &mut line) {
+            Ok(0) | Err(_) => return,
+            Ok(_) => {}
+        }
+        let _ = std::io::stderr().lock().write_all(&line);
+        let text = String::from_utf8_lossy(&line);
+        let text = text.trim_end();
+        if text.is_empty() {
+            continue;
+        }
+        if let Some(running) = running
+            && text.starts_with(RUNNING_LINE)
+        {
+            running.store(true, Ordering::Relaxed);
+        }
+        if let Ok(mut last) = last_line.lock() {
+            *last = text.to_string();
+        }
+    }
+}
+
 /// Children that are killed if the launcher leaves early.
-struct Children(Vec<(&'static str, Child)>);
+struct Children(Vec<Launched>);
 
 impl Drop for Children {
     fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            if let Ok(None) = child.try_wait() {
-                let _ = child.kill();
-                let _ = child.wait();
+        for launched in &mut self.0 {
+            if let Ok(None) = launched.child.try_wait() {
+                let _ = launched.child.kill();
+                let _ = launched.child.wait();
             }
         }
     }
@@ -366,6 +501,22 @@ const DEFAULT_STANDBY_AFTER_US: u64 = 500;
 
 /// What no run of `setup` could start with, refused before anything starts.
 fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(), Failure> {
+    // Both loop threads run under SCHED_FIFO and the policy polls its core: on one core
+    // the policy starves the simulator (or the simulator's spinning the policy) and the run
+    // hangs. Only the hot standby, which waits on its event one priority below, shares the
+    // simulator's core. Lockstep under the normal scheduler takes turns and runs.
+    if setup.sim_core == setup.policy_core && (mode == Mode::Realtime || !setup.no_fifo) {
+        return Err(bad_input(format!(
+            "--sim-core {} and --policy-core {} are the same core: the policy would starve the simulator (give them different cores; only the hot standby shares the simulator's core{})",
+            setup.sim_core,
+            setup.policy_core,
+            if mode == Mode::Lockstep {
+                ", and lockstep runs both on one core with --no-fifo"
+            } else {
+                ""
+            }
+        )));
+    }
     if standby_after_us != 0 {
         if mode == Mode::Lockstep {
             return Err(bad_input(
@@ -379,6 +530,9 @@ fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(
             )));
         }
     }
+    if let Some(log) = &setup.interval_log {
+        check_output_path("--interval-log", log).map_err(bad_input)?;
+    }
     setup
         .rehearsal_lead_us
         .check_fits(setup.sim_spin_window_us, "--sim-spin-window-us")
@@ -390,14 +544,171 @@ fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(
 const SIM_FIFO_PRIORITY: i32 = 80;
 const STANDBY_FIFO_PRIORITY: i32 = SIM_FIFO_PRIORITY - 1;
 
+/// `args` parsed as the child parses its options `T` (`sim-process serve` and
+/// `policy-process serve` flatten the runtime's `SimServeArgs` and `PolicyServeArgs`), so
+/// that a value the child would refuse is refused before anything starts.
+fn child_options<T: clap::Args + clap::FromArgMatches>(
+    name: &'static str,
+    args: &[OsString],
+) -> Result<T, Failure> {
+    let command = T::augment_args(clap::Command::new(name).no_binary_name(true));
+    command
+        .try_get_matches_from(args)
+        .and_then(|matches| T::from_arg_matches(&matches))
+        .map_err(|e| bad_input(format!("{name}: {}", one_line(&e))))
+}
+
+/// A list of command-line arguments.
+#[derive(Default)]
+struct Argv(Vec<OsString>);
+
+impl Argv {
+    fn flag(&mut self, flag: &str) -> &mut Self {
+        self.0.push(flag.into());
+        self
+    }
+
+    fn value(&mut self, flag: &str, value: impl Into<OsString>) -> &mut Self {
+        self.0.push(flag.into());
+        self.0.push(value.into());
+        self
+    }
+}
+
+/// A run's processes and their options, every value checked.
+struct Prepared {
+    instance: InstanceName,
+    policy: PathBuf,
+    sim_bin: PathBuf,
+    policy_bin: PathBuf,
+    sim_args: Argv,
+    policy_args: Argv,
+    standby_args: Option<Argv>,
+}
+
+/// Runs the loop of `plan`: [`prepare`], then [`launch`].
 fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport, Failure> {
-    shutdown::install_handlers();
+    let prepared = prepare(setup, plan, prefix)?;
+    launch(setup, plan, &prepared)
+}
+
+/// Checks everything a run of `plan` needs and builds its processes' options, checked as
+/// they will check them; starts nothing.
+fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, Failure> {
     check_setup(setup, plan.mode, plan.standby_after_us)?;
     let policy = resolve_policy(setup)?;
     let sim_bin = sibling_binary("sim-process")?;
     let policy_bin = sibling_binary("policy-process")?;
     let instance = instance_of(setup, prefix);
     let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
+    let mut policy_args = Argv::default();
+    policy_args
+        .value("--instance", instance.as_str())
+        .value("--policy", &policy)
+        .value("--core", setup.policy_core.to_string())
+        .value(
+            "--wait",
+            match setup.wait {
+                WaitMode::Spin => "spin",
+                WaitMode::Event => "event",
+            },
+        )
+        .value("--spin-window-us", setup.policy_spin_window_us.to_string());
+    if !policy_fifo {
+        policy_args.flag("--no-fifo");
+    }
+
+    let standby_args = (plan.standby_after_us != 0).then(|| {
+        let mut args = Argv::default();
+        args.flag("--standby")
+            .value("--instance", instance.as_str())
+            .value("--policy", &policy)
+            .value("--core", setup.sim_core.to_string())
+            .value("--fifo-priority", STANDBY_FIFO_PRIORITY.to_string());
+        if setup.no_fifo {
+            args.flag("--no-fifo");
+        }
+        args
+    });
+
+    let mut sim_args = Argv::default();
+    sim_args
+        .value("--instance", instance.as_str())
+        .value(
+            "--mode",
+            match plan.mode {
+                Mode::Realtime => "realtime",
+                Mode::Lockstep => "lockstep",
+            },
+        )
+        .value("--throws", plan.throws.to_string())
+        .value("--seed", setup.seed.to_string())
+        .value("--core", setup.sim_core.to_string())
+        .value("--fifo-priority", SIM_FIFO_PRIORITY.to_string())
+        .value(
+            "--command-deadline-us",
+            setup.command_deadline_us.to_string(),
+        )
+        .value("--spin-window-us", setup.sim_spin_window_us.to_string())
+        .value("--rehearsal-lead-us", setup.rehearsal_lead_us.to_string())
+        .value(
+            "--phase-calibration-ms",
+            setup.phase_calibration_ms.to_string(),
+        )
+        .value("--report", &plan.report);
+    if let Some(duration) = plan.duration {
+        sim_args.value("--duration", format!("{}s", duration.as_secs_f64()));
+    }
+    if let Some(every) = plan.status_every_s {
+        sim_args
+            .flag("--status")
+            .value("--interval-s", every.to_string());
+    }
+    if let Some(log) = &setup.interval_log {
+        sim_args.value("--interval-log", log);
+    }
+    if setup.no_fifo {
+        sim_args.flag("--no-fifo");
+    }
+    if plan.standby_after_us != 0 {
+        sim_args.value("--standby-after-us", plan.standby_after_us.to_string());
+    }
+
+    // Every value as the children will check it, before any of them starts.
+    child_options::<SimServeArgs>("sim-process serve", &sim_args.0)?
+        .check()
+        .map_err(|e| bad_input(format!("sim-process serve: {e}")))?;
+    for args in std::iter::once(&policy_args).chain(&standby_args) {
+        child_options::<PolicyServeArgs>("policy-process serve", &args.0)?
+            .check()
+            .map_err(|e| bad_input(format!("policy-process serve: {e}")))?;
+    }
+    Ok(Prepared {
+        instance,
+        policy,
+        sim_bin,
+        policy_bin,
+        sim_args,
+        policy_args,
+        standby_args,
+    })
+}
+
+/// Starts the processes of `prepared` and waits for the run's end; a process that exits
+/// before the simulator's loop runs ends the launch at once with that process's reason.
+fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunReport, Failure> {
+    shutdown::install_handlers();
+    let Prepared {
+        instance,
+        policy,
+        sim_bin,
+        policy_bin,
+        sim_args,
+        policy_args,
+        standby_args,
+    } = prepared;
+    let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
+
     if policy_fifo
         && setup.wait == WaitMode::Spin
         && plan.mode == Mode::Realtime
@@ -406,133 +717,79 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
     {
         eprintln!("rally: warning: {warning}");
     }
-
-    let mut policy_cmd = Command::new(&policy_bin);
-    policy_cmd
-        .args(["serve", "--instance", instance.as_str(), "--policy"])
-        .arg(&policy)
-        .args(["--core", &setup.policy_core.to_string()])
-        .args([
-            "--wait",
-            match setup.wait {
-                WaitMode::Spin => "spin",
-                WaitMode::Event => "event",
-            },
-        ])
-        .args(["--spin-window-us", &setup.policy_spin_window_us.to_string()]);
-    if !policy_fifo {
-        policy_cmd.arg("--no-fifo");
-    }
-
-    let standby_cmd = (plan.standby_after_us != 0).then(|| {
-        let mut cmd = Command::new(&policy_bin);
-        cmd.args([
-            "serve",
-            "--standby",
-            "--instance",
-            instance.as_str(),
-            "--policy",
-        ])
-        .arg(&policy)
-        .args(["--core", &setup.sim_core.to_string()])
-        .args(["--fifo-priority", &STANDBY_FIFO_PRIORITY.to_string()]);
-        if setup.no_fifo {
-            cmd.arg("--no-fifo");
-        }
-        cmd
-    });
-
-    let mut sim_cmd = Command::new(&sim_bin);
-    sim_cmd
-        .args(["serve", "--instance", instance.as_str()])
-        .args([
-            "--mode",
-            match plan.mode {
-                Mode::Realtime => "realtime",
-                Mode::Lockstep => "lockstep",
-            },
-        ])
-        .args(["--throws", &plan.throws.to_string()])
-        .args(["--seed", &setup.seed.to_string()])
-        .args(["--core", &setup.sim_core.to_string()])
-        .args(["--fifo-priority", &SIM_FIFO_PRIORITY.to_string()])
-        .args([
-            "--command-deadline-us",
-            &setup.command_deadline_us.to_string(),
-        ])
-        .args(["--spin-window-us", &setup.sim_spin_window_us.to_string()])
-        .args(["--rehearsal-lead-us", &setup.rehearsal_lead_us.to_string()])
-        .args([
-            "--phase-calibration-ms",
-            &setup.phase_calibration_ms.to_string(),
-        ])
-        .arg("--report")
-        .arg(&plan.report);
-    if let Some(duration) = plan.duration {
-        sim_cmd.args(["--duration", &format!("{}s", duration.as_secs_f64())]);
-    }
-    if let Some(every) = plan.status_every_s {
-        sim_cmd.args(["--status", "--interval-s", &every.to_string()]);
-    }
-    if let Some(log) = &setup.interval_log {
-        sim_cmd.arg("--interval-log").arg(log);
-    }
-    if setup.no_fifo {
-        sim_cmd.arg("--no-fifo");
-    }
-    if plan.standby_after_us != 0 {
-        sim_cmd.args(["--standby-after-us", &plan.standby_after_us.to_string()]);
-    }
-
     let _ = std::fs::remove_file(&plan.report);
     eprintln!("rally: instance {instance}, policy {}", policy.display());
+    let running = Arc::new(AtomicBool::new(false));
     let mut children = Children(Vec::new());
-    children.0.push((
+    children.0.push(Launched::spawn(
         "policy-process",
-        policy_cmd
-            .spawn()
-            .map_err(|e| failed(format!("cannot start {}: {e}", policy_bin.display())))?,
-    ));
-    children.0.push((
+        Command::new(policy_bin).arg("serve").args(&policy_args.0),
+        None,
+    )?);
+    children.0.push(Launched::spawn(
         "sim-process",
-        sim_cmd
-            .spawn()
-            .map_err(|e| failed(format!("cannot start {}: {e}", sim_bin.display())))?,
-    ));
-    if let Some(mut cmd) = standby_cmd {
-        children.0.push((
+        Command::new(sim_bin).arg("serve").args(&sim_args.0),
+        Some(running.clone()),
+    )?);
+    if let Some(args) = standby_args {
+        children.0.push(Launched::spawn(
             "standby policy-process",
-            cmd.spawn()
-                .map_err(|e| failed(format!("cannot start {}: {e}", policy_bin.display())))?,
-        ));
+            Command::new(policy_bin).arg("serve").args(&args.0),
+            None,
+        )?);
     }
-    let sim_status = wait_child(&mut children.0[1].1, None)
-        .ok_or_else(|| failed("sim-process did not finish"))?;
-    let mut policy_statuses: Vec<(&str, Option<ExitStatus>)> = Vec::new();
-    for (name, child) in children
-        .0
-        .iter_mut()
-        .filter(|(name, _)| *name != "sim-process")
-    {
-        policy_statuses.push((name, wait_child(child, Some(Duration::from_secs(5)))));
-    }
+    let (policies, sim) = children.0.split_at_mut(1);
+    let (sim, standby) = sim.split_at_mut(1);
+    let sim = &mut sim[0];
+    // Until the simulator's loop runs, a policy process that exits ends the launch at once,
+    // with its reason: the simulator would wait its whole connect timeout for it.
+    let sim_status = loop {
+        if let Ok(Some(status)) = sim.child.try_wait() {
+            break status;
+        }
+        if shutdown::requested() {
+            // Forward the stop to the simulator so that it finishes its report.
+            // SAFETY: kill with a child pid we own.
+            unsafe { libc::kill(sim.child.id() as i32, libc::SIGTERM) };
+        } else if !running.load(Ordering::Relaxed) {
+            for launched in policies.iter_mut().chain(standby.iter_mut()) {
+                if let Ok(Some(status)) = launched.child.try_wait() {
+                    return Err(launched.failure(status, "exited during start-up"));
+                }
+            }
+        }
+        std::thread::sleep(CHILD_POLL);
+    };
     if !sim_status.success() {
-        return Err(failed(format!("sim-process failed ({sim_status})")));
+        // The policy processes are killed on the way out rather than left to wait for a
+        // simulator that has gone.
+        return Err(sim.failure(sim_status, "failed"));
     }
-    for (name, status) in policy_statuses {
-        match status {
+    for launched in policies.iter_mut().chain(standby.iter_mut()) {
+        match wait_child(&mut launched.child, Some(Duration::from_secs(5))) {
             Some(status) if status.success() => {}
-            Some(status) => eprintln!("rally: warning: {name} ended with {status}"),
-            None => eprintln!("rally: warning: {name} did not exit after the run; killed it"),
+            Some(status) => eprintln!("rally: warning: {} ended with {status}", launched.name),
+            None => eprintln!(
+                "rally: warning: {} did not exit after the run; killed it",
+                launched.name
+            ),
         }
     }
     RunReport::read_json(&plan.report).map_err(failed)
 }
 
-fn report_path(given: &Option<PathBuf>, prefix: &str) -> PathBuf {
-    given.clone().unwrap_or_else(|| {
-        std::env::temp_dir().join(format!("rally-{prefix}-{}.json", std::process::id()))
-    })
+/// Where the run's report goes: `--report` (checked now, so that a report that could not be
+/// written does not cost the run) or a temporary file.
+fn report_path(given: &Option<PathBuf>, prefix: &str) -> Result<PathBuf, Failure> {
+    match given {
+        Some(path) => {
+            check_output_path("--report", path).map_err(bad_input)?;
+            Ok(path.clone())
+        }
+        None => {
+            Ok(std::env::temp_dir().join(format!("rally-{prefix}-{}.json", std::process::id())))
+        }
+    }
 }
 
 fn play(args: PlayArgs) -> Result<(), Failure> {
@@ -542,7 +799,7 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         throws: args.throws,
         duration: None,
         status_every_s: None,
-        report: report_path(&args.report, "play"),
+        report: report_path(&args.report, "play")?,
     };
     let report = run_loop(&args.setup, &plan, "play")?;
     if args.report.is_some() {
@@ -564,8 +821,13 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
 }
 
 fn soak(args: SoakArgs) -> Result<(), Failure> {
-    if !(args.status_every_s.is_finite() && args.status_every_s > 0.0) {
-        return Err(bad_input("--status-every-s must be positive"));
+    if seconds_option("--status-every-s", args.status_every_s).map_err(bad_input)?
+        < Duration::from_micros(PERIOD_US)
+    {
+        return Err(bad_input(format!(
+            "--status-every-s {:?} is shorter than the period ({PERIOD_US} us)",
+            args.status_every_s
+        )));
     }
     let plan = RunPlan {
         mode: Mode::Realtime,
@@ -573,7 +835,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
         throws: 0,
         duration: Some(args.duration),
         status_every_s: Some(args.status_every_s),
-        report: report_path(&args.report, "soak"),
+        report: report_path(&args.report, "soak")?,
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
@@ -596,10 +858,18 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
 
 fn bench(args: BenchArgs) -> Result<(), Failure> {
     shutdown::install_handlers();
-    // Before the floor's minute of measuring, not after it.
-    let standby_after_us = standby_after_us(&args.setup, Mode::Realtime, 0);
-    check_setup(&args.setup, Mode::Realtime, standby_after_us)?;
-    let instance = instance_of(&args.setup, "bench");
+    // Everything the loop needs is checked before the floor's minute of measuring, not
+    // after it.
+    let plan = RunPlan {
+        mode: Mode::Realtime,
+        standby_after_us: standby_after_us(&args.setup, Mode::Realtime, 0),
+        throws: 0,
+        duration: Some(args.loop_duration),
+        status_every_s: None,
+        report: report_path(&args.report, "bench")?,
+    };
+    let prepared = prepare(&args.setup, &plan, "bench")?;
+    let instance = &prepared.instance;
     let floor_instance = InstanceName::new(&format!("{instance}-floor"))
         .map_err(|e| bad_input(format!("instance name: {e}")))?;
     let rally = std::env::current_exe().map_err(|e| failed(format!("cannot locate rally: {e}")))?;
@@ -612,12 +882,10 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
     } else if let Some(warning) = realtime::rt_throttling_warning("the ping-pong floor") {
         eprintln!("rally: warning: {warning}");
     }
-    let mut echo = Children(vec![(
-        "echo",
-        echo_cmd
-            .spawn()
-            .map_err(|e| failed(format!("cannot start the echo process: {e}")))?,
-    )]);
+    let mut echo = Children(vec![Launched::spawn_inheriting(
+        "the echo process",
+        &mut echo_cmd,
+    )?]);
     let steal_before_floor = StealSnapshot::read();
     let floor_started = Instant::now();
     // The pinger runs on a helper thread so that the launcher's own affinity stays untouched.
@@ -645,19 +913,11 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
     // the host took much more from the loop than from the floor says more about the host.
     let floor_steal = StealSnapshot::read().since(&steal_before_floor);
     let floor_s = floor_started.elapsed().as_secs_f64();
-    let _ = wait_child(&mut echo.0[0].1, Some(Duration::from_secs(2)));
+    let _ = wait_child(&mut echo.0[0].child, Some(Duration::from_secs(2)));
     drop(echo);
     let floor = Percentiles::of(&floor);
 
-    let plan = RunPlan {
-        mode: Mode::Realtime,
-        standby_after_us,
-        throws: 0,
-        duration: Some(args.loop_duration),
-        status_every_s: None,
-        report: report_path(&args.report, "bench"),
-    };
-    let report = run_loop(&args.setup, &plan, "bench")?;
+    let report = launch(&args.setup, &plan, &prepared)?;
     let e2e = report.latency_ns.end_to_end;
     let inference = report.latency_ns.inference;
     println!();
@@ -715,6 +975,9 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
 fn probe(args: ProbeArgs) -> Result<(), Failure> {
     // Checked before the start line, so bad input gets its one line only.
     stall_probe::core_ids(&args.cores).map_err(|e| bad_input(e.to_string()))?;
+    if let Some(path) = &args.report {
+        check_output_path("--report", path).map_err(bad_input)?;
+    }
     let scheduling = if args.fifo {
         stall_probe::ProbeScheduling::Fifo(80)
     } else {
@@ -846,15 +1109,8 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
 }
 
 fn publish(args: PublishArgs) -> Result<(), Failure> {
-    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
-        return Err(bad_input("--timeout-s must be positive"));
-    }
-    let verdict = publish_file(
-        &args.instance,
-        &args.params,
-        Duration::from_secs_f64(args.timeout_s),
-    )
-    .map_err(|e| {
+    let timeout = seconds_option("--timeout-s", args.timeout_s).map_err(bad_input)?;
+    let verdict = publish_file(&args.instance, &args.params, timeout).map_err(|e| {
         if e.is_bad_input() {
             bad_input(e.to_string())
         } else {
@@ -878,4 +1134,59 @@ fn echo(args: EchoArgs) -> Result<(), Failure> {
     pingpong::run_echo(&args.instance)
         .map(|_| ())
         .map_err(|e| failed(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(args: &[&str]) -> Vec<OsString> {
+        args.iter().map(OsString::from).collect()
+    }
+
+    #[test]
+    fn the_children_s_options_are_checked_as_the_children_check_them() {
+        let sim = |args: &[&str]| {
+            child_options::<SimServeArgs>("sim-process serve", &options(args))
+                .and_then(|o| o.check().map_err(bad_input))
+                .map_err(|f| (f.code, f.message))
+        };
+        assert!(sim(&["--instance", "x", "--throws", "3"]).is_ok());
+        for (args, expected) in [
+            (
+                &["--instance", "x", "--command-deadline-us", "0"][..],
+                "sim-process serve: invalid value '0' for '--command-deadline-us <COMMAND_DEADLINE_US>'",
+            ),
+            (&["--instance", "x", "--duration", "0s"], "must be positive"),
+            (
+                &["--instance", "x", "--command-deadline-us", "10000"],
+                "--command-deadline-us 10000 must be shorter than the period",
+            ),
+            (
+                &["--instance", "x", "--status", "--interval-s", "1e-300"],
+                "--interval-s 1e-300 is shorter than the period (10000 us)",
+            ),
+        ] {
+            let (code, message) = sim(args).unwrap_err();
+            assert_eq!(code, 2, "{args:?}");
+            assert!(message.contains(expected), "{args:?}: {message}");
+            assert!(!message.contains('\n'), "{message}");
+        }
+        let policy = child_options::<PolicyServeArgs>(
+            "policy-process serve",
+            &options(&[
+                "--instance",
+                "x",
+                "--policy",
+                "p",
+                "--spin-window-us",
+                "2000000",
+            ]),
+        );
+        assert!(
+            policy
+                .err()
+                .is_some_and(|f| f.message.contains("--spin-window-us")),
+        );
+    }
 }

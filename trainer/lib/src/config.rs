@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use rally_policy::{Architecture, CnnSpec, MlpSpec};
 use rally_sim::{BallDistribution, SimConfig};
 
 use crate::es::{EsConfig, OptimizerConfig};
@@ -152,6 +153,40 @@ impl Stage {
         }
         config
     }
+}
+
+/// The most worker threads a run takes (`training.threads`, `--threads`): each is a stack
+/// and two simulators, and a few thousand exhaust the process's memory maps.
+pub const MAX_THREADS: usize = 256;
+/// The most updates a run takes (`training.updates`, `stages[i].end.updates`): the shipped
+/// policy took 300,000 (4.8 h on 2 cores), so this is months of training.
+pub const MAX_UPDATES: u64 = 100_000_000;
+/// The most antithetic direction pairs of an update (`es.directions`).
+pub const MAX_DIRECTIONS: usize = 100_000;
+/// The most rollouts per perturbation and sign (`es.repeats`, `stages[i].repeats`).
+pub const MAX_REPEATS: usize = 1_000;
+/// The most episodes of one update, 2 x directions x repeats: the update holds a job and an
+/// outcome for each.
+pub const MAX_EPISODES_PER_UPDATE: usize = 10_000_000;
+/// The most values of an update's perturbation matrix, directions x the policy's parameters
+/// (f32, so 1 GiB).
+pub const MAX_PERTURBATION_VALUES: usize = 1 << 28;
+/// The most episodes of the periodic check (`training.check_episodes`).
+pub const MAX_CHECK_EPISODES: u32 = 1_000_000;
+/// The most seeds a replay buffer keeps (`stages[i].replay.capacity`; 8 bytes each).
+pub const MAX_REPLAY_CAPACITY: usize = 10_000_000;
+
+/// The number of network parameters of an architecture table, or why it is not one.
+fn architecture_params(architecture: &ArchitectureConfig) -> Result<usize, String> {
+    let architecture = match architecture {
+        ArchitectureConfig::Cnn { channels, gated } => {
+            Architecture::Cnn(CnnSpec::new(channels, gated).map_err(|e| e.to_string())?)
+        }
+        ArchitectureConfig::Mlp { hidden } => {
+            Architecture::Mlp(MlpSpec::new(hidden).map_err(|e| e.to_string())?)
+        }
+    };
+    Ok(architecture.num_params())
 }
 
 /// Why an experiment file was refused.
@@ -315,14 +350,31 @@ impl Experiment {
     pub fn validate(&self) -> Result<(), (String, String)> {
         let fail = |field: &str, message: String| Err((field.to_string(), message));
         let es = &self.es;
-        if es.directions == 0 {
-            return fail("es.directions", "must be >= 1, got 0".into());
+        if !(1..=MAX_DIRECTIONS).contains(&es.directions) {
+            return fail(
+                "es.directions",
+                format!("must be in 1..={MAX_DIRECTIONS}, got {}", es.directions),
+            );
         }
         if !(es.sigma > 0.0 && es.sigma.is_finite()) {
             return fail("es.sigma", format!("must be > 0, got {}", es.sigma));
         }
-        if es.repeats == 0 {
-            return fail("es.repeats", "must be >= 1, got 0".into());
+        if !(1..=MAX_REPEATS).contains(&es.repeats) {
+            return fail(
+                "es.repeats",
+                format!("must be in 1..={MAX_REPEATS}, got {}", es.repeats),
+            );
+        }
+        // Both are bounded above, so the product cannot overflow.
+        let episodes = 2 * es.directions * es.repeats;
+        if episodes > MAX_EPISODES_PER_UPDATE {
+            return fail(
+                "es.repeats",
+                format!(
+                    "2 x es.directions ({}) x repeats ({}) = {episodes} episodes per update, at most {MAX_EPISODES_PER_UPDATE}",
+                    es.directions, es.repeats
+                ),
+            );
         }
         if es.top_directions == 0 || es.top_directions > es.directions {
             return fail(
@@ -370,6 +422,27 @@ impl Experiment {
         }
 
         let p = &self.policy;
+        let params = architecture_params(&p.architecture)
+            .map_err(|message| ("policy.architecture".to_string(), message))?;
+        if es.directions.saturating_mul(params) > MAX_PERTURBATION_VALUES {
+            return fail(
+                "es.directions",
+                format!(
+                    "{} directions of the policy's {params} parameters are {} perturbation values per update, at most {MAX_PERTURBATION_VALUES} (1 GiB)",
+                    es.directions,
+                    es.directions.saturating_mul(params)
+                ),
+            );
+        }
+        if es.orthogonal && es.directions > params {
+            return fail(
+                "es.directions",
+                format!(
+                    "orthogonal directions need at most as many directions as the policy has parameters ({params}), got {}",
+                    es.directions
+                ),
+            );
+        }
         if !(p.init_scale >= 0.0 && p.init_scale.is_finite()) {
             return fail(
                 "policy.init_scale",
@@ -394,8 +467,20 @@ impl Experiment {
         }
 
         let t = &self.training;
-        if t.updates == 0 {
-            return fail("training.updates", "must be >= 1, got 0".into());
+        if !(1..=MAX_UPDATES).contains(&t.updates) {
+            return fail(
+                "training.updates",
+                format!("must be in 1..={MAX_UPDATES}, got {}", t.updates),
+            );
+        }
+        if t.threads > MAX_THREADS {
+            return fail(
+                "training.threads",
+                format!(
+                    "must be at most {MAX_THREADS} (0 = one per core), got {}",
+                    t.threads
+                ),
+            );
         }
         if t.checkpoint_every == 0 {
             return fail("training.checkpoint_every", "must be >= 1, got 0".into());
@@ -403,8 +488,14 @@ impl Experiment {
         if t.check_every == 0 {
             return fail("training.check_every", "must be >= 1, got 0".into());
         }
-        if t.check_episodes == 0 {
-            return fail("training.check_episodes", "must be >= 1, got 0".into());
+        if !(1..=MAX_CHECK_EPISODES).contains(&t.check_episodes) {
+            return fail(
+                "training.check_episodes",
+                format!(
+                    "must be in 1..={MAX_CHECK_EPISODES}, got {}",
+                    t.check_episodes
+                ),
+            );
         }
 
         if let Some(suite) = &self.suite
@@ -451,8 +542,13 @@ impl Experiment {
         let last = self.stages.len() - 1;
         for (i, stage) in self.stages.iter().enumerate() {
             let at = |field: &str| format!("stages[{i}].{field}");
-            if let Some(0) = stage.end.updates {
-                return fail(&at("end.updates"), "must be >= 1, got 0".into());
+            if let Some(n) = stage.end.updates
+                && !(1..=MAX_UPDATES).contains(&n)
+            {
+                return fail(
+                    &at("end.updates"),
+                    format!("must be in 1..={MAX_UPDATES}, got {n}"),
+                );
             }
             if let Some(s) = stage.end.success_at_least
                 && !(0.0..=1.0).contains(&s)
@@ -478,8 +574,23 @@ impl Experiment {
                     return fail(&at(name), format!("must be > 0, got {v}"));
                 }
             }
-            if stage.repeats == Some(0) {
-                return fail(&at("repeats"), "must be >= 1, got 0".into());
+            if let Some(repeats) = stage.repeats {
+                if !(1..=MAX_REPEATS).contains(&repeats) {
+                    return fail(
+                        &at("repeats"),
+                        format!("must be in 1..={MAX_REPEATS}, got {repeats}"),
+                    );
+                }
+                let episodes = 2 * es.directions * repeats;
+                if episodes > MAX_EPISODES_PER_UPDATE {
+                    return fail(
+                        &at("repeats"),
+                        format!(
+                            "2 x es.directions ({}) x repeats ({repeats}) = {episodes} episodes per update, at most {MAX_EPISODES_PER_UPDATE}",
+                            es.directions
+                        ),
+                    );
+                }
             }
             if let Some(hz) = stage.action_filter_hz
                 && !(hz > 0.0 && hz < 50.0)
@@ -489,10 +600,19 @@ impl Experiment {
                     format!("must be in (0, 50) Hz (below Nyquist at 100 Hz), got {hz}"),
                 );
             }
-            if let Some(replay) = &stage.replay
-                && let Err((field, message)) = replay.validate()
-            {
-                return fail(&at(field), message);
+            if let Some(replay) = &stage.replay {
+                if let Err((field, message)) = replay.validate() {
+                    return fail(&at(field), message);
+                }
+                if replay.capacity > MAX_REPLAY_CAPACITY {
+                    return fail(
+                        &at("replay.capacity"),
+                        format!(
+                            "must be in 1..={MAX_REPLAY_CAPACITY}, got {}",
+                            replay.capacity
+                        ),
+                    );
+                }
             }
             let w = &stage.rewards;
             for (name, value) in [
@@ -735,6 +855,95 @@ rewards = { st = 1.0 }
         }
         let no_stages = GOOD.split("[[stages]]").next().unwrap();
         assert!(parse(no_stages).unwrap_err().contains("stages"));
+    }
+
+    #[test]
+    fn counts_too_large_to_allocate_are_refused_naming_the_field() {
+        let mlp = "architecture = { kind = \"mlp\", hidden = [256, 256, 256, 256] }";
+        for (edits, expected) in [
+            (
+                vec![("directions = 8", "directions = 4000000000000")],
+                "e.toml: es.directions: must be in 1..=100000, got 4000000000000",
+            ),
+            (
+                vec![("repeats = 2", "repeats = 5000")],
+                "es.repeats: must be in 1..=1000, got 5000",
+            ),
+            (
+                vec![
+                    ("directions = 8", "directions = 100000"),
+                    ("repeats = 2", "repeats = 60"),
+                ],
+                "es.repeats: 2 x es.directions (100000) x repeats (60) = 12000000 episodes per update, at most 10000000",
+            ),
+            (
+                vec![("check_episodes = 20", "check_episodes = 4000000000")],
+                "training.check_episodes: must be in 1..=1000000, got 4000000000",
+            ),
+            (
+                vec![("updates = 10", "updates = 1000000000000")],
+                "training.updates: must be in 1..=100000000",
+            ),
+            (
+                vec![("updates = 10", "updates = 10\nthreads = 100000")],
+                "training.threads: must be at most 256",
+            ),
+            (
+                vec![("end = { updates = 5 }", "end = { updates = 1000000000000 }")],
+                "stages[0].end.updates: must be in 1..=100000000",
+            ),
+            (
+                vec![("name = \"two\"", "name = \"two\"\nrepeats = 5000")],
+                "stages[1].repeats: must be in 1..=1000, got 5000",
+            ),
+            (
+                vec![(
+                    "name = \"two\"",
+                    "name = \"two\"\nreplay = { fraction = 0.5, capacity = 100000000000 }",
+                )],
+                "stages[1].replay.capacity: must be in 1..=10000000",
+            ),
+            (
+                vec![
+                    ("directions = 8", "directions = 2000"),
+                    (
+                        "shaping = \"standardize\"",
+                        "shaping = \"standardize\"\northogonal = true",
+                    ),
+                ],
+                "es.directions: orthogonal directions need at most as many directions as the policy has parameters (976), got 2000",
+            ),
+            (
+                vec![
+                    ("directions = 8", "directions = 100000"),
+                    (
+                        "architecture = { kind = \"cnn\", channels = [8, 12, 8], gated = [true, true, false] }",
+                        mlp,
+                    ),
+                ],
+                "es.directions: 100000 directions of the policy's",
+            ),
+            (
+                vec![("channels = [8, 12, 8]", "channels = [8, 12]")],
+                "policy.architecture:",
+            ),
+        ] {
+            let mut text = GOOD.to_string();
+            for (from, to) in &edits {
+                assert!(text.contains(from), "{from}");
+                text = text.replace(from, to);
+            }
+            let message = parse(&text).unwrap_err();
+            assert!(message.contains(expected), "{edits:?}: {message}");
+            assert!(!message.contains('\n'), "{message}");
+        }
+        // The largest values that fit are accepted.
+        let largest = GOOD
+            .replace("directions = 8", "directions = 100000")
+            .replace("repeats = 2", "repeats = 50")
+            .replace("check_episodes = 20", "check_episodes = 1000000")
+            .replace("updates = 10", "updates = 100000000\nthreads = 256");
+        parse(&largest).unwrap();
     }
 
     #[test]
