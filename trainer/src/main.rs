@@ -64,6 +64,9 @@ enum Command {
         /// action delays; magnitudes in docs/SIMULATOR.md), replacing any disturbances.
         #[arg(long)]
         disturbed: bool,
+        /// Evaluate with this action-filter cutoff (Hz) instead of the blob's; 0 = no filter.
+        #[arg(long)]
+        action_filter_hz: Option<f64>,
         #[arg(long, default_value_t = 0)]
         threads: usize,
     },
@@ -517,11 +520,17 @@ fn evaluate(
     breakdown: bool,
     config: Option<&Path>,
     disturbed: bool,
+    action_filter_hz: Option<f64>,
     threads: usize,
 ) -> Result<String, Failure> {
     check_episodes(episodes)?;
     let threads = thread_count(threads)?;
-    let policy = load_policy(params)?;
+    let mut policy = load_policy(params)?;
+    if let Some(hz) = action_filter_hz {
+        policy
+            .set_action_filter_hz((hz != 0.0).then_some(hz))
+            .map_err(|e| bad_input(format!("--action-filter-hz {hz}: {e}")))?;
+    }
     let sim_config = evaluation_sim_config(dist, config, disturbed)?;
     let robot = sim_config.robot_model();
     let disturbances = sim_config.disturbances;
@@ -533,13 +542,19 @@ fn evaluate(
         value["seed"] = seed.into();
         value["policy_hash"] = policy.content_hash().to_string().into();
         value["robot_model"] = robot.into();
+        value["action_filter_hz"] =
+            serde_json::to_value(policy.action_filter_hz()).expect("serializes");
         value["disturbances"] = serde_json::to_value(disturbances).expect("serializes");
         Ok(value.to_string())
     } else {
         Ok(format!(
-            "policy {} on {dist}, {episodes} episodes, eval seed {seed}{}\nrobot: {robot}\n{}{}",
+            "policy {} on {dist}, {episodes} episodes, eval seed {seed}{}{}\nrobot: {robot}\n{}{}",
             policy.content_hash(),
             if disturbed { ", disturbed" } else { "" },
+            match policy.action_filter_hz() {
+                Some(hz) => format!(", action filter {hz} Hz"),
+                None => String::new(),
+            },
             report.table(),
             if breakdown {
                 format!("\n{}", report.throw_table())
@@ -568,6 +583,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             breakdown,
             config,
             disturbed,
+            action_filter_hz,
             threads,
         } => evaluate(
             &params,
@@ -578,6 +594,7 @@ fn run(cli: Cli) -> Result<String, Failure> {
             breakdown,
             config.as_deref(),
             disturbed,
+            action_filter_hz,
             threads,
         ),
         Command::Rollout {

@@ -179,6 +179,44 @@ fn train_resume_eval_and_plot_end_to_end() {
         "evaluation is deterministic and thread-independent"
     );
 
+    assert_eq!(json["action_filter_hz"], serde_json::Value::Null);
+    let filtered = |hz: &str| {
+        let out = trainer_ok(&[
+            "eval",
+            "--params",
+            params,
+            "--dist",
+            "full",
+            "--episodes",
+            "40",
+            "--seed",
+            "9",
+            "--json",
+            "--action-filter-hz",
+            hz,
+        ]);
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let at_3_hz = filtered("3");
+    assert_eq!(at_3_hz["action_filter_hz"], 3.0);
+    assert_ne!(
+        at_3_hz["accel"], json["accel"],
+        "a 3 Hz filter on the actions changes the motion"
+    );
+    assert_eq!(filtered("0"), json, "cutoff 0 evaluates without a filter");
+    assert_bad_input(
+        &trainer(&[
+            "eval",
+            "--params",
+            params,
+            "--seed",
+            "9",
+            "--action-filter-hz",
+            "80",
+        ]),
+        "--action-filter-hz",
+    );
+
     let table = trainer_ok(&[
         "eval",
         "--params",
