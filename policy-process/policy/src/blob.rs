@@ -18,6 +18,7 @@ use sha2::{Digest, Sha256};
 use crate::arch::{Architecture, CnnSpec, MlpSpec, join};
 use crate::normalizer::{Normalizer, NormalizerError};
 use crate::params::{PolicyParams, Provenance};
+use crate::probe::{ProbeError, probe};
 use crate::robot::OBS_LEN;
 
 /// Value of the `format` metadata key.
@@ -167,6 +168,9 @@ pub enum BlobError {
         feature: usize,
         value: f32,
     },
+    /// Every value is finite but the policy does not run: a probe forward pass gives a
+    /// non-finite action (crate::probe).
+    ProbeFailed(ProbeError),
 }
 
 impl fmt::Display for BlobError {
@@ -224,6 +228,7 @@ impl fmt::Display for BlobError {
                     "`{NORMALIZER_STD}` element {feature} is {value}, expected > 0"
                 )
             }
+            Self::ProbeFailed(error) => write!(f, "{error}"),
         }
     }
 }
@@ -535,6 +540,7 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
             reason: e.to_string(),
         })?;
     params.set_provenance(options.provenance);
+    probe(&params).map_err(BlobError::ProbeFailed)?;
     Ok(params)
 }
 

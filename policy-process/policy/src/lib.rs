@@ -12,6 +12,7 @@ mod network;
 pub mod normalizer;
 pub mod params;
 pub mod policy;
+pub mod probe;
 pub mod robot;
 
 pub use arch::{ArchError, Architecture, CnnSpec, HISTORY_LEN, MlpSpec, TensorSpec};
@@ -21,4 +22,5 @@ pub use network::Evaluation;
 pub use normalizer::{Normalizer, NormalizerError, ObsStats, ObsStatsError, ObsSums};
 pub use params::{FlatError, PolicyParams, Provenance};
 pub use policy::{ActError, Policy, SwapError};
+pub use probe::{ProbeError, probe};
 pub use robot::actions_to_velocities;

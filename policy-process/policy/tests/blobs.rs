@@ -418,3 +418,58 @@ fn corrupted_blobs_never_panic() {
     // Most corruptions hit the header or the data layout and are refused.
     assert!(refused > 1000, "only {refused} of 3000 refused");
 }
+
+/// A blob whose values are all finite but overflow inside the network (every weight
+/// 3e38) is refused by the probe forward pass, naming it; the shipped policies and a
+/// freshly initialized one pass.
+#[test]
+fn a_finite_blob_that_overflows_is_refused_by_the_probe() {
+    let mut params = sample_params();
+    let huge = vec![3e38_f32; params.num_params()];
+    params.set_flat(&huge).unwrap();
+    let refused = parse_blob(&params.to_bytes());
+    let Err(BlobError::ProbeFailed(error)) = &refused else {
+        panic!("expected the probe to refuse it, got {refused:?}");
+    };
+    assert!(matches!(
+        error.error,
+        rally_policy::ActError::NonFiniteAction { .. }
+    ));
+    let message = refused.unwrap_err().to_string();
+    assert!(message.contains("probe forward pass"), "{message}");
+    assert!(!message.contains('\n'));
+
+    assert!(parse_blob(&sample_params().to_bytes()).is_ok());
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    for shipped in [
+        "policies/default.safetensors",
+        "policies/legacy-kinematic/forehand.safetensors",
+    ] {
+        let params = load(root.join(shipped)).unwrap_or_else(|e| panic!("{shipped}: {e}"));
+        rally_policy::probe(&params).unwrap();
+    }
+}
+
+/// The probe's observations stay inside the contract's position limits and are the same
+/// on every call.
+#[test]
+fn the_probe_observations_are_fixed_and_in_range() {
+    use rally_policy::probe::{PROBE_SEQUENCES, PROBE_STEPS, probe_observation};
+    for sequence in 0..PROBE_SEQUENCES {
+        for step in 0..PROBE_STEPS {
+            let observation = probe_observation(sequence, step);
+            assert_eq!(observation, probe_observation(sequence, step));
+            for (joint, q) in observation.iter().take(8).enumerate() {
+                let q = f64::from(*q);
+                assert!(
+                    q >= rally_contract::robot::POSITION_LOWER[joint] - 1e-6
+                        && q <= rally_contract::robot::POSITION_UPPER[joint] + 1e-6
+                );
+            }
+        }
+    }
+    assert_ne!(
+        probe_observation(5, 0),
+        probe_observation(5, PROBE_STEPS - 1)
+    );
+}
