@@ -24,3 +24,5 @@ pub fn default_world() -> World {
         std::process::exit(2);
     })
 }
+
+pub mod fuzz;

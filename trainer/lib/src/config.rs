@@ -13,6 +13,10 @@ use crate::es::{EsConfig, OptimizerConfig};
 use crate::replay::ReplayConfig;
 use crate::rewards::{RewardThresholds, RewardWeights};
 
+/// The largest `policy.init_scale`: a multiple of the architecture's own initial weights.
+/// Beyond it every unit saturates, and a large enough scale overflows the f32 weights.
+pub const MAX_INIT_SCALE: f64 = 100.0;
+
 /// One experiment: policy architecture, ES settings, simulator disturbances, reward
 /// thresholds and the curriculum.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -443,10 +447,10 @@ impl Experiment {
                 ),
             );
         }
-        if !(p.init_scale >= 0.0 && p.init_scale.is_finite()) {
+        if !(0.0..=MAX_INIT_SCALE).contains(&p.init_scale) {
             return fail(
                 "policy.init_scale",
-                format!("must be >= 0, got {}", p.init_scale),
+                format!("must be 0-{MAX_INIT_SCALE}, got {}", p.init_scale),
             );
         }
         if let Some(clip) = p.observation_clip
@@ -823,6 +827,11 @@ rewards = { st = 1.0 }
                 "rewards.joint_limit_margin",
             ),
             ("init_scale = 0.1", "init_scale = -1.0", "policy.init_scale"),
+            (
+                "init_scale = 0.1",
+                "init_scale = 1e308",
+                "policy.init_scale",
+            ),
             (
                 "name = \"two\"",
                 "name = \"two\"\nsigma = 0.0",
