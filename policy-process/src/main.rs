@@ -37,7 +37,7 @@ enum Command {
     /// Run a blob over one episode of observations (CSV) and write its actions (CSV).
     Infer(InferArgs),
     /// Serve the 100 Hz loop over shared memory and accept parameter blobs.
-    Serve(rally_runtime::policy_loop::PolicyServeArgs),
+    Serve(rally_runtime::cli::PolicyServeArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]

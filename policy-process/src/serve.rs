@@ -3,7 +3,8 @@
 //! [`PolicyBackend`] and validates blobs with [`parse_blob`].
 
 use rally_policy::{Policy, PolicyParams, actions_to_velocities, parse_blob};
-use rally_runtime::policy_loop::{PolicyBackend, PolicyServeArgs, serve_policy};
+use rally_runtime::cli::PolicyServeArgs;
+use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use shm_schemas::frames::ObservationFrame;
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
@@ -113,7 +114,7 @@ fn act_on(
 
 /// Runs the loop; the error is the one-line message and whether it was bad input.
 fn serve(args: &PolicyServeArgs) -> Result<(), (String, bool)> {
-    serve_policy(args, build)
+    serve_policy(&PolicyLoopConfig::from(args), build)
         .map(|_| ())
         .map_err(|e| (e.to_string(), e.is_bad_input()))
 }
@@ -133,7 +134,7 @@ pub fn run(args: &PolicyServeArgs) -> std::process::ExitCode {
 mod tests {
     use super::*;
     use rally_policy::{Architecture, CnnSpec, MlpSpec};
-    use rally_runtime::policy_loop::{SwapKind, install_backend};
+    use rally_runtime::loops::policy_loop::{SwapKind, install_backend};
 
     fn observation(step: usize) -> ObservationFrame {
         let mut frame = ObservationFrame::ZERO;

@@ -9,9 +9,10 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use rally_runtime::policy_loop::{PolicyBackend, PolicyServeArgs, serve_policy};
-use rally_runtime::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimServeArgs, SimStep, serve_simulator,
+use rally_runtime::cli::{PolicyServeArgs, SimServeArgs};
+use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
+use rally_runtime::loops::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use shm_schemas::frames::{FRAME_JOINT_COUNT, ObservationFrame};
 
@@ -168,7 +169,7 @@ fn main() -> ExitCode {
                 },
                 ball_velocity: [0.0; 3],
             };
-            match serve_simulator(&serve, world) {
+            match serve_simulator(&SimLoopConfig::from(&serve), world) {
                 Ok(_) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("fake sim: {e}");
@@ -184,7 +185,7 @@ fn main() -> ExitCode {
             let slow_act = slow_act_every
                 .filter(|&every| every > 0)
                 .map(|every| (every, std::time::Duration::from_millis(slow_act_ms)));
-            match serve_policy(&serve, move |blob: &[u8]| {
+            match serve_policy(&PolicyLoopConfig::from(&serve), move |blob: &[u8]| {
                 FakePolicy::from_blob(blob, slow_act)
             }) {
                 Ok(_) => ExitCode::SUCCESS,

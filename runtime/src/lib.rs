@@ -1,27 +1,29 @@
 //! Frames and clocks: pacing, pinning, latency accounting, iceoryx2 plumbing, and the serve
 //! loops of the simulator and the policy process, generic over their backends.
 //!
-//! Data flow of a tick: [`sim_loop`] (world -> observation) -> iceoryx2 -> [`policy_loop`]
-//! (observation -> command) -> iceoryx2 -> [`sim_loop`] (command -> world).
+//! Data flow of a tick: [`loops::sim_loop`] (world -> observation) -> iceoryx2 ->
+//! [`loops::policy_loop`] (observation -> command) -> iceoryx2 -> [`loops::sim_loop`]
+//! (command -> world).
+//!
+//! The modules are layered by job, lowest first; a layer uses only the layers below it
+//! (runtime/tests/module_layers.rs checks it):
+//! - [`plumbing`]: clock, pacer, pinning and SCHED_FIFO, iceoryx2 services, swap slot,
+//!   stop signal;
+//! - [`accounting`]: cadence, latency, misses, slowest ticks, interval log, steal, the run
+//!   report;
+//! - [`qualification`]: the stall probe, the deadline phase, the ping-pong floor;
+//! - [`loops`]: the two serve loops, the standby link, rehearsals, parameter publishing;
+//! - [`cli`]: the command-line options of the serve commands, which convert into the loops'
+//!   configs.
+//!
+//! The `rally` launcher (src/bin/rally.rs) sits above them all.
 
-pub mod cadence;
-pub mod clock;
-pub mod deadline_phase;
-pub mod interval_log;
-pub mod ipc;
-pub mod latency;
-pub mod misses;
-pub mod pacer;
-pub mod params;
-pub mod pingpong;
-pub mod policy_loop;
-pub mod realtime;
-pub mod rehearsal;
-pub mod report;
-pub mod shutdown;
-pub mod sim_loop;
-pub mod slowest_ticks;
-pub mod stall_probe;
-pub mod standby;
-pub mod steal;
-pub mod swap_slot;
+pub mod accounting;
+pub mod cli;
+pub mod loops;
+pub mod plumbing;
+pub mod qualification;
+
+/// `trainer publish` reads its timeout and sends its blob through these paths.
+pub use loops::params;
+pub use plumbing::clock;

@@ -16,13 +16,16 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
-use clap::Parser;
-use rally_runtime::ipc::{self, Role};
-use rally_runtime::params::publish_params;
-use rally_runtime::policy_loop::{PolicyBackend, PolicyLoop, PolicyServeArgs, PollOutcome};
-use rally_runtime::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimLoop, SimServeArgs, SimStep, TickOutcome,
+use rally_runtime::loops::params::publish_params;
+use rally_runtime::loops::policy_loop::{
+    PolicyBackend, PolicyLoop, PolicyLoopConfig, PollOutcome, ServeRole,
 };
+use rally_runtime::loops::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimLoop, SimLoopConfig, SimStep, TickOutcome,
+};
+use rally_runtime::plumbing::ipc::{self, Role};
+use rally_runtime::plumbing::pacer::Mode;
+use rally_runtime::plumbing::realtime::RealtimeRequest;
 use shm_schemas::frames::{FRAME_JOINT_COUNT, InstanceName, ObservationFrame};
 
 struct CountingAllocator;
@@ -145,17 +148,13 @@ fn gain_from_blob(blob: &[u8]) -> Result<GainPolicy, String> {
     })
 }
 
-#[derive(Parser)]
-struct SimCli {
-    #[command(flatten)]
-    args: SimServeArgs,
-}
-
-#[derive(Parser)]
-struct PolicyCli {
-    #[command(flatten)]
-    args: PolicyServeArgs,
-}
+/// The loops' threads keep the normal scheduler and their memory unlocked (a test machine
+/// may not grant either).
+const UNPRIVILEGED: RealtimeRequest = RealtimeRequest {
+    core: None,
+    fifo_priority: None,
+    lock_memory: false,
+};
 
 /// Allocator events (allocations + frees) of one iceoryx2 loan-and-send, measured.
 fn iceoryx2_events_per_send(instance: &InstanceName) -> u64 {
@@ -206,7 +205,7 @@ struct CountedRun {
 
 #[test]
 fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
-    let run = counted_run("lockstep", 300, 4000, 0, false);
+    let run = counted_run(Mode::Lockstep, 300, 4000, 0, false);
     // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
@@ -218,7 +217,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
 /// must allocate nothing either.
 #[test]
 fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
-    let run = counted_run("realtime", 20, 120, 0, false);
+    let run = counted_run(Mode::Realtime, 20, 120, 0, false);
     // On a loaded machine some ticks miss (their command comes too late or is not counted
     // because the window opened mid-poll); most must still be answered and counted.
     assert_allocations_are_only_sends(&run, 60);
@@ -226,12 +225,12 @@ fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
     assert!(run.rehearsals > 0, "no rehearsal in {} ticks", run.ticks);
 }
 
-/// A miss, and its late answer matched to it and classified (`rally_runtime::misses`), are on
+/// A miss, and its late answer matched to it and classified (`rally_runtime::accounting::misses`), are on
 /// the simulator's tick path too: a policy that sleeps 3 ms in act every 10th tick makes a
 /// dozen of them inside the counted window.
 #[test]
 fn missed_ticks_and_their_late_answers_allocate_nothing() {
-    let run = counted_run("realtime", 20, 120, 10, false);
+    let run = counted_run(Mode::Realtime, 20, 120, 10, false);
     assert!(
         run.deadline_misses >= 10,
         "{} misses in {} ticks",
@@ -248,7 +247,7 @@ fn missed_ticks_and_their_late_answers_allocate_nothing() {
 /// every 10th tick leaves 20 ticks to the standby inside the counted window.
 #[test]
 fn ticks_the_hot_standby_answers_allocate_nothing() {
-    let run = counted_run("realtime", 20, 200, 10, true);
+    let run = counted_run(Mode::Realtime, 20, 200, 10, true);
     // Most of the 20 slow ticks; with other tests' processes spinning on both cores (no
     // SCHED_FIFO here) the standby is not always given the core in time (4 of 12 seen).
     assert!(run.standby_answers >= 3, "{run:?}");
@@ -295,14 +294,15 @@ fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
 /// swaps were answered) after `warmup_ticks`; the policy is slow every `slow_act_every`th
 /// tick (0: never, [`SLOW_ACT_EVERY`]).
 fn counted_run(
-    mode: &str,
+    mode: Mode,
     warmup_ticks: u64,
     counted_ticks: u64,
     slow_act_every: u64,
     with_standby: bool,
 ) -> CountedRun {
     let instance = format!(
-        "alloc-{mode}-{}{}",
+        "alloc-{}-{}{}",
+        mode.as_str(),
         std::process::id(),
         if with_standby { "-standby" } else { "" }
     );
@@ -317,37 +317,31 @@ fn counted_run(
     let blob_path = dir.join("gain.bin");
     std::fs::write(&blob_path, 0.5f64.to_le_bytes()).unwrap();
 
-    let mut sim_cli = vec![
-        "sim",
-        "--instance",
-        &instance,
-        "--mode",
+    let instance_name = InstanceName::new(&instance).unwrap();
+    let sim_config = SimLoopConfig {
         mode,
-        "--throws",
-        "100000",
-        "--no-fifo",
-        "--no-mlock",
-    ];
-    if with_standby {
-        sim_cli.extend(["--standby-after-us", "500"]);
-    }
-    let sim_args = SimCli::parse_from(sim_cli).args;
-    let policy_cli = [
-        "policy",
-        "--instance",
-        &instance,
-        "--policy",
-        blob_path.to_str().unwrap(),
-        "--no-fifo",
-        "--no-mlock",
-    ];
-    let policy_args = PolicyCli::parse_from(policy_cli).args;
+        throws: 100_000,
+        standby_after_us: with_standby.then_some(500),
+        realtime: UNPRIVILEGED,
+        ..SimLoopConfig::new(instance_name.clone())
+    };
+    let policy_config = PolicyLoopConfig {
+        realtime: UNPRIVILEGED,
+        ..PolicyLoopConfig::new(instance_name, blob_path.clone())
+    };
 
     let counting_window = Arc::new(AtomicBool::new(false));
-    let policy_thread = spawn_counted_policy(policy_args, counting_window.clone(), slow_act_every);
+    let policy_thread = spawn_counted_policy(
+        policy_config.clone(),
+        counting_window.clone(),
+        slow_act_every,
+    );
     let standby_thread = with_standby.then(|| {
-        let standby_args = PolicyCli::parse_from(policy_cli.iter().chain(&["--standby"])).args;
-        spawn_counted_policy(standby_args, counting_window.clone(), 0)
+        let standby_config = PolicyLoopConfig {
+            role: ServeRole::Standby,
+            ..policy_config.clone()
+        };
+        spawn_counted_policy(standby_config, counting_window.clone(), 0)
     });
 
     if with_standby {
@@ -363,7 +357,7 @@ fn counted_run(
         }
     }
     let mut sim = SimLoop::new(
-        &sim_args,
+        &sim_config,
         LineWorld {
             tick: 0,
             state: RobotState {
@@ -462,14 +456,19 @@ fn counted_run(
 /// counting its allocator events and answered polls while `counting_window` is set; it is
 /// slow every `slow_act_every`th tick ([`SLOW_ACT_EVERY`]).
 fn spawn_counted_policy(
-    args: PolicyServeArgs,
+    config: PolicyLoopConfig,
     counting_window: Arc<AtomicBool>,
     slow_act_every: u64,
-) -> std::thread::JoinHandle<(u64, u64, rally_runtime::policy_loop::PolicyStats, u64)> {
+) -> std::thread::JoinHandle<(
+    u64,
+    u64,
+    rally_runtime::loops::policy_loop::PolicyStats,
+    u64,
+)> {
     std::thread::spawn(move || {
         SLOW_ACT_EVERY.with(|every| every.set(slow_act_every));
-        let initial = gain_from_blob(&std::fs::read(&args.policy).unwrap()).unwrap();
-        let mut policy = PolicyLoop::new(&args, initial, gain_from_blob).unwrap();
+        let initial = gain_from_blob(&std::fs::read(&config.policy).unwrap()).unwrap();
+        let mut policy = PolicyLoop::new(&config, initial, gain_from_blob).unwrap();
         let mut counted_polls = 0u64;
         let mut allocations = 0u64;
         loop {

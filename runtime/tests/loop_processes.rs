@@ -5,13 +5,17 @@ mod support;
 
 use std::time::Duration;
 
-use rally_runtime::params::{PublishError, publish_params};
-use rally_runtime::report::{Fault, RunReport};
-use rally_runtime::slowest_ticks::SLOWEST_KEPT;
+use rally_runtime::accounting::report::{Fault, RunReport};
+use rally_runtime::accounting::slowest_ticks::SLOWEST_KEPT;
+use rally_runtime::loops::params::{PublishError, publish_params};
 use shm_schemas::frames::{InstanceName, ObservationFrame, command_flags, observation_flags};
 use support::*;
 
-fn lockstep_run(scratch: &Scratch, seed: &str, report: &str) -> rally_runtime::report::RunReport {
+fn lockstep_run(
+    scratch: &Scratch,
+    seed: &str,
+    report: &str,
+) -> rally_runtime::accounting::report::RunReport {
     let blob = write_fake_blob(scratch, "p.bin", 0.5);
     let mut policy = fake_policy(scratch, &blob, &[]);
     let mut sim = fake_sim(
@@ -143,7 +147,7 @@ fn a_short_realtime_run_writes_every_report_key() {
 #[test]
 fn an_orphaned_empty_segment_of_a_dead_node_does_not_hang_node_creation() {
     use iceoryx2::service::port_factory::PortFactory;
-    use rally_runtime::ipc::{self, Role, SHARED_MEMORY_DIR};
+    use rally_runtime::plumbing::ipc::{self, Role, SHARED_MEMORY_DIR};
 
     let scratch = Scratch::new("orphan");
     let instance = scratch.instance_name();
@@ -419,7 +423,7 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
     let mut policy = fake_policy(&scratch, &blob, &[]);
     let instance = scratch.instance_name();
     let node = watcher_node(&instance);
-    let service = rally_runtime::ipc::observation_service(&node, &instance).unwrap();
+    let service = rally_runtime::plumbing::ipc::observation_service(&node, &instance).unwrap();
     let watcher = service.subscriber_builder().create().unwrap();
     let report = scratch.path_str("r.json");
     let episode_ticks = EPISODE_TICKS.to_string();
@@ -521,7 +525,7 @@ fn realtime_observations_carry_their_own_tick_and_follow_their_rehearsal() {
 
 #[test]
 fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
-    use rally_runtime::misses::MissCause;
+    use rally_runtime::accounting::misses::MissCause;
 
     const EVERY: u64 = 20;
     const SLOW_MS: u64 = 8;
@@ -600,7 +604,7 @@ fn a_policy_too_slow_for_its_deadline_is_blamed_for_its_late_answers() {
 
 #[test]
 fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
-    use rally_runtime::misses::MissCause;
+    use rally_runtime::accounting::misses::MissCause;
     use shm_schemas::frames::CommandFrame;
 
     const STOP: Duration = Duration::from_millis(300);
@@ -608,7 +612,7 @@ fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
     let blob = write_fake_blob(&scratch, "p.bin", 0.5);
     let instance = scratch.instance_name();
     let node = watcher_node(&instance);
-    let commands = rally_runtime::ipc::command_service(&node, &instance).unwrap();
+    let commands = rally_runtime::plumbing::ipc::command_service(&node, &instance).unwrap();
     let watcher = commands.subscriber_builder().create().unwrap();
     let mut policy = fake_policy(&scratch, &blob, &[]);
     let report = scratch.path_str("r.json");

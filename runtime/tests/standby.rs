@@ -8,8 +8,10 @@ mod support;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use rally_runtime::misses::MissCause;
-use rally_runtime::report::Fault;
+use rally_runtime::accounting::misses::MissCause;
+use rally_runtime::accounting::report::Fault;
+use rally_runtime::loops::policy_loop::{PolicyLoopConfig, ServeRole};
+use rally_runtime::plumbing::realtime::RealtimeRequest;
 use shm_schemas::frames::{CommandFrame, command_flags};
 use support::*;
 
@@ -44,7 +46,8 @@ impl PolicyWithStandby {
         let blob = write_fake_blob(&scratch, "p.bin", 0.5);
         let instance = scratch.instance_name();
         let node = watcher_node(&instance);
-        let service = rally_runtime::ipc::standby_command_service(&node, &instance).unwrap();
+        let service =
+            rally_runtime::plumbing::ipc::standby_command_service(&node, &instance).unwrap();
         let standby_commands = service.subscriber_builder().create().unwrap();
         let policy = fake_policy(&scratch, &blob, policy_extra);
         let standby = fake_policy(&scratch, &blob, &["--standby"]);
@@ -367,7 +370,7 @@ fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
 /// observation it was to.
 struct EchoPolicy;
 
-impl rally_runtime::policy_loop::PolicyBackend for EchoPolicy {
+impl rally_runtime::loops::policy_loop::PolicyBackend for EchoPolicy {
     fn param_hash(&self) -> u64 {
         7
     }
@@ -381,48 +384,46 @@ impl rally_runtime::policy_loop::PolicyBackend for EchoPolicy {
     }
 }
 
-#[derive(clap::Parser)]
-struct PolicyCli {
-    #[command(flatten)]
-    args: rally_runtime::policy_loop::PolicyServeArgs,
+/// A policy loop's config on `scratch`'s instance, starting with `blob`, on the normal
+/// scheduler with its memory unlocked (a test machine may not grant either).
+fn policy_config(scratch: &Scratch, blob: &str) -> PolicyLoopConfig {
+    PolicyLoopConfig {
+        realtime: RealtimeRequest {
+            core: None,
+            fifo_priority: None,
+            lock_memory: false,
+        },
+        ..PolicyLoopConfig::new(scratch.instance_name(), blob.into())
+    }
 }
 
 type ObservationPublisher =
     iceoryx2::port::publisher::Publisher<ipc::Service, shm_schemas::frames::ObservationFrame, ()>;
 
-/// An in-process policy loop over [`EchoPolicy`] (`policy-process serve` with `extra`) on a
+/// An in-process policy loop over [`EchoPolicy`] (configured by `configure`) on a
 /// test's instance, driven one poll at a time, and a node of the test's own with the
 /// instance's observation publisher: the test plays the simulator.
 struct InProcessPolicy {
     scratch: Scratch,
-    policy: rally_runtime::policy_loop::PolicyLoop<EchoPolicy>,
+    policy: rally_runtime::loops::policy_loop::PolicyLoop<EchoPolicy>,
     node: Node<ipc::Service>,
     observations: ObservationPublisher,
 }
 
 impl InProcessPolicy {
-    fn start(test: &str, extra: &[&str]) -> Self {
-        use clap::Parser;
-        use rally_runtime::ipc::{self, Role};
+    fn start(test: &str, configure: impl FnOnce(&mut PolicyLoopConfig)) -> Self {
+        use rally_runtime::plumbing::ipc::{self, Role};
 
         let scratch = Scratch::new(test);
         let blob = write_fake_blob(&scratch, "p.bin", 0.5);
         let instance = scratch.instance_name();
-        let mut cli = vec![
-            "policy",
-            "--instance",
-            &scratch.instance,
-            "--policy",
-            &blob,
-            "--no-fifo",
-            "--no-mlock",
-        ];
-        cli.extend(extra);
-        let args = PolicyCli::parse_from(cli).args;
-        let policy = rally_runtime::policy_loop::PolicyLoop::new(&args, EchoPolicy, |_| {
-            Err("no blobs here".into())
-        })
-        .unwrap();
+        let mut config = policy_config(&scratch, &blob);
+        configure(&mut config);
+        let policy =
+            rally_runtime::loops::policy_loop::PolicyLoop::new(&config, EchoPolicy, |_| {
+                Err("no blobs here".into())
+            })
+            .unwrap();
         let node = ipc::create_node(Role::PingPong, &instance).unwrap();
         let observations = ipc::observation_service(&node, &instance)
             .unwrap()
@@ -460,9 +461,9 @@ fn publish_observation(observations: &ObservationPublisher, sequence: u64) {
 /// past the deadline. Driven here in-process, one poll at a time, so the order is the race's.
 #[test]
 fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
-    use rally_runtime::ipc;
-    use rally_runtime::policy_loop::PollOutcome;
-    use rally_runtime::standby::HAND_OVER_EVENT_ID;
+    use rally_runtime::loops::policy_loop::PollOutcome;
+    use rally_runtime::loops::standby::HAND_OVER_EVENT_ID;
+    use rally_runtime::plumbing::ipc;
     use shm_schemas::frames::Channel;
 
     let InProcessPolicy {
@@ -470,7 +471,7 @@ fn a_hand_over_raised_before_the_standby_read_its_observation_is_announced() {
         policy: mut standby,
         node,
         observations,
-    } = InProcessPolicy::start("standby-race", &["--standby"]);
+    } = InProcessPolicy::start("standby-race", |config| config.role = ServeRole::Standby);
     let instance = scratch.instance_name();
     let wake = ipc::event_service(&node, &instance, Channel::StandbyWake)
         .unwrap()
@@ -542,7 +543,8 @@ fn a_policy_stopped_before_the_first_tick_has_it_handed_to_the_standby() {
         ..
     } = PolicyWithStandby::start("standby-first");
     // Stopped once its ports are up, so that the simulator starts.
-    let commands = rally_runtime::ipc::command_service(&_node, &scratch.instance_name()).unwrap();
+    let commands =
+        rally_runtime::plumbing::ipc::command_service(&_node, &scratch.instance_name()).unwrap();
     assert!(
         wait_for(GENEROUS, || commands
             .dynamic_config()
@@ -614,13 +616,13 @@ fn a_standby_that_never_connects_is_reported_in_one_line() {
 /// what a stopped core looks like to the loop.
 #[test]
 fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
-    use rally_runtime::policy_loop::PollOutcome;
+    use rally_runtime::loops::policy_loop::PollOutcome;
 
     let InProcessPolicy {
         mut policy,
         observations,
         ..
-    } = InProcessPolicy::start("policy-silence", &["--silence-check-ms", "100"]);
+    } = InProcessPolicy::start("policy-silence", |config| config.silence_check_ms = 100);
     publish_observation(&observations, 1);
     assert!(wait_for(GENEROUS, || policy.poll().unwrap() == PollOutcome::Answered));
     let checks = policy.stats().silence_checks;
@@ -650,9 +652,9 @@ fn a_stop_of_the_policy_thread_is_not_taken_for_the_simulator_s_silence() {
 /// when the standby got the observation.
 #[test]
 fn the_standby_s_answers_read_on_the_late_path_count_and_one_to_the_tick_is_kept() {
-    use rally_runtime::ipc::{self, Role};
-    use rally_runtime::misses::MissLog;
-    use rally_runtime::standby::StandbyLink;
+    use rally_runtime::accounting::misses::MissLog;
+    use rally_runtime::loops::standby::StandbyLink;
+    use rally_runtime::plumbing::ipc::{self, Role};
 
     let scratch = Scratch::new("standby-refresh");
     let instance = scratch.instance_name();
@@ -733,8 +735,7 @@ fn affinity_of(tid: libc::pid_t) -> Vec<usize> {
 /// creates the loop must already be on its one core.
 #[test]
 fn a_standby_is_pinned_before_the_simulator_can_see_it() {
-    use clap::Parser;
-    use rally_runtime::ipc::{self, Role};
+    use rally_runtime::plumbing::ipc::{self, Role};
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
@@ -745,20 +746,9 @@ fn a_standby_is_pinned_before_the_simulator_can_see_it() {
     let allowed = affinity_of(unsafe { libc::gettid() });
     assert!(allowed.len() >= 2, "needs two CPUs: {allowed:?}");
     let core = *allowed.last().unwrap();
-    let core_text = core.to_string();
-    let args = PolicyCli::parse_from([
-        "policy",
-        "--instance",
-        &scratch.instance,
-        "--policy",
-        &blob,
-        "--standby",
-        "--core",
-        &core_text,
-        "--no-fifo",
-        "--no-mlock",
-    ])
-    .args;
+    let mut config = policy_config(&scratch, &blob);
+    config.role = ServeRole::Standby;
+    config.realtime.core = Some(core);
 
     let node = ipc::create_node(Role::PingPong, &instance).unwrap();
     let standby_commands = ipc::standby_command_service(&node, &instance).unwrap();
@@ -769,10 +759,11 @@ fn a_standby_is_pinned_before_the_simulator_can_see_it() {
         std::thread::spawn(move || {
             // SAFETY: gettid has no preconditions.
             tid.store(unsafe { libc::gettid() }, Ordering::Release);
-            let policy = rally_runtime::policy_loop::PolicyLoop::new(&args, EchoPolicy, |_| {
-                Err("no blobs here".into())
-            })
-            .unwrap();
+            let policy =
+                rally_runtime::loops::policy_loop::PolicyLoop::new(&config, EchoPolicy, |_| {
+                    Err("no blobs here".into())
+                })
+                .unwrap();
             while !done.load(Ordering::Acquire) {
                 std::thread::sleep(Duration::from_millis(1));
             }

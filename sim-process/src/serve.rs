@@ -2,8 +2,9 @@
 //! the clock and the transport; this module only adapts [`World`] to its [`SimBackend`].
 
 use clap::Args;
-use rally_runtime::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimServeArgs, SimStep, serve_simulator,
+use rally_runtime::cli::SimServeArgs;
+use rally_runtime::loops::sim_loop::{
+    EpisodeOutcome, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use rally_sim::{BallDistribution, Observation, SimConfig, World};
 use shm_schemas::robot::JOINT_COUNT;
@@ -65,7 +66,7 @@ fn serve(args: &ServeArgs) -> Result<(), (String, bool)> {
         ..SimConfig::default()
     };
     let world = World::new(config).map_err(|e| (e.to_string(), true))?;
-    serve_simulator(&args.serve, WorldBackend { world })
+    serve_simulator(&SimLoopConfig::from(&args.serve), WorldBackend { world })
         .map(|_| ())
         .map_err(|e| (e.to_string(), e.is_bad_input()))
 }

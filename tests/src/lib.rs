@@ -10,10 +10,10 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
-use rally_runtime::ipc::{self, Ipc, Role};
-use rally_runtime::misses::{MISSES_KEPT, MissCause, MissedTick};
-use rally_runtime::report::{Fault, RunReport};
-use rally_runtime::sim_loop::LOST_AFTER_MISSES;
+use rally_runtime::accounting::misses::{MISSES_KEPT, MissCause, MissedTick};
+use rally_runtime::accounting::report::{Fault, RunReport};
+use rally_runtime::loops::sim_loop::LOST_AFTER_MISSES;
+use rally_runtime::plumbing::ipc::{self, Ipc, Role};
 use shm_schemas::frames::{CommandFrame, InstanceName, ObservationFrame};
 
 /// Generous bound for process start-up and shutdown on a loaded 2-core CI machine.
@@ -340,7 +340,7 @@ pub fn check_killed_policy_resumed(report: &RunReport, killed_at: u64, restarted
 
 /// The misses of `report` add up: every miss has one cause, the first ones are listed in
 /// tick order, and each listed cause follows from its own times (the classification rule of
-/// `rally_runtime::misses`, re-derived from the report alone).
+/// `rally_runtime::accounting::misses`, re-derived from the report alone).
 pub fn check_miss_accounting(report: &RunReport) {
     assert_eq!(
         report.miss_causes.total(),

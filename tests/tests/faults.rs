@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use rally_runtime::params::{PublishError, publish_params};
+use rally_runtime::loops::params::{PublishError, publish_params};
 use rally_tests::*;
 use shm_schemas::frames::{
     MAX_PARAM_BLOB_BYTES, ObservationFrame, SAFE_VELOCITIES, command_flags, observation_flags,

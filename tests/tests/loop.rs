@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use rally_runtime::ipc::{self, Role};
+use rally_runtime::plumbing::ipc::{self, Role};
 use rally_tests::*;
 use shm_schemas::frames::{
     CommandFrame, ObservationFrame, SAFE_VELOCITIES, command_flags, observation_flags,
@@ -23,7 +23,7 @@ fn blob_hash_prefix(scratch: &Scratch, blob: &str) -> String {
         .to_lowercase()
 }
 
-fn play(blob: &str, report: &str, extra: &[&str]) -> rally_runtime::report::RunReport {
+fn play(blob: &str, report: &str, extra: &[&str]) -> rally_runtime::accounting::report::RunReport {
     play_with_stderr(blob, report, extra).0
 }
 
@@ -32,7 +32,7 @@ fn play_with_stderr(
     blob: &str,
     report: &str,
     extra: &[&str],
-) -> (rally_runtime::report::RunReport, String) {
+) -> (rally_runtime::accounting::report::RunReport, String) {
     let mut args = vec!["play", "--policy", blob, "--report", report, "--no-fifo"];
     args.extend(extra);
     let mut rally = Proc::spawn("rally", &args);
@@ -73,7 +73,7 @@ fn rally_play_runs_a_short_realtime_session_and_reports_every_key() {
     assert_every_report_key(&json);
     assert!(json["faults"].is_array());
     // The host's steal over the run, one entry per CPU the kernel counts it for.
-    let now = rally_runtime::steal::StealSnapshot::read();
+    let now = rally_runtime::accounting::steal::StealSnapshot::read();
     let cpus_with_steal = now.since(&now);
     assert_eq!(
         report.host_steal.len(),

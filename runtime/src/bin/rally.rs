@@ -10,24 +10,26 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
-use rally_runtime::clock::seconds_option;
-use rally_runtime::latency::{Percentiles, format_table, micros};
-use rally_runtime::params::{describe_accepted, publish_file, read_blob_file};
-use rally_runtime::pingpong;
-use rally_runtime::policy_loop::{
-    DEFAULT_POLICY_SPIN_WINDOW_US, MAX_SPIN_WINDOW_US, PolicyServeArgs, WaitMode,
-    spins_continuously,
+use rally_runtime::accounting::latency::{Percentiles, format_table, micros};
+use rally_runtime::accounting::report::{RunReport, check_output_path};
+use rally_runtime::accounting::steal::{StealSnapshot, steal_summary};
+use rally_runtime::cli::{PolicyServeArgs, SimServeArgs, parse_duration};
+use rally_runtime::loops::params::{describe_accepted, publish_file, read_blob_file};
+use rally_runtime::loops::policy_loop::{
+    DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
 };
-use rally_runtime::realtime::{self, RealtimeRequest};
-use rally_runtime::rehearsal::RehearsalLeads;
-use rally_runtime::report::{RunReport, check_output_path};
-use rally_runtime::shutdown;
-use rally_runtime::sim_loop::{
-    DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, Mode, RUNNING_LINE, SimServeArgs,
-    parse_duration,
+use rally_runtime::loops::rehearsal::RehearsalLeads;
+use rally_runtime::loops::sim_loop::{
+    DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
+    DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE, SimFlagNames,
+    SimLoopConfig,
 };
-use rally_runtime::stall_probe;
-use rally_runtime::steal::{StealSnapshot, steal_summary};
+use rally_runtime::plumbing::clock::seconds_option;
+use rally_runtime::plumbing::pacer::{MAX_SPIN_WINDOW_US, Mode};
+use rally_runtime::plumbing::realtime::{self, DEFAULT_FIFO_PRIORITY, RealtimeRequest};
+use rally_runtime::plumbing::shutdown;
+use rally_runtime::qualification::gaps::Stall;
+use rally_runtime::qualification::{pingpong, stall_probe};
 use shm_schemas::frames::{InstanceName, MAX_PARAM_BLOB_BYTES};
 
 #[derive(Parser)]
@@ -98,11 +100,11 @@ struct SetupArgs {
     rehearsal_lead_us: RehearsalLeads,
     /// The simulator spins this long before the first tick to place its deadlines away
     /// from periodic stalls (0: no calibration).
-    #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=MAX_PHASE_CALIBRATION_MS))]
     phase_calibration_ms: u64,
     /// Command deadline after each observation's publish time, microseconds (shorter than
     /// the 10 ms period).
-    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..PERIOD_US))]
+    #[arg(long, default_value_t = DEFAULT_COMMAND_DEADLINE_US, value_parser = clap::value_parser!(u64).range(1..DEFAULT_PERIOD_US))]
     command_deadline_us: u64,
     /// Realtime: also start a hot-standby policy process on the simulator's core, one
     /// SCHED_FIFO priority below the simulator, which answers a tick that the policy has not
@@ -295,8 +297,8 @@ fn default_policy() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/default.safetensors")
 }
 
-fn resolve_policy(setup: &SetupArgs) -> Result<PathBuf, Failure> {
-    let path = setup.policy.clone().unwrap_or_else(default_policy);
+/// `path`, the policy of `setup` (given or the default), if the policy processes can read it.
+fn resolve_policy(setup: &SetupArgs, path: PathBuf) -> Result<PathBuf, Failure> {
     if path.exists() {
         // What the policy processes will read, read the same way (no FIFO, no device, at
         // most the blob limit), so that they do not start only to refuse it.
@@ -322,9 +324,6 @@ fn instance_of(setup: &SetupArgs, prefix: &str) -> InstanceName {
             .expect("prefix and pid form a valid instance name")
     })
 }
-
-/// The simulator's period as `rally` runs it (sim-process's default, the contract's 100 Hz).
-const PERIOD_US: u64 = 10_000;
 
 struct RunPlan {
     mode: Mode,
@@ -500,7 +499,7 @@ fn standby_after_us(setup: &SetupArgs, mode: Mode, default: u64) -> u64 {
 const DEFAULT_STANDBY_AFTER_US: u64 = 500;
 
 /// What no run of `setup` could start with, refused before anything starts.
-fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(), Failure> {
+fn check_setup(setup: &SetupArgs, mode: Mode) -> Result<(), Failure> {
     // Both loop threads run under SCHED_FIFO and the policy polls its core: on one core
     // the policy starves the simulator (or the simulator's spinning the policy) and the run
     // hangs. Only the hot standby, which waits on its event one priority below, shares the
@@ -517,32 +516,19 @@ fn check_setup(setup: &SetupArgs, mode: Mode, standby_after_us: u64) -> Result<(
             }
         )));
     }
-    if standby_after_us != 0 {
-        if mode == Mode::Lockstep {
-            return Err(bad_input(
-                "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer",
-            ));
-        }
-        if standby_after_us >= setup.command_deadline_us {
-            return Err(bad_input(format!(
-                "--standby-after-us {} must be shorter than --command-deadline-us {}",
-                standby_after_us, setup.command_deadline_us
-            )));
-        }
-    }
-    if let Some(log) = &setup.interval_log {
-        check_output_path("--interval-log", log).map_err(bad_input)?;
-    }
-    setup
-        .rehearsal_lead_us
-        .check_fits(setup.sim_spin_window_us, "--sim-spin-window-us")
-        .map_err(bad_input)
+    Ok(())
 }
 
-/// The simulator's SCHED_FIFO priority (sim-process's default) and the hot standby's, below it
-/// on the same core so that it runs only while the simulator sleeps or waits for it.
-const SIM_FIFO_PRIORITY: i32 = 80;
-const STANDBY_FIFO_PRIORITY: i32 = SIM_FIFO_PRIORITY - 1;
+/// How `rally` names the simulator's options it spells differently, in the messages of the
+/// simulator's config check ([`SimLoopConfig::validate_naming`]).
+const RALLY_SIM_FLAGS: SimFlagNames = SimFlagNames {
+    spin_window: "--sim-spin-window-us",
+    interval: "--status-every-s",
+};
+
+/// The hot standby's SCHED_FIFO priority: below the simulator's on the same core, so that it
+/// runs only while the simulator sleeps or waits for it.
+const STANDBY_FIFO_PRIORITY: i32 = DEFAULT_FIFO_PRIORITY - 1;
 
 /// `args` parsed as the child parses its options `T` (`sim-process serve` and
 /// `policy-process serve` flatten the runtime's `SimServeArgs` and `PolicyServeArgs`), so
@@ -595,10 +581,8 @@ fn run_loop(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<RunReport
 /// Checks everything a run of `plan` needs and builds its processes' options, checked as
 /// they will check them; starts nothing.
 fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, Failure> {
-    check_setup(setup, plan.mode, plan.standby_after_us)?;
-    let policy = resolve_policy(setup)?;
-    let sim_bin = sibling_binary("sim-process")?;
-    let policy_bin = sibling_binary("policy-process")?;
+    check_setup(setup, plan.mode)?;
+    let policy = setup.policy.clone().unwrap_or_else(default_policy);
     let instance = instance_of(setup, prefix);
     let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
     let mut policy_args = Argv::default();
@@ -606,13 +590,7 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         .value("--instance", instance.as_str())
         .value("--policy", &policy)
         .value("--core", setup.policy_core.to_string())
-        .value(
-            "--wait",
-            match setup.wait {
-                WaitMode::Spin => "spin",
-                WaitMode::Event => "event",
-            },
-        )
+        .value("--wait", setup.wait.as_str())
         .value("--spin-window-us", setup.policy_spin_window_us.to_string());
     if !policy_fifo {
         policy_args.flag("--no-fifo");
@@ -634,17 +612,11 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     let mut sim_args = Argv::default();
     sim_args
         .value("--instance", instance.as_str())
-        .value(
-            "--mode",
-            match plan.mode {
-                Mode::Realtime => "realtime",
-                Mode::Lockstep => "lockstep",
-            },
-        )
+        .value("--mode", plan.mode.as_str())
         .value("--throws", plan.throws.to_string())
         .value("--seed", setup.seed.to_string())
         .value("--core", setup.sim_core.to_string())
-        .value("--fifo-priority", SIM_FIFO_PRIORITY.to_string())
+        .value("--fifo-priority", DEFAULT_FIFO_PRIORITY.to_string())
         .value(
             "--command-deadline-us",
             setup.command_deadline_us.to_string(),
@@ -674,15 +646,21 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         sim_args.value("--standby-after-us", plan.standby_after_us.to_string());
     }
 
-    // Every value as the children will check it, before any of them starts.
-    child_options::<SimServeArgs>("sim-process serve", &sim_args.0)?
-        .check()
-        .map_err(|e| bad_input(format!("sim-process serve: {e}")))?;
+    // Every value as the children will check it, before any of them starts: parsed as they
+    // parse it, and their configs validated as they validate them.
+    let sim_options = child_options::<SimServeArgs>("sim-process serve", &sim_args.0)?;
+    SimLoopConfig::from(&sim_options)
+        .validate_naming(&RALLY_SIM_FLAGS)
+        .map_err(bad_input)?;
     for args in std::iter::once(&policy_args).chain(&standby_args) {
-        child_options::<PolicyServeArgs>("policy-process serve", &args.0)?
-            .check()
+        let options = child_options::<PolicyServeArgs>("policy-process serve", &args.0)?;
+        PolicyLoopConfig::from(&options)
+            .validate()
             .map_err(|e| bad_input(format!("policy-process serve: {e}")))?;
     }
+    let policy = resolve_policy(setup, policy)?;
+    let sim_bin = sibling_binary("sim-process")?;
+    let policy_bin = sibling_binary("policy-process")?;
     Ok(Prepared {
         instance,
         policy,
@@ -712,7 +690,7 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
     if policy_fifo
         && setup.wait == WaitMode::Spin
         && plan.mode == Mode::Realtime
-        && spins_continuously(setup.policy_spin_window_us, PERIOD_US)
+        && spins_continuously(setup.policy_spin_window_us, DEFAULT_PERIOD_US)
         && let Some(warning) = realtime::rt_throttling_warning("the policy process")
     {
         eprintln!("rally: warning: {warning}");
@@ -821,14 +799,7 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
 }
 
 fn soak(args: SoakArgs) -> Result<(), Failure> {
-    if seconds_option("--status-every-s", args.status_every_s).map_err(bad_input)?
-        < Duration::from_micros(PERIOD_US)
-    {
-        return Err(bad_input(format!(
-            "--status-every-s {:?} is shorter than the period ({PERIOD_US} us)",
-            args.status_every_s
-        )));
-    }
+    // --status-every-s is the simulator's --interval-s, checked with its config.
     let plan = RunPlan {
         mode: Mode::Realtime,
         standby_after_us: standby_after_us(&args.setup, Mode::Realtime, DEFAULT_STANDBY_AFTER_US),
@@ -893,7 +864,7 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         let floor_instance = floor_instance.clone();
         let request = RealtimeRequest {
             core: Some(args.setup.sim_core),
-            fifo_priority: (!args.setup.no_fifo).then_some(80),
+            fifo_priority: (!args.setup.no_fifo).then_some(DEFAULT_FIFO_PRIORITY),
             lock_memory: true,
         };
         let (warmup, rounds) = (args.warmup, args.rounds);
@@ -979,7 +950,7 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         check_output_path("--report", path).map_err(bad_input)?;
     }
     let scheduling = if args.fifo {
-        stall_probe::ProbeScheduling::Fifo(80)
+        stall_probe::ProbeScheduling::Fifo(DEFAULT_FIFO_PRIORITY)
     } else {
         stall_probe::ProbeScheduling::Normal
     };
@@ -988,9 +959,9 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         args.cores,
         args.duration.as_secs_f64(),
         if args.fifo {
-            "SCHED_FIFO 80, 90% duty"
+            format!("SCHED_FIFO {DEFAULT_FIFO_PRIORITY}, 90% duty")
         } else {
-            "SCHED_OTHER"
+            "SCHED_OTHER".to_string()
         },
         args.threshold_us
     );
@@ -1018,7 +989,7 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
         "{}",
         format_table(rows.iter().map(|(name, p)| (name.as_str(), *p)))
     );
-    let listed = |stalls: &[stall_probe::Stall]| {
+    let listed = |stalls: &[Stall]| {
         stalls
             .iter()
             .map(|s| {
@@ -1125,7 +1096,7 @@ fn echo(args: EchoArgs) -> Result<(), Failure> {
     shutdown::install_handlers();
     let setup = realtime::apply(RealtimeRequest {
         core: args.core,
-        fifo_priority: (!args.no_fifo).then_some(80),
+        fifo_priority: (!args.no_fifo).then_some(DEFAULT_FIFO_PRIORITY),
         lock_memory: true,
     });
     for warning in &setup.warnings {
@@ -1148,7 +1119,7 @@ mod tests {
     fn the_children_s_options_are_checked_as_the_children_check_them() {
         let sim = |args: &[&str]| {
             child_options::<SimServeArgs>("sim-process serve", &options(args))
-                .and_then(|o| o.check().map_err(bad_input))
+                .and_then(|o| SimLoopConfig::from(&o).validate().map_err(bad_input))
                 .map_err(|f| (f.code, f.message))
         };
         assert!(sim(&["--instance", "x", "--throws", "3"]).is_ok());

@@ -38,7 +38,7 @@ pub fn watcher_node(
 ) -> iceoryx2::node::Node<iceoryx2::prelude::ipc::Service> {
     use iceoryx2::prelude::*;
     // As `ipc::create_node` does: creating a node cleans up dead nodes.
-    rally_runtime::ipc::remove_orphans();
+    rally_runtime::plumbing::ipc::remove_orphans();
     NodeBuilder::new()
         .name(&NodeName::new(&format!("rally.watcher.{instance}")).unwrap())
         .signal_handling_mode(SignalHandlingMode::Disabled)

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::clock::NANOS_PER_SECOND;
+use crate::plumbing::clock::NANOS_PER_SECOND;
 
 /// Per-CPU steal time in nanoseconds from the text of /proc/stat (`cpuN` lines; the 8th
 /// number is steal, in USER_HZ ticks).

@@ -1,6 +1,39 @@
 //! Absolute-deadline pacing for the 100 Hz loop.
 
-use crate::clock::{monotonic_ns, sleep_until_ns};
+use std::ops::RangeInclusive;
+
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+
+use crate::plumbing::clock::{monotonic_ns, sleep_until_ns};
+
+/// How the simulator paces ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Absolute 100 Hz deadlines on the monotonic clock; a command later than the command
+    /// deadline is a miss.
+    Realtime,
+    /// Step as soon as each command arrives (no wall clock): fast and deterministic.
+    Lockstep,
+}
+
+impl Mode {
+    /// The mode's command-line spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Realtime => "realtime",
+            Mode::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// The longest spin window (of either serve loop), microseconds: the longest period the
+/// simulator runs (1 s); a window of half the period or more already polls all the time.
+pub const MAX_SPIN_WINDOW_US: u64 = 1_000_000;
+
+/// The spin windows either serve loop takes, microseconds.
+pub const SPIN_WINDOW_US_RANGE: RangeInclusive<u64> = 0..=MAX_SPIN_WINDOW_US;
 
 /// Wakes up at `start + k * period` for k = 1, 2, ...: the deadlines are computed from the
 /// start, never from the previous wake-up, so lateness does not accumulate into drift.
@@ -98,7 +131,7 @@ impl Pacer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::clock::spin_until_ns;
+    use crate::plumbing::clock::spin_until_ns;
 
     #[test]
     fn deadlines_are_absolute_multiples_of_the_period() {

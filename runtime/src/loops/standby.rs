@@ -23,8 +23,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, command_flags};
 
-use crate::ipc::{self, Ipc, IpcError};
-use crate::misses::MissLog;
+use crate::accounting::misses::MissLog;
+use crate::plumbing::ipc::{self, Ipc, IpcError};
 
 /// The event id of a `standby-wake` that hands the tick over: the standby raises
 /// `standby-answered` only after such a wake. Were it to raise it after every answer, the

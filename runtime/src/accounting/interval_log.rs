@@ -24,9 +24,9 @@ use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 
 use serde::{Deserialize, Serialize};
 
-use crate::latency::{LatencySet, Metric};
-use crate::steal::{CpuSteal, StealSnapshot, steal_summary};
-use crate::swap_slot::SwapSlot;
+use crate::accounting::latency::{LatencySet, Metric};
+use crate::accounting::steal::{CpuSteal, StealSnapshot, steal_summary};
+use crate::plumbing::swap_slot::SwapSlot;
 
 /// Why an interval log could not be written.
 #[derive(Debug)]
@@ -57,8 +57,8 @@ pub struct LoopCounters {
     pub cycles: AtomicU64,
     /// Deadline misses.
     pub misses: AtomicU64,
-    /// Deadline misses by cause, in [`crate::misses::MissCause::ALL`]'s order.
-    pub miss_causes: [AtomicU64; crate::misses::CAUSE_COUNT],
+    /// Deadline misses by cause, in [`crate::accounting::misses::MissCause::ALL`]'s order.
+    pub miss_causes: [AtomicU64; crate::accounting::misses::CAUSE_COUNT],
     /// Episodes finished.
     pub throws: AtomicU64,
     /// Ticks the hot standby answered for the policy.
@@ -213,7 +213,7 @@ impl IntervalLogger {
 
 impl Drop for IntervalLogger {
     fn drop(&mut self) {
-        let _ = self.flush_and_stop(crate::clock::monotonic_ns());
+        let _ = self.flush_and_stop(crate::plumbing::clock::monotonic_ns());
     }
 }
 
@@ -242,7 +242,7 @@ fn print_status(counters: &LoopCounters, record: &IntervalRecord) {
         record.end_s,
         counters.cycles.load(Ordering::Relaxed),
         counters.misses.load(Ordering::Relaxed),
-        crate::misses::MissCauseCounts::from_array(
+        crate::accounting::misses::MissCauseCounts::from_array(
             counters
                 .miss_causes
                 .each_ref()
@@ -255,8 +255,8 @@ fn print_status(counters: &LoopCounters, record: &IntervalRecord) {
         },
         counters.throws.load(Ordering::Relaxed),
         record.length_s,
-        crate::latency::micros(record.end_to_end_p99_ns),
-        crate::latency::micros(record.tick_lateness_p99_ns),
+        crate::accounting::latency::micros(record.end_to_end_p99_ns),
+        crate::accounting::latency::micros(record.tick_lateness_p99_ns),
         steal_summary(&record.host_steal, None),
         resident_memory_mib(),
     );
@@ -321,7 +321,9 @@ fn write_intervals(
     let mut out = sink.file.map(BufWriter::new);
     let mut serializer = V2DeflateSerializer::new();
     let wall_start = SystemTime::now()
-        - Duration::from_nanos(crate::clock::monotonic_ns().saturating_sub(sink.run_start_ns));
+        - Duration::from_nanos(
+            crate::plumbing::clock::monotonic_ns().saturating_sub(sink.run_start_ns),
+        );
     let mut log = match out.as_mut() {
         Some(out) => Some(
             IntervalLogWriterBuilder::new()
@@ -378,7 +380,7 @@ fn write_intervals(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::clock::monotonic_ns;
+    use crate::plumbing::clock::monotonic_ns;
     use hdrhistogram::serialization::Deserializer;
     use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 

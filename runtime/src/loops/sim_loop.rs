@@ -2,41 +2,41 @@
 //! matching command until the command deadline, applies it (or the safe command) and steps
 //! the world. Generic over [`SimBackend`] so that it knows nothing about physics.
 
+use std::ops::RangeInclusive;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use clap::{Args, ValueEnum};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
-use serde::{Deserialize, Serialize};
 use shm_schemas::frames::{
     Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
     SCHEMA_VERSION, command_flags, observation_flags,
 };
 
-use crate::cadence::{Cadence, TickTimes};
-use crate::clock::monotonic_ns;
-use crate::deadline_phase;
-use crate::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
-use crate::ipc::{self, Ipc, IpcError, Role};
-use crate::latency::{LatencySet, Metric, format_table};
-use crate::misses::MissLog;
-use crate::pacer::Pacer;
-use crate::realtime::{self, RealtimeRequest, RealtimeSetup};
-use crate::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
-use crate::report::{
+use crate::accounting::cadence::{Cadence, TickTimes};
+use crate::accounting::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
+use crate::accounting::latency::{LatencySet, Metric, format_table};
+use crate::accounting::misses::MissLog;
+use crate::accounting::report::{
     DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, check_output_path, hex_hash,
 };
-use crate::shutdown;
-use crate::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
-use crate::standby::StandbyLink;
-use crate::steal::StealSnapshot;
+use crate::accounting::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
+use crate::accounting::steal::StealSnapshot;
+use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
+use crate::loops::standby::StandbyLink;
+use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option};
+use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, Role};
+pub use crate::plumbing::pacer::Mode;
+use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE};
+use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::plumbing::shutdown;
+use crate::qualification::deadline_phase;
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -92,45 +92,6 @@ pub trait SimBackend {
     }
 }
 
-/// How the simulator paces ticks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// Absolute 100 Hz deadlines on the monotonic clock; a command later than the command
-    /// deadline is a miss.
-    Realtime,
-    /// Step as soon as each command arrives (no wall clock): fast and deterministic.
-    Lockstep,
-}
-
-/// Scheduling options shared by both serve commands.
-#[derive(Debug, Clone, Args)]
-pub struct RealtimeArgs {
-    /// Core to pin the control thread to.
-    #[arg(long)]
-    pub core: Option<usize>,
-    /// SCHED_FIFO priority of the control thread.
-    #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(i32).range(1..=99))]
-    pub fifo_priority: i32,
-    /// Keep the normal scheduler instead of SCHED_FIFO.
-    #[arg(long)]
-    pub no_fifo: bool,
-    /// Do not mlockall.
-    #[arg(long)]
-    pub no_mlock: bool,
-}
-
-impl RealtimeArgs {
-    /// The request these options make.
-    pub fn request(&self) -> RealtimeRequest {
-        RealtimeRequest {
-            core: self.core,
-            fifo_priority: (!self.no_fifo).then_some(self.fifo_priority),
-            lock_memory: !self.no_mlock,
-        }
-    }
-}
-
 /// The longest run a `--duration` asks for (`sim-process serve`, `rally soak`, `rally
 /// probe`, `rally bench --loop-duration`): 30 days.
 pub const MAX_RUN_DURATION: Duration = Duration::from_secs(30 * 24 * 3600);
@@ -139,134 +100,179 @@ pub const MAX_RUN_DURATION: Duration = Duration::from_secs(30 * 24 * 3600);
 /// process, which would then refuse it).
 pub const MIN_RUN_DURATION: Duration = Duration::from_millis(1);
 
-/// Parses durations like `10m`, `30s`, `1.5h`, `250ms` or a plain number of seconds, from
-/// [`MIN_RUN_DURATION`] to [`MAX_RUN_DURATION`].
-pub fn parse_duration(text: &str) -> Result<Duration, String> {
-    let text = text.trim();
-    let split = text
-        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
-        .unwrap_or(text.len());
-    let (number, unit) = text.split_at(split);
-    let value: f64 = number
-        .parse()
-        .map_err(|_| format!("{text:?} is not a duration (examples: 90s, 10m, 1.5h, 250ms)"))?;
-    let seconds = match unit {
-        "" | "s" => value,
-        "ms" => value / 1e3,
-        "m" | "min" => value * 60.0,
-        "h" => value * 3600.0,
-        other => {
-            return Err(format!(
-                "unknown duration unit {other:?} in {text:?} (use ms, s, m or h)"
-            ));
-        }
-    };
-    if !seconds.is_finite() || seconds <= 0.0 {
-        return Err(format!("the duration {text:?} must be positive"));
-    }
-    if seconds > MAX_RUN_DURATION.as_secs_f64() {
-        return Err(format!(
-            "the duration {text:?} is longer than 30 days, the longest run this takes"
-        ));
-    }
-    if seconds < MIN_RUN_DURATION.as_secs_f64() {
-        return Err(format!(
-            "the duration {text:?} is shorter than 1 ms, the shortest run this takes"
-        ));
-    }
-    Ok(Duration::from_secs_f64(seconds))
+/// The control period, microseconds: the contract's 100 Hz.
+pub const DEFAULT_PERIOD_US: u64 = 10_000;
+
+/// The periods the simulator runs, microseconds.
+pub const PERIOD_US_RANGE: RangeInclusive<u64> = 100..=1_000_000;
+
+/// How long after its observation went out a command may arrive and still count,
+/// microseconds.
+pub const DEFAULT_COMMAND_DEADLINE_US: u64 = 2_000;
+
+/// The longest `--phase-calibration-ms`.
+pub const MAX_PHASE_CALIBRATION_MS: u64 = 10_000;
+
+/// The lockstep timeouts the simulator takes, milliseconds.
+pub const LOCKSTEP_TIMEOUT_MS_RANGE: RangeInclusive<u64> = 1..=3_600_000;
+
+/// The default lockstep timeout, milliseconds.
+pub const DEFAULT_LOCKSTEP_TIMEOUT_MS: u64 = 1_000;
+
+/// The default length of one interval of the interval log and the status line, seconds.
+pub const DEFAULT_INTERVAL_S: f64 = 1.0;
+
+/// The default number of throws (episodes) of a run.
+pub const DEFAULT_THROWS: u64 = 10;
+
+/// The command-line names of the options a [`SimLoopConfig`] check can name that a
+/// launcher may spell differently (`rally` has `--sim-spin-window-us` and
+/// `--status-every-s`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SimFlagNames {
+    /// [`SimLoopConfig::spin_window_us`].
+    pub spin_window: &'static str,
+    /// [`SimLoopConfig::interval_s`].
+    pub interval: &'static str,
 }
 
-/// `sim-process serve` options.
-#[derive(Debug, Clone, Args)]
-pub struct SimServeArgs {
+impl SimFlagNames {
+    /// `sim-process serve`'s names.
+    pub const SIM_PROCESS: Self = Self {
+        spin_window: "--spin-window-us",
+        interval: "--interval-s",
+    };
+}
+
+/// What a simulator run is: the plain config of [`SimLoop`] (`sim-process serve`'s options,
+/// [`crate::cli::SimServeArgs`], convert into it). Check it with [`SimLoopConfig::validate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimLoopConfig {
     /// Instance name: the setup's services are rally/v<schema>/<instance>/...
-    #[arg(long)]
     pub instance: InstanceName,
     /// Pacing mode.
-    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
     pub mode: Mode,
-    /// Episodes (throws) to run; 0 runs until --duration or a stop signal.
-    #[arg(long, default_value_t = 10)]
+    /// Episodes (throws) to run; 0 runs until `duration` or a stop signal.
     pub throws: u64,
-    /// Stop after this long (e.g. 10m), whatever the number of throws.
-    #[arg(long, value_parser = parse_duration)]
+    /// Stop after this long, whatever the number of throws.
     pub duration: Option<Duration>,
-    /// Run seed; episode seeds are derived from it.
-    #[arg(long, default_value_t = 0)]
+    /// Run seed; episode seeds are derived from it ([`episode_seed`]).
     pub seed: u64,
-    /// Control period in microseconds (10000 = the contract's 100 Hz).
-    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(100..=1_000_000))]
+    /// Control period, microseconds.
     pub period_us: u64,
-    /// Realtime: a command arriving later than this after its observation was published is a
-    /// miss.
-    #[arg(long, default_value_t = 2_000, value_parser = clap::value_parser!(u64).range(1..))]
+    /// Realtime: a command arriving later than this after its observation was published is
+    /// a miss, microseconds.
     pub command_deadline_us: u64,
-    /// Realtime: sleep until this long before each deadline, then spin (keeping the next
-    /// observation's sample and the ports in cache). A wake-up that comes later than this
-    /// shows as tick lateness.
-    #[arg(long, default_value_t = DEFAULT_SIM_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=crate::policy_loop::MAX_SPIN_WINDOW_US))]
+    /// Realtime: sleep until this long before each deadline, then spin, microseconds.
     pub spin_window_us: u64,
-    /// Realtime: these many microseconds before each deadline (comma-separated, e.g.
-    /// 200,20), send a rehearsal frame that the policy answers at once without acting, so
-    /// that both sides' transport paths are in cache when the real observation goes out (0:
-    /// no rehearsal). Each must be shorter than the spin window.
-    #[arg(long, default_value_t = RehearsalLeads::DEFAULT, value_parser = RehearsalLeads::parse)]
+    /// Realtime: when before each deadline to rehearse the exchange.
     pub rehearsal_lead_us: RehearsalLeads,
-    /// Realtime: before the first tick, spin this long on the control thread, fold the
-    /// stalls it sees onto one period and put the deadlines where the fewest came near
-    /// (0: the first deadline is one period after the start, at whatever phase that is).
-    #[arg(long, default_value_t = DEFAULT_PHASE_CALIBRATION_MS, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    /// Realtime: how long to spin before the first tick to place the deadlines away from
+    /// periodic stalls, milliseconds (0: no calibration).
     pub phase_calibration_ms: u64,
-    /// Realtime: accept a hot standby's answer (`policy-process serve --standby`, on this
-    /// core at a lower SCHED_FIFO priority) for a tick whose policy command has not come this
-    /// long after its observation went out; must be shorter than --command-deadline-us.
-    /// Without it no standby is used.
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    /// Realtime: hand a tick the policy has not answered this long after its observation
+    /// went out to the hot standby, microseconds (None: no standby).
     pub standby_after_us: Option<u64>,
-    /// Lockstep: a command not received within this long is a miss.
-    #[arg(long, default_value_t = 1_000, value_parser = clap::value_parser!(u64).range(1..=3_600_000))]
+    /// Lockstep: a command not received within this long is a miss, milliseconds.
     pub lockstep_timeout_ms: u64,
-    /// How long to wait for the policy process to connect before the first tick.
-    #[arg(long, default_value_t = 30.0)]
+    /// How long to wait for the policy process to connect before the first tick, seconds.
     pub connect_timeout_s: f64,
     /// Write the JSON run report here.
-    #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Write an HdrHistogram interval log here (one interval per --interval-s).
-    #[arg(long)]
+    /// Write an HdrHistogram interval log here.
     pub interval_log: Option<PathBuf>,
-    /// Length of one interval of the interval log and the status line.
-    #[arg(long, default_value_t = 1.0)]
+    /// Length of one interval of the interval log and the status line, seconds.
     pub interval_s: f64,
-    /// Print a status line (cycles, misses, latency p99, resident memory) every interval.
-    #[arg(long)]
+    /// Print a status line every interval.
     pub status: bool,
-    #[command(flatten)]
-    pub realtime: RealtimeArgs,
+    /// Scheduling of the control thread.
+    pub realtime: RealtimeRequest,
 }
 
-impl SimServeArgs {
-    /// Every check of the options that needs no world and no shared memory, as the message
-    /// of [`SimServeError::InvalidArguments`]. [`SimLoop::new`] runs it first; `rally` runs it
-    /// on the options it is about to pass, before it starts anything.
-    pub fn check(&self) -> Result<(), String> {
+impl SimLoopConfig {
+    /// A run of `sim-process serve`'s defaults on `instance`.
+    pub fn new(instance: InstanceName) -> Self {
+        Self {
+            instance,
+            mode: Mode::Realtime,
+            throws: DEFAULT_THROWS,
+            duration: None,
+            seed: 0,
+            period_us: DEFAULT_PERIOD_US,
+            command_deadline_us: DEFAULT_COMMAND_DEADLINE_US,
+            spin_window_us: DEFAULT_SIM_SPIN_WINDOW_US,
+            rehearsal_lead_us: RehearsalLeads::DEFAULT,
+            phase_calibration_ms: DEFAULT_PHASE_CALIBRATION_MS,
+            standby_after_us: None,
+            lockstep_timeout_ms: DEFAULT_LOCKSTEP_TIMEOUT_MS,
+            connect_timeout_s: DEFAULT_CONNECT_TIMEOUT_S,
+            report: None,
+            interval_log: None,
+            interval_s: DEFAULT_INTERVAL_S,
+            status: false,
+            realtime: RealtimeRequest::default(),
+        }
+    }
+
+    /// Every check of the config that needs no world and no shared memory, as the message
+    /// of [`SimServeError::InvalidArguments`], naming `sim-process serve`'s options.
+    /// [`SimLoop::new`] runs it first; `rally` runs it ([`SimLoopConfig::validate_naming`])
+    /// on the config it passes on, before it starts anything.
+    pub fn validate(&self) -> Result<(), String> {
+        self.validate_naming(&SimFlagNames::SIM_PROCESS)
+    }
+
+    /// [`SimLoopConfig::validate`], naming the options a launcher spells differently as
+    /// `flags` does.
+    pub fn validate_naming(&self, flags: &SimFlagNames) -> Result<(), String> {
+        range_option("--period-us", self.period_us, &PERIOD_US_RANGE)?;
+        range_option(
+            "--command-deadline-us",
+            self.command_deadline_us,
+            &(1..=u64::MAX),
+        )?;
+        range_option(
+            flags.spin_window,
+            self.spin_window_us,
+            &SPIN_WINDOW_US_RANGE,
+        )?;
+        range_option(
+            "--phase-calibration-ms",
+            self.phase_calibration_ms,
+            &(0..=MAX_PHASE_CALIBRATION_MS),
+        )?;
+        range_option(
+            "--lockstep-timeout-ms",
+            self.lockstep_timeout_ms,
+            &LOCKSTEP_TIMEOUT_MS_RANGE,
+        )?;
+        self.realtime.validate()?;
+        if let Some(duration) = self.duration
+            && !(MIN_RUN_DURATION..=MAX_RUN_DURATION).contains(&duration)
+        {
+            return Err(format!(
+                "--duration {duration:?} is outside 1 ms to 30 days, the runs this takes"
+            ));
+        }
         if self.throws == 0 && self.duration.is_none() {
             return Err(
                 "--throws 0 needs --duration: a run with neither limit would never end".into(),
             );
         }
-        let interval = crate::clock::seconds_option("--interval-s", self.interval_s)?;
+        let interval = seconds_option(flags.interval, self.interval_s)?;
         if interval < Duration::from_micros(self.period_us) {
             return Err(format!(
-                "--interval-s {:?} is shorter than the period ({} us)",
-                self.interval_s, self.period_us
+                "{} {:?} is shorter than the period ({} us)",
+                flags.interval, self.interval_s, self.period_us
             ));
         }
-        crate::clock::seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
+        seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
         self.rehearsal_lead_us
-            .check_fits(self.spin_window_us, "--spin-window-us")?;
+            .check_fits(self.spin_window_us, flags.spin_window)?;
         if let Some(after) = self.standby_after_us {
+            if after == 0 {
+                return Err("--standby-after-us must be at least 1".into());
+            }
             if self.mode == Mode::Lockstep {
                 return Err(
                     "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer".into(),
@@ -433,7 +439,7 @@ struct RunStats {
 
 /// The simulator's serve loop over a [`SimBackend`].
 pub struct SimLoop<B: SimBackend> {
-    args: SimServeArgs,
+    config: SimLoopConfig,
     backend: B,
     /// Kept alive for the run: it is what other processes see as this instance's simulator.
     _node: Node<Ipc>,
@@ -480,9 +486,9 @@ pub struct SimLoop<B: SimBackend> {
 impl<B: SimBackend> SimLoop<B> {
     /// Creates the node and ports, refusing to start if another simulator is alive on the
     /// instance, and resets the world for the first episode.
-    pub fn new(args: &SimServeArgs, mut backend: B) -> Result<Self, SimServeError> {
-        args.check().map_err(SimServeError::InvalidArguments)?;
-        let instance = &args.instance;
+    pub fn new(config: &SimLoopConfig, mut backend: B) -> Result<Self, SimServeError> {
+        config.validate().map_err(SimServeError::InvalidArguments)?;
+        let instance = &config.instance;
         let node = ipc::create_node(Role::Simulator, instance)?;
         ipc::cleanup_dead_nodes(&node);
         ipc::ensure_sole(Role::Simulator, instance, &node)?;
@@ -510,12 +516,12 @@ impl<B: SimBackend> SimLoop<B> {
             .notifier_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
-        let standby = args
+        let standby = config
             .standby_after_us
             .map(|after_us| StandbyLink::open(&node, instance, after_us * 1000))
             .transpose()?;
         let state = backend
-            .reset(episode_seed(args.seed, 0))
+            .reset(episode_seed(config.seed, 0))
             .map_err(SimServeError::Backend)?;
         let cleaner = ipc::DeadNodeCleaner::spawn()
             .map_err(|e| SimServeError::Transport(format!("start the dead-node cleaner: {e}")))?;
@@ -527,7 +533,7 @@ impl<B: SimBackend> SimLoop<B> {
             });
         }
         Ok(Self {
-            args: args.clone(),
+            config: config.clone(),
             backend,
             _node: node,
             cleaner,
@@ -544,15 +550,16 @@ impl<B: SimBackend> SimLoop<B> {
             misses: MissLog::default(),
             standby,
             covered: MissLog::with_grace(
-                args.command_deadline_us
-                    .saturating_sub(args.standby_after_us.unwrap_or(0))
+                config
+                    .command_deadline_us
+                    .saturating_sub(config.standby_after_us.unwrap_or(0))
                     * 1000,
             ),
             cadence: Cadence::new(
-                args.period_us * 1000,
-                match args.mode {
-                    Mode::Realtime => args.command_deadline_us * 1000,
-                    Mode::Lockstep => args.lockstep_timeout_ms * 1_000_000,
+                config.period_us * 1000,
+                match config.mode {
+                    Mode::Realtime => config.command_deadline_us * 1000,
+                    Mode::Lockstep => config.lockstep_timeout_ms * 1_000_000,
                 },
             ),
             intervals: None,
@@ -577,7 +584,7 @@ impl<B: SimBackend> SimLoop<B> {
     /// with `--standby-after-us` until the hot standby is connected too (so that it can be
     /// handed the first ticks).
     pub fn wait_for_policy(&self) -> Result<(), SimServeError> {
-        let give_up = monotonic_ns() + (self.args.connect_timeout_s.max(0.0) * 1e9) as u64;
+        let give_up = monotonic_ns() + (self.config.connect_timeout_s.max(0.0) * 1e9) as u64;
         loop {
             let subscribed = self
                 .observation_service
@@ -593,7 +600,7 @@ impl<B: SimBackend> SimLoop<B> {
                 return Ok(());
             }
             if monotonic_ns() > give_up {
-                let timeout_s = self.args.connect_timeout_s;
+                let timeout_s = self.config.connect_timeout_s;
                 return Err(if subscribed && publishing {
                     SimServeError::StandbyNeverConnected { timeout_s }
                 } else {
@@ -608,31 +615,31 @@ impl<B: SimBackend> SimLoop<B> {
     /// the clock. Call once, on the thread that runs the ticks.
     pub fn start(&mut self) -> Result<(), SimServeError> {
         let now = monotonic_ns();
-        if self.args.interval_log.is_some() || self.args.status {
+        if self.config.interval_log.is_some() || self.config.status {
             self.intervals = Some(
                 IntervalLogger::create(
-                    self.args.interval_log.as_deref(),
-                    Duration::from_secs_f64(self.args.interval_s),
+                    self.config.interval_log.as_deref(),
+                    Duration::from_secs_f64(self.config.interval_s),
                     now,
                     self.counters.clone(),
-                    self.args.status,
+                    self.config.status,
                 )
                 .map_err(SimServeError::IntervalLog)?,
             );
         }
         // After spawning the logger thread, so that it does not inherit pinning and priority.
-        self.realtime = realtime::apply(self.args.realtime.request());
-        if self.args.mode == Mode::Lockstep {
+        self.realtime = realtime::apply(self.config.realtime);
+        if self.config.mode == Mode::Lockstep {
             self.prepare_observation(self.observation_frame())?;
         }
         let now = monotonic_ns();
         self.started_ns = now;
         self.steal_at_start = StealSnapshot::read();
-        self.stop_at_ns = self.args.duration.map(|d| now + d.as_nanos() as u64);
-        if self.args.mode == Mode::Realtime {
-            let period = self.args.period_us * 1000;
-            let spin_window = self.args.spin_window_us * 1000;
-            self.pacer = Some(match self.args.phase_calibration_ms {
+        self.stop_at_ns = self.config.duration.map(|d| now + d.as_nanos() as u64);
+        if self.config.mode == Mode::Realtime {
+            let period = self.config.period_us * 1000;
+            let spin_window = self.config.spin_window_us * 1000;
+            self.pacer = Some(match self.config.phase_calibration_ms {
                 0 => Pacer::new(period, spin_window),
                 ms => {
                     let choice = deadline_phase::calibrate(period, ms * 1_000_000);
@@ -692,7 +699,7 @@ impl<B: SimBackend> SimLoop<B> {
                     covered: &mut self.covered,
                     standby: self.standby.as_mut(),
                     rehearse_at_ns: rehearsal_times(
-                        &self.args.rehearsal_lead_us,
+                        &self.config.rehearsal_lead_us,
                         pacer.next_deadline_ns(),
                     ),
                     rehearsals_sent: 0,
@@ -824,12 +831,12 @@ impl<B: SimBackend> SimLoop<B> {
             self.stats.legal_successes += u64::from(result.legal_success);
             self.episode += 1;
             self.tick_in_episode = 0;
-            if self.args.throws != 0 && self.stats.throws >= self.args.throws {
+            if self.config.throws != 0 && self.stats.throws >= self.config.throws {
                 outcome = TickOutcome::Finished;
             } else {
                 self.state = self
                     .backend
-                    .reset(episode_seed(self.args.seed, self.episode))
+                    .reset(episode_seed(self.config.seed, self.episode))
                     .map_err(SimServeError::Backend)?;
                 self.next_flags = observation_flags::EPISODE_START;
             }
@@ -890,14 +897,14 @@ impl<B: SimBackend> SimLoop<B> {
         ObservationFrame {
             sequence: self.sequence,
             episode: self.episode,
-            sim_time_s: self.tick_in_episode as f64 * self.args.period_us as f64 * 1e-6,
+            sim_time_s: self.tick_in_episode as f64 * self.config.period_us as f64 * 1e-6,
             send_ns: 0,
             deadline_ns: 0,
             joints: self.state.joints,
             ball: self.state.ball,
             flags: self.next_flags,
-            period_us: match self.args.mode {
-                Mode::Realtime => self.args.period_us as u32,
+            period_us: match self.config.mode {
+                Mode::Realtime => self.config.period_us as u32,
                 Mode::Lockstep => 0,
             },
         }
@@ -1163,9 +1170,9 @@ impl<B: SimBackend> SimLoop<B> {
         };
         Ok(RunReport {
             schema_version: SCHEMA_VERSION,
-            instance: self.args.instance.to_string(),
-            mode: self.args.mode,
-            seed: self.args.seed,
+            instance: self.config.instance.to_string(),
+            mode: self.config.mode,
+            seed: self.config.seed,
             robot_model: self.backend.model_description(),
             cycles: stats.cycles,
             throws: stats.throws,
@@ -1202,8 +1209,8 @@ impl<B: SimBackend> SimLoop<B> {
             miss_causes: self.misses.counts(),
             misses: self.misses.kept().to_vec(),
             duration_s: now.saturating_sub(self.started_ns) as f64 / 1e9,
-            period_us: self.args.period_us,
-            command_deadline_us: self.args.command_deadline_us,
+            period_us: self.config.period_us,
+            command_deadline_us: self.config.command_deadline_us,
             realtime: RealtimeReport::from(&self.realtime),
             host_steal: StealSnapshot::read().since(&self.steal_at_start),
             intervals,
@@ -1238,7 +1245,7 @@ fn rehearsal_times(leads: &RehearsalLeads, deadline_ns: u64) -> [u64; MAX_REHEAR
 /// transport touches on both sides are cold (the host runs other work on the physical cores
 /// while the vCPUs halt), and the first exchange of a tick took several times the hot round
 /// trip. A flagged frame that the policy answers at once without acting runs the same
-/// send and receive paths on both sides before they count ([`crate::rehearsal`]).
+/// send and receive paths on both sides before they count ([`crate::loops::rehearsal`]).
 ///
 /// Why the loan waits for the spin: a sample loaned at the end of the previous tick and
 /// held through the sleep made its own send slow even after a rehearsal (several times the
@@ -1325,16 +1332,16 @@ impl WarmUp<'_> {
 /// `sim-process serve`: runs the loop over `backend` and returns the report (also written to
 /// `--report` if given, and printed as a summary to stdout).
 pub fn serve_simulator<B: SimBackend>(
-    args: &SimServeArgs,
+    config: &SimLoopConfig,
     backend: B,
 ) -> Result<RunReport, SimServeError> {
     shutdown::install_handlers();
-    let mut sim = SimLoop::new(args, backend)?;
+    let mut sim = SimLoop::new(config, backend)?;
     eprintln!(
         "sim-process: instance {} ({:?}), waiting for the policy process{}",
-        args.instance,
-        args.mode,
-        if args.standby_after_us.is_some() {
+        config.instance,
+        config.mode,
+        if config.standby_after_us.is_some() {
             " and its hot standby"
         } else {
             ""
@@ -1355,7 +1362,7 @@ pub fn serve_simulator<B: SimBackend>(
     }
     while sim.tick()? == TickOutcome::Continue {}
     let report = sim.finish()?;
-    if let Some(path) = &args.report {
+    if let Some(path) = &config.report {
         report
             .write_json(path)
             .map_err(|e| SimServeError::Report(path.clone(), e))?;
@@ -1372,36 +1379,6 @@ pub fn serve_simulator<B: SimBackend>(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn durations_parse_with_units_and_reject_nonsense() {
-        assert_eq!(parse_duration("10m"), Ok(Duration::from_secs(600)));
-        assert_eq!(parse_duration("1.5h"), Ok(Duration::from_secs(5400)));
-        assert_eq!(parse_duration("250ms"), Ok(Duration::from_millis(250)));
-        assert_eq!(parse_duration("42"), Ok(Duration::from_secs(42)));
-        assert!(
-            parse_duration("ten")
-                .unwrap_err()
-                .contains("not a duration")
-        );
-        assert!(
-            parse_duration("5y")
-                .unwrap_err()
-                .contains("unknown duration unit")
-        );
-        assert!(parse_duration("0s").unwrap_err().contains("positive"));
-        assert_eq!(parse_duration("720h"), Ok(MAX_RUN_DURATION));
-        assert_eq!(parse_duration("1ms"), Ok(MIN_RUN_DURATION));
-        for huge in ["720.001h", "99999999999999999999999h", "3000000s"] {
-            let message = parse_duration(huge).unwrap_err();
-            assert!(message.contains("longer than 30 days"), "{huge}: {message}");
-        }
-        assert!(
-            parse_duration("0.0000000001s")
-                .unwrap_err()
-                .contains("shorter than 1 ms")
-        );
-    }
 
     #[test]
     fn episode_seeds_are_distinct_and_reproducible() {

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use clap::{Args, ValueEnum};
+use clap::ValueEnum;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -30,12 +30,14 @@ use shm_schemas::frames::{
     ParamVerdict, SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
-use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::ipc::{self, Ipc, IpcError, Role};
-use crate::realtime::{self, RealtimeSetup};
-use crate::shutdown;
-use crate::sim_loop::RealtimeArgs;
-use crate::swap_slot::SwapSlot;
+use crate::loops::params::read_blob_file;
+use crate::loops::standby::HAND_OVER_EVENT_ID;
+use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, sleep_until_ns};
+use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError};
+use crate::plumbing::pacer::SPIN_WINDOW_US_RANGE;
+use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::plumbing::shutdown;
+use crate::plumbing::swap_slot::SwapSlot;
 
 /// A policy the serve loop can run. `act` is called once per tick and must not allocate,
 /// lock or make syscalls. A backend is built from a parameter blob by the validator given to
@@ -106,61 +108,100 @@ pub enum WaitMode {
     Event,
 }
 
-/// `policy-process serve` options.
-#[derive(Debug, Clone, Args)]
-pub struct PolicyServeArgs {
-    /// Instance name (the same as the simulator's).
-    #[arg(long)]
-    pub instance: InstanceName,
-    /// Parameter blob to start with.
-    #[arg(long)]
-    pub policy: PathBuf,
-    /// How to wait for observations.
-    #[arg(long, value_enum, default_value_t = WaitMode::Spin)]
-    pub wait: WaitMode,
-    /// How long to wait for a simulator to appear.
-    #[arg(long, default_value_t = 30.0)]
-    pub connect_timeout_s: f64,
-    /// After this long without an observation, check whether the simulator is still alive.
-    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(0..=3_600_000))]
-    pub silence_check_ms: u64,
-    /// Spin mode, realtime simulator: sleep after each answer until this long before the next
-    /// observation is due (one period after the last one's deadline), then poll; 0, or half the
-    /// period or more, polls all the time. A SCHED_FIFO thread that never sleeps is
-    /// throttled by the kernel (kernel.sched_rt_runtime_us) and starves the core's other
-    /// tasks; one that sleeps must wake early enough to absorb its wake-up latency, which on
-    /// a kernel without preemption (preempt=none) or in a VM reaches milliseconds.
-    #[arg(long, default_value_t = DEFAULT_POLICY_SPIN_WINDOW_US, value_parser = clap::value_parser!(u64).range(0..=MAX_SPIN_WINDOW_US))]
-    pub spin_window_us: u64,
-    /// Run as the instance's hot standby instead of its policy: answer every observation, in
-    /// order, on the standby's own command service when the simulator wakes it (after the
-    /// policy's answer, to keep the same history; at once when the policy is late), so that
-    /// a simulator started with `--standby-after-us` has an answer when the policy's core is
-    /// taken away. Meant for the simulator's core at a lower SCHED_FIFO priority than the
-    /// simulator; it always waits on its event (`--wait` and `--spin-window-us` do not apply).
-    #[arg(long)]
-    pub standby: bool,
-    #[command(flatten)]
-    pub realtime: RealtimeArgs,
+impl WaitMode {
+    /// The mode's command-line spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WaitMode::Spin => "spin",
+            WaitMode::Event => "event",
+        }
+    }
 }
 
-impl PolicyServeArgs {
-    /// Every check of the options that needs no blob and no shared memory, as the message
-    /// of [`PolicyServeError::InvalidArguments`]. [`serve_policy`] runs it first; `rally` runs
-    /// it on the options it is about to pass, before it starts anything.
-    pub fn check(&self) -> Result<(), String> {
-        crate::clock::seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
-        Ok(())
+/// The default `--silence-check-ms`.
+pub const DEFAULT_SILENCE_CHECK_MS: u64 = 100;
+
+/// The longest `--silence-check-ms`: an hour.
+pub const MAX_SILENCE_CHECK_MS: u64 = 3_600_000;
+
+/// What a policy run is: the plain config of [`PolicyLoop`] and [`serve_policy`]
+/// (`policy-process serve`'s options, [`crate::cli::PolicyServeArgs`], convert into it).
+/// Check it with [`PolicyLoopConfig::validate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyLoopConfig {
+    /// Instance name (the same as the simulator's).
+    pub instance: InstanceName,
+    /// Parameter blob to start with.
+    pub policy: PathBuf,
+    /// How to wait for observations (the standby always waits on its event).
+    pub wait: WaitMode,
+    /// How long to wait for a simulator to appear, seconds.
+    pub connect_timeout_s: f64,
+    /// After this long without an observation, check whether the simulator is still alive,
+    /// milliseconds.
+    pub silence_check_ms: u64,
+    /// Spin mode, realtime simulator: sleep after each answer until this long before the
+    /// next observation is due, then poll, microseconds (0, or half the period or more: poll
+    /// all the time).
+    pub spin_window_us: u64,
+    /// The instance's policy, or its hot standby.
+    pub role: ServeRole,
+    /// Scheduling of the control thread.
+    pub realtime: RealtimeRequest,
+}
+
+impl PolicyLoopConfig {
+    /// A policy of `policy-process serve`'s defaults on `instance`, starting with the blob
+    /// at `policy`.
+    pub fn new(instance: InstanceName, policy: PathBuf) -> Self {
+        Self {
+            instance,
+            policy,
+            wait: WaitMode::Spin,
+            connect_timeout_s: DEFAULT_CONNECT_TIMEOUT_S,
+            silence_check_ms: DEFAULT_SILENCE_CHECK_MS,
+            spin_window_us: DEFAULT_POLICY_SPIN_WINDOW_US,
+            role: ServeRole::Primary,
+            realtime: RealtimeRequest::default(),
+        }
+    }
+
+    /// Every check of the config that needs no blob and no shared memory, as the message
+    /// of [`PolicyServeError::InvalidArguments`]. [`serve_policy`] runs it first; `rally`
+    /// runs it on the config it passes on, before it starts anything.
+    pub fn validate(&self) -> Result<(), String> {
+        seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
+        range_option(
+            "--silence-check-ms",
+            self.silence_check_ms,
+            &(0..=MAX_SILENCE_CHECK_MS),
+        )?;
+        range_option(
+            "--spin-window-us",
+            self.spin_window_us,
+            &SPIN_WINDOW_US_RANGE,
+        )?;
+        self.realtime.validate()
     }
 
     /// How the loop waits: the standby always on its event.
     pub fn effective_wait(&self) -> WaitMode {
-        if self.standby {
-            WaitMode::Event
-        } else {
-            self.wait
+        match self.role {
+            ServeRole::Primary => self.wait,
+            ServeRole::Standby => WaitMode::Event,
         }
     }
+}
+
+/// Which of an instance's two policy loops a process is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServeRole {
+    /// The policy: answers the newest observation on the instance's command service.
+    Primary,
+    /// The hot standby: answers every observation, in order, on the standby's own command
+    /// service when the simulator wakes it (after the policy's answer, to keep the same
+    /// history; at once when the policy is late).
+    Standby,
 }
 
 /// The policy's default `--spin-window-us`: 4 ms of polling before each predicted
@@ -169,10 +210,6 @@ impl PolicyServeArgs {
 /// the policy wakes after its observation and misses (such misses show poll gaps just over
 /// that delay); shorter windows miss more. See docs/decisions/0004-spin-windows.md.
 pub const DEFAULT_POLICY_SPIN_WINDOW_US: u64 = 4_000;
-
-/// The longest `--spin-window-us` (of either serve loop): the longest period the simulator
-/// runs (1 s); a window of half the period or more already polls all the time.
-pub const MAX_SPIN_WINDOW_US: u64 = 1_000_000;
 
 /// Whether a policy with this `--spin-window-us` polls all the time against a simulator of
 /// `period_us` (it never sleeps between ticks).
@@ -380,6 +417,34 @@ fn is_rehearsal(frame: &ObservationFrame) -> bool {
     frame.flags & observation_flags::REHEARSAL != 0
 }
 
+/// What a [`PolicyLoop`] is to the simulator, with the parts only the standby has.
+#[expect(
+    clippy::large_enum_variant,
+    reason = "one per loop, held in place for the run: the size does not matter, a box would \
+              only add an indirection on the answer path"
+)]
+enum Role {
+    /// The instance's policy: acts on the newest observation, answers rehearsals.
+    Primary,
+    /// The hot standby ([`ServeRole::Standby`]).
+    Standby {
+        /// The standby's "answered" event: the simulator blocks on it when the policy is
+        /// late, which is what lets the standby run on the simulator's core.
+        answered: Notifier<Ipc>,
+        /// The standby's last wake handed a tick over ([`HAND_OVER_EVENT_ID`]): say when
+        /// each answer is out until the queue is empty.
+        handed_over: bool,
+    },
+}
+
+impl Role {
+    /// The standby acts on every observation, in order, and leaves the rehearsals (which
+    /// warm the policy's path) alone; the policy acts on the newest observation only.
+    fn reads_every_observation(&self) -> bool {
+        matches!(self, Role::Standby { .. })
+    }
+}
+
 /// The policy's serve loop over a [`PolicyBackend`].
 pub struct PolicyLoop<B: PolicyBackend> {
     node: Node<Ipc>,
@@ -390,13 +455,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     listener: Option<Listener<Ipc>>,
     /// What the scheduler granted this thread (applied while the loop is created).
     realtime: RealtimeSetup,
-    /// The standby's "answered" event (`--standby`): the simulator blocks on it when the
-    /// policy is late, which is what lets the standby run on the simulator's core.
-    answered: Option<Notifier<Ipc>>,
-    standby: bool,
-    /// The standby's last wake handed a tick over ([`crate::standby::HAND_OVER_EVENT_ID`]):
-    /// say when each answer is out until the queue is empty.
-    handed_over: bool,
+    /// The instance's policy or its hot standby, with what only the standby has.
+    role: Role,
     active: B,
     exchange: Arc<ParamExchange<B>>,
     params_thread: Option<JoinHandle<()>>,
@@ -433,54 +493,57 @@ const PARAMS_POLL: Duration = Duration::from_millis(50);
 impl<B: PolicyBackend> PolicyLoop<B> {
     /// Creates the node and ports (refusing to start if another policy process is alive on
     /// the instance), starts the parameter thread, which validates blobs with `validate`, and
-    /// applies `args.realtime` to the calling thread, which is to run the loop.
-    pub fn new<V>(args: &PolicyServeArgs, initial: B, validate: V) -> Result<Self, PolicyServeError>
+    /// applies `config.realtime` to the calling thread, which is to run the loop.
+    pub fn new<V>(
+        config: &PolicyLoopConfig,
+        initial: B,
+        validate: V,
+    ) -> Result<Self, PolicyServeError>
     where
         V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
     {
-        let instance = &args.instance;
-        let (role, params_role, command_channel, wake_channel, params_channel) = if args.standby {
-            (
-                Role::Standby,
-                Role::StandbyParams,
-                Channel::StandbyCommand,
-                Channel::StandbyWake,
-                Channel::StandbyParams,
-            )
-        } else {
-            (
-                Role::Policy,
-                Role::PolicyParams,
-                Channel::Command,
-                Channel::ObservationReady,
-                Channel::Params,
-            )
-        };
-        let node = ipc::create_node(role, instance)?;
+        let instance = &config.instance;
+        let (node_role, params_role, command_channel, wake_channel, params_channel) =
+            match config.role {
+                ServeRole::Primary => (
+                    ipc::Role::Policy,
+                    ipc::Role::PolicyParams,
+                    Channel::Command,
+                    Channel::ObservationReady,
+                    Channel::Params,
+                ),
+                ServeRole::Standby => (
+                    ipc::Role::Standby,
+                    ipc::Role::StandbyParams,
+                    Channel::StandbyCommand,
+                    Channel::StandbyWake,
+                    Channel::StandbyParams,
+                ),
+            };
+        let node = ipc::create_node(node_role, instance)?;
         ipc::cleanup_dead_nodes(&node);
-        ipc::ensure_sole(role, instance, &node)?;
+        ipc::ensure_sole(node_role, instance, &node)?;
         let observation_service = ipc::observation_service(&node, instance)?;
-        let command_service = if args.standby {
-            ipc::standby_command_service(&node, instance)?
-        } else {
-            ipc::command_service(&node, instance)?
+        let command_service = match config.role {
+            ServeRole::Primary => ipc::command_service(&node, instance)?,
+            ServeRole::Standby => ipc::standby_command_service(&node, instance)?,
         };
         let observations = observation_service
             .subscriber_builder()
             .create()
             .map_err(|e| ipc::port_error(instance, Channel::Observation, "subscriber", e))?;
-        let wait = args.effective_wait();
-        let answered = if args.standby {
-            Some(
-                ipc::event_service(&node, instance, Channel::StandbyAnswered)?
+        let wait = config.effective_wait();
+        let role = match config.role {
+            ServeRole::Primary => Role::Primary,
+            ServeRole::Standby => Role::Standby {
+                answered: ipc::event_service(&node, instance, Channel::StandbyAnswered)?
                     .notifier_builder()
                     .create()
                     .map_err(|e| {
                         ipc::port_error(instance, Channel::StandbyAnswered, "notifier", e)
                     })?,
-            )
-        } else {
-            None
+                handed_over: false,
+            },
         };
         let exchange = Arc::new(ParamExchange {
             ready: SwapSlot::new(),
@@ -500,7 +563,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         // wake listener), so that a connected peer is a pinned, locked one: a standby pinned
         // to the simulator's core only after the simulator's 300 ms of spinning calibration
         // was still setting up when handed tick 0.
-        let realtime = realtime::apply(args.realtime.request());
+        let realtime = realtime::apply(config.realtime);
         let listener = match wait {
             WaitMode::Spin => None,
             WaitMode::Event => Some(
@@ -521,21 +584,19 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             commands,
             next_command: None,
             listener,
-            answered,
-            standby: args.standby,
-            handed_over: false,
+            role,
             active: initial,
             exchange,
             params_thread: Some(params_thread),
             last_swap_ns: 0,
             swapped_since_last_command: false,
-            silence_check_ns: args.silence_check_ms.max(1) * 1_000_000,
+            silence_check_ns: config.silence_check_ms.max(1) * 1_000_000,
             last_activity_ns: monotonic_ns(),
             last_look_ns: monotonic_ns(),
             simulator_seen: false,
             stats: PolicyStats::default(),
             spin_window_ns: match wait {
-                WaitMode::Spin => args.spin_window_us * 1000,
+                WaitMode::Spin => config.spin_window_us * 1000,
                 WaitMode::Event => 0,
             },
             poll_from_ns: 0,
@@ -624,7 +685,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                     let receive_ns = monotonic_ns();
                     let frame = *sample.payload();
                     // Rehearsals warm the policy's path; the standby is not on it.
-                    if self.standby && is_rehearsal(&frame) {
+                    if self.role.reads_every_observation() && is_rehearsal(&frame) {
                         continue;
                     }
                     match latest {
@@ -638,7 +699,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                     // The standby acts on every observation, in order, so that its history
                     // is the whole stream when it has to answer; the policy acts on the
                     // newest only.
-                    if self.standby {
+                    if self.role.reads_every_observation() {
                         break;
                     }
                 }
@@ -665,11 +726,12 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         if frame.flags & observation_flags::EPISODE_START != 0 {
             self.active.reset();
         }
-        let mut flags = if self.standby {
-            self.collect_hand_over()?;
-            command_flags::STANDBY
-        } else {
-            0
+        let mut flags = match &mut self.role {
+            Role::Primary => 0,
+            Role::Standby { handed_over, .. } => {
+                *handed_over |= pending_hand_over(self.listener.as_ref())?;
+                command_flags::STANDBY
+            }
         };
         if self.swapped_since_last_command {
             flags |= command_flags::PARAMS_SWAPPED;
@@ -697,7 +759,11 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             flags,
             poll_gap_ns,
         })?;
-        if let Some(answered) = self.answered.as_ref().filter(|_| self.handed_over) {
+        if let Role::Standby {
+            answered,
+            handed_over: true,
+        } = &self.role
+        {
             // A failed notify leaves the waiting simulator to its next look (200 us at most),
             // not an error here.
             let _ = answered.notify();
@@ -778,33 +844,6 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         Ok(())
     }
 
-    /// The standby, about to answer: a hand-over raised after its last wait returned is
-    /// still pending (the observation can be read before the wake that hands its tick over
-    /// is, when the standby's wait ended on a timeout or a signal as its core came back from
-    /// a stop). Without this look the answer would go out unannounced and the simulator,
-    /// blocked on "answered", would find it only when its wait slice ran out, which on a
-    /// halted vCPU takes milliseconds, past the deadline (without it every stop of both
-    /// cores cost a miss).
-    /// One non-blocking receive, on the standby's own path only.
-    fn collect_hand_over(&mut self) -> Result<(), PolicyServeError> {
-        let Some(listener) = &self.listener else {
-            return Ok(());
-        };
-        let mut handed_over = false;
-        let tried = listener.try_wait(|activation| {
-            handed_over |= activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
-        });
-        if let Err(e) = tried
-            && e != ListenerWaitError::InterruptSignal
-        {
-            return Err(PolicyServeError::Transport(format!(
-                "look for a hand-over: {e:?}"
-            )));
-        }
-        self.handed_over |= handed_over;
-        Ok(())
-    }
-
     fn idle(&mut self) -> Result<PollOutcome, PolicyServeError> {
         if let Some(listener) = &self.listener {
             // Any activation means "look again"; for the standby, the hand-over id also
@@ -814,7 +853,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             let waited = listener.timed_wait(
                 |activation| {
                     notified = true;
-                    handed_over |= activation.id.as_value() == crate::standby::HAND_OVER_EVENT_ID;
+                    handed_over |= activation.id.as_value() == HAND_OVER_EVENT_ID;
                 },
                 EVENT_WAIT,
             );
@@ -826,7 +865,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                     "wait for event: {e:?}"
                 )));
             }
-            self.handed_over = handed_over;
+            if let Role::Standby {
+                handed_over: pending,
+                ..
+            } = &mut self.role
+            {
+                *pending = handed_over;
+            }
             self.stats.event_waits += 1;
             self.stats.event_timeouts += u64::from(!notified);
         } else {
@@ -863,6 +908,32 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     }
 }
 
+/// The standby, about to answer: whether a hand-over raised after its last wait returned is
+/// still pending (the observation can be read before the wake that hands its tick over
+/// is, when the standby's wait ended on a timeout or a signal as its core came back from
+/// a stop). Without this look the answer would go out unannounced and the simulator,
+/// blocked on "answered", would find it only when its wait slice ran out, which on a
+/// halted vCPU takes milliseconds, past the deadline (without it every stop of both
+/// cores cost a miss).
+/// One non-blocking receive, on the standby's own path only.
+fn pending_hand_over(listener: Option<&Listener<Ipc>>) -> Result<bool, PolicyServeError> {
+    let Some(listener) = listener else {
+        return Ok(false);
+    };
+    let mut handed_over = false;
+    let tried = listener.try_wait(|activation| {
+        handed_over |= activation.id.as_value() == HAND_OVER_EVENT_ID;
+    });
+    if let Err(e) = tried
+        && e != ListenerWaitError::InterruptSignal
+    {
+        return Err(PolicyServeError::Transport(format!(
+            "look for a hand-over: {e:?}"
+        )));
+    }
+    Ok(handed_over)
+}
+
 impl<B: PolicyBackend> Drop for PolicyLoop<B> {
     fn drop(&mut self) {
         self.exchange.stop.store(true, Ordering::Release);
@@ -874,7 +945,7 @@ impl<B: PolicyBackend> Drop for PolicyLoop<B> {
 
 fn spawn_params_thread<B, V>(
     instance: InstanceName,
-    role: Role,
+    role: ipc::Role,
     channel: Channel,
     exchange: Arc<ParamExchange<B>>,
     mut validate: V,
@@ -996,7 +1067,7 @@ pub enum PolicyExit {
 /// `policy-process serve`: reads and validates the initial blob with `validate`, then answers
 /// observations until the simulator shuts down or vanishes, or a stop signal arrives.
 pub fn serve_policy<B, V>(
-    args: &PolicyServeArgs,
+    config: &PolicyLoopConfig,
     mut validate: V,
 ) -> Result<(PolicyExit, PolicyStats, RealtimeSetup), PolicyServeError>
 where
@@ -1004,25 +1075,30 @@ where
     V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
 {
     shutdown::install_handlers();
-    args.check().map_err(PolicyServeError::InvalidArguments)?;
-    let blob = crate::params::read_blob_file(&args.policy, MAX_PARAM_BLOB_BYTES)
-        .map_err(|e| PolicyServeError::ReadPolicy(args.policy.clone(), e))?;
+    config
+        .validate()
+        .map_err(PolicyServeError::InvalidArguments)?;
+    let blob = read_blob_file(&config.policy, MAX_PARAM_BLOB_BYTES)
+        .map_err(|e| PolicyServeError::ReadPolicy(config.policy.clone(), e))?;
     let initial =
-        validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(args.policy.clone(), e))?;
+        validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(config.policy.clone(), e))?;
     drop(blob);
-    let mut policy = PolicyLoop::new(args, initial, validate)?;
+    let mut policy = PolicyLoop::new(config, initial, validate)?;
     let setup = policy.realtime_setup().clone();
     for warning in &setup.warnings {
         eprintln!("policy-process: warning: {warning}");
     }
     eprintln!(
         "policy-process: {}instance {}, parameters {:016x}, waiting with {:?} ({setup})",
-        if args.standby { "hot standby, " } else { "" },
-        args.instance,
+        match config.role {
+            ServeRole::Primary => "",
+            ServeRole::Standby => "hot standby, ",
+        },
+        config.instance,
         policy.active_hash(),
-        args.effective_wait()
+        config.effective_wait()
     );
-    let give_up = monotonic_ns() + (args.connect_timeout_s.max(0.0) * 1e9) as u64;
+    let give_up = monotonic_ns() + (config.connect_timeout_s.max(0.0) * 1e9) as u64;
     let exit = loop {
         if shutdown::requested() {
             break PolicyExit::Stopped;
@@ -1032,7 +1108,7 @@ where
             PollOutcome::Idle => {
                 if !policy.simulator_seen() && monotonic_ns() > give_up {
                     return Err(PolicyServeError::SimulatorNeverConnected {
-                        timeout_s: args.connect_timeout_s,
+                        timeout_s: config.connect_timeout_s,
                     });
                 }
             }

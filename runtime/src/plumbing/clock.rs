@@ -74,6 +74,24 @@ pub fn seconds_option(flag: &str, seconds: f64) -> Result<std::time::Duration, S
     }
 }
 
+/// `value` of the option `flag`, refused (naming the flag, the value and the range) unless
+/// it is in `range`.
+pub fn range_option(
+    flag: &str,
+    value: u64,
+    range: &std::ops::RangeInclusive<u64>,
+) -> Result<(), String> {
+    if range.contains(&value) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{flag} {value} is not in {}..={}",
+            range.start(),
+            range.end()
+        ))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,6 +2,14 @@
 //! system does not permit it (a development machine without CAP_SYS_NICE still runs).
 
 use std::fmt;
+use std::ops::RangeInclusive;
+
+/// The SCHED_FIFO priority of a loop thread unless told otherwise (the simulator's and the
+/// policy's; the hot standby runs one below the simulator on its core).
+pub const DEFAULT_FIFO_PRIORITY: i32 = 80;
+
+/// The SCHED_FIFO priorities there are (as the command lines' ranges take them).
+pub const FIFO_PRIORITY_RANGE: RangeInclusive<i64> = 1..=99;
 
 /// What a process asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -12,6 +20,32 @@ pub struct RealtimeRequest {
     pub fifo_priority: Option<i32>,
     /// Lock current and future pages in memory so that no page fault hits the hot loop.
     pub lock_memory: bool,
+}
+
+impl Default for RealtimeRequest {
+    /// A loop thread's request unless told otherwise: no pinning, SCHED_FIFO at
+    /// [`DEFAULT_FIFO_PRIORITY`], memory locked.
+    fn default() -> Self {
+        Self {
+            core: None,
+            fifo_priority: Some(DEFAULT_FIFO_PRIORITY),
+            lock_memory: true,
+        }
+    }
+}
+
+impl RealtimeRequest {
+    /// Refuses a priority SCHED_FIFO does not have.
+    pub fn validate(&self) -> Result<(), String> {
+        match self.fifo_priority {
+            Some(priority) if !FIFO_PRIORITY_RANGE.contains(&i64::from(priority)) => Err(format!(
+                "--fifo-priority {priority} is not in {}..={}",
+                FIFO_PRIORITY_RANGE.start(),
+                FIFO_PRIORITY_RANGE.end()
+            )),
+            _ => Ok(()),
+        }
+    }
 }
 
 /// What was actually granted; `warnings` lists what was asked for but refused.

@@ -6,8 +6,8 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, InstanceName, MAX_PARAM_BLOB_BYTES, ParamVerdict};
 
-use crate::clock::monotonic_ns;
-use crate::ipc::{self, IpcError, Role};
+use crate::plumbing::clock::monotonic_ns;
+use crate::plumbing::ipc::{self, IpcError, Role};
 
 /// Why a blob could not be delivered (a delivered but rejected blob is not an error: it is a
 /// [`ParamVerdict`] with the policy's reason).
@@ -313,7 +313,7 @@ pub fn describe_accepted(published: &Published) -> String {
             "accepted{who}: parameters {:016x} active (swap {} ns on the control thread, {} us from arrival)",
             verdict.active_hash,
             verdict.swap_ns,
-            crate::latency::micros(verdict.request_to_swap_ns)
+            crate::accounting::latency::micros(verdict.request_to_swap_ns)
         )
     };
     match &published.standby {

@@ -10,10 +10,10 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{CommandFrame, InstanceName, ObservationFrame};
 
-use crate::clock::monotonic_ns;
-use crate::ipc::{self, Ipc, IpcError, Role};
-use crate::latency::new_histogram;
-use crate::shutdown;
+use crate::accounting::latency::new_histogram;
+use crate::plumbing::clock::monotonic_ns;
+use crate::plumbing::ipc::{self, Ipc, IpcError, Role};
+use crate::plumbing::shutdown;
 
 /// Why the ping-pong failed.
 #[derive(Debug)]

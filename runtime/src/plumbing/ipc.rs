@@ -9,6 +9,9 @@ use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, ObservationFrame, ParamVerdict};
 
+/// How long either loop waits for its peer to connect unless told otherwise, seconds.
+pub const DEFAULT_CONNECT_TIMEOUT_S: f64 = 30.0;
+
 /// The iceoryx2 service flavour Rally uses: inter-process, one thread per port.
 pub type Ipc = ipc::Service;
 /// The observation publish-subscribe service.
@@ -132,7 +135,7 @@ impl fmt::Display for IpcError {
 impl std::error::Error for IpcError {}
 
 /// Creates the node of `role` on `instance`. Signal handling is left to Rally (see
-/// [`crate::shutdown`]) so that iceoryx2 installs no handlers of its own.
+/// [`crate::plumbing::shutdown`]) so that iceoryx2 installs no handlers of its own.
 pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, IpcError> {
     // iceoryx2 warns on stderr that it runs with its built-in default config; that is the
     // intended set-up, so only its errors are shown.

@@ -5,13 +5,13 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
 
-use crate::interval_log::IntervalRecord;
-use crate::latency::LatencySummary;
-use crate::misses::{MissCauseCounts, MissedTick};
-use crate::realtime::RealtimeSetup;
-use crate::sim_loop::Mode;
-use crate::slowest_ticks::SlowTick;
-use crate::steal::{CpuSteal, steal_summary};
+use crate::accounting::interval_log::IntervalRecord;
+use crate::accounting::latency::LatencySummary;
+use crate::accounting::misses::{MissCauseCounts, MissedTick};
+use crate::accounting::slowest_ticks::SlowTick;
+use crate::accounting::steal::{CpuSteal, steal_summary};
+use crate::loops::sim_loop::Mode;
+use crate::plumbing::realtime::RealtimeSetup;
 
 /// Something that went wrong during a run and was handled.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,7 +72,7 @@ impl From<&RealtimeSetup> for RealtimeReport {
     }
 }
 
-/// Where the realtime deadlines were put (`--phase-calibration-ms`, [`crate::deadline_phase`]).
+/// Where the realtime deadlines were put (`--phase-calibration-ms`, [`crate::qualification::deadline_phase`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DeadlinePhaseReport {
     /// How long the simulator's control thread spun to find the stalls.
@@ -120,7 +120,7 @@ pub struct RunReport {
     pub hit_rate: f64,
     /// Ticks whose matching command the simulator had not received by the command deadline
     /// (observation publish time + `command_deadline_us`; lockstep: + the lockstep
-    /// timeout); they stepped with the safe command. See [`crate::cadence`].
+    /// timeout); they stepped with the safe command. See [`crate::accounting::cadence`].
     pub deadline_misses: u64,
     /// Commands that arrived after their command deadline (discarded).
     pub late_commands: u64,
@@ -147,8 +147,8 @@ pub struct RunReport {
     #[serde(default)]
     pub standby_rescued: u64,
     /// Why the policy was later than the hand-over to the standby on those ticks (the
-    /// hand-over is their deadline here; [`crate::misses::MissCause`]), and the first
-    /// [`crate::misses::MISSES_KEPT`] of them.
+    /// hand-over is their deadline here; [`crate::accounting::misses::MissCause`]), and the first
+    /// [`crate::accounting::misses::MISSES_KEPT`] of them.
     #[serde(default)]
     pub standby_covered_causes: MissCauseCounts,
     #[serde(default)]
@@ -179,13 +179,13 @@ pub struct RunReport {
     /// Latency percentiles, nanoseconds.
     pub latency_ns: LatencySummary,
     /// The answered ticks with the longest end-to-end times (at most
-    /// [`crate::slowest_ticks::SLOWEST_KEPT`]), slowest first, with each phase's share.
+    /// [`crate::accounting::slowest_ticks::SLOWEST_KEPT`]), slowest first, with each phase's share.
     #[serde(default)]
     pub slowest_ticks: Vec<SlowTick>,
-    /// `deadline_misses` by cause ([`crate::misses::MissCause`]): whose failure each was.
+    /// `deadline_misses` by cause ([`crate::accounting::misses::MissCause`]): whose failure each was.
     #[serde(default)]
     pub miss_causes: MissCauseCounts,
-    /// The first [`crate::misses::MISSES_KEPT`] misses, in tick order, each with its cause and
+    /// The first [`crate::accounting::misses::MISSES_KEPT`] misses, in tick order, each with its cause and
     /// its late answer's times.
     #[serde(default)]
     pub misses: Vec<MissedTick>,

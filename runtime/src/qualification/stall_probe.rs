@@ -16,124 +16,41 @@ use std::time::Duration;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 
-use crate::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
-use crate::deadline_phase::{PhaseConcentration, concentration};
-use crate::latency::Percentiles;
-use crate::realtime::{self, RealtimeRequest};
-use crate::steal::StealSnapshot;
+use crate::accounting::latency::Percentiles;
+use crate::accounting::steal::StealSnapshot;
+use crate::plumbing::clock::{NANOS_PER_SECOND, monotonic_ns, sleep_until_ns};
+use crate::plumbing::realtime::{self, RealtimeRequest};
+use crate::qualification::deadline_phase::{PhaseConcentration, concentration};
+use crate::qualification::gaps::{GapRecorder, Stall};
 
-/// A stretch of time one probe thread did not run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-pub struct Stall {
-    /// Start, nanoseconds after the probe started.
-    pub start_ns: u64,
-    pub length_ns: u64,
-}
-
-/// What one probe thread saw: every gap into a histogram, the stalls (gaps of at least
-/// the threshold) with their times, up to a preallocated capacity.
-#[derive(Debug)]
-pub struct GapRecorder {
-    origin_ns: u64,
-    /// The previous read (none before the first).
-    last_ns: Option<u64>,
-    threshold_ns: u64,
-    reads: u64,
-    /// Time between the first and the last read, deliberate pauses left out.
-    observed_ns: u64,
-    gaps: Histogram<u64>,
-    stalls: Vec<Stall>,
-    stalls_not_kept: u64,
-}
-
-impl GapRecorder {
-    /// Stall times are given from `origin_ns`; `capacity` stalls are kept with their times,
-    /// later ones only counted.
-    pub fn new(origin_ns: u64, threshold_ns: u64, capacity: usize) -> Self {
-        Self {
-            origin_ns,
-            last_ns: None,
-            threshold_ns,
-            reads: 0,
-            observed_ns: 0,
-            gaps: Histogram::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3)
-                .expect("valid histogram bounds"),
-            stalls: Vec::with_capacity(capacity),
-            stalls_not_kept: 0,
-        }
+/// What `recorder` saw on `core`, with the core's steal time over the same stretch.
+pub fn core_report(recorder: &GapRecorder, core: usize, steal_ns: u64) -> CoreReport {
+    let mut lengths =
+        Histogram::<u64>::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3).expect("valid bounds");
+    for stall in &recorder.stalls {
+        lengths.saturating_record(stall.length_ns);
     }
-
-    /// One clock read. Allocates nothing once built.
-    #[inline]
-    pub fn observe(&mut self, now_ns: u64) {
-        self.reads += 1;
-        let Some(last_ns) = self.last_ns.replace(now_ns) else {
-            return;
-        };
-        let gap = now_ns.saturating_sub(last_ns);
-        self.observed_ns += gap;
-        // Gaps below 1 ns are two reads of the same clock tick.
-        if gap > 0 {
-            self.gaps.saturating_record(gap);
-        }
-        if gap >= self.threshold_ns {
-            if self.stalls.len() < self.stalls.capacity() {
-                self.stalls.push(Stall {
-                    start_ns: last_ns.saturating_sub(self.origin_ns),
-                    length_ns: gap,
-                });
-            } else {
-                self.stalls_not_kept += 1;
-            }
-        }
-    }
-
-    /// Forgets the previous read, so that a deliberate pause is not a stall.
-    pub fn restart(&mut self) {
-        self.last_ns = None;
-    }
-
-    pub fn stalls(&self) -> &[Stall] {
-        &self.stalls
-    }
-
-    pub fn stall_count(&self) -> u64 {
-        self.stalls.len() as u64 + self.stalls_not_kept
-    }
-
-    /// Total time lost in stalls that were kept.
-    pub fn stalled_ns(&self) -> u64 {
-        self.stalls.iter().map(|s| s.length_ns).sum()
-    }
-
-    pub fn core_report(&self, core: usize, steal_ns: u64) -> CoreReport {
-        let mut lengths = Histogram::<u64>::new_with_bounds(1, 3_600 * NANOS_PER_SECOND, 3)
-            .expect("valid bounds");
-        for stall in &self.stalls {
-            lengths.saturating_record(stall.length_ns);
-        }
-        CoreReport {
-            core,
-            clock_reads: self.reads,
-            gap_ns: Percentiles::of(&self.gaps),
-            stall_ns: Percentiles::of(&lengths),
-            stalls_per_s: self.stall_count() as f64 / (self.observed_ns as f64 / 1e9).max(1e-9),
-            stalls_of_1ms_or_more: self
-                .stalls
-                .iter()
-                .filter(|s| s.length_ns >= 1_000_000)
-                .take(LONG_STALLS_LISTED)
-                .copied()
-                .collect(),
-            stalls: self.stall_count(),
-            stalled_ms: self.stalled_ns() as f64 / 1e6,
-            steal_ms: steal_ns as f64 / 1e6,
-            longest: longest(&self.stalls, 10),
-            periodic: PERIODS_CHECKED_NS
-                .iter()
-                .map(|&period| concentration(&self.stalls, self.origin_ns, period))
-                .collect(),
-        }
+    CoreReport {
+        core,
+        clock_reads: recorder.reads,
+        gap_ns: Percentiles::of(&recorder.gaps),
+        stall_ns: Percentiles::of(&lengths),
+        stalls_per_s: recorder.stall_count() as f64 / (recorder.observed_ns as f64 / 1e9).max(1e-9),
+        stalls_of_1ms_or_more: recorder
+            .stalls
+            .iter()
+            .filter(|s| s.length_ns >= 1_000_000)
+            .take(LONG_STALLS_LISTED)
+            .copied()
+            .collect(),
+        stalls: recorder.stall_count(),
+        stalled_ms: recorder.stalled_ns() as f64 / 1e6,
+        steal_ms: steal_ns as f64 / 1e6,
+        longest: longest(&recorder.stalls, 10),
+        periodic: PERIODS_CHECKED_NS
+            .iter()
+            .map(|&period| concentration(&recorder.stalls, recorder.origin_ns, period))
+            .collect(),
     }
 }
 
@@ -212,7 +129,7 @@ pub struct CoreReport {
     pub longest: Vec<Stall>,
     /// How strongly the stalls' starts cluster at one phase of 1, 2, 4 and 10 ms on
     /// CLOCK_MONOTONIC: a timer tick shows as a share near 1 at its period (what the loop's
-    /// deadline phase calibration avoids, see [`crate::deadline_phase`]).
+    /// deadline phase calibration avoids, see [`crate::qualification::deadline_phase`]).
     pub periodic: Vec<PhaseConcentration>,
 }
 
@@ -410,7 +327,7 @@ pub fn run(
         .zip(cores)
         .zip(steal_at_end.iter().zip(&steal_at_start))
         .map(|((recorder, &core), (end, start))| {
-            recorder.core_report(core, end.saturating_sub(*start))
+            core_report(recorder, core, end.saturating_sub(*start))
         })
         .collect();
     let others: Vec<&[Stall]> = recorders[1..].iter().map(GapRecorder::stalls).collect();
@@ -454,7 +371,7 @@ mod tests {
         assert_eq!(recorder.stalls(), &[stall(150, 550), stall(750, 1_150)]);
         assert_eq!(recorder.stall_count(), 3);
         assert_eq!(recorder.stalled_ns(), 1_700);
-        let report = recorder.core_report(3, 2_000_000);
+        let report = core_report(&recorder, 3, 2_000_000);
         assert_eq!(report.clock_reads, 7);
         assert_eq!(report.gap_ns.count, 6);
         assert_eq!(report.gap_ns.max, 1_150);
@@ -481,7 +398,7 @@ mod tests {
         assert_eq!(recorder.stall_count(), 0);
         // 100 ns observed (the pause is not), no stall in it.
         assert_eq!(recorder.observed_ns, 100);
-        assert_eq!(recorder.core_report(0, 0).gap_ns.count, 1);
+        assert_eq!(core_report(&recorder, 0, 0).gap_ns.count, 1);
     }
 
     #[test]

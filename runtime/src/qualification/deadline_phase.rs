@@ -15,8 +15,8 @@
 
 use serde::Serialize;
 
-use crate::clock::monotonic_ns;
-use crate::stall_probe::{GapRecorder, Stall};
+use crate::plumbing::clock::monotonic_ns;
+use crate::qualification::gaps::{GapRecorder, Stall};
 
 /// Resolution of the folded stall map.
 pub const PHASE_BIN_NS: u64 = 10_000;
