@@ -10,7 +10,7 @@ use crate::accounting::latency::LatencySummary;
 use crate::accounting::misses::{MissCauseCounts, MissedTick};
 use crate::accounting::slowest_ticks::SlowTick;
 use crate::accounting::steal::{CpuSteal, steal_summary};
-use crate::loops::sim_loop::Mode;
+use crate::plumbing::pacer::Mode;
 use crate::plumbing::realtime::RealtimeSetup;
 
 /// Something that went wrong during a run and was handled.
