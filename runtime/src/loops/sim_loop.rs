@@ -33,7 +33,7 @@ use crate::loops::standby::StandbyLink;
 use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option};
 use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, Role};
 pub use crate::plumbing::pacer::Mode;
-use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE};
+use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
 use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::plumbing::shutdown;
 use crate::qualification::deadline_phase;
@@ -437,6 +437,20 @@ struct RunStats {
     faults_dropped: u64,
 }
 
+/// When a tick's observation went out, and when its answer is due.
+#[derive(Debug, Clone, Copy)]
+struct Published {
+    /// The send time stamped in the observation.
+    sent_ns: u64,
+    /// When the send returned (a miss whose observation took long to go out was the
+    /// simulator's core stopping in the send: `misses`).
+    send_returned_ns: u64,
+    /// The command deadline.
+    command_deadline_ns: u64,
+    /// How late the simulator woke for the tick's deadline (0 in lockstep).
+    lateness_ns: u64,
+}
+
 /// The simulator's serve loop over a [`SimBackend`].
 pub struct SimLoop<B: SimBackend> {
     config: SimLoopConfig,
@@ -676,136 +690,197 @@ impl<B: SimBackend> SimLoop<B> {
         &self.realtime
     }
 
-    /// Runs one tick: wait for the deadline (realtime), publish the observation, wait for the
-    /// answer until the command deadline, step the world with it or with the safe command.
+    /// Runs one tick: wait for the deadline (realtime), publish the observation, await the
+    /// answer until the command deadline, judge it (the policy's, the standby's or the safe
+    /// command), step the world with it and account for the tick.
     /// Allocates nothing unless a fault is recorded for the first time past capacity.
     pub fn tick(&mut self) -> Result<TickOutcome, SimServeError> {
         let sequence = self.sequence;
-        // Realtime only: a lockstep tick's sample was prepared at the end of the previous one.
-        let frame = self.pacer.is_some().then(|| self.observation_frame());
-        let wake = match (self.pacer.as_mut(), frame) {
-            (Some(pacer), Some(frame)) => {
-                // Once per tick, before the spin: a subscriber that connected since the last
-                // tick (a restarted policy) is mapped now, not inside the spin or the send.
-                let _ = self.observations.update_connections();
-                let mut warm = WarmUp {
-                    commands: &self.commands,
-                    observations: &self.observations,
-                    prepared: &mut self.next_observation,
-                    frame,
-                    loan_pending: true,
-                    stats: &mut self.stats,
-                    misses: &mut self.misses,
-                    covered: &mut self.covered,
-                    standby: self.standby.as_mut(),
-                    rehearse_at_ns: rehearsal_times(
-                        &self.config.rehearsal_lead_us,
-                        pacer.next_deadline_ns(),
-                    ),
-                    rehearsals_sent: 0,
-                    sequence,
-                };
-                let wake = pacer.wait_warming(|| warm.step());
-                self.record(Metric::TickLateness, wake.lateness_ns());
-                Some(wake)
-            }
-            _ => None,
-        };
-
-        let (published_ns, send_returned_ns) =
-            self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
-        let command_deadline = self.cadence.command_deadline(published_ns);
-        if let Some(standby) = self.standby.as_mut() {
-            standby.new_tick(wake.map_or(0, |wake| wake.lateness_ns()));
-        }
-        let answer = self.await_command(sequence, published_ns, command_deadline)?;
+        let wake = self.wait(sequence);
+        let published = self.publish(wake)?;
+        let answer =
+            self.await_command(sequence, published.sent_ns, published.command_deadline_ns)?;
         let received_ns = answer.map(|(_, received_ns)| received_ns);
+        let velocities = self.judge(sequence, &published, answer);
+        let outcome = self.step(sequence, &velocities)?;
+        Ok(self.account(wake, &published, received_ns, outcome))
+    }
+
+    /// Realtime: spins until the tick's deadline, rehearsing the policy's path and loaning
+    /// the observation's sample on the way ([`WarmUp`]), and records how late it woke.
+    /// Lockstep: nothing to wait for (the tick's sample was prepared at the end of the
+    /// previous one).
+    fn wait(&mut self, sequence: u64) -> Option<Wakeup> {
+        let frame = self.pacer.is_some().then(|| self.observation_frame())?;
+        let pacer = self.pacer.as_mut()?;
+        // Once per tick, before the spin: a subscriber that connected since the last tick (a
+        // restarted policy) is mapped now, not inside the spin or the send.
+        let _ = self.observations.update_connections();
+        let mut warm = WarmUp {
+            commands: &self.commands,
+            observations: &self.observations,
+            prepared: &mut self.next_observation,
+            frame,
+            loan_pending: true,
+            stats: &mut self.stats,
+            misses: &mut self.misses,
+            covered: &mut self.covered,
+            standby: self.standby.as_mut(),
+            rehearse_at_ns: rehearsal_times(
+                &self.config.rehearsal_lead_us,
+                pacer.next_deadline_ns(),
+            ),
+            rehearsals_sent: 0,
+            sequence,
+        };
+        let wake = pacer.wait_warming(|| warm.step());
+        self.record(Metric::TickLateness, wake.lateness_ns());
+        Some(wake)
+    }
+
+    /// Sends the tick's observation, stamped with its deadline, and starts the standby's
+    /// tick.
+    fn publish(&mut self, wake: Option<Wakeup>) -> Result<Published, SimServeError> {
+        let (sent_ns, send_returned_ns) =
+            self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
+        let published = Published {
+            sent_ns,
+            send_returned_ns,
+            command_deadline_ns: self.cadence.command_deadline(sent_ns),
+            lateness_ns: wake.map_or(0, |wake| wake.lateness_ns()),
+        };
+        if let Some(standby) = self.standby.as_mut() {
+            standby.new_tick(published.lateness_ns);
+        }
+        Ok(published)
+    }
+
+    /// What the robot does this tick: the policy's answer if it came in time, the standby's
+    /// if it covered for the policy, else the safe command (a miss). Then the standby is woken
+    /// to read the observation, and a lost policy's dead node cleaned up.
+    fn judge(
+        &mut self,
+        sequence: u64,
+        published: &Published,
+        answer: Option<(CommandFrame, u64)>,
+    ) -> [f64; FRAME_JOINT_COUNT] {
         let velocities = match answer {
             Some((command, received_ns))
-                if command.flags & command_flags::STANDBY != 0
-                    && self.cadence.on_time(published_ns, Some(received_ns)) =>
+                if self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
             {
-                self.stats.standby_answers += 1;
-                self.record(
-                    Metric::StandbyEndToEnd,
-                    received_ns.saturating_sub(published_ns),
-                );
-                // The policy missed the tick all the same: logged, with the hand-over as its
-                // deadline, where its late answer will explain it, and counted towards its
-                // loss.
-                let handed_over_ns = self
-                    .standby
-                    .as_ref()
-                    .map_or(command_deadline, |standby| published_ns + standby.after_ns);
-                self.covered.missed(
-                    sequence,
-                    published_ns,
-                    send_returned_ns,
-                    handed_over_ns,
-                    wake.map_or(0, |wake| wake.lateness_ns()),
-                    None,
-                );
-                if let Some(standby) = self.standby.as_ref() {
-                    self.covered
-                        .note_standby(sequence, true, standby.last_answered());
+                if command.flags & command_flags::STANDBY != 0 {
+                    self.covered_by_standby(sequence, published, &command, received_ns)
+                } else {
+                    self.accept_command(
+                        &command,
+                        published.sent_ns,
+                        received_ns,
+                        published.lateness_ns,
+                    )
                 }
-                self.count_miss(sequence);
-                self.finite_velocities(&command)
             }
-            Some((command, received_ns))
-                if command.flags & command_flags::STANDBY == 0
-                    && self.cadence.on_time(published_ns, Some(received_ns)) =>
-            {
-                let lateness_ns = wake.map_or(0, |wake| wake.lateness_ns());
-                self.accept_command(&command, published_ns, received_ns, lateness_ns)
-            }
-            late_or_none => {
-                // A matching command first seen after the deadline (the simulator was not
-                // running when it arrived) is too late for this tick as well.
-                self.stats.late_commands += u64::from(late_or_none.is_some());
-                self.misses.missed(
-                    sequence,
-                    published_ns,
-                    send_returned_ns,
-                    command_deadline,
-                    wake.map_or(0, |wake| wake.lateness_ns()),
-                    late_or_none
-                        .as_ref()
-                        .map(|(command, _)| command)
-                        .filter(|command| command.flags & command_flags::STANDBY == 0),
-                );
-                if let Some(standby) = self.standby.as_ref() {
-                    self.misses.note_standby(
-                        sequence,
-                        standby.handed_over(),
-                        standby.last_answered(),
-                    );
-                }
-                self.count_miss(sequence);
-                SAFE_VELOCITIES
-            }
+            late_or_none => self.miss(sequence, published, late_or_none.as_ref()),
         };
         // The standby reads every observation, the answered ones while this core sleeps.
         if let Some(standby) = self.standby.as_mut() {
             standby.wake();
         }
+        self.tend_lost_policy(sequence);
+        velocities
+    }
+
+    /// The standby answered in time for a policy that did not: its command is the robot's.
+    fn covered_by_standby(
+        &mut self,
+        sequence: u64,
+        published: &Published,
+        command: &CommandFrame,
+        received_ns: u64,
+    ) -> [f64; FRAME_JOINT_COUNT] {
+        self.stats.standby_answers += 1;
+        self.record(
+            Metric::StandbyEndToEnd,
+            received_ns.saturating_sub(published.sent_ns),
+        );
+        // The policy missed the tick all the same: logged, with the hand-over as its
+        // deadline, where its late answer will explain it, and counted towards its loss.
+        let handed_over_ns = self
+            .standby
+            .as_ref()
+            .map_or(published.command_deadline_ns, |standby| {
+                published.sent_ns + standby.after_ns
+            });
+        self.covered.missed(
+            sequence,
+            published.sent_ns,
+            published.send_returned_ns,
+            handed_over_ns,
+            published.lateness_ns,
+            None,
+        );
+        if let Some(standby) = self.standby.as_ref() {
+            self.covered
+                .note_standby(sequence, true, standby.last_answered());
+        }
+        self.count_miss(sequence);
+        self.finite_velocities(command)
+    }
+
+    /// No answer in time (`late`: the matching one, first seen after the deadline): the
+    /// tick is a miss and the robot gets the safe command.
+    fn miss(
+        &mut self,
+        sequence: u64,
+        published: &Published,
+        late: Option<&(CommandFrame, u64)>,
+    ) -> [f64; FRAME_JOINT_COUNT] {
+        // A matching command first seen after the deadline (the simulator was not running
+        // when it arrived) is too late for this tick as well.
+        self.stats.late_commands += u64::from(late.is_some());
+        self.misses.missed(
+            sequence,
+            published.sent_ns,
+            published.send_returned_ns,
+            published.command_deadline_ns,
+            published.lateness_ns,
+            late.map(|(command, _)| command)
+                .filter(|command| command.flags & command_flags::STANDBY == 0),
+        );
+        if let Some(standby) = self.standby.as_ref() {
+            self.misses
+                .note_standby(sequence, standby.handed_over(), standby.last_answered());
+        }
+        self.count_miss(sequence);
+        SAFE_VELOCITIES
+    }
+
+    /// While the policy is lost, asks for dead-node cleanup every [`CLEANUP_EVERY_TICKS`],
+    /// and reports what the cleaner removed.
+    fn tend_lost_policy(&mut self, sequence: u64) {
         if let Some(lost_at) = self.stats.lost_since
             && (sequence - lost_at).is_multiple_of(CLEANUP_EVERY_TICKS)
         {
             self.cleaner.request();
         }
-        {
-            let nodes = self.cleaner.take_cleaned();
-            if nodes > 0 {
-                self.push_fault(Fault::DeadNodesCleaned {
-                    tick: sequence,
-                    nodes,
-                });
-            }
+        let nodes = self.cleaner.take_cleaned();
+        if nodes > 0 {
+            self.push_fault(Fault::DeadNodesCleaned {
+                tick: sequence,
+                nodes,
+            });
         }
+    }
 
-        self.command_stream.add(sequence, &velocities);
-        let step = self.backend.step(&velocities);
+    /// Steps the world with `velocities` (hashed into the command stream first), ends the
+    /// episode when it is done or its state is not finite, and in lockstep prepares the next
+    /// tick's observation.
+    fn step(
+        &mut self,
+        sequence: u64,
+        velocities: &[f64; FRAME_JOINT_COUNT],
+    ) -> Result<TickOutcome, SimServeError> {
+        self.command_stream.add(sequence, velocities);
+        let step = self.backend.step(velocities);
         self.stats.cycles += 1;
         self.sequence += 1;
         self.tick_in_episode += 1;
@@ -818,34 +893,53 @@ impl<B: SimBackend> SimLoop<B> {
                 episode: self.episode,
             });
         }
-        let mut outcome = TickOutcome::Continue;
-        if step.done || state_nan {
-            let result = if state_nan {
-                EpisodeOutcome::default()
-            } else {
-                self.backend.episode_outcome()
-            };
-            self.stats.throws += 1;
-            self.stats.hits += u64::from(result.hit);
-            self.stats.successes += u64::from(result.success);
-            self.stats.legal_successes += u64::from(result.legal_success);
-            self.episode += 1;
-            self.tick_in_episode = 0;
-            if self.config.throws != 0 && self.stats.throws >= self.config.throws {
-                outcome = TickOutcome::Finished;
-            } else {
-                self.state = self
-                    .backend
-                    .reset(episode_seed(self.config.seed, self.episode))
-                    .map_err(SimServeError::Backend)?;
-                self.next_flags = observation_flags::EPISODE_START;
-            }
-        }
+        let outcome = if step.done || state_nan {
+            self.end_episode(state_nan)?
+        } else {
+            TickOutcome::Continue
+        };
         // A realtime tick loans its sample while spinning before its deadline (`WarmUp`).
         if outcome == TickOutcome::Continue && self.pacer.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
+        Ok(outcome)
+    }
 
+    /// Counts the episode's outcome (none for a state that is not finite) and resets the
+    /// world for the next one, unless that was the last throw.
+    fn end_episode(&mut self, state_nan: bool) -> Result<TickOutcome, SimServeError> {
+        let result = if state_nan {
+            EpisodeOutcome::default()
+        } else {
+            self.backend.episode_outcome()
+        };
+        self.stats.throws += 1;
+        self.stats.hits += u64::from(result.hit);
+        self.stats.successes += u64::from(result.success);
+        self.stats.legal_successes += u64::from(result.legal_success);
+        self.episode += 1;
+        self.tick_in_episode = 0;
+        if self.config.throws != 0 && self.stats.throws >= self.config.throws {
+            return Ok(TickOutcome::Finished);
+        }
+        self.state = self
+            .backend
+            .reset(episode_seed(self.config.seed, self.episode))
+            .map_err(SimServeError::Backend)?;
+        self.next_flags = observation_flags::EPISODE_START;
+        Ok(TickOutcome::Continue)
+    }
+
+    /// Judges the tick's timing ([`Cadence`]), publishes the counters the interval logger
+    /// reads, rotates the interval log, and ends the run on a stop request or at its
+    /// duration.
+    fn account(
+        &mut self,
+        wake: Option<Wakeup>,
+        published: &Published,
+        received_ns: Option<u64>,
+        outcome: TickOutcome,
+    ) -> TickOutcome {
         let finished_ns = monotonic_ns();
         match wake {
             Some(wake) => {
@@ -853,15 +947,28 @@ impl<B: SimBackend> SimLoop<B> {
                     deadline_ns: wake.deadline_ns,
                     woke_ns: wake.woke_ns,
                     skipped_periods: wake.skipped,
-                    published_ns,
+                    published_ns: published.sent_ns,
                     command_received_ns: received_ns,
                     finished_ns,
                 });
             }
             None => {
-                self.cadence.account_unpaced(published_ns, received_ns);
+                self.cadence.account_unpaced(published.sent_ns, received_ns);
             }
         }
+        self.publish_counters();
+        if let Some(intervals) = self.intervals.as_mut() {
+            intervals.rotate_if_due(finished_ns);
+        }
+        if shutdown::requested() || self.stop_at_ns.is_some_and(|stop| finished_ns >= stop) {
+            TickOutcome::Finished
+        } else {
+            outcome
+        }
+    }
+
+    /// The counters the interval logger's thread reads.
+    fn publish_counters(&self) {
         self.counters
             .cycles
             .store(self.stats.cycles, Ordering::Relaxed);
@@ -882,13 +989,6 @@ impl<B: SimBackend> SimLoop<B> {
         self.counters
             .standby_answers
             .store(self.stats.standby_answers, Ordering::Relaxed);
-        if let Some(intervals) = self.intervals.as_mut() {
-            intervals.rotate_if_due(finished_ns);
-        }
-        if shutdown::requested() || self.stop_at_ns.is_some_and(|stop| finished_ns >= stop) {
-            outcome = TickOutcome::Finished;
-        }
-        Ok(outcome)
     }
 
     /// The observation of the coming tick, as far as it is known before its deadline (all
