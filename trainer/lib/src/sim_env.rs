@@ -34,6 +34,21 @@ impl SimEnvironment {
         &self.config
     }
 
+    /// [`Environment::step`] with the simulator's whole answer: a caller that shows the
+    /// episode's last observation and its events (the Python binding) needs more than
+    /// the trait gives.
+    pub fn step_world(&mut self, velocities: &[f64; JOINT_COUNT]) -> rally_sim::StepResult {
+        let result = self.world.step(velocities);
+        self.collision
+            .push(result.collisions.table || result.collisions.self_collision);
+        result
+    }
+
+    /// The observation as the trait returns it: 8 joint positions, then the ball.
+    pub fn flatten_observation(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
+        flatten(observation)
+    }
+
     pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
         let world =
             World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;
@@ -68,9 +83,7 @@ impl Environment for SimEnvironment {
         &mut self,
         velocities: &[f64; JOINT_COUNT],
     ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
-        let result = self.world.step(velocities);
-        self.collision
-            .push(result.collisions.table || result.collisions.self_collision);
+        let result = self.step_world(velocities);
         Ok((!result.done).then(|| flatten(&result.observation)))
     }
 
