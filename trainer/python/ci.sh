@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The Python package's check: a virtual environment with maturin, numpy, gymnasium, pytest
+# and torch (the CPU wheel where PyTorch's CPU index is reachable, else PyPI's), the package
+# built and installed from this folder, then its tests. Prints the total time at the end.
+#
+#   bash trainer/python/ci.sh
+#
+# RALLY_VENV: where the venv lives (default: $TMPDIR/rally-python-venv; made if missing and
+# reused otherwise, so a second run installs nothing new). CARGO_TARGET_DIR is honoured.
+set -euo pipefail
+
+start=$(date +%s)
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+venv=${RALLY_VENV:-${TMPDIR:-/tmp}/rally-python-venv}
+python=${PYTHON:-python3}
+
+step() { echo "ci.sh: $* ($(( $(date +%s) - start )) s)"; }
+
+if [[ ! -x "$venv/bin/python" ]]; then
+    step "creating $venv"
+    "$python" -m venv "$venv"
+fi
+# shellcheck disable=SC1091
+source "$venv/bin/activate"
+pip_quiet=(--quiet --disable-pip-version-check)
+
+step "installing maturin, numpy, gymnasium, pytest"
+python -m pip install "${pip_quiet[@]}" maturin numpy gymnasium pytest
+
+if python -c "import torch" 2>/dev/null; then
+    step "torch already installed"
+else
+    step "installing torch"
+    python -m pip install "${pip_quiet[@]}" --timeout 15 --retries 0 torch \
+        --index-url https://download.pytorch.org/whl/cpu \
+        || { step "CPU index unreachable: torch from PyPI"; python -m pip install "${pip_quiet[@]}" torch; }
+fi
+
+step "building and installing rally (release)"
+python -m pip install "${pip_quiet[@]}" --no-build-isolation --force-reinstall --no-deps "$here"
+
+step "running pytest"
+cd "$here"
+status=0
+python -m pytest tests -q -p no:cacheprovider || status=$?
+step "total"
+exit "$status"
