@@ -4,7 +4,9 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{
+    AllowTypeChange, PyArray1, PyArrayLike1, PyArrayLike2, PyReadonlyArray1, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -52,11 +54,12 @@ impl PyPolicy {
         self.policy.reset();
     }
 
-    /// One control step: the newest observation (11 values) in, 8 actions in [-1, 1] out.
+    /// One control step: the newest observation (11 values, converted to float32 as the
+    /// policy process receives them) in, 8 actions in [-1, 1] out.
     fn act<'py>(
         &mut self,
         py: Python<'py>,
-        observation: PyReadonlyArray1<'py, f32>,
+        observation: PyArrayLike1<'py, f32, AllowTypeChange>,
     ) -> PyResult<Bound<'py, PyArray1<f32>>> {
         let observation = observation
             .as_slice()
@@ -78,7 +81,7 @@ impl PyPolicy {
     fn act_episode<'py>(
         &mut self,
         py: Python<'py>,
-        observations: PyReadonlyArray2<'py, f32>,
+        observations: PyArrayLike2<'py, f32, AllowTypeChange>,
     ) -> PyResult<Bound<'py, PyArray1<f32>>> {
         let shape = observations.shape().to_vec();
         if shape.len() != 2 || shape[1] != OBS_LEN {

@@ -1,3 +1,7 @@
+import json
+import os
+import subprocess
+
 import numpy as np
 import pytest
 
@@ -133,3 +137,21 @@ def test_bad_blobs_raise_rust_messages(shipped_blob, tmp_path):
         policy.act(np.zeros(10, dtype=np.float32))
     with pytest.raises(rally.RallyError):
         policy.act(np.full(11, np.nan, dtype=np.float32))
+
+
+@pytest.mark.skipif(not os.environ.get("RALLY_TRAINER"),
+                    reason="RALLY_TRAINER (a trainer binary) not set")
+def test_evaluate_equals_trainer_eval(shipped_blob, repo):
+    for args in (dict(dist="forehand", episodes=60, seed=3),
+                 dict(dist="full", episodes=30, seed=4, disturbed=True),
+                 dict(dist="forehand", episodes=30, seed=5, config=repo / "experiments" / "forehand.toml")):
+        command = [os.environ["RALLY_TRAINER"], "eval", "--params", str(shipped_blob), "--json",
+                   "--dist", args["dist"], "--episodes", str(args["episodes"]),
+                   "--seed", str(args["seed"])]
+        if args.get("disturbed"):
+            command.append("--disturbed")
+        if "config" in args:
+            command += ["--config", str(args["config"])]
+        expected = json.loads(subprocess.run(command, check=True, capture_output=True,
+                                             text=True).stdout)
+        assert rally.evaluate(shipped_blob, **args) == expected
