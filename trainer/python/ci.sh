@@ -39,7 +39,16 @@ fi
 step "building and installing rally (release)"
 python -m pip install "${pip_quiet[@]}" --no-build-isolation --force-reinstall --no-deps "$here"
 
-step "running pytest"
+# rally.evaluate is compared with `trainer eval --json` when a trainer binary newer than
+# every Rust source is at hand (the workspace's release build makes one).
+repo=$(cd "$here/../.." && pwd)
+trainer_bin="${CARGO_TARGET_DIR:-$repo/target}/release/trainer"
+if [[ -z "${RALLY_TRAINER:-}" && -x "$trainer_bin" ]] \
+    && [[ -z "$(find "$repo" -path "$repo/target" -prune -o -name '*.rs' -newer "$trainer_bin" -print -quit)" ]]; then
+    export RALLY_TRAINER="$trainer_bin"
+fi
+
+step "running pytest${RALLY_TRAINER:+ (trainer eval comparison with $RALLY_TRAINER)}"
 cd "$here"
 status=0
 python -m pytest tests -q -p no:cacheprovider || status=$?

@@ -431,6 +431,10 @@ impl VecStep {
     }
 }
 
+/// The most environments one `VecEnv` holds: each keeps its episode's record (about
+/// 40 KiB), so this many take a few GiB.
+const MAX_ENVS: usize = 1 << 16;
+
 /// Below this many environments per task rayon's hand-offs cost more than they save.
 const MIN_ENVS_PER_TASK: usize = 8;
 
@@ -459,10 +463,9 @@ impl PyVecEnv {
         disturbed: bool,
         history: bool,
     ) -> PyResult<Self> {
-        if num_envs == 0 || num_envs > 1 << 20 {
+        if num_envs == 0 || num_envs > MAX_ENVS {
             return Err(RallyError::new_err(format!(
-                "num_envs must be in 1..={}, got {num_envs}",
-                1 << 20
+                "num_envs must be in 1..={MAX_ENVS}, got {num_envs}"
             )));
         }
         let spec = spec_from_keywords(

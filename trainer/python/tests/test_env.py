@@ -131,3 +131,19 @@ def test_bad_input_raises_rust_messages(repo, tmp_path):
         env.reset(seed=-1)
     # Still usable after every refusal.
     env.step(np.zeros(8))
+
+
+def test_motor_model_and_disturbances_change_the_world():
+    def first_steps(**kwargs):
+        env = rally.TableTennisEnv(**kwargs)
+        obs, _ = env.reset(seed=2)
+        out = [obs]
+        for _ in range(30):
+            obs, *_ = env.step(np.full(8, 0.8))
+            out.append(obs)
+        return np.stack(out)
+    servo = first_steps()
+    assert np.array_equal(servo, first_steps(motor="servo"))
+    assert not np.array_equal(servo, first_steps(motor="kinematic"))
+    assert not np.array_equal(servo, first_steps(disturbed=True))
+    assert rally.TableTennisEnv(motor="kinematic")._core.robot_model.startswith("motor kinematic")
