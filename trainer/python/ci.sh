@@ -40,11 +40,12 @@ step "building and installing rally (release)"
 python -m pip install "${pip_quiet[@]}" --no-build-isolation --force-reinstall --no-deps "$here"
 
 # rally.evaluate is compared with `trainer eval --json` when a trainer binary newer than
-# every Rust source is at hand (the workspace's release build makes one).
+# every Rust source it is built from is at hand (the workspace's release build makes one).
 repo=$(cd "$here/../.." && pwd)
 trainer_bin="${CARGO_TARGET_DIR:-$repo/target}/release/trainer"
 if [[ -z "${RALLY_TRAINER:-}" && -x "$trainer_bin" ]] \
-    && [[ -z "$(find "$repo" -path "$repo/target" -prune -o -name '*.rs' -newer "$trainer_bin" -print -quit)" ]]; then
+    && [[ -z "$(find "$repo/trainer" "$repo/sim-process" "$repo/policy-process" "$repo/shm-schemas" \
+        "$repo/runtime" -path "$here" -prune -o -name '*.rs' -newer "$trainer_bin" -print -quit)" ]]; then
     export RALLY_TRAINER="$trainer_bin"
 fi
 
