@@ -435,6 +435,24 @@ impl VecStep {
 /// 40 KiB), so this many take a few GiB.
 const MAX_ENVS: usize = 1 << 16;
 
+/// One sub-environment's part of a vector step: the reset it owes, or its step.
+fn advance(
+    core: &mut Core,
+    pending: &mut bool,
+    out: &mut [f32],
+    action: &[f64],
+) -> Result<StepOut, String> {
+    if *pending {
+        *pending = false;
+        core.reset(None, out)?;
+        Ok(StepOut::default())
+    } else {
+        let step = core.step(action, out)?;
+        *pending = step.terminated || step.truncated;
+        Ok(step)
+    }
+}
+
 /// Below this many environments per task rayon's hand-offs cost more than they save.
 const MIN_ENVS_PER_TASK: usize = 8;
 
@@ -553,24 +571,23 @@ impl PyVecEnv {
         let pending = &mut self.pending_reset;
         let outs: Vec<StepOut> = py
             .detach(|| {
-                cores
-                    .par_iter_mut()
-                    .zip(pending.par_iter_mut())
-                    .zip(obs.par_chunks_mut(dim))
-                    .zip(actions.par_chunks(JOINT_COUNT))
-                    .with_min_len(MIN_ENVS_PER_TASK)
-                    .map(|(((core, pending), out), action)| {
-                        if *pending {
-                            *pending = false;
-                            core.reset(None, out)?;
-                            Ok(StepOut::default())
-                        } else {
-                            let step = core.step(action, out)?;
-                            *pending = step.terminated || step.truncated;
-                            Ok(step)
-                        }
-                    })
-                    .collect::<Result<Vec<StepOut>, String>>()
+                if n < 2 * MIN_ENVS_PER_TASK {
+                    // Too few to share: stepped on this thread.
+                    cores
+                        .iter_mut()
+                        .zip(pending.iter_mut())
+                        .zip(obs.chunks_mut(dim).zip(actions.chunks(JOINT_COUNT)))
+                        .map(|((core, pending), (out, action))| advance(core, pending, out, action))
+                        .collect::<Result<Vec<StepOut>, String>>()
+                } else {
+                    cores
+                        .par_iter_mut()
+                        .zip(pending.par_iter_mut())
+                        .zip(obs.par_chunks_mut(dim).zip(actions.par_chunks(JOINT_COUNT)))
+                        .with_min_len(MIN_ENVS_PER_TASK)
+                        .map(|((core, pending), (out, action))| advance(core, pending, out, action))
+                        .collect::<Result<Vec<StepOut>, String>>()
+                }
             })
             .map_err(error)?;
         let step = VecStep::from_outs(obs, &outs);
