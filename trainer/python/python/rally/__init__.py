@@ -53,19 +53,26 @@ def rollouts(path, episodes, seed, **env_kwargs):
     return _rollouts(str(path), int(episodes), int(seed), **env_kwargs)
 
 
+def _torch_policy():
+    try:
+        from rally import torch_policy
+    except ModuleNotFoundError as error:
+        if error.name != "torch":
+            raise
+        raise ModuleNotFoundError("rally.load_policy and rally.save_policy need PyTorch "
+                                  "(pip install torch)", name="torch") from error
+    return torch_policy
+
+
 def load_policy(path):
     """The blob at ``path`` as a PyTorch module (``RallyCnn`` or ``RallyMlp``) with its weights."""
-    from rally.torch_policy import load_policy as _load
-
-    return _load(path)
+    return _torch_policy().load_policy(path)
 
 
 def save_policy(module, path):
     """Writes ``module`` (from ``load_policy`` or built with ``RallyCnn`` / ``RallyMlp``) as a
     blob the Rust side loads; returns its content hash."""
-    from rally.torch_policy import save_policy as _save
-
-    return _save(module, path)
+    return _torch_policy().save_policy(module, path)
 
 
 from rally._rally import evaluate_json as _rally_evaluate  # noqa: E402
