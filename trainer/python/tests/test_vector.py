@@ -87,3 +87,26 @@ def test_vector_env_api_and_errors():
     with pytest.raises(rally.RallyError, match="num_envs"):
         rally.VectorEnv(0)
     inner.step(np.zeros((4, 8)))
+
+
+def test_vector_env_equals_gymnasiums_sync_vector_env():
+    """Gymnasium's own SyncVectorEnv over TableTennisEnvs (next-step autoreset) gives the same
+    arrays as rally.VectorEnv."""
+    n = 4
+    sync = gym.vector.SyncVectorEnv([lambda: rally.TableTennisEnv(**KWARGS) for _ in range(n)],
+                                    autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+    vec = rally.VectorEnv(n, **KWARGS)
+    a, _ = sync.reset(seed=11)
+    b, _ = vec.reset(seed=11)
+    assert np.array_equal(a, b)
+    rng = np.random.default_rng(2)
+    dones = 0
+    for _ in range(400):
+        actions = actions_for(rng, n)
+        x = sync.step(actions)
+        y = vec.step(actions)
+        for u, v in zip(x[:4], y[:4]):
+            assert np.array_equal(u, v)
+        assert np.array_equal(x[4]["hit"], y[4]["hit"])
+        dones += int((x[2] | x[3]).sum())
+    assert dones >= n

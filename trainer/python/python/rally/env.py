@@ -121,7 +121,7 @@ class TableTennisEnv(Env):
             base = None
         self._seeded = True
         observation = self._core.reset(base)
-        return observation.reshape(self._shape), {"episode_seed": self._core.episode_seed}
+        return observation.reshape(self._shape), {"episode_seed": np.uint64(self._core.episode_seed)}
 
     def step(self, action):
         action = np.ascontiguousarray(action, dtype=np.float64)
