@@ -373,6 +373,55 @@ fn a_nan_observation_is_answered_with_the_safe_command_and_a_flag() {
     assert!(err.contains("1 NaN inputs rejected"), "{err}");
 }
 
+/// A policy whose output overflows is held at the safe command by its own process, and the
+/// simulator's report counts every replaced output and opens one fault per run of them: the
+/// run does not look clean while the robot was never driven.
+#[test]
+fn replaced_policy_outputs_are_counted_faults_in_the_report() {
+    let scratch = Scratch::new("replaced-outputs");
+    // Gains of 1e308 times the ball's distance overflow to infinity on every tick.
+    let blob = write_fake_blob(&scratch, "p.bin", 1e308);
+    let report = scratch.path_str("r.json");
+    let mut policy = fake_policy(&scratch, &blob, &[]);
+    let mut sim = fake_sim(
+        &scratch,
+        &report,
+        &[
+            "--mode",
+            "lockstep",
+            "--throws",
+            "2",
+            "--episode-ticks",
+            "10",
+        ],
+    );
+    sim.finish_ok();
+    let (_, policy_err) = policy.finish_ok();
+    let report = read_report(&report);
+    assert_eq!(report.cycles, 20);
+    // The policy process's own count of the outputs it replaced.
+    let replaced_by_policy: u64 = policy_err
+        .split(" NaN outputs replaced")
+        .next()
+        .and_then(|head| head.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no replaced-output count in: {policy_err}"));
+    assert!(replaced_by_policy > 0, "{policy_err}");
+    assert_eq!(report.replaced_outputs, replaced_by_policy);
+    assert_eq!(report.invalid_commands, 0, "the replacements were finite");
+    // One fault per run of consecutive replaced outputs: fewer faults than replacements.
+    let runs = report
+        .faults
+        .iter()
+        .filter(|f| matches!(f, Fault::PolicyOutputReplaced { .. }))
+        .count();
+    assert!(
+        runs >= 1 && (runs as u64) < replaced_by_policy,
+        "{:?}",
+        report.faults
+    );
+}
+
 #[test]
 fn a_nan_world_state_ends_the_episode_with_a_fault() {
     let scratch = Scratch::new("nanstate");

@@ -412,6 +412,7 @@ pub fn assert_every_report_key(json: &serde_json::Value) {
         "overrun_ticks",
         "skipped_periods",
         "param_swaps",
+        "replaced_outputs",
         "policy_hash",
         "faults",
         "latency_ns",

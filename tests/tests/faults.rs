@@ -196,3 +196,82 @@ fn a_nan_observation_is_answered_with_the_safe_command_and_a_flag() {
     let (_, err) = policy.finish_ok();
     assert!(err.contains("1 NaN inputs rejected"), "{err}");
 }
+
+/// The pids of `pid`'s children (all its threads' children).
+fn children_of(pid: i32) -> Vec<i32> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return Vec::new();
+    };
+    let mut children: Vec<i32> = tasks
+        .flatten()
+        .filter_map(|task| std::fs::read_to_string(task.path().join("children")).ok())
+        .flat_map(|text| {
+            text.split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect::<Vec<i32>>()
+        })
+        .collect();
+    children.sort_unstable();
+    children
+}
+
+/// Whether `pid` is a live process (a zombie waiting for init to reap it has ended).
+fn is_alive(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|stat| {
+            let state = stat
+                .rsplit_once(')')?
+                .1
+                .split_whitespace()
+                .next()?
+                .to_owned();
+            Some(state != "Z" && state != "X")
+        })
+        .unwrap_or(false)
+}
+
+#[test]
+fn killing_the_launcher_ends_its_children_and_the_simulator_still_writes_its_report() {
+    let scratch = Scratch::new("kill-launcher");
+    let blob = scratch.new_blob("p.safetensors", 5);
+    let report = scratch.path_str("r.json");
+    let mut rally = Proc::spawn(
+        "rally",
+        &[
+            "play",
+            "--policy",
+            &blob,
+            "--report",
+            &report,
+            "--no-fifo",
+            "--instance",
+            &scratch.instance_name().to_string(),
+            "--throws",
+            "100000",
+        ],
+    );
+    let mut monitor = observation_monitor(&scratch.instance_name());
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 20),
+        "the loop did not start"
+    );
+    let children = children_of(rally.pid());
+    assert_eq!(
+        children.len(),
+        3,
+        "simulator, policy and standby: {children:?}"
+    );
+    rally.kill9();
+    assert!(
+        wait_for(GENEROUS, || !children.iter().any(|&pid| is_alive(pid))),
+        "children outlived their launcher: {:?}",
+        children
+            .iter()
+            .filter(|&&pid| is_alive(pid))
+            .collect::<Vec<_>>()
+    );
+    // The simulator stopped through its stop flag (SIGTERM), so it finished its report.
+    let report = read_report(&report);
+    assert!(report.cycles >= 20, "{} cycles", report.cycles);
+}

@@ -39,6 +39,13 @@ pub enum Fault {
         /// Nodes removed.
         nodes: u64,
     },
+    /// The policy's output was not finite, so the policy process sent the safe command in
+    /// its place (`command_flags::OUTPUT_NAN`): the robot was held, not driven. One fault
+    /// per run of consecutive replaced outputs; `replaced_outputs` counts every one.
+    PolicyOutputReplaced {
+        /// First tick of the run.
+        tick: u64,
+    },
     /// The world's state became non-finite; the episode was ended as a failure.
     StateNan {
         /// Tick at which it was detected.
@@ -155,6 +162,10 @@ pub struct RunReport {
     pub standby_covered: Vec<MissedTick>,
     /// Commands with non-finite velocities (replaced by the safe command).
     pub invalid_commands: u64,
+    /// Commands the policy process itself replaced by the safe command because the
+    /// policy's output was not finite.
+    #[serde(default)]
+    pub replaced_outputs: u64,
     /// Tick deadlines that got no tick because the loop was more than a period behind
     /// (missed cycles).
     #[serde(default)]

@@ -3,6 +3,7 @@
 
 use std::ffi::OsString;
 use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStderr, Command, ExitCode, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -335,6 +336,14 @@ struct RunPlan {
     report: PathBuf,
 }
 
+/// `command`, set to end when this launcher dies (and to know its pid, to say why).
+fn tie_to_launcher(command: &mut Command) -> &mut Command {
+    let launcher = std::process::id();
+    command.env(shutdown::LAUNCHER_PID_ENV, launcher.to_string());
+    // SAFETY: the closure calls only async-signal-safe functions (prctl, getppid).
+    unsafe { command.pre_exec(move || shutdown::end_with_launcher(launcher)) }
+}
+
 /// A child process of the launcher. Its standard error, if piped, is passed on line by line
 /// by a thread that keeps the last line: the child's reason when it fails.
 struct Launched {
@@ -352,7 +361,7 @@ impl Launched {
         command: &mut Command,
         running: Option<Arc<AtomicBool>>,
     ) -> Result<Self, Failure> {
-        let mut child = command
+        let mut child = tie_to_launcher(command)
             .stderr(Stdio::piped())
             .spawn()
             .map_err(|e| failed(format!("cannot start {name}: {e}")))?;
@@ -371,7 +380,7 @@ impl Launched {
 
     /// Starts `command` with the launcher's standard error.
     fn spawn_inheriting(name: &'static str, command: &mut Command) -> Result<Self, Failure> {
-        let child = command
+        let child = tie_to_launcher(command)
             .spawn()
             .map_err(|e| failed(format!("cannot start {name}: {e}")))?;
         Ok(Self {

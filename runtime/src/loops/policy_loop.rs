@@ -1101,6 +1101,7 @@ where
     let give_up = monotonic_ns() + (config.connect_timeout_s.max(0.0) * 1e9) as u64;
     let exit = loop {
         if shutdown::requested() {
+            shutdown::say_if_launcher_ended("policy-process");
             break PolicyExit::Stopped;
         }
         match policy.poll()? {

@@ -429,6 +429,9 @@ struct RunStats {
     rehearsal_answers: u64,
     standby_answers: u64,
     invalid_commands: u64,
+    replaced_outputs: u64,
+    /// Whether the last answered command was a replaced output (a run in progress).
+    replacing_outputs: bool,
     param_swaps: u64,
     consecutive_misses: u64,
     last_answered_tick: Option<u64>,
@@ -823,7 +826,23 @@ impl<B: SimBackend> SimLoop<B> {
                 .note_standby(sequence, true, standby.last_answered());
         }
         self.count_miss(sequence);
+        self.count_replaced_output(command);
         self.finite_velocities(command)
+    }
+
+    /// Counts a command the policy process replaced by the safe command (its output was not
+    /// finite), and opens a fault at the first of each run of them.
+    fn count_replaced_output(&mut self, command: &CommandFrame) {
+        let replaced = command.flags & command_flags::OUTPUT_NAN != 0;
+        if replaced {
+            self.stats.replaced_outputs += 1;
+            if !self.stats.replacing_outputs {
+                self.push_fault(Fault::PolicyOutputReplaced {
+                    tick: command.answers_sequence,
+                });
+            }
+        }
+        self.stats.replacing_outputs = replaced;
     }
 
     /// No answer in time (`late`: the matching one, first seen after the deadline): the
@@ -1204,6 +1223,7 @@ impl<B: SimBackend> SimLoop<B> {
             Some(_) => {}
             None => self.stats.active_hash = Some(command.param_hash),
         }
+        self.count_replaced_output(command);
         self.finite_velocities(command)
     }
 
@@ -1296,6 +1316,7 @@ impl<B: SimBackend> SimLoop<B> {
             standby_covered_causes: self.covered.counts(),
             standby_covered: self.covered.kept().to_vec(),
             invalid_commands: stats.invalid_commands,
+            replaced_outputs: stats.replaced_outputs,
             skipped_periods: self.cadence.skipped_periods,
             overrun_ticks: self.cadence.overrun_ticks,
             late_wakeups: self.cadence.late_wakeups,
@@ -1461,6 +1482,9 @@ pub fn serve_simulator<B: SimBackend>(
         );
     }
     while sim.tick()? == TickOutcome::Continue {}
+    if shutdown::requested() {
+        shutdown::say_if_launcher_ended("sim-process");
+    }
     let report = sim.finish()?;
     if let Some(path) = &config.report {
         report
