@@ -179,12 +179,9 @@ fn frame_from<T: Copy>(input: &[u8]) -> T {
     unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) }
 }
 
-/// The seed of input `index` of a run seeded `seed` (a 64-bit finalizer of the pair).
+/// The seed of input `index` of a run seeded `seed` (the project's one seed scheme).
 fn input_seed(seed: u64, index: u64) -> u64 {
-    let mut z = seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    shm_schemas::seeds::derive(&[seed, index])
 }
 
 /// Input `index` of a run: a corpus entry with 1-6 stacked mutations.

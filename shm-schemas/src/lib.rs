@@ -4,4 +4,4 @@
 //! simulator and the policy meet.
 pub mod frames;
 /// The robot contract, from `rally-contract` (which depends on nothing).
-pub use rally_contract::robot;
+pub use rally_contract::{robot, seeds};

@@ -13,9 +13,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use glam::DVec3;
 use rally_sim::command::held_still;
 use rally_sim::config::PosePerturbation;
-use rally_sim::{BallDistribution, SimConfig, Throw, ThrowSampler, World, bench};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use rally_sim::{BallDistribution, SimConfig, Throw, World, bench};
 use shm_schemas::robot::CONTROL_DT;
 
 #[derive(Parser)]
@@ -218,16 +216,20 @@ fn trajectory(args: &TrajectoryArgs) -> Result<String, Failure> {
 }
 
 fn throws(args: &ThrowsArgs) -> Result<String, Failure> {
-    let config = SimConfig::default();
-    let sampler = ThrowSampler::new(&config, args.dist)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    // The throws of episodes 0..n of a run seeded `--seed`: those `rally play --seed` and
+    // `trainer eval --seed` play on the same distribution.
+    let config = SimConfig {
+        distribution: args.dist,
+        ..SimConfig::default()
+    };
+    let world = World::new(config)?;
     let mut out = String::new();
     let mut rows = Vec::new();
     if let Format::Csv = args.format {
         out.push_str("x0,y0,z0,vx,vy,vz,x1,y1\n");
     }
-    for _ in 0..args.n {
-        let throw = sampler.sample(&mut rng)?;
+    for episode in 0..args.n {
+        let throw = world.throw_of(shm_schemas::seeds::eval_episode(args.seed, episode))?;
         let (p, v, t) = (throw.position, throw.velocity, throw.target);
         match args.format {
             Format::Csv => writeln!(

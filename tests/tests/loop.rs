@@ -312,3 +312,62 @@ fn a_realtime_run_rehearses_before_deadlines_unless_turned_off() {
         "{err}"
     );
 }
+
+/// One seed scheme: `rally play --seed S` plays the throws `trainer eval --seed S`
+/// evaluates, so the shipped policy's lockstep run and its offline evaluation agree throw
+/// for throw (the same hits and successes), and another seed draws other throws.
+#[test]
+fn rally_play_and_trainer_eval_with_the_same_seed_play_the_same_throws() {
+    const THROWS: u64 = 30;
+    let scratch = Scratch::new("same-seed");
+    let blob = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../policies/default.safetensors"
+    );
+    let played = |seed: &str| {
+        let report = scratch.path_str(&format!("r{seed}.json"));
+        play(
+            blob,
+            &report,
+            &[
+                "--mode",
+                "lockstep",
+                "--seed",
+                seed,
+                "--throws",
+                &THROWS.to_string(),
+            ],
+        )
+    };
+    let evaluated = |seed: &str| -> serde_json::Value {
+        let out = Command::new(binary("trainer"))
+            .args([
+                "eval", "--params", blob, "--dist", "forehand", "--seed", seed,
+            ])
+            .args(["--episodes", &THROWS.to_string(), "--json"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).expect("trainer eval --json")
+    };
+    let count = |rate: f64| (rate * THROWS as f64).round() as u64;
+    let mut outcomes = Vec::new();
+    for seed in ["9", "123"] {
+        let report = played(seed);
+        let eval = evaluated(seed);
+        assert_eq!(report.throws, THROWS);
+        let play_counts = (count(report.hit_rate), count(report.success_rate));
+        let eval_counts = (
+            count(eval["hit"].as_f64().unwrap()),
+            count(eval["success"].as_f64().unwrap()),
+        );
+        assert_eq!(play_counts, eval_counts, "seed {seed}");
+        outcomes.push(report.cycles);
+    }
+    // Different seeds, different throws (the episodes' lengths differ).
+    assert_ne!(outcomes[0], outcomes[1]);
+}

@@ -373,15 +373,10 @@ impl SimServeError {
     }
 }
 
-/// The seed of episode `episode` of a run seeded with `run_seed` (SplitMix64 of the pair, so
-/// neighbouring episodes get unrelated seeds).
+/// The seed of episode `episode` of a run seeded with `run_seed`: the contract's evaluation
+/// episode seed, so `rally play --seed S` plays the throws `trainer eval --seed S` evaluates.
 pub fn episode_seed(run_seed: u64, episode: u64) -> u64 {
-    let mut z = run_seed
-        .wrapping_add(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-        .wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    shm_schemas::seeds::eval_episode(run_seed, episode)
 }
 
 /// The simulator's default `--spin-window-us`: 4 ms (40 % of its core). The window must

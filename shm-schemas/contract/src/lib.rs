@@ -3,3 +3,4 @@
 //! so every crate can use it without linking the transport.
 
 pub mod robot;
+pub mod seeds;

@@ -469,10 +469,13 @@ impl World {
     /// distribution; throw, pose perturbation and disturbances all follow
     /// from `episode_seed`.
     pub fn reset(&mut self, episode_seed: u64) -> Result<Observation, ThrowError> {
-        let throw = self
-            .sampler
-            .sample(&mut stream(episode_seed, THROW_STREAM))?;
+        let throw = self.throw_of(episode_seed)?;
         Ok(self.reset_with_throw(episode_seed, throw))
+    }
+
+    /// The throw [`World::reset`] starts the episode seeded `episode_seed` with.
+    pub fn throw_of(&self, episode_seed: u64) -> Result<Throw, ThrowError> {
+        self.sampler.sample(&mut stream(episode_seed, THROW_STREAM))
     }
 
     /// Starts an episode with a given throw; the pose perturbation and the

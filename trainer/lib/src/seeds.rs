@@ -1,29 +1,14 @@
-//! Seed derivation: every random stream of a run comes from the run seed through these.
-//!
-//! Training and evaluation episode seeds live in disjoint halves of the u64 space (the top
-//! bit), so an evaluation can never replay a throw that training used, whatever the seeds.
+//! The trainer's seed streams, derived with the contract's one seed scheme
+//! (`rally_contract::seeds`, which also gives the evaluation episodes that `rally play`
+//! and `sim-process throws` share): ES keys, training and check episodes, replay draws,
+//! all in the training half of the seed space.
 
-/// SplitMix64 finalizer: a bijective 64-bit mixer, so distinct inputs never collide.
-pub fn mix64(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// Folds a sequence of words into one seed; order matters.
-pub fn derive(words: &[u64]) -> u64 {
-    words
-        .iter()
-        .fold(0x6A09_E667_F3BC_C908, |acc, &w| mix64(acc ^ mix64(w)))
-}
+pub use rally_contract::seeds::{EVAL_BIT, derive, eval_episode, mix64};
 
 const DOMAIN_ES_KEY: u64 = 0x4553_5F4B_4559; // "ES_KEY"
 const DOMAIN_TRAIN_EPISODE: u64 = 0x0054_5241_494E; // "TRAIN"
-const DOMAIN_EVAL_EPISODE: u64 = 0x4556_414C; // "EVAL"
 const DOMAIN_CHECK_EPISODE: u64 = 0x0043_4845_434B; // "CHECK"
 const DOMAIN_REPLAY_DRAW: u64 = 0x5245_504C_4159; // "REPLAY"
-const EVAL_BIT: u64 = 1 << 63;
 
 /// The perturbation key of one ES update.
 pub fn es_key(run_seed: u64, update: u64) -> u64 {
@@ -59,11 +44,6 @@ pub fn replay_draw(run_seed: u64, update: u64, direction: u32, repeat: u32) -> u
 /// (used for curriculum end conditions and the best-policy choice). Training half.
 pub fn check_episode(run_seed: u64, update: u64, episode: u32) -> u64 {
     derive(&[DOMAIN_CHECK_EPISODE, run_seed, update, u64::from(episode)]) & !EVAL_BIT
-}
-
-/// Episode seed of one evaluation throw: always in the evaluation half of the seed space.
-pub fn eval_episode(eval_seed: u64, episode: u64) -> u64 {
-    derive(&[DOMAIN_EVAL_EPISODE, eval_seed, episode]) | EVAL_BIT
 }
 
 #[cfg(test)]
