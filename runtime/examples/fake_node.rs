@@ -121,9 +121,7 @@ impl FakePolicy {
                 return Err(format!("gain {i} is not finite"));
             }
         }
-        let hash = blob.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(*b)).wrapping_mul(0x100_0000_01b3)
-        });
+        let hash = shm_schemas::hash::fnv1a(blob);
         Ok(Self {
             gains,
             hash,

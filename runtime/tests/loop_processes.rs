@@ -257,12 +257,7 @@ fn a_second_simulator_on_an_instance_is_refused_and_other_instances_coexist() {
 fn bad_blobs_are_rejected_with_a_reason_and_a_good_one_swaps_without_a_miss() {
     let scratch = Scratch::new("blobs");
     let blob = write_fake_blob(&scratch, "p.bin", 0.5);
-    let original_hash = {
-        let b = fake_blob(0.5);
-        b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
-            (h ^ u64::from(*x)).wrapping_mul(0x100_0000_01b3)
-        })
-    };
+    let original_hash = shm_schemas::hash::fnv1a(&fake_blob(0.5));
     let report = scratch.path_str("r.json");
     let mut monitor = observation_monitor(&scratch.instance_name());
     let mut policy = fake_policy(&scratch, &blob, &[]);

@@ -23,9 +23,8 @@ pub const SCHEMA_VERSION: u32 = 3;
 /// here so that the frame layout is visibly fixed in this file).
 pub const FRAME_JOINT_COUNT: usize = 8;
 
-/// Largest parameter blob the parameter service accepts. The publisher allocates this much
-/// shared memory up front (static allocation), so no blob up to this size reallocates.
-pub const MAX_PARAM_BLOB_BYTES: usize = 1 << 20;
+/// Largest parameter blob the parameter service accepts: the contract's limit.
+pub use rally_contract::MAX_PARAM_BLOB_BYTES;
 
 /// The documented safe command: zero velocity on every joint, i.e. hold the current position.
 /// The simulator applies it when a command is missing or late; the policy sends it when it

@@ -3,5 +3,6 @@
 //! This crate depends on nothing of ours: it is the only place where the
 //! simulator and the policy meet.
 pub mod frames;
+pub mod hash;
 /// The robot contract, from `rally-contract` (which depends on nothing).
 pub use rally_contract::{robot, seeds};

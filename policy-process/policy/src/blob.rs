@@ -25,8 +25,9 @@ use crate::robot::OBS_LEN;
 pub const FORMAT_NAME: &str = "rally-policy";
 /// Value of the `format_version` metadata key this library reads and writes.
 pub const FORMAT_VERSION: &str = "1";
-/// Largest blob accepted: the size of the shared-memory slice blobs travel in.
-pub const MAX_BLOB_BYTES: usize = 1 << 20;
+/// Largest blob accepted: the contract's limit, the size of the shared-memory slice blobs
+/// travel in.
+pub const MAX_BLOB_BYTES: usize = rally_contract::MAX_PARAM_BLOB_BYTES;
 pub const NORMALIZER_MEAN: &str = "obs_norm.mean";
 pub const NORMALIZER_STD: &str = "obs_norm.std";
 

@@ -4,6 +4,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
+use shm_schemas::hash::Fnv1a;
 
 use crate::accounting::interval_log::IntervalRecord;
 use crate::accounting::latency::LatencySummary;
@@ -313,28 +314,17 @@ pub fn hex_hash(hash: u64) -> String {
 }
 
 /// FNV-1a over the applied command stream (tick number and velocity bits), allocation-free.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct StreamHash(u64);
-
-impl Default for StreamHash {
-    fn default() -> Self {
-        Self::new()
-    }
-}
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StreamHash(Fnv1a);
 
 impl StreamHash {
-    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-    const PRIME: u64 = 0x0000_0100_0000_01b3;
-
     /// The hash of the empty stream.
     pub fn new() -> Self {
-        Self(Self::OFFSET)
+        Self(Fnv1a::new())
     }
 
     fn add_bytes(&mut self, bytes: [u8; 8]) {
-        for b in bytes {
-            self.0 = (self.0 ^ u64::from(b)).wrapping_mul(Self::PRIME);
-        }
+        self.0.write(&bytes);
     }
 
     /// Adds one applied command.
@@ -347,7 +337,7 @@ impl StreamHash {
 
     /// The hash so far.
     pub fn value(&self) -> u64 {
-        self.0
+        self.0.value()
     }
 }
 

@@ -4,3 +4,8 @@
 
 pub mod robot;
 pub mod seeds;
+
+/// Largest policy parameter blob anywhere: the policy library refuses bigger files, and the
+/// parameter service's shared-memory slice is this size (allocated up front, so no blob up
+/// to it reallocates).
+pub const MAX_PARAM_BLOB_BYTES: usize = 1 << 20;

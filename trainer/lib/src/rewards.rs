@@ -78,13 +78,35 @@ impl Default for RewardThresholds {
     }
 }
 
-/// Reference forehand pose J1..J6 (rad): the simulator's initial forehand pose (base turned
-/// towards +x, the forehand half) with the forearm rolled to -0.5 rad so that J4 has a
-/// side. See docs/TRAINER.md.
-pub const FOREHAND_POSE: [f64; ARM_JOINTS] = [-1.2, 0.4, 0.3, -0.5, -0.7, 0.0];
+/// The forearm roll (J4, rad) of the reference forehand pose: the simulator's initial pose
+/// has J4 at 0, which belongs to neither side.
+const FOREHAND_FOREARM_ROLL: f64 = -0.5;
+
+/// Reference forehand pose J1..J6 (rad), derived from the simulator's initial forehand pose
+/// (`rally_sim::kinematics::FOREHAND_POSE`: base turned towards +x, the forehand half) with
+/// the forearm rolled to [`FOREHAND_FOREARM_ROLL`] so that J4 has a side. See
+/// docs/TRAINER.md.
+pub const FOREHAND_POSE: [f64; ARM_JOINTS] = {
+    let initial = rally_sim::kinematics::FOREHAND_POSE;
+    let mut arm = [0.0; ARM_JOINTS];
+    let mut joint = 0;
+    while joint < ARM_JOINTS {
+        arm[joint] = initial[JOINT_COUNT - ARM_JOINTS + joint];
+        joint += 1;
+    }
+    arm[3] = FOREHAND_FOREARM_ROLL;
+    arm
+};
 /// Reference backhand pose J1..J6 (rad): the forehand pose mirrored in the arm's vertical
 /// plane (J1, J4 and J6 change sign), so the paddle meets -x balls with its other face.
-pub const BACKHAND_POSE: [f64; ARM_JOINTS] = [1.2, 0.4, 0.3, 0.5, -0.7, 0.0];
+pub const BACKHAND_POSE: [f64; ARM_JOINTS] = {
+    // 0.0 - x rather than -x: a mirrored 0 stays +0, as it prints in reports.
+    let mut arm = FOREHAND_POSE;
+    arm[0] = 0.0 - arm[0];
+    arm[3] = 0.0 - arm[3];
+    arm[5] = 0.0 - arm[5];
+    arm
+};
 
 /// One number per reward term: an episode's unweighted values, or (as [`RewardWeights`])
 /// the weights of a curriculum stage's reward set. One type, so that a term added here is
@@ -661,6 +683,13 @@ mod tests {
         // Jerk at t=2 (+5000) and t=3 (-5000): 2 of 3 steps.
         assert!((jerk_penalty(&v, 20.0) + 2.0 / 3.0).abs() < 1e-12);
         assert_eq!(jerk_penalty(&v, 200.0), 0.0);
+    }
+
+    #[test]
+    fn the_reference_poses_are_the_simulators_forehand_pose_with_a_rolled_forearm_and_its_mirror() {
+        assert_eq!(FOREHAND_POSE, [-1.2, 0.4, 0.3, -0.5, -0.7, 0.0]);
+        assert_eq!(BACKHAND_POSE, [1.2, 0.4, 0.3, 0.5, -0.7, 0.0]);
+        assert!(BACKHAND_POSE[5].is_sign_positive());
     }
 
     #[test]
