@@ -10,7 +10,6 @@
 //! requires the loops to allocate exactly `sends x per-send cost`: anything the loops added
 //! (a Vec, a format!, a Box) would break the equality.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -28,42 +27,13 @@ use rally_runtime::plumbing::pacer::Mode;
 use rally_runtime::plumbing::realtime::RealtimeRequest;
 use shm_schemas::frames::{FRAME_JOINT_COUNT, InstanceName, ObservationFrame};
 
-struct CountingAllocator;
-
-thread_local! {
-    static COUNT_THIS_THREAD: Cell<bool> = const { Cell::new(false) };
-    static EVENTS_THIS_THREAD: Cell<u64> = const { Cell::new(0) };
-}
-
-/// Counts one allocator event if the calling thread is counting (per thread, so the two
-/// control threads' counts do not mix).
-fn count_event() {
-    if COUNT_THIS_THREAD.try_with(Cell::get).unwrap_or(false) {
-        let _ = EVENTS_THIS_THREAD.try_with(|n| n.set(n.get() + 1));
-    }
-}
-
-fn events() -> u64 {
-    EVENTS_THIS_THREAD.with(Cell::get)
-}
-
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count_event();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        count_event();
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count_event();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: CountingAllocator = CountingAllocator;
+static GLOBAL: rally_test_kit::CountingAllocator = rally_test_kit::CountingAllocator;
+
+/// This thread's allocator events so far (allocations and frees, while counting).
+fn events() -> u64 {
+    rally_test_kit::counts().events()
+}
 
 struct LineWorld {
     tick: u64,
@@ -171,11 +141,11 @@ fn iceoryx2_events_per_send(instance: &InstanceName) -> u64 {
         send();
     }
     let before = events();
-    COUNT_THIS_THREAD.with(|c| c.set(true));
+    rally_test_kit::set_counting(true);
     for _ in 0..100 {
         send();
     }
-    COUNT_THIS_THREAD.with(|c| c.set(false));
+    rally_test_kit::set_counting(false);
     let events = events() - before;
     assert_eq!(
         events % 100,
@@ -402,7 +372,7 @@ fn counted_run(
     };
     let rehearsals_before = sim.rehearsals_sent();
     let before = events();
-    COUNT_THIS_THREAD.with(|c| c.set(true));
+    rally_test_kit::set_counting(true);
     let mut ticks = 0;
     // The publisher finishes once this loop has seen both swaps answered (or gave up), and
     // the counted window runs a few ticks past that.
@@ -413,7 +383,7 @@ fn counted_run(
         ticks += 1;
         ticks_after_verdicts += u64::from(publisher.is_finished());
     }
-    COUNT_THIS_THREAD.with(|c| c.set(false));
+    rally_test_kit::set_counting(false);
     let sim_allocations = events() - before;
     let rehearsals = sim.rehearsals_sent() - rehearsals_before;
     counting_window.store(false, Ordering::Release);
@@ -475,9 +445,9 @@ fn spawn_counted_policy(
             let window = counting_window.load(Ordering::Acquire);
             let before = events();
             let silence_checks = policy.stats().silence_checks;
-            COUNT_THIS_THREAD.with(|c| c.set(window));
+            rally_test_kit::set_counting(window);
             let outcome = policy.poll().unwrap();
-            COUNT_THIS_THREAD.with(|c| c.set(false));
+            rally_test_kit::set_counting(false);
             // A poll that found no observation for 100 ms checked whether the simulator
             // still lives (listing and cleaning nodes allocates): not a tick's path, since
             // no loop was running. On a loaded machine (other tests' processes spinning)

@@ -2,45 +2,17 @@
 //! act(), reset(), set_flat(), set_params() and set_normalizer() (the last
 //! three in mid-episode), for every architecture and evaluation mode.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use rally_policy::robot::OBS_LEN;
 use rally_policy::{
     ActionFilter, Architecture, CnnSpec, Evaluation, MlpSpec, ObsStats, ObsSums, Policy,
     PolicyParams,
 };
 
-struct CountingAllocator;
-
-thread_local! {
-    // Per thread, so that other tests running in parallel are not counted.
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|count| count.set(count.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|count| count.set(count.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: CountingAllocator = CountingAllocator;
+static GLOBAL: rally_test_kit::CountingAllocator = rally_test_kit::CountingAllocator;
 
 fn allocations_during(work: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.with(Cell::get);
-    work();
-    ALLOCATIONS.with(Cell::get) - before
+    rally_test_kit::during(work).1.allocations as usize
 }
 
 #[test]

@@ -1,55 +1,18 @@
 //! `World::reset` and `World::step` allocate nothing: a counting global
 //! allocator around whole episodes, with every disturbance and drag on.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use rally_sim::command::fixed_pattern;
 use rally_sim::kinematics::CENTRAL_POSE;
 use rally_sim::{Disturbances, InitialPose, SimConfig, World};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Only the measured thread counts: the test harness's own threads may
-    // allocate at any time.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn note_allocation() {
-    if COUNTING.with(Cell::get) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note_allocation();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note_allocation();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 /// Allocations made by this thread while running `work`.
 fn allocations_during<T>(work: impl FnOnce() -> T) -> (T, usize) {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
-    COUNTING.with(|counting| counting.set(true));
-    let result = work();
-    COUNTING.with(|counting| counting.set(false));
-    (result, ALLOCATIONS.load(Ordering::SeqCst) - before)
+    let (result, counts) = rally_test_kit::during(work);
+    (result, counts.allocations as usize)
 }
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: rally_test_kit::CountingAllocator = rally_test_kit::CountingAllocator;
 
 fn episodes(world: &mut World, seeds: std::ops::Range<u64>) -> (usize, usize, usize) {
     let (mut steps, mut hits, mut collisions) = (0, 0, 0);

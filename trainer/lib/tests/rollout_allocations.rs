@@ -1,47 +1,19 @@
 //! The per-step hot path of training and evaluation (simulator step + policy inference +
 //! per-step statistics, and the per-episode rewards) allocates nothing once warmed up.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use rally_policy::{Architecture, CnnSpec, PolicyParams};
 use rally_sim::{BallDistribution, SimConfig};
 use rally_trainer::rewards::{RewardThresholds, RewardWeights};
 use rally_trainer::rollout::Worker;
 use rally_trainer::sim_env::SimEnvironment;
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Only the measured thread counts: the test harness's own threads allocate at will.
-    static MEASURED: Cell<bool> = const { Cell::new(false) };
-}
-
-fn count() {
-    if MEASURED.with(Cell::get) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: rally_test_kit::CountingAllocator = rally_test_kit::CountingAllocator;
+
+/// This thread's allocations so far (while counting).
+fn allocations() -> u64 {
+    rally_test_kit::counts().allocations
+}
 
 #[test]
 fn episodes_allocate_nothing_after_the_first() {
@@ -77,12 +49,12 @@ fn episodes_allocate_nothing_after_the_first() {
     worker.run_episode(1, &weights, &thresholds).unwrap();
 
     // The counter sees this thread's allocations at all.
-    MEASURED.with(|m| m.set(true));
-    let probe = ALLOCATIONS.load(Ordering::Relaxed);
+    rally_test_kit::set_counting(true);
+    let probe = allocations();
     drop(std::hint::black_box(Box::new(1u64)));
-    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), probe + 1);
+    assert_eq!(allocations(), probe + 1);
 
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = allocations();
     let mut steps = 0;
     for seed in 2..40 {
         let scale = if seed % 2 == 0 { 0.1 } else { -0.1 };
@@ -92,8 +64,8 @@ fn episodes_allocate_nothing_after_the_first() {
             .unwrap()
             .steps;
     }
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
-    MEASURED.with(|m| m.set(false));
+    let allocations = allocations() - before;
+    rally_test_kit::set_counting(false);
     assert!(steps > 38 * 10, "episodes really ran ({steps} steps)");
     assert_eq!(
         allocations, 0,
@@ -141,11 +113,11 @@ fn paired_rollouts_allocate_per_batch_not_per_episode() {
     };
     run(&mut outcomes);
 
-    MEASURED.with(|m| m.set(true));
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    rally_test_kit::set_counting(true);
+    let before = allocations();
     run(&mut outcomes);
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
-    MEASURED.with(|m| m.set(false));
+    let allocations = allocations() - before;
+    rally_test_kit::set_counting(false);
     let steps: usize = outcomes.iter().map(|o| o.steps).sum();
     assert!(steps > 38 * 10, "episodes really ran ({steps} steps)");
     // The batch's bookkeeping (the finished-job list growing, the result slots): a
