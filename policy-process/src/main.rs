@@ -312,29 +312,13 @@ fn run_infer(args: InferArgs) -> Result<(), InferError> {
 }
 
 fn fail(message: impl fmt::Display) -> ExitCode {
-    eprintln!("policy-process: {message}");
-    ExitCode::from(2)
+    rally_cli::fail("policy-process", message, rally_cli::BAD_INPUT)
 }
 
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli = match rally_cli::parse::<Cli>("policy-process") {
         Ok(cli) => cli,
-        Err(error) if error.use_stderr() => {
-            // clap's message spans several lines (problem, usage, hints): keep
-            // the paragraph naming the problem, joined into one line.
-            let rendered = error.to_string();
-            let problem: Vec<&str> = rendered
-                .lines()
-                .map(str::trim)
-                .skip_while(|line| line.is_empty())
-                .take_while(|line| !line.is_empty())
-                .collect();
-            return fail(problem.join(" ").trim_start_matches("error: "));
-        }
-        Err(help_or_version) => {
-            let _ = help_or_version.print();
-            return ExitCode::SUCCESS;
-        }
+        Err(code) => return code,
     };
     let result = match cli.command {
         Command::New(args) => run_new(args).map_err(|e| e.to_string()),

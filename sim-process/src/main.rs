@@ -286,34 +286,10 @@ fn bench(args: &BenchArgs) -> Result<String, Failure> {
     Ok(format!("{report}\n"))
 }
 
-/// Clap's usage error as one line: its first paragraph (which names the
-/// argument), without the usage and help hints.
-fn one_line(error: &clap::Error) -> String {
-    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-        return "error: a subcommand is required (see sim-process --help)".to_string();
-    }
-    let rendered = error.render().to_string();
-    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
-    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
-    if words.is_empty() {
-        "error: invalid arguments".to_string()
-    } else {
-        words.join(" ")
-    }
-}
-
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli = match rally_cli::parse::<Cli>("sim-process") {
         Ok(cli) => cli,
-        Err(error) if !error.use_stderr() => {
-            // --help and --version.
-            print!("{error}");
-            return ExitCode::SUCCESS;
-        }
-        Err(error) => {
-            eprintln!("{}", one_line(&error));
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
     let result = match &cli.command {
         Command::Trajectory(args) => trajectory(args),
@@ -328,9 +304,6 @@ fn main() -> ExitCode {
             let _ = std::io::stdout().lock().write_all(text.as_bytes());
             ExitCode::SUCCESS
         }
-        Err(Failure(message)) => {
-            eprintln!("error: {message}");
-            ExitCode::from(2)
-        }
+        Err(Failure(message)) => rally_cli::fail("sim-process", message, rally_cli::BAD_INPUT),
     }
 }

@@ -75,9 +75,14 @@ fn serve(args: &ServeArgs) -> Result<(), (String, bool)> {
 pub fn run(args: &ServeArgs) -> std::process::ExitCode {
     match serve(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err((message, bad_input)) => {
-            eprintln!("error: {message}");
-            std::process::ExitCode::from(if bad_input { 2 } else { 1 })
-        }
+        Err((message, bad_input)) => rally_cli::fail(
+            "sim-process",
+            message,
+            if bad_input {
+                rally_cli::BAD_INPUT
+            } else {
+                rally_cli::RUN_FAILED
+            },
+        ),
     }
 }

@@ -19,7 +19,7 @@ fn assert_bad_input(args: &[&str], mentions: &str) {
     let stderr = String::from_utf8(output.stderr.clone()).unwrap();
     assert_eq!(output.status.code(), Some(2), "{args:?}: {stderr}");
     assert_eq!(stderr.trim_end().lines().count(), 1, "{args:?}: {stderr}");
-    assert!(stderr.starts_with("error:"), "{args:?}: {stderr}");
+    assert!(stderr.starts_with("sim-process: "), "{args:?}: {stderr}");
     assert!(
         stderr.contains(mentions),
         "{args:?}: {stderr:?} should mention {mentions:?}"

@@ -720,35 +720,10 @@ const MAX_BENCH_SECONDS: f64 = 3600.0;
 /// as a training run would be.
 const DEFAULT_BENCH_EXPERIMENT: &str = include_str!("../../experiments/forehand.toml");
 
-/// Clap's usage error as one line: its first paragraph, which names the problem and the
-/// arguments (a missing argument is on the lines after the first), without the usage and
-/// help hints (as `sim-process` does).
-fn one_line(error: &clap::Error) -> String {
-    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-        return "a subcommand is required (see trainer --help)".to_string();
-    }
-    let rendered = error.render().to_string();
-    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
-    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
-    if words.is_empty() {
-        "invalid arguments".to_string()
-    } else {
-        words.join(" ").trim_start_matches("error: ").to_string()
-    }
-}
-
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli = match rally_cli::parse::<Cli>("trainer") {
         Ok(cli) => cli,
-        Err(error) if !error.use_stderr() => {
-            // --help and --version.
-            print!("{error}");
-            return ExitCode::SUCCESS;
-        }
-        Err(error) => {
-            eprintln!("trainer: {}", one_line(&error));
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
     match run(cli) {
         Ok(text) => {

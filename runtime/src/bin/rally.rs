@@ -231,35 +231,10 @@ fn failed(message: impl Into<String>) -> Failure {
     }
 }
 
-/// Clap's usage error as one line: its first paragraph, which names the problem and the
-/// arguments (a missing argument is on the lines after the first), without the usage and
-/// help hints (as `sim-process` does).
-fn one_line(error: &clap::Error) -> String {
-    if error.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-        return "a subcommand is required (see rally --help)".to_string();
-    }
-    let rendered = error.render().to_string();
-    let first_paragraph = rendered.split("\n\n").next().unwrap_or_default();
-    let words: Vec<&str> = first_paragraph.split_whitespace().collect();
-    if words.is_empty() {
-        "invalid arguments".to_string()
-    } else {
-        words.join(" ").trim_start_matches("error: ").to_string()
-    }
-}
-
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli = match rally_cli::parse::<Cli>("rally") {
         Ok(cli) => cli,
-        Err(error) if !error.use_stderr() => {
-            // --help and --version.
-            print!("{error}");
-            return ExitCode::SUCCESS;
-        }
-        Err(error) => {
-            eprintln!("rally: {}", one_line(&error));
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
     let result = match cli.command {
         Cmd::Play(args) => play(args),
@@ -550,7 +525,7 @@ fn child_options<T: clap::Args + clap::FromArgMatches>(
     command
         .try_get_matches_from(args)
         .and_then(|matches| T::from_arg_matches(&matches))
-        .map_err(|e| bad_input(format!("{name}: {}", one_line(&e))))
+        .map_err(|e| bad_input(format!("{name}: {}", rally_cli::one_line("rally", &e))))
 }
 
 /// A list of command-line arguments.
