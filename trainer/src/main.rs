@@ -7,8 +7,9 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use rally_policy::PolicyParams;
 use rally_sim::{BallDistribution, SimConfig};
-use rally_trainer::config::{Experiment, MAX_THREADS, MAX_UPDATES};
+use rally_trainer::config::{Algorithm, Experiment, MAX_THREADS, MAX_UPDATES};
 use rally_trainer::metrics_log::{UpdateMetrics, read_metrics};
+use rally_trainer::ppo::PpoTrainer;
 use rally_trainer::rollout::{EnvironmentError, Worker, WorkerPool};
 use rally_trainer::sim_env::SimEnvironment;
 use rally_trainer::train::{RunEnd, Trainer, initial_params};
@@ -424,6 +425,9 @@ fn train(
     };
     let total = experiment.training.updates;
     let check_every = experiment.training.check_every;
+    if experiment.algorithm == Algorithm::Ppo {
+        return train_ppo(experiment, out, resume, threads, updates, &make);
+    }
     let mut trainer = Trainer::start(experiment, out, resume, threads, &make).map_err(bad_input)?;
     let stop = signal::install_sigint_handler();
     let bar = progress_bar(total, trainer.state().update);
@@ -467,6 +471,75 @@ fn train(
         p.es.update,
         p.episodes,
         p.wall_s,
+        out.join("checkpoints/latest.json").display()
+    ))
+}
+
+/// `trainer train` of a PPO experiment: the same progress line, metrics log and
+/// checkpoints as ES, plus PPO's throughput in the final line.
+fn train_ppo(
+    experiment: Experiment,
+    out: &Path,
+    resume: bool,
+    threads: usize,
+    updates: Option<u64>,
+    make: &dyn Fn() -> Result<SimEnvironment, EnvironmentError>,
+) -> Result<String, Failure> {
+    let total = experiment.training.updates;
+    let check_every = experiment.training.check_every;
+    let mut trainer =
+        PpoTrainer::start(experiment, out, resume, threads, make).map_err(bad_input)?;
+    let stop = signal::install_sigint_handler();
+    let bar = progress_bar(total, trainer.state().update);
+    let plain = bar.is_hidden();
+    let mut recent = Recent {
+        window: Default::default(),
+    };
+    let mut throughput = (0.0, 0.0, 0u64);
+    let end = trainer
+        .run(updates, stop, &mut |m| {
+            if let Some(p) = &m.ppo {
+                throughput.0 += p.rollout_samples_per_s;
+                throughput.1 += p.update_samples_per_s;
+                throughput.2 += 1;
+            }
+            let line = recent.push(m);
+            if plain {
+                if m.update % check_every == 0 {
+                    println!("update {}: {line}", m.update);
+                }
+            } else {
+                bar.set_position(m.update);
+                bar.set_message(line);
+            }
+        })
+        .map_err(failed)?;
+    bar.finish();
+    let p = trainer.progress();
+    let best = p
+        .best
+        .as_ref()
+        .map(|b| {
+            format!(
+                ", best check success {:.1}% at update {} ({})",
+                100.0 * b.check_success,
+                b.update,
+                b.hash
+            )
+        })
+        .unwrap_or_default();
+    let how = match end {
+        RunEnd::Finished => "finished",
+        RunEnd::Interrupted => "interrupted, checkpoint written",
+    };
+    let n = throughput.2.max(1) as f64;
+    Ok(format!(
+        "{how}: {} PPO updates, {} episodes, {:.0} s, {:.0} samples/s rollouts, {:.0} samples/s update step{best}; checkpoint {}",
+        p.ppo.update,
+        p.episodes,
+        p.wall_s,
+        throughput.0 / n,
+        throughput.1 / n,
         out.join("checkpoints/latest.json").display()
     ))
 }

@@ -10,6 +10,7 @@ use rally_policy::{Architecture, CnnSpec, MlpSpec};
 use rally_sim::{BallDistribution, SimConfig};
 
 use crate::es::{EsConfig, OptimizerConfig};
+use crate::ppo::PpoConfig;
 use crate::replay::ReplayConfig;
 use crate::rewards::{RewardThresholds, RewardWeights};
 
@@ -26,7 +27,16 @@ pub struct Experiment {
     /// The run seed every random stream derives from.
     pub seed: u64,
     pub policy: PolicyConfig,
+    /// The learning algorithm (absent: ES).
+    #[serde(default)]
+    pub algorithm: Algorithm,
+    /// ES settings; required with `algorithm = "es"`, absent with PPO (whose runs never
+    /// read it; the placeholder is ES's paper settings).
+    #[serde(default = "EsConfig::placeholder")]
     pub es: EsConfig,
+    /// PPO settings; required with `algorithm = "ppo"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<PpoConfig>,
     pub training: TrainingConfig,
     /// Passed to the simulator's `SimConfig` (disturbances, noise, delays); absent = defaults.
     #[serde(default)]
@@ -37,6 +47,15 @@ pub struct Experiment {
     /// How `trainer suite` runs this experiment (absent: as the suite's `--seeds` says).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub suite: Option<SuiteSettings>,
+}
+
+/// Which learner `trainer train` runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Algorithm {
+    #[default]
+    Es,
+    Ppo,
 }
 
 /// An experiment's `[suite]` table.
@@ -287,6 +306,30 @@ impl Experiment {
                     .unwrap_or_else(|| "top level".into()),
                 message: e.message().trim().replace('\n', " "),
             })?;
+        let has_es = source
+            .parse::<toml::Table>()
+            .map(|t| t.contains_key("es"))
+            .unwrap_or(true);
+        let invalid = |field: &str, message: &str| ExperimentError::Invalid {
+            path: path.to_owned(),
+            field: field.into(),
+            message: message.into(),
+        };
+        match experiment.algorithm {
+            Algorithm::Es if !has_es => {
+                return Err(invalid(
+                    "es",
+                    "missing table (required with algorithm = \"es\")",
+                ));
+            }
+            Algorithm::Ppo if has_es => {
+                return Err(invalid(
+                    "es",
+                    "not used with algorithm = \"ppo\" (PPO settings go in [ppo])",
+                ));
+            }
+            _ => {}
+        }
         experiment
             .validate()
             .map_err(|(field, message)| ExperimentError::Invalid {
@@ -347,12 +390,56 @@ impl Experiment {
     }
 
     pub fn to_toml(&self) -> String {
+        if self.algorithm == Algorithm::Ppo {
+            // A PPO experiment has no [es] table (its placeholder is never written).
+            let mut table = toml::Table::try_from(self).expect("an experiment always serializes");
+            table.remove("es");
+            return toml::to_string(&table).expect("an experiment always serializes");
+        }
         toml::to_string(self).expect("an experiment always serializes")
     }
 
     /// Value checks that the types cannot express, as (field path, message).
     pub fn validate(&self) -> Result<(), (String, String)> {
         let fail = |field: &str, message: String| Err((field.to_string(), message));
+        match (self.algorithm, &self.ppo) {
+            (Algorithm::Ppo, None) => {
+                return fail(
+                    "ppo",
+                    "missing table (required with algorithm = \"ppo\")".into(),
+                );
+            }
+            (Algorithm::Es, Some(_)) => {
+                return fail(
+                    "ppo",
+                    "given but algorithm is \"es\" (set algorithm = \"ppo\")".into(),
+                );
+            }
+            (Algorithm::Ppo, Some(ppo)) => {
+                let ArchitectureConfig::Cnn { gated, .. } = &self.policy.architecture else {
+                    return fail(
+                        "policy.architecture",
+                        "PPO trains the gated CNN only (kind = \"cnn\")".into(),
+                    );
+                };
+                ppo.validate(gated)?;
+                if self.policy.action_filter_hz.is_some()
+                    || self.stages.iter().any(|s| s.action_filter_hz.is_some())
+                {
+                    return fail(
+                        "policy.action_filter_hz",
+                        "not supported with algorithm = \"ppo\"".into(),
+                    );
+                }
+                if self.stages.iter().any(|s| s.replay.is_some()) {
+                    return fail(
+                        "stages.replay",
+                        "not supported with algorithm = \"ppo\"".into(),
+                    );
+                }
+            }
+            (Algorithm::Es, None) => {}
+        }
         let es = &self.es;
         if !(1..=MAX_DIRECTIONS).contains(&es.directions) {
             return fail(

@@ -11,6 +11,7 @@ pub mod eval;
 pub mod export;
 pub mod metrics_log;
 pub mod plot;
+pub mod ppo;
 pub mod replay;
 pub mod rewards;
 pub mod rollout;

@@ -41,6 +41,9 @@ pub struct UpdateMetrics {
     pub replayed: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_seeds: Option<u64>,
+    /// PPO runs: losses, throughput and the like of this update.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<crate::ppo::PpoMetrics>,
 }
 
 #[derive(Debug)]
@@ -166,6 +169,7 @@ mod tests {
             best_hash: None,
             replayed: None,
             replay_seeds: None,
+            ppo: None,
         }
     }
 

@@ -231,6 +231,7 @@ mod tests {
                 best_hash: None,
                 replayed: None,
                 replay_seeds: None,
+                ppo: None,
             })
             .collect();
         let path = std::env::temp_dir().join(format!("rally-plot-{}.svg", std::process::id()));

@@ -16,9 +16,11 @@ use rally_sim::{Disturbances, SimConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::Checkpoint;
+use crate::config::Algorithm;
 use crate::config::Experiment;
 use crate::eval::{EvalReport, evaluate};
 use crate::metrics_log::{UpdateMetrics, read_metrics};
+use crate::ppo::{PpoCheckpoint, PpoTrainer};
 use crate::rollout::{EnvironmentError, Worker, WorkerPool};
 use crate::sim_env::SimEnvironment;
 use crate::train::{RunEnd, Trainer, initial_params};
@@ -211,20 +213,25 @@ pub fn state(run: &SuiteRun) -> Result<RunState, SuiteError> {
     if !latest.exists() {
         return Ok(RunState::NotStarted);
     }
-    let checkpoint = Checkpoint::load(&latest).map_err(|e| SuiteError::Train {
+    let train_error = |message: String| SuiteError::Train {
         run: run.label(),
-        message: e.to_string(),
-    })?;
-    if checkpoint.es.update >= run.experiment.training.updates && run.final_policy().exists() {
-        Ok(RunState::Finished {
-            wall_s: checkpoint.wall_s,
-            episodes: checkpoint.episodes,
-        })
+        message,
+    };
+    let (update, wall_s, episodes) = if run.experiment.algorithm == Algorithm::Ppo {
+        let checkpoint = PpoCheckpoint::load(&latest).map_err(|e| train_error(e.to_string()))?;
+        (
+            checkpoint.ppo.update,
+            checkpoint.wall_s,
+            checkpoint.episodes,
+        )
     } else {
-        Ok(RunState::InProgress {
-            update: checkpoint.es.update,
-            wall_s: checkpoint.wall_s,
-        })
+        let checkpoint = Checkpoint::load(&latest).map_err(|e| train_error(e.to_string()))?;
+        (checkpoint.es.update, checkpoint.wall_s, checkpoint.episodes)
+    };
+    if update >= run.experiment.training.updates && run.final_policy().exists() {
+        Ok(RunState::Finished { wall_s, episodes })
+    } else {
+        Ok(RunState::InProgress { update, wall_s })
     }
 }
 
@@ -283,19 +290,39 @@ pub fn run_suite(
             message,
         };
         let make = environment_factory(&run.experiment);
-        let mut trainer = Trainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
-            .map_err(|e| train(e.to_string()))?;
-        on_progress(Progress::Started {
-            index,
-            of: plan.len(),
-            run,
-            update: trainer.state().update,
-        });
-        let end = trainer
-            .run(None, stop, &mut |metrics| {
-                on_progress(Progress::Update { run, metrics })
-            })
-            .map_err(|e| train(e.to_string()))?;
+        let (end, wall_s) = if run.experiment.algorithm == Algorithm::Ppo {
+            let mut trainer =
+                PpoTrainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
+                    .map_err(|e| train(e.to_string()))?;
+            on_progress(Progress::Started {
+                index,
+                of: plan.len(),
+                run,
+                update: trainer.state().update,
+            });
+            let end = trainer
+                .run(None, stop, &mut |metrics| {
+                    on_progress(Progress::Update { run, metrics })
+                })
+                .map_err(|e| train(e.to_string()))?;
+            (end, trainer.progress().wall_s)
+        } else {
+            let mut trainer =
+                Trainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
+                    .map_err(|e| train(e.to_string()))?;
+            on_progress(Progress::Started {
+                index,
+                of: plan.len(),
+                run,
+                update: trainer.state().update,
+            });
+            let end = trainer
+                .run(None, stop, &mut |metrics| {
+                    on_progress(Progress::Update { run, metrics })
+                })
+                .map_err(|e| train(e.to_string()))?;
+            (end, trainer.progress().wall_s)
+        };
         if end == RunEnd::Interrupted {
             return Ok(RunEnd::Interrupted);
         }
@@ -308,7 +335,7 @@ pub fn run_suite(
             index,
             of: plan.len(),
             run,
-            wall_s: trainer.progress().wall_s,
+            wall_s,
         });
     }
     Ok(RunEnd::Finished)

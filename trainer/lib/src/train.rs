@@ -491,6 +491,7 @@ impl<E: Environment> Trainer<E> {
             best_hash: None,
             replayed: replay.map(|_| self.replayed.iter().filter(|&&r| r).count() as u64),
             replay_seeds: replay.map(|_| self.progress.replay.len() as u64),
+            ppo: None,
         };
         let last_stage = self.progress.stage + 1 == self.experiment.stages.len();
         let mut next_stage = false;

@@ -18,9 +18,16 @@ fn every_paper_suite_file_loads_and_names_only_real_experiments() {
     let plan = suite::plan(&folder, &scratch_dir("paper-plan"), None, None).unwrap();
     let names: std::collections::BTreeSet<String> =
         plan.iter().map(|r| r.experiment.name.clone()).collect();
-    assert_eq!(names.len(), 11, "{names:?}");
-    // At the paper's budget: 15,000 updates of 1,500 episodes each.
+    assert_eq!(names.len(), 17, "{names:?}");
+    // At the paper's budget: ES 15,000 updates of 1,500 episodes each; PPO 6,250 updates
+    // of 184 episodes (1.15M) with 320 minibatch steps each (2.0M parameter updates).
     for run in &plan {
+        if let Some(ppo) = &run.experiment.ppo {
+            assert_eq!(run.experiment.training.updates, 6_250, "{}", run.label());
+            assert_eq!(ppo.episodes_per_update, 184, "{}", run.label());
+            assert_eq!(ppo.epochs * ppo.minibatches, 320, "{}", run.label());
+            continue;
+        }
         let es = &run.experiment.es;
         assert_eq!(run.experiment.training.updates, 15_000, "{}", run.label());
         assert_eq!(es.directions * 2 * es.repeats, 1_500, "{}", run.label());
@@ -35,7 +42,6 @@ fn every_paper_suite_file_loads_and_names_only_real_experiments() {
     for table in &paper.tables {
         for row in &table.rows {
             let known = names.contains(&row.experiment)
-                || row.experiment.starts_with("ppo-")
                 || (row.experiment == suite::RANDOM_ROW
                     && row.initial_of.as_ref().is_some_and(|n| names.contains(n)));
             assert!(

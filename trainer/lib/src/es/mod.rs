@@ -40,6 +40,26 @@ pub struct EsConfig {
     pub state_normalization: bool,
 }
 
+impl EsConfig {
+    /// The `[es]` of an experiment that does not run ES (PPO): the paper's ES settings, so
+    /// it passes the checks; nothing reads it.
+    pub fn placeholder() -> Self {
+        Self {
+            directions: 125,
+            sigma: 0.03,
+            repeats: 6,
+            top_directions: 125,
+            shaping: Shaping::Standardize,
+            orthogonal: false,
+            optimizer: OptimizerConfig::Sgd {
+                learning_rate: 0.01,
+            },
+            weight_decay: 0.0,
+            state_normalization: true,
+        }
+    }
+}
+
 /// Everything that evolves during a run, as plain serializable data.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
