@@ -811,6 +811,14 @@ fn one_line(error: &clap::Error) -> String {
 }
 
 fn main() -> ExitCode {
+    // PPO's update step (candle) runs its matmuls on one thread unless RAYON_NUM_THREADS
+    // says otherwise: on these small networks splitting a matmul across the cores was
+    // several times slower than one thread (docs/decisions/0007-ppo-autodiff.md); the
+    // rollouts use every thread either way. Set before any thread exists.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: the process is still single-threaded here.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(error) if !error.use_stderr() => {
