@@ -76,6 +76,37 @@ pub struct EpisodeOutcome {
     pub obs_stats: ObsStats,
 }
 
+impl EpisodeOutcome {
+    /// The outcome of a finished episode: its trace scored under `thresholds` and
+    /// weighted by `weights`, with the observation statistics it gathered.
+    pub fn of(
+        trace: &EpisodeTrace<'_>,
+        obs_sums: &ObsSums,
+        weights: &RewardWeights,
+        thresholds: &RewardThresholds,
+    ) -> EpisodeOutcome {
+        let scores = score_episode(trace, thresholds);
+        let terms = scores.terms;
+        EpisodeOutcome {
+            smoothness: scores.smoothness,
+            joint_range: scores.joint_range,
+            episode_return: weights.total(&terms),
+            hit: trace.hit,
+            success: trace.success,
+            legal_success: trace.legal_success,
+            arm_contacts: trace.arm_contacts,
+            max_acceleration_ratio: trace.max_acceleration_ratio,
+            steps: trace.steps(),
+            landing_x: trace.landing_x,
+            landing_y: trace.landing_y,
+            throw_vy: trace.throw_vy,
+            invalid_state: trace.invalid_state,
+            terms,
+            obs_stats: obs_sums.to_stats(),
+        }
+    }
+}
+
 /// One environment and one policy.
 struct Lane<E> {
     env: E,
@@ -166,26 +197,7 @@ impl<E: Environment> Lane<E> {
         weights: &RewardWeights,
         thresholds: &RewardThresholds,
     ) -> EpisodeOutcome {
-        let trace = self.env.trace();
-        let scores = score_episode(&trace, thresholds);
-        let terms = scores.terms;
-        EpisodeOutcome {
-            smoothness: scores.smoothness,
-            joint_range: scores.joint_range,
-            episode_return: weights.total(&terms),
-            hit: trace.hit,
-            success: trace.success,
-            legal_success: trace.legal_success,
-            arm_contacts: trace.arm_contacts,
-            max_acceleration_ratio: trace.max_acceleration_ratio,
-            steps: trace.steps(),
-            landing_x: trace.landing_x,
-            landing_y: trace.landing_y,
-            throw_vy: trace.throw_vy,
-            invalid_state: trace.invalid_state,
-            terms,
-            obs_stats: obs_sums.to_stats(),
-        }
+        EpisodeOutcome::of(&self.env.trace(), obs_sums, weights, thresholds)
     }
 }
 

@@ -47,7 +47,7 @@ use crate::checkpoint::BestPolicy;
 use crate::config::Experiment;
 use crate::es::noise::fill_standard_normal;
 use crate::metrics_log::{MetricsLog, UpdateMetrics};
-use crate::rewards::{RewardThresholds, RewardWeights, score_episode};
+use crate::rewards::{RewardThresholds, RewardWeights};
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 use crate::train::{RunEnd, TrainError, summarize};
@@ -600,26 +600,7 @@ impl<E: Environment> Actor<E> {
                 None => break,
             }
         }
-        let trace = self.env.trace();
-        let scores = score_episode(&trace, thresholds);
-        let terms = scores.terms;
-        let outcome = EpisodeOutcome {
-            smoothness: scores.smoothness,
-            joint_range: scores.joint_range,
-            episode_return: weights.total(&terms),
-            hit: trace.hit,
-            success: trace.success,
-            legal_success: trace.legal_success,
-            arm_contacts: trace.arm_contacts,
-            max_acceleration_ratio: trace.max_acceleration_ratio,
-            steps: trace.steps(),
-            landing_x: trace.landing_x,
-            landing_y: trace.landing_y,
-            throw_vy: trace.throw_vy,
-            invalid_state: trace.invalid_state,
-            terms,
-            obs_stats: sums.to_stats(),
-        };
+        let outcome = EpisodeOutcome::of(&self.env.trace(), &sums, weights, thresholds);
         Ok(EpisodeData {
             windows,
             actions,
