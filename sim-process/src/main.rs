@@ -59,7 +59,7 @@ struct TrajectoryArgs {
 
 #[derive(Args)]
 struct ThrowsArgs {
-    /// forehand, full or range:A,B
+    /// forehand, backhand, full or range:A,B
     #[arg(long, value_parser = parse_distribution)]
     dist: BallDistribution,
     /// Number of throws.

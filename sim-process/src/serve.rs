@@ -13,7 +13,7 @@ use shm_schemas::robot::JOINT_COUNT;
 pub struct ServeArgs {
     #[command(flatten)]
     pub serve: SimServeArgs,
-    /// Ball distribution of the throws: forehand, full or range:A,B.
+    /// Ball distribution of the throws: forehand, backhand, full or range:A,B.
     #[arg(long, default_value = "forehand")]
     pub dist: BallDistribution,
 }

@@ -123,10 +123,13 @@ impl Default for DragConfig {
 #[serde(rename_all = "snake_case")]
 pub enum InitialPose {
     Forehand,
+    /// The forehand pose mirrored (`kinematics::BACKHAND_POSE`).
+    Backhand,
     Central,
     /// Explicit joint positions (clamped to the limits).
     Joints([f64; rally_contract::robot::JOINT_COUNT]),
-    /// Forehand pose for the forehand distribution, central otherwise (the paper).
+    /// Forehand pose for the forehand distribution, central otherwise (the paper); the
+    /// backhand pose for Rally's backhand distribution.
     ByDistribution,
 }
 

@@ -35,6 +35,16 @@ pub const CENTRAL_POSE: [f64; JOINT_COUNT] = [0.0, -2.0, 0.0, 0.4, 0.3, 0.0, -0.
 /// Forehand pose: the arm turned toward +x (the robot's right), the face
 /// toward the table.
 pub const FOREHAND_POSE: [f64; JOINT_COUNT] = [0.0, -1.85, -1.2, 0.4, 0.3, 0.0, -0.7, 0.0];
+/// Backhand pose: the forehand pose mirrored in the arm's vertical plane through the
+/// table's centre line (J1, J4 and J6 change sign), the arm turned toward -x.
+pub const BACKHAND_POSE: [f64; JOINT_COUNT] = {
+    let mut pose = FOREHAND_POSE;
+    // 0.0 - x rather than -x: a mirrored 0 stays +0.
+    pose[2] = 0.0 - pose[2];
+    pose[5] = 0.0 - pose[5];
+    pose[7] = 0.0 - pose[7];
+    pose
+};
 
 /// Radius of the sphere around the paddle centre that contains the paddle.
 pub fn paddle_bounding_radius() -> f64 {

@@ -31,6 +31,9 @@ const MAX_FLIGHT_TIME: f64 = 5.0;
 pub enum BallDistribution {
     /// x1 in [-0.2, 0.7].
     Forehand,
+    /// x1 in [-0.7, 0.2]: the forehand distribution mirrored in the centre line, the half a
+    /// backhand sub-policy trains on (not one of the paper's distributions).
+    Backhand,
     /// x1 in [-0.7, 0.7].
     Full,
     /// x1 in [-outer, -inner] U [inner, outer].
@@ -42,6 +45,7 @@ impl BallDistribution {
     fn sample_x(&self, rng: &mut ChaCha8Rng) -> f64 {
         match *self {
             BallDistribution::Forehand => rng.random_range(-0.2..=0.7),
+            BallDistribution::Backhand => rng.random_range(-0.7..=0.2),
             BallDistribution::Full => rng.random_range(-0.7..=0.7),
             BallDistribution::Range { inner, outer } => {
                 let magnitude = rng.random_range(inner..=outer);
@@ -70,6 +74,11 @@ impl BallDistribution {
     pub fn is_forehand(&self) -> bool {
         matches!(self, BallDistribution::Forehand)
     }
+
+    /// Whether this distribution starts from the backhand pose (the forehand's mirror).
+    pub fn is_backhand(&self) -> bool {
+        matches!(self, BallDistribution::Backhand)
+    }
 }
 
 /// Why a distribution string was refused.
@@ -89,7 +98,7 @@ impl fmt::Display for DistributionError {
         match self {
             DistributionError::Unknown(text) => write!(
                 f,
-                "unknown ball distribution {text:?} (expected forehand, full or range:A,B)"
+                "unknown ball distribution {text:?} (expected forehand, backhand, full or range:A,B)"
             ),
             DistributionError::MalformedRange(text) => write!(
                 f,
@@ -111,6 +120,7 @@ impl FromStr for BallDistribution {
     fn from_str(text: &str) -> Result<Self, Self::Err> {
         match text {
             "forehand" => return Ok(BallDistribution::Forehand),
+            "backhand" => return Ok(BallDistribution::Backhand),
             "full" => return Ok(BallDistribution::Full),
             _ => {}
         }
@@ -131,6 +141,7 @@ impl fmt::Display for BallDistribution {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             BallDistribution::Forehand => write!(f, "forehand"),
+            BallDistribution::Backhand => write!(f, "backhand"),
             BallDistribution::Full => write!(f, "full"),
             BallDistribution::Range { inner, outer } => write!(f, "range:{inner},{outer}"),
         }
@@ -490,12 +501,12 @@ mod tests {
 
     #[test]
     fn distribution_strings_round_trip_and_bad_ones_are_named() {
-        for text in ["forehand", "full", "range:0.3,0.7"] {
+        for text in ["forehand", "backhand", "full", "range:0.3,0.7"] {
             let parsed: BallDistribution = text.parse().unwrap();
             assert_eq!(parsed.to_string(), text);
         }
         assert!(matches!(
-            "backhand".parse::<BallDistribution>(),
+            "backhands".parse::<BallDistribution>(),
             Err(DistributionError::Unknown(_))
         ));
         assert!(matches!(

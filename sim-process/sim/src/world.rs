@@ -18,7 +18,7 @@ use crate::collision::{ClearanceCache, CollisionFlags, CollisionModel};
 use crate::config::{ConfigError, InitialPose, SimConfig};
 use crate::contact::{RobotContact, RobotPart, RobotShape, outgoing_velocity};
 use crate::disturbance::{DelayLine, EpisodeDelays, ball_noise};
-use crate::kinematics::{ArmPose, CENTRAL_POSE, FOREHAND_POSE};
+use crate::kinematics::{ArmPose, BACKHAND_POSE, CENTRAL_POSE, FOREHAND_POSE};
 use crate::motor::{Servo, StepMotion};
 use crate::table::{
     FLOOR_Z, NET_HALF_THICKNESS, NET_HALF_WIDTH, NET_HEIGHT, distance_to_opponent_surface,
@@ -483,9 +483,11 @@ impl World {
     pub fn reset_with_throw(&mut self, episode_seed: u64, throw: Throw) -> Observation {
         let base = match self.config.initial_pose {
             InitialPose::Forehand => FOREHAND_POSE,
+            InitialPose::Backhand => BACKHAND_POSE,
             InitialPose::Central => CENTRAL_POSE,
             InitialPose::Joints(joints) => joints,
             InitialPose::ByDistribution if self.config.distribution.is_forehand() => FOREHAND_POSE,
+            InitialPose::ByDistribution if self.config.distribution.is_backhand() => BACKHAND_POSE,
             InitialPose::ByDistribution => CENTRAL_POSE,
         };
         let mut pose_rng = stream(episode_seed, POSE_STREAM);

@@ -326,6 +326,7 @@ fn the_fastest_balls_never_tunnel_through_the_arms_links() {
 fn every_accepted_throw_lands_on_target_and_clears_the_net() {
     let distributions = [
         BallDistribution::Forehand,
+        BallDistribution::Backhand,
         BallDistribution::Full,
         "range:0.3,0.7".parse().unwrap(),
     ];
@@ -363,6 +364,7 @@ fn every_accepted_throw_lands_on_target_and_clears_the_net() {
             let x = throw.target.x;
             match distribution {
                 BallDistribution::Forehand => assert!((-0.2..=0.7).contains(&x)),
+                BallDistribution::Backhand => assert!((-0.7..=0.2).contains(&x)),
                 BallDistribution::Full => assert!((-0.7..=0.7).contains(&x)),
                 BallDistribution::Range { inner, outer } => {
                     assert!((inner..=outer).contains(&x.abs()))

@@ -462,3 +462,41 @@ fn fine_drag_substeps_give_the_same_episode_as_coarse_ones_up_to_integration_err
         }
     }
 }
+
+#[test]
+fn each_distribution_starts_from_its_pose_and_the_backhand_pose_mirrors_the_forehand() {
+    use rally_sim::BallDistribution;
+    use rally_sim::kinematics::{ArmPose, BACKHAND_POSE, FOREHAND_POSE};
+    let cases = [
+        (BallDistribution::Forehand, FOREHAND_POSE),
+        (BallDistribution::Backhand, BACKHAND_POSE),
+        (BallDistribution::Full, CENTRAL_POSE),
+    ];
+    for (distribution, pose) in cases {
+        let mut world = World::new(SimConfig {
+            distribution,
+            pose_perturbation: PosePerturbation {
+                linear: 0.0,
+                angular: 0.0,
+            },
+            ..SimConfig::default()
+        })
+        .unwrap();
+        world.reset(5).unwrap();
+        assert_eq!(world.record().initial_joints, pose, "{distribution}");
+    }
+    // The mirror in the plane x = 0: the paddle's centre and normal have the opposite x.
+    let (forehand, backhand) = (ArmPose::new(&FOREHAND_POSE), ArmPose::new(&BACKHAND_POSE));
+    assert!(
+        forehand.paddle_centre.x > 0.1,
+        "the forehand pose reaches to +x"
+    );
+    let mirrored = forehand.paddle_centre * glam::DVec3::new(-1.0, 1.0, 1.0);
+    assert!((backhand.paddle_centre - mirrored).length() < 1e-9);
+    // A mirror turns the frame's handedness, so the mirrored face normal is the other face's:
+    // the forehand pose shows the opponent (+y) one face, the backhand pose the other.
+    let (normal_forehand, normal_backhand) = (forehand.paddle_normal(), backhand.paddle_normal());
+    assert!(normal_forehand.y > 0.5 && normal_backhand.y < -0.5);
+    let mirrored_normal = normal_forehand * glam::DVec3::new(-1.0, 1.0, 1.0);
+    assert!((normal_backhand + mirrored_normal).length() < 1e-9);
+}
