@@ -11,6 +11,7 @@ use crate::rewards::{RewardThresholds, RewardWeights};
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, WorkerPool};
 use crate::seeds;
 use crate::smoothness::JointRange;
+use crate::stroke::Stroke;
 use crate::trace::Side;
 use rally_contract::robot::CONTROL_DT;
 
@@ -46,6 +47,14 @@ pub struct EvalReport {
     pub hit_backhand: Option<f64>,
     pub forehand_episodes: usize,
     pub backhand_episodes: usize,
+    /// Bimodality: of the returned forehand-side (backhand-side) throws, the fraction
+    /// returned with a forehand (backhand) stroke (`crate::stroke`); `None` when that side
+    /// returned none.
+    pub forehand_strokes_forehand_side: Option<f64>,
+    pub backhand_strokes_backhand_side: Option<f64>,
+    /// Hits by stroke over all episodes.
+    pub forehand_stroke_hits: usize,
+    pub backhand_stroke_hits: usize,
     /// Episodes the simulator ended with an invalid ball state (counted as unsuccessful).
     pub invalid_episodes: usize,
     /// S and H by throw parameter (where the misses are): `THROW_BINS` equal-width bins of
@@ -142,6 +151,16 @@ pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
         };
         (count, rate(|o| o.success), rate(|o| o.hit))
     };
+    // Of a side's returned throws, the fraction returned with that side's stroke.
+    let own_stroke = |side: Side, stroke: Stroke| {
+        let returned: Vec<&EpisodeOutcome> = outcomes
+            .iter()
+            .filter(|o| o.success && Side::of_landing_x(o.landing_x) == side)
+            .collect();
+        let own = returned.iter().filter(|o| o.stroke == Some(stroke)).count();
+        (!returned.is_empty()).then(|| own as f64 / returned.len() as f64)
+    };
+    let stroke_hits = |stroke: Stroke| outcomes.iter().filter(|o| o.stroke == Some(stroke)).count();
     let (forehand_episodes, success_forehand, hit_forehand) = side(Side::Forehand);
     let (backhand_episodes, success_backhand, hit_backhand) = side(Side::Backhand);
     EvalReport {
@@ -166,6 +185,10 @@ pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
         hit_backhand,
         forehand_episodes,
         backhand_episodes,
+        forehand_strokes_forehand_side: own_stroke(Side::Forehand, Stroke::Forehand),
+        backhand_strokes_backhand_side: own_stroke(Side::Backhand, Stroke::Backhand),
+        forehand_stroke_hits: stroke_hits(Stroke::Forehand),
+        backhand_stroke_hits: stroke_hits(Stroke::Backhand),
         invalid_episodes: outcomes.iter().filter(|o| o.invalid_state).count(),
         by_throw: by_throw(outcomes, THROW_BINS),
     }
@@ -238,7 +261,7 @@ impl EvalReport {
     /// The paper's table row (rates in %), legal S, and the robot's honesty figures.
     pub fn table(&self) -> String {
         format!(
-            "{:>6} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}\n{:>6} {:>6} {:>8.2} {:>8.2} {:>6.2} {:>6.2} {:>6} {:>6} {:>6} {:>6} {:>7}\nmax acceleration / limit {:.3}; ball-arm contacts {} in {} episodes\n",
+            "{:>6} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7}\n{:>6} {:>6} {:>8.2} {:>8.2} {:>6.2} {:>6.2} {:>6} {:>6} {:>6} {:>6} {:>7}\nmax acceleration / limit {:.3}; ball-arm contacts {} in {} episodes\nstrokes: {} forehand and {} backhand hits; returns with the side's own stroke: forehand side {}%, backhand side {}%\n",
             "S",
             "H",
             "J",
@@ -264,6 +287,10 @@ impl EvalReport {
             self.max_accel_ratio,
             self.arm_contacts,
             self.arm_contact_episodes,
+            self.forehand_stroke_hits,
+            self.backhand_stroke_hits,
+            percent(self.forehand_strokes_forehand_side),
+            percent(self.backhand_strokes_backhand_side),
         )
     }
 }
@@ -304,6 +331,11 @@ mod tests {
             landing_y,
             throw_vy,
             invalid_state: false,
+            stroke: hit.then_some(if landing_x >= 0.0 {
+                Stroke::Forehand
+            } else {
+                Stroke::Backhand
+            }),
             terms: RewardTerms::default(),
             smoothness: EpisodeSmoothness {
                 velocity: v,
@@ -344,6 +376,20 @@ mod tests {
         assert_eq!(report(&with_invalid).invalid_episodes, 1);
         let only_forehand = report(&outcomes[..2]);
         assert_eq!(only_forehand.success_backhand, None);
+        assert_eq!(only_forehand.backhand_strokes_backhand_side, None);
+        // Bimodality: each side's one return was played with that side's stroke; then the
+        // backhand-side return played with a forehand stroke.
+        assert_eq!(r.forehand_strokes_forehand_side, Some(1.0));
+        assert_eq!(r.backhand_strokes_backhand_side, Some(1.0));
+        assert_eq!((r.forehand_stroke_hits, r.backhand_stroke_hits), (2, 1));
+        let mut reaching_across = outcomes;
+        reaching_across[3].stroke = Some(Stroke::Forehand);
+        let across = report(&reaching_across);
+        assert_eq!(across.backhand_strokes_backhand_side, Some(0.0));
+        assert_eq!(
+            (across.forehand_stroke_hits, across.backhand_stroke_hits),
+            (3, 0)
+        );
         let json = serde_json::to_value(&r).unwrap();
         for key in [
             "success",
@@ -356,6 +402,7 @@ mod tests {
             "hit_forehand",
             "success_backhand",
             "hit_backhand",
+            "backhand_strokes_backhand_side",
         ] {
             assert!(json.get(key).is_some(), "{key}");
         }

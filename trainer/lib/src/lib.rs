@@ -18,6 +18,7 @@ pub mod rollout;
 pub mod seeds;
 pub mod sim_env;
 pub mod smoothness;
+pub mod stroke;
 pub mod suite;
 pub mod trace;
 pub mod train;

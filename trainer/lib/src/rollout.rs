@@ -8,6 +8,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+use crate::stroke::Stroke;
 use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{Normalizer, ObsStats, ObsSums, Policy, PolicyParams, actions_to_velocities};
 
@@ -69,6 +70,8 @@ pub struct EpisodeOutcome {
     pub throw_vy: f64,
     /// The simulator reported an invalid ball state (counted as a miss of the return).
     pub invalid_state: bool,
+    /// The stroke of the hit (the paddle face at contact); `None` without a hit.
+    pub stroke: Option<Stroke>,
     pub terms: RewardTerms,
     pub smoothness: EpisodeSmoothness,
     pub joint_range: JointRange,
@@ -101,6 +104,7 @@ impl EpisodeOutcome {
             landing_y: trace.landing_y,
             throw_vy: trace.throw_vy,
             invalid_state: trace.invalid_state,
+            stroke: Stroke::of_episode(trace),
             terms,
             obs_stats: obs_sums.to_stats(),
         }
