@@ -8,6 +8,7 @@
 pub mod arch;
 pub mod blob;
 pub mod filter;
+pub mod landing;
 mod network;
 pub mod normalizer;
 pub mod params;
