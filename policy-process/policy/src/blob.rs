@@ -172,6 +172,11 @@ pub enum BlobError {
     /// Every value is finite but the policy does not run: a probe forward pass gives a
     /// non-finite action (crate::probe).
     ProbeFailed(ProbeError),
+    /// A sub-network of a hierarchical blob (`crate::hierarchical`) is refused.
+    SubNetwork {
+        name: &'static str,
+        error: Box<BlobError>,
+    },
 }
 
 impl fmt::Display for BlobError {
@@ -192,9 +197,11 @@ impl fmt::Display for BlobError {
             Self::Malformed { reason } => write!(f, "not a safetensors blob: {reason}"),
             Self::MissingMetadataKey { key } => write!(f, "metadata key `{key}` is missing"),
             Self::UnknownMetadataKey { key } => write!(f, "unknown metadata key `{key}`"),
-            Self::UnknownFormat { found } => {
-                write!(f, "metadata format is `{found}`, expected `{FORMAT_NAME}`")
-            }
+            Self::UnknownFormat { found } => write!(
+                f,
+                "metadata format is `{found}`, expected `{FORMAT_NAME}` or `{}`",
+                crate::hierarchical::FORMAT_NAME
+            ),
             Self::UnsupportedVersion { found } => write!(
                 f,
                 "format version `{found}` is not supported (this build reads {FORMAT_VERSION})"
@@ -230,6 +237,7 @@ impl fmt::Display for BlobError {
                 )
             }
             Self::ProbeFailed(error) => write!(f, "{error}"),
+            Self::SubNetwork { name, error } => write!(f, "sub-network `{name}`: {error}"),
         }
     }
 }
@@ -456,8 +464,10 @@ fn read_tensor(
     Ok(())
 }
 
-/// Parses and validates a blob held in memory (e.g. received over shared memory).
-pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
+/// Checks the size and the safetensors framing; the tensors and the metadata map.
+pub(crate) fn open_safetensors(
+    bytes: &[u8],
+) -> Result<(SafeTensors<'_>, HashMap<String, String>), BlobError> {
     if bytes.len() > MAX_BLOB_BYTES {
         return Err(BlobError::TooLarge {
             size: bytes.len() as u64,
@@ -467,32 +477,66 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
     let (_, header) =
         SafeTensors::read_metadata(bytes).map_err(|e| map_safetensors_error(e, bytes))?;
     let tensors = SafeTensors::deserialize(bytes).map_err(|e| map_safetensors_error(e, bytes))?;
-    let empty = HashMap::new();
-    let metadata = header.metadata().as_ref().unwrap_or(&empty);
+    let metadata = header.metadata().clone().unwrap_or_default();
+    Ok((tensors, metadata))
+}
 
-    let mut keys: Vec<&String> = metadata.keys().collect();
-    keys.sort();
-    if let Some(key) = keys.iter().find(|key| !KNOWN_KEYS.contains(&key.as_str())) {
-        return Err(BlobError::UnknownMetadataKey {
-            key: key.to_string(),
-        });
-    }
+/// The metadata `format` of a safetensors blob (`None` without one).
+pub(crate) fn format_of(metadata: &HashMap<String, String>) -> Option<&str> {
+    metadata.get(KEY_FORMAT).map(String::as_str)
+}
+
+/// Checks `format` and `format_version` against the expected pair.
+pub(crate) fn check_format(
+    metadata: &HashMap<String, String>,
+    name: &str,
+    version: &str,
+) -> Result<(), BlobError> {
     let format = metadata
         .get(KEY_FORMAT)
         .ok_or(BlobError::MissingMetadataKey { key: KEY_FORMAT })?;
-    if format != FORMAT_NAME {
+    if format != name {
         return Err(BlobError::UnknownFormat {
             found: format.clone(),
         });
     }
-    let version = metadata
+    let found = metadata
         .get(KEY_VERSION)
         .ok_or(BlobError::MissingMetadataKey { key: KEY_VERSION })?;
-    if version != FORMAT_VERSION {
+    if found != version {
         return Err(BlobError::UnsupportedVersion {
-            found: version.clone(),
+            found: found.clone(),
         });
     }
+    Ok(())
+}
+
+/// The metadata keys of one network (all but `format` and `format_version`).
+pub(crate) const NETWORK_KEYS: [&str; 7] = [
+    KEY_ARCH,
+    KEY_CHANNELS,
+    KEY_GATING,
+    KEY_FILTER,
+    KEY_CLIP,
+    KEY_STEP,
+    KEY_PARENT,
+];
+
+/// The tensor names of a network of `architecture` (layout, then the normalizer's).
+pub(crate) fn network_tensor_names(architecture: &Architecture) -> Vec<String> {
+    let mut names: Vec<String> = architecture.layout().into_iter().map(|t| t.name).collect();
+    names.push(NORMALIZER_MEAN.into());
+    names.push(NORMALIZER_STD.into());
+    names
+}
+
+/// One network from its metadata (`metadata`, keys without the prefix) and its tensors
+/// (`prefix` + name), validated and probed.
+pub(crate) fn parse_network(
+    tensors: &SafeTensors<'_>,
+    metadata: &HashMap<String, String>,
+    prefix: &str,
+) -> Result<PolicyParams, BlobError> {
     let architecture = parse_architecture(metadata)?;
     let options = parse_options(metadata)?;
 
@@ -500,28 +544,26 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
     let mut weights = vec![0.0; architecture.num_params()];
     for tensor in &layout {
         read_tensor(
-            &tensors,
-            &tensor.name,
+            tensors,
+            &format!("{prefix}{}", tensor.name),
             &tensor.shape,
             &mut weights[tensor.offset..tensor.offset + tensor.len()],
         )?;
     }
     let mut mean = [0.0; OBS_LEN];
-    read_tensor(&tensors, NORMALIZER_MEAN, &[OBS_LEN], &mut mean)?;
+    read_tensor(
+        tensors,
+        &format!("{prefix}{NORMALIZER_MEAN}"),
+        &[OBS_LEN],
+        &mut mean,
+    )?;
     let mut std = [0.0; OBS_LEN];
-    read_tensor(&tensors, NORMALIZER_STD, &[OBS_LEN], &mut std)?;
-
-    let mut names = tensors.names();
-    names.sort();
-    if let Some(name) = names.iter().find(|name| {
-        **name != NORMALIZER_MEAN
-            && **name != NORMALIZER_STD
-            && !layout.iter().any(|t| t.name == **name)
-    }) {
-        return Err(BlobError::UnexpectedTensor {
-            name: name.to_string(),
-        });
-    }
+    read_tensor(
+        tensors,
+        &format!("{prefix}{NORMALIZER_STD}"),
+        &[OBS_LEN],
+        &mut std,
+    )?;
 
     let normalizer = Normalizer::new(mean, std, options.obs_clip).map_err(|e| match e {
         NormalizerError::InvalidStd { feature, value } => {
@@ -545,11 +587,44 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
     Ok(params)
 }
 
-/// Reads and parses a blob file, refusing one over MAX_BLOB_BYTES before reading it, and
-/// what is not a regular file (a FIFO, a device, a directory) before opening it, so that a
-/// FIFO does not block and a device is not read without end.
-pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
-    let path = path.as_ref();
+/// The first tensor (in name order) that is not among `expected`.
+pub(crate) fn unexpected_tensor(
+    tensors: &SafeTensors<'_>,
+    expected: &[String],
+) -> Result<(), BlobError> {
+    let mut names = tensors.names();
+    names.sort();
+    match names
+        .iter()
+        .find(|name| !expected.iter().any(|e| e == **name))
+    {
+        Some(name) => Err(BlobError::UnexpectedTensor {
+            name: name.to_string(),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Parses and validates a blob held in memory (e.g. received over shared memory).
+pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
+    let (tensors, metadata) = open_safetensors(bytes)?;
+    let mut keys: Vec<&String> = metadata.keys().collect();
+    keys.sort();
+    if let Some(key) = keys.iter().find(|key| !KNOWN_KEYS.contains(&key.as_str())) {
+        return Err(BlobError::UnknownMetadataKey {
+            key: key.to_string(),
+        });
+    }
+    check_format(&metadata, FORMAT_NAME, FORMAT_VERSION)?;
+    let params = parse_network(&tensors, &metadata, "")?;
+    unexpected_tensor(&tensors, &network_tensor_names(params.architecture()))?;
+    Ok(params)
+}
+
+/// Reads a blob file's bytes, refusing one over MAX_BLOB_BYTES before reading it, and what
+/// is not a regular file (a FIFO, a device, a directory) before opening it, so that a FIFO
+/// does not block and a device is not read without end.
+pub fn read_file(path: &Path) -> Result<Vec<u8>, BlobError> {
     let io_error = |e: std::io::Error| BlobError::Io {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -580,7 +655,12 @@ pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
     file.take(MAX_BLOB_BYTES as u64 + 1)
         .read_to_end(&mut bytes)
         .map_err(io_error)?;
-    parse_blob(&bytes)
+    Ok(bytes)
+}
+
+/// Reads and parses a blob file ([`read_file`], then [`parse_blob`]).
+pub fn load(path: impl AsRef<Path>) -> Result<PolicyParams, BlobError> {
+    parse_blob(&read_file(path.as_ref())?)
 }
 
 /// What a file that is not a regular file is (None for a regular file).
@@ -610,7 +690,7 @@ fn f32_bytes(values: &[f32]) -> Vec<u8> {
 
 impl PolicyParams {
     /// Every tensor of the blob in canonical order: (name, shape, values).
-    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+    pub(crate) fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
         let mut tensors: Vec<(String, Vec<usize>, &[f32])> = self
             .architecture()
             .layout()
@@ -658,8 +738,14 @@ impl PolicyParams {
         let mut metadata = vec![
             (KEY_FORMAT, FORMAT_NAME.to_string()),
             (KEY_VERSION, FORMAT_VERSION.to_string()),
-            (KEY_ARCH, self.architecture().kind().to_string()),
         ];
+        metadata.extend(self.network_metadata());
+        metadata
+    }
+
+    /// The metadata of the network alone (no `format`, `format_version`).
+    pub(crate) fn network_metadata(&self) -> Vec<(&'static str, String)> {
+        let mut metadata = vec![(KEY_ARCH, self.architecture().kind().to_string())];
         match self.architecture() {
             Architecture::Cnn(spec) => {
                 metadata.push((KEY_CHANNELS, join(&spec.channels())));
@@ -687,60 +773,77 @@ impl PolicyParams {
     /// order). Written here rather than by `safetensors::serialize`, whose
     /// metadata HashMap would order the header differently on every run.
     pub fn to_bytes(&self) -> Vec<u8> {
-        let json = |text: &str| serde_json::Value::String(text.to_string()).to_string();
-        let mut metadata = self.metadata();
-        metadata.sort();
-        let entries: Vec<String> = metadata
-            .iter()
-            .map(|(key, value)| format!("{}:{}", json(key), json(value)))
+        let metadata = self
+            .metadata()
+            .into_iter()
+            .map(|(key, value)| (key.to_string(), value))
             .collect();
-        let mut header = format!("{{\"__metadata__\":{{{}}}", entries.join(","));
-        let tensors = self.tensors();
-        let mut offset = 0;
-        for (name, shape, values) in &tensors {
-            let end = offset + values.len() * 4;
-            header.push_str(&format!(
-                ",{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{offset},{end}]}}",
-                json(name),
-                join(shape)
-            ));
-            offset = end;
-        }
-        header.push('}');
-        // safetensors pads the header with spaces so the data starts 8-byte aligned.
-        while header.len() % 8 != 0 {
-            header.push(' ');
-        }
-        let mut bytes = Vec::with_capacity(8 + header.len() + offset);
-        bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
-        bytes.extend_from_slice(header.as_bytes());
-        for (_, _, values) in &tensors {
-            bytes.extend(f32_bytes(values));
-        }
-        bytes
+        safetensors_bytes(metadata, &self.tensors())
     }
 
     /// Writes the blob next to `path` then renames it into place, so a reader
     /// never sees a half-written file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
-        let path = path.as_ref();
-        let bytes = self.to_bytes();
-        let io_error = |e: std::io::Error| SaveError::Io {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
-        let file_name = path.file_name().ok_or_else(|| SaveError::Io {
-            path: path.to_path_buf(),
-            message: "not a file path".into(),
-        })?;
-        let mut temporary_name = std::ffi::OsString::from(".");
-        temporary_name.push(file_name);
-        temporary_name.push(format!(".{}.tmp", std::process::id()));
-        let temporary = path.with_file_name(temporary_name);
-        std::fs::write(&temporary, bytes).map_err(io_error)?;
-        std::fs::rename(&temporary, path).map_err(|e| {
-            let _ = std::fs::remove_file(&temporary);
-            io_error(e)
-        })
+        write_atomically(path.as_ref(), &self.to_bytes())
     }
+}
+
+/// Safetensors bytes, deterministic: the metadata keys sorted, the tensors in the given
+/// order. Written here rather than by `safetensors::serialize`, whose metadata HashMap
+/// would order the header differently on every run.
+pub(crate) fn safetensors_bytes(
+    mut metadata: Vec<(String, String)>,
+    tensors: &[(String, Vec<usize>, &[f32])],
+) -> Vec<u8> {
+    let json = |text: &str| serde_json::Value::String(text.to_string()).to_string();
+    metadata.sort();
+    let entries: Vec<String> = metadata
+        .iter()
+        .map(|(key, value)| format!("{}:{}", json(key), json(value)))
+        .collect();
+    let mut header = format!("{{\"__metadata__\":{{{}}}", entries.join(","));
+    let mut offset = 0;
+    for (name, shape, values) in tensors {
+        let end = offset + values.len() * 4;
+        header.push_str(&format!(
+            ",{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{offset},{end}]}}",
+            json(name),
+            join(shape)
+        ));
+        offset = end;
+    }
+    header.push('}');
+    // safetensors pads the header with spaces so the data starts 8-byte aligned.
+    while header.len() % 8 != 0 {
+        header.push(' ');
+    }
+    let mut bytes = Vec::with_capacity(8 + header.len() + offset);
+    bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for (_, _, values) in tensors {
+        bytes.extend(f32_bytes(values));
+    }
+    bytes
+}
+
+/// Writes `bytes` next to `path` then renames the file into place, so a reader never sees
+/// a half-written file.
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), SaveError> {
+    let io_error = |e: std::io::Error| SaveError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let file_name = path.file_name().ok_or_else(|| SaveError::Io {
+        path: path.to_path_buf(),
+        message: "not a file path".into(),
+    })?;
+    let mut temporary_name = std::ffi::OsString::from(".");
+    temporary_name.push(file_name);
+    temporary_name.push(format!(".{}.tmp", std::process::id()));
+    let temporary = path.with_file_name(temporary_name);
+    std::fs::write(&temporary, bytes).map_err(io_error)?;
+    std::fs::rename(&temporary, path).map_err(|e| {
+        let _ = std::fs::remove_file(&temporary);
+        io_error(e)
+    })
 }

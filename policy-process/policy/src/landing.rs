@@ -111,6 +111,11 @@ impl LandingPredictor {
         &self.model
     }
 
+    /// Replaces the flight model; the samples are kept.
+    pub fn set_model(&mut self, model: FlightModel) {
+        self.model = model;
+    }
+
     /// Forgets the flight (a new episode).
     pub fn reset(&mut self) {
         self.first = None;

@@ -8,6 +8,7 @@
 pub mod arch;
 pub mod blob;
 pub mod filter;
+pub mod hierarchical;
 pub mod landing;
 mod network;
 pub mod normalizer;
@@ -19,6 +20,9 @@ pub mod robot;
 pub use arch::{ArchError, Architecture, CnnSpec, HISTORY_LEN, MlpSpec, TensorSpec};
 pub use blob::{BlobError, ContentHash, MAX_BLOB_BYTES, SaveError, load, parse_blob};
 pub use filter::{ActionFilter, ButterworthCoefficients, FilterError};
+pub use hierarchical::{
+    AnyPolicy, HierarchicalParams, HierarchicalPolicy, PolicyBlob, SelectionRule, SubPolicy,
+};
 pub use network::Evaluation;
 pub use normalizer::{Normalizer, NormalizerError, ObsStats, ObsStatsError, ObsSums};
 pub use params::{FlatError, PolicyParams, Provenance};
