@@ -11,8 +11,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
+use rally_policy::landing::FlightModel;
 use rally_policy::{
-    ActionFilter, Architecture, BlobError, CnnSpec, MlpSpec, Policy, PolicyParams, load,
+    ActionFilter, AnyPolicy, Architecture, BlobError, CnnSpec, HierarchicalParams, MlpSpec,
+    PolicyBlob, PolicyParams, SelectionRule, load,
 };
 
 use crate::episode_csv::{CsvError, read_observations, write_actions};
@@ -36,6 +38,8 @@ enum Command {
     Inspect(InspectArgs),
     /// Run a blob over one episode of observations (CSV) and write its actions (CSV).
     Infer(InferArgs),
+    /// Join a forehand and a backhand blob and the selection rule into one hierarchical blob.
+    Combine(CombineArgs),
     /// Serve the 100 Hz loop over shared memory and accept parameter blobs.
     Serve(rally_runtime::cli::PolicyServeArgs),
 }
@@ -90,6 +94,33 @@ struct InferArgs {
     /// Where to write the actions (default: standard output).
     #[arg(long)]
     output: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct CombineArgs {
+    /// The sub-policy for throws predicted to land at x >= --threshold-x.
+    #[arg(long)]
+    forehand: PathBuf,
+    /// The sub-policy for the other throws.
+    #[arg(long)]
+    backhand: PathBuf,
+    /// Landing x (m) that divides the two sub-policies' throws.
+    #[arg(long, allow_negative_numbers = true, default_value_t = SelectionRule::default().threshold_x)]
+    threshold_x: f64,
+    /// Moving ball samples after which the choice is fixed for the episode.
+    #[arg(long, default_value_t = SelectionRule::default().samples)]
+    samples: usize,
+    /// Gravity of the predictor's flight equations (m/s^2).
+    #[arg(long, allow_negative_numbers = true, default_value_t = SelectionRule::default().flight.gravity)]
+    gravity: f64,
+    /// Quadratic drag constant k of a = g - k|v|v (1/m); 0 for drag-free flight.
+    #[arg(long, allow_negative_numbers = true, default_value_t = SelectionRule::default().flight.drag_constant)]
+    drag_constant: f64,
+    /// Ball radius (m): the ball lands when its centre is this far above the table.
+    #[arg(long, allow_negative_numbers = true, default_value_t = SelectionRule::default().flight.ball_radius)]
+    ball_radius: f64,
+    #[arg(long)]
+    output: PathBuf,
 }
 
 fn parse_gate_flag(text: &str) -> Result<bool, String> {
@@ -195,6 +226,59 @@ fn load_blob(path: &Path) -> Result<PolicyParams, LoadFailure> {
     })
 }
 
+fn load_any_blob(path: &Path) -> Result<PolicyBlob, LoadFailure> {
+    PolicyBlob::load(path).map_err(|error| LoadFailure {
+        path: path.to_path_buf(),
+        error,
+    })
+}
+
+/// Failures of `combine`.
+#[derive(Debug)]
+enum CombineError {
+    Load(LoadFailure),
+    Rule(rally_policy::hierarchical::RuleError),
+    Save(rally_policy::SaveError),
+    Stdout(std::io::Error),
+}
+
+impl fmt::Display for CombineError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Load(e) => write!(f, "{e}"),
+            Self::Rule(e) => write!(f, "bad selection rule: {e}"),
+            Self::Save(e) => write!(f, "{e}"),
+            Self::Stdout(e) => write!(f, "cannot write standard output: {e}"),
+        }
+    }
+}
+
+fn run_combine(args: CombineArgs) -> Result<(), CombineError> {
+    let rule = SelectionRule {
+        threshold_x: args.threshold_x,
+        samples: args.samples,
+        flight: FlightModel {
+            gravity: args.gravity,
+            drag_constant: args.drag_constant,
+            ball_radius: args.ball_radius,
+        },
+    };
+    rule.validate().map_err(CombineError::Rule)?;
+    let params = HierarchicalParams {
+        forehand: load_blob(&args.forehand).map_err(CombineError::Load)?,
+        backhand: load_blob(&args.backhand).map_err(CombineError::Load)?,
+        rule,
+    };
+    params.save(&args.output).map_err(CombineError::Save)?;
+    print_stdout(&format!(
+        "{} {} -> {}\n",
+        params.content_hash(),
+        PolicyBlob::Hierarchical(Box::new(params.clone())).describe(),
+        args.output.display()
+    ))
+    .map_err(CombineError::Stdout)
+}
+
 /// Failures of `inspect`.
 #[derive(Debug)]
 enum InspectError {
@@ -212,12 +296,43 @@ impl fmt::Display for InspectError {
 }
 
 fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
-    let params = load_blob(&args.path).map_err(InspectError::Load)?;
-    let normalizer_params = 2 * params.normalizer().mean().len();
+    let blob = load_any_blob(&args.path).map_err(InspectError::Load)?;
     let mut lines = vec![
         format!("blob: {}", args.path.display()),
-        format!("hash: {}", params.content_hash()),
-        format!("hash_u64: {:016x}", params.hash_u64()),
+        format!("hash: {}", blob.content_hash()),
+        format!("hash_u64: {:016x}", blob.hash_u64()),
+    ];
+    match &blob {
+        PolicyBlob::Single(params) => lines.extend(describe_network(params, "")),
+        PolicyBlob::Hierarchical(params) => {
+            lines.push(format!("kind: {}", blob.describe()));
+            let rule = &params.rule;
+            lines.push(format!(
+                "rule: forehand when the predicted landing x >= {} m, fixed after {} moving ball samples; flight: gravity {} m/s^2, drag constant {} 1/m, ball radius {} m",
+                rule.threshold_x,
+                rule.samples,
+                rule.flight.gravity,
+                rule.flight.drag_constant,
+                rule.flight.ball_radius
+            ));
+            for (name, sub) in [
+                ("forehand", &params.forehand),
+                ("backhand", &params.backhand),
+            ] {
+                lines.push(format!("{name}:"));
+                lines.push(format!("  hash: {}", sub.content_hash()));
+                lines.extend(describe_network(sub, &format!("{name}.")));
+            }
+        }
+    }
+    lines.push(String::new());
+    print_stdout(&lines.join("\n")).map_err(InspectError::Stdout)
+}
+
+/// A network's architecture, counts, metadata and tensors (tensor names under `prefix`).
+fn describe_network(params: &PolicyParams, prefix: &str) -> Vec<String> {
+    let normalizer_params = 2 * params.normalizer().mean().len();
+    let mut lines = vec![
         format!("architecture: {}", params.architecture().describe()),
         format!(
             "parameters: {} (network) + {normalizer_params} (normalizer)",
@@ -229,6 +344,7 @@ fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
         params
             .metadata()
             .into_iter()
+            .filter(|(key, _)| prefix.is_empty() || !key.starts_with("format"))
             .map(|(key, value)| format!("  {key} = {value}")),
     );
     lines.push("tensors:".to_string());
@@ -237,12 +353,16 @@ fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
             .architecture()
             .layout()
             .into_iter()
-            .map(|tensor| format!("  {} {:?}", tensor.name, tensor.shape)),
+            .map(|tensor| format!("  {prefix}{} {:?}", tensor.name, tensor.shape)),
     );
-    lines.push("  obs_norm.mean [11]".to_string());
-    lines.push("  obs_norm.std [11]".to_string());
-    lines.push(String::new());
-    print_stdout(&lines.join("\n")).map_err(InspectError::Stdout)
+    lines.push(format!("  {prefix}obs_norm.mean [11]"));
+    lines.push(format!("  {prefix}obs_norm.std [11]"));
+    if !prefix.is_empty() {
+        for line in &mut lines {
+            line.insert_str(0, "  ");
+        }
+    }
+    lines
 }
 
 /// Failures of `infer`.
@@ -250,6 +370,8 @@ fn run_inspect(args: InspectArgs) -> Result<(), InspectError> {
 enum InferError {
     Load(LoadFailure),
     Filter(rally_policy::FilterError),
+    /// `--action-filter-hz` on a hierarchical blob (each sub-network has its own).
+    FilterOfHierarchical,
     Input(CsvError),
     Act {
         line: usize,
@@ -266,6 +388,10 @@ impl fmt::Display for InferError {
         match self {
             Self::Load(e) => write!(f, "{e}"),
             Self::Filter(e) => write!(f, "{e}"),
+            Self::FilterOfHierarchical => write!(
+                f,
+                "--action-filter-hz applies to single-network blobs (a hierarchical blob's sub-networks carry their own)"
+            ),
             Self::Input(e) => write!(f, "{e}"),
             Self::Act { line, error } => write!(f, "input line {line}: {error}"),
             Self::Output { path, message } => write!(f, "cannot write {path}: {message}"),
@@ -274,11 +400,15 @@ impl fmt::Display for InferError {
 }
 
 fn run_infer(args: InferArgs) -> Result<(), InferError> {
-    let params = load_blob(&args.params).map_err(InferError::Load)?;
+    let blob = load_any_blob(&args.params).map_err(InferError::Load)?;
     let episode = read_observations(&args.input).map_err(InferError::Input)?;
-    let mut policy = Policy::new(&params);
+    let mut policy = AnyPolicy::new(&blob);
     if let Some(hz) = args.action_filter_hz {
-        policy.set_action_filter(Some(ActionFilter::new(hz).map_err(InferError::Filter)?));
+        let filter = ActionFilter::new(hz).map_err(InferError::Filter)?;
+        match &mut policy {
+            AnyPolicy::Single(single) => single.set_action_filter(Some(filter)),
+            AnyPolicy::Hierarchical(_) => return Err(InferError::FilterOfHierarchical),
+        }
     }
     policy.reset();
     let mut actions = Vec::with_capacity(episode.len());
@@ -324,6 +454,7 @@ fn main() -> ExitCode {
         Command::New(args) => run_new(args).map_err(|e| e.to_string()),
         Command::Inspect(args) => run_inspect(args).map_err(|e| e.to_string()),
         Command::Infer(args) => run_infer(args).map_err(|e| e.to_string()),
+        Command::Combine(args) => run_combine(args).map_err(|e| e.to_string()),
         Command::Serve(args) => return serve::run(&args),
     };
     match result {

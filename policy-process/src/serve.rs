@@ -1,40 +1,41 @@
 //! `policy-process serve`: the policy end of the 100 Hz loop. The runtime's serve loop owns
-//! the transport and the parameter swaps; this module only adapts [`Policy`] to its
-//! [`PolicyBackend`] and validates blobs with [`parse_blob`].
+//! the transport and the parameter swaps; this module only adapts [`AnyPolicy`] (a single
+//! network or the hierarchical baseline) to its [`PolicyBackend`] and validates blobs with
+//! [`PolicyBlob::parse`].
 
-use rally_policy::{Policy, PolicyParams, actions_to_velocities, parse_blob};
+use rally_policy::{AnyPolicy, PolicyBlob, actions_to_velocities};
 use rally_runtime::cli::PolicyServeArgs;
 use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use shm_schemas::frames::ObservationFrame;
 use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
 
-/// A running policy and the parsed parameters it was built from. The parameters travel with
-/// it so that, at a swap, the running policy can adopt them in place ([`Policy::set_params`])
-/// instead of being replaced by a policy with an empty history.
+/// A running policy and the parsed blob it was built from. The blob travels with it so
+/// that, at a swap, the running policy can adopt it in place ([`AnyPolicy::adopt`]) instead
+/// of being replaced by a policy with an empty history.
 struct ServedPolicy {
-    policy: Policy,
-    params: PolicyParams,
+    policy: AnyPolicy,
+    blob: PolicyBlob,
     hash: u64,
-    /// A second policy of the same architecture that [`PolicyBackend::warm`] steps on the
-    /// last observation, so that the whole act path (conversion, normalizer, network,
-    /// filter) is in the instruction cache and the branch predictors when the next
-    /// observation comes; the running policy is never stepped outside `act`.
-    understudy: Policy,
+    /// A second policy of the same blob that [`PolicyBackend::warm`] steps on the last
+    /// observation, so that the whole act path (conversion, normalizer, network, filter) is
+    /// in the instruction cache and the branch predictors when the next observation comes;
+    /// the running policy is never stepped outside `act`.
+    understudy: AnyPolicy,
     last_observation: ObservationFrame,
 }
 
 /// Parses and validates a blob and builds the ready-to-act policy (runs on the runtime's
 /// parameter thread, never on the control thread). The complete policy is built even though
-/// a same-architecture swap only uses `params`: a blob of another architecture replaces the
-/// running policy whole.
-fn build(blob: &[u8]) -> Result<ServedPolicy, String> {
-    let params = parse_blob(blob).map_err(|e| e.to_string())?;
-    let policy = Policy::new(&params);
+/// a same-architecture swap only uses `blob`: a blob of another kind or architecture
+/// replaces the running policy whole.
+fn build(bytes: &[u8]) -> Result<ServedPolicy, String> {
+    let blob = PolicyBlob::parse(bytes).map_err(|e| e.to_string())?;
+    let policy = AnyPolicy::new(&blob);
     Ok(ServedPolicy {
         understudy: policy.clone(),
         policy,
-        hash: params.content_hash().as_u64(),
-        params,
+        hash: blob.hash_u64(),
+        blob,
         last_observation: ObservationFrame::ZERO,
     })
 }
@@ -53,31 +54,28 @@ impl PolicyBackend for ServedPolicy {
         self.last_observation = *observation;
     }
 
-    /// Same architecture: the running policy takes the new weights, normalizer and filter
-    /// cutoff in place (`Policy::set_params`, no allocation) and keeps its 8-observation
-    /// history and action-filter state, so from the next step its network output is the one
-    /// a policy that had the new parameters all along would give (the filter, if kept, also
-    /// keeps the past actions it smooths). The old parameters go back to the parameter
-    /// thread inside `incoming`. Another architecture cannot keep the history: `false`, the
-    /// loop swaps the new policy in whole and the episode continues from a fresh history.
+    /// Same kind and architecture(s): the running policy takes the new weights,
+    /// normalizers, filter cutoffs (and rule) in place (no allocation) and keeps its
+    /// 8-observation history(ies) and action-filter state, so from the next step its output
+    /// is the one a policy that had the new parameters all along would give. The old blob
+    /// goes back to the parameter thread inside `incoming`. Another kind or architecture
+    /// cannot keep the history: `false`, the loop swaps the new policy in whole and the
+    /// episode continues from a fresh history.
     fn adopt(&mut self, incoming: &mut Self) -> bool {
-        // Checked first: the mismatch error of `set_params` clones the architectures.
-        if self.policy.architecture() != incoming.params.architecture()
-            || self.policy.set_params(&incoming.params).is_err()
-        {
+        if !self.policy.adopt(&incoming.blob) {
             return false;
         }
-        std::mem::swap(&mut self.params, &mut incoming.params);
+        std::mem::swap(&mut self.blob, &mut incoming.blob);
         std::mem::swap(&mut self.hash, &mut incoming.hash);
         true
     }
 
-    /// Re-adopts the running parameters: `set_params` with the policy's own parameters
-    /// rebuilds its caches from the 8-observation window through the same layers `act`
-    /// runs, so weights, caches and code are hot when the observation comes, and (as for
-    /// any same-architecture swap) the actions that follow are bit-identical. No allocation.
+    /// Re-adopts the running blob: that rebuilds the caches from the observation window
+    /// through the same layers `act` runs, so weights, caches and code are hot when the
+    /// observation comes, and (as for any same-architecture swap) the actions that follow
+    /// are bit-identical. No allocation.
     fn warm(&mut self) {
-        let _ = self.policy.set_params(&self.params);
+        let _ = self.policy.adopt(&self.blob);
         let mut velocities = [0.0; JOINT_COUNT];
         act_on(
             &mut self.understudy,
@@ -92,7 +90,7 @@ impl PolicyBackend for ServedPolicy {
 /// was refused, which tells the loop to send the safe command (flagged).
 #[inline(never)]
 fn act_on(
-    policy: &mut Policy,
+    policy: &mut AnyPolicy,
     observation: &ObservationFrame,
     velocities: &mut [f64; JOINT_COUNT],
 ) {
@@ -133,7 +131,9 @@ pub fn run(args: &PolicyServeArgs) -> std::process::ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rally_policy::{Architecture, CnnSpec, MlpSpec};
+    use rally_policy::{
+        Architecture, CnnSpec, HierarchicalParams, MlpSpec, PolicyParams, SelectionRule,
+    };
     use rally_runtime::loops::policy_loop::{SwapKind, install_backend};
 
     fn observation(step: usize) -> ObservationFrame {
@@ -242,12 +242,41 @@ mod tests {
         let (kind, running, after_swap) = swap_mid_episode(&cnn, &mlp);
         assert_eq!(kind, SwapKind::Replaced);
         assert_eq!(running.param_hash(), build(&mlp).unwrap().param_hash());
-        assert_eq!(
-            running.policy.architecture(),
-            &Architecture::Mlp(MlpSpec::baseline())
-        );
+        assert!(matches!(&running.blob, PolicyBlob::Single(p)
+            if p.architecture() == &Architecture::Mlp(MlpSpec::baseline())));
         // The episode goes on from a history filled with the first observation after the swap.
         let mut fresh = build(&mlp).unwrap();
         assert_eq!(after_swap, run(&mut fresh, 20..40));
+    }
+
+    fn hierarchical_blob(seed: u64) -> Vec<u8> {
+        HierarchicalParams {
+            forehand: PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), seed),
+            backhand: PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), seed + 1),
+            rule: SelectionRule::default(),
+        }
+        .to_bytes()
+    }
+
+    #[test]
+    fn single_and_hierarchical_blobs_swap_both_ways_and_hierarchical_ones_in_place() {
+        let single = blob(Architecture::Cnn(CnnSpec::ES), 1);
+        let (first, second) = (hierarchical_blob(10), hierarchical_blob(20));
+        // Single -> hierarchical and back: another kind, replaced whole.
+        let (kind, running, after) = swap_mid_episode(&single, &first);
+        assert_eq!(kind, SwapKind::Replaced);
+        assert_eq!(running.param_hash(), build(&first).unwrap().param_hash());
+        let mut fresh = build(&first).unwrap();
+        assert_eq!(after, run(&mut fresh, 20..40));
+        let (kind, _, _) = swap_mid_episode(&first, &single);
+        assert_eq!(kind, SwapKind::Replaced);
+        // Hierarchical -> hierarchical of the same architectures: in place, acting from the
+        // swap on as the new blob would have all along.
+        let (kind, running, after) = swap_mid_episode(&first, &second);
+        assert_eq!(kind, SwapKind::InPlace);
+        assert_eq!(running.param_hash(), build(&second).unwrap().param_hash());
+        let mut all_along = build(&second).unwrap();
+        all_along.reset();
+        assert_eq!(after, run(&mut all_along, 0..40).split_off(20));
     }
 }

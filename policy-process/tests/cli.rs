@@ -347,3 +347,85 @@ fn serve_refuses_a_connect_timeout_that_does_not_fit() {
         "--spin-window-us",
     );
 }
+
+#[test]
+fn combine_writes_a_hierarchical_blob_that_inspect_and_infer_read() {
+    let scratch = Scratch::new("combine");
+    let (forehand_path, backhand_path, combined) = (
+        scratch.path("f.safetensors"),
+        scratch.path("b.safetensors"),
+        scratch.path("h.safetensors"),
+    );
+    let (_, forehand) = create("cnn", "1", &[], &forehand_path);
+    let (_, backhand) = create("mlp", "2", &[], &backhand_path);
+    let output = run(&[
+        "combine",
+        "--forehand",
+        text(&forehand_path),
+        "--backhand",
+        text(&backhand_path),
+        "--threshold-x",
+        "0.1",
+        "--samples",
+        "5",
+        "--output",
+        text(&combined),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let rally_policy::PolicyBlob::Hierarchical(params) =
+        rally_policy::PolicyBlob::load(&combined).unwrap()
+    else {
+        panic!("combine wrote a single network");
+    };
+    assert_eq!(
+        (params.forehand.clone(), params.backhand.clone()),
+        (forehand, backhand)
+    );
+    assert_eq!((params.rule.threshold_x, params.rule.samples), (0.1, 5));
+    let shown = String::from_utf8(run(&["inspect", text(&combined)]).stdout).unwrap();
+    assert!(
+        shown.contains(&format!("hash: {}", params.content_hash())),
+        "{shown}"
+    );
+    assert!(shown.contains("backhand.fc1.weight"), "{shown}");
+    // Infer runs it over an episode like any blob.
+    let input = scratch.path("episode.csv");
+    write_episode(&input, &episode_rows(12), false);
+    let inferred = infer(&combined, &input, &[]);
+    assert!(inferred.status.success(), "{}", stderr(&inferred));
+    assert_eq!(
+        parse_actions(&String::from_utf8(inferred.stdout).unwrap()).len(),
+        12
+    );
+    assert_bad_input(
+        &infer(&combined, &input, &["--action-filter-hz", "3"]),
+        "applies to single-network blobs",
+    );
+    // A bad rule or a missing sub-network is one line naming it.
+    let bad = |extra: &[&str], needle: &str| {
+        let mut args = vec![
+            "combine",
+            "--forehand",
+            text(&forehand_path),
+            "--backhand",
+            text(&backhand_path),
+            "--output",
+            text(&combined),
+        ];
+        args.extend_from_slice(extra);
+        assert_bad_input(&run(&args), needle);
+    };
+    bad(&["--samples", "99"], "samples 99 is not in [2, 32]");
+    bad(&["--threshold-x", "2"], "threshold x 2");
+    bad(&["--drag-constant", "-1"], "drag constant -1");
+    let missing = run(&[
+        "combine",
+        "--forehand",
+        text(&forehand_path),
+        "--backhand",
+        "/nonexistent/b.safetensors",
+        "--output",
+        text(&combined),
+    ]);
+    assert_bad_input(&missing, "/nonexistent/b.safetensors");
+}

@@ -598,7 +598,28 @@ fn evaluate(
 ) -> Result<String, Failure> {
     check_episodes(episodes)?;
     let threads = thread_count(threads)?;
-    let mut policy = load_policy(params)?;
+    let blob = rally_policy::PolicyBlob::load(params)
+        .map_err(|e| bad_input(format!("{}: {e}", params.display())))?;
+    let mut policy = match blob {
+        rally_policy::PolicyBlob::Single(policy) => policy,
+        rally_policy::PolicyBlob::Hierarchical(hierarchical) => {
+            if action_filter_hz.is_some() {
+                return Err(bad_input(
+                    "--action-filter-hz applies to single-network blobs (a hierarchical blob's sub-networks carry their own)",
+                ));
+            }
+            return evaluate_hierarchical(
+                *hierarchical,
+                dist,
+                episodes,
+                seed,
+                json,
+                breakdown,
+                evaluation_sim_config(dist, config, disturbed)?,
+                threads,
+            );
+        }
+    };
     if let Some(hz) = action_filter_hz {
         policy
             .set_action_filter_hz((hz != 0.0).then_some(hz))
@@ -636,6 +657,52 @@ fn evaluate(
             }
         ))
     }
+}
+
+/// `trainer eval` of a hierarchical blob: the same report, one policy copy per thread.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_hierarchical(
+    params: rally_policy::HierarchicalParams,
+    dist: BallDistribution,
+    episodes: usize,
+    seed: u64,
+    json: bool,
+    breakdown: bool,
+    sim_config: SimConfig,
+    threads: usize,
+) -> Result<String, Failure> {
+    let robot = sim_config.robot_model();
+    let disturbances = sim_config.disturbances;
+    let disturbed = disturbances != rally_sim::Disturbances::default();
+    let environments = (0..threads)
+        .map(|_| SimEnvironment::new(sim_config.clone()))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(bad_input)?;
+    let hash = params.content_hash();
+    let blob = rally_policy::PolicyBlob::Hierarchical(Box::new(params));
+    let policy = rally_policy::AnyPolicy::new(&blob);
+    let report = eval::evaluate_policy(environments, &policy, episodes, seed).map_err(failed)?;
+    if json {
+        let mut value = serde_json::to_value(&report).expect("report serializes");
+        value["dist"] = dist.to_string().into();
+        value["seed"] = seed.into();
+        value["policy_hash"] = hash.to_string().into();
+        value["policy_kind"] = "hierarchical".into();
+        value["robot_model"] = robot.into();
+        value["disturbances"] = serde_json::to_value(disturbances).expect("serializes");
+        return Ok(value.to_string());
+    }
+    Ok(format!(
+        "policy {hash} ({}) on {dist}, {episodes} episodes, eval seed {seed}{}\nrobot: {robot}\n{}{}",
+        blob.describe(),
+        if disturbed { ", disturbed" } else { "" },
+        report.table(),
+        if breakdown {
+            format!("\n{}", report.throw_table())
+        } else {
+            String::new()
+        }
+    ))
 }
 
 fn run(cli: Cli) -> Result<String, Failure> {
@@ -808,8 +875,18 @@ fn main() -> ExitCode {
     };
     match run(cli) {
         Ok(text) => {
-            println!("{text}");
-            ExitCode::SUCCESS
+            // A reader that went away (`| head`) is not a failure of the command; any other
+            // write error is reported, not panicked on.
+            use std::io::Write;
+            let mut stdout = std::io::stdout().lock();
+            match writeln!(stdout, "{text}").and_then(|()| stdout.flush()) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("trainer: cannot write standard output: {e}");
+                    ExitCode::from(rally_cli::RUN_FAILED)
+                }
+            }
         }
         Err(failure) => {
             eprintln!("trainer: {}", failure.message);

@@ -365,3 +365,60 @@ fn argument_errors_name_the_argument_on_one_line() {
     );
     assert_bad_input(&trainer(&[]), "a subcommand is required");
 }
+
+#[test]
+fn a_hierarchical_blob_is_evaluated_and_a_closed_stdout_is_not_a_panic() {
+    let dir = scratch("trainer-hierarchical");
+    let blob = dir.join("h.safetensors");
+    let shipped = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../policies/default.safetensors"
+    );
+    // The hierarchical blob of the shipped network twice (policy-process combine writes the
+    // same bytes; this test binary links the library, not that binary).
+    let forehand = rally_policy::load(shipped).unwrap();
+    rally_policy::HierarchicalParams {
+        forehand: forehand.clone(),
+        backhand: forehand,
+        rule: rally_policy::SelectionRule::default(),
+    }
+    .save(&blob)
+    .unwrap();
+    let blob = blob.to_str().unwrap();
+    let args = [
+        "eval",
+        "--params",
+        blob,
+        "--dist",
+        "full",
+        "--episodes",
+        "50",
+        "--seed",
+        "3",
+        "--threads",
+        "1",
+    ];
+    let output = trainer_ok(&args);
+    let text = String::from_utf8(output.stdout).unwrap();
+    assert!(text.contains("hierarchical: forehand cnn"), "{text}");
+    assert!(text.contains("strokes:"), "{text}");
+    let output = trainer(&[&args[..], &["--action-filter-hz", "3"]].concat());
+    assert_bad_input(
+        &output,
+        "--action-filter-hz applies to single-network blobs",
+    );
+    // Standard output closed before the report is written (`trainer eval | head -0`).
+    let mut child = Command::new(env!("CARGO_BIN_EXE_trainer"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        output.status.success() && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+}

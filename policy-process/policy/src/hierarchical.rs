@@ -303,7 +303,9 @@ pub fn parse_hierarchical_blob(bytes: &[u8]) -> Result<HierarchicalParams, BlobE
     })
 }
 
-/// Any blob Rally runs: a single network or a hierarchical policy.
+/// Any blob Rally runs: a single network or a hierarchical policy. The common single
+/// network is kept inline, the rarer pair boxed.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum PolicyBlob {
     Single(PolicyParams),
@@ -448,7 +450,9 @@ impl HierarchicalPolicy {
     }
 }
 
-/// A policy of either kind.
+/// A policy of either kind; the single network inline (one indirection less on its hot
+/// path), the pair boxed.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum AnyPolicy {
     Single(Policy),

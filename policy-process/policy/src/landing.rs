@@ -194,7 +194,8 @@ impl LandingPredictor {
     /// one that does not land within a few seconds.
     pub fn predict_landing_x(&self) -> Option<f64> {
         let estimate = self.estimate()?;
-        if !(estimate.velocity[1] < 0.0) {
+        let toward_robot = estimate.velocity[1];
+        if !toward_robot.is_finite() || toward_robot >= 0.0 {
             return None;
         }
         let (mut p, mut v) = (estimate.position, estimate.velocity);
@@ -267,9 +268,10 @@ mod tests {
         // The first sample is where the ball starts, the rest are moving.
         assert_eq!(predictor.moving_samples(), 5);
         let estimate = predictor.estimate().unwrap();
-        for axis in 0..3 {
-            let v = v0[axis] - if axis == 2 { 9.81 * 0.05 } else { 0.0 };
-            assert!((estimate.velocity[axis] - v).abs() < 1e-9);
+        // At the newest sample, 50 ms after the start.
+        let expected = [v0[0], v0[1], v0[2] - 9.81 * 0.05];
+        for (estimated, expected) in estimate.velocity.iter().zip(expected) {
+            assert!((estimated - expected).abs() < 1e-9);
         }
         let predicted = predictor.predict_landing_x().unwrap();
         assert!((predicted - x_land).abs() < 1e-4, "{predicted} vs {x_land}");

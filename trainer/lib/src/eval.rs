@@ -4,7 +4,9 @@
 //! that training never touches, so no evaluation throw was seen in training whatever seeds
 //! the two used.
 
-use rally_policy::PolicyParams;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use rally_policy::{AnyPolicy, ObsSums, PolicyParams, actions_to_velocities};
 use serde::Serialize;
 
 use crate::rewards::{RewardThresholds, RewardWeights};
@@ -232,6 +234,87 @@ pub fn run_fixed_policy<E: Environment>(
         &RewardThresholds::default(),
         outcomes,
     )
+}
+
+/// Runs `episodes` evaluation throws of `policy` (either kind of blob, the hierarchical
+/// baseline included), one environment and one copy of the policy per thread; the same
+/// episode seeds as [`evaluate`], and, for a single network, the same report. Outcomes are
+/// kept by episode index, so the report does not depend on the thread count.
+pub fn evaluate_policy<E: Environment>(
+    environments: Vec<E>,
+    policy: &AnyPolicy,
+    episodes: usize,
+    eval_seed: u64,
+) -> Result<EvalReport, EnvironmentError> {
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let per_thread: Vec<Vec<(usize, Result<EpisodeOutcome, EnvironmentError>)>> =
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = environments
+                .into_iter()
+                .map(|mut env| {
+                    let (next, failed) = (&next, &failed);
+                    let mut policy = policy.clone();
+                    scope.spawn(move || {
+                        let mut done = Vec::new();
+                        loop {
+                            let index = next.fetch_add(1, Ordering::Relaxed);
+                            if index >= episodes || failed.load(Ordering::Relaxed) {
+                                return done;
+                            }
+                            let seed = seeds::eval_episode(eval_seed, index as u64);
+                            let result = run_policy_episode(&mut env, &mut policy, seed);
+                            if result.is_err() {
+                                failed.store(true, Ordering::Relaxed);
+                            }
+                            done.push((index, result));
+                        }
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|handle| handle.join().expect("an evaluation thread panicked"))
+                .collect()
+        });
+    let mut results: Vec<(usize, Result<EpisodeOutcome, EnvironmentError>)> =
+        per_thread.into_iter().flatten().collect();
+    results.sort_by_key(|(index, _)| *index);
+    let mut outcomes = Vec::with_capacity(episodes);
+    for (_, result) in results {
+        outcomes.push(result?);
+    }
+    Ok(report(&outcomes))
+}
+
+/// One episode of `policy` from `episode_seed`, scored with the rewards off.
+fn run_policy_episode<E: Environment>(
+    env: &mut E,
+    policy: &mut AnyPolicy,
+    episode_seed: u64,
+) -> Result<EpisodeOutcome, EnvironmentError> {
+    let mut observation = env.reset(episode_seed)?;
+    policy.reset();
+    let mut obs_sums = ObsSums::new();
+    loop {
+        obs_sums
+            .push(&observation)
+            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        let input = observation.map(|v| v as f32);
+        let actions = policy
+            .act(&input)
+            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        match env.step(&actions_to_velocities(&actions))? {
+            Some(next) => observation = next,
+            None => break,
+        }
+    }
+    Ok(EpisodeOutcome::of(
+        &env.trace(),
+        &obs_sums,
+        &RewardWeights::default(),
+        &RewardThresholds::default(),
+    ))
 }
 
 fn percent(rate: Option<f64>) -> String {

@@ -26,10 +26,15 @@ fn errors(config: SimConfig, throws: u64) -> Vec<f64> {
         predictor.push(ball(&first));
         while predictor.moving_samples() < SAMPLES {
             let step = world.step(&[0.0; JOINT_COUNT]);
-            assert!(!step.done, "seed {seed}: the episode ended before the prediction");
+            assert!(
+                !step.done,
+                "seed {seed}: the episode ended before the prediction"
+            );
             predictor.push(ball(&step.observation));
         }
-        let predicted = predictor.predict_landing_x().expect("an incoming throw lands");
+        let predicted = predictor
+            .predict_landing_x()
+            .expect("an incoming throw lands");
         let landed = world.record().throw.target.x;
         errors.push((predicted - landed).abs());
     }
