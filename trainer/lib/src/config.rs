@@ -67,6 +67,10 @@ pub struct SuiteSettings {
     /// Where it comes in the suite: lower first, then by file name (default 100).
     #[serde(default = "default_suite_order")]
     pub order: u32,
+    /// The throws the finished policy is evaluated on (default: the last stage's). The
+    /// paper's Table VIII trains some rows on a ball range and scores all on the full table.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_ball: Option<BallDistribution>,
 }
 
 fn default_suite_order() -> u32 {

@@ -397,8 +397,11 @@ pub struct PaperTables {
 pub struct PaperTable {
     pub id: String,
     pub title: String,
-    /// Column names in `values` order: S, H (%), J, A, V, JR.
+    /// Column names in `values` order (of [`TABLE_COLUMNS`]).
     pub columns: Vec<String>,
+    /// Columns shown for Rally only, after the paper's (the paper has no such figure).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rally_columns: Vec<String>,
     pub rows: Vec<PaperRow>,
 }
 
@@ -426,6 +429,21 @@ impl PaperTables {
             message: e.message().trim().replace('\n', " "),
         })?;
         for table in &tables.tables {
+            if let Some(column) = table
+                .columns
+                .iter()
+                .chain(&table.rally_columns)
+                .find(|c| !TABLE_COLUMNS.contains(&c.as_str()))
+            {
+                return Err(SuiteError::Folder {
+                    path: path.to_owned(),
+                    message: format!(
+                        "table {}: unknown column \"{column}\" (known: {})",
+                        table.id,
+                        TABLE_COLUMNS.join(", ")
+                    ),
+                });
+            }
             for row in &table.rows {
                 if row.values.len() != table.columns.len() {
                     return Err(SuiteError::Folder {
@@ -463,6 +481,49 @@ pub struct RunResult {
     pub joint_range: f64,
     pub disturbed_success: f64,
     pub disturbed_hit: f64,
+    /// Rates by side and the bimodality fractions (`EvalReport`); absent from evaluations
+    /// cached before they were recorded.
+    #[serde(default)]
+    pub success_forehand: Option<f64>,
+    #[serde(default)]
+    pub hit_forehand: Option<f64>,
+    #[serde(default)]
+    pub success_backhand: Option<f64>,
+    #[serde(default)]
+    pub hit_backhand: Option<f64>,
+    #[serde(default)]
+    pub forehand_strokes_forehand_side: Option<f64>,
+    #[serde(default)]
+    pub backhand_strokes_backhand_side: Option<f64>,
+}
+
+/// The paper's columns a results table can show, and Rally's figure for each (rates in %):
+/// S, H, J, A, V, JR, the side rates S-F, H-F, S-B, H-B, and Rally's bimodality columns
+/// F-F and B-B (the per cent of a side's returns played with that side's stroke).
+pub const TABLE_COLUMNS: [&str; 12] = [
+    "S", "H", "J", "A", "V", "JR", "S-F", "H-F", "S-B", "H-B", "F-F", "B-B",
+];
+
+impl RunResult {
+    /// The figure of `column` (one of [`TABLE_COLUMNS`]); `None` when the run has none.
+    pub fn column(&self, column: &str) -> Option<f64> {
+        let percent = |rate: Option<f64>| rate.map(|r| 100.0 * r);
+        match column {
+            "S" => Some(100.0 * self.success),
+            "H" => Some(100.0 * self.hit),
+            "J" => Some(self.jerk),
+            "A" => Some(self.accel),
+            "V" => Some(self.vel),
+            "JR" => Some(self.joint_range),
+            "S-F" => percent(self.success_forehand),
+            "H-F" => percent(self.hit_forehand),
+            "S-B" => percent(self.success_backhand),
+            "H-B" => percent(self.hit_backhand),
+            "F-F" => percent(self.forehand_strokes_forehand_side),
+            "B-B" => percent(self.backhand_strokes_backhand_side),
+            _ => None,
+        }
+    }
 }
 
 fn evaluate_policy(
@@ -473,7 +534,12 @@ fn evaluate_policy(
     episodes: usize,
 ) -> Result<EvalReport, String> {
     let last = experiment.stages.len() - 1;
-    let mut config: SimConfig = experiment.sim_config(experiment.stages[last].ball)?;
+    let ball = experiment
+        .suite
+        .as_ref()
+        .and_then(|s| s.eval_ball)
+        .unwrap_or(experiment.stages[last].ball);
+    let mut config: SimConfig = experiment.sim_config(ball)?;
     if disturbed {
         config.disturbances = Disturbances::paper();
     }
@@ -515,6 +581,12 @@ fn result_of(
         joint_range: clean.joint_range,
         disturbed_success: disturbed.success,
         disturbed_hit: disturbed.hit,
+        success_forehand: clean.success_forehand,
+        hit_forehand: clean.hit_forehand,
+        success_backhand: clean.success_backhand,
+        hit_backhand: clean.hit_backhand,
+        forehand_strokes_forehand_side: clean.forehand_strokes_forehand_side,
+        backhand_strokes_backhand_side: clean.backhand_strokes_backhand_side,
     }
 }
 
@@ -626,8 +698,9 @@ pub struct ResultRow {
     pub row: String,
     pub experiment: String,
     pub paper: Vec<f64>,
-    /// S, H, J, A, V, JR over the seeds (rates in %); empty when none has finished.
-    pub rally: Vec<Spread>,
+    /// Each of the table's columns over the seeds (rates in %); `None` where no finished
+    /// seed has the figure.
+    pub rally: Vec<Option<Spread>>,
     pub legal_success: Option<Spread>,
     pub disturbed_success: Option<Spread>,
     pub episodes: Option<Spread>,
@@ -640,6 +713,7 @@ pub struct ResultRow {
 pub struct ResultTable {
     pub id: String,
     pub title: String,
+    /// The paper's columns, then the Rally-only ones ([`PaperTable::rally_columns`]).
     pub columns: Vec<String>,
     pub rows: Vec<ResultRow>,
 }
@@ -656,7 +730,12 @@ pub fn result_tables(
         .map(|table| ResultTable {
             id: table.id.clone(),
             title: table.title.clone(),
-            columns: table.columns.clone(),
+            columns: table
+                .columns
+                .iter()
+                .chain(&table.rally_columns)
+                .cloned()
+                .collect(),
             rows: table
                 .rows
                 .iter()
@@ -665,19 +744,24 @@ pub fn result_tables(
                     let column = |f: fn(&RunResult) -> f64| {
                         Spread::of(&runs.iter().map(f).collect::<Vec<_>>())
                     };
-                    let figures: [fn(&RunResult) -> f64; 6] = [
-                        |r| 100.0 * r.success,
-                        |r| 100.0 * r.hit,
-                        |r| r.jerk,
-                        |r| r.accel,
-                        |r| r.vel,
-                        |r| r.joint_range,
-                    ];
+                    let named = |name: &str| {
+                        Spread::of(
+                            &runs
+                                .iter()
+                                .filter_map(|r| r.column(name))
+                                .collect::<Vec<_>>(),
+                        )
+                    };
                     ResultRow {
                         row: row.row.clone(),
                         experiment: row.experiment.clone(),
                         paper: row.values.clone(),
-                        rally: figures.iter().filter_map(|f| column(*f)).collect(),
+                        rally: table
+                            .columns
+                            .iter()
+                            .chain(&table.rally_columns)
+                            .map(|c| named(c))
+                            .collect(),
                         legal_success: column(|r| 100.0 * r.legal_success),
                         disturbed_success: column(|r| 100.0 * r.disturbed_success),
                         episodes: column(|r| r.episodes_trained as f64 / 1e6),
@@ -722,12 +806,18 @@ pub fn markdown(
         out += "---|---|---|---|---|\n";
         for row in &table.rows {
             out += &format!("| {} |", row.row);
-            for (index, paper) in row.paper.iter().enumerate() {
-                let decimals = if index < 2 { 1 } else { 2 };
-                let rally = row.rally.get(index).map_or_else(
-                    || "not run yet".into(),
-                    |s| s.text(row.seeds_finished, decimals),
-                );
+            for (index, column) in table.columns.iter().enumerate() {
+                let is_rate = !matches!(column.as_str(), "J" | "A" | "V" | "JR");
+                let decimals = if is_rate { 1 } else { 2 };
+                let paper = row
+                    .paper
+                    .get(index)
+                    .map_or_else(|| "-".into(), f64::to_string);
+                let rally = match row.rally.get(index).copied().flatten() {
+                    Some(spread) => spread.text(row.seeds_finished, decimals),
+                    None if row.seeds_finished == 0 => "not run yet".into(),
+                    None => "-".into(),
+                };
                 out += &format!(" {paper} | {rally} |");
             }
             let cell = |spread: &Option<Spread>, decimals: usize| {

@@ -5,6 +5,8 @@
 mod common;
 
 use std::path::Path;
+
+use rally_sim::BallDistribution;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use common::scratch_dir;
@@ -18,7 +20,8 @@ fn every_paper_suite_file_loads_and_names_only_real_experiments() {
     let plan = suite::plan(&folder, &scratch_dir("paper-plan"), None, None).unwrap();
     let names: std::collections::BTreeSet<String> =
         plan.iter().map(|r| r.experiment.name.clone()).collect();
-    assert_eq!(names.len(), 17, "{names:?}");
+    // Tables II, IV, V, VI (17 experiments), III (3 ES, 6 PPO) and VIII (10).
+    assert_eq!(names.len(), 36, "{names:?}");
     // At the paper's budget: ES 15,000 updates of 1,500 episodes each; PPO 6,250 updates
     // of 184 episodes (1.15M) with 320 minibatch steps each (2.0M parameter updates).
     for run in &plan {
@@ -33,6 +36,19 @@ fn every_paper_suite_file_loads_and_names_only_real_experiments() {
         assert_eq!(es.directions * 2 * es.repeats, 1_500, "{}", run.label());
         assert_eq!(run.experiment.stages.len(), 1, "{}", run.label());
         assert!(run.experiment.stages[0].replay.is_none());
+        // The full-table rows train or at least score on the full table.
+        if run.experiment.name.starts_with("es-full") {
+            assert_eq!(run.experiment.stages[0].ball, BallDistribution::Full);
+        }
+        if run.experiment.name.starts_with("es-bimodal") {
+            let suite = run.experiment.suite.as_ref().unwrap();
+            assert_eq!(
+                suite.eval_ball,
+                Some(BallDistribution::Full),
+                "{}",
+                run.label()
+            );
+        }
     }
     // ES sparse and shaped have 3 seeds, every other row 2.
     let seeds = |name: &str| plan.iter().filter(|r| r.experiment.name == name).count();
@@ -225,11 +241,83 @@ fn the_results_page_of_a_tiny_suite_sets_each_row_beside_the_paper() {
         })
         .collect();
     let mean_s = cached.iter().map(|r| 100.0 * r.success).sum::<f64>() / 2.0;
-    assert_eq!(alpha_row.rally[0].mean, mean_s);
+    assert_eq!(alpha_row.rally[0].unwrap().mean, mean_s);
     assert_eq!(cached[0].eval_episodes, 40);
     // A curve SVG for the table (alpha has check points).
     assert!(dir.join("results-table-T.svg").exists());
     // Writing again reads the cache and gives the same page.
     suite::write_results_page(&plan, &paper, 1, 40, &page_path).unwrap();
     assert_eq!(std::fs::read_to_string(&page_path).unwrap(), page);
+}
+
+#[test]
+fn side_and_bimodality_columns_are_tabulated_by_name_and_rally_only_columns_have_no_paper_value() {
+    let result = |success_backhand: Option<f64>, own: Option<f64>| suite::RunResult {
+        label: "x/seed-0".into(),
+        policy_hash: "h".into(),
+        episodes_trained: 1,
+        wall_s: 1.0,
+        eval_episodes: 10,
+        eval_seed: 1,
+        success: 0.5,
+        hit: 0.9,
+        legal_success: 0.5,
+        jerk: 1.0,
+        accel: 1.0,
+        vel: 1.0,
+        joint_range: 1.0,
+        disturbed_success: 0.4,
+        disturbed_hit: 0.8,
+        success_forehand: Some(0.6),
+        hit_forehand: Some(1.0),
+        success_backhand,
+        hit_backhand: Some(0.8),
+        forehand_strokes_forehand_side: Some(1.0),
+        backhand_strokes_backhand_side: own,
+    };
+    let paper: PaperTables = toml::from_str(
+        r#"
+[[tables]]
+id = "T"
+title = "T"
+columns = ["S", "S-F", "S-B"]
+rally_columns = ["B-B"]
+rows = [
+    { row = "both", experiment = "x", values = [10, 20, 30] },
+    { row = "none", experiment = "y", values = [1, 2, 3] },
+]
+"#,
+    )
+    .unwrap();
+    let results = std::collections::BTreeMap::from([(
+        "x".to_string(),
+        vec![result(Some(0.2), Some(0.75)), result(Some(0.4), None)],
+    )]);
+    let planned = std::collections::BTreeMap::from([("x".to_string(), 2), ("y".to_string(), 1)]);
+    let tables = suite::result_tables(&paper, &results, &planned);
+    let row = &tables[0].rows[0];
+    assert_eq!(tables[0].columns, ["S", "S-F", "S-B", "B-B"]);
+    let means: Vec<Option<f64>> = row.rally.iter().map(|s| s.map(|s| s.mean)).collect();
+    // S-B over both seeds; B-B only from the seed that has it.
+    assert_eq!(means[0], Some(50.0));
+    assert_eq!(means[1], Some(60.0));
+    assert!((means[2].unwrap() - 30.0).abs() < 1e-9);
+    assert_eq!(means[3], Some(75.0));
+    let page = suite::markdown(&tables, "", 10, &Default::default());
+    assert!(
+        page.contains("| both | 10 | 50.0 (50.0-50.0) | 20 | 60.0 (60.0-60.0) |"),
+        "{page}"
+    );
+    assert!(page.contains("| - | 75.0 (75.0-75.0) |"), "{page}");
+    assert!(page.contains("| none | 1 | not run yet |"), "{page}");
+    // An unknown column is refused when the file is read.
+    let dir = scratch_dir("bad-columns");
+    let path = dir.join("paper-values.toml");
+    std::fs::write(
+        &path,
+        "[[tables]]\nid = \"T\"\ntitle = \"T\"\ncolumns = [\"S\", \"Q\"]\nrows = []\n",
+    )
+    .unwrap();
+    let error = PaperTables::load(&path).unwrap_err().to_string();
+    assert!(error.contains("unknown column \"Q\""), "{error}");
 }
