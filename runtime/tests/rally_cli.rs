@@ -343,3 +343,23 @@ fn a_policy_process_that_fails_at_start_up_ends_the_launch_at_once_with_its_reas
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_ball_distribution_the_simulator_refuses_ends_the_launch_with_its_reason() {
+    for mode in ["realtime", "lockstep"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_rally"))
+            .args(["play", "--throws", "1", "--no-fifo", "--mode", mode])
+            .args(["--dist", "range:0.7,0.3"])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{mode}: {stderr}");
+        let last = stderr.trim_end().lines().last().unwrap_or_default();
+        assert!(
+            last.starts_with("rally: sim-process failed (exit status: 2): invalid value")
+                && last.contains("'--dist <DIST>'")
+                && last.contains("0 <= A < B"),
+            "{mode}: {stderr}"
+        );
+    }
+}

@@ -324,8 +324,8 @@ fn rally_play_and_trainer_eval_with_the_same_seed_play_the_same_throws() {
         env!("CARGO_MANIFEST_DIR"),
         "/../policies/default.safetensors"
     );
-    let played = |seed: &str| {
-        let report = scratch.path_str(&format!("r{seed}.json"));
+    let played = |seed: &str, dist: &str| {
+        let report = scratch.path_str(&format!("r{seed}-{dist}.json"));
         play(
             blob,
             &report,
@@ -334,16 +334,16 @@ fn rally_play_and_trainer_eval_with_the_same_seed_play_the_same_throws() {
                 "lockstep",
                 "--seed",
                 seed,
+                "--dist",
+                dist,
                 "--throws",
                 &THROWS.to_string(),
             ],
         )
     };
-    let evaluated = |seed: &str| -> serde_json::Value {
+    let evaluated = |seed: &str, dist: &str| -> serde_json::Value {
         let out = Command::new(binary("trainer"))
-            .args([
-                "eval", "--params", blob, "--dist", "forehand", "--seed", seed,
-            ])
+            .args(["eval", "--params", blob, "--dist", dist, "--seed", seed])
             .args(["--episodes", &THROWS.to_string(), "--json"])
             .output()
             .unwrap();
@@ -356,18 +356,20 @@ fn rally_play_and_trainer_eval_with_the_same_seed_play_the_same_throws() {
     };
     let count = |rate: f64| (rate * THROWS as f64).round() as u64;
     let mut outcomes = Vec::new();
-    for seed in ["9", "123"] {
-        let report = played(seed);
-        let eval = evaluated(seed);
+    // The same --dist values, the same throws (the backhand half and its start pose too).
+    for (seed, dist) in [("9", "forehand"), ("123", "forehand"), ("9", "backhand")] {
+        let report = played(seed, dist);
+        let eval = evaluated(seed, dist);
         assert_eq!(report.throws, THROWS);
         let play_counts = (count(report.hit_rate), count(report.success_rate));
         let eval_counts = (
             count(eval["hit"].as_f64().unwrap()),
             count(eval["success"].as_f64().unwrap()),
         );
-        assert_eq!(play_counts, eval_counts, "seed {seed}");
+        assert_eq!(play_counts, eval_counts, "seed {seed} {dist}");
         outcomes.push(report.cycles);
     }
-    // Different seeds, different throws (the episodes' lengths differ).
+    // Different seeds or distributions, different throws (the episodes' lengths differ).
     assert_ne!(outcomes[0], outcomes[1]);
+    assert_ne!(outcomes[0], outcomes[2]);
 }

@@ -224,24 +224,36 @@ impl HierarchicalParams {
         self.content_hash().as_u64()
     }
 
-    /// The blob's bytes, deterministic.
-    pub fn to_bytes(&self) -> Vec<u8> {
+    /// The blob's metadata as written: format, rule, each sub-network's under its prefix.
+    pub fn metadata(&self) -> Vec<(String, String)> {
         let mut metadata = vec![
             ("format".to_string(), FORMAT_NAME.to_string()),
             ("format_version".to_string(), FORMAT_VERSION.to_string()),
         ];
         metadata.extend(self.rule.metadata());
-        let mut tensors = Vec::new();
         for side in [SubPolicy::Forehand, SubPolicy::Backhand] {
-            let params = self.sub_policy(side);
-            for (key, value) in params.network_metadata() {
+            for (key, value) in self.sub_policy(side).network_metadata() {
                 metadata.push((format!("{}.{key}", side.name()), value));
             }
-            for (name, shape, values) in params.tensors() {
+        }
+        metadata
+    }
+
+    /// Every tensor in canonical order, (prefixed name, shape, values): the forehand
+    /// network's, then the backhand's.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        let mut tensors = Vec::new();
+        for side in [SubPolicy::Forehand, SubPolicy::Backhand] {
+            for (name, shape, values) in self.sub_policy(side).tensors() {
                 tensors.push((format!("{}.{name}", side.name()), shape, values));
             }
         }
-        safetensors_bytes(metadata, &tensors)
+        tensors
+    }
+
+    /// The blob's bytes, deterministic.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        safetensors_bytes(self.metadata(), &self.tensors())
     }
 
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
@@ -337,6 +349,14 @@ impl PolicyBlob {
 
     pub fn hash_u64(&self) -> u64 {
         self.content_hash().as_u64()
+    }
+
+    /// Writes the blob (atomically, as [`PolicyParams::save`]).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
+        match self {
+            PolicyBlob::Single(params) => params.save(path),
+            PolicyBlob::Hierarchical(params) => params.save(path),
+        }
     }
 
     /// One line: the kind and the architecture(s).

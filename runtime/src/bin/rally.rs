@@ -75,6 +75,10 @@ struct SetupArgs {
     /// Run seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Ball distribution of the throws: forehand, backhand, full or range:A,B (the values of
+    /// `trainer eval --dist`; the simulator checks it).
+    #[arg(long, default_value = "forehand")]
+    dist: String,
     /// Core of the simulator.
     #[arg(long, default_value_t = 0)]
     sim_core: usize,
@@ -636,6 +640,9 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     SimLoopConfig::from(&sim_options)
         .validate_naming(&RALLY_SIM_FLAGS)
         .map_err(bad_input)?;
+    // The ball distribution is the simulator's own option (the runtime knows no physics):
+    // passed on, and checked by sim-process, whose one-line refusal the launcher reports.
+    sim_args.value("--dist", &setup.dist);
     for args in std::iter::once(&policy_args).chain(&standby_args) {
         let options = child_options::<PolicyServeArgs>("policy-process serve", &args.0)?;
         PolicyLoopConfig::from(&options)

@@ -139,32 +139,46 @@ pub fn read_blob<'py>(
     Bound<'py, PyDict>,
     Vec<(String, Vec<usize>, Bound<'py, PyArray1<f32>>)>,
 )> {
-    let params = load(&path).map_err(error)?;
+    let blob = rally_policy::PolicyBlob::load(&path)
+        .map_err(|e| error(format!("{}: {e}", path.display())))?;
     let metadata = PyDict::new(py);
-    for (key, value) in params.metadata() {
-        metadata.set_item(key, value)?;
-    }
     let mut tensors = Vec::new();
-    for tensor in params.architecture().layout() {
-        let values = &params.flat()[tensor.offset..tensor.offset + tensor.len()];
-        tensors.push((tensor.name, tensor.shape, PyArray1::from_slice(py, values)));
+    match &blob {
+        rally_policy::PolicyBlob::Single(params) => {
+            for (key, value) in params.metadata() {
+                metadata.set_item(key, value)?;
+            }
+            for tensor in params.architecture().layout() {
+                let values = &params.flat()[tensor.offset..tensor.offset + tensor.len()];
+                tensors.push((tensor.name, tensor.shape, PyArray1::from_slice(py, values)));
+            }
+            let normalizer = params.normalizer();
+            tensors.push((
+                rally_policy::blob::NORMALIZER_MEAN.to_string(),
+                vec![OBS_LEN],
+                PyArray1::from_slice(py, normalizer.mean()),
+            ));
+            tensors.push((
+                rally_policy::blob::NORMALIZER_STD.to_string(),
+                vec![OBS_LEN],
+                PyArray1::from_slice(py, normalizer.std()),
+            ));
+        }
+        rally_policy::PolicyBlob::Hierarchical(params) => {
+            for (key, value) in params.metadata() {
+                metadata.set_item(key, value)?;
+            }
+            for (name, shape, values) in params.tensors() {
+                tensors.push((name, shape, PyArray1::from_slice(py, values)));
+            }
+        }
     }
-    let normalizer = params.normalizer();
-    tensors.push((
-        rally_policy::blob::NORMALIZER_MEAN.to_string(),
-        vec![OBS_LEN],
-        PyArray1::from_slice(py, normalizer.mean()),
-    ));
-    tensors.push((
-        rally_policy::blob::NORMALIZER_STD.to_string(),
-        vec![OBS_LEN],
-        PyArray1::from_slice(py, normalizer.std()),
-    ));
     Ok((metadata, tensors))
 }
 
-/// Writes a blob from metadata and tensors (name -> (shape, float32 values flat)), after
-/// the checks every Rust loader makes; `format` and `format_version` are added when
+/// Writes a blob (a single network, or the hierarchical baseline when the metadata's
+/// `format` says so) from metadata and tensors (name -> (shape, float32 values flat)),
+/// after the checks every Rust loader makes; `format` and `format_version` are added when
 /// absent. Returns the blob's content hash.
 #[pyfunction]
 pub fn write_blob(
@@ -204,12 +218,12 @@ pub fn write_blob(
         .collect::<PyResult<Vec<_>>>()?;
     let bytes = safetensors::tensor::serialize(views, Some(metadata))
         .map_err(|e| RallyError::new_err(format!("blob: {e}")))?;
-    let params =
-        rally_policy::parse_blob(&bytes).map_err(|e| error(format!("{}: {e}", path.display())))?;
-    params
-        .save(&path)
+    // Either kind (a hierarchical blob names its format), checked by the same parser.
+    let blob = rally_policy::PolicyBlob::parse(&bytes)
         .map_err(|e| error(format!("{}: {e}", path.display())))?;
-    Ok(params.content_hash().to_string())
+    blob.save(&path)
+        .map_err(|e| error(format!("{}: {e}", path.display())))?;
+    Ok(blob.content_hash().to_string())
 }
 
 /// Largest episode count `evaluate` and `rollouts` accept, as `trainer eval`.

@@ -104,7 +104,7 @@ def test_reward_is_the_episode_return_on_the_last_step():
 
 def test_bad_input_raises_rust_messages(repo, tmp_path):
     with pytest.raises(rally.RallyError, match="unknown ball distribution"):
-        rally.TableTennisEnv(dist="backhand")
+        rally.TableTennisEnv(dist="sideways")
     with pytest.raises(rally.RallyError, match="unknown field"):
         rally.TableTennisEnv(rewards={"sst": 1.0})
     with pytest.raises(rally.RallyError, match="motor"):

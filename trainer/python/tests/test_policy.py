@@ -8,7 +8,7 @@ import pytest
 import rally
 
 torch = pytest.importorskip("torch")
-from rally.torch_policy import RallyCnn, RallyMlp, run_episode  # noqa: E402
+from rally.torch_policy import RallyCnn, RallyHierarchical, RallyMlp, run_episode  # noqa: E402
 
 
 def random_episode(seed, steps=200):
@@ -130,7 +130,7 @@ def test_bad_blobs_raise_rust_messages(shipped_blob, tmp_path):
         module.conv1.filter.weight.fill_(3e38)
     with pytest.raises(rally.RallyError, match="probe"):
         rally.save_policy(module, tmp_path / "huge.safetensors")
-    with pytest.raises(rally.RallyError, match="RallyCnn or RallyMlp"):
+    with pytest.raises(rally.RallyError, match="expected a RallyCnn, RallyMlp or RallyHierarchical"):
         rally.save_policy(torch.nn.Linear(2, 2), tmp_path / "x.safetensors")
     policy = rally.Policy(shipped_blob)
     with pytest.raises(rally.RallyError, match="10 values, expected 11"):
@@ -155,3 +155,35 @@ def test_evaluate_equals_trainer_eval(shipped_blob, repo):
         expected = json.loads(subprocess.run(command, check=True, capture_output=True,
                                              text=True).stdout)
         assert rally.evaluate(shipped_blob, **args) == expected
+
+
+def test_hierarchical_blob_round_trips_rust_torch_rust(shipped_blob, tmp_path):
+    forehand = rally.load_policy(shipped_blob)
+    backhand = perturbed(rally.load_policy(shipped_blob), 3)
+    module = RallyHierarchical(forehand, backhand, threshold_x=0.05, samples=6)
+    path = tmp_path / "hierarchical.safetensors"
+    digest = rally.save_policy(module, path)
+    loaded = rally.load_policy(path)
+    assert isinstance(loaded, RallyHierarchical)
+    assert loaded.rule == module.rule
+    for side in ("forehand", "backhand"):
+        written, read = getattr(module, side).state_dict(), getattr(loaded, side).state_dict()
+        assert written.keys() == read.keys()
+        assert all(torch.equal(written[k], read[k]) for k in written)
+    assert rally.save_policy(loaded, tmp_path / "again.safetensors") == digest
+    assert digest != rally.Policy(shipped_blob).content_hash
+    # A sub-network's tensors with the prefix stripped are a single module's state_dict,
+    # and run as the Rust policy does.
+    _, tensors = rally._rally.read_blob(str(path))
+    state = {name[len("backhand."):]: torch.from_numpy(np.asarray(v).reshape(shape).copy())
+             for name, shape, v in tensors if name.startswith("backhand.")}
+    single = RallyCnn((8, 12, 8), (True, True, False), clip=backhand.obs_norm.clip)
+    single.load_state_dict(state, strict=True)
+    alone = tmp_path / "backhand.safetensors"
+    rally.save_policy(single.eval(), alone)
+    observations = random_episode(5)
+    assert np.abs(run_episode(single, observations) - rust_actions(alone, observations)).max() <= 1e-5
+    # A malformed rule is the Rust message.
+    module.rule["samples"] = 1
+    with pytest.raises(rally.RallyError, match="samples 1 is not in"):
+        rally.save_policy(module, tmp_path / "bad.safetensors")

@@ -95,9 +95,30 @@ class RallyMlp(nn.Module):
         return {"arch": "mlp", "channels": ",".join(str(h) for h in self.hidden)}
 
 
-def load_policy(path):
-    """The blob at ``path`` as a ``RallyCnn`` or ``RallyMlp`` in eval mode."""
-    metadata, tensors = _rally.read_blob(str(path))
+HIERARCHICAL_FORMAT = "rally-hierarchical"
+SUB_NETWORKS = ("forehand", "backhand")
+
+
+class RallyHierarchical(nn.Module):
+    """The hierarchical baseline's blob: two sub-networks (``forehand``, ``backhand``, each a
+    ``RallyCnn`` or ``RallyMlp``) and the rule's parameters (``rule``: ``threshold_x``,
+    ``samples``, ``gravity``, ``drag_constant``, ``ball_radius``). The rule picks one
+    sub-network per throw from the ball's predicted landing x, which needs the episode's
+    history; it runs in Rust (``rally.evaluate``, ``policy-process serve``), so this module
+    holds the weights and has no ``forward``."""
+
+    def __init__(self, forehand, backhand, threshold_x=0.0, samples=8, gravity=9.81,
+                 drag_constant=0.0, ball_radius=0.02):
+        super().__init__()
+        self.forehand = forehand
+        self.backhand = backhand
+        self.rule = dict(threshold_x=float(threshold_x), samples=int(samples),
+                         gravity=float(gravity), drag_constant=float(drag_constant),
+                         ball_radius=float(ball_radius))
+
+
+def _network(metadata, tensors, path):
+    """A ``RallyCnn`` or ``RallyMlp`` from one network's metadata and tensors."""
     clip = float(metadata["obs_clip"]) if "obs_clip" in metadata else None
     hz = float(metadata["action_filter_hz"]) if "action_filter_hz" in metadata else None
     channels = [int(c) for c in metadata["channels"].split(",")]
@@ -115,10 +136,34 @@ def load_policy(path):
     return module.eval()
 
 
-def save_policy(module, path):
-    """Writes ``module`` as a blob (checked by Rust's loader first); returns its content hash."""
+def load_policy(path):
+    """The blob at ``path`` as a ``RallyCnn`` or ``RallyMlp`` in eval mode, or, for a
+    hierarchical blob, a ``RallyHierarchical`` holding both."""
+    metadata, tensors = _rally.read_blob(str(path))
+    if metadata.get("format") != HIERARCHICAL_FORMAT:
+        return _network(metadata, tensors, path)
+    networks = {}
+    for side in SUB_NETWORKS:
+        prefix = side + "."
+        networks[side] = _network(
+            {k[len(prefix):]: v for k, v in metadata.items() if k.startswith(prefix)},
+            [(n[len(prefix):], shape, v) for n, shape, v in tensors if n.startswith(prefix)],
+            path)
+    rule = {k[len("rule."):]: v for k, v in metadata.items() if k.startswith("rule.")}
+    module = RallyHierarchical(networks["forehand"], networks["backhand"],
+                               threshold_x=float(rule["threshold_x"]), samples=int(rule["samples"]),
+                               gravity=float(rule["gravity"]),
+                               drag_constant=float(rule["drag_constant"]),
+                               ball_radius=float(rule["ball_radius"]))
+    module.metadata = metadata
+    return module.eval()
+
+
+def _network_blob(module, prefix=""):
+    """One network's metadata and tensors as a blob holds them, names under ``prefix``."""
     if not hasattr(module, "blob_metadata"):
-        raise RallyError(f"save_policy: expected a RallyCnn or RallyMlp, got {type(module).__name__}")
+        raise RallyError(f"save_policy: expected a RallyCnn, RallyMlp or RallyHierarchical, "
+                         f"got {type(module).__name__}")
     metadata = module.blob_metadata()
     clip = module.obs_norm.clip
     if clip is not None:
@@ -128,7 +173,22 @@ def save_policy(module, path):
     tensors = []
     for name, value in module.state_dict().items():
         array = value.detach().cpu().to(torch.float32).contiguous().numpy()
-        tensors.append((name, list(array.shape), np.ascontiguousarray(array.reshape(-1))))
+        tensors.append((prefix + name, list(array.shape), np.ascontiguousarray(array.reshape(-1))))
+    return {prefix + k: v for k, v in metadata.items()}, tensors
+
+
+def save_policy(module, path):
+    """Writes ``module`` as a blob (checked by Rust's loader first); returns its content hash."""
+    if isinstance(module, RallyHierarchical):
+        metadata = {"format": HIERARCHICAL_FORMAT}
+        metadata.update({f"rule.{k}": repr(v) for k, v in module.rule.items()})
+        tensors = []
+        for side in SUB_NETWORKS:
+            sub_metadata, sub_tensors = _network_blob(getattr(module, side), side + ".")
+            metadata.update(sub_metadata)
+            tensors += sub_tensors
+        return _rally.write_blob(str(path), metadata, tensors)
+    metadata, tensors = _network_blob(module)
     return _rally.write_blob(str(path), metadata, tensors)
 
 
