@@ -40,6 +40,9 @@ enum Command {
     Infer(InferArgs),
     /// Join a forehand and a backhand blob and the selection rule into one hierarchical blob.
     Combine(CombineArgs),
+    /// Write the blob's mirror image in the table's centre line (a forehand policy's
+    /// backhand twin: docs/POLICY.md, "Mirrored policies").
+    Mirror(MirrorArgs),
     /// Serve the 100 Hz loop over shared memory and accept parameter blobs.
     Serve(rally_runtime::cli::PolicyServeArgs),
 }
@@ -119,6 +122,14 @@ struct CombineArgs {
     /// Ball radius (m): the ball lands when its centre is this far above the table.
     #[arg(long, allow_negative_numbers = true, default_value_t = SelectionRule::default().flight.ball_radius)]
     ball_radius: f64,
+    #[arg(long)]
+    output: PathBuf,
+}
+
+#[derive(clap::Args)]
+struct MirrorArgs {
+    #[arg(long)]
+    params: PathBuf,
     #[arg(long)]
     output: PathBuf,
 }
@@ -233,7 +244,20 @@ fn load_any_blob(path: &Path) -> Result<PolicyBlob, LoadFailure> {
     })
 }
 
-/// Failures of `combine`.
+fn run_mirror(args: MirrorArgs) -> Result<(), CombineError> {
+    let params = load_blob(&args.params).map_err(CombineError::Load)?;
+    let mirror = rally_policy::mirror::mirrored(&params);
+    mirror.save(&args.output).map_err(CombineError::Save)?;
+    print_stdout(&format!(
+        "{} mirror of {} -> {}\n",
+        mirror.content_hash(),
+        params.content_hash(),
+        args.output.display()
+    ))
+    .map_err(CombineError::Stdout)
+}
+
+/// Failures of `combine` and `mirror`.
 #[derive(Debug)]
 enum CombineError {
     Load(LoadFailure),
@@ -455,6 +479,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => run_inspect(args).map_err(|e| e.to_string()),
         Command::Infer(args) => run_infer(args).map_err(|e| e.to_string()),
         Command::Combine(args) => run_combine(args).map_err(|e| e.to_string()),
+        Command::Mirror(args) => run_mirror(args).map_err(|e| e.to_string()),
         Command::Serve(args) => return serve::run(&args),
     };
     match result {

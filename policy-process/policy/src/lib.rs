@@ -10,6 +10,7 @@ pub mod blob;
 pub mod filter;
 pub mod hierarchical;
 pub mod landing;
+pub mod mirror;
 mod network;
 pub mod normalizer;
 pub mod params;

@@ -85,3 +85,40 @@ fn hierarchical_evaluation_agrees_with_the_single_networks_it_is_made_of() {
     assert_eq!(report.success_forehand, pooled.success_forehand);
     assert_eq!(report.hit_forehand, pooled.hit_forehand);
 }
+
+/// The world is symmetric in the centre line: the shipped forehand network, mirrored, plays
+/// the backhand half from the backhand pose as well as the original plays the forehand half
+/// (different throws, so within sampling noise), every hit a backhand stroke.
+#[test]
+fn the_mirrored_forehand_policy_plays_the_backhand_half_as_well_with_backhand_strokes() {
+    const THROWS: usize = 600;
+    let forehand = shipped();
+    let backhand = rally_policy::mirror::mirrored(&forehand);
+    let on = |dist: BallDistribution, params: &PolicyParams| {
+        let config = SimConfig {
+            distribution: dist,
+            ..SimConfig::default()
+        };
+        let environments = (0..2)
+            .map(|_| SimEnvironment::new(config.clone()).unwrap())
+            .collect();
+        let policy = AnyPolicy::new(&PolicyBlob::Single(params.clone()));
+        eval::evaluate_policy(environments, &policy, THROWS, SEED).unwrap()
+    };
+    let original = on(BallDistribution::Forehand, &forehand);
+    let mirror = on(BallDistribution::Backhand, &backhand);
+    eprintln!(
+        "forehand half S {:.3} H {:.3}; mirrored on the backhand half S {:.3} H {:.3}",
+        original.success, original.hit, mirror.success, mirror.hit
+    );
+    assert!(original.success > 0.7, "{original:?}");
+    // Two binomial samples of 600 at ~85%: a standard error of ~2 points for the difference.
+    assert!(
+        (original.success - mirror.success).abs() < 0.08,
+        "{mirror:?}"
+    );
+    assert!((original.hit - mirror.hit).abs() < 0.08, "{mirror:?}");
+    assert_eq!(original.backhand_stroke_hits, 0);
+    assert_eq!(mirror.forehand_stroke_hits, 0);
+    assert!(mirror.backhand_stroke_hits > THROWS / 2);
+}
