@@ -418,6 +418,18 @@ pub struct PaperRow {
     pub values: Vec<f64>,
 }
 
+impl PaperRow {
+    /// Where the row's results are kept: the experiment's name, or for a random row
+    /// `random:EXPERIMENT` (each table's random row evaluates its own experiment's untrained
+    /// policies, on that experiment's throws).
+    pub fn result_key(&self) -> String {
+        match &self.initial_of {
+            Some(name) if self.experiment == RANDOM_ROW => format!("{RANDOM_ROW}:{name}"),
+            _ => self.experiment.clone(),
+        }
+    }
+}
+
 impl PaperTables {
     pub fn load(path: &Path) -> Result<PaperTables, SuiteError> {
         let text = std::fs::read_to_string(path).map_err(|error| SuiteError::Io {
@@ -740,7 +752,8 @@ pub fn result_tables(
                 .rows
                 .iter()
                 .map(|row| {
-                    let runs = results.get(&row.experiment).map_or(&[][..], |r| &r[..]);
+                    let key = row.result_key();
+                    let runs = results.get(&key).map_or(&[][..], |r| &r[..]);
                     let column = |f: fn(&RunResult) -> f64| {
                         Spread::of(&runs.iter().map(f).collect::<Vec<_>>())
                     };
@@ -767,7 +780,7 @@ pub fn result_tables(
                         episodes: column(|r| r.episodes_trained as f64 / 1e6),
                         wall_h: column(|r| r.wall_s / 3600.0),
                         seeds_finished: runs.len(),
-                        seeds_planned: planned.get(&row.experiment).copied().unwrap_or(0),
+                        seeds_planned: planned.get(&key).copied().unwrap_or(0),
                     }
                 })
                 .collect(),
@@ -905,7 +918,8 @@ pub fn collect_results(
         }
     }
     for row in paper.tables.iter().flat_map(|t| &t.rows) {
-        if row.experiment != RANDOM_ROW || results.contains_key(RANDOM_ROW) {
+        let key = row.result_key();
+        if row.experiment != RANDOM_ROW || results.contains_key(&key) {
             continue;
         }
         let Some(name) = &row.initial_of else {
@@ -917,11 +931,8 @@ pub fn collect_results(
         let seeds = planned.get(name).copied().unwrap_or(1);
         let mut base = first.experiment.clone();
         base.seed = first.experiment.seed.wrapping_sub(first.seed_index as u64);
-        planned.insert(RANDOM_ROW.into(), seeds);
-        results.insert(
-            RANDOM_ROW.into(),
-            random_results(&base, seeds, threads, episodes)?,
-        );
+        planned.insert(key.clone(), seeds);
+        results.insert(key, random_results(&base, seeds, threads, episodes)?);
     }
     Ok((results, planned))
 }

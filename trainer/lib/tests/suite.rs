@@ -113,6 +113,14 @@ rows = [
     { row = "Beta", experiment = "beta", values = [90, 99, 2.9, 2.2, 2.9, 9.2] },
     { row = "Gamma", experiment = "gamma", values = [1, 2, 3, 4, 5, 6] },
 ]
+
+[[tables]]
+id = "U"
+title = "Another table"
+columns = ["S", "H", "J", "A", "V", "JR"]
+rows = [
+    { row = "Random of beta", experiment = "random", initial_of = "beta", values = [0, 1, 0.7, 0.5, 0.8, 8.6] },
+]
 "#;
 
 fn tiny_suite(folder: &Path) {
@@ -229,8 +237,11 @@ fn the_results_page_of_a_tiny_suite_sets_each_row_beside_the_paper() {
     // Beta planned but not run, gamma not in the suite at all.
     assert!(line("Beta").contains("not run yet") && line("Beta").contains("0 of 2 |"));
     assert!(line("Gamma").contains("not run yet") && line("Gamma").contains("0 of 0 |"));
-    // The random row evaluates alpha's two initial policies.
+    // The random row evaluates alpha's two initial policies, the other table's beta's: their
+    // own untrained policies, not one table's copied into the other.
     assert!(line("Random").contains("2 of 2 |"), "{}", line("Random"));
+    assert!(line("Random of beta").contains("2 of 2 |"));
+    assert_ne!(tables[0].rows[0].rally, tables[1].rows[0].rally);
     // The figures are the evaluations', cached in each run.
     let alpha_row = &tables[0].rows[1];
     let cached: Vec<suite::RunResult> = alpha
