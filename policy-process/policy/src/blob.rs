@@ -40,9 +40,8 @@ const KEY_FILTER: &str = "action_filter_hz";
 const KEY_CLIP: &str = "obs_clip";
 const KEY_STEP: &str = "training_step";
 const KEY_PARENT: &str = "parent";
-const KNOWN_KEYS: [&str; 9] = [
-    KEY_FORMAT,
-    KEY_VERSION,
+/// The metadata keys of one network (a single blob's keys but `format` and `format_version`).
+pub(crate) const NETWORK_KEYS: [&str; 7] = [
     KEY_ARCH,
     KEY_CHANNELS,
     KEY_GATING,
@@ -51,6 +50,11 @@ const KNOWN_KEYS: [&str; 9] = [
     KEY_STEP,
     KEY_PARENT,
 ];
+
+/// Whether `key` is a single blob's metadata key.
+fn is_known_key(key: &str) -> bool {
+    key == KEY_FORMAT || key == KEY_VERSION || NETWORK_KEYS.contains(&key)
+}
 
 /// SHA-256 over the tensors in canonical order: the network's layout order,
 /// then `obs_norm.mean`, `obs_norm.std`; for each, the name, the shape and the
@@ -511,17 +515,6 @@ pub(crate) fn check_format(
     Ok(())
 }
 
-/// The metadata keys of one network (all but `format` and `format_version`).
-pub(crate) const NETWORK_KEYS: [&str; 7] = [
-    KEY_ARCH,
-    KEY_CHANNELS,
-    KEY_GATING,
-    KEY_FILTER,
-    KEY_CLIP,
-    KEY_STEP,
-    KEY_PARENT,
-];
-
 /// The tensor names of a network of `architecture` (layout, then the normalizer's).
 pub(crate) fn network_tensor_names(architecture: &Architecture) -> Vec<String> {
     let mut names: Vec<String> = architecture.layout().into_iter().map(|t| t.name).collect();
@@ -610,7 +603,7 @@ pub fn parse_blob(bytes: &[u8]) -> Result<PolicyParams, BlobError> {
     let (tensors, metadata) = open_safetensors(bytes)?;
     let mut keys: Vec<&String> = metadata.keys().collect();
     keys.sort();
-    if let Some(key) = keys.iter().find(|key| !KNOWN_KEYS.contains(&key.as_str())) {
+    if let Some(key) = keys.iter().find(|key| !is_known_key(key)) {
         return Err(BlobError::UnknownMetadataKey {
             key: key.to_string(),
         });

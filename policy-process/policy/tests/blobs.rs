@@ -1,16 +1,14 @@
 //! Blob round trips and every way a blob is refused.
 
-use std::collections::{BTreeMap, HashMap};
+mod common;
 
+use common::{Metadata, Tensors, compose, decompose};
 use rally_policy::robot::OBS_LEN;
 use rally_policy::{
     Architecture, BlobError, CnnSpec, ContentHash, MAX_BLOB_BYTES, MlpSpec, Normalizer,
     PolicyParams, Provenance, load, parse_blob,
 };
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
-
-type Tensors = BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>;
-type Metadata = HashMap<String, String>;
+use safetensors::tensor::Dtype;
 
 fn sample_params() -> PolicyParams {
     let mut params = PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 21);
@@ -23,34 +21,6 @@ fn sample_params() -> PolicyParams {
         parent: Some(ContentHash::from_bytes([0xab; 32])),
     });
     params
-}
-
-fn decompose(bytes: &[u8]) -> (Tensors, Metadata) {
-    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
-    let tensors = SafeTensors::deserialize(bytes).unwrap();
-    let map = tensors
-        .iter()
-        .map(|(name, view)| {
-            (
-                name.to_string(),
-                (view.dtype(), view.shape().to_vec(), view.data().to_vec()),
-            )
-        })
-        .collect();
-    (map, header.metadata().clone().unwrap_or_default())
-}
-
-fn compose(tensors: &Tensors, metadata: Metadata) -> Vec<u8> {
-    let views: Vec<(String, TensorView<'_>)> = tensors
-        .iter()
-        .map(|(name, (dtype, shape, data))| {
-            (
-                name.clone(),
-                TensorView::new(*dtype, shape.clone(), data).unwrap(),
-            )
-        })
-        .collect();
-    safetensors::serialize(views, Some(metadata)).unwrap()
 }
 
 /// A valid blob changed by `edit`, then parsed.

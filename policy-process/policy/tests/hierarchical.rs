@@ -1,20 +1,17 @@
 //! The hierarchical policy (two sub-networks and a rule in one blob): round trips, every
 //! way its blob is refused, the rule's choice, in-place swaps, and an allocation-free act.
 
-use std::collections::{BTreeMap, HashMap};
+mod common;
 
+use common::{Metadata, Tensors, compose, decompose};
 use rally_policy::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{
     AnyPolicy, Architecture, BlobError, CnnSpec, HierarchicalParams, HierarchicalPolicy, MlpSpec,
     Normalizer, Policy, PolicyBlob, PolicyParams, SelectionRule, SubPolicy,
 };
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 #[global_allocator]
 static GLOBAL: rally_test_kit::CountingAllocator = rally_test_kit::CountingAllocator;
-
-type Tensors = BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>;
-type Metadata = HashMap<String, String>;
 
 fn network(architecture: Architecture, seed: u64) -> PolicyParams {
     let mut params = PolicyParams::initialize(architecture, seed);
@@ -36,34 +33,6 @@ fn sample() -> HierarchicalParams {
             ..SelectionRule::default()
         },
     }
-}
-
-fn decompose(bytes: &[u8]) -> (Tensors, Metadata) {
-    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
-    let tensors = SafeTensors::deserialize(bytes).unwrap();
-    let map = tensors
-        .iter()
-        .map(|(name, view)| {
-            (
-                name.to_string(),
-                (view.dtype(), view.shape().to_vec(), view.data().to_vec()),
-            )
-        })
-        .collect();
-    (map, header.metadata().clone().unwrap_or_default())
-}
-
-fn compose(tensors: &Tensors, metadata: Metadata) -> Vec<u8> {
-    let views: Vec<(String, TensorView<'_>)> = tensors
-        .iter()
-        .map(|(name, (dtype, shape, data))| {
-            (
-                name.clone(),
-                TensorView::new(*dtype, shape.clone(), data).unwrap(),
-            )
-        })
-        .collect();
-    safetensors::serialize(views, Some(metadata)).unwrap()
 }
 
 /// The sample blob changed by `edit`, parsed as any blob; the error's one line.
