@@ -23,6 +23,7 @@ pub mod cli;
 pub mod loops;
 pub mod plumbing;
 pub mod qualification;
+pub mod record;
 
 /// `trainer publish` reads its timeout and sends its blob through these paths.
 pub use loops::params;

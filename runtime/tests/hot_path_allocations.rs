@@ -25,6 +25,8 @@ use rally_runtime::loops::sim_loop::{
 use rally_runtime::plumbing::ipc::{self, Role};
 use rally_runtime::plumbing::pacer::Mode;
 use rally_runtime::plumbing::realtime::RealtimeRequest;
+use rally_runtime::record::reader::Recording;
+use rally_runtime::record::topics;
 use shm_schemas::frames::{FRAME_JOINT_COUNT, InstanceName, ObservationFrame};
 
 #[global_allocator]
@@ -171,11 +173,26 @@ struct CountedRun {
     /// answered polls in the window.
     standby_answers: u64,
     standby: Option<(u64, u64)>,
+    /// Every tick of the run, warm-up and shutdown included.
+    total_ticks: u64,
+    /// With a recording: what it holds.
+    recording: Option<RecordedCounts>,
+}
+
+/// What a recording read back holds.
+#[derive(Debug)]
+#[allow(dead_code)]
+struct RecordedCounts {
+    observations: u64,
+    commands: u64,
+    misses: u64,
+    swaps: u64,
+    dropped: u64,
 }
 
 #[test]
 fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
-    let run = counted_run(Mode::Lockstep, 300, 4000, 0, false);
+    let run = counted_run(Mode::Lockstep, 300, 4000, 0, false, false);
     // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
@@ -187,7 +204,7 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
 /// must allocate nothing either.
 #[test]
 fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
-    let run = counted_run(Mode::Realtime, 20, 120, 0, false);
+    let run = counted_run(Mode::Realtime, 20, 120, 0, false, false);
     // On a loaded machine some ticks miss (their command comes too late or is not counted
     // because the window opened mid-poll); most must still be answered and counted.
     assert_allocations_are_only_sends(&run, 60);
@@ -200,7 +217,7 @@ fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
 /// dozen of them inside the counted window.
 #[test]
 fn missed_ticks_and_their_late_answers_allocate_nothing() {
-    let run = counted_run(Mode::Realtime, 20, 120, 10, false);
+    let run = counted_run(Mode::Realtime, 20, 120, 10, false, false);
     assert!(
         run.deadline_misses >= 10,
         "{} misses in {} ticks",
@@ -217,7 +234,7 @@ fn missed_ticks_and_their_late_answers_allocate_nothing() {
 /// every 10th tick leaves 20 ticks to the standby inside the counted window.
 #[test]
 fn ticks_the_hot_standby_answers_allocate_nothing() {
-    let run = counted_run(Mode::Realtime, 20, 200, 10, true);
+    let run = counted_run(Mode::Realtime, 20, 200, 10, true, false);
     // Most of the 20 slow ticks; with other tests' processes spinning on both cores (no
     // SCHED_FIFO here) the standby is not always given the core in time (4 of 12 seen).
     assert!(run.standby_answers >= 3, "{run:?}");
@@ -229,6 +246,33 @@ fn ticks_the_hot_standby_answers_allocate_nothing() {
         standby_allocations.abs_diff(standby_polls * run.per_send) < run.per_send,
         "standby polls allocated beyond iceoryx2's sends: {standby_allocations} events in {standby_polls} answered polls"
     );
+}
+
+/// With `--record` (`rally_runtime::record`): the simulator's tick pushes its observation,
+/// its command, its misses and the swaps into the recorder's preallocated queue, and the
+/// recorder thread (not counted: it allocates at will) writes the file. Lockstep with both
+/// parameter swaps, then realtime with misses and their late answers; the file is read back
+/// and holds what the ticks pushed.
+#[test]
+fn recorded_ticks_allocate_nothing() {
+    let run = counted_run(Mode::Lockstep, 300, 4000, 0, false, true);
+    assert_eq!(run.deadline_misses, 0);
+    assert_allocations_are_only_sends(&run, 4000 - 1);
+    let recording = run.recording.as_ref().expect("a recording");
+    assert_eq!(recording.swaps, 2, "{recording:?}");
+    if recording.dropped == 0 {
+        assert_eq!(recording.observations, run.total_ticks, "{recording:?}");
+    }
+    assert!(recording.observations + recording.dropped >= run.total_ticks);
+
+    let run = counted_run(Mode::Realtime, 20, 120, 10, false, true);
+    assert!(run.deadline_misses >= 10, "{run:?}");
+    assert_allocations_are_only_sends(&run, 60);
+    let recording = run.recording.as_ref().expect("a recording");
+    if recording.dropped == 0 {
+        assert_eq!(recording.misses, run.deadline_misses, "{recording:?}");
+        assert_eq!(recording.observations, run.total_ticks, "{recording:?}");
+    }
 }
 
 fn assert_allocations_are_only_sends(run: &CountedRun, min_counted_polls: u64) {
@@ -269,12 +313,14 @@ fn counted_run(
     counted_ticks: u64,
     slow_act_every: u64,
     with_standby: bool,
+    record: bool,
 ) -> CountedRun {
     let instance = format!(
-        "alloc-{}-{}{}",
+        "alloc-{}-{}{}{}",
         mode.as_str(),
         std::process::id(),
-        if with_standby { "-standby" } else { "" }
+        if with_standby { "-standby" } else { "" },
+        if record { "-record" } else { "" }
     );
     let per_send =
         iceoryx2_events_per_send(&InstanceName::new(&format!("{instance}-base")).unwrap());
@@ -293,6 +339,7 @@ fn counted_run(
         throws: 100_000,
         standby_after_us: with_standby.then_some(500),
         realtime: UNPRIVILEGED,
+        record: record.then(|| dir.join("run.mcap")),
         ..SimLoopConfig::new(instance_name.clone())
     };
     let policy_config = PolicyLoopConfig {
@@ -390,6 +437,18 @@ fn counted_run(
     let verdicts = publisher.join().unwrap();
 
     let report = sim.finish().unwrap();
+    let total_ticks = report.cycles;
+    let recording = record.then(|| {
+        let file = Recording::open(&dir.join("run.mcap")).unwrap();
+        let count = |topic: &str| file.message_counts.get(topic).copied().unwrap_or(0);
+        RecordedCounts {
+            observations: file.observations.len() as u64,
+            commands: file.commands.len() as u64,
+            misses: count(topics::MISS),
+            swaps: count(topics::PARAM_SWAP),
+            dropped: file.dropped(),
+        }
+    });
     let (policy_allocations, counted_polls, stats, active_hash) = policy_thread.join().unwrap();
     let standby = standby_thread.map(|thread| {
         let (allocations, polls, _, _) = thread.join().unwrap();
@@ -419,6 +478,8 @@ fn counted_run(
         policy_slow_misses: report.miss_causes.policy_slow,
         standby_answers: report.standby_answers,
         standby,
+        total_ticks,
+        recording,
     }
 }
 

@@ -4,7 +4,8 @@
 //!
 //! The layers, lowest first: `plumbing` (clock, pacing, pinning, transport), `accounting`
 //! (what a run measured and its report), `qualification` (what the machine does to a
-//! spinning thread), `loops` (the serve loops and what only they use), `cli` (the
+//! spinning thread), `record` (recordings: the recorder's queue and thread, the MCAP
+//! writer and reader), `loops` (the serve loops and what only they use), `cli` (the
 //! command-line faces of the loops' configs). The `rally` launcher (src/bin) is above them
 //! all and links the library from outside.
 
@@ -12,7 +13,14 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// The layers, lowest first.
-const LAYERS: [&str; 5] = ["plumbing", "accounting", "qualification", "loops", "cli"];
+const LAYERS: [&str; 6] = [
+    "plumbing",
+    "accounting",
+    "qualification",
+    "record",
+    "loops",
+    "cli",
+];
 
 fn rank(layer: &str) -> Option<usize> {
     LAYERS.iter().position(|l| *l == layer)

@@ -4,6 +4,7 @@
 //! input of any kind ends in a one-line `error: ...` on stderr and exit
 //! code 2.
 
+mod scene;
 mod serve;
 
 use std::fmt::Write as _;

@@ -6,8 +6,11 @@ use rally_runtime::cli::SimServeArgs;
 use rally_runtime::loops::sim_loop::{
     EpisodeOutcome, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
+use rally_runtime::record::recorder::SceneSource;
 use rally_sim::{BallDistribution, Observation, SimConfig, World};
 use shm_schemas::robot::JOINT_COUNT;
+
+use crate::scene::Scene;
 
 #[derive(Args)]
 pub struct ServeArgs {
@@ -47,6 +50,10 @@ impl SimBackend for WorldBackend {
 
     fn model_description(&self) -> String {
         self.world.config().robot_model()
+    }
+
+    fn recording_scene(&self) -> Option<Box<dyn SceneSource>> {
+        Some(Box::new(Scene::new(self.world.config().ball_radius)))
     }
 
     fn episode_outcome(&self) -> EpisodeOutcome {

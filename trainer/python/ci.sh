@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The Python package's check: a virtual environment with maturin, numpy, gymnasium, pytest
+# The Python package's check: a virtual environment with maturin, numpy, gymnasium, pytest,
+# mcap and jsonschema (the recording test reads runs back with them, runtime/tests/recording.rs)
 # and torch (the CPU wheel where PyTorch's CPU index is reachable, else PyPI's), the package
 # built and installed from this folder, then its tests. Prints the total time at the end.
 #
@@ -24,8 +25,8 @@ fi
 source "$venv/bin/activate"
 pip_quiet=(--quiet --disable-pip-version-check)
 
-step "installing maturin, numpy, gymnasium, pytest"
-python -m pip install "${pip_quiet[@]}" maturin numpy gymnasium pytest
+step "installing maturin, numpy, gymnasium, pytest, mcap, jsonschema"
+python -m pip install "${pip_quiet[@]}" maturin numpy gymnasium pytest mcap jsonschema
 
 if python -c "import torch" 2>/dev/null; then
     step "torch already installed"

@@ -217,6 +217,24 @@ pub struct RunReport {
     /// otherwise): its ticks, misses, p99s and the host's steal.
     #[serde(default)]
     pub intervals: Vec<IntervalRecord>,
+    /// With `--record`: the file and what the recorder kept and dropped (null otherwise).
+    #[serde(default)]
+    pub recording: Option<RecordingReport>,
+}
+
+/// What a run's recording holds (`--record`, docs/RECORDING.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingReport {
+    /// The MCAP file.
+    pub path: String,
+    /// Records the control thread queued.
+    pub recorded: u64,
+    /// Records dropped because the recorder's queue was full (the tick went on).
+    pub dropped: u64,
+    /// MCAP messages written.
+    pub messages: u64,
+    /// The file's size, bytes.
+    pub bytes: u64,
 }
 
 impl RunReport {

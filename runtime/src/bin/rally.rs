@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
 use rally_runtime::accounting::latency::{Percentiles, format_table, micros};
-use rally_runtime::accounting::report::{RunReport, check_output_path};
+use rally_runtime::accounting::report::{RunReport, check_output_path, hex_hash};
 use rally_runtime::accounting::steal::{StealSnapshot, steal_summary};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs, parse_duration};
 use rally_runtime::loops::params::{describe_accepted, publish_file, read_blob_file};
@@ -20,6 +20,7 @@ use rally_runtime::loops::policy_loop::{
     DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
 };
 use rally_runtime::loops::rehearsal::RehearsalLeads;
+use rally_runtime::loops::replay::{ReplayOutcome, ReplayStep, drive, replay_steps};
 use rally_runtime::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
     DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE, SimFlagNames,
@@ -31,6 +32,7 @@ use rally_runtime::plumbing::realtime::{self, DEFAULT_FIFO_PRIORITY, RealtimeReq
 use rally_runtime::plumbing::shutdown;
 use rally_runtime::qualification::gaps::Stall;
 use rally_runtime::qualification::{pingpong, stall_probe};
+use rally_runtime::record::reader::Recording;
 use shm_schemas::frames::{InstanceName, MAX_PARAM_BLOB_BYTES};
 
 #[derive(Parser)]
@@ -56,6 +58,9 @@ enum Cmd {
     /// Qualify the machine: spin on each core and report when and for how long it was
     /// taken away, with the hypervisor's steal time (run it on a quiet machine).
     Probe(ProbeArgs),
+    /// Feed a recording's observations to a policy in lockstep and compare every command
+    /// with the recorded one, bit for bit (exit 0 only when all are identical).
+    Replay(ReplayArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
     PingpongEcho(EchoArgs),
@@ -117,6 +122,11 @@ struct SetupArgs {
     /// Write an HdrHistogram interval log here.
     #[arg(long)]
     interval_log: Option<PathBuf>,
+    /// Record the run to this MCAP file: every frame with its timestamps, every miss with
+    /// its cause, every parameter swap, the configuration, the report and the policy blob
+    /// (docs/RECORDING.md; `rally replay` plays it back).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -202,6 +212,24 @@ struct PublishArgs {
 }
 
 #[derive(Args)]
+struct ReplayArgs {
+    /// The recording (`rally play|soak --record RUN.mcap`).
+    recording: PathBuf,
+    /// Replay with this blob instead of the one attached to the recording.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Instance name (default: unique per run).
+    #[arg(long)]
+    instance: Option<InstanceName>,
+    /// Core of the policy process.
+    #[arg(long, default_value_t = 1)]
+    policy_core: usize,
+    /// How long to wait for each answer.
+    #[arg(long, default_value_t = 10.0)]
+    timeout_s: f64,
+}
+
+#[derive(Args)]
 struct EchoArgs {
     #[arg(long)]
     instance: InstanceName,
@@ -242,6 +270,7 @@ fn main() -> ExitCode {
         Cmd::Bench(args) => bench(args),
         Cmd::Publish(args) => publish(args),
         Cmd::Probe(args) => probe(args),
+        Cmd::Replay(args) => replay(args),
         Cmd::PingpongEcho(args) => echo(args),
     };
     match result {
@@ -628,6 +657,11 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     }
     if plan.standby_after_us != 0 {
         sim_args.value("--standby-after-us", plan.standby_after_us.to_string());
+    }
+    if let Some(record) = &setup.record {
+        sim_args
+            .value("--record", record)
+            .value("--record-policy", &policy);
     }
 
     // Every value as the children will check it, before any of them starts: parsed as they
@@ -1061,6 +1095,138 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
             .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
     }
     Ok(())
+}
+
+/// `rally replay`: read the recording (refused in one line if it is not a whole Rally
+/// recording), start the policy process on the recorded or given blob, feed it the recorded
+/// observations in lockstep and compare.
+fn replay(args: ReplayArgs) -> Result<(), Failure> {
+    let timeout = seconds_option("--timeout-s", args.timeout_s).map_err(bad_input)?;
+    let recording = Recording::open(&args.recording).map_err(|e| bad_input(e.to_string()))?;
+    let steps = replay_steps(&recording)
+        .map_err(|e| bad_input(format!("cannot replay {}: {e}", args.recording.display())))?;
+    let instance = args.instance.clone().unwrap_or_else(|| {
+        InstanceName::new(&format!("replay-{}", std::process::id()))
+            .expect("prefix and pid form a valid instance name")
+    });
+    // The policy: the one given, or the blob the recording carries, written out for the
+    // policy process to read.
+    let attached =
+        std::env::temp_dir().join(format!("rally-replay-{}.safetensors", std::process::id()));
+    let policy = match &args.policy {
+        Some(path) => {
+            read_blob_file(path, MAX_PARAM_BLOB_BYTES).map_err(|e| {
+                bad_input(format!("cannot read the policy {}: {e}", path.display()))
+            })?;
+            path.clone()
+        }
+        None => {
+            let (_, blob) = recording.policy_blob.as_ref().ok_or_else(|| {
+                bad_input(format!(
+                    "{} carries no policy blob; pass --policy",
+                    args.recording.display()
+                ))
+            })?;
+            std::fs::write(&attached, blob).map_err(|e| {
+                failed(format!(
+                    "cannot write the attached policy to {}: {e}",
+                    attached.display()
+                ))
+            })?;
+            attached.clone()
+        }
+    };
+    let result = replay_with(&args, &instance, &policy, &steps, timeout);
+    let _ = std::fs::remove_file(&attached);
+    let outcome = result?;
+    let hash_note = if outcome.recorded_hash == outcome.replayed_hash {
+        format!("policy {}", hex_hash(outcome.replayed_hash))
+    } else {
+        format!(
+            "policy {} (recorded {})",
+            hex_hash(outcome.replayed_hash),
+            hex_hash(outcome.recorded_hash)
+        )
+    };
+    match outcome.first {
+        None => {
+            println!(
+                "rally replay: {} commands of {} ({} run), {hash_note}: all bit-identical",
+                outcome.compared,
+                args.recording.display(),
+                recording.mode()
+            );
+            Ok(())
+        }
+        Some(first) => {
+            println!(
+                "rally replay: {} of {} commands differ ({hash_note}); first at tick {}, joint {} ({}): recorded {:e}, replayed {:e}",
+                outcome.differing,
+                outcome.compared,
+                first.tick,
+                first.joint,
+                shm_schemas::robot::JOINT_NAMES[first.joint],
+                first.recorded,
+                first.replayed
+            );
+            Err(Failure {
+                code: rally_cli::RUN_FAILED,
+                message: format!(
+                    "the replay diverged from {} at tick {}",
+                    args.recording.display(),
+                    first.tick
+                ),
+            })
+        }
+    }
+}
+
+/// Starts the policy process for a replay, drives it and waits for it to exit.
+fn replay_with(
+    args: &ReplayArgs,
+    instance: &InstanceName,
+    policy: &Path,
+    steps: &[ReplayStep],
+    timeout: Duration,
+) -> Result<ReplayOutcome, Failure> {
+    shutdown::install_handlers();
+    let policy_bin = sibling_binary("policy-process")?;
+    let mut policy_args = Argv::default();
+    policy_args
+        .value("--instance", instance.as_str())
+        .value("--policy", policy)
+        .value("--core", args.policy_core.to_string())
+        .value("--wait", "spin")
+        .flag("--no-fifo")
+        .flag("--no-mlock");
+    let options = child_options::<PolicyServeArgs>("policy-process serve", &policy_args.0)?;
+    PolicyLoopConfig::from(&options)
+        .validate()
+        .map_err(|e| bad_input(format!("policy-process serve: {e}")))?;
+    let mut children = Children(vec![Launched::spawn(
+        "policy-process",
+        Command::new(policy_bin).arg("serve").args(&policy_args.0),
+        None,
+    )?]);
+    let outcome = drive(instance, steps, Duration::from_secs(30), timeout);
+    let launched = &mut children.0[0];
+    let outcome = match outcome {
+        Ok(outcome) => outcome,
+        Err(e) => {
+            if let Ok(Some(status)) = launched.child.try_wait() {
+                return Err(launched.failure(status, "exited"));
+            }
+            return Err(failed(format!("replay failed: {e}")));
+        }
+    };
+    match wait_child(&mut launched.child, Some(Duration::from_secs(5))) {
+        Some(status) if status.success() => {}
+        Some(status) => eprintln!("rally: warning: policy-process ended with {status}"),
+        None => {
+            eprintln!("rally: warning: policy-process did not exit after the replay; killed it")
+        }
+    }
+    Ok(outcome)
 }
 
 fn publish(args: PublishArgs) -> Result<(), Failure> {

@@ -155,6 +155,13 @@ pub struct SimServeArgs {
     /// Print a status line (cycles, misses, latency p99, resident memory) every interval.
     #[arg(long)]
     pub status: bool,
+    /// Record the run to this MCAP file (docs/RECORDING.md).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// With --record: attach this policy blob to the recording (what `rally replay` plays
+    /// by default).
+    #[arg(long, requires = "record")]
+    pub record_policy: Option<PathBuf>,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -179,6 +186,8 @@ impl From<&SimServeArgs> for SimLoopConfig {
             interval_log: args.interval_log.clone(),
             interval_s: args.interval_s,
             status: args.status,
+            record: args.record.clone(),
+            record_policy: args.record_policy.clone(),
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }

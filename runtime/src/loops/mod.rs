@@ -6,5 +6,6 @@
 pub mod params;
 pub mod policy_loop;
 pub mod rehearsal;
+pub mod replay;
 pub mod sim_loop;
 pub mod standby;

@@ -37,6 +37,9 @@ use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
 use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::plumbing::shutdown;
 use crate::qualification::deadline_phase;
+use crate::record::recorder::{
+    LoopRecord, RecordError, RecordTap, Recorder, RecordingSetup, RecordingSummary, SceneSource,
+};
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,6 +92,11 @@ pub trait SimBackend {
     /// path).
     fn model_description(&self) -> String {
         String::new()
+    }
+    /// What the world adds to a recording for a viewer (the scene's channels), computed on
+    /// the recorder thread from each observation; None records frames only.
+    fn recording_scene(&self) -> Option<Box<dyn SceneSource>> {
+        None
     }
 }
 
@@ -185,6 +193,10 @@ pub struct SimLoopConfig {
     pub interval_s: f64,
     /// Print a status line every interval.
     pub status: bool,
+    /// Record the run to this MCAP file ([`crate::record`]).
+    pub record: Option<PathBuf>,
+    /// The policy blob to attach to the recording.
+    pub record_policy: Option<PathBuf>,
     /// Scheduling of the control thread.
     pub realtime: RealtimeRequest,
 }
@@ -210,6 +222,8 @@ impl SimLoopConfig {
             interval_log: None,
             interval_s: DEFAULT_INTERVAL_S,
             status: false,
+            record: None,
+            record_policy: None,
             realtime: RealtimeRequest::default(),
         }
     }
@@ -297,6 +311,12 @@ impl SimLoopConfig {
         if let Some(path) = &self.interval_log {
             check_output_path("--interval-log", path)?;
         }
+        if let Some(path) = &self.record {
+            check_output_path("--record", path)?;
+        }
+        if self.record_policy.is_some() && self.record.is_none() {
+            return Err("--record-policy needs --record".into());
+        }
         Ok(())
     }
 }
@@ -332,6 +352,8 @@ pub enum SimServeError {
     IntervalLog(IntervalLogError),
     /// The report could not be written.
     Report(PathBuf, std::io::Error),
+    /// The recording failed.
+    Record(RecordError),
 }
 
 impl std::fmt::Display for SimServeError {
@@ -351,6 +373,7 @@ impl std::fmt::Display for SimServeError {
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
             Self::IntervalLog(e) => e.fmt(f),
             Self::Report(path, e) => write!(f, "cannot write the report {}: {e}", path.display()),
+            Self::Record(e) => e.fmt(f),
         }
     }
 }
@@ -493,6 +516,9 @@ pub struct SimLoop<B: SimBackend> {
     deadline_phase: Option<DeadlinePhaseReport>,
     /// Read when the clock starts; the report gives the steal since.
     steal_at_start: StealSnapshot,
+    /// With `--record`: the recorder thread, and the control thread's end of its queue.
+    recorder: Option<Recorder>,
+    tap: Option<RecordTap>,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -589,6 +615,8 @@ impl<B: SimBackend> SimLoop<B> {
             stop_at_ns: None,
             deadline_phase: None,
             steal_at_start: StealSnapshot::default(),
+            recorder: None,
+            tap: None,
         })
     }
 
@@ -639,7 +667,14 @@ impl<B: SimBackend> SimLoop<B> {
                 .map_err(SimServeError::IntervalLog)?,
             );
         }
-        // After spawning the logger thread, so that it does not inherit pinning and priority.
+        if let Some(path) = &self.config.record {
+            let (recorder, tap) =
+                Recorder::start(path, self.recording_setup()?).map_err(SimServeError::Record)?;
+            self.recorder = Some(recorder);
+            self.tap = Some(tap);
+        }
+        // After spawning the logger and recorder threads, so that they do not inherit pinning
+        // and priority.
         self.realtime = realtime::apply(self.config.realtime);
         if self.config.mode == Mode::Lockstep {
             self.prepare_observation(self.observation_frame())?;
@@ -671,6 +706,65 @@ impl<B: SimBackend> SimLoop<B> {
             });
         }
         Ok(())
+    }
+
+    /// What the recording starts with: the configuration, the policy blob and the world's
+    /// scene.
+    fn recording_setup(&self) -> Result<RecordingSetup, SimServeError> {
+        let config = &self.config;
+        let policy_blob = match &config.record_policy {
+            Some(path) => {
+                let bytes = crate::loops::params::read_blob_file(
+                    path,
+                    shm_schemas::frames::MAX_PARAM_BLOB_BYTES,
+                )
+                .map_err(|e| {
+                    SimServeError::InvalidArguments(format!(
+                        "--record-policy {}: {e}",
+                        path.display()
+                    ))
+                })?;
+                let name = path.file_name().map_or("policy.safetensors".into(), |n| {
+                    n.to_string_lossy().into_owned()
+                });
+                Some((name, bytes))
+            }
+            None => None,
+        };
+        let run_config = serde_json::json!({
+            "schema_version": SCHEMA_VERSION,
+            "instance": config.instance.as_str(),
+            "mode": config.mode.as_str(),
+            "seed": config.seed,
+            "throws": config.throws,
+            "duration_s": config.duration.map(|d| d.as_secs_f64()),
+            "period_us": config.period_us,
+            "command_deadline_us": config.command_deadline_us,
+            "lockstep_timeout_ms": config.lockstep_timeout_ms,
+            "spin_window_us": config.spin_window_us,
+            "rehearsal_lead_us": config.rehearsal_lead_us.to_string(),
+            "phase_calibration_ms": config.phase_calibration_ms,
+            "standby_after_us": config.standby_after_us,
+            "robot_model": self.backend.model_description(),
+            "policy_file": config.record_policy.as_ref().map(|p| p.display().to_string()),
+            "policy_attachment": policy_blob.as_ref().map(|(name, _)| name.clone()),
+            "queue_capacity": crate::record::recorder::QUEUE_CAPACITY,
+            "argv": std::env::args().collect::<Vec<_>>(),
+        });
+        Ok(RecordingSetup {
+            config: run_config,
+            policy_blob,
+            scene: self.backend.recording_scene(),
+        })
+    }
+
+    /// Queues `record` for the recorder, if the run records (never blocks: a full queue
+    /// drops it and counts).
+    #[inline]
+    fn note(&mut self, record: LoopRecord) {
+        if let Some(tap) = self.tap.as_mut() {
+            tap.push(record);
+        }
     }
 
     /// Rehearsal frames sent so far.
@@ -730,6 +824,7 @@ impl<B: SimBackend> SimLoop<B> {
             ),
             rehearsals_sent: 0,
             sequence,
+            tap: self.tap.as_mut(),
         };
         let wake = pacer.wait_warming(|| warm.step());
         self.record(Metric::TickLateness, wake.lateness_ns());
@@ -739,8 +834,9 @@ impl<B: SimBackend> SimLoop<B> {
     /// Sends the tick's observation, stamped with its deadline, and starts the standby's
     /// tick.
     fn publish(&mut self, wake: Option<Wakeup>) -> Result<Published, SimServeError> {
-        let (sent_ns, send_returned_ns) =
+        let (sent_ns, send_returned_ns, frame) =
             self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
+        self.note(LoopRecord::Observation(frame));
         let published = Published {
             sent_ns,
             send_returned_ns,
@@ -766,6 +862,11 @@ impl<B: SimBackend> SimLoop<B> {
             Some((command, received_ns))
                 if self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
             {
+                self.note(LoopRecord::Command {
+                    frame: command,
+                    received_ns,
+                    on_time: true,
+                });
                 if command.flags & command_flags::STANDBY != 0 {
                     self.covered_by_standby(sequence, published, &command, received_ns)
                 } else {
@@ -851,6 +952,20 @@ impl<B: SimBackend> SimLoop<B> {
         // A matching command first seen after the deadline (the simulator was not running
         // when it arrived) is too late for this tick as well.
         self.stats.late_commands += u64::from(late.is_some());
+        self.note(LoopRecord::Miss {
+            tick: sequence,
+            published_ns: published.sent_ns,
+            send_took_ns: published.send_returned_ns.saturating_sub(published.sent_ns),
+            deadline_ns: published.command_deadline_ns,
+            lateness_ns: published.lateness_ns,
+        });
+        if let Some(&(frame, received_ns)) = late {
+            self.note(LoopRecord::Command {
+                frame,
+                received_ns,
+                on_time: false,
+            });
+        }
         self.misses.missed(
             sequence,
             published.sent_ns,
@@ -1044,7 +1159,10 @@ impl<B: SimBackend> SimLoop<B> {
     /// time and sends it; returns that time and when the send returned (a miss whose
     /// observation took milliseconds to go out was the simulator's core stopping in the send,
     /// not the transport: `misses`).
-    fn publish_prepared(&mut self, deadline_ns: u64) -> Result<(u64, u64), SimServeError> {
+    fn publish_prepared(
+        &mut self,
+        deadline_ns: u64,
+    ) -> Result<(u64, u64, ObservationFrame), SimServeError> {
         if self.next_observation.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
@@ -1056,6 +1174,7 @@ impl<B: SimBackend> SimLoop<B> {
         let payload = sample.payload_mut();
         payload.deadline_ns = deadline_ns;
         payload.send_ns = send_ns;
+        let frame = *payload;
         sample
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
@@ -1069,7 +1188,7 @@ impl<B: SimBackend> SimLoop<B> {
         if self.ready_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.observation_ready.notify();
         }
-        Ok((send_ns, send_returned_ns))
+        Ok((send_ns, send_returned_ns, frame))
     }
 
     /// Spins for the policy's answer to `sequence` until `deadline_ns`; with a connected
@@ -1138,6 +1257,11 @@ impl<B: SimBackend> SimLoop<B> {
                     } else {
                         self.stats.late_commands += 1;
                         late_answer(&mut self.misses, &mut self.covered, &command);
+                        self.note(LoopRecord::Command {
+                            frame: command,
+                            received_ns: receive_ns,
+                            on_time: false,
+                        });
                     }
                 }
                 Ok(None) => return Ok(None),
@@ -1211,6 +1335,12 @@ impl<B: SimBackend> SimLoop<B> {
         self.stats.last_answered_tick = Some(sequence);
         match self.stats.active_hash {
             Some(hash) if hash != command.param_hash => {
+                self.note(LoopRecord::Swap {
+                    tick: sequence,
+                    previous_hash: hash,
+                    hash: command.param_hash,
+                    swap_ns: command.last_swap_ns,
+                });
                 self.stats.param_swaps += 1;
                 self.record(Metric::ParamSwap, command.last_swap_ns);
                 self.stats.active_hash = Some(command.param_hash);
@@ -1275,6 +1405,8 @@ impl<B: SimBackend> SimLoop<B> {
             Some(logger) => logger.finish(now).map_err(SimServeError::IntervalLog)?,
             None => Vec::new(),
         };
+        let recorder = self.recorder.take();
+        let tap = self.tap.take();
         let stats = &self.stats;
         let rate = |n: u64| {
             if stats.throws == 0 {
@@ -1283,7 +1415,7 @@ impl<B: SimBackend> SimLoop<B> {
                 n as f64 / stats.throws as f64
             }
         };
-        Ok(RunReport {
+        let mut report = RunReport {
             schema_version: SCHEMA_VERSION,
             instance: self.config.instance.to_string(),
             mode: self.config.mode,
@@ -1330,7 +1462,24 @@ impl<B: SimBackend> SimLoop<B> {
             realtime: RealtimeReport::from(&self.realtime),
             host_steal: StealSnapshot::read().since(&self.steal_at_start),
             intervals,
-        })
+            recording: None,
+        };
+        if let (Some(recorder), Some(tap), Some(path)) = (recorder, tap, &self.config.record) {
+            let value = serde_json::to_value(&report).expect("a report serializes");
+            let RecordingSummary {
+                recorded,
+                dropped,
+                messages,
+            } = recorder.finish(tap, value).map_err(SimServeError::Record)?;
+            report.recording = Some(crate::accounting::report::RecordingReport {
+                path: path.display().to_string(),
+                recorded,
+                dropped,
+                messages,
+                bytes: std::fs::metadata(path).map_or(0, |m| m.len()),
+            });
+        }
+        Ok(report)
     }
 }
 
@@ -1383,6 +1532,8 @@ struct WarmUp<'a> {
     rehearsals_sent: usize,
     /// The coming tick's.
     sequence: u64,
+    /// The recorder's queue, with `--record`.
+    tap: Option<&'a mut RecordTap>,
 }
 
 impl WarmUp<'_> {
@@ -1401,6 +1552,13 @@ impl WarmUp<'_> {
             } else {
                 self.stats.late_commands += 1;
                 late_answer(self.misses, self.covered, sample.payload());
+                if let Some(tap) = self.tap.as_mut() {
+                    tap.push(LoopRecord::Command {
+                        frame: *sample.payload(),
+                        received_ns: monotonic_ns(),
+                        on_time: false,
+                    });
+                }
             }
         }
         if let Some(standby) = self.standby.as_mut() {
