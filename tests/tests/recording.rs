@@ -1,0 +1,260 @@
+//! Recordings (`--record`, docs/RECORDING.md) with the real binaries: read back by the
+//! official Python `mcap` reader (every channel, every tick, every JSON message valid against
+//! its schema: tests/python/check_recording.py), replayed bit-identical after a lockstep and
+//! after a realtime run, a changed policy reported at its first divergent tick, and files
+//! that are not whole Rally recordings refused in one line with exit 2.
+//!
+//! Needs a python with the `mcap` and `jsonschema` packages: `RALLY_PYTHON` (default
+//! `python3`; `.ci/run` points it at the venv trainer/python/ci.sh makes, which has them).
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use rally_runtime::record::reader::Recording;
+use rally_tests::*;
+use serde_json::Value;
+
+fn python() -> String {
+    std::env::var("RALLY_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// The Python reader's summary of `recording`; panics with its reason if a check failed.
+fn check_in_python(recording: &Path) -> Value {
+    let python = python();
+    let has_mcap = Command::new(&python)
+        .args(["-c", "import mcap, jsonschema"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    assert!(
+        has_mcap,
+        "{python} cannot import mcap and jsonschema: run `bash trainer/python/ci.sh` and point RALLY_PYTHON at $RALLY_VENV/bin/python, or pip install mcap jsonschema"
+    );
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/check_recording.py");
+    let out = Command::new(&python)
+        .arg(script)
+        .arg(recording)
+        .output()
+        .expect("run the Python check");
+    assert!(
+        out.status.success(),
+        "the Python reader refused {}: {}",
+        recording.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the check prints JSON")
+}
+
+fn rally(args: &[&str]) -> Output {
+    Command::new(binary("rally"))
+        .args(args)
+        .output()
+        .expect("run rally")
+}
+
+/// `rally play` with `--record`, its report.
+fn play_recorded(
+    blob: &str,
+    report: &str,
+    recording: &str,
+    extra: &[&str],
+) -> rally_runtime::accounting::report::RunReport {
+    let mut args = vec![
+        "play",
+        "--policy",
+        blob,
+        "--report",
+        report,
+        "--record",
+        recording,
+        "--no-fifo",
+    ];
+    args.extend(extra);
+    let mut play = Proc::spawn("rally", &args);
+    play.finish_ok();
+    read_report(report)
+}
+
+fn stdout(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn a_lockstep_recording_reads_back_in_python_and_replays_bit_identical() {
+    let scratch = Scratch::new("rec-lockstep");
+    let blob = scratch.new_blob("p.safetensors", 1);
+    let recording = scratch.path_str("run.mcap");
+    let report = play_recorded(
+        &blob,
+        &scratch.path_str("r.json"),
+        &recording,
+        &["--mode", "lockstep", "--throws", "2", "--wait", "event"],
+    );
+    let summary = check_in_python(Path::new(&recording));
+    assert_eq!(summary["cycles"], report.cycles);
+    assert_eq!(summary["observations"], report.cycles);
+    assert_eq!(summary["commands"], report.cycles, "{summary}");
+    assert_eq!(summary["misses"], 0);
+    assert_eq!(summary["dropped"], 0);
+    assert_eq!(summary["mode"], "lockstep");
+    assert_eq!(summary["attachments"][0][0], "p.safetensors");
+    let recorded = report
+        .recording
+        .as_ref()
+        .expect("the report names the recording");
+    assert_eq!(recorded.dropped, 0);
+    assert_eq!(recorded.bytes, std::fs::metadata(&recording).unwrap().len());
+
+    let out = rally(&["replay", &recording]);
+    assert!(out.status.success(), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!("rally replay: {} commands", report.cycles))
+            && text.contains("all bit-identical"),
+        "{text}"
+    );
+    // Replayed with the recorded policy, found by its hash.
+    let hash = report.policy_hash.as_deref().expect("a policy hash");
+    assert!(text.contains(&format!("policy {hash}:")), "{text}");
+}
+
+#[test]
+fn a_realtime_recording_replays_bit_identical() {
+    let scratch = Scratch::new("rec-realtime");
+    let blob = scratch.new_blob("p.safetensors", 3);
+    let recording = scratch.path_str("run.mcap");
+    let report = play_recorded(
+        &blob,
+        &scratch.path_str("r.json"),
+        &recording,
+        &["--throws", "2", "--wait", "event"],
+    );
+    let summary = check_in_python(Path::new(&recording));
+    assert_eq!(summary["mode"], "realtime");
+    assert_eq!(summary["cycles"], report.cycles);
+    // Every miss is in the recording with the cause the report gives it (checked in the
+    // script when nothing was dropped).
+    assert_eq!(summary["dropped"], 0, "{summary}");
+    assert_eq!(summary["misses"], report.deadline_misses);
+    let out = rally(&["replay", &recording]);
+    assert!(out.status.success(), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!(
+            "rally replay: {} commands",
+            summary["policy_commands"]
+        )) && text.contains("(realtime run)")
+            && text.contains("all bit-identical"),
+        "{text} {summary}"
+    );
+}
+
+#[test]
+fn a_changed_policy_is_reported_at_its_first_divergent_tick() {
+    let scratch = Scratch::new("rec-diverge");
+    let first = scratch.new_blob("a.safetensors", 5);
+    let second = scratch.new_blob("b.safetensors", 6);
+    let (a, b) = (scratch.path_str("a.mcap"), scratch.path_str("b.mcap"));
+    for (blob, recording, report) in [(&first, &a, "a.json"), (&second, &b, "b.json")] {
+        play_recorded(
+            blob,
+            &scratch.path_str(report),
+            recording,
+            &["--mode", "lockstep", "--throws", "1", "--seed", "9"],
+        );
+    }
+    // The same seed in lockstep: both runs saw the same observations up to the first command
+    // that differs, which is where replaying the first run with the second policy must
+    // diverge, with these two values.
+    let (a_run, b_run) = (
+        Recording::open(Path::new(&a)).unwrap(),
+        Recording::open(Path::new(&b)).unwrap(),
+    );
+    let (tick, joint, recorded, replayed) = a_run
+        .commands
+        .iter()
+        .zip(&b_run.commands)
+        .find_map(|(x, y)| {
+            (0..8)
+                .find(|&j| x.velocities[j].to_bits() != y.velocities[j].to_bits())
+                .map(|j| (x.answers_sequence, j, x.velocities[j], y.velocities[j]))
+        })
+        .expect("two random policies differ somewhere");
+
+    let out = rally(&["replay", &a, "--policy", &second]);
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!(
+            "first at tick {tick}, joint {joint} ({}): recorded {recorded:e}, replayed {replayed:e}",
+            shm_schemas::robot::JOINT_NAMES[joint]
+        )),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!("of {} commands differ", a_run.commands.len())),
+        "{text}"
+    );
+    // And the first policy on its own recording is identical.
+    let out = rally(&["replay", &a, "--policy", &first]);
+    assert!(out.status.success(), "{out:?}");
+}
+
+#[test]
+fn truncated_corrupt_and_foreign_files_are_refused_in_one_line_with_exit_2() {
+    let scratch = Scratch::new("rec-bad");
+    let blob = scratch.new_blob("p.safetensors", 7);
+    let recording = scratch.path_str("run.mcap");
+    play_recorded(
+        &blob,
+        &scratch.path_str("r.json"),
+        &recording,
+        &["--mode", "lockstep", "--throws", "1"],
+    );
+    let bytes = std::fs::read(&recording).unwrap();
+    let write = |name: &str, data: &[u8]| {
+        let path = scratch.path_str(name);
+        std::fs::write(&path, data).unwrap();
+        path
+    };
+    let truncated = write("truncated.mcap", &bytes[..bytes.len() / 2]);
+    // A byte flipped in every chunk's compressed data (past the header and the first
+    // records): the chunk CRCs or the decompression refuse it.
+    let mut flipped = bytes.clone();
+    for at in (bytes.len() / 4..bytes.len() * 3 / 4).step_by(997) {
+        flipped[at] ^= 0x5a;
+    }
+    let corrupt = write("corrupt.mcap", &flipped);
+    let not_mcap = write("text.mcap", b"not an mcap file\n");
+    let empty = write("empty.mcap", b"");
+    let foreign = scratch.path_str("foreign.mcap");
+    let out = Command::new(python())
+        .args([
+            concat!(env!("CARGO_MANIFEST_DIR"), "/python/check_recording.py"),
+            "--write-foreign",
+            &foreign,
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let missing = scratch.path_str("missing.mcap");
+    for (path, expected) in [
+        (&truncated, "is truncated"),
+        (&corrupt, "is corrupt"),
+        (&not_mcap, "is not an MCAP file"),
+        (&empty, "is not an MCAP file"),
+        (
+            &foreign,
+            "is not a Rally recording: its MCAP profile is \"ros2\"",
+        ),
+        (&missing, "cannot read the recording"),
+    ] {
+        let out = rally(&["replay", path]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{path}: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{path}: {stderr}");
+        assert!(
+            stderr.starts_with("rally: ") && stderr.contains(expected),
+            "{path}: {stderr}"
+        );
+    }
+}
