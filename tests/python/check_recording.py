@@ -146,6 +146,7 @@ def check(path):
             "commands": len(commands),
             "policy_commands": len({c["tick"] for c in commands if not c["standby"]}),
             "misses": len(misses),
+            "injected_miss_ticks": sorted(m["tick"] for m in misses if m["injected"]),
             "swaps": len(swaps),
             "dropped": report["dropped"],
             "counts": counts,

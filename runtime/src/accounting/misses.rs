@@ -198,6 +198,10 @@ pub struct MissedTick {
     pub standby_observation_to_standby_ns: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub standby_sent_after_deadline_ns: Option<i64>,
+    /// `--inject` put a fault on this tick (a policy delay, stall or dropped command, or a
+    /// late simulator wake-up): the miss is the injection's, not the machine's.
+    #[serde(default)]
+    pub injected: bool,
 }
 
 /// How many of the latest misses can still be matched with a late answer. A policy that was
@@ -340,6 +344,15 @@ impl MissLog {
             .map(|_| self.len - 1);
         self.awaiting_standby[awaiting_slot(tick)] =
             (handed_over && last_tick == tick).then_some((tick, publish, index));
+    }
+
+    /// Marks the miss of `tick`, just logged, as injected (`--inject`).
+    pub fn note_injected(&mut self, tick: u64) {
+        if let Some(missed) = self.kept[..self.len].last_mut()
+            && missed.tick == tick
+        {
+            missed.injected = true;
+        }
     }
 
     /// A late answer of the hot standby: if it answers one of the latest handed-over misses,

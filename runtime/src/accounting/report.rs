@@ -220,6 +220,29 @@ pub struct RunReport {
     /// With `--record`: the file and what the recorder kept and dropped (null otherwise).
     #[serde(default)]
     pub recording: Option<RecordingReport>,
+    /// With `--inject`: the faults, the ticks they fell on and the misses on those ticks
+    /// (null otherwise).
+    #[serde(default)]
+    pub injection: Option<InjectionReport>,
+}
+
+/// What `--inject` did to a run (docs/RUNTIME.md, "Injected faults").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InjectionReport {
+    /// The faults' seed.
+    pub seed: u64,
+    /// The faults, as given.
+    pub faults: Vec<String>,
+    /// Ticks whose policy answer the plan held back (delays and stalls).
+    pub policy_held_ticks: u64,
+    /// Ticks whose policy answer the plan dropped.
+    pub dropped_command_ticks: u64,
+    /// Ticks the simulator was made to wake late for (realtime).
+    pub sim_late_ticks: u64,
+    /// Deadline misses on ticks a fault fell on (`injected` in `misses`).
+    pub injected_misses: u64,
+    /// The machine's own: the other misses.
+    pub other_misses: u64,
 }
 
 /// What a run's recording holds (`--record`, docs/RECORDING.md).

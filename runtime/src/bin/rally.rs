@@ -127,6 +127,16 @@ struct SetupArgs {
     /// (docs/RECORDING.md; `rally replay` plays it back).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Inject a seeded timing fault (repeatable): policy-delay=8ms | =2ms..12ms |
+    /// =lognormal:3ms:12ms (median:p99), policy-stall=50ms/10s, drop-command, sim-late=3ms;
+    /// each optionally with ,ticks=K..L and ,p=P. The policy (not the hot standby) gets the
+    /// policy's faults; the report and the recording mark the misses on the ticks they fell
+    /// on (docs/RUNTIME.md, "Injected faults").
+    #[arg(long)]
+    inject: Vec<String>,
+    /// The faults' seed [default: the run's --seed].
+    #[arg(long)]
+    inject_seed: Option<u64>,
 }
 
 #[derive(Args)]
@@ -608,6 +618,13 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     if !policy_fifo {
         policy_args.flag("--no-fifo");
     }
+    let inject_seed = setup.inject_seed.unwrap_or(setup.seed).to_string();
+    if !setup.inject.is_empty() {
+        policy_args.value("--inject-seed", &inject_seed);
+        for fault in &setup.inject {
+            policy_args.value("--inject", fault);
+        }
+    }
 
     let standby_args = (plan.standby_after_us != 0).then(|| {
         let mut args = Argv::default();
@@ -657,6 +674,12 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     }
     if plan.standby_after_us != 0 {
         sim_args.value("--standby-after-us", plan.standby_after_us.to_string());
+    }
+    if !setup.inject.is_empty() {
+        sim_args.value("--inject-seed", &inject_seed);
+        for fault in &setup.inject {
+            sim_args.value("--inject", fault);
+        }
     }
     if let Some(record) = &setup.record {
         sim_args

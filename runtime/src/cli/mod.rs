@@ -158,6 +158,13 @@ pub struct SimServeArgs {
     /// Record the run to this MCAP file (docs/RECORDING.md).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Inject a timing fault (repeatable; docs/RUNTIME.md, "Injected faults"): the simulator
+    /// applies `sim-late` and marks the ticks every fault falls on.
+    #[arg(long)]
+    pub inject: Vec<String>,
+    /// The faults' seed (the same as the policy process's).
+    #[arg(long, default_value_t = 0)]
+    pub inject_seed: u64,
     /// With --record: attach this policy blob to the recording (what `rally replay` plays
     /// by default).
     #[arg(long, requires = "record")]
@@ -188,6 +195,8 @@ impl From<&SimServeArgs> for SimLoopConfig {
             status: args.status,
             record: args.record.clone(),
             record_policy: args.record_policy.clone(),
+            inject: args.inject.clone(),
+            inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }
@@ -227,6 +236,13 @@ pub struct PolicyServeArgs {
     /// simulator; it always waits on its event (`--wait` and `--spin-window-us` do not apply).
     #[arg(long)]
     pub standby: bool,
+    /// Inject a timing fault into this policy's answers (repeatable; docs/RUNTIME.md,
+    /// "Injected faults"): `policy-delay`, `policy-stall` and `drop-command` apply here.
+    #[arg(long)]
+    pub inject: Vec<String>,
+    /// The faults' seed (the same as the simulator's).
+    #[arg(long, default_value_t = 0)]
+    pub inject_seed: u64,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -245,6 +261,8 @@ impl From<&PolicyServeArgs> for PolicyLoopConfig {
             } else {
                 ServeRole::Primary
             },
+            inject: args.inject.clone(),
+            inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }

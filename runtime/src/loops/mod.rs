@@ -3,6 +3,7 @@
 //! loop takes a plain config with one `validate()`; the command-line faces of those configs
 //! are in [`crate::cli`].
 
+pub mod inject;
 pub mod params;
 pub mod policy_loop;
 pub mod rehearsal;

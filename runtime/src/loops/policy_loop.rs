@@ -30,6 +30,7 @@ use shm_schemas::frames::{
     ParamVerdict, SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
+use crate::loops::inject::{InjectPlan, PolicyFault};
 use crate::loops::params::read_blob_file;
 use crate::loops::standby::HAND_OVER_EVENT_ID;
 use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, sleep_until_ns};
@@ -146,6 +147,10 @@ pub struct PolicyLoopConfig {
     pub spin_window_us: u64,
     /// The instance's policy, or its hot standby.
     pub role: ServeRole,
+    /// `--inject`: the faults to inject into the answers ([`crate::loops::inject`]).
+    pub inject: Vec<String>,
+    /// Their seed.
+    pub inject_seed: u64,
     /// Scheduling of the control thread.
     pub realtime: RealtimeRequest,
 }
@@ -162,6 +167,8 @@ impl PolicyLoopConfig {
             silence_check_ms: DEFAULT_SILENCE_CHECK_MS,
             spin_window_us: DEFAULT_POLICY_SPIN_WINDOW_US,
             role: ServeRole::Primary,
+            inject: Vec::new(),
+            inject_seed: 0,
             realtime: RealtimeRequest::default(),
         }
     }
@@ -181,6 +188,7 @@ impl PolicyLoopConfig {
             self.spin_window_us,
             &SPIN_WINDOW_US_RANGE,
         )?;
+        InjectPlan::parse(self.inject_seed, &self.inject)?;
         self.realtime.validate()
     }
 
@@ -358,6 +366,9 @@ pub struct PolicyStats {
     /// observation (off the tick path: there is no loop then; it lists and cleans nodes,
     /// which allocates).
     pub silence_checks: u64,
+    /// `--inject`: answers held back (delays and stalls), and answers dropped.
+    pub injected_holds: u64,
+    pub injected_drops: u64,
 }
 
 /// Time before the predicted observation below which the policy does not warm up (after its
@@ -473,6 +484,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     poll_from_ns: u64,
     next_due_ns: u64,
     poll_watch: PollWatch,
+    /// `--inject`: the faults of the policy's answers (empty: none).
+    inject: InjectPlan,
 }
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
@@ -602,6 +615,8 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             poll_from_ns: 0,
             next_due_ns: 0,
             poll_watch: PollWatch::default(),
+            inject: InjectPlan::parse(config.inject_seed, &config.inject)
+                .map_err(PolicyServeError::InvalidArguments)?,
             realtime,
         };
         policy.loan_ahead()?;
@@ -738,6 +753,10 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.swapped_since_last_command = false;
         }
         let mut velocities = SAFE_VELOCITIES;
+        let fault = match self.role {
+            Role::Primary if !self.inject.is_empty() => self.inject.policy_fault(frame.sequence),
+            _ => PolicyFault::default(),
+        };
         if !frame.is_finite() {
             flags |= command_flags::SAFE_COMMAND | command_flags::INPUT_REJECTED_NAN;
             self.stats.rejected_nan_inputs += 1;
@@ -748,6 +767,18 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 flags |= command_flags::SAFE_COMMAND | command_flags::OUTPUT_NAN;
                 self.stats.nan_outputs += 1;
             }
+        }
+        // An injected fault: the answer held until its delay after the receive (a sleep: the
+        // injection is a test of the loop, and the hold is its point), or not sent at all.
+        if fault.hold_ns > 0 {
+            self.stats.injected_holds += 1;
+            sleep_until_ns(receive_ns + fault.hold_ns);
+        }
+        if fault.drop {
+            self.stats.injected_drops += 1;
+            self.stats.answered += 1;
+            self.plan_next_poll(&frame);
+            return Ok(PollOutcome::Answered);
         }
         self.send_command(CommandFrame {
             answers_sequence: frame.sequence,

@@ -24,13 +24,15 @@ use crate::accounting::interval_log::{IntervalLogError, IntervalLogger, LoopCoun
 use crate::accounting::latency::{LatencySet, Metric, format_table};
 use crate::accounting::misses::MissLog;
 use crate::accounting::report::{
-    DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, check_output_path, hex_hash,
+    DeadlinePhaseReport, Fault, InjectionReport, RealtimeReport, RunReport, StreamHash,
+    check_output_path, hex_hash,
 };
 use crate::accounting::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::accounting::steal::StealSnapshot;
+use crate::loops::inject::InjectPlan;
 use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
 use crate::loops::standby::StandbyLink;
-use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option};
+use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, spin_until_ns};
 use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, Role};
 pub use crate::plumbing::pacer::Mode;
 use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
@@ -197,6 +199,11 @@ pub struct SimLoopConfig {
     pub record: Option<PathBuf>,
     /// The policy blob to attach to the recording.
     pub record_policy: Option<PathBuf>,
+    /// `--inject`: the run's timing faults ([`crate::loops::inject`]); the simulator applies
+    /// `sim-late` and marks the ticks every fault falls on.
+    pub inject: Vec<String>,
+    /// Their seed.
+    pub inject_seed: u64,
     /// Scheduling of the control thread.
     pub realtime: RealtimeRequest,
 }
@@ -224,6 +231,8 @@ impl SimLoopConfig {
             status: false,
             record: None,
             record_policy: None,
+            inject: Vec::new(),
+            inject_seed: 0,
             realtime: RealtimeRequest::default(),
         }
     }
@@ -314,6 +323,7 @@ impl SimLoopConfig {
         if let Some(path) = &self.record {
             check_output_path("--record", path)?;
         }
+        InjectPlan::parse(self.inject_seed, &self.inject)?;
         if self.record_policy.is_some() && self.record.is_none() {
             return Err("--record-policy needs --record".into());
         }
@@ -519,6 +529,18 @@ pub struct SimLoop<B: SimBackend> {
     /// With `--record`: the recorder thread, and the control thread's end of its queue.
     recorder: Option<Recorder>,
     tap: Option<RecordTap>,
+    /// `--inject`: the run's faults (empty: none), and what fell on the ticks so far.
+    inject: InjectPlan,
+    injected: InjectedCounts,
+}
+
+/// What `--inject` put on the run's ticks, and the misses on those ticks.
+#[derive(Debug, Clone, Copy, Default)]
+struct InjectedCounts {
+    policy_holds: u64,
+    dropped_commands: u64,
+    sim_late: u64,
+    misses: u64,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -617,6 +639,9 @@ impl<B: SimBackend> SimLoop<B> {
             steal_at_start: StealSnapshot::default(),
             recorder: None,
             tap: None,
+            inject: InjectPlan::parse(config.inject_seed, &config.inject)
+                .map_err(SimServeError::InvalidArguments)?,
+            injected: InjectedCounts::default(),
         })
     }
 
@@ -826,7 +851,13 @@ impl<B: SimBackend> SimLoop<B> {
             sequence,
             tap: self.tap.as_mut(),
         };
-        let wake = pacer.wait_warming(|| warm.step());
+        let mut wake = pacer.wait_warming(|| warm.step());
+        // An injected late wake-up: the tick goes on that much after the real one, and is
+        // judged as if the simulator had woken then.
+        let late_ns = self.inject.sim_late_ns(sequence);
+        if late_ns > 0 {
+            wake.woke_ns = spin_until_ns(wake.woke_ns + late_ns);
+        }
         self.record(Metric::TickLateness, wake.lateness_ns());
         Some(wake)
     }
@@ -858,6 +889,13 @@ impl<B: SimBackend> SimLoop<B> {
         published: &Published,
         answer: Option<(CommandFrame, u64)>,
     ) -> [f64; FRAME_JOINT_COUNT] {
+        if !self.inject.is_empty() {
+            let fault = self.inject.policy_fault(sequence);
+            self.injected.policy_holds += u64::from(fault.hold_ns > 0);
+            self.injected.dropped_commands += u64::from(fault.drop);
+            self.injected.sim_late +=
+                u64::from(self.pacer.is_some() && self.inject.sim_late_ns(sequence) > 0);
+        }
         let velocities = match answer {
             Some((command, received_ns))
                 if self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
@@ -952,7 +990,10 @@ impl<B: SimBackend> SimLoop<B> {
         // A matching command first seen after the deadline (the simulator was not running
         // when it arrived) is too late for this tick as well.
         self.stats.late_commands += u64::from(late.is_some());
+        let injected = self.injected_on(sequence);
+        self.injected.misses += u64::from(injected);
         self.note(LoopRecord::Miss {
+            injected,
             tick: sequence,
             published_ns: published.sent_ns,
             send_took_ns: published.send_returned_ns.saturating_sub(published.sent_ns),
@@ -979,8 +1020,18 @@ impl<B: SimBackend> SimLoop<B> {
             self.misses
                 .note_standby(sequence, standby.handed_over(), standby.last_answered());
         }
+        if injected {
+            self.misses.note_injected(sequence);
+        }
         self.count_miss(sequence);
         SAFE_VELOCITIES
+    }
+
+    /// Whether `--inject` put a fault on `tick` (the policy's, or a late wake-up in realtime).
+    fn injected_on(&self, tick: u64) -> bool {
+        !self.inject.is_empty()
+            && (self.inject.policy_fault(tick).any()
+                || (self.pacer.is_some() && self.inject.sim_late_ns(tick) > 0))
     }
 
     /// While the policy is lost, asks for dead-node cleanup every [`CLEANUP_EVERY_TICKS`],
@@ -1463,6 +1514,15 @@ impl<B: SimBackend> SimLoop<B> {
             host_steal: StealSnapshot::read().since(&self.steal_at_start),
             intervals,
             recording: None,
+            injection: (!self.inject.is_empty()).then(|| InjectionReport {
+                seed: self.inject.seed,
+                faults: self.inject.faults.iter().map(|f| f.text.clone()).collect(),
+                policy_held_ticks: self.injected.policy_holds,
+                dropped_command_ticks: self.injected.dropped_commands,
+                sim_late_ticks: self.injected.sim_late,
+                injected_misses: self.injected.misses,
+                other_misses: self.cadence.deadline_misses - self.injected.misses,
+            }),
         };
         if let (Some(recorder), Some(tap), Some(path)) = (recorder, tap, &self.config.record) {
             let value = serde_json::to_value(&report).expect("a report serializes");

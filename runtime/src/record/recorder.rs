@@ -57,6 +57,8 @@ pub enum LoopRecord {
         deadline_ns: u64,
         /// How late the simulator woke for it.
         lateness_ns: u64,
+        /// Whether `--inject` put a fault on the tick.
+        injected: bool,
     },
     /// The active parameter hash changed in an answered command.
     Swap {
@@ -242,6 +244,7 @@ impl Drop for Recorder {
 /// A miss waiting for its late answer, which gives it its cause.
 #[derive(Debug, Clone, Copy)]
 struct PendingMiss {
+    injected: bool,
     tick: u64,
     publish: MissedPublish,
     lateness_ns: u64,
@@ -455,8 +458,10 @@ impl McapState {
                 send_took_ns,
                 deadline_ns,
                 lateness_ns,
+                injected,
             } => {
                 self.pending.push(PendingMiss {
+                    injected,
                     tick,
                     publish: MissedPublish {
                         published_ns,
@@ -591,6 +596,7 @@ impl McapState {
             "deadline_ns": miss.publish.deadline_ns,
             "sent_after_deadline_ns": answer.map(|c| c.send_ns as i64 - miss.publish.deadline_ns as i64),
             "poll_gap_ns": answer.map(|c| c.poll_gap_ns),
+            "injected": miss.injected,
         });
         self.json(self.channels.miss, at, &value)
     }

@@ -77,9 +77,10 @@ pub const MISS: &str = r##"{
     "send_took_ns": {"type": "integer", "minimum": 0},
     "deadline_ns": {"type": "integer", "minimum": 0},
     "sent_after_deadline_ns": {"type": ["integer", "null"]},
-    "poll_gap_ns": {"type": ["integer", "null"], "minimum": 0}
+    "poll_gap_ns": {"type": ["integer", "null"], "minimum": 0},
+    "injected": {"type": "boolean", "description": "--inject put a fault on this tick"}
   },
-  "required": ["timestamp", "tick", "cause", "tick_lateness_ns", "send_took_ns", "deadline_ns", "sent_after_deadline_ns", "poll_gap_ns"],
+  "required": ["timestamp", "tick", "cause", "tick_lateness_ns", "send_took_ns", "deadline_ns", "sent_after_deadline_ns", "poll_gap_ns", "injected"],
   "additionalProperties": false,
   "$defs": {"time": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}, "required": ["sec", "nsec"], "additionalProperties": false}}
 }"##;

@@ -1,0 +1,161 @@
+//! Injected timing faults (`--inject`) with the real binaries: a policy delay past the
+//! deadline on ticks K..L gives exactly those misses, each marked injected in the report and
+//! in the recording (lockstep: no other miss is possible; realtime: the machine's own misses
+//! may come too, and none of them is marked); dropped commands are `no_answer` misses on
+//! their ticks; a bad fault is refused in one line with exit 2.
+
+use std::path::Path;
+use std::process::Command;
+
+use rally_runtime::accounting::misses::{MISSES_KEPT, MissCause};
+use rally_runtime::accounting::report::RunReport;
+use rally_tests::*;
+
+fn play(blob: &str, scratch: &Scratch, extra: &[&str]) -> (RunReport, String) {
+    let report = scratch.path_str("r.json");
+    let recording = scratch.path_str("run.mcap");
+    let mut args = vec![
+        "play",
+        "--policy",
+        blob,
+        "--report",
+        &report,
+        "--record",
+        &recording,
+        "--no-fifo",
+    ];
+    args.extend(extra);
+    let mut play = Proc::spawn("rally", &args);
+    play.finish_ok();
+    (read_report(&report), recording)
+}
+
+/// The ticks of the recording's misses marked injected, read by the Python reader.
+fn recorded_injected_ticks(recording: &str) -> Vec<u64> {
+    let python = std::env::var("RALLY_PYTHON").unwrap_or_else(|_| "python3".into());
+    let out = Command::new(&python)
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/python/check_recording.py"
+        ))
+        .arg(Path::new(recording))
+        .output()
+        .expect("run the Python check (RALLY_PYTHON, with mcap and jsonschema)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_value(summary["injected_miss_ticks"].clone()).unwrap()
+}
+
+fn injected_ticks(report: &RunReport) -> Vec<u64> {
+    assert!(report.misses.len() < MISSES_KEPT, "every miss listed");
+    report
+        .misses
+        .iter()
+        .filter(|m| m.injected)
+        .map(|m| m.tick)
+        .collect()
+}
+
+#[test]
+fn a_delay_past_the_lockstep_timeout_on_ticks_k_to_l_gives_exactly_those_misses() {
+    let scratch = Scratch::new("inject-lockstep");
+    let blob = scratch.new_blob("p.safetensors", 1);
+    // The lockstep timeout is 1 s: a 1.1 s hold misses, and no other tick can.
+    let (report, recording) = play(
+        &blob,
+        &scratch,
+        &[
+            "--mode",
+            "lockstep",
+            "--throws",
+            "1",
+            "--inject",
+            "policy-delay=1100ms,ticks=20..22",
+        ],
+    );
+    assert_eq!(report.deadline_misses, 3, "{:?}", report.misses);
+    assert_eq!(injected_ticks(&report), vec![20, 21, 22]);
+    // Each answer came late: the policy took longer than the observation took to reach it.
+    assert!(
+        report
+            .misses
+            .iter()
+            .all(|m| m.cause == MissCause::PolicySlow)
+    );
+    let injection = report
+        .injection
+        .as_ref()
+        .expect("the report says what was injected");
+    assert_eq!(injection.policy_held_ticks, 3);
+    assert_eq!(injection.injected_misses, 3);
+    assert_eq!(injection.other_misses, 0);
+    assert_eq!(recorded_injected_ticks(&recording), vec![20, 21, 22]);
+}
+
+#[test]
+fn realtime_injected_delays_and_drops_are_misses_on_their_ticks_marked_apart_from_the_machines() {
+    let scratch = Scratch::new("inject-realtime");
+    let blob = scratch.new_blob("p.safetensors", 2);
+    // 5 ms after the receive is past the 2 ms deadline; without the hot standby no one
+    // covers for the policy.
+    let (report, recording) = play(
+        &blob,
+        &scratch,
+        &[
+            "--throws",
+            "2",
+            "--wait",
+            "event",
+            "--standby-after-us",
+            "0",
+            "--inject",
+            "policy-delay=5ms,ticks=100..109",
+            "--inject",
+            "drop-command,ticks=150..154",
+        ],
+    );
+    assert!(report.cycles > 160, "{} cycles", report.cycles);
+    let expected: Vec<u64> = (100..=109).chain(150..=154).collect();
+    assert_eq!(injected_ticks(&report), expected, "{:?}", report.misses);
+    for miss in report
+        .misses
+        .iter()
+        .filter(|m| (150..=154).contains(&m.tick))
+    {
+        assert_eq!(
+            miss.cause,
+            MissCause::NoAnswer,
+            "a dropped command never comes: {miss:?}"
+        );
+    }
+    let injection = report.injection.as_ref().unwrap();
+    assert_eq!(injection.policy_held_ticks, 10);
+    assert_eq!(injection.dropped_command_ticks, 5);
+    assert_eq!(injection.injected_misses, 15);
+    assert_eq!(injection.other_misses, report.deadline_misses - 15);
+    assert_eq!(recorded_injected_ticks(&recording), expected);
+}
+
+#[test]
+fn a_bad_fault_is_refused_in_one_line_before_anything_starts() {
+    for (fault, says) in [
+        ("warp-drive=1", "unknown fault"),
+        ("policy-delay=5ms,ticks=9..3", "is empty"),
+        ("policy-delay=lognormal:9ms:3ms", "median <= p99"),
+    ] {
+        let out = Command::new(binary("rally"))
+            .args([
+                "play", "--mode", "lockstep", "--throws", "1", "--inject", fault,
+            ])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{fault}: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{fault}: {stderr}");
+        assert!(stderr.contains(says), "{fault}: {stderr}");
+    }
+}
