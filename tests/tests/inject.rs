@@ -159,3 +159,89 @@ fn a_bad_fault_is_refused_in_one_line_before_anything_starts() {
         assert!(stderr.contains(says), "{fault}: {stderr}");
     }
 }
+
+#[test]
+fn a_sweep_runs_each_delay_and_every_tick_past_the_deadline_misses() {
+    let scratch = Scratch::new("inject-sweep");
+    let first = scratch.new_blob("a.safetensors", 3);
+    let second = scratch.new_blob("b.safetensors", 4);
+    let (json, svg) = (
+        scratch.path_str("sweep.json"),
+        scratch.path_str("sweep.svg"),
+    );
+    let policies = format!("{first},{second}");
+    let out = Command::new(binary("rally"))
+        .args([
+            "sweep",
+            "--inject",
+            "policy-delay=0ms..4ms",
+            "--steps",
+            "2",
+            "--throws",
+            "1",
+            "--policies",
+            &policies,
+            "--json",
+            &json,
+            "--svg",
+            &svg,
+            "--no-fifo",
+            "--wait",
+            "event",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(rows.len(), 4, "two policies at two delays");
+    for row in &rows {
+        let cycles = row["cycles"].as_u64().unwrap();
+        assert!(cycles > 50, "{row}");
+        if row["delay_ms"] == 0.0 {
+            // Nothing injected: whatever missed was the machine's.
+            assert_eq!(row["injected_misses"], 0, "{row}");
+        } else {
+            // Every answer leaves 4 ms after its observation arrived: past the 2 ms deadline
+            // on every tick, all injected.
+            assert_eq!(row["delay_ms"], 4.0);
+            assert_eq!(row["deadline_misses"].as_u64(), Some(cycles), "{row}");
+            assert_eq!(row["injected_misses"].as_u64(), Some(cycles), "{row}");
+        }
+    }
+    // The table closes the output (the simulator's own summaries come before it).
+    let text = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<&str> = text.lines().collect();
+    let table = &lines[lines.len() - 5..];
+    assert!(
+        table[0].starts_with("policy") && table[0].contains("delay ms"),
+        "{text}"
+    );
+    assert_eq!(
+        table[1..].iter().filter(|l| l.starts_with(&first)).count(),
+        2,
+        "{text}"
+    );
+    assert_eq!(
+        table[1..].iter().filter(|l| l.starts_with(&second)).count(),
+        2,
+        "{text}"
+    );
+    let plot = std::fs::read_to_string(&svg).unwrap();
+    assert!(plot.starts_with("<svg") && plot.trim_end().ends_with("</svg>"));
+    assert_eq!(plot.matches("<polyline class=\"success\"").count(), 2);
+    assert_eq!(plot.matches("<polyline class=\"hit\"").count(), 2);
+
+    let out = Command::new(binary("rally"))
+        .args(["sweep", "--inject", "policy-delay=3ms", "--throws", "1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("exactly one --inject policy-delay=A..B")
+    );
+}

@@ -15,6 +15,7 @@ use rally_runtime::accounting::latency::{Percentiles, format_table, micros};
 use rally_runtime::accounting::report::{RunReport, check_output_path, hex_hash};
 use rally_runtime::accounting::steal::{StealSnapshot, steal_summary};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs, parse_duration};
+use rally_runtime::loops::inject::{Delay, FaultKind, FaultSpec};
 use rally_runtime::loops::params::{describe_accepted, publish_file, read_blob_file};
 use rally_runtime::loops::policy_loop::{
     DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
@@ -61,6 +62,9 @@ enum Cmd {
     /// Feed a recording's observations to a policy in lockstep and compare every command
     /// with the recorded one, bit for bit (exit 0 only when all are identical).
     Replay(ReplayArgs),
+    /// Play K throws at each of N injected policy delays (realtime), for one policy or
+    /// several, and tabulate success, hits and misses per delay (and plot them as SVG).
+    Sweep(SweepArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
     PingpongEcho(EchoArgs),
@@ -222,6 +226,29 @@ struct PublishArgs {
 }
 
 #[derive(Args)]
+struct SweepArgs {
+    /// The run's set-up; exactly one --inject is the swept range, policy-delay=A..B (the
+    /// others apply at every step).
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Delays to run, evenly from A to B.
+    #[arg(long, default_value_t = 7, value_parser = clap::value_parser!(u64).range(2..=1000))]
+    steps: u64,
+    /// Throws at each delay.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    throws: u64,
+    /// Compare these policies (comma-separated) instead of --policy.
+    #[arg(long, value_delimiter = ',')]
+    policies: Vec<PathBuf>,
+    /// Write the rows as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Plot success and hit rate against the delay, one line per policy, as SVG here.
+    #[arg(long)]
+    svg: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct ReplayArgs {
     /// The recording (`rally play|soak --record RUN.mcap`).
     recording: PathBuf,
@@ -281,6 +308,7 @@ fn main() -> ExitCode {
         Cmd::Publish(args) => publish(args),
         Cmd::Probe(args) => probe(args),
         Cmd::Replay(args) => replay(args),
+        Cmd::Sweep(args) => sweep(args),
         Cmd::PingpongEcho(args) => echo(args),
     };
     match result {
@@ -1118,6 +1146,173 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
             .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
     }
     Ok(())
+}
+
+/// One step of a sweep.
+#[derive(serde::Serialize)]
+struct SweepRow {
+    policy: String,
+    delay_ms: f64,
+    throws: u64,
+    cycles: u64,
+    success_rate: f64,
+    hit_rate: f64,
+    deadline_misses: u64,
+    injected_misses: u64,
+    standby_answers: u64,
+}
+
+/// `rally sweep`: the swept delay range out of the --inject list, then one realtime run per
+/// policy and delay (the other faults at every step), then the table, JSON and SVG.
+fn sweep(args: SweepArgs) -> Result<(), Failure> {
+    let (range, others): (Vec<&String>, Vec<&String>) = args
+        .setup
+        .inject
+        .iter()
+        .partition(|f| f.starts_with("policy-delay=") && f.contains(".."));
+    let [range] = range.as_slice() else {
+        return Err(bad_input(
+            "rally sweep needs exactly one --inject policy-delay=A..B (the swept delays)",
+        ));
+    };
+    let (low_ns, high_ns) = match FaultSpec::parse(range).map_err(bad_input)?.kind {
+        FaultKind::PolicyDelay(Delay::Uniform(low, high)) if range.split(',').count() == 1 => {
+            (low, high)
+        }
+        _ => {
+            return Err(bad_input(format!(
+                "--inject {range:?}: the swept range is policy-delay=A..B, with no ticks= or p="
+            )));
+        }
+    };
+    for path in [&args.json, &args.svg].into_iter().flatten() {
+        check_output_path("--json/--svg", path).map_err(bad_input)?;
+    }
+    let policies = if args.policies.is_empty() {
+        vec![args.setup.policy.clone().unwrap_or_else(default_policy)]
+    } else {
+        args.policies.clone()
+    };
+    let mut rows = Vec::new();
+    for (p, policy) in policies.iter().enumerate() {
+        for step in 0..args.steps {
+            let delay_ns = low_ns + (high_ns - low_ns) * step / (args.steps - 1);
+            let mut setup = args.setup.clone();
+            setup.policy = Some(policy.clone());
+            setup.instance = Some(
+                InstanceName::new(&format!("sweep-{}-{p}-{step}", std::process::id()))
+                    .map_err(|e| bad_input(format!("instance name: {e}")))?,
+            );
+            setup.inject = others.iter().map(|f| f.to_string()).collect();
+            setup.inject.push(format!("policy-delay={delay_ns}ns"));
+            let plan = RunPlan {
+                mode: Mode::Realtime,
+                // The misses are the policy's: no standby unless asked for.
+                standby_after_us: standby_after_us(&setup, Mode::Realtime, 0),
+                throws: args.throws,
+                duration: None,
+                status_every_s: None,
+                report: report_path(&None, &format!("sweep-{p}-{step}"))?,
+            };
+            let report = run_loop(&setup, &plan, "sweep")?;
+            let _ = std::fs::remove_file(&plan.report);
+            rows.push(SweepRow {
+                policy: policy.display().to_string(),
+                delay_ms: delay_ns as f64 / 1e6,
+                throws: report.throws,
+                cycles: report.cycles,
+                success_rate: report.success_rate,
+                hit_rate: report.hit_rate,
+                deadline_misses: report.deadline_misses,
+                injected_misses: report.injection.as_ref().map_or(0, |i| i.injected_misses),
+                standby_answers: report.standby_answers,
+            });
+        }
+    }
+    println!(
+        "{:<40} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9}",
+        "policy", "delay ms", "throws", "success", "hit", "misses", "injected"
+    );
+    for row in &rows {
+        println!(
+            "{:<40} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8} {:>9}",
+            row.policy,
+            row.delay_ms,
+            row.throws,
+            row.success_rate,
+            row.hit_rate,
+            row.deadline_misses,
+            row.injected_misses
+        );
+    }
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&rows).expect("rows serialize");
+        std::fs::write(path, text)
+            .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
+    }
+    if let Some(path) = &args.svg {
+        std::fs::write(path, sweep_svg(&rows, &policies))
+            .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
+    }
+    Ok(())
+}
+
+/// Success (solid) and hit rate (dashed) against the injected delay, one colour per policy.
+fn sweep_svg(rows: &[SweepRow], policies: &[PathBuf]) -> String {
+    const W: f64 = 640.0;
+    const H: f64 = 400.0;
+    const M: f64 = 50.0;
+    let max_delay = rows
+        .iter()
+        .map(|r| r.delay_ms)
+        .fold(0.0, f64::max)
+        .max(1e-9);
+    let x = |d: f64| M + (W - 2.0 * M) * d / max_delay;
+    let y = |rate: f64| H - M - (H - 2.0 * M) * rate;
+    let colours = [
+        "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b",
+    ];
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{W}\" height=\"{H}\" viewBox=\"0 0 {W} {H}\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <line x1=\"{M}\" y1=\"{b}\" x2=\"{r}\" y2=\"{b}\" stroke=\"black\"/>\n\
+         <line x1=\"{M}\" y1=\"{M}\" x2=\"{M}\" y2=\"{b}\" stroke=\"black\"/>\n\
+         <text x=\"{cx}\" y=\"{lb}\" text-anchor=\"middle\" font-size=\"13\">injected policy delay (ms); max {max_delay:.1}</text>\n\
+         <text x=\"12\" y=\"{M}\" font-size=\"13\">rate (0-1): success solid, hit dashed</text>\n",
+        b = H - M,
+        r = W - M,
+        cx = W / 2.0,
+        lb = H - 15.0,
+    );
+    for (p, policy) in policies.iter().enumerate() {
+        let colour = colours[p % colours.len()];
+        let name = policy.display().to_string();
+        let points = |rate: fn(&SweepRow) -> f64| {
+            rows.iter()
+                .filter(|r| r.policy == name)
+                .map(|r| format!("{:.1},{:.1}", x(r.delay_ms), y(rate(r))))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        svg += &format!(
+            "<polyline class=\"success\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"/>\n",
+            points(|r| r.success_rate)
+        );
+        svg += &format!(
+            "<polyline class=\"hit\" fill=\"none\" stroke=\"{colour}\" stroke-dasharray=\"6 4\" points=\"{}\"/>\n",
+            points(|r| r.hit_rate)
+        );
+        let escaped = name
+            .replace('&', "&amp;")
+            .replace('<', "&lt;")
+            .replace('>', "&gt;");
+        svg += &format!(
+            "<text x=\"{}\" y=\"{}\" font-size=\"12\" fill=\"{colour}\">{escaped}</text>\n",
+            M + 10.0,
+            M + 16.0 * (p as f64 + 1.0)
+        );
+    }
+    svg + "</svg>\n"
 }
 
 /// `rally replay`: read the recording (refused in one line if it is not a whole Rally

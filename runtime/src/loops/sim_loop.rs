@@ -780,6 +780,7 @@ impl<B: SimBackend> SimLoop<B> {
             config: run_config,
             policy_blob,
             scene: self.backend.recording_scene(),
+            core: config.realtime.core,
         })
     }
 

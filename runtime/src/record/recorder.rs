@@ -27,6 +27,11 @@ use crate::accounting::report::hex_hash;
 /// milliseconds, so only a recorder stopped for most of a minute loses records.
 pub const QUEUE_CAPACITY: usize = 16_384;
 
+/// The MCAP chunk size, bytes before compression: each finished chunk is one compression
+/// and one write of the file. Small, so that neither holds the core long (see
+/// [`Recorder::start`]).
+const CHUNK_BYTES: u64 = 64 * 1024;
+
 /// How long the recorder thread sleeps when it found the queue empty.
 const DRAIN_PAUSE: Duration = Duration::from_millis(5);
 
@@ -163,6 +168,8 @@ pub struct RecordingSetup {
     pub policy_blob: Option<(String, Vec<u8>)>,
     /// The world's scene channels.
     pub scene: Option<Box<dyn SceneSource>>,
+    /// The core to run the recorder thread on (the simulator's: see [`Recorder::start`]).
+    pub core: Option<usize>,
 }
 
 /// The recorder thread and its file.
@@ -176,8 +183,13 @@ type McapWriter = mcap::Writer<BufWriter<File>>;
 impl Recorder {
     /// Creates `path` and its channels, writes the configuration and the policy blob, and
     /// starts the recorder thread (normal scheduling: call it before the control thread
-    /// pins itself). Returns the recorder and the control thread's tap.
+    /// pins itself) on `setup.core`, the simulator's: that core sleeps most of each period
+    /// and spins a window before its deadline that absorbs a late wake-up, whereas the
+    /// policy's wake-up, on this kernel that does not preempt a task in a system call, came
+    /// milliseconds late behind a chunk's write (docs/decisions/0008-recorder.md). Returns
+    /// the recorder and the control thread's tap.
     pub fn start(path: &Path, setup: RecordingSetup) -> Result<(Recorder, RecordTap), RecordError> {
+        let core = setup.core;
         let state = McapState::create(path, setup)?;
         let (producer, mut consumer) = rtrb::RingBuffer::<LoopRecord>::new(QUEUE_CAPACITY);
         let stop = Arc::new(AtomicBool::new(false));
@@ -186,6 +198,7 @@ impl Recorder {
             std::thread::Builder::new()
                 .name("rally-recorder".into())
                 .spawn(move || {
+                    pin_to(core);
                     let mut state = state;
                     loop {
                         // Read before draining: once set, the control thread pushes nothing more,
@@ -232,6 +245,19 @@ impl Recorder {
             .join()
             .map_err(|_| RecordError::Thread("it panicked".into()))??;
         state.finish(report, tap.pushed, tap.dropped)
+    }
+}
+
+/// Runs the calling thread on `core`, if given and available (a refusal leaves it where the
+/// scheduler puts it: recording still works, only off the planned core).
+fn pin_to(core: Option<usize>) {
+    if let Some(core) = core
+        && let Some(id) = core_affinity::get_core_ids()
+            .unwrap_or_default()
+            .into_iter()
+            .find(|id| id.id == core)
+    {
+        core_affinity::set_for_current(id);
     }
 }
 
@@ -323,6 +349,7 @@ impl McapState {
             .profile(PROFILE)
             .library(concat!("rally-runtime ", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(CHUNK_BYTES))
             .create(BufWriter::new(file))
             .map_err(fail)?;
         let channels = Channels {
