@@ -12,7 +12,10 @@
 //! - [`accounting`]: cadence, latency, misses, slowest ticks, interval log, steal, the run
 //!   report;
 //! - [`qualification`]: the stall probe, the deadline phase, the ping-pong floor;
-//! - [`loops`]: the two serve loops, the standby link, rehearsals, parameter publishing;
+//! - [`record`]: recordings (the control thread's queue, the recorder thread, the MCAP
+//!   writer and reader; docs/RECORDING.md);
+//! - [`loops`]: the two serve loops, the standby link, rehearsals, parameter publishing,
+//!   injected faults, the replay's frame source;
 //! - [`cli`]: the command-line options of the serve commands, which convert into the loops'
 //!   configs.
 //!

@@ -8,8 +8,11 @@ use enumset::EnumSet;
 use serde_json::Value;
 use shm_schemas::frames::{CommandFrame, ObservationFrame};
 
-use super::wire::{decode_command, decode_observation};
-use super::{FRAME_ENCODING, POLICY_MEDIA_TYPE, PROFILE, topics};
+use crate::record::FRAME_ENCODING;
+use crate::record::POLICY_MEDIA_TYPE;
+use crate::record::PROFILE;
+use crate::record::topics;
+use crate::record::wire::{decode_command, decode_observation};
 
 /// The longest recording read (a soak of a day at the measured size per hour fits).
 pub const MAX_RECORDING_BYTES: u64 = 64 << 30;

@@ -17,10 +17,12 @@ use serde_json::{Value, json};
 use shm_schemas::frames::{CommandFrame, ObservationFrame, command_flags};
 use shm_schemas::robot::JOINT_NAMES;
 
-use super::wire::{encode_command, encode_observation};
-use super::{PROFILE, schemas, topics};
 use crate::accounting::misses::{MISSES_AWAITING, MissedPublish, classify_late_answer};
 use crate::accounting::report::hex_hash;
+use crate::record::PROFILE;
+use crate::record::schemas;
+use crate::record::topics;
+use crate::record::wire::{encode_command, encode_observation};
 
 /// Records the queue holds: at about three records a tick, some 50 s of the 100 Hz loop
 /// (2.4 MiB, allocated when the run starts). The recorder thread drains it every few
@@ -286,9 +288,9 @@ struct McapState {
     messages: u64,
     /// The latest observations' send stamps, by `tick % len` (a command's end to end).
     sent_ns: [(u64, u64); 64],
-    /// The latest misses still waiting for their answers (as `MissLog`, the last
-    /// [`MISSES_AWAITING`]).
-    pending: Vec<PendingMiss>,
+    /// The misses still waiting for their answers, at `tick % MISSES_AWAITING`: the slots
+    /// `MissLog` keeps, so that a miss gets the cause the report gives it.
+    pending: [Option<PendingMiss>; MISSES_AWAITING],
     scene: Option<Box<dyn SceneSource>>,
     scene_channels: Vec<u16>,
     scene_out: Vec<(usize, Vec<u8>)>,
@@ -334,7 +336,7 @@ fn frame_channel(
             "every field of the #[repr(C)] frame little-endian in declaration order, no padding (docs/RECORDING.md)".to_string(),
         ),
     ]);
-    writer.add_channel(0, topic, super::FRAME_ENCODING, &metadata)
+    writer.add_channel(0, topic, crate::record::FRAME_ENCODING, &metadata)
 }
 
 fn timestamp(ns: u64) -> Value {
@@ -357,14 +359,14 @@ impl McapState {
                 &mut writer,
                 topics::OBSERVATION_FRAME,
                 "ObservationFrame",
-                super::wire::OBSERVATION_BYTES,
+                crate::record::wire::OBSERVATION_BYTES,
             )
             .map_err(fail)?,
             command_frame: frame_channel(
                 &mut writer,
                 topics::COMMAND_FRAME,
                 "CommandFrame",
-                super::wire::COMMAND_BYTES,
+                crate::record::wire::COMMAND_BYTES,
             )
             .map_err(fail)?,
             joint_states: json_channel(
@@ -428,7 +430,7 @@ impl McapState {
                     log_time: now,
                     create_time: now,
                     name: name.clone(),
-                    media_type: super::POLICY_MEDIA_TYPE.into(),
+                    media_type: crate::record::POLICY_MEDIA_TYPE.into(),
                     data: std::borrow::Cow::Borrowed(data),
                 })
                 .map_err(fail)?;
@@ -440,7 +442,7 @@ impl McapState {
             sequence: 0,
             messages: 0,
             sent_ns: [(u64::MAX, 0); 64],
-            pending: Vec::with_capacity(MISSES_AWAITING + 1),
+            pending: [None; MISSES_AWAITING],
             scene: setup.scene,
             scene_channels,
             scene_out: Vec::new(),
@@ -487,7 +489,10 @@ impl McapState {
                 lateness_ns,
                 injected,
             } => {
-                self.pending.push(PendingMiss {
+                let slot = (tick % MISSES_AWAITING as u64) as usize;
+                // As `MissLog`: a later miss in the same slot ends the wait of the earlier
+                // one, which was never answered.
+                let unanswered = self.pending[slot].replace(PendingMiss {
                     injected,
                     tick,
                     publish: MissedPublish {
@@ -497,12 +502,10 @@ impl McapState {
                     },
                     lateness_ns,
                 });
-                // As `MissLog`: only the latest misses can still be answered.
-                if self.pending.len() > MISSES_AWAITING {
-                    let oldest = self.pending.remove(0);
-                    self.miss(&oldest, None)?;
+                match unanswered {
+                    Some(miss) => self.miss(&miss, None),
+                    None => Ok(()),
                 }
-                Ok(())
             }
             LoopRecord::Swap {
                 tick,
@@ -592,14 +595,11 @@ impl McapState {
             "inference_us": frame.send_ns.saturating_sub(frame.receive_ns) as f64 / 1e3,
         });
         self.json(self.channels.command, received_ns, &value)?;
+        let slot = &mut self.pending[(frame.answers_sequence % MISSES_AWAITING as u64) as usize];
         if !on_time
             && !standby
-            && let Some(i) = self
-                .pending
-                .iter()
-                .position(|m| m.tick == frame.answers_sequence)
+            && let Some(miss) = slot.take_if(|miss| miss.tick == frame.answers_sequence)
         {
-            let miss = self.pending.remove(i);
             self.miss(&miss, Some(frame))?;
         }
         Ok(())
@@ -634,7 +634,10 @@ impl McapState {
         recorded: u64,
         dropped: u64,
     ) -> Result<RecordingSummary, RecordError> {
-        for miss in std::mem::take(&mut self.pending) {
+        let mut unanswered: Vec<PendingMiss> =
+            self.pending.iter_mut().filter_map(Option::take).collect();
+        unanswered.sort_by_key(|miss| miss.tick);
+        for miss in unanswered {
             self.miss(&miss, None)?;
         }
         let now = crate::plumbing::clock::monotonic_ns();
