@@ -12,14 +12,16 @@ use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
 use rally_runtime::accounting::latency::{Percentiles, format_table, micros};
-use rally_runtime::accounting::report::{RunReport, check_output_path};
+use rally_runtime::accounting::report::{RunReport, check_output_path, hex_hash};
 use rally_runtime::accounting::steal::{StealSnapshot, steal_summary};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs, parse_duration};
+use rally_runtime::loops::inject::{Delay, FaultKind, FaultSpec};
 use rally_runtime::loops::params::{describe_accepted, publish_file, read_blob_file};
 use rally_runtime::loops::policy_loop::{
     DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
 };
 use rally_runtime::loops::rehearsal::RehearsalLeads;
+use rally_runtime::loops::replay::{ReplayOutcome, ReplayStep, drive, replay_steps};
 use rally_runtime::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
     DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE, SimFlagNames,
@@ -31,6 +33,7 @@ use rally_runtime::plumbing::realtime::{self, DEFAULT_FIFO_PRIORITY, RealtimeReq
 use rally_runtime::plumbing::shutdown;
 use rally_runtime::qualification::gaps::Stall;
 use rally_runtime::qualification::{pingpong, stall_probe};
+use rally_runtime::record::reader::Recording;
 use shm_schemas::frames::{InstanceName, MAX_PARAM_BLOB_BYTES};
 
 #[derive(Parser)]
@@ -56,6 +59,12 @@ enum Cmd {
     /// Qualify the machine: spin on each core and report when and for how long it was
     /// taken away, with the hypervisor's steal time (run it on a quiet machine).
     Probe(ProbeArgs),
+    /// Feed a recording's observations to a policy in lockstep and compare every command
+    /// with the recorded one, bit for bit (exit 0 only when all are identical).
+    Replay(ReplayArgs),
+    /// Play K throws at each of N injected policy delays (realtime), for one policy or
+    /// several, and tabulate success, hits and misses per delay (and plot them as SVG).
+    Sweep(SweepArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
     PingpongEcho(EchoArgs),
@@ -121,6 +130,21 @@ struct SetupArgs {
     /// Write an HdrHistogram interval log here.
     #[arg(long)]
     interval_log: Option<PathBuf>,
+    /// Record the run to this MCAP file: every frame with its timestamps, every miss with
+    /// its cause, every parameter swap, the configuration, the report and the policy blob
+    /// (docs/RECORDING.md; `rally replay` plays it back).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Inject a seeded timing fault (repeatable): policy-delay=8ms | =2ms..12ms |
+    /// =lognormal:3ms:12ms (median:p99), policy-stall=50ms/10s, drop-command, sim-late=3ms;
+    /// each optionally with ,ticks=K..L and ,p=P. The policy (not the hot standby) gets the
+    /// policy's faults; the report and the recording mark the misses on the ticks they fell
+    /// on (docs/RUNTIME.md, "Injected faults").
+    #[arg(long)]
+    inject: Vec<String>,
+    /// The faults' seed [default: the run's --seed].
+    #[arg(long)]
+    inject_seed: Option<u64>,
 }
 
 #[derive(Args)]
@@ -206,6 +230,47 @@ struct PublishArgs {
 }
 
 #[derive(Args)]
+struct SweepArgs {
+    /// The run's set-up; exactly one --inject is the swept range, policy-delay=A..B (the
+    /// others apply at every step).
+    #[command(flatten)]
+    setup: SetupArgs,
+    /// Delays to run, evenly from A to B.
+    #[arg(long, default_value_t = 7, value_parser = clap::value_parser!(u64).range(2..=1000))]
+    steps: u64,
+    /// Throws at each delay.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    throws: u64,
+    /// Compare these policies (comma-separated) instead of --policy.
+    #[arg(long, value_delimiter = ',')]
+    policies: Vec<PathBuf>,
+    /// Write the rows as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Plot success and hit rate against the delay, one line per policy, as SVG here.
+    #[arg(long)]
+    svg: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// The recording (`rally play|soak --record RUN.mcap`).
+    recording: PathBuf,
+    /// Replay with this blob instead of the one attached to the recording.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Instance name (default: unique per run).
+    #[arg(long)]
+    instance: Option<InstanceName>,
+    /// Core of the policy process.
+    #[arg(long, default_value_t = 1)]
+    policy_core: usize,
+    /// How long to wait for each answer.
+    #[arg(long, default_value_t = 10.0)]
+    timeout_s: f64,
+}
+
+#[derive(Args)]
 struct EchoArgs {
     #[arg(long)]
     instance: InstanceName,
@@ -246,6 +311,8 @@ fn main() -> ExitCode {
         Cmd::Bench(args) => bench(args),
         Cmd::Publish(args) => publish(args),
         Cmd::Probe(args) => probe(args),
+        Cmd::Replay(args) => replay(args),
+        Cmd::Sweep(args) => sweep(args),
         Cmd::PingpongEcho(args) => echo(args),
     };
     match result {
@@ -583,6 +650,13 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     if !policy_fifo {
         policy_args.flag("--no-fifo");
     }
+    let inject_seed = setup.inject_seed.unwrap_or(setup.seed).to_string();
+    if !setup.inject.is_empty() {
+        policy_args.value("--inject-seed", &inject_seed);
+        for fault in &setup.inject {
+            policy_args.value("--inject", fault);
+        }
+    }
 
     let standby_args = (plan.standby_after_us != 0).then(|| {
         let mut args = Argv::default();
@@ -632,6 +706,17 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
     }
     if plan.standby_after_us != 0 {
         sim_args.value("--standby-after-us", plan.standby_after_us.to_string());
+    }
+    if !setup.inject.is_empty() {
+        sim_args.value("--inject-seed", &inject_seed);
+        for fault in &setup.inject {
+            sim_args.value("--inject", fault);
+        }
+    }
+    if let Some(record) = &setup.record {
+        sim_args
+            .value("--record", record)
+            .value("--record-policy", &policy);
     }
 
     // Every value as the children will check it, before any of them starts: parsed as they
@@ -1068,6 +1153,305 @@ fn probe(args: ProbeArgs) -> Result<(), Failure> {
             .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
     }
     Ok(())
+}
+
+/// One step of a sweep.
+#[derive(serde::Serialize)]
+struct SweepRow {
+    policy: String,
+    delay_ms: f64,
+    throws: u64,
+    cycles: u64,
+    success_rate: f64,
+    hit_rate: f64,
+    deadline_misses: u64,
+    injected_misses: u64,
+    standby_answers: u64,
+}
+
+/// `rally sweep`: the swept delay range out of the --inject list, then one realtime run per
+/// policy and delay (the other faults at every step), then the table, JSON and SVG.
+fn sweep(args: SweepArgs) -> Result<(), Failure> {
+    let (range, others): (Vec<&String>, Vec<&String>) = args
+        .setup
+        .inject
+        .iter()
+        .partition(|f| f.starts_with("policy-delay=") && f.contains(".."));
+    let [range] = range.as_slice() else {
+        return Err(bad_input(
+            "rally sweep needs exactly one --inject policy-delay=A..B (the swept delays)",
+        ));
+    };
+    let (low_ns, high_ns) = match FaultSpec::parse(range).map_err(bad_input)?.kind {
+        FaultKind::PolicyDelay(Delay::Uniform(low, high)) if range.split(',').count() == 1 => {
+            (low, high)
+        }
+        _ => {
+            return Err(bad_input(format!(
+                "--inject {range:?}: the swept range is policy-delay=A..B, with no ticks= or p="
+            )));
+        }
+    };
+    for path in [&args.json, &args.svg].into_iter().flatten() {
+        check_output_path("--json/--svg", path).map_err(bad_input)?;
+    }
+    let policies = if args.policies.is_empty() {
+        vec![args.setup.policy.clone().unwrap_or_else(default_policy)]
+    } else {
+        args.policies.clone()
+    };
+    let mut rows = Vec::new();
+    for (p, policy) in policies.iter().enumerate() {
+        for step in 0..args.steps {
+            let delay_ns = low_ns + (high_ns - low_ns) * step / (args.steps - 1);
+            let mut setup = args.setup.clone();
+            setup.policy = Some(policy.clone());
+            setup.instance = Some(
+                InstanceName::new(&format!("sweep-{}-{p}-{step}", std::process::id()))
+                    .map_err(|e| bad_input(format!("instance name: {e}")))?,
+            );
+            setup.inject = others.iter().map(|f| f.to_string()).collect();
+            setup.inject.push(format!("policy-delay={delay_ns}ns"));
+            let plan = RunPlan {
+                mode: Mode::Realtime,
+                // The misses are the policy's: no standby unless asked for.
+                standby_after_us: standby_after_us(&setup, Mode::Realtime, 0),
+                throws: args.throws,
+                duration: None,
+                status_every_s: None,
+                report: report_path(&None, &format!("sweep-{p}-{step}"))?,
+            };
+            let report = run_loop(&setup, &plan, "sweep")?;
+            let _ = std::fs::remove_file(&plan.report);
+            rows.push(SweepRow {
+                policy: policy.display().to_string(),
+                delay_ms: delay_ns as f64 / 1e6,
+                throws: report.throws,
+                cycles: report.cycles,
+                success_rate: report.success_rate,
+                hit_rate: report.hit_rate,
+                deadline_misses: report.deadline_misses,
+                injected_misses: report.injection.as_ref().map_or(0, |i| i.injected_misses),
+                standby_answers: report.standby_answers,
+            });
+        }
+    }
+    println!(
+        "{:<40} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9}",
+        "policy", "delay ms", "throws", "success", "hit", "misses", "injected"
+    );
+    for row in &rows {
+        println!(
+            "{:<40} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8} {:>9}",
+            row.policy,
+            row.delay_ms,
+            row.throws,
+            row.success_rate,
+            row.hit_rate,
+            row.deadline_misses,
+            row.injected_misses
+        );
+    }
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&rows).expect("rows serialize");
+        std::fs::write(path, text)
+            .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
+    }
+    if let Some(path) = &args.svg {
+        std::fs::write(path, sweep_svg(&rows, &policies))
+            .map_err(|e| failed(format!("cannot write {}: {e}", path.display())))?;
+    }
+    Ok(())
+}
+
+/// Success (solid) and hit rate (dashed) against the injected delay, one colour per policy.
+fn sweep_svg(rows: &[SweepRow], policies: &[PathBuf]) -> String {
+    const W: f64 = 640.0;
+    const H: f64 = 400.0;
+    const M: f64 = 50.0;
+    let max_delay = rows
+        .iter()
+        .map(|r| r.delay_ms)
+        .fold(0.0, f64::max)
+        .max(1e-9);
+    let x = |d: f64| M + (W - 2.0 * M) * d / max_delay;
+    let y = |rate: f64| H - M - (H - 2.0 * M) * rate;
+    let colours = [
+        "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b",
+    ];
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{W}\" height=\"{H}\" viewBox=\"0 0 {W} {H}\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <line x1=\"{M}\" y1=\"{b}\" x2=\"{r}\" y2=\"{b}\" stroke=\"black\"/>\n\
+         <line x1=\"{M}\" y1=\"{M}\" x2=\"{M}\" y2=\"{b}\" stroke=\"black\"/>\n\
+         <text x=\"{cx}\" y=\"{lb}\" text-anchor=\"middle\" font-size=\"13\">injected policy delay (ms); max {max_delay:.1}</text>\n\
+         <text x=\"12\" y=\"{M}\" font-size=\"13\">rate (0-1): success solid, hit dashed</text>\n",
+        b = H - M,
+        r = W - M,
+        cx = W / 2.0,
+        lb = H - 15.0,
+    );
+    for (p, policy) in policies.iter().enumerate() {
+        let colour = colours[p % colours.len()];
+        let name = policy.display().to_string();
+        let points = |rate: fn(&SweepRow) -> f64| {
+            rows.iter()
+                .filter(|r| r.policy == name)
+                .map(|r| format!("{:.1},{:.1}", x(r.delay_ms), y(rate(r))))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        svg += &format!(
+            "<polyline class=\"success\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\" points=\"{}\"/>\n",
+            points(|r| r.success_rate)
+        );
+        svg += &format!(
+            "<polyline class=\"hit\" fill=\"none\" stroke=\"{colour}\" stroke-dasharray=\"6 4\" points=\"{}\"/>\n",
+            points(|r| r.hit_rate)
+        );
+        let escaped = name
+            .replace('&', "&amp;")
+            .replace('<', "&lt;")
+            .replace('>', "&gt;");
+        svg += &format!(
+            "<text x=\"{}\" y=\"{}\" font-size=\"12\" fill=\"{colour}\">{escaped}</text>\n",
+            M + 10.0,
+            M + 16.0 * (p as f64 + 1.0)
+        );
+    }
+    svg + "</svg>\n"
+}
+
+/// `rally replay`: read the recording (refused in one line if it is not a whole Rally
+/// recording), start the policy process on the recorded or given blob, feed it the recorded
+/// observations in lockstep and compare.
+fn replay(args: ReplayArgs) -> Result<(), Failure> {
+    let timeout = seconds_option("--timeout-s", args.timeout_s).map_err(bad_input)?;
+    let recording = Recording::open(&args.recording).map_err(|e| bad_input(e.to_string()))?;
+    let steps = replay_steps(&recording)
+        .map_err(|e| bad_input(format!("cannot replay {}: {e}", args.recording.display())))?;
+    let instance = args.instance.clone().unwrap_or_else(|| {
+        InstanceName::new(&format!("replay-{}", std::process::id()))
+            .expect("prefix and pid form a valid instance name")
+    });
+    // The policy: the one given, or the blob the recording carries, written out for the
+    // policy process to read.
+    let attached =
+        std::env::temp_dir().join(format!("rally-replay-{}.safetensors", std::process::id()));
+    let policy = match &args.policy {
+        Some(path) => {
+            read_blob_file(path, MAX_PARAM_BLOB_BYTES).map_err(|e| {
+                bad_input(format!("cannot read the policy {}: {e}", path.display()))
+            })?;
+            path.clone()
+        }
+        None => {
+            let (_, blob) = recording.policy_blob.as_ref().ok_or_else(|| {
+                bad_input(format!(
+                    "{} carries no policy blob; pass --policy",
+                    args.recording.display()
+                ))
+            })?;
+            std::fs::write(&attached, blob).map_err(|e| {
+                failed(format!(
+                    "cannot write the attached policy to {}: {e}",
+                    attached.display()
+                ))
+            })?;
+            attached.clone()
+        }
+    };
+    let result = replay_with(&args, &instance, &policy, &steps, timeout);
+    let _ = std::fs::remove_file(&attached);
+    let outcome = result?;
+    let hash_note = if outcome.recorded_hash == outcome.replayed_hash {
+        format!("policy {}", hex_hash(outcome.replayed_hash))
+    } else {
+        format!(
+            "policy {} (recorded {})",
+            hex_hash(outcome.replayed_hash),
+            hex_hash(outcome.recorded_hash)
+        )
+    };
+    match outcome.first {
+        None => {
+            println!(
+                "rally replay: {} commands of {} ({} run), {hash_note}: all bit-identical",
+                outcome.compared,
+                args.recording.display(),
+                recording.mode()
+            );
+            Ok(())
+        }
+        Some(first) => {
+            println!(
+                "rally replay: {} of {} commands differ ({hash_note}); first at tick {}, joint {} ({}): recorded {:e}, replayed {:e}",
+                outcome.differing,
+                outcome.compared,
+                first.tick,
+                first.joint,
+                shm_schemas::robot::JOINT_NAMES[first.joint],
+                first.recorded,
+                first.replayed
+            );
+            Err(Failure {
+                code: rally_cli::RUN_FAILED,
+                message: format!(
+                    "the replay diverged from {} at tick {}",
+                    args.recording.display(),
+                    first.tick
+                ),
+            })
+        }
+    }
+}
+
+/// Starts the policy process for a replay, drives it and waits for it to exit.
+fn replay_with(
+    args: &ReplayArgs,
+    instance: &InstanceName,
+    policy: &Path,
+    steps: &[ReplayStep],
+    timeout: Duration,
+) -> Result<ReplayOutcome, Failure> {
+    shutdown::install_handlers();
+    let policy_bin = sibling_binary("policy-process")?;
+    let mut policy_args = Argv::default();
+    policy_args
+        .value("--instance", instance.as_str())
+        .value("--policy", policy)
+        .value("--core", args.policy_core.to_string())
+        .value("--wait", "spin")
+        .flag("--no-fifo")
+        .flag("--no-mlock");
+    let options = child_options::<PolicyServeArgs>("policy-process serve", &policy_args.0)?;
+    PolicyLoopConfig::from(&options)
+        .validate()
+        .map_err(|e| bad_input(format!("policy-process serve: {e}")))?;
+    let mut children = Children(vec![Launched::spawn(
+        "policy-process",
+        Command::new(policy_bin).arg("serve").args(&policy_args.0),
+        None,
+    )?]);
+    let outcome = drive(instance, steps, Duration::from_secs(30), timeout);
+    let launched = &mut children.0[0];
+    let outcome = match outcome {
+        Ok(outcome) => outcome,
+        Err(e) => {
+            if let Ok(Some(status)) = launched.child.try_wait() {
+                return Err(launched.failure(status, "exited"));
+            }
+            return Err(failed(format!("replay failed: {e}")));
+        }
+    };
+    match wait_child(&mut launched.child, Some(Duration::from_secs(5))) {
+        Some(status) if status.success() => {}
+        Some(status) => eprintln!("rally: warning: policy-process ended with {status}"),
+        None => {
+            eprintln!("rally: warning: policy-process did not exit after the replay; killed it")
+        }
+    }
+    Ok(outcome)
 }
 
 fn publish(args: PublishArgs) -> Result<(), Failure> {

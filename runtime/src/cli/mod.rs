@@ -155,6 +155,20 @@ pub struct SimServeArgs {
     /// Print a status line (cycles, misses, latency p99, resident memory) every interval.
     #[arg(long)]
     pub status: bool,
+    /// Record the run to this MCAP file (docs/RECORDING.md).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Inject a timing fault (repeatable; docs/RUNTIME.md, "Injected faults"): the simulator
+    /// applies `sim-late` and marks the ticks every fault falls on.
+    #[arg(long)]
+    pub inject: Vec<String>,
+    /// The faults' seed (the same as the policy process's).
+    #[arg(long, default_value_t = 0)]
+    pub inject_seed: u64,
+    /// With --record: attach this policy blob to the recording (what `rally replay` plays
+    /// by default).
+    #[arg(long, requires = "record")]
+    pub record_policy: Option<PathBuf>,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -179,6 +193,10 @@ impl From<&SimServeArgs> for SimLoopConfig {
             interval_log: args.interval_log.clone(),
             interval_s: args.interval_s,
             status: args.status,
+            record: args.record.clone(),
+            record_policy: args.record_policy.clone(),
+            inject: args.inject.clone(),
+            inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }
@@ -218,6 +236,13 @@ pub struct PolicyServeArgs {
     /// simulator; it always waits on its event (`--wait` and `--spin-window-us` do not apply).
     #[arg(long)]
     pub standby: bool,
+    /// Inject a timing fault into this policy's answers (repeatable; docs/RUNTIME.md,
+    /// "Injected faults"): `policy-delay`, `policy-stall` and `drop-command` apply here.
+    #[arg(long)]
+    pub inject: Vec<String>,
+    /// The faults' seed (the same as the simulator's).
+    #[arg(long, default_value_t = 0)]
+    pub inject_seed: u64,
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -236,6 +261,8 @@ impl From<&PolicyServeArgs> for PolicyLoopConfig {
             } else {
                 ServeRole::Primary
             },
+            inject: args.inject.clone(),
+            inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }

@@ -3,8 +3,10 @@
 //! loop takes a plain config with one `validate()`; the command-line faces of those configs
 //! are in [`crate::cli`].
 
+pub mod inject;
 pub mod params;
 pub mod policy_loop;
 pub mod rehearsal;
+pub mod replay;
 pub mod sim_loop;
 pub mod standby;

@@ -24,19 +24,24 @@ use crate::accounting::interval_log::{IntervalLogError, IntervalLogger, LoopCoun
 use crate::accounting::latency::{LatencySet, Metric, format_table};
 use crate::accounting::misses::MissLog;
 use crate::accounting::report::{
-    DeadlinePhaseReport, Fault, RealtimeReport, RunReport, StreamHash, check_output_path, hex_hash,
+    DeadlinePhaseReport, Fault, InjectionReport, RealtimeReport, RunReport, StreamHash,
+    check_output_path, hex_hash,
 };
 use crate::accounting::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::accounting::steal::StealSnapshot;
+use crate::loops::inject::InjectPlan;
 use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
 use crate::loops::standby::StandbyLink;
-use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option};
+use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, spin_until_ns};
 use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, Role};
 pub use crate::plumbing::pacer::Mode;
 use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
 use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
 use crate::plumbing::shutdown;
 use crate::qualification::deadline_phase;
+use crate::record::recorder::{
+    LoopRecord, RecordError, RecordTap, Recorder, RecordingSetup, RecordingSummary, SceneSource,
+};
 
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,6 +94,11 @@ pub trait SimBackend {
     /// path).
     fn model_description(&self) -> String {
         String::new()
+    }
+    /// What the world adds to a recording for a viewer (the scene's channels), computed on
+    /// the recorder thread from each observation; None records frames only.
+    fn recording_scene(&self) -> Option<Box<dyn SceneSource>> {
+        None
     }
 }
 
@@ -185,6 +195,15 @@ pub struct SimLoopConfig {
     pub interval_s: f64,
     /// Print a status line every interval.
     pub status: bool,
+    /// Record the run to this MCAP file ([`crate::record`]).
+    pub record: Option<PathBuf>,
+    /// The policy blob to attach to the recording.
+    pub record_policy: Option<PathBuf>,
+    /// `--inject`: the run's timing faults ([`crate::loops::inject`]); the simulator applies
+    /// `sim-late` and marks the ticks every fault falls on.
+    pub inject: Vec<String>,
+    /// Their seed.
+    pub inject_seed: u64,
     /// Scheduling of the control thread.
     pub realtime: RealtimeRequest,
 }
@@ -210,6 +229,10 @@ impl SimLoopConfig {
             interval_log: None,
             interval_s: DEFAULT_INTERVAL_S,
             status: false,
+            record: None,
+            record_policy: None,
+            inject: Vec::new(),
+            inject_seed: 0,
             realtime: RealtimeRequest::default(),
         }
     }
@@ -297,6 +320,13 @@ impl SimLoopConfig {
         if let Some(path) = &self.interval_log {
             check_output_path("--interval-log", path)?;
         }
+        if let Some(path) = &self.record {
+            check_output_path("--record", path)?;
+        }
+        InjectPlan::parse(self.inject_seed, &self.inject)?;
+        if self.record_policy.is_some() && self.record.is_none() {
+            return Err("--record-policy needs --record".into());
+        }
         Ok(())
     }
 }
@@ -332,6 +362,8 @@ pub enum SimServeError {
     IntervalLog(IntervalLogError),
     /// The report could not be written.
     Report(PathBuf, std::io::Error),
+    /// The recording failed.
+    Record(RecordError),
 }
 
 impl std::fmt::Display for SimServeError {
@@ -351,6 +383,7 @@ impl std::fmt::Display for SimServeError {
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
             Self::IntervalLog(e) => e.fmt(f),
             Self::Report(path, e) => write!(f, "cannot write the report {}: {e}", path.display()),
+            Self::Record(e) => e.fmt(f),
         }
     }
 }
@@ -493,6 +526,21 @@ pub struct SimLoop<B: SimBackend> {
     deadline_phase: Option<DeadlinePhaseReport>,
     /// Read when the clock starts; the report gives the steal since.
     steal_at_start: StealSnapshot,
+    /// With `--record`: the recorder thread, and the control thread's end of its queue.
+    recorder: Option<Recorder>,
+    tap: Option<RecordTap>,
+    /// `--inject`: the run's faults (empty: none), and what fell on the ticks so far.
+    inject: InjectPlan,
+    injected: InjectedCounts,
+}
+
+/// What `--inject` put on the run's ticks, and the misses on those ticks.
+#[derive(Debug, Clone, Copy, Default)]
+struct InjectedCounts {
+    policy_holds: u64,
+    dropped_commands: u64,
+    sim_late: u64,
+    misses: u64,
 }
 
 impl<B: SimBackend> SimLoop<B> {
@@ -589,6 +637,11 @@ impl<B: SimBackend> SimLoop<B> {
             stop_at_ns: None,
             deadline_phase: None,
             steal_at_start: StealSnapshot::default(),
+            recorder: None,
+            tap: None,
+            inject: InjectPlan::parse(config.inject_seed, &config.inject)
+                .map_err(SimServeError::InvalidArguments)?,
+            injected: InjectedCounts::default(),
         })
     }
 
@@ -639,7 +692,14 @@ impl<B: SimBackend> SimLoop<B> {
                 .map_err(SimServeError::IntervalLog)?,
             );
         }
-        // After spawning the logger thread, so that it does not inherit pinning and priority.
+        if let Some(path) = &self.config.record {
+            let (recorder, tap) =
+                Recorder::start(path, self.recording_setup()?).map_err(SimServeError::Record)?;
+            self.recorder = Some(recorder);
+            self.tap = Some(tap);
+        }
+        // After spawning the logger and recorder threads, so that they do not inherit pinning
+        // and priority.
         self.realtime = realtime::apply(self.config.realtime);
         if self.config.mode == Mode::Lockstep {
             self.prepare_observation(self.observation_frame())?;
@@ -671,6 +731,66 @@ impl<B: SimBackend> SimLoop<B> {
             });
         }
         Ok(())
+    }
+
+    /// What the recording starts with: the configuration, the policy blob and the world's
+    /// scene.
+    fn recording_setup(&self) -> Result<RecordingSetup, SimServeError> {
+        let config = &self.config;
+        let policy_blob = match &config.record_policy {
+            Some(path) => {
+                let bytes = crate::loops::params::read_blob_file(
+                    path,
+                    shm_schemas::frames::MAX_PARAM_BLOB_BYTES,
+                )
+                .map_err(|e| {
+                    SimServeError::InvalidArguments(format!(
+                        "--record-policy {}: {e}",
+                        path.display()
+                    ))
+                })?;
+                let name = path.file_name().map_or("policy.safetensors".into(), |n| {
+                    n.to_string_lossy().into_owned()
+                });
+                Some((name, bytes))
+            }
+            None => None,
+        };
+        let run_config = serde_json::json!({
+            "schema_version": SCHEMA_VERSION,
+            "instance": config.instance.as_str(),
+            "mode": config.mode.as_str(),
+            "seed": config.seed,
+            "throws": config.throws,
+            "duration_s": config.duration.map(|d| d.as_secs_f64()),
+            "period_us": config.period_us,
+            "command_deadline_us": config.command_deadline_us,
+            "lockstep_timeout_ms": config.lockstep_timeout_ms,
+            "spin_window_us": config.spin_window_us,
+            "rehearsal_lead_us": config.rehearsal_lead_us.to_string(),
+            "phase_calibration_ms": config.phase_calibration_ms,
+            "standby_after_us": config.standby_after_us,
+            "robot_model": self.backend.model_description(),
+            "policy_file": config.record_policy.as_ref().map(|p| p.display().to_string()),
+            "policy_attachment": policy_blob.as_ref().map(|(name, _)| name.clone()),
+            "queue_capacity": crate::record::recorder::QUEUE_CAPACITY,
+            "argv": std::env::args().collect::<Vec<_>>(),
+        });
+        Ok(RecordingSetup {
+            config: run_config,
+            policy_blob,
+            scene: self.backend.recording_scene(),
+            core: config.realtime.core,
+        })
+    }
+
+    /// Queues `record` for the recorder, if the run records (never blocks: a full queue
+    /// drops it and counts).
+    #[inline]
+    fn note(&mut self, record: LoopRecord) {
+        if let Some(tap) = self.tap.as_mut() {
+            tap.push(record);
+        }
     }
 
     /// Rehearsal frames sent so far.
@@ -730,8 +850,15 @@ impl<B: SimBackend> SimLoop<B> {
             ),
             rehearsals_sent: 0,
             sequence,
+            tap: self.tap.as_mut(),
         };
-        let wake = pacer.wait_warming(|| warm.step());
+        let mut wake = pacer.wait_warming(|| warm.step());
+        // An injected late wake-up: the tick goes on that much after the real one, and is
+        // judged as if the simulator had woken then.
+        let late_ns = self.inject.sim_late_ns(sequence);
+        if late_ns > 0 {
+            wake.woke_ns = spin_until_ns(wake.woke_ns + late_ns);
+        }
         self.record(Metric::TickLateness, wake.lateness_ns());
         Some(wake)
     }
@@ -739,8 +866,9 @@ impl<B: SimBackend> SimLoop<B> {
     /// Sends the tick's observation, stamped with its deadline, and starts the standby's
     /// tick.
     fn publish(&mut self, wake: Option<Wakeup>) -> Result<Published, SimServeError> {
-        let (sent_ns, send_returned_ns) =
+        let (sent_ns, send_returned_ns, frame) =
             self.publish_prepared(wake.map_or(0, |wake| wake.deadline_ns))?;
+        self.note(LoopRecord::Observation(frame));
         let published = Published {
             sent_ns,
             send_returned_ns,
@@ -762,10 +890,22 @@ impl<B: SimBackend> SimLoop<B> {
         published: &Published,
         answer: Option<(CommandFrame, u64)>,
     ) -> [f64; FRAME_JOINT_COUNT] {
+        if !self.inject.is_empty() {
+            let fault = self.inject.policy_fault(sequence);
+            self.injected.policy_holds += u64::from(fault.hold_ns > 0);
+            self.injected.dropped_commands += u64::from(fault.drop);
+            self.injected.sim_late +=
+                u64::from(self.pacer.is_some() && self.inject.sim_late_ns(sequence) > 0);
+        }
         let velocities = match answer {
             Some((command, received_ns))
                 if self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
             {
+                self.note(LoopRecord::Command {
+                    frame: command,
+                    received_ns,
+                    on_time: true,
+                });
                 if command.flags & command_flags::STANDBY != 0 {
                     self.covered_by_standby(sequence, published, &command, received_ns)
                 } else {
@@ -851,6 +991,23 @@ impl<B: SimBackend> SimLoop<B> {
         // A matching command first seen after the deadline (the simulator was not running
         // when it arrived) is too late for this tick as well.
         self.stats.late_commands += u64::from(late.is_some());
+        let injected = self.injected_on(sequence);
+        self.injected.misses += u64::from(injected);
+        self.note(LoopRecord::Miss {
+            injected,
+            tick: sequence,
+            published_ns: published.sent_ns,
+            send_took_ns: published.send_returned_ns.saturating_sub(published.sent_ns),
+            deadline_ns: published.command_deadline_ns,
+            lateness_ns: published.lateness_ns,
+        });
+        if let Some(&(frame, received_ns)) = late {
+            self.note(LoopRecord::Command {
+                frame,
+                received_ns,
+                on_time: false,
+            });
+        }
         self.misses.missed(
             sequence,
             published.sent_ns,
@@ -864,8 +1021,18 @@ impl<B: SimBackend> SimLoop<B> {
             self.misses
                 .note_standby(sequence, standby.handed_over(), standby.last_answered());
         }
+        if injected {
+            self.misses.note_injected(sequence);
+        }
         self.count_miss(sequence);
         SAFE_VELOCITIES
+    }
+
+    /// Whether `--inject` put a fault on `tick` (the policy's, or a late wake-up in realtime).
+    fn injected_on(&self, tick: u64) -> bool {
+        !self.inject.is_empty()
+            && (self.inject.policy_fault(tick).any()
+                || (self.pacer.is_some() && self.inject.sim_late_ns(tick) > 0))
     }
 
     /// While the policy is lost, asks for dead-node cleanup every [`CLEANUP_EVERY_TICKS`],
@@ -1044,7 +1211,10 @@ impl<B: SimBackend> SimLoop<B> {
     /// time and sends it; returns that time and when the send returned (a miss whose
     /// observation took milliseconds to go out was the simulator's core stopping in the send,
     /// not the transport: `misses`).
-    fn publish_prepared(&mut self, deadline_ns: u64) -> Result<(u64, u64), SimServeError> {
+    fn publish_prepared(
+        &mut self,
+        deadline_ns: u64,
+    ) -> Result<(u64, u64, ObservationFrame), SimServeError> {
         if self.next_observation.is_none() {
             self.prepare_observation(self.observation_frame())?;
         }
@@ -1056,6 +1226,7 @@ impl<B: SimBackend> SimLoop<B> {
         let payload = sample.payload_mut();
         payload.deadline_ns = deadline_ns;
         payload.send_ns = send_ns;
+        let frame = *payload;
         sample
             .send()
             .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
@@ -1069,7 +1240,7 @@ impl<B: SimBackend> SimLoop<B> {
         if self.ready_service.dynamic_config().number_of_listeners() > 0 {
             let _ = self.observation_ready.notify();
         }
-        Ok((send_ns, send_returned_ns))
+        Ok((send_ns, send_returned_ns, frame))
     }
 
     /// Spins for the policy's answer to `sequence` until `deadline_ns`; with a connected
@@ -1138,6 +1309,11 @@ impl<B: SimBackend> SimLoop<B> {
                     } else {
                         self.stats.late_commands += 1;
                         late_answer(&mut self.misses, &mut self.covered, &command);
+                        self.note(LoopRecord::Command {
+                            frame: command,
+                            received_ns: receive_ns,
+                            on_time: false,
+                        });
                     }
                 }
                 Ok(None) => return Ok(None),
@@ -1211,6 +1387,12 @@ impl<B: SimBackend> SimLoop<B> {
         self.stats.last_answered_tick = Some(sequence);
         match self.stats.active_hash {
             Some(hash) if hash != command.param_hash => {
+                self.note(LoopRecord::Swap {
+                    tick: sequence,
+                    previous_hash: hash,
+                    hash: command.param_hash,
+                    swap_ns: command.last_swap_ns,
+                });
                 self.stats.param_swaps += 1;
                 self.record(Metric::ParamSwap, command.last_swap_ns);
                 self.stats.active_hash = Some(command.param_hash);
@@ -1275,6 +1457,8 @@ impl<B: SimBackend> SimLoop<B> {
             Some(logger) => logger.finish(now).map_err(SimServeError::IntervalLog)?,
             None => Vec::new(),
         };
+        let recorder = self.recorder.take();
+        let tap = self.tap.take();
         let stats = &self.stats;
         let rate = |n: u64| {
             if stats.throws == 0 {
@@ -1283,7 +1467,7 @@ impl<B: SimBackend> SimLoop<B> {
                 n as f64 / stats.throws as f64
             }
         };
-        Ok(RunReport {
+        let mut report = RunReport {
             schema_version: SCHEMA_VERSION,
             instance: self.config.instance.to_string(),
             mode: self.config.mode,
@@ -1330,7 +1514,33 @@ impl<B: SimBackend> SimLoop<B> {
             realtime: RealtimeReport::from(&self.realtime),
             host_steal: StealSnapshot::read().since(&self.steal_at_start),
             intervals,
-        })
+            recording: None,
+            injection: (!self.inject.is_empty()).then(|| InjectionReport {
+                seed: self.inject.seed,
+                faults: self.inject.faults.iter().map(|f| f.text.clone()).collect(),
+                policy_held_ticks: self.injected.policy_holds,
+                dropped_command_ticks: self.injected.dropped_commands,
+                sim_late_ticks: self.injected.sim_late,
+                injected_misses: self.injected.misses,
+                other_misses: self.cadence.deadline_misses - self.injected.misses,
+            }),
+        };
+        if let (Some(recorder), Some(tap), Some(path)) = (recorder, tap, &self.config.record) {
+            let value = serde_json::to_value(&report).expect("a report serializes");
+            let RecordingSummary {
+                recorded,
+                dropped,
+                messages,
+            } = recorder.finish(tap, value).map_err(SimServeError::Record)?;
+            report.recording = Some(crate::accounting::report::RecordingReport {
+                path: path.display().to_string(),
+                recorded,
+                dropped,
+                messages,
+                bytes: std::fs::metadata(path).map_or(0, |m| m.len()),
+            });
+        }
+        Ok(report)
     }
 }
 
@@ -1383,6 +1593,8 @@ struct WarmUp<'a> {
     rehearsals_sent: usize,
     /// The coming tick's.
     sequence: u64,
+    /// The recorder's queue, with `--record`.
+    tap: Option<&'a mut RecordTap>,
 }
 
 impl WarmUp<'_> {
@@ -1401,6 +1613,13 @@ impl WarmUp<'_> {
             } else {
                 self.stats.late_commands += 1;
                 late_answer(self.misses, self.covered, sample.payload());
+                if let Some(tap) = self.tap.as_mut() {
+                    tap.push(LoopRecord::Command {
+                        frame: *sample.payload(),
+                        received_ns: monotonic_ns(),
+                        on_time: false,
+                    });
+                }
             }
         }
         if let Some(standby) = self.standby.as_mut() {
