@@ -332,11 +332,18 @@ fn a_policy_process_that_fails_at_start_up_ends_the_launch_at_once_with_its_reas
             elapsed < std::time::Duration::from_secs(10),
             "{mode}: {elapsed:?}"
         );
+        // The policy and (in realtime) the standby refuse the same blob; whichever exits first
+        // is the one the launcher names.
         let last = stderr.trim_end().lines().last().unwrap_or_default();
+        let named = ["rally: policy-process", "rally: standby policy-process"]
+            .iter()
+            .any(|who| {
+                last.starts_with(&format!(
+                    "{who} exited during start-up (exit status: 2): the policy "
+                ))
+            });
         assert!(
-            last.starts_with(
-                "rally: policy-process exited during start-up (exit status: 2): the policy "
-            ) && last.contains("bad.safetensors is invalid: not a safetensors blob"),
+            named && last.contains("bad.safetensors is invalid: not a safetensors blob"),
             "{mode}: {stderr}"
         );
         assert!(!stderr.contains("no policy process connected"), "{stderr}");

@@ -153,7 +153,7 @@ fn missing_arguments_and_subcommands_are_named() {
 
 #[test]
 fn an_unknown_distribution_is_refused() {
-    assert_bad_input(&throws("backhand", "5", "1"), "unknown ball distribution");
+    assert_bad_input(&throws("sideways", "5", "1"), "unknown ball distribution");
 }
 
 #[test]
