@@ -179,6 +179,12 @@ impl ObsStats {
         }
     }
 
+    /// Statistics from their exact Welford state (count, mean, [`ObsStats::m2`]), as a
+    /// process that did not gather them receives them (the trainer's MPI backend).
+    pub fn from_parts(count: u64, mean: [f64; OBS_LEN], m2: [f64; OBS_LEN]) -> Self {
+        Self { count, mean, m2 }
+    }
+
     pub fn count(&self) -> u64 {
         self.count
     }

@@ -190,6 +190,47 @@ pub fn evaluate<E: Environment>(
     Ok(report(&outcomes))
 }
 
+/// [`evaluate`] with the throws split over every rank of `distribution` (the other ranks
+/// resolve `context` to the same simulator and policy). The report is the same as
+/// [`evaluate`]'s on one process.
+pub fn evaluate_distributed<E: Environment>(
+    pool: &mut WorkerPool<E>,
+    distribution: Option<&mut crate::distributed::Distribution>,
+    context: crate::distributed::Context,
+    params: &PolicyParams,
+    episodes: usize,
+    eval_seed: u64,
+) -> Result<EvalReport, crate::distributed::BatchError> {
+    use crate::distributed::{Detail, JobPlan, Order, run_batch};
+    use std::borrow::Cow;
+    let plan = JobPlan::Eval {
+        eval_seed,
+        episodes: episodes as u64,
+    };
+    let mut jobs = Vec::with_capacity(episodes);
+    plan.jobs(0..plan.groups(), &mut jobs);
+    let order = Order {
+        context,
+        plan: Cow::Owned(plan),
+        key: None,
+        theta: Cow::Borrowed(params.flat()),
+        normalizer: *params.normalizer(),
+        detail: Detail::Full,
+    };
+    let mut outcomes = Vec::with_capacity(episodes);
+    run_batch(
+        distribution,
+        &order,
+        &jobs,
+        pool,
+        &|_| &[],
+        &RewardWeights::default(),
+        &RewardThresholds::default(),
+        &mut outcomes,
+    )?;
+    Ok(report(&outcomes))
+}
+
 /// Runs `jobs` (unperturbed) with `params` as they are, normalizer included, into
 /// `outcomes`. Returns are not looked at, so the reward weights are all off.
 pub fn run_fixed_policy<E: Environment>(

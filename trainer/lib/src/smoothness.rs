@@ -63,6 +63,16 @@ impl Default for JointRange {
 }
 
 impl JointRange {
+    /// The range from its per-joint lowest and highest positions ([`JointRange::bounds`]).
+    pub fn from_bounds(lowest: [f64; JOINT_COUNT], highest: [f64; JOINT_COUNT]) -> Self {
+        Self { lowest, highest }
+    }
+
+    /// The per-joint (lowest, highest) positions seen.
+    pub fn bounds(&self) -> (&[f64; JOINT_COUNT], &[f64; JOINT_COUNT]) {
+        (&self.lowest, &self.highest)
+    }
+
     pub fn extend(&mut self, positions: &[[f64; JOINT_COUNT]]) {
         for p in positions {
             self.include(p);

@@ -272,11 +272,14 @@ pub enum Progress<'a> {
 
 /// Runs every unfinished run of `plan` to its end, one after another, resuming those with a
 /// checkpoint; returns `Interrupted` as soon as `stop` interrupts one (its checkpoint is
-/// written), `Finished` when all are done.
+/// written), `Finished` when all are done. With `distribution`, the ES runs' rollouts run
+/// over every rank (which know run k as the plan's k-th, [`crate::distributed::Context`]);
+/// PPO runs need one process.
 pub fn run_suite(
     plan: &[SuiteRun],
     threads: usize,
     stop: &AtomicBool,
+    distribution: &mut Option<crate::distributed::Distribution>,
     on_progress: &mut dyn FnMut(Progress),
 ) -> Result<RunEnd, SuiteError> {
     for (index, run) in plan.iter().enumerate() {
@@ -291,6 +294,12 @@ pub fn run_suite(
         };
         let make = environment_factory(&run.experiment);
         let (end, wall_s) = if run.experiment.algorithm == Algorithm::Ppo {
+            if distribution.as_ref().is_some_and(|d| d.ranks() > 1) {
+                return Err(train(
+                    "a PPO run needs one process (run the suite without mpirun, or with -n 1)"
+                        .into(),
+                ));
+            }
             let mut trainer =
                 PpoTrainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
                     .map_err(|e| train(e.to_string()))?;
@@ -310,17 +319,20 @@ pub fn run_suite(
             let mut trainer =
                 Trainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
                     .map_err(|e| train(e.to_string()))?;
+            if let Some(d) = distribution.take() {
+                trainer.distribute(d, index as u32);
+            }
             on_progress(Progress::Started {
                 index,
                 of: plan.len(),
                 run,
                 update: trainer.state().update,
             });
-            let end = trainer
-                .run(None, stop, &mut |metrics| {
-                    on_progress(Progress::Update { run, metrics })
-                })
-                .map_err(|e| train(e.to_string()))?;
+            let end = trainer.run(None, stop, &mut |metrics| {
+                on_progress(Progress::Update { run, metrics })
+            });
+            *distribution = trainer.take_distribution();
+            let end = end.map_err(|e| train(e.to_string()))?;
             (end, trainer.progress().wall_s)
         };
         if end == RunEnd::Interrupted {

@@ -17,11 +17,13 @@ use rally_policy::{
 
 use crate::checkpoint::{BestPolicy, CHECKPOINT_FORMAT, Checkpoint, CheckpointError};
 use crate::config::{ArchitectureConfig, Experiment, ExperimentError};
+use crate::distributed::{Context, Detail, Distribution, JobPlan, Order, run_batch};
 use crate::es::{DirectionReturns, EsPipeline, EsState, ask};
 use crate::metrics_log::{MetricsLog, MetricsLogError, UpdateMetrics};
 use crate::replay::ReplayBuffer;
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
+use std::borrow::Cow;
 
 /// Why a run could not start or continue.
 #[derive(Debug)]
@@ -41,6 +43,8 @@ pub enum TrainError {
         message: String,
     },
     Update(crate::es::TellError),
+    /// Another rank failed, or the link to the other ranks did.
+    Distributed(crate::distributed::DistributedError),
 }
 
 impl std::fmt::Display for TrainError {
@@ -56,6 +60,7 @@ impl std::fmt::Display for TrainError {
                 write!(f, "{}: {message}", path.display())
             }
             TrainError::Update(e) => write!(f, "ES update refused: {e}"),
+            TrainError::Distributed(e) => write!(f, "{e}"),
         }
     }
 }
@@ -65,6 +70,14 @@ impl std::error::Error for TrainError {}
 impl From<EnvironmentError> for TrainError {
     fn from(e: EnvironmentError) -> Self {
         TrainError::Environment(e)
+    }
+}
+impl From<crate::distributed::BatchError> for TrainError {
+    fn from(e: crate::distributed::BatchError) -> Self {
+        match e {
+            crate::distributed::BatchError::Environment(e) => TrainError::Environment(e),
+            crate::distributed::BatchError::Distributed(e) => TrainError::Distributed(e),
+        }
     }
 }
 impl From<CheckpointError> for TrainError {
@@ -207,6 +220,10 @@ pub struct Trainer<E> {
     /// Per training job: whether it replays a missed throw.
     replayed: Vec<bool>,
     outcomes: Vec<EpisodeOutcome>,
+    /// The other ranks, when the rollouts run over several processes, and this run's
+    /// index among the runs they know ([`Context::Stage`]).
+    distribution: Option<Distribution>,
+    run_index: u32,
 }
 
 /// How a call to [`Trainer::run`] ended.
@@ -342,7 +359,26 @@ impl<E: Environment> Trainer<E> {
             jobs: Vec::new(),
             replayed: Vec::new(),
             outcomes: Vec::new(),
+            distribution: None,
+            run_index: 0,
         })
+    }
+
+    /// Runs the rollouts over every rank of `distribution` from now on; the other ranks
+    /// know this run as run `run_index` (0 for `trainer train`, the plan's index in a
+    /// suite). Results are the same as without it.
+    pub fn distribute(&mut self, distribution: Distribution, run_index: u32) {
+        self.distribution = Some(distribution);
+        self.run_index = run_index;
+    }
+
+    /// The distribution given to [`Trainer::distribute`], back.
+    pub fn take_distribution(&mut self) -> Option<Distribution> {
+        self.distribution.take()
+    }
+
+    pub fn distribution(&self) -> Option<&Distribution> {
+        self.distribution.as_ref()
     }
 
     pub fn state(&self) -> &EsState {
@@ -388,12 +424,6 @@ impl<E: Environment> Trainer<E> {
         Ok(end)
     }
 
-    fn set_normalizer(&mut self, normalizer: Normalizer) {
-        for worker in self.pool.workers_mut() {
-            worker.set_normalizer(normalizer);
-        }
-    }
-
     /// One ES update (plus the periodic check and a stage change when due).
     pub fn update(&mut self) -> Result<UpdateMetrics, TrainError> {
         let started = Instant::now();
@@ -406,38 +436,55 @@ impl<E: Environment> Trainer<E> {
         let key = seeds::es_key(experiment.seed, update);
         let direction_seeds = ask(es, key);
 
-        self.jobs.clear();
-        self.replayed.clear();
-        for d in 0..es.directions {
-            for sign in [1.0f32, -1.0] {
-                for r in 0..es.repeats {
-                    let (d32, r32) = (d as u32, r as u32);
-                    let replayed = replay.and_then(|config| {
+        // Jobs are ordered (direction, sign, repeat); both signs of a (direction, repeat)
+        // replay the same missed throw, if any.
+        let mut replays = Vec::new();
+        if let Some(config) = replay {
+            for d in 0..es.directions as u32 {
+                for r in 0..es.repeats as u32 {
+                    if let Some(seed) =
                         self.progress
                             .replay
-                            .draw(&config, experiment.seed, update, d32, r32)
-                    });
-                    self.replayed.push(replayed.is_some());
-                    self.jobs.push(Job {
-                        direction: Some((d, sign * es.sigma as f32)),
-                        episode_seed: replayed.unwrap_or_else(|| {
-                            seeds::train_episode(experiment.seed, update, d32, r32)
-                        }),
-                    });
+                            .draw(&config, experiment.seed, update, d, r)
+                    {
+                        replays.push((d * es.repeats as u32 + r, seed));
+                    }
                 }
             }
         }
-        let frozen = normalizer(experiment, &state.obs_stats);
-        for worker in self.pool.workers_mut() {
-            worker.set_normalizer(frozen);
-        }
+        let plan = JobPlan::Train {
+            run_seed: experiment.seed,
+            update,
+            directions: es.directions as u32,
+            repeats: es.repeats as u32,
+            sigma: es.sigma,
+            replays,
+        };
+        self.jobs.clear();
+        plan.jobs(0..plan.groups(), &mut self.jobs);
+        self.replayed.clear();
+        self.replayed
+            .extend((0..self.jobs.len()).map(|index| plan.replayed(index)));
+        let order = Order {
+            context: Context::Stage {
+                run: self.run_index,
+                stage: self.progress.stage as u32,
+            },
+            plan: Cow::Owned(plan),
+            key: Some(key),
+            theta: Cow::Borrowed(&state.theta),
+            normalizer: normalizer(experiment, &state.obs_stats),
+            detail: Detail::Training,
+        };
         let perturbations = self.pipeline.perturbations(es, key, state.theta.len());
         let thresholds = experiment
             .stage_thresholds(self.progress.stage)
             .map_err(TrainError::Policy)?;
-        self.pool.run(
+        run_batch(
+            self.distribution.as_mut(),
+            &order,
             &self.jobs,
-            &state.theta,
+            &mut self.pool,
             &|k| perturbations.direction(k),
             &stage.rewards,
             &thresholds,
@@ -563,22 +610,35 @@ impl<E: Environment> Trainer<E> {
     fn check(&mut self) -> Result<BatchSummary, TrainError> {
         let experiment = &self.experiment;
         let done = self.progress.es.update;
+        let plan = JobPlan::Check {
+            run_seed: experiment.seed,
+            update: done,
+            episodes: experiment.training.check_episodes,
+        };
         self.jobs.clear();
-        self.jobs
-            .extend((0..experiment.training.check_episodes).map(|k| Job {
-                direction: None,
-                episode_seed: seeds::check_episode(experiment.seed, done, k),
-            }));
+        plan.jobs(0..plan.groups(), &mut self.jobs);
         let params = policy_params(experiment, &self.template, &self.progress.es)?;
-        self.set_normalizer(*params.normalizer());
         let stage = &self.experiment.stages[self.progress.stage];
         let thresholds = self
             .experiment
             .stage_thresholds(self.progress.stage)
             .map_err(TrainError::Policy)?;
-        self.pool.run(
+        let order = Order {
+            context: Context::Stage {
+                run: self.run_index,
+                stage: self.progress.stage as u32,
+            },
+            plan: Cow::Owned(plan),
+            key: None,
+            theta: Cow::Borrowed(&self.progress.es.theta),
+            normalizer: *params.normalizer(),
+            detail: Detail::Summary,
+        };
+        run_batch(
+            self.distribution.as_mut(),
+            &order,
             &self.jobs,
-            &self.progress.es.theta,
+            &mut self.pool,
             &|_| &[],
             &stage.rewards,
             &thresholds,

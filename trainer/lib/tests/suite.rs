@@ -127,13 +127,13 @@ fn a_stopped_and_resumed_suite_ends_where_an_unstopped_one_does() {
     assert_eq!(plan_a.len(), 4);
     let never = AtomicBool::new(false);
     assert_eq!(
-        suite::run_suite(&plan_a, 2, &never, &mut |_| {}).unwrap(),
+        suite::run_suite(&plan_a, 2, &never, &mut None, &mut |_| {}).unwrap(),
         RunEnd::Finished
     );
     // Stop in the middle of the second run (alpha seed 1, after its 2nd update).
     let stop = AtomicBool::new(false);
     let mut updates = 0;
-    let end = suite::run_suite(&plan_b, 2, &stop, &mut |progress| {
+    let end = suite::run_suite(&plan_b, 2, &stop, &mut None, &mut |progress| {
         if let Progress::Update { .. } = progress {
             updates += 1;
             if updates == 6 {
@@ -164,7 +164,7 @@ fn a_stopped_and_resumed_suite_ends_where_an_unstopped_one_does() {
     );
     let resumed = AtomicBool::new(false);
     assert_eq!(
-        suite::run_suite(&plan_b, 1, &resumed, &mut |_| {}).unwrap(),
+        suite::run_suite(&plan_b, 1, &resumed, &mut None, &mut |_| {}).unwrap(),
         RunEnd::Finished
     );
     for (a, b) in finals(&plan_a).iter().zip(finals(&plan_b)) {
@@ -190,7 +190,7 @@ fn the_results_page_of_a_tiny_suite_sets_each_row_beside_the_paper() {
         .filter(|r| r.experiment.name == "alpha")
         .cloned()
         .collect();
-    suite::run_suite(&alpha, 2, &AtomicBool::new(false), &mut |_| {}).unwrap();
+    suite::run_suite(&alpha, 2, &AtomicBool::new(false), &mut None, &mut |_| {}).unwrap();
     let paper = PaperTables::load(&dir.join("suite").join(suite::PAPER_VALUES)).unwrap();
     let page_path = dir.join("RESULTS.md");
     let tables = suite::write_results_page(&plan, &paper, 2, 40, &page_path).unwrap();

@@ -1,0 +1,1062 @@
+//! Rollouts over several processes (ranks, as `mpirun` starts them): how a batch is split,
+//! what rank 0 sends the others for each batch, what they send back, and the loop a worker
+//! rank runs. There is no MPI here: a transport ([`Coordinator`], [`Follower`]; the
+//! `trainer` binary's runs over MPI) only moves bytes. Everything that decides a result is
+//! this module and the rollout code every rank shares, and rank 0 puts the outcomes back in
+//! job order before anything reads them, so a run's results do not depend on the number of
+//! ranks (nor, as before, on the threads of each).
+//!
+//! What crosses the wire per batch: rank 0 broadcasts an [`Order`] (the run and stage it
+//! belongs to, the perturbation key, how to derive the episode seeds, the parameters and
+//! the frozen normalizer: about 4.5 kB for the paper's 976-parameter CNN); every other
+//! rank answers with the outcomes of its share, as few fields as the batch needs (for an
+//! ES update: return, hit and success flags and the episode's observation statistics,
+//! 193 bytes an episode). Perturbation vectors never cross it: every rank regenerates them
+//! from the key.
+
+use std::borrow::Cow;
+use std::ops::Range;
+use std::time::Instant;
+
+use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
+use rally_policy::{Normalizer, ObsStats, PolicyParams};
+use rally_sim::SimConfig;
+use serde::Serialize;
+
+use crate::config::Experiment;
+use crate::es::{EsConfig, EsPipeline};
+use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights};
+use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
+use crate::seeds;
+use crate::smoothness::{EpisodeSmoothness, JointRange};
+
+/// Groups `[start, end)` of `groups` that rank `rank` of `ranks` runs: contiguous, in rank
+/// order, their sizes differing by at most one.
+pub fn share(groups: usize, ranks: usize, rank: usize) -> Range<usize> {
+    let ranks = ranks.max(1);
+    (groups * rank / ranks)..(groups * (rank + 1) / ranks)
+}
+
+/// The jobs of a batch, as every rank derives them (so only this, not one seed a job,
+/// crosses the wire).
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobPlan {
+    /// An ES update's rollouts, ordered (direction, sign, repeat); a group is one
+    /// direction (its 2 x repeats episodes). `replays` holds (direction x repeats + repeat,
+    /// episode seed), sorted, for the throws that replay a missed one (both signs).
+    Train {
+        run_seed: u64,
+        update: u64,
+        directions: u32,
+        repeats: u32,
+        sigma: f64,
+        replays: Vec<(u32, u64)>,
+    },
+    /// The periodic check of the unperturbed policy after update `update`.
+    Check {
+        run_seed: u64,
+        update: u64,
+        episodes: u32,
+    },
+    /// Evaluation throws (`seeds::eval_episode`).
+    Eval { eval_seed: u64, episodes: u64 },
+}
+
+impl JobPlan {
+    /// Jobs per group (the unit the batch is split in).
+    pub fn group(&self) -> usize {
+        match self {
+            JobPlan::Train { repeats, .. } => 2 * *repeats as usize,
+            _ => 1,
+        }
+    }
+
+    pub fn groups(&self) -> usize {
+        match self {
+            JobPlan::Train { directions, .. } => *directions as usize,
+            JobPlan::Check { episodes, .. } => *episodes as usize,
+            JobPlan::Eval { episodes, .. } => *episodes as usize,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.group() * self.groups()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The job indices of groups `groups`.
+    pub fn job_range(&self, groups: Range<usize>) -> Range<usize> {
+        groups.start * self.group()..groups.end * self.group()
+    }
+
+    /// Whether job `index` replays a missed throw.
+    pub fn replayed(&self, index: usize) -> bool {
+        match self {
+            JobPlan::Train {
+                repeats, replays, ..
+            } => {
+                let repeats = *repeats as usize;
+                let (direction, within) = (index / (2 * repeats), index % (2 * repeats));
+                let slot = (direction * repeats + within % repeats) as u32;
+                replays.binary_search_by_key(&slot, |&(s, _)| s).is_ok()
+            }
+            _ => false,
+        }
+    }
+
+    /// Appends the jobs of groups `groups` to `out`.
+    pub fn jobs(&self, groups: Range<usize>, out: &mut Vec<Job>) {
+        match self {
+            JobPlan::Train {
+                run_seed,
+                update,
+                repeats,
+                sigma,
+                replays,
+                ..
+            } => {
+                for d in groups {
+                    for sign in [1.0f32, -1.0] {
+                        for r in 0..*repeats {
+                            let d32 = d as u32;
+                            let slot = d32 * repeats + r;
+                            let replayed = replays
+                                .binary_search_by_key(&slot, |&(s, _)| s)
+                                .ok()
+                                .map(|at| replays[at].1);
+                            out.push(Job {
+                                direction: Some((d, sign * *sigma as f32)),
+                                episode_seed: replayed.unwrap_or_else(|| {
+                                    seeds::train_episode(*run_seed, *update, d32, r)
+                                }),
+                            });
+                        }
+                    }
+                }
+            }
+            JobPlan::Check {
+                run_seed, update, ..
+            } => out.extend(groups.map(|k| Job {
+                direction: None,
+                episode_seed: seeds::check_episode(*run_seed, *update, k as u32),
+            })),
+            JobPlan::Eval { eval_seed, .. } => out.extend(groups.map(|i| Job {
+                direction: None,
+                episode_seed: seeds::eval_episode(*eval_seed, i as u64),
+            })),
+        }
+    }
+}
+
+/// Which fields of an outcome a batch's reader needs (so the wire carries no others).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detail {
+    /// Return, flags: the periodic check.
+    Summary,
+    /// Return, flags and the observation statistics: an ES update.
+    Training,
+    /// Everything: an evaluation report.
+    Full,
+}
+
+/// The setting a batch runs in, which every rank resolves on its own from the files and
+/// arguments it was started with (identical on every rank: [`digest`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Context {
+    /// Stage `stage` of run `run` (0 for `trainer train`; the plan's index for a suite).
+    Stage { run: u32, stage: u32 },
+    /// An evaluation of run `run`'s policy (`trainer eval`: 0), under the paper's
+    /// disturbances or not.
+    Eval { run: u32, disturbed: bool },
+}
+
+/// One batch: what every rank needs to run its share.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Order<'a> {
+    pub context: Context,
+    pub plan: Cow<'a, JobPlan>,
+    /// The update's perturbation key (directions of the context's ES settings), if any.
+    pub key: Option<u64>,
+    pub theta: Cow<'a, [f32]>,
+    pub normalizer: Normalizer,
+    pub detail: Detail,
+}
+
+/// What rank 0 sends.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Message<'a> {
+    Batch(Order<'a>),
+    /// The run is over: leave the loop.
+    Stop,
+}
+
+/// A resolved [`Context`]: the simulator, the policy (architecture and action filter; the
+/// parameters and normalizer come with each order), the reward weights and thresholds,
+/// and the ES settings whose directions an order's key names.
+#[derive(Clone, Debug)]
+pub struct Setting {
+    pub sim: SimConfig,
+    pub template: PolicyParams,
+    pub weights: RewardWeights,
+    pub thresholds: RewardThresholds,
+    pub es: Option<EsConfig>,
+}
+
+impl Setting {
+    /// Stage `stage` of `experiment`, as its `Trainer` runs it.
+    pub fn of_stage(experiment: &Experiment, stage: usize) -> Result<Setting, String> {
+        let Some(s) = experiment.stages.get(stage) else {
+            return Err(format!(
+                "stage {stage} of experiment \"{}\", which has {}",
+                experiment.name,
+                experiment.stages.len()
+            ));
+        };
+        let mut template = crate::train::initial_params(experiment).map_err(|e| e.to_string())?;
+        template
+            .set_action_filter_hz(experiment.stage_action_filter_hz(stage))
+            .map_err(|e| format!("action_filter_hz: {e}"))?;
+        Ok(Setting {
+            sim: experiment.sim_config(s.ball)?,
+            template,
+            weights: s.rewards,
+            thresholds: experiment.stage_thresholds(stage)?,
+            es: Some(s.es_config(&experiment.es)),
+        })
+    }
+
+    /// An evaluation of `policy` (its action filter in force) on `sim`: every reward
+    /// weight off, as `eval::run_fixed_policy` runs it.
+    pub fn evaluation(sim: SimConfig, policy: &PolicyParams) -> Setting {
+        Setting {
+            sim,
+            template: policy.clone(),
+            weights: RewardWeights::default(),
+            thresholds: RewardThresholds::default(),
+            es: None,
+        }
+    }
+}
+
+/// A transport failure, or what another rank reported; one line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DistributedError(pub String);
+
+impl std::fmt::Display for DistributedError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DistributedError {}
+
+/// Rank 0's end of the transport. A rank that does not answer within the transport's
+/// time limit ends the job there (naming the rank): these calls return only with the
+/// answers.
+pub trait Coordinator {
+    fn ranks(&self) -> usize;
+    /// Sends `message` to every other rank.
+    fn broadcast(&mut self, message: &[u8]) -> Result<(), DistributedError>;
+    /// One message from each of ranks 1.., in rank order.
+    fn gather(&mut self) -> Result<Vec<Vec<u8>>, DistributedError>;
+}
+
+/// The end of the transport on ranks 1...
+pub trait Follower {
+    fn rank(&self) -> usize;
+    fn ranks(&self) -> usize;
+    /// The next broadcast of rank 0.
+    fn receive(&mut self) -> Result<Vec<u8>, DistributedError>;
+    /// Sends `message` to rank 0 (its next `gather`).
+    fn reply(&mut self, message: &[u8]) -> Result<(), DistributedError>;
+}
+
+/// What the batches of a run cost, as rank 0 saw it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Traffic {
+    pub batches: u64,
+    /// Bytes rank 0 broadcast (each other rank receives them once).
+    pub broadcast_bytes: u64,
+    /// Bytes ranks 1.. sent back, all together.
+    pub gathered_bytes: u64,
+    /// Rank 0's own share of the rollouts.
+    pub own_rollouts_s: f64,
+    /// Encoding orders and decoding answers on rank 0.
+    pub serialize_s: f64,
+    /// In the broadcast.
+    pub broadcast_s: f64,
+    /// Waiting for the other ranks after its own share.
+    pub wait_s: f64,
+}
+
+/// A trainer's or evaluation's link to the other ranks, on rank 0.
+pub struct Distribution {
+    link: Box<dyn Coordinator>,
+    traffic: Traffic,
+    /// Decoded outcomes of the other ranks, reused.
+    received: Vec<EpisodeOutcome>,
+}
+
+impl Distribution {
+    pub fn new(link: Box<dyn Coordinator>) -> Self {
+        Self {
+            link,
+            traffic: Traffic::default(),
+            received: Vec::new(),
+        }
+    }
+
+    pub fn ranks(&self) -> usize {
+        self.link.ranks()
+    }
+
+    pub fn traffic(&self) -> Traffic {
+        self.traffic
+    }
+
+    /// Tells every other rank that the work is over.
+    pub fn stop(&mut self) -> Result<(), DistributedError> {
+        self.link.broadcast(&encode_message(&Message::Stop))
+    }
+
+    /// The transport itself (for a handshake or the end of a job).
+    pub fn link_mut(&mut self) -> &mut dyn Coordinator {
+        self.link.as_mut()
+    }
+
+    /// Gives the transport back (for the next run of a suite, or the end of the job).
+    pub fn into_link(self) -> Box<dyn Coordinator> {
+        self.link
+    }
+}
+
+/// Why a batch failed.
+#[derive(Debug)]
+pub enum BatchError {
+    Environment(EnvironmentError),
+    /// Another rank failed (its message names it) or the transport did.
+    Distributed(DistributedError),
+}
+
+impl std::fmt::Display for BatchError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BatchError::Environment(e) => write!(f, "{e}"),
+            BatchError::Distributed(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for BatchError {}
+
+impl From<EnvironmentError> for BatchError {
+    fn from(e: EnvironmentError) -> Self {
+        BatchError::Environment(e)
+    }
+}
+
+/// Runs the batch `order` whose jobs are `jobs` (the expansion of `order.plan`): on
+/// `pool` alone, or with `distribution` over every rank (this one, rank 0, runs the first
+/// share). `outcomes[i]` is job i's result either way.
+#[allow(clippy::too_many_arguments)]
+pub fn run_batch<'a, E: Environment>(
+    distribution: Option<&mut Distribution>,
+    order: &Order<'_>,
+    jobs: &[Job],
+    pool: &mut WorkerPool<E>,
+    directions: &(dyn Fn(usize) -> &'a [f32] + Sync),
+    weights: &RewardWeights,
+    thresholds: &RewardThresholds,
+    outcomes: &mut Vec<EpisodeOutcome>,
+) -> Result<(), BatchError> {
+    debug_assert_eq!(jobs.len(), order.plan.len());
+    for worker in pool.workers_mut() {
+        worker.set_normalizer(order.normalizer);
+    }
+    let Some(distribution) = distribution.filter(|d| d.ranks() > 1) else {
+        pool.run(
+            jobs,
+            &order.theta,
+            directions,
+            weights,
+            thresholds,
+            outcomes,
+        )?;
+        return Ok(());
+    };
+    let ranks = distribution.ranks();
+    let traffic = &mut distribution.traffic;
+    let started = Instant::now();
+    let message = encode_message(&Message::Batch(order.clone()));
+    let encoded = Instant::now();
+    distribution
+        .link
+        .broadcast(&message)
+        .map_err(BatchError::Distributed)?;
+    let sent = Instant::now();
+    let own = order.plan.job_range(share(order.plan.groups(), ranks, 0));
+    pool.run(
+        &jobs[own.clone()],
+        &order.theta,
+        directions,
+        weights,
+        thresholds,
+        outcomes,
+    )?;
+    let rolled = Instant::now();
+    let replies = distribution
+        .link
+        .gather()
+        .map_err(BatchError::Distributed)?;
+    let gathered = Instant::now();
+    for (index, reply) in replies.iter().enumerate() {
+        let rank = index + 1;
+        let expected = order
+            .plan
+            .job_range(share(order.plan.groups(), ranks, rank));
+        decode_reply(reply, order.detail, &mut distribution.received)
+            .map_err(|e| BatchError::Distributed(DistributedError(format!("rank {rank}: {e}"))))?;
+        if distribution.received.len() != expected.len() {
+            return Err(BatchError::Distributed(DistributedError(format!(
+                "rank {rank} sent {} outcomes for a share of {}",
+                distribution.received.len(),
+                expected.len()
+            ))));
+        }
+        outcomes.extend_from_slice(&distribution.received);
+        traffic.gathered_bytes += reply.len() as u64;
+    }
+    let decoded = Instant::now();
+    traffic.batches += 1;
+    traffic.broadcast_bytes += message.len() as u64;
+    traffic.serialize_s += (encoded - started).as_secs_f64() + (decoded - gathered).as_secs_f64();
+    traffic.broadcast_s += (sent - encoded).as_secs_f64();
+    traffic.own_rollouts_s += (rolled - sent).as_secs_f64();
+    traffic.wait_s += (gathered - rolled).as_secs_f64();
+    Ok(())
+}
+
+/// The loop of ranks 1..: runs its share of every batch rank 0 sends until it says stop.
+/// `resolve` turns a batch's context into its setting (from the files this rank loaded);
+/// `make_env` builds one environment of a setting. A failure of this rank's episodes or
+/// setting is sent to rank 0, which ends the run with it; a transport failure returns.
+pub fn serve<E: Environment>(
+    follower: &mut dyn Follower,
+    threads: usize,
+    resolve: &mut dyn FnMut(&Context) -> Result<Setting, String>,
+    make_env: &dyn Fn(&Setting) -> Result<E, EnvironmentError>,
+) -> Result<(), DistributedError> {
+    let (rank, ranks) = (follower.rank(), follower.ranks());
+    let mut current: Option<(Context, Setting, WorkerPool<E>)> = None;
+    let mut pipeline = EsPipeline::default();
+    let mut jobs = Vec::new();
+    let mut outcomes = Vec::new();
+    loop {
+        let bytes = follower.receive()?;
+        let order = match decode_message(&bytes)
+            .map_err(|e| DistributedError(format!("a message from rank 0: {e}")))?
+        {
+            Message::Stop => return Ok(()),
+            Message::Batch(order) => order,
+        };
+        let result = (|| -> Result<(), String> {
+            if current.as_ref().is_none_or(|(c, _, _)| *c != order.context) {
+                current = None;
+                let setting = resolve(&order.context)?;
+                let workers = (0..threads.max(1))
+                    .map(|_| {
+                        Ok(Worker::paired(
+                            make_env(&setting)?,
+                            make_env(&setting)?,
+                            &setting.template,
+                        ))
+                    })
+                    .collect::<Result<Vec<_>, EnvironmentError>>()
+                    .map_err(|e| e.to_string())?;
+                current = Some((order.context, setting, WorkerPool::new(workers)));
+            }
+            let (_, setting, pool) = current.as_mut().expect("resolved above");
+            let groups = share(order.plan.groups(), ranks, rank);
+            jobs.clear();
+            order.plan.jobs(groups, &mut jobs);
+            let perturbations = match order.key {
+                Some(key) => {
+                    let es = setting
+                        .es
+                        .as_ref()
+                        .ok_or("an order with perturbations for a setting without ES")?;
+                    Some(pipeline.perturbations(es, key, order.theta.len()))
+                }
+                None => None,
+            };
+            for worker in pool.workers_mut() {
+                worker.set_normalizer(order.normalizer);
+            }
+            let table = |k: usize| -> &[f32] { perturbations.map_or(&[], |p| p.direction(k)) };
+            pool.run(
+                &jobs,
+                &order.theta,
+                &table,
+                &setting.weights,
+                &setting.thresholds,
+                &mut outcomes,
+            )
+            .map_err(|e| e.to_string())
+        })();
+        let reply = match result {
+            Ok(()) => encode_reply(Ok(&outcomes), order.detail),
+            Err(message) => encode_reply(Err(&message), order.detail),
+        };
+        follower.reply(&reply)?;
+    }
+}
+
+/// The start of every distributed command: every rank sends rank 0 the digest of what it
+/// loaded (experiment files, arguments that decide results), and rank 0 refuses the job,
+/// on every rank, if any differs from its own.
+pub fn handshake_coordinator(
+    link: &mut dyn Coordinator,
+    digest: &str,
+    what: &str,
+) -> Result<(), DistributedError> {
+    let replies = link.gather()?;
+    let mismatched: Vec<String> = replies
+        .iter()
+        .enumerate()
+        .filter(|(_, reply)| reply.as_slice() != digest.as_bytes())
+        .map(|(index, reply)| {
+            format!(
+                "rank {} ({})",
+                index + 1,
+                String::from_utf8_lossy(reply)
+                    .chars()
+                    .take(16)
+                    .collect::<String>()
+            )
+        })
+        .collect();
+    if mismatched.is_empty() {
+        link.broadcast(b"ok")?;
+        return Ok(());
+    }
+    let message = format!(
+        "{what} differs between ranks: rank 0 has {}, {} another; every rank must load the same files with the same arguments",
+        &digest[..digest.len().min(16)],
+        mismatched.join(", ")
+    );
+    link.broadcast(message.as_bytes())?;
+    Err(DistributedError(message))
+}
+
+/// A follower's half of [`handshake_coordinator`].
+pub fn handshake_follower(link: &mut dyn Follower, digest: &str) -> Result<(), DistributedError> {
+    link.reply(digest.as_bytes())?;
+    let verdict = link.receive()?;
+    if verdict == b"ok" {
+        Ok(())
+    } else {
+        Err(DistributedError(
+            String::from_utf8_lossy(&verdict).into_owned(),
+        ))
+    }
+}
+
+/// A hex digest of `text` (what a rank loaded, in a canonical form).
+pub fn digest(text: &str) -> String {
+    // FNV-1a over 4 lanes: a mismatch detector, not a security measure.
+    let mut lanes = [
+        0xcbf2_9ce4_8422_2325u64,
+        0x8422_2325_cbf2_9ce4,
+        0x9e37_79b9_7f4a_7c15,
+        0x7f4a_7c15_9e37_79b9,
+    ];
+    for (i, byte) in text.bytes().enumerate() {
+        let lane = &mut lanes[i % 4];
+        *lane ^= u64::from(byte);
+        *lane = lane.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    lanes
+        .map(seeds::mix64)
+        .iter()
+        .map(|l| format!("{l:016x}"))
+        .collect()
+}
+
+// ---- The wire format (little-endian, length-prefixed vectors) -------------------------
+
+const MESSAGE_BATCH: u8 = 1;
+const MESSAGE_STOP: u8 = 2;
+const FLAG_HIT: u8 = 1;
+const FLAG_SUCCESS: u8 = 2;
+const FLAG_LEGAL: u8 = 4;
+const FLAG_INVALID: u8 = 8;
+
+#[derive(Default)]
+struct Writer(Vec<u8>);
+
+impl Writer {
+    fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
+    fn u32(&mut self, v: u32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f32(&mut self, v: f32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        if self.bytes.len() < n {
+            return Err("message ends early".into());
+        }
+        let (head, rest) = self.bytes.split_at(n);
+        self.bytes = rest;
+        Ok(head)
+    }
+    fn u8(&mut self) -> Result<u8, String> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    fn f32(&mut self) -> Result<f32, String> {
+        Ok(f32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        Ok(f64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    /// A count of items of at least `item` bytes each, refused if the rest cannot hold them.
+    fn count(&mut self, item: usize) -> Result<usize, String> {
+        let n = self.u32()? as usize;
+        if n.saturating_mul(item) > self.bytes.len() {
+            return Err(format!("a count of {n} that the message cannot hold"));
+        }
+        Ok(n)
+    }
+    fn end(&self) -> Result<(), String> {
+        if self.bytes.is_empty() {
+            Ok(())
+        } else {
+            Err(format!("{} bytes after the end", self.bytes.len()))
+        }
+    }
+}
+
+pub fn encode_message(message: &Message<'_>) -> Vec<u8> {
+    let mut w = Writer::default();
+    let Message::Batch(order) = message else {
+        w.u8(MESSAGE_STOP);
+        return w.0;
+    };
+    w.u8(MESSAGE_BATCH);
+    match order.context {
+        Context::Stage { run, stage } => {
+            w.u8(0);
+            w.u32(run);
+            w.u32(stage);
+        }
+        Context::Eval { run, disturbed } => {
+            w.u8(1);
+            w.u32(run);
+            w.u32(u32::from(disturbed));
+        }
+    }
+    w.u8(match order.detail {
+        Detail::Summary => 0,
+        Detail::Training => 1,
+        Detail::Full => 2,
+    });
+    match order.key {
+        Some(key) => {
+            w.u8(1);
+            w.u64(key);
+        }
+        None => w.u8(0),
+    }
+    match order.plan.as_ref() {
+        JobPlan::Train {
+            run_seed,
+            update,
+            directions,
+            repeats,
+            sigma,
+            replays,
+        } => {
+            w.u8(0);
+            w.u64(*run_seed);
+            w.u64(*update);
+            w.u32(*directions);
+            w.u32(*repeats);
+            w.f64(*sigma);
+            w.u32(replays.len() as u32);
+            for &(slot, seed) in replays {
+                w.u32(slot);
+                w.u64(seed);
+            }
+        }
+        JobPlan::Check {
+            run_seed,
+            update,
+            episodes,
+        } => {
+            w.u8(1);
+            w.u64(*run_seed);
+            w.u64(*update);
+            w.u32(*episodes);
+        }
+        JobPlan::Eval {
+            eval_seed,
+            episodes,
+        } => {
+            w.u8(2);
+            w.u64(*eval_seed);
+            w.u64(*episodes);
+        }
+    }
+    w.u32(order.theta.len() as u32);
+    for &t in order.theta.iter() {
+        w.f32(t);
+    }
+    let n = &order.normalizer;
+    for &v in n.mean().iter().chain(n.std()) {
+        w.f32(v);
+    }
+    match n.clip() {
+        Some(clip) => {
+            w.u8(1);
+            w.f32(clip);
+        }
+        None => w.u8(0),
+    }
+    w.0
+}
+
+pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
+    let mut r = Reader { bytes };
+    match r.u8()? {
+        MESSAGE_STOP => {
+            r.end()?;
+            return Ok(Message::Stop);
+        }
+        MESSAGE_BATCH => {}
+        other => return Err(format!("unknown message kind {other}")),
+    }
+    let context = match r.u8()? {
+        0 => Context::Stage {
+            run: r.u32()?,
+            stage: r.u32()?,
+        },
+        1 => Context::Eval {
+            run: r.u32()?,
+            disturbed: r.u32()? != 0,
+        },
+        other => return Err(format!("unknown context kind {other}")),
+    };
+    let detail = match r.u8()? {
+        0 => Detail::Summary,
+        1 => Detail::Training,
+        2 => Detail::Full,
+        other => return Err(format!("unknown detail {other}")),
+    };
+    let key = match r.u8()? {
+        0 => None,
+        _ => Some(r.u64()?),
+    };
+    let plan = match r.u8()? {
+        0 => {
+            let (run_seed, update) = (r.u64()?, r.u64()?);
+            let (directions, repeats, sigma) = (r.u32()?, r.u32()?, r.f64()?);
+            let n = r.count(12)?;
+            let mut replays = Vec::with_capacity(n);
+            for _ in 0..n {
+                replays.push((r.u32()?, r.u64()?));
+            }
+            JobPlan::Train {
+                run_seed,
+                update,
+                directions,
+                repeats,
+                sigma,
+                replays,
+            }
+        }
+        1 => JobPlan::Check {
+            run_seed: r.u64()?,
+            update: r.u64()?,
+            episodes: r.u32()?,
+        },
+        2 => JobPlan::Eval {
+            eval_seed: r.u64()?,
+            episodes: r.u64()?,
+        },
+        other => return Err(format!("unknown job plan {other}")),
+    };
+    let n = r.count(4)?;
+    let mut theta = Vec::with_capacity(n);
+    for _ in 0..n {
+        theta.push(r.f32()?);
+    }
+    let mut mean = [0.0f32; OBS_LEN];
+    let mut std = [0.0f32; OBS_LEN];
+    for v in mean.iter_mut().chain(std.iter_mut()) {
+        *v = r.f32()?;
+    }
+    let clip = match r.u8()? {
+        0 => None,
+        _ => Some(r.f32()?),
+    };
+    r.end()?;
+    let normalizer = Normalizer::new(mean, std, clip).map_err(|e| e.to_string())?;
+    Ok(Message::Batch(Order {
+        context,
+        plan: Cow::Owned(plan),
+        key,
+        theta: Cow::Owned(theta),
+        normalizer,
+        detail,
+    }))
+}
+
+fn terms_list(t: &RewardTerms) -> [f64; 17] {
+    let RewardTerms {
+        st,
+        ic,
+        bbr,
+        ph,
+        ja,
+        v,
+        a,
+        j,
+        cps,
+        dcps,
+        cpt,
+        dtr,
+        landing_bonus,
+        jw,
+        vm,
+        am,
+        jrm,
+    } = *t;
+    [
+        st,
+        ic,
+        bbr,
+        ph,
+        ja,
+        v,
+        a,
+        j,
+        cps,
+        dcps,
+        cpt,
+        dtr,
+        landing_bonus,
+        jw,
+        vm,
+        am,
+        jrm,
+    ]
+}
+
+fn terms_of(v: &[f64; 17]) -> RewardTerms {
+    RewardTerms {
+        st: v[0],
+        ic: v[1],
+        bbr: v[2],
+        ph: v[3],
+        ja: v[4],
+        v: v[5],
+        a: v[6],
+        j: v[7],
+        cps: v[8],
+        dcps: v[9],
+        cpt: v[10],
+        dtr: v[11],
+        landing_bonus: v[12],
+        jw: v[13],
+        vm: v[14],
+        am: v[15],
+        jrm: v[16],
+    }
+}
+
+/// Bytes of one outcome on the wire.
+pub fn record_bytes(detail: Detail) -> usize {
+    let stats = 8 + 16 * OBS_LEN;
+    match detail {
+        Detail::Summary => 9,
+        Detail::Training => 9 + stats,
+        Detail::Full => 9 + stats + 4 + 8 + 8 + 24 + 17 * 8 + 24 + 16 * JOINT_COUNT,
+    }
+}
+
+fn write_outcome(w: &mut Writer, o: &EpisodeOutcome, detail: Detail) {
+    w.f64(o.episode_return);
+    let mut flags = 0;
+    for (set, flag) in [
+        (o.hit, FLAG_HIT),
+        (o.success, FLAG_SUCCESS),
+        (o.legal_success, FLAG_LEGAL),
+        (o.invalid_state, FLAG_INVALID),
+    ] {
+        if set {
+            flags |= flag;
+        }
+    }
+    w.u8(flags);
+    if detail == Detail::Summary {
+        return;
+    }
+    w.u64(o.obs_stats.count());
+    for &v in o.obs_stats.mean().iter().chain(o.obs_stats.m2()) {
+        w.f64(v);
+    }
+    if detail == Detail::Training {
+        return;
+    }
+    w.u32(o.arm_contacts);
+    w.f64(o.max_acceleration_ratio);
+    w.u64(o.steps as u64);
+    w.f64(o.landing_x);
+    w.f64(o.landing_y);
+    w.f64(o.throw_vy);
+    for v in terms_list(&o.terms) {
+        w.f64(v);
+    }
+    w.f64(o.smoothness.velocity);
+    w.f64(o.smoothness.acceleration);
+    w.f64(o.smoothness.jerk);
+    let (lowest, highest) = o.joint_range.bounds();
+    for &v in lowest.iter().chain(highest) {
+        w.f64(v);
+    }
+}
+
+fn read_outcome(r: &mut Reader<'_>, detail: Detail) -> Result<EpisodeOutcome, String> {
+    let episode_return = r.f64()?;
+    let flags = r.u8()?;
+    let mut outcome = EpisodeOutcome {
+        episode_return,
+        hit: flags & FLAG_HIT != 0,
+        success: flags & FLAG_SUCCESS != 0,
+        legal_success: flags & FLAG_LEGAL != 0,
+        arm_contacts: 0,
+        max_acceleration_ratio: 0.0,
+        steps: 0,
+        landing_x: 0.0,
+        landing_y: 0.0,
+        throw_vy: 0.0,
+        invalid_state: flags & FLAG_INVALID != 0,
+        terms: RewardTerms::default(),
+        smoothness: EpisodeSmoothness {
+            velocity: 0.0,
+            acceleration: 0.0,
+            jerk: 0.0,
+        },
+        joint_range: JointRange::default(),
+        obs_stats: ObsStats::default(),
+    };
+    if detail == Detail::Summary {
+        return Ok(outcome);
+    }
+    let count = r.u64()?;
+    let mut mean = [0.0; OBS_LEN];
+    let mut m2 = [0.0; OBS_LEN];
+    for v in mean.iter_mut().chain(m2.iter_mut()) {
+        *v = r.f64()?;
+    }
+    outcome.obs_stats = ObsStats::from_parts(count, mean, m2);
+    if detail == Detail::Training {
+        return Ok(outcome);
+    }
+    outcome.arm_contacts = r.u32()?;
+    outcome.max_acceleration_ratio = r.f64()?;
+    outcome.steps = r.u64()? as usize;
+    outcome.landing_x = r.f64()?;
+    outcome.landing_y = r.f64()?;
+    outcome.throw_vy = r.f64()?;
+    let mut terms = [0.0; 17];
+    for v in terms.iter_mut() {
+        *v = r.f64()?;
+    }
+    outcome.terms = terms_of(&terms);
+    outcome.smoothness = EpisodeSmoothness {
+        velocity: r.f64()?,
+        acceleration: r.f64()?,
+        jerk: r.f64()?,
+    };
+    let mut lowest = [0.0; JOINT_COUNT];
+    let mut highest = [0.0; JOINT_COUNT];
+    for v in lowest.iter_mut().chain(highest.iter_mut()) {
+        *v = r.f64()?;
+    }
+    outcome.joint_range = JointRange::from_bounds(lowest, highest);
+    Ok(outcome)
+}
+
+/// A follower's answer: its share's outcomes, or the one-line error that stopped it.
+pub fn encode_reply(result: Result<&[EpisodeOutcome], &str>, detail: Detail) -> Vec<u8> {
+    let mut w = Writer::default();
+    match result {
+        Ok(outcomes) => {
+            w.0.reserve(5 + outcomes.len() * record_bytes(detail));
+            w.u8(0);
+            w.u32(outcomes.len() as u32);
+            for o in outcomes {
+                write_outcome(&mut w, o, detail);
+            }
+        }
+        Err(message) => {
+            w.u8(1);
+            w.0.extend_from_slice(message.as_bytes());
+        }
+    }
+    w.0
+}
+
+/// Decodes a reply into `out` (cleared first); a reported error comes back as `Err`.
+pub fn decode_reply(
+    bytes: &[u8],
+    detail: Detail,
+    out: &mut Vec<EpisodeOutcome>,
+) -> Result<(), String> {
+    out.clear();
+    let mut r = Reader { bytes };
+    match r.u8()? {
+        0 => {}
+        1 => return Err(String::from_utf8_lossy(r.bytes).into_owned()),
+        other => return Err(format!("unknown reply kind {other}")),
+    }
+    let n = r.count(record_bytes(detail))?;
+    out.reserve(n);
+    for _ in 0..n {
+        out.push(read_outcome(&mut r, detail)?);
+    }
+    r.end()
+}
