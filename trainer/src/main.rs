@@ -15,7 +15,16 @@ use rally_trainer::sim_env::SimEnvironment;
 use rally_trainer::train::{RunEnd, Trainer, initial_params};
 use rally_trainer::{bench, eval, plot};
 
+#[cfg(feature = "mpi")]
+mod mpi_link;
+mod ranks;
 mod signal;
+
+#[cfg(feature = "mpi")]
+use rally_trainer::distributed::Setting;
+use rally_trainer::distributed::{Context, Distribution, digest};
+#[cfg(feature = "mpi")]
+use ranks::Part;
 
 #[derive(Parser)]
 #[command(name = "trainer", about = "Rally's ES trainer", version)]
@@ -208,52 +217,82 @@ fn suite(command: SuiteCommand) -> Result<String, Failure> {
     match command {
         SuiteCommand::Run { selection, threads } => {
             let threads = thread_count(threads)?;
-            let plan = selection.plan()?;
+            let loaded = selection.plan();
+            let part = ranks::join(
+                loaded
+                    .as_ref()
+                    .map(|plan| {
+                        let mut text = String::from("suite\n");
+                        for run in plan {
+                            text += &format!("{}\n{}\n", run.label(), run.experiment.to_toml());
+                        }
+                        digest(&text)
+                    })
+                    .map_err(Failure::clone),
+                "the suite (its experiment files, --seeds, --only)",
+            )?;
+            let plan = loaded?;
+            #[cfg(feature = "mpi")]
+            if let Part::Follow(mpi) = part {
+                return ranks::follow(mpi, threads, &mut |context| match *context {
+                    Context::Stage { run, stage } => match plan.get(run as usize) {
+                        Some(r) => Setting::of_stage(&r.experiment, stage as usize),
+                        None => Err(format!("run {run} of a plan of {}", plan.len())),
+                    },
+                    Context::Eval { .. } => Err("an evaluation order in a suite run".into()),
+                });
+            }
+            let mut distribution = part.distribution();
             let stop = signal::install_sigint_handler();
             let mut last_line = std::time::Instant::now();
-            let end = suite::run_suite(&plan, threads, stop, &mut |progress| match progress {
-                Progress::Started {
-                    index,
-                    of,
-                    run,
-                    update,
-                } => println!(
-                    "suite: run {} of {of}: {} from update {update} of {}",
-                    index + 1,
-                    run.label(),
-                    run.experiment.training.updates
-                ),
-                Progress::Update { run, metrics } => {
-                    if last_line.elapsed().as_secs_f64() >= 10.0 {
-                        last_line = std::time::Instant::now();
-                        let check = metrics
-                            .check_success
-                            .map(|s| format!(", check success {:.1}%", 100.0 * s))
-                            .unwrap_or_default();
-                        println!(
-                            "  {}: update {} of {}, {:.0} ep/s, success {:.1}%, hit {:.1}%{check}",
-                            run.label(),
-                            metrics.update,
-                            run.experiment.training.updates,
-                            metrics.episodes_per_s,
-                            100.0 * metrics.success,
-                            100.0 * metrics.hit
-                        );
+            let end = suite::run_suite(&plan, threads, stop, &mut distribution, &mut |progress| {
+                match progress {
+                    Progress::Started {
+                        index,
+                        of,
+                        run,
+                        update,
+                    } => println!(
+                        "suite: run {} of {of}: {} from update {update} of {}",
+                        index + 1,
+                        run.label(),
+                        run.experiment.training.updates
+                    ),
+                    Progress::Update { run, metrics } => {
+                        if last_line.elapsed().as_secs_f64() >= 10.0 {
+                            last_line = std::time::Instant::now();
+                            let check = metrics
+                                .check_success
+                                .map(|s| format!(", check success {:.1}%", 100.0 * s))
+                                .unwrap_or_default();
+                            println!(
+                                "  {}: update {} of {}, {:.0} ep/s, success {:.1}%, hit {:.1}%{check}",
+                                run.label(),
+                                metrics.update,
+                                run.experiment.training.updates,
+                                metrics.episodes_per_s,
+                                100.0 * metrics.success,
+                                100.0 * metrics.hit
+                            );
+                        }
                     }
+                    Progress::Finished {
+                        index,
+                        of,
+                        run,
+                        wall_s,
+                    } => println!(
+                        "suite: run {} of {of}: {} finished ({:.0} s in all)",
+                        index + 1,
+                        run.label(),
+                        wall_s
+                    ),
                 }
-                Progress::Finished {
-                    index,
-                    of,
-                    run,
-                    wall_s,
-                } => println!(
-                    "suite: run {} of {of}: {} finished ({:.0} s in all)",
-                    index + 1,
-                    run.label(),
-                    wall_s
-                ),
-            })
-            .map_err(failed)?;
+            });
+            if let Some(mut d) = distribution {
+                d.stop().map_err(failed)?;
+            }
+            let end = end.map_err(failed)?;
             let status = suite::status(&plan).map_err(failed)?;
             Ok(match end {
                 RunEnd::Finished => format!(
@@ -298,7 +337,9 @@ suite interrupted, checkpoint written"
     }
 }
 
-/// A failure and its exit code: 2 for bad input, 1 for failures while working.
+/// A failure and its exit code: 2 for bad input, 1 for failures while working. An empty
+/// message prints nothing (a rank of an MPI job whose rank 0 says why).
+#[derive(Clone)]
 struct Failure {
     code: u8,
     message: String,
@@ -415,9 +456,42 @@ fn train(
             "--updates must be at most {MAX_UPDATES}, got {n}"
         )));
     }
-    let experiment = Experiment::load(config).map_err(bad_input)?;
+    let loaded = Experiment::load(config).map_err(bad_input);
+    let part = ranks::join(
+        loaded
+            .as_ref()
+            .map(|e| digest(&format!("train\n{}", e.to_toml())))
+            .map_err(Failure::clone),
+        "the experiment",
+    )?;
+    let experiment = loaded?;
     // The experiment's own `training.threads` was bounded when it was validated.
     let threads = thread_count(threads.unwrap_or(experiment.training.threads))?;
+    #[cfg(feature = "mpi")]
+    if let Part::Follow(mpi) = part {
+        return ranks::follow(mpi, threads, &mut |context| match *context {
+            Context::Stage { stage, .. } => Setting::of_stage(&experiment, stage as usize),
+            Context::Eval { .. } => Err("an evaluation order in a training job".into()),
+        });
+    }
+    let mut distribution = part.distribution();
+    let result = train_lead(experiment, out, resume, threads, updates, &mut distribution);
+    if let Some(mut d) = distribution {
+        d.stop().map_err(failed)?;
+    }
+    result
+}
+
+/// `trainer train` on the process that leads: alone, or rank 0 of an MPI job (which gets
+/// `distribution` back to stop the other ranks).
+fn train_lead(
+    experiment: Experiment,
+    out: &Path,
+    resume: bool,
+    threads: usize,
+    updates: Option<u64>,
+    distribution: &mut Option<Distribution>,
+) -> Result<String, Failure> {
     let sim = experiment.clone();
     let make = move || {
         let ball = sim.stages[0].ball;
@@ -426,30 +500,43 @@ fn train(
     let total = experiment.training.updates;
     let check_every = experiment.training.check_every;
     if experiment.algorithm == Algorithm::Ppo {
+        if distribution.as_ref().is_some_and(|d| d.ranks() > 1) {
+            return Err(bad_input(
+                "a PPO experiment runs in one process: start it without mpirun, or with -n 1",
+            ));
+        }
         return train_ppo(experiment, out, resume, threads, updates, &make);
     }
     let mut trainer = Trainer::start(experiment, out, resume, threads, &make).map_err(bad_input)?;
+    let first_update = trainer.state().update;
+    if let Some(d) = distribution.take() {
+        trainer.distribute(d, 0);
+    }
     let stop = signal::install_sigint_handler();
     let bar = progress_bar(total, trainer.state().update);
     let plain = bar.is_hidden();
     let mut recent = Recent {
         window: Default::default(),
     };
-    let end = trainer
-        .run(updates, stop, &mut |m| {
-            let line = recent.push(m);
-            if plain {
-                if m.update % check_every == 0 {
-                    println!("update {}: {line}", m.update);
-                }
-            } else {
-                bar.set_position(m.update);
-                bar.set_message(line);
+    let end = trainer.run(updates, stop, &mut |m| {
+        let line = recent.push(m);
+        if plain {
+            if m.update % check_every == 0 {
+                println!("update {}: {line}", m.update);
             }
-        })
-        .map_err(failed)?;
+        } else {
+            bar.set_position(m.update);
+            bar.set_message(line);
+        }
+    });
+    *distribution = trainer.take_distribution();
+    let end = end.map_err(failed)?;
     bar.finish();
     let p = trainer.progress();
+    let traffic = distribution
+        .as_ref()
+        .map(|d| ranks::traffic_line(d, p.es.update - first_update))
+        .unwrap_or_default();
     let best = p
         .best
         .as_ref()
@@ -467,7 +554,7 @@ fn train(
         RunEnd::Interrupted => "interrupted, checkpoint written",
     };
     Ok(format!(
-        "{how}: {} updates, {} episodes, {:.0} s{best}; checkpoint {}",
+        "{how}: {} updates, {} episodes, {:.0} s{best}; checkpoint {}{traffic}",
         p.es.update,
         p.episodes,
         p.wall_s,
@@ -598,17 +685,61 @@ fn evaluate(
 ) -> Result<String, Failure> {
     check_episodes(episodes)?;
     let threads = thread_count(threads)?;
-    let mut policy = load_policy(params)?;
-    if let Some(hz) = action_filter_hz {
-        policy
-            .set_action_filter_hz((hz != 0.0).then_some(hz))
-            .map_err(|e| bad_input(format!("--action-filter-hz {hz}: {e}")))?;
+    let loaded = (|| {
+        let mut policy = load_policy(params)?;
+        if let Some(hz) = action_filter_hz {
+            policy
+                .set_action_filter_hz((hz != 0.0).then_some(hz))
+                .map_err(|e| bad_input(format!("--action-filter-hz {hz}: {e}")))?;
+        }
+        let sim_config = evaluation_sim_config(dist, config, disturbed)?;
+        Ok((policy, sim_config))
+    })();
+    let part = ranks::join(
+        loaded
+            .as_ref()
+            .map(|(policy, sim)| {
+                digest(&format!(
+                    "eval\n{}\n{:?}\n{sim:?}\n{episodes}\n{seed}",
+                    policy.content_hash(),
+                    policy.action_filter_hz()
+                ))
+            })
+            .map_err(Failure::clone),
+        "the evaluation (policy, simulator, --episodes, --seed)",
+    )?;
+    let (policy, sim_config) = loaded?;
+    let context = Context::Eval { run: 0, disturbed };
+    #[cfg(feature = "mpi")]
+    if let Part::Follow(mpi) = part {
+        return ranks::follow(mpi, threads, &mut |c| {
+            if *c == context {
+                Ok(Setting::evaluation(sim_config.clone(), &policy))
+            } else {
+                Err("a training order in an evaluation job".into())
+            }
+        });
     }
-    let sim_config = evaluation_sim_config(dist, config, disturbed)?;
+    let mut distribution = part.distribution();
     let robot = sim_config.robot_model();
     let disturbances = sim_config.disturbances;
-    let mut pool = sim_pool(sim_config, &policy, threads).map_err(bad_input)?;
-    let report = eval::evaluate(&mut pool, &policy, episodes, seed).map_err(failed)?;
+    let report = sim_pool(sim_config, &policy, threads)
+        .map_err(bad_input)
+        .and_then(|mut pool| {
+            eval::evaluate_distributed(
+                &mut pool,
+                distribution.as_mut(),
+                context,
+                &policy,
+                episodes,
+                seed,
+            )
+            .map_err(failed)
+        });
+    if let Some(mut d) = distribution {
+        d.stop().map_err(failed)?;
+    }
+    let report = report?;
     if json {
         let mut value = serde_json::to_value(&report).expect("report serializes");
         value["dist"] = dist.to_string().into();
@@ -639,6 +770,18 @@ fn evaluate(
 }
 
 fn run(cli: Cli) -> Result<String, Failure> {
+    let distributed = matches!(
+        cli.command,
+        Command::Train { .. }
+            | Command::Eval { .. }
+            | Command::Suite {
+                command: SuiteCommand::Run { .. }
+            }
+    );
+    if !distributed && ranks::idle_rank() {
+        // Under mpirun, the commands that do not run over MPI run on rank 0 alone.
+        return Ok(String::new());
+    }
     match cli.command {
         Command::Train {
             config,
@@ -808,11 +951,15 @@ fn main() -> ExitCode {
     };
     match run(cli) {
         Ok(text) => {
-            println!("{text}");
+            if !text.is_empty() {
+                println!("{text}");
+            }
             ExitCode::SUCCESS
         }
         Err(failure) => {
-            eprintln!("trainer: {}", failure.message);
+            if !failure.message.is_empty() {
+                eprintln!("trainer: {}", failure.message);
+            }
             ExitCode::from(failure.code)
         }
     }

@@ -79,10 +79,6 @@ impl Mpi {
         self.rank
     }
 
-    pub fn size(&self) -> usize {
-        self.size
-    }
-
     /// Ends every rank of the job, after saying why on this one's stderr.
     fn abort(&self, message: &str) -> ! {
         eprintln!("trainer: rank {}: {message}; ending the job", self.rank);
@@ -251,7 +247,12 @@ impl Follower for Mpi {
             self.wait(
                 root.immediate_send_with_tag(scope, message, TAG_REPLY),
                 deadline,
-                &|| format!("rank 0 did not take this rank's results within {:.0} s", 2.0 * self.timeout.as_secs_f64()),
+                &|| {
+                    format!(
+                        "rank 0 did not take this rank's results within {:.0} s",
+                        2.0 * self.timeout.as_secs_f64()
+                    )
+                },
             )
         });
         Ok(())

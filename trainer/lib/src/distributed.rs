@@ -185,8 +185,9 @@ pub struct Order<'a> {
     pub detail: Detail,
 }
 
-/// What rank 0 sends.
+/// What rank 0 sends (one a batch, so the size of a `Batch` does not matter).
 #[derive(Clone, Debug, PartialEq)]
+#[allow(clippy::large_enum_variant)]
 pub enum Message<'a> {
     Batch(Order<'a>),
     /// The run is over: leave the loop.
@@ -515,45 +516,60 @@ pub fn serve<E: Environment>(
 }
 
 /// The start of every distributed command: every rank sends rank 0 the digest of what it
-/// loaded (experiment files, arguments that decide results), and rank 0 refuses the job,
-/// on every rank, if any differs from its own.
+/// loaded (experiment files, the arguments that decide results), or why it could not load
+/// it, and rank 0 refuses the job on every rank if any rank failed or differs from it.
+/// `what` names what the digest covers, for the message.
 pub fn handshake_coordinator(
     link: &mut dyn Coordinator,
-    digest: &str,
+    own: Result<&str, &str>,
     what: &str,
 ) -> Result<(), DistributedError> {
     let replies = link.gather()?;
-    let mismatched: Vec<String> = replies
-        .iter()
-        .enumerate()
-        .filter(|(_, reply)| reply.as_slice() != digest.as_bytes())
-        .map(|(index, reply)| {
-            format!(
-                "rank {} ({})",
-                index + 1,
-                String::from_utf8_lossy(reply)
-                    .chars()
-                    .take(16)
-                    .collect::<String>()
-            )
-        })
-        .collect();
-    if mismatched.is_empty() {
+    let mut problems = Vec::new();
+    let mut differing = Vec::new();
+    if let Err(message) = own {
+        problems.push(message.to_string());
+    }
+    for (index, reply) in replies.iter().enumerate() {
+        let rank = index + 1;
+        match reply.strip_prefix(b"!") {
+            Some(error) => {
+                problems.push(format!("rank {rank}: {}", String::from_utf8_lossy(error)))
+            }
+            None => {
+                if let Ok(digest) = own
+                    && reply.as_slice() != digest.as_bytes()
+                {
+                    differing.push(format!("rank {rank}"));
+                }
+            }
+        }
+    }
+    if !differing.is_empty() {
+        problems.push(format!(
+            "{what} differs between ranks: {} loaded another than rank 0; every rank must load the same files with the same arguments",
+            differing.join(", ")
+        ));
+    }
+    if problems.is_empty() {
         link.broadcast(b"ok")?;
         return Ok(());
     }
-    let message = format!(
-        "{what} differs between ranks: rank 0 has {}, {} another; every rank must load the same files with the same arguments",
-        &digest[..digest.len().min(16)],
-        mismatched.join(", ")
-    );
+    let message = problems.join("; ");
     link.broadcast(message.as_bytes())?;
     Err(DistributedError(message))
 }
 
-/// A follower's half of [`handshake_coordinator`].
-pub fn handshake_follower(link: &mut dyn Follower, digest: &str) -> Result<(), DistributedError> {
-    link.reply(digest.as_bytes())?;
+/// A follower's half of [`handshake_coordinator`]: `Err` with rank 0's verdict when the
+/// job is refused.
+pub fn handshake_follower(
+    link: &mut dyn Follower,
+    own: Result<&str, &str>,
+) -> Result<(), DistributedError> {
+    match own {
+        Ok(digest) => link.reply(digest.as_bytes())?,
+        Err(message) => link.reply(format!("!{message}").as_bytes())?,
+    }
     let verdict = link.receive()?;
     if verdict == b"ok" {
         Ok(())

@@ -110,7 +110,7 @@ fn follow(
     std::thread::spawn(move || {
         handshake_follower(
             &mut follower,
-            &rally_trainer::distributed::digest(&experiment.to_toml()),
+            Ok(&rally_trainer::distributed::digest(&experiment.to_toml())),
         )?;
         serve(
             &mut follower,
@@ -153,7 +153,7 @@ fn train_experiment(
         .collect();
     let digest = rally_trainer::distributed::digest(&experiment.to_toml());
     if ranks > 1 {
-        handshake_coordinator(&mut coordinator, &digest, "the experiment").unwrap();
+        handshake_coordinator(&mut coordinator, Ok(&digest), "the experiment").unwrap();
     }
     trainer.distribute(Distribution::new(Box::new(coordinator)), 0);
     trainer
@@ -315,11 +315,11 @@ fn a_rank_with_another_experiment_is_refused() {
         .map(|mut f| {
             let mine = if f.rank == 2 { &other } else { &experiment };
             let digest = rally_trainer::distributed::digest(&mine.to_toml());
-            std::thread::spawn(move || handshake_follower(&mut f, &digest))
+            std::thread::spawn(move || handshake_follower(&mut f, Ok(&digest)))
         })
         .collect();
     let digest = rally_trainer::distributed::digest(&experiment.to_toml());
-    let error = handshake_coordinator(&mut coordinator, &digest, "the experiment")
+    let error = handshake_coordinator(&mut coordinator, Ok(&digest), "the experiment")
         .unwrap_err()
         .to_string();
     assert!(
@@ -347,7 +347,7 @@ fn a_distributed_evaluation_reports_what_one_process_does() {
     // follow() starts with the handshake.
     handshake_coordinator(
         &mut DistributionLink(&mut distribution),
-        &rally_trainer::distributed::digest(&experiment.to_toml()),
+        Ok(&rally_trainer::distributed::digest(&experiment.to_toml())),
         "x",
     )
     .ok();

@@ -1,0 +1,118 @@
+//! How this process takes part in a job: alone (the default build, or no MPI launcher), or
+//! as one rank of an MPI job (`--features mpi` under `mpirun`), rank 0 leading and the
+//! others serving its orders (rally_trainer::distributed).
+
+use rally_trainer::distributed::Distribution;
+#[cfg(feature = "mpi")]
+use rally_trainer::distributed::{Follower, handshake_coordinator, handshake_follower};
+
+use crate::Failure;
+
+pub enum Part {
+    /// The whole job.
+    Alone,
+    /// Rank 0 of an MPI job: its output is the job's.
+    #[cfg_attr(not(feature = "mpi"), allow(dead_code))]
+    Lead(Distribution),
+    /// Another rank: serves rank 0's orders and prints nothing.
+    #[cfg(feature = "mpi")]
+    Follow(crate::mpi_link::Mpi),
+}
+
+impl Part {
+    /// The distribution of a leading rank with other ranks to lead.
+    pub fn distribution(self) -> Option<Distribution> {
+        match self {
+            Part::Lead(d) => Some(d),
+            _ => None,
+        }
+    }
+}
+
+/// Whether this process is one rank of an MPI job that is not rank 0: commands that do not
+/// run over MPI run on rank 0 alone, and the other ranks leave at once.
+pub fn idle_rank() -> bool {
+    #[cfg(feature = "mpi")]
+    {
+        crate::mpi_link::launched() && crate::mpi_link::launcher_rank() != 0
+    }
+    #[cfg(not(feature = "mpi"))]
+    {
+        false
+    }
+}
+
+/// Joins the job: under an MPI launcher (MPI builds) initializes MPI and checks that every
+/// rank loaded the same `what` (`loaded`: its digest, or why this rank could not load
+/// it), refusing the job on every rank otherwise. Alone, a failure to load is returned as
+/// it is.
+pub fn join(loaded: Result<String, Failure>, what: &str) -> Result<Part, Failure> {
+    #[cfg(feature = "mpi")]
+    if crate::mpi_link::launched() {
+        let mut mpi = crate::mpi_link::Mpi::initialize().map_err(crate::failed)?;
+        let own = loaded
+            .as_ref()
+            .map(String::as_str)
+            .map_err(|f| f.message.as_str());
+        if mpi.rank() == 0 {
+            let refused = handshake_coordinator(&mut mpi, own, what);
+            return match (refused, loaded) {
+                (Ok(()), Ok(_)) => Ok(Part::Lead(Distribution::new(Box::new(mpi)))),
+                (Err(e), Err(own)) => Err(Failure {
+                    code: own.code,
+                    message: e.to_string(),
+                }),
+                (Err(e), Ok(_)) => Err(crate::bad_input(e)),
+                (Ok(()), Err(own)) => Err(own),
+            };
+        }
+        return match handshake_follower(&mut mpi, own) {
+            Ok(()) => Ok(Part::Follow(mpi)),
+            // Rank 0 says why.
+            Err(_) => Err(Failure {
+                code: loaded.err().map_or(2, |f| f.code),
+                message: String::new(),
+            }),
+        };
+    }
+    let _ = what;
+    loaded.map(|_| Part::Alone)
+}
+
+/// The line rank 0 adds to a distributed run's summary: what crossed the wire and where
+/// its time went, per update.
+pub fn traffic_line(distribution: &Distribution, updates: u64) -> String {
+    let t = distribution.traffic();
+    let ranks = distribution.ranks();
+    if ranks < 2 || updates == 0 {
+        return String::new();
+    }
+    let per = |v: f64| v / updates as f64;
+    format!(
+        "\nover {ranks} ranks, per update ({} batches in {updates} updates): broadcast {:.0} bytes to each rank, each other rank sent {:.0} bytes; rank 0's own rollouts {:.1} ms, waiting for the others {:.1} ms, encoding and decoding {:.2} ms, broadcast {:.2} ms",
+        t.batches,
+        per(t.broadcast_bytes as f64),
+        per(t.gathered_bytes as f64) / (ranks - 1) as f64,
+        1e3 * per(t.own_rollouts_s),
+        1e3 * per(t.wait_s),
+        1e3 * per(t.serialize_s),
+        1e3 * per(t.broadcast_s),
+    )
+}
+
+/// A follower's loop, with its failures as rank `rank`'s.
+#[cfg(feature = "mpi")]
+pub fn follow(
+    mut mpi: crate::mpi_link::Mpi,
+    threads: usize,
+    resolve: &mut dyn FnMut(
+        &rally_trainer::distributed::Context,
+    ) -> Result<rally_trainer::distributed::Setting, String>,
+) -> Result<String, Failure> {
+    let rank = mpi.rank();
+    rally_trainer::distributed::serve(&mut mpi as &mut dyn Follower, threads, resolve, &|s| {
+        rally_trainer::sim_env::SimEnvironment::new(s.sim.clone())
+    })
+    .map_err(|e| crate::failed(format!("rank {rank}: {e}")))?;
+    Ok(String::new())
+}
