@@ -15,6 +15,12 @@ use rally_trainer::distributed::{Coordinator, DistributedError, Follower};
 
 /// The tag of a follower's answers.
 const TAG_REPLY: i32 = 21;
+/// Rank 0 asks the ranks that did not take its broadcast whether they are there, and a
+/// waiting rank answers; so a broadcast that times out names the rank that hangs.
+const TAG_PING: i32 = 22;
+const TAG_PONG: i32 = 23;
+/// How long rank 0 waits for the answers to its pings.
+const PING_WINDOW: Duration = Duration::from_secs(5);
 
 /// How long a rank may stay silent by default (`RALLY_MPI_TIMEOUT_S` overrides it).
 pub const DEFAULT_TIMEOUT_S: f64 = 300.0;
@@ -85,12 +91,14 @@ impl Mpi {
         self.world.abort(1)
     }
 
-    /// Waits for `request` until `deadline`, then aborts with `silent()`'s message.
+    /// Waits for `request` until `deadline`, then aborts with `silent()`'s message;
+    /// `idle` runs between polls.
     fn wait<'a, B: ?Sized, S: Scope<'a>>(
         &self,
         mut request: Request<'a, B, S>,
         deadline: Instant,
         silent: &dyn Fn() -> String,
+        idle: &dyn Fn(),
     ) {
         let mut pause = Pause::new();
         loop {
@@ -101,7 +109,52 @@ impl Mpi {
             if Instant::now() > deadline {
                 self.abort(&silent());
             }
+            idle();
             pause.pause();
+        }
+    }
+
+    /// On a follower waiting for rank 0: answers rank 0's question whether it is there.
+    fn answer_ping(&self) {
+        let root = self.world.process_at_rank(0);
+        if root.immediate_probe_with_tag(TAG_PING).is_some() {
+            let _ = root.receive_vec_with_tag::<u8>(TAG_PING);
+            root.send_with_tag(&[1u8][..], TAG_PONG);
+        }
+    }
+
+    /// On rank 0 when a broadcast did not complete: the ranks that do not answer a ping
+    /// within a few seconds (the broadcast waits for them), as "rank 2, 5".
+    fn unanswering(&self) -> String {
+        let window = self.timeout.min(PING_WINDOW);
+        for rank in 1..self.size {
+            // One byte: sent eagerly, so this returns even if the rank is stopped.
+            self.world
+                .process_at_rank(rank as i32)
+                .send_with_tag(&[1u8][..], TAG_PING);
+        }
+        let deadline = Instant::now() + window;
+        let mut answered = vec![false; self.size];
+        answered[0] = true;
+        let mut pause = Pause::new();
+        while Instant::now() < deadline && answered.iter().any(|a| !a) {
+            for (rank, done) in answered.iter_mut().enumerate().skip(1) {
+                let process = self.world.process_at_rank(rank as i32);
+                if !*done && process.immediate_probe_with_tag(TAG_PONG).is_some() {
+                    let _ = process.receive_vec_with_tag::<u8>(TAG_PONG);
+                    *done = true;
+                }
+            }
+            pause.pause();
+        }
+        let silent: Vec<String> = (0..self.size)
+            .filter(|&r| !answered[r])
+            .map(|r| r.to_string())
+            .collect();
+        match silent.len() {
+            0 => "a rank".into(),
+            1 => format!("rank {}", silent[0]),
+            _ => format!("ranks {}", silent.join(", ")),
         }
     }
 
@@ -142,7 +195,8 @@ impl Coordinator for Mpi {
         let root = self.world.process_at_rank(0);
         let silent = || {
             format!(
-                "the other ranks did not take rank 0's message within {}",
+                "{} did not take rank 0's order within {} and does not answer (hung or dead; RALLY_MPI_TIMEOUT_S sets the limit)",
+                self.unanswering(),
                 self.seconds()
             )
         };
@@ -152,6 +206,7 @@ impl Coordinator for Mpi {
                 root.immediate_broadcast_into(scope, &mut length),
                 deadline,
                 &silent,
+                &|| {},
             )
         });
         let mut bytes = message.to_vec();
@@ -160,6 +215,7 @@ impl Coordinator for Mpi {
                 root.immediate_broadcast_into(scope, &mut bytes[..]),
                 deadline,
                 &silent,
+                &|| {},
             )
         });
         Ok(())
@@ -210,15 +266,17 @@ impl Follower for Mpi {
         self.size
     }
 
-    /// Waits up to twice the limit: rank 0 itself waits up to the limit for the slowest
-    /// rank before it sends the next order.
+    /// Waits up to twice the limit and a little: rank 0 itself waits up to the limit for
+    /// the slowest rank before it sends the next order, and then for the answers to its
+    /// pings, so when another rank hangs rank 0 says which first.
     fn receive(&mut self) -> Result<Vec<u8>, DistributedError> {
-        let deadline = Instant::now() + 2 * self.timeout;
+        let limit = 2 * self.timeout + PING_WINDOW + Duration::from_secs(5);
+        let deadline = Instant::now() + limit;
         let root = self.world.process_at_rank(0);
         let silent = || {
             format!(
                 "rank 0 sent nothing for {:.0} s (hung or dead; RALLY_MPI_TIMEOUT_S sets the limit)",
-                2.0 * self.timeout.as_secs_f64()
+                limit.as_secs_f64()
             )
         };
         let mut length = 0u64;
@@ -227,6 +285,7 @@ impl Follower for Mpi {
                 root.immediate_broadcast_into(scope, &mut length),
                 deadline,
                 &silent,
+                &|| self.answer_ping(),
             )
         });
         let mut bytes = vec![0u8; length as usize];
@@ -235,6 +294,7 @@ impl Follower for Mpi {
                 root.immediate_broadcast_into(scope, &mut bytes[..]),
                 deadline,
                 &silent,
+                &|| self.answer_ping(),
             )
         });
         Ok(bytes)
@@ -253,6 +313,7 @@ impl Follower for Mpi {
                         2.0 * self.timeout.as_secs_f64()
                     )
                 },
+                &|| {},
             )
         });
         Ok(())
