@@ -84,10 +84,17 @@ pub fn join(loaded: Result<String, Failure>, what: &str) -> Result<Part, Failure
 pub fn traffic_line(distribution: &Distribution, updates: u64) -> String {
     let t = distribution.traffic();
     let ranks = distribution.ranks();
-    if ranks < 2 || updates == 0 {
+    if updates == 0 {
         return String::new();
     }
     let per = |v: f64| v / updates as f64;
+    if ranks == 1 {
+        return format!(
+            "\non 1 rank, per update ({} batches in {updates} updates): rollouts {:.1} ms",
+            t.batches,
+            1e3 * per(t.own_rollouts_s)
+        );
+    }
     format!(
         "\nover {ranks} ranks, per update ({} batches in {updates} updates): broadcast {:.0} bytes to each rank, each other rank sent {:.0} bytes; rank 0's own rollouts {:.1} ms, waiting for the others {:.1} ms, encoding and decoding {:.2} ms, broadcast {:.2} ms",
         t.batches,

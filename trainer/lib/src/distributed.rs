@@ -377,7 +377,7 @@ pub fn run_batch<'a, E: Environment>(
     for worker in pool.workers_mut() {
         worker.set_normalizer(order.normalizer);
     }
-    let Some(distribution) = distribution.filter(|d| d.ranks() > 1) else {
+    let Some(distribution) = distribution else {
         pool.run(
             jobs,
             &order.theta,
@@ -389,6 +389,21 @@ pub fn run_batch<'a, E: Environment>(
         return Ok(());
     };
     let ranks = distribution.ranks();
+    if ranks == 1 {
+        // `mpirun -n 1`: the rollouts alone, timed as a share.
+        let started = Instant::now();
+        pool.run(
+            jobs,
+            &order.theta,
+            directions,
+            weights,
+            thresholds,
+            outcomes,
+        )?;
+        distribution.traffic.own_rollouts_s += started.elapsed().as_secs_f64();
+        distribution.traffic.batches += 1;
+        return Ok(());
+    }
     let traffic = &mut distribution.traffic;
     let started = Instant::now();
     let message = encode_message(&Message::Batch(order.clone()));
@@ -481,6 +496,7 @@ pub fn serve<E: Environment>(
             }
             let (_, setting, pool) = current.as_mut().expect("resolved above");
             let groups = share(order.plan.groups(), ranks, rank);
+            let rows = groups.clone();
             jobs.clear();
             order.plan.jobs(groups, &mut jobs);
             let perturbations = match order.key {
@@ -489,7 +505,8 @@ pub fn serve<E: Environment>(
                         .es
                         .as_ref()
                         .ok_or("an order with perturbations for a setting without ES")?;
-                    Some(pipeline.perturbations(es, key, order.theta.len()))
+                    // This rank's directions only (jobs of a training plan name them).
+                    Some(pipeline.perturbations_rows(es, key, order.theta.len(), rows))
                 }
                 None => None,
             };

@@ -173,6 +173,20 @@ impl EsPipeline {
         &self.perturbations
     }
 
+    /// Only directions `rows` of `key` (a rank's share; see
+    /// [`Perturbations::regenerate_rows`]).
+    pub fn perturbations_rows(
+        &mut self,
+        config: &EsConfig,
+        key: u64,
+        dim: usize,
+        rows: std::ops::Range<usize>,
+    ) -> &Perturbations {
+        self.perturbations
+            .regenerate_rows(key, config.directions, dim, config.orthogonal, rows);
+        &self.perturbations
+    }
+
     /// One update: top-b filtering, shaping, gradient estimate, optimizer step, and the
     /// observation statistics of this update's rollouts merged in.
     pub fn tell(

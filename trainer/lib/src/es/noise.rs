@@ -43,6 +43,8 @@ pub struct Perturbations {
     directions: usize,
     dim: usize,
     orthogonal: bool,
+    /// The rows generated (all of them but after [`Perturbations::regenerate_rows`]).
+    rows: std::ops::Range<usize>,
     values: Vec<f32>,
     scratch: Vec<f64>,
 }
@@ -57,9 +59,11 @@ impl Perturbations {
             && self.directions == directions
             && self.dim == dim
             && self.orthogonal == orthogonal
+            && self.rows == (0..directions)
         {
             return;
         }
+        self.rows = 0..directions;
         assert!(
             !orthogonal || directions <= dim,
             "orthogonal directions need N <= dim"
@@ -75,6 +79,43 @@ impl Perturbations {
         if orthogonal {
             self.orthogonalize();
         }
+    }
+
+    /// Only directions `rows` of `key` (a rank's share of an update; the others are left
+    /// as they were and must not be read). Orthogonal directions depend on every earlier
+    /// one, so they are all regenerated. Each row is the one [`Perturbations::regenerate`]
+    /// makes.
+    pub fn regenerate_rows(
+        &mut self,
+        key: u64,
+        directions: usize,
+        dim: usize,
+        orthogonal: bool,
+        rows: std::ops::Range<usize>,
+    ) {
+        if orthogonal {
+            return self.regenerate(key, directions, dim, orthogonal);
+        }
+        if self.key == Some(key)
+            && self.directions == directions
+            && self.dim == dim
+            && !self.orthogonal
+            && self.rows.start <= rows.start
+            && rows.end <= self.rows.end
+        {
+            return;
+        }
+        self.key = Some(key);
+        self.directions = directions;
+        self.dim = dim;
+        self.orthogonal = false;
+        self.values.resize(directions * dim, 0.0);
+        let rows = rows.start.min(directions)..rows.end.min(directions);
+        for index in rows.clone() {
+            let row = &mut self.values[index * dim..(index + 1) * dim];
+            fill_standard_normal(&mut direction_rng(key, index as u32), row);
+        }
+        self.rows = rows;
     }
 
     fn orthogonalize(&mut self) {
@@ -112,6 +153,10 @@ impl Perturbations {
     }
 
     pub fn direction(&self, index: usize) -> &[f32] {
+        debug_assert!(
+            self.rows.contains(&index),
+            "direction {index} was not generated"
+        );
         &self.values[index * self.dim..(index + 1) * self.dim]
     }
 }
@@ -159,6 +204,13 @@ mod tests {
         let mut row = vec![0.0; 100];
         fill_standard_normal(&mut direction_rng(42, 2), &mut row);
         assert_eq!(row, a.direction(2));
+        // As a rank's share does.
+        let mut share = Perturbations::default();
+        share.regenerate_rows(42, 4, 100, false, 1..3);
+        assert_eq!(share.direction(1), a.direction(1));
+        assert_eq!(share.direction(2), a.direction(2));
+        share.regenerate(42, 4, 100, false);
+        assert_eq!(share.values, a.values);
     }
 
     #[test]
