@@ -163,8 +163,10 @@ impl Mpi {
     }
 }
 
-/// Between polls: yield for the first millisecond (answers usually come quickly), then
-/// sleep 200 us a time, so a waiting rank leaves its core to the ones still rolling out.
+/// Between polls: yield for the first 20 ms (an answer usually comes within that, and a
+/// rank sleeping when it comes delays the transfer: a message beyond the eager limit
+/// moves only while both ends poll), then sleep 200 us a time, so a rank that waits
+/// long leaves its core to the ones still rolling out.
 struct Pause {
     started: Instant,
 }
@@ -177,7 +179,7 @@ impl Pause {
     }
 
     fn pause(&mut self) {
-        if self.started.elapsed() < Duration::from_millis(1) {
+        if self.started.elapsed() < Duration::from_millis(20) {
             std::thread::yield_now();
         } else {
             std::thread::sleep(Duration::from_micros(200));
