@@ -39,14 +39,6 @@ pub fn launched() -> bool {
     .any(|name| std::env::var_os(name).is_some())
 }
 
-/// This process's rank by the launcher's environment, before MPI is initialized.
-pub fn launcher_rank() -> usize {
-    ["OMPI_COMM_WORLD_RANK", "PMIX_RANK", "PMI_RANK"]
-        .iter()
-        .find_map(|name| std::env::var(name).ok()?.parse().ok())
-        .unwrap_or(0)
-}
-
 pub struct Mpi {
     world: SimpleCommunicator,
     rank: usize,

@@ -29,17 +29,31 @@ impl Part {
     }
 }
 
+/// The ranks of the MPI job that started this process, by the launcher's environment
+/// (before, or without, MPI): None when no launcher did.
+fn launcher_size() -> Option<usize> {
+    [
+        "OMPI_COMM_WORLD_SIZE",
+        "PMI_SIZE",
+        "PMIX_SIZE",
+        "MPI_LOCALNRANKS",
+    ]
+    .iter()
+    .find_map(|name| std::env::var(name).ok()?.parse().ok())
+}
+
+/// This process's rank by the launcher's environment.
+fn launcher_rank() -> usize {
+    ["OMPI_COMM_WORLD_RANK", "PMIX_RANK", "PMI_RANK"]
+        .iter()
+        .find_map(|name| std::env::var(name).ok()?.parse().ok())
+        .unwrap_or(0)
+}
+
 /// Whether this process is one rank of an MPI job that is not rank 0: commands that do not
 /// run over MPI run on rank 0 alone, and the other ranks leave at once.
 pub fn idle_rank() -> bool {
-    #[cfg(feature = "mpi")]
-    {
-        crate::mpi_link::launched() && crate::mpi_link::launcher_rank() != 0
-    }
-    #[cfg(not(feature = "mpi"))]
-    {
-        false
-    }
+    launcher_size().is_some_and(|n| n > 1) && launcher_rank() != 0
 }
 
 /// Joins the job: under an MPI launcher (MPI builds) initializes MPI and checks that every
@@ -76,6 +90,20 @@ pub fn join(loaded: Result<String, Failure>, what: &str) -> Result<Part, Failure
         };
     }
     let _ = what;
+    // A build without MPI under mpirun -n N would run N copies of the job into one run
+    // directory: refused, rank 0 saying why.
+    if let Some(ranks) = launcher_size().filter(|&n| n > 1) {
+        return Err(Failure {
+            code: 2,
+            message: if launcher_rank() == 0 {
+                format!(
+                    "started as one of {ranks} MPI ranks, but this trainer was built without MPI: build it with `cargo build --release -p trainer --features mpi`"
+                )
+            } else {
+                String::new()
+            },
+        });
+    }
     loaded.map(|_| Part::Alone)
 }
 

@@ -365,3 +365,31 @@ fn argument_errors_name_the_argument_on_one_line() {
     );
     assert_bad_input(&trainer(&[]), "a subcommand is required");
 }
+
+/// A trainer built without MPI that an MPI launcher started as one of several ranks would
+/// run that many copies of the job into one run directory: it refuses, rank 0 saying why
+/// (the launcher's environment is all it looks at, so no launcher is needed here).
+#[cfg(not(feature = "mpi"))]
+#[test]
+fn a_build_without_mpi_refuses_to_run_as_one_of_several_ranks() {
+    let dir = scratch("no-mpi");
+    let config = write(&dir, "small.toml", SMALL);
+    let out = dir.join("run");
+    for rank in ["0", "1"] {
+        let output = Command::new(env!("CARGO_BIN_EXE_trainer"))
+            .args(["train", "--config", &config, "--out"])
+            .arg(&out)
+            .env("OMPI_COMM_WORLD_SIZE", "2")
+            .env("OMPI_COMM_WORLD_RANK", rank)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "rank {rank}: {stderr}");
+        if rank == "0" {
+            assert!(stderr.contains("built without MPI"), "{stderr}");
+        } else {
+            assert!(stderr.is_empty(), "{stderr}");
+        }
+    }
+    assert!(!out.exists());
+}

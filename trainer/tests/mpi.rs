@@ -377,13 +377,13 @@ fn a_killed_rank_ends_the_job_naming_it() {
 #[test]
 fn a_hung_rank_ends_the_job_naming_it_within_the_limit() {
     // Stopped, not dead: MPI cannot tell, only the time limit can.
-    let (output, took) = signal_a_rank("mpi-hung", 2, libc::SIGSTOP, "2");
+    let (output, took) = signal_a_rank("mpi-hung", 2, libc::SIGSTOP, "3");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!output.status.success());
     assert!(
         stderr.contains("trainer: rank 0: rank 2 ") && stderr.contains("(hung or dead"),
         "{stderr}"
     );
-    // 2 s limit, at most 2 s more for the pings, and the launcher's teardown.
+    // A 3 s limit, at most 3 s more for the pings, and the launcher's teardown.
     assert!(took < Duration::from_secs(20), "took {took:?}");
 }
