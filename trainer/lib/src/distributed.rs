@@ -1093,3 +1093,156 @@ pub fn decode_reply(
     }
     r.end()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn orders() -> Vec<Message<'static>> {
+        let normalizer = Normalizer::new([0.5; OBS_LEN], [2.0; OBS_LEN], Some(5.0)).unwrap();
+        let order = |context, plan, key, detail| {
+            Message::Batch(Order {
+                context,
+                plan: Cow::Owned(plan),
+                key,
+                theta: Cow::Owned(vec![0.25, -1.0 / 3.0, f32::MIN_POSITIVE]),
+                normalizer,
+                detail,
+            })
+        };
+        vec![
+            order(
+                Context::Stage { run: 3, stage: 1 },
+                JobPlan::Train {
+                    run_seed: u64::MAX,
+                    update: 7,
+                    directions: 5,
+                    repeats: 2,
+                    sigma: 0.03,
+                    replays: vec![(1, 99), (8, u64::MAX >> 1)],
+                },
+                Some(0xDEAD_BEEF),
+                Detail::Training,
+            ),
+            order(
+                Context::Eval {
+                    run: 0,
+                    disturbed: true,
+                },
+                JobPlan::Eval {
+                    eval_seed: 4242,
+                    episodes: 2500,
+                },
+                None,
+                Detail::Full,
+            ),
+            order(
+                Context::Stage { run: 0, stage: 0 },
+                JobPlan::Check {
+                    run_seed: 1,
+                    update: 10,
+                    episodes: 200,
+                },
+                None,
+                Detail::Summary,
+            ),
+            Message::Stop,
+        ]
+    }
+
+    #[test]
+    fn messages_round_trip_and_truncations_are_refused() {
+        for message in orders() {
+            let bytes = encode_message(&message);
+            assert_eq!(decode_message(&bytes).unwrap(), message);
+            for cut in 0..bytes.len() {
+                assert!(decode_message(&bytes[..cut]).is_err(), "cut at {cut}");
+            }
+            let mut longer = bytes.clone();
+            longer.push(0);
+            assert!(decode_message(&longer).is_err());
+        }
+    }
+
+    #[test]
+    fn replies_round_trip_at_every_detail_and_carry_errors() {
+        let mut stats = ObsStats::default();
+        stats.push(&[0.125f64; OBS_LEN]).unwrap();
+        stats.push(&[-3.0f64; OBS_LEN]).unwrap();
+        let mut range = JointRange::default();
+        range.include(&[0.5; JOINT_COUNT]);
+        let outcome = EpisodeOutcome {
+            episode_return: -1.0 / 7.0,
+            hit: true,
+            success: false,
+            legal_success: true,
+            arm_contacts: 3,
+            max_acceleration_ratio: 0.75,
+            steps: 151,
+            landing_x: 0.1,
+            landing_y: -0.6,
+            throw_vy: -6.5,
+            invalid_state: true,
+            terms: RewardTerms {
+                st: 1.0,
+                jrm: -0.5,
+                ..RewardTerms::default()
+            },
+            smoothness: EpisodeSmoothness {
+                velocity: 1.0,
+                acceleration: 2.0,
+                jerk: 3.0,
+            },
+            joint_range: range,
+            obs_stats: stats,
+        };
+        let outcomes = [outcome, outcome];
+        let mut back = Vec::new();
+        let full = encode_reply(Ok(&outcomes), Detail::Full);
+        assert_eq!(full.len(), 5 + 2 * record_bytes(Detail::Full));
+        decode_reply(&full, Detail::Full, &mut back).unwrap();
+        assert_eq!(back, outcomes);
+        let training = encode_reply(Ok(&outcomes), Detail::Training);
+        assert_eq!(training.len(), 5 + 2 * 193);
+        decode_reply(&training, Detail::Training, &mut back).unwrap();
+        assert_eq!(back[1].obs_stats, stats);
+        assert_eq!(back[1].episode_return, outcome.episode_return);
+        assert!(back[1].hit && back[1].invalid_state && !back[1].success);
+        for cut in 0..training.len() {
+            assert!(decode_reply(&training[..cut], Detail::Training, &mut back).is_err());
+        }
+        let error = encode_reply(Err("episode reset: bad"), Detail::Summary);
+        assert_eq!(
+            decode_reply(&error, Detail::Summary, &mut back),
+            Err("episode reset: bad".into())
+        );
+    }
+
+    #[test]
+    fn a_plan_expands_to_the_jobs_one_process_runs() {
+        let plan = JobPlan::Train {
+            run_seed: 9,
+            update: 4,
+            directions: 3,
+            repeats: 2,
+            sigma: 0.05,
+            replays: vec![(3, 77)],
+        };
+        let mut all = Vec::new();
+        plan.jobs(0..3, &mut all);
+        assert_eq!(all.len(), plan.len());
+        // Direction 1, repeat 1 (slot 3) replays seed 77 with both signs.
+        let replayed: Vec<usize> = (0..all.len()).filter(|&i| plan.replayed(i)).collect();
+        assert_eq!(replayed, vec![5, 7]);
+        assert_eq!((all[5].episode_seed, all[7].episode_seed), (77, 77));
+        assert_eq!(all[5].direction, Some((1, 0.05)));
+        assert_eq!(all[7].direction, Some((1, -0.05)));
+        assert_eq!(all[0].episode_seed, seeds::train_episode(9, 4, 0, 0));
+        // Any split of the groups concatenates to the whole.
+        let mut pieces = Vec::new();
+        for rank in 0..2 {
+            plan.jobs(share(plan.groups(), 2, rank), &mut pieces);
+        }
+        assert_eq!(pieces, all);
+    }
+}
