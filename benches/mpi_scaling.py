@@ -11,7 +11,8 @@ alternating them --rounds times (the machine is shared: medians over rounds):
   mpi-3      mpirun -n 3, 1 thread each (oversubscribed on 2 cores)
 
 and prints, as JSON: updates/s of each (from the metrics log's wall time, first update
-left out), the per-update costs rank 0 reports (its own rollouts, waiting, encoding and
+left out), the CPU seconds per update of all the job's processes (the work, whatever
+the machine's load), the per-update costs rank 0 reports (its own rollouts, waiting, encoding and
 decoding, broadcast, bytes), the model's inputs and its prediction for mpi-3.
 
     cargo build --release -p trainer --features mpi
@@ -25,6 +26,7 @@ import json
 import math
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -53,10 +55,16 @@ def run(config, trainer, args, updates):
         prefix = mpirun(config["ranks"]) if config["ranks"] else []
         command = prefix + [trainer, "train", "--config", args.config, "--out", out,
                             "--updates", str(updates), "--threads", str(config["threads"])]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         done = subprocess.run(command, capture_output=True, text=True, check=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
         walls = [json.loads(line)["wall_s"]
                  for line in open(os.path.join(out, "metrics.jsonl")) if line.strip()]
-        result = {"update_s": (walls[-1] - walls[0]) / (len(walls) - 1)}
+        # CPU seconds of every process of the job per update (start-up included): the work,
+        # whatever the machine's load; the wall time per update is what the load leaves.
+        result = {"update_s": (walls[-1] - walls[0]) / (len(walls) - 1),
+                  "cpu_s_per_update": cpu / len(walls)}
         m = TRAFFIC.search(done.stdout)
         if m:
             result.update({
@@ -128,6 +136,7 @@ def model(measured, args):
     Fitted on mpi-1 and mpi-2; mpi-3 (oversubscribed) checks the prediction."""
     wire = json.load(open(args.es_wire)) if args.es_wire else {}
     n = wire.get("directions", 125)
+    top = wire.get("top_directions", n)
     regenerate = wire.get("regenerate_perturbations_s", 0.0)
     one, two, three = measured["mpi-1"], measured["mpi-2"], measured["mpi-3"]
     serial = one["update_s"] - one["own_rollouts_s"]
@@ -145,7 +154,8 @@ def model(measured, args):
 
     def predict(ranks, cores):
         extra = regenerate * math.ceil(n / ranks) / n if ranks > 1 else 0.0
-        return serial + rollouts * share(ranks, cores) + extra + c * (ranks - 1)
+        return (serial_at(serial, regenerate, n, top, ranks) + rollouts * share(ranks, cores)
+                + extra + c * (ranks - 1))
 
     out = {
         "directions": n,
@@ -157,12 +167,28 @@ def model(measured, args):
         "measured": {f"mpi-{r}": measured[f"mpi-{r}"]["update_s"] for r in (1, 2, 3)},
     }
     out["mpi3_prediction_error"] = out["predicted"]["mpi-3"] / three["update_s"] - 1.0
+    # A rank with a core of its own takes the CPU time of the work: mpi-1's CPU seconds per
+    # update (its start-up spread over the updates) less the serial part.
+    cpu_rollouts = one.get("cpu_s_per_update", one["update_s"]) - serial
+    out["rollouts_one_core_cpu_s"] = cpu_rollouts
+    out["cores_the_job_got"] = {name: m["cpu_s_per_update"] / m["update_s"]
+                                for name, m in measured.items() if "cpu_s_per_update" in m}
     if args.mpi_bench:
-        out["cluster"] = cluster(json.load(open(args.mpi_bench)), wire, serial, rollouts, n)
+        out["cluster"] = cluster(json.load(open(args.mpi_bench)), wire, serial, cpu_rollouts, n, top)
     return out
 
 
-def cluster(bench, wire, serial, rollouts, n):
+def serial_at(serial, regenerate, n, top, ranks):
+    """Rank 0's serial work on R ranks: one process regenerates all N directions before
+    its rollouts; rank 0 of R regenerates its own share then, and in the step the kept
+    directions (top of N) that are not its own."""
+    if ranks == 1:
+        return serial
+    own = math.ceil(n / ranks) / n
+    return serial - regenerate + regenerate * (own + top / n * (1.0 - own))
+
+
+def cluster(bench, wire, serial, rollouts, n, top):
     """The projection to R ranks on R cores of a cluster: rollouts and regeneration by the
     largest share, rank 0's serial work, a binomial-tree broadcast of the order
     (ceil(log2 R) steps of latency + bytes / bandwidth), the answers (R - 1 messages into
@@ -194,14 +220,16 @@ def cluster(bench, wire, serial, rollouts, n):
             if ranks > 1:
                 comm = (math.ceil(math.log2(ranks)) * (alpha + order / beta)
                         + (ranks - 1) * alpha + outcomes * (ranks - 1) / ranks / beta + decode)
-            total = serial + compute + comm
+            rank0 = serial_at(serial, regenerate, n, top, ranks)
+            total = rank0 + compute + comm
             if crossover is None and comm > rollouts * largest:
                 crossover = ranks
-            if serial_bound is None and serial > rollouts * largest:
+            if serial_bound is None and rank0 > rollouts * largest:
                 serial_bound = ranks
             if ranks in (1, 16, 128, 1024):
                 row[str(ranks)] = {"update_s": total, "updates_per_s": 1 / total,
-                                   "comm_s": comm, "rollouts_s": rollouts * largest}
+                                   "comm_s": comm, "rollouts_s": rollouts * largest,
+                                   "serial_s": rank0}
         row["communication_exceeds_rollouts_at"] = crossover
         row["serial_exceeds_rollouts_at"] = serial_bound
         row["latency_s"], row["bandwidth_bytes_per_s"] = alpha, beta

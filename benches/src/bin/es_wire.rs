@@ -139,6 +139,7 @@ fn main() {
             "experiment": path,
             "parameters": dim,
             "directions": es.directions,
+            "top_directions": es.top_directions,
             "episodes_per_update": episodes,
             "order_bytes": message.len(),
             "outcome_bytes_per_update": reply.len(),

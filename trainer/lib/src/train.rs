@@ -476,7 +476,16 @@ impl<E: Environment> Trainer<E> {
             normalizer: normalizer(experiment, &state.obs_stats),
             detail: Detail::Training,
         };
-        let perturbations = self.pipeline.perturbations(es, key, state.theta.len());
+        // Over several ranks, rank 0 needs only its own share's directions now (the step
+        // regenerates the kept ones it lacks).
+        let ranks = self.distribution.as_ref().map_or(1, |d| d.ranks());
+        let perturbations = if ranks > 1 {
+            let own = crate::distributed::share(es.directions, ranks, 0);
+            self.pipeline
+                .perturbations_rows(es, key, state.theta.len(), own)
+        } else {
+            self.pipeline.perturbations(es, key, state.theta.len())
+        };
         let thresholds = experiment
             .stage_thresholds(self.progress.stage)
             .map_err(TrainError::Policy)?;

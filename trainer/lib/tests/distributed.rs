@@ -234,6 +234,22 @@ fn a_resume_on_another_rank_count_continues_bit_identically() {
 }
 
 #[test]
+fn plain_gaussian_directions_do_not_depend_on_the_rank_count() {
+    // Without orthogonalization each rank (and rank 0's step) generates only the
+    // directions it needs.
+    let mut experiment = toy_experiment(6);
+    experiment.es.orthogonal = false;
+    let one = scratch_dir("dist-plain-1");
+    let reference = train_experiment(experiment.clone(), &one, None, false, 1);
+    for ranks in [2, 3, 4] {
+        let dir = scratch_dir(&format!("dist-plain-{ranks}"));
+        let got = train_experiment(experiment.clone(), &dir, None, false, ranks);
+        assert_eq!(got.es, reference.es, "{ranks} ranks");
+        assert_eq!(untimed(&dir), untimed(&one), "{ranks} ranks");
+    }
+}
+
+#[test]
 fn missed_throw_replay_does_not_depend_on_the_rank_count() {
     let mut experiment = toy_experiment(6);
     for stage in &mut experiment.stages {

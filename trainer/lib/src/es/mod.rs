@@ -180,7 +180,7 @@ impl EsPipeline {
         config: &EsConfig,
         key: u64,
         dim: usize,
-        rows: std::ops::Range<usize>,
+        rows: impl IntoIterator<Item = usize>,
     ) -> &Perturbations {
         self.perturbations
             .regenerate_rows(key, config.directions, dim, config.orthogonal, rows);
@@ -224,9 +224,6 @@ impl EsPipeline {
             });
         }
         let dim = state.theta.len();
-        self.perturbations
-            .regenerate(first.key, config.directions, dim, config.orthogonal);
-
         self.plus.clear();
         self.plus.extend(returns.iter().map(|r| r.plus));
         self.minus.clear();
@@ -238,6 +235,15 @@ impl EsPipeline {
             &mut self.kept,
         );
         let kept = self.kept.len();
+        // Only the kept directions' vectors enter the step (already there when this
+        // process ran every rollout; a distributed rank 0 has only its own share).
+        self.perturbations.regenerate_rows(
+            first.key,
+            config.directions,
+            dim,
+            config.orthogonal,
+            self.kept.iter().map(|&k| seeds[k].index as usize),
+        );
 
         // Shape the 2b kept returns together: [plus of kept..., minus of kept...].
         self.shaped.clear();

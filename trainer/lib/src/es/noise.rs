@@ -43,8 +43,8 @@ pub struct Perturbations {
     directions: usize,
     dim: usize,
     orthogonal: bool,
-    /// The rows generated (all of them but after [`Perturbations::regenerate_rows`]).
-    rows: std::ops::Range<usize>,
+    /// Which rows hold their direction (all of them after [`Perturbations::regenerate`]).
+    generated: Vec<bool>,
     values: Vec<f32>,
     scratch: Vec<f64>,
 }
@@ -59,11 +59,13 @@ impl Perturbations {
             && self.directions == directions
             && self.dim == dim
             && self.orthogonal == orthogonal
-            && self.rows == (0..directions)
+            && self.generated.len() == directions
+            && self.generated.iter().all(|&g| g)
         {
             return;
         }
-        self.rows = 0..directions;
+        self.generated.clear();
+        self.generated.resize(directions, true);
         assert!(
             !orthogonal || directions <= dim,
             "orthogonal directions need N <= dim"
@@ -81,8 +83,9 @@ impl Perturbations {
         }
     }
 
-    /// Only directions `rows` of `key` (a rank's share of an update; the others are left
-    /// as they were and must not be read). Orthogonal directions depend on every earlier
+    /// Makes sure directions `rows` of `key` are there, generating the missing ones (a
+    /// rank's share of an update, or the directions an ES step keeps); the others are left
+    /// as they are and must not be read. Orthogonal directions depend on every earlier
     /// one, so they are all regenerated. Each row is the one [`Perturbations::regenerate`]
     /// makes.
     pub fn regenerate_rows(
@@ -91,31 +94,32 @@ impl Perturbations {
         directions: usize,
         dim: usize,
         orthogonal: bool,
-        rows: std::ops::Range<usize>,
+        rows: impl IntoIterator<Item = usize>,
     ) {
         if orthogonal {
             return self.regenerate(key, directions, dim, orthogonal);
         }
-        if self.key == Some(key)
+        if !(self.key == Some(key)
             && self.directions == directions
             && self.dim == dim
             && !self.orthogonal
-            && self.rows.start <= rows.start
-            && rows.end <= self.rows.end
+            && self.generated.len() == directions)
         {
-            return;
+            self.key = Some(key);
+            self.directions = directions;
+            self.dim = dim;
+            self.orthogonal = false;
+            self.values.resize(directions * dim, 0.0);
+            self.generated.clear();
+            self.generated.resize(directions, false);
         }
-        self.key = Some(key);
-        self.directions = directions;
-        self.dim = dim;
-        self.orthogonal = false;
-        self.values.resize(directions * dim, 0.0);
-        let rows = rows.start.min(directions)..rows.end.min(directions);
-        for index in rows.clone() {
-            let row = &mut self.values[index * dim..(index + 1) * dim];
-            fill_standard_normal(&mut direction_rng(key, index as u32), row);
+        for index in rows {
+            if index < directions && !self.generated[index] {
+                let row = &mut self.values[index * dim..(index + 1) * dim];
+                fill_standard_normal(&mut direction_rng(key, index as u32), row);
+                self.generated[index] = true;
+            }
         }
-        self.rows = rows;
     }
 
     fn orthogonalize(&mut self) {
@@ -154,7 +158,7 @@ impl Perturbations {
 
     pub fn direction(&self, index: usize) -> &[f32] {
         debug_assert!(
-            self.rows.contains(&index),
+            self.generated.get(index) == Some(&true),
             "direction {index} was not generated"
         );
         &self.values[index * self.dim..(index + 1) * self.dim]
