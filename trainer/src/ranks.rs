@@ -32,14 +32,9 @@ impl Part {
 /// The ranks of the MPI job that started this process, by the launcher's environment
 /// (before, or without, MPI): None when no launcher did.
 fn launcher_size() -> Option<usize> {
-    [
-        "OMPI_COMM_WORLD_SIZE",
-        "PMI_SIZE",
-        "PMIX_SIZE",
-        "MPI_LOCALNRANKS",
-    ]
-    .iter()
-    .find_map(|name| std::env::var(name).ok()?.parse().ok())
+    ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE"]
+        .iter()
+        .find_map(|name| std::env::var(name).ok()?.parse().ok())
 }
 
 /// This process's rank by the launcher's environment.
