@@ -65,15 +65,22 @@ pub fn join(loaded: Result<String, Failure>, what: &str) -> Result<Part, Failure
             .map_err(|f| f.message.as_str());
         if mpi.rank() == 0 {
             let refused = handshake_coordinator(&mut mpi, own, what);
-            return match (refused, loaded) {
-                (Ok(()), Ok(_)) => Ok(Part::Lead(Distribution::new(Box::new(mpi)))),
-                (Err(e), Err(own)) => Err(Failure {
+            let failure = match (refused, loaded) {
+                (Ok(()), Ok(_)) => return Ok(Part::Lead(Distribution::new(Box::new(mpi)))),
+                (Err(e), Err(own)) => Failure {
                     code: own.code,
                     message: e.to_string(),
-                }),
-                (Err(e), Ok(_)) => Err(crate::bad_input(e)),
-                (Ok(()), Err(own)) => Err(own),
+                },
+                (Err(e), Ok(_)) => crate::bad_input(e),
+                (Ok(()), Err(own)) => own,
             };
+            // Said now, before MPI_Finalize: the other ranks leave (non-zero) once rank 0
+            // reaches it, and mpirun then ends this process too, maybe before main prints.
+            eprintln!("trainer: {}", failure.message);
+            return Err(Failure {
+                code: failure.code,
+                message: String::new(),
+            });
         }
         return match handshake_follower(&mut mpi, own) {
             Ok(()) => Ok(Part::Follow(mpi)),
