@@ -173,6 +173,20 @@ impl EsPipeline {
         &self.perturbations
     }
 
+    /// Only directions `rows` of `key` (a rank's share; see
+    /// [`Perturbations::regenerate_rows`]).
+    pub fn perturbations_rows(
+        &mut self,
+        config: &EsConfig,
+        key: u64,
+        dim: usize,
+        rows: impl IntoIterator<Item = usize>,
+    ) -> &Perturbations {
+        self.perturbations
+            .regenerate_rows(key, config.directions, dim, config.orthogonal, rows);
+        &self.perturbations
+    }
+
     /// One update: top-b filtering, shaping, gradient estimate, optimizer step, and the
     /// observation statistics of this update's rollouts merged in.
     pub fn tell(
@@ -210,9 +224,6 @@ impl EsPipeline {
             });
         }
         let dim = state.theta.len();
-        self.perturbations
-            .regenerate(first.key, config.directions, dim, config.orthogonal);
-
         self.plus.clear();
         self.plus.extend(returns.iter().map(|r| r.plus));
         self.minus.clear();
@@ -224,6 +235,15 @@ impl EsPipeline {
             &mut self.kept,
         );
         let kept = self.kept.len();
+        // Only the kept directions' vectors enter the step (already there when this
+        // process ran every rollout; a distributed rank 0 has only its own share).
+        self.perturbations.regenerate_rows(
+            first.key,
+            config.directions,
+            dim,
+            config.orthogonal,
+            self.kept.iter().map(|&k| seeds[k].index as usize),
+        );
 
         // Shape the 2b kept returns together: [plus of kept..., minus of kept...].
         self.shaped.clear();

@@ -43,6 +43,8 @@ pub struct Perturbations {
     directions: usize,
     dim: usize,
     orthogonal: bool,
+    /// Which rows hold their direction (all of them after [`Perturbations::regenerate`]).
+    generated: Vec<bool>,
     values: Vec<f32>,
     scratch: Vec<f64>,
 }
@@ -57,9 +59,13 @@ impl Perturbations {
             && self.directions == directions
             && self.dim == dim
             && self.orthogonal == orthogonal
+            && self.generated.len() == directions
+            && self.generated.iter().all(|&g| g)
         {
             return;
         }
+        self.generated.clear();
+        self.generated.resize(directions, true);
         assert!(
             !orthogonal || directions <= dim,
             "orthogonal directions need N <= dim"
@@ -74,6 +80,45 @@ impl Perturbations {
         }
         if orthogonal {
             self.orthogonalize();
+        }
+    }
+
+    /// Makes sure directions `rows` of `key` are there, generating the missing ones (a
+    /// rank's share of an update, or the directions an ES step keeps); the others are left
+    /// as they are and must not be read. Orthogonal directions depend on every earlier
+    /// one, so they are all regenerated. Each row is the one [`Perturbations::regenerate`]
+    /// makes.
+    pub fn regenerate_rows(
+        &mut self,
+        key: u64,
+        directions: usize,
+        dim: usize,
+        orthogonal: bool,
+        rows: impl IntoIterator<Item = usize>,
+    ) {
+        if orthogonal {
+            return self.regenerate(key, directions, dim, orthogonal);
+        }
+        if !(self.key == Some(key)
+            && self.directions == directions
+            && self.dim == dim
+            && !self.orthogonal
+            && self.generated.len() == directions)
+        {
+            self.key = Some(key);
+            self.directions = directions;
+            self.dim = dim;
+            self.orthogonal = false;
+            self.values.resize(directions * dim, 0.0);
+            self.generated.clear();
+            self.generated.resize(directions, false);
+        }
+        for index in rows {
+            if index < directions && !self.generated[index] {
+                let row = &mut self.values[index * dim..(index + 1) * dim];
+                fill_standard_normal(&mut direction_rng(key, index as u32), row);
+                self.generated[index] = true;
+            }
         }
     }
 
@@ -112,6 +157,10 @@ impl Perturbations {
     }
 
     pub fn direction(&self, index: usize) -> &[f32] {
+        debug_assert!(
+            self.generated.get(index) == Some(&true),
+            "direction {index} was not generated"
+        );
         &self.values[index * self.dim..(index + 1) * self.dim]
     }
 }
@@ -159,6 +208,13 @@ mod tests {
         let mut row = vec![0.0; 100];
         fill_standard_normal(&mut direction_rng(42, 2), &mut row);
         assert_eq!(row, a.direction(2));
+        // As a rank's share does.
+        let mut share = Perturbations::default();
+        share.regenerate_rows(42, 4, 100, false, 1..3);
+        assert_eq!(share.direction(1), a.direction(1));
+        assert_eq!(share.direction(2), a.direction(2));
+        share.regenerate(42, 4, 100, false);
+        assert_eq!(share.values, a.values);
     }
 
     #[test]
