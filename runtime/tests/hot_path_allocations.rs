@@ -259,10 +259,10 @@ fn recorded_ticks_allocate_nothing() {
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
     let recording = run.recording.as_ref().expect("a recording");
+    // Lockstep waits for the recorder when its queue is full: the recording is whole.
+    assert_eq!(recording.dropped, 0, "{recording:?}");
     assert_eq!(recording.swaps, 2, "{recording:?}");
-    if recording.dropped == 0 {
-        assert_eq!(recording.observations, run.total_ticks, "{recording:?}");
-    }
+    assert_eq!(recording.observations, run.total_ticks, "{recording:?}");
     assert!(recording.observations + recording.dropped >= run.total_ticks);
 
     let run = counted_run(Mode::Realtime, 20, 120, 10, false, true);

@@ -43,6 +43,11 @@ use crate::record::recorder::{
     LoopRecord, RecordError, RecordTap, Recorder, RecordingSetup, RecordingSummary, SceneSource,
 };
 
+/// How long a lockstep tick waits for the recorder to free a queue slot before dropping the
+/// record: far longer than the recorder takes to drain a chunk, short enough that a dead
+/// recorder does not hang the run.
+const LOCKSTEP_RECORD_PATIENCE: std::time::Duration = std::time::Duration::from_secs(1);
+
 /// The robot and ball state the simulator publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RobotState {
@@ -784,12 +789,18 @@ impl<B: SimBackend> SimLoop<B> {
         })
     }
 
-    /// Queues `record` for the recorder, if the run records (never blocks: a full queue
-    /// drops it and counts).
+    /// Queues `record` for the recorder, if the run records. Realtime never blocks: a full
+    /// queue drops it and counts. Lockstep has no deadline, so it waits (a bounded while)
+    /// for the recorder to free a slot and the recording is whole.
     #[inline]
     fn note(&mut self, record: LoopRecord) {
+        let lockstep = self.config.mode == Mode::Lockstep;
         if let Some(tap) = self.tap.as_mut() {
-            tap.push(record);
+            if lockstep {
+                tap.push_patiently(record, LOCKSTEP_RECORD_PATIENCE);
+            } else {
+                tap.push(record);
+            }
         }
     }
 

@@ -98,6 +98,32 @@ impl RecordTap {
         }
     }
 
+    /// Queues `record`, waiting (yielding the core) while the queue is full, for at most
+    /// `patience`: for lockstep runs, which have no deadline, so that the recording is whole
+    /// however fast the loop goes. A recorder that frees no slot in that time (stopped or
+    /// dead) has the record dropped and counted, so the run never hangs on it.
+    pub fn push_patiently(&mut self, record: LoopRecord, patience: Duration) {
+        let mut record = record;
+        let mut waiting_since = None;
+        loop {
+            match self.producer.push(record) {
+                Ok(()) => {
+                    self.pushed += 1;
+                    return;
+                }
+                Err(rtrb::PushError::Full(back)) => {
+                    let since = *waiting_since.get_or_insert_with(std::time::Instant::now);
+                    if since.elapsed() >= patience {
+                        self.dropped += 1;
+                        return;
+                    }
+                    record = back;
+                    std::thread::yield_now();
+                }
+            }
+        }
+    }
+
     /// Records dropped because the queue was full.
     pub fn dropped(&self) -> u64 {
         self.dropped
