@@ -121,10 +121,15 @@ fn serve(args: &PolicyServeArgs) -> Result<(), (String, bool)> {
 pub fn run(args: &PolicyServeArgs) -> std::process::ExitCode {
     match serve(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err((message, bad_input)) => {
-            eprintln!("policy-process: {message}");
-            std::process::ExitCode::from(if bad_input { 2 } else { 1 })
-        }
+        Err((message, bad_input)) => rally_cli::fail(
+            "policy-process",
+            message,
+            if bad_input {
+                rally_cli::BAD_INPUT
+            } else {
+                rally_cli::RUN_FAILED
+            },
+        ),
     }
 }
 

@@ -35,9 +35,12 @@ where
 
 /// Prints `program: message` on standard error and returns exit code `code`.
 pub fn fail(program: &str, message: impl std::fmt::Display, code: u8) -> ExitCode {
-    // Not eprintln!, which panics when standard error is a closed pipe.
+    // Not eprintln!, which panics when standard error is a closed pipe; and the whole line in
+    // one write, which a pipe keeps whole (standard error is unbuffered, so a formatted
+    // write is several, and a child's line could be cut by its launcher's in between).
     use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "{program}: {message}");
+    let line = format!("{program}: {message}\n");
+    let _ = std::io::stderr().write_all(line.as_bytes());
     ExitCode::from(code)
 }
 
