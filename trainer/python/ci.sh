@@ -23,7 +23,8 @@ if [[ ! -x "$venv/bin/python" ]]; then
 fi
 # shellcheck disable=SC1091
 source "$venv/bin/activate"
-pip_quiet=(--quiet --disable-pip-version-check)
+# No wheel cache: torch's wheels are gigabytes and are installed once per venv.
+pip_quiet=(--quiet --disable-pip-version-check --no-cache-dir)
 
 step "installing maturin, numpy, gymnasium, pytest, mcap, jsonschema"
 python -m pip install "${pip_quiet[@]}" maturin numpy gymnasium pytest mcap jsonschema
@@ -35,6 +36,12 @@ else
     python -m pip install "${pip_quiet[@]}" --timeout 15 --retries 0 torch \
         --index-url https://download.pytorch.org/whl/cpu \
         || { step "CPU index unreachable: torch from PyPI"; python -m pip install "${pip_quiet[@]}" torch; }
+fi
+# PyPI's torch brings triton, the GPU kernel compiler (~1 GB); the CPU checks here never
+# import it, and the check machine's disk is small.
+if python -m pip show triton >/dev/null 2>&1; then
+    step "removing triton (unused on CPU)"
+    python -m pip uninstall --quiet --yes triton
 fi
 
 step "building and installing rally (release)"
