@@ -12,7 +12,7 @@ use clap::{Parser, Subcommand};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs};
 use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use rally_runtime::loops::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
+    EpisodeScore, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use shm_schemas::frames::{FRAME_JOINT_COUNT, ObservationFrame};
 
@@ -83,9 +83,9 @@ impl SimBackend for FakeWorld {
         }
     }
 
-    fn episode_outcome(&self) -> EpisodeOutcome {
+    fn episode_score(&self) -> EpisodeScore {
         let hit = (self.state.joints[0] - self.state.ball[0]).abs() < 0.5;
-        EpisodeOutcome {
+        EpisodeScore {
             hit,
             success: hit && self.state.joints[1] > 0.0,
             legal_success: false,

@@ -20,7 +20,7 @@ use rally_runtime::loops::policy_loop::{
     PolicyBackend, PolicyLoop, PolicyLoopConfig, PollOutcome, ServeRole,
 };
 use rally_runtime::loops::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimLoop, SimLoopConfig, SimStep, TickOutcome,
+    EpisodeScore, RobotState, SimBackend, SimLoop, SimLoopConfig, SimStep, TickOutcome,
 };
 use rally_runtime::plumbing::ipc::{self, Role};
 use rally_runtime::plumbing::pacer::Mode;
@@ -62,8 +62,8 @@ impl SimBackend for LineWorld {
             done: self.tick == 20,
         }
     }
-    fn episode_outcome(&self) -> EpisodeOutcome {
-        EpisodeOutcome {
+    fn episode_score(&self) -> EpisodeScore {
+        EpisodeScore {
             hit: self.state.joints[0] > 0.0,
             success: false,
             legal_success: false,

@@ -4,7 +4,7 @@
 use clap::Args;
 use rally_runtime::cli::SimServeArgs;
 use rally_runtime::loops::sim_loop::{
-    EpisodeOutcome, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
+    EpisodeScore, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use rally_runtime::record::recorder::SceneSource;
 use rally_sim::{BallDistribution, Observation, SimConfig, World};
@@ -56,9 +56,9 @@ impl SimBackend for WorldBackend {
         Some(Box::new(Scene::new(self.world.config().ball_radius)))
     }
 
-    fn episode_outcome(&self) -> EpisodeOutcome {
+    fn episode_score(&self) -> EpisodeScore {
         let record = self.world.record();
-        EpisodeOutcome {
+        EpisodeScore {
             hit: record.hit,
             success: record.success,
             legal_success: record.legal_success,

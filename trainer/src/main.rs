@@ -18,7 +18,6 @@ use rally_trainer::{bench, eval, plot};
 #[cfg(feature = "mpi")]
 mod mpi_link;
 mod ranks;
-mod signal;
 
 #[cfg(feature = "mpi")]
 use rally_trainer::distributed::Setting;
@@ -243,7 +242,7 @@ fn suite(command: SuiteCommand) -> Result<String, Failure> {
                 });
             }
             let mut distribution = part.distribution();
-            let stop = signal::install_sigint_handler();
+            let stop = stop_on_ctrl_c();
             let mut last_line = std::time::Instant::now();
             let end = suite::run_suite(&plan, threads, stop, &mut distribution, &mut |progress| {
                 match progress {
@@ -390,15 +389,76 @@ fn sim_pool(
     Ok(WorkerPool::new(workers))
 }
 
-fn progress_bar(total: u64, position: u64) -> ProgressBar {
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} updates {msg}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    bar.set_position(position);
-    bar
+/// Ctrl-C (SIGINT) stops a run after its current update, which then writes a checkpoint;
+/// a second one kills. SIGTERM keeps its default: under mpirun it is how the launcher ends
+/// every rank at once (docs/TRAINER.md, "Beyond one machine").
+fn stop_on_ctrl_c() -> &'static std::sync::atomic::AtomicBool {
+    rally_cli::stop::install(&[libc::SIGINT], rally_cli::stop::SecondSignal::Kills)
+}
+
+/// The progress of `trainer train`: a bar with the recent updates' means on a terminal,
+/// else a plain line every `check_every` updates.
+struct ProgressLine {
+    bar: ProgressBar,
+    check_every: u64,
+    recent: Recent,
+}
+
+impl ProgressLine {
+    fn new(total: u64, position: u64, check_every: u64) -> Self {
+        let bar = ProgressBar::new(total);
+        bar.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} updates {msg}")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+        bar.set_position(position);
+        Self {
+            bar,
+            check_every,
+            recent: Recent {
+                window: Default::default(),
+            },
+        }
+    }
+
+    fn show(&mut self, m: &UpdateMetrics) {
+        let line = self.recent.push(m);
+        if self.bar.is_hidden() {
+            if m.update.is_multiple_of(self.check_every) {
+                println!("update {}: {line}", m.update);
+            }
+        } else {
+            self.bar.set_position(m.update);
+            self.bar.set_message(line);
+        }
+    }
+
+    fn finish(&self) {
+        self.bar.finish();
+    }
+}
+
+/// How a training run ended, and its best check, for the final line.
+fn run_end_words(
+    end: RunEnd,
+    best: Option<&rally_trainer::checkpoint::BestPolicy>,
+) -> (&'static str, String) {
+    let how = match end {
+        RunEnd::Finished => "finished",
+        RunEnd::Interrupted => "interrupted, checkpoint written",
+    };
+    let best = best
+        .map(|b| {
+            format!(
+                ", best check success {:.1}% at update {} ({})",
+                100.0 * b.check_success,
+                b.update,
+                b.hash
+            )
+        })
+        .unwrap_or_default();
+    (how, best)
 }
 
 /// Means of the last few updates, for the progress line.
@@ -512,47 +572,18 @@ fn train_lead(
     if let Some(d) = distribution.take() {
         trainer.distribute(d, 0);
     }
-    let stop = signal::install_sigint_handler();
-    let bar = progress_bar(total, trainer.state().update);
-    let plain = bar.is_hidden();
-    let mut recent = Recent {
-        window: Default::default(),
-    };
-    let end = trainer.run(updates, stop, &mut |m| {
-        let line = recent.push(m);
-        if plain {
-            if m.update % check_every == 0 {
-                println!("update {}: {line}", m.update);
-            }
-        } else {
-            bar.set_position(m.update);
-            bar.set_message(line);
-        }
-    });
+    let stop = stop_on_ctrl_c();
+    let mut progress = ProgressLine::new(total, trainer.state().update, check_every);
+    let end = trainer.run(updates, stop, &mut |m| progress.show(m));
     *distribution = trainer.take_distribution();
     let end = end.map_err(failed)?;
-    bar.finish();
+    progress.finish();
     let p = trainer.progress();
     let traffic = distribution
         .as_ref()
         .map(|d| ranks::traffic_line(d, p.es.update - first_update))
         .unwrap_or_default();
-    let best = p
-        .best
-        .as_ref()
-        .map(|b| {
-            format!(
-                ", best check success {:.1}% at update {} ({})",
-                100.0 * b.check_success,
-                b.update,
-                b.hash
-            )
-        })
-        .unwrap_or_default();
-    let how = match end {
-        RunEnd::Finished => "finished",
-        RunEnd::Interrupted => "interrupted, checkpoint written",
-    };
+    let (how, best) = run_end_words(end, p.best.as_ref());
     Ok(format!(
         "{how}: {} updates, {} episodes, {:.0} s{best}; checkpoint {}{traffic}",
         p.es.update,
@@ -576,12 +607,8 @@ fn train_ppo(
     let check_every = experiment.training.check_every;
     let mut trainer =
         PpoTrainer::start(experiment, out, resume, threads, make).map_err(bad_input)?;
-    let stop = signal::install_sigint_handler();
-    let bar = progress_bar(total, trainer.state().update);
-    let plain = bar.is_hidden();
-    let mut recent = Recent {
-        window: Default::default(),
-    };
+    let stop = stop_on_ctrl_c();
+    let mut progress = ProgressLine::new(total, trainer.state().update, check_every);
     let mut throughput = (0.0, 0.0, 0u64);
     let end = trainer
         .run(updates, stop, &mut |m| {
@@ -590,35 +617,12 @@ fn train_ppo(
                 throughput.1 += p.update_samples_per_s;
                 throughput.2 += 1;
             }
-            let line = recent.push(m);
-            if plain {
-                if m.update % check_every == 0 {
-                    println!("update {}: {line}", m.update);
-                }
-            } else {
-                bar.set_position(m.update);
-                bar.set_message(line);
-            }
+            progress.show(m);
         })
         .map_err(failed)?;
-    bar.finish();
+    progress.finish();
     let p = trainer.progress();
-    let best = p
-        .best
-        .as_ref()
-        .map(|b| {
-            format!(
-                ", best check success {:.1}% at update {} ({})",
-                100.0 * b.check_success,
-                b.update,
-                b.hash
-            )
-        })
-        .unwrap_or_default();
-    let how = match end {
-        RunEnd::Finished => "finished",
-        RunEnd::Interrupted => "interrupted, checkpoint written",
-    };
+    let (how, best) = run_end_words(end, p.best.as_ref());
     let n = throughput.2.max(1) as f64;
     Ok(format!(
         "{how}: {} PPO updates, {} episodes, {:.0} s, {:.0} samples/s rollouts, {:.0} samples/s update step{best}; checkpoint {}",

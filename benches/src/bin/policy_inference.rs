@@ -2,6 +2,10 @@
 //! single thread, for the paper's architectures; then the cost of receiving a
 //! new blob (`parse_blob`) and swapping it into a running policy (`set_params`).
 //!
+//! Then the hierarchical policy (two ES networks and the landing prediction that picks
+//! one) on real full-table throws, by step of the episode: the first steps, while the rule
+//! has not decided, also integrate the ball's flight.
+//!
 //! Last, the first step after a sleep like the 100 Hz loop's, with and without the
 //! policy process's warming.
 //!
@@ -14,8 +18,10 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use rally_policy::robot::OBS_LEN;
+use rally_policy::hierarchical::{HierarchicalParams, HierarchicalPolicy, SelectionRule};
+use rally_policy::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{Architecture, CnnSpec, Evaluation, MlpSpec, Policy, PolicyParams, parse_blob};
+use rally_sim::{BallDistribution, SimConfig, World};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -126,6 +132,92 @@ fn measure_swaps(label: &str, architecture: Architecture) {
         swap_p50,
         swap_p99
     );
+}
+
+/// The observations of `throws` full-table episodes with the robot holding still (the
+/// ball's flight is what the hierarchical rule reads; the joints only feed the networks).
+fn full_table_episodes(throws: u64) -> Vec<Vec<[f32; OBS_LEN]>> {
+    let config = SimConfig {
+        distribution: BallDistribution::Full,
+        ..SimConfig::default()
+    };
+    let mut world = World::new(config).expect("the default simulator");
+    (0..throws)
+        .map(|seed| {
+            let mut episode = vec![world.reset(seed).expect("a throw").to_f32()];
+            loop {
+                let step = world.step(&[0.0; JOINT_COUNT]);
+                episode.push(step.observation.to_f32());
+                if step.done {
+                    break episode;
+                }
+            }
+        })
+        .collect()
+}
+
+/// `HierarchicalPolicy::act` per step of the episode, over `throws` real throws, each
+/// played `rounds` times: steps before the rule's decision (which also predict the
+/// landing point) apart from the steps after it.
+fn measure_hierarchical(throws: u64, rounds: usize) {
+    let network = || PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 7);
+    let params = HierarchicalParams {
+        forehand: network(),
+        backhand: PolicyParams::initialize(Architecture::Cnn(CnnSpec::ES), 8),
+        rule: SelectionRule::default(),
+    };
+    let mut policy = HierarchicalPolicy::new(&params);
+    let episodes = full_table_episodes(throws);
+    let (mut deciding, mut decided) = (Vec::new(), Vec::new());
+    for round in 0..=rounds {
+        for episode in &episodes {
+            policy.reset();
+            for observation in episode {
+                let before = policy.chosen().is_none();
+                let start = Instant::now();
+                black_box(policy.act(black_box(observation)).unwrap());
+                let took = start.elapsed().as_nanos() as u64;
+                // Round 0 warms the caches and is not kept.
+                if round > 0 {
+                    if before { &mut deciding } else { &mut decided }.push(took);
+                }
+            }
+        }
+    }
+    let mut single = Policy::new(&network());
+    let mut alone = Vec::new();
+    for round in 0..=rounds {
+        for episode in &episodes {
+            single.reset();
+            for observation in episode {
+                let start = Instant::now();
+                black_box(single.act(black_box(observation)).unwrap());
+                if round > 0 {
+                    alone.push(start.elapsed().as_nanos() as u64);
+                }
+            }
+        }
+    }
+    println!(
+        "{:<34} {:>8} {:>7} {:>7} {:>7} {:>8} {:>8}",
+        "hierarchical (ns per step)", "steps", "p50", "p90", "p99", "p99.9", "max"
+    );
+    for (label, mut times) in [
+        ("until the rule decides", deciding),
+        ("after the decision", decided),
+        ("one cnn 8-12-8, same steps", alone),
+    ] {
+        times.sort_unstable();
+        println!(
+            "{label:<34} {:>8} {:>7} {:>7} {:>7} {:>8} {:>8}",
+            times.len(),
+            percentile(&times, 0.5),
+            percentile(&times, 0.9),
+            percentile(&times, 0.99),
+            percentile(&times, 0.999),
+            times[times.len() - 1],
+        );
+    }
 }
 
 /// How the control thread prepares for the observation after its sleep between ticks.
@@ -258,6 +350,9 @@ fn main() {
     measure_swaps("cnn 8-12-8 (ES)", Architecture::Cnn(CnnSpec::ES));
     measure_swaps("cnn 32-64-32 gated", Architecture::Cnn(ppo_large));
     measure_swaps("mlp 88-50-10-8", Architecture::Mlp(MlpSpec::baseline()));
+
+    println!();
+    measure_hierarchical(200, 5);
 
     const TICKS: usize = 300;
     println!();

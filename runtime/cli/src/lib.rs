@@ -3,6 +3,8 @@
 //! (arguments, files, blobs) exits [`BAD_INPUT`], a run that started and failed exits
 //! [`RUN_FAILED`], `--help` and `--version` print to standard output and exit 0.
 
+pub mod stop;
+
 use std::process::ExitCode;
 
 /// Exit code for bad input: arguments, files, blobs, anything refused before a run.

@@ -13,12 +13,12 @@ use std::time::Duration;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{
-    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, command_flags,
+    CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, command_flags,
     observation_flags,
 };
 
 use crate::plumbing::clock::monotonic_ns;
-use crate::plumbing::ipc::{self, IpcError, Role};
+use crate::plumbing::ipc::{self, IpcError};
 use crate::record::reader::Recording;
 
 /// One step of a replay: the observation to send and the command recorded for it.
@@ -167,24 +167,15 @@ pub fn drive(
     connect_timeout: Duration,
     answer_timeout: Duration,
 ) -> Result<ReplayOutcome, ReplayError> {
-    let node = ipc::create_node(Role::Simulator, instance)?;
-    ipc::cleanup_dead_nodes(&node);
-    ipc::ensure_sole(Role::Simulator, instance, &node)?;
-    let observation_service = ipc::observation_service(&node, instance)?;
-    let command_service = ipc::command_service(&node, instance)?;
-    let ready_service = ipc::observation_ready_service(&node, instance)?;
-    let observations = observation_service
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc::port_error(instance, Channel::Observation, "publisher", e))?;
-    let commands = command_service
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc::port_error(instance, Channel::Command, "subscriber", e))?;
-    let ready = ready_service
-        .notifier_builder()
-        .create()
-        .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
+    let ipc::SimulatorPorts {
+        node: _node,
+        observation_service,
+        command_service,
+        ready_service,
+        observations,
+        commands,
+        observation_ready: ready,
+    } = ipc::SimulatorPorts::open(instance)?;
 
     let give_up = monotonic_ns() + connect_timeout.as_nanos() as u64;
     while observation_service.dynamic_config().number_of_subscribers() == 0

@@ -15,7 +15,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use shm_schemas::frames::{
-    Channel, CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
+    CommandFrame, FRAME_JOINT_COUNT, InstanceName, ObservationFrame, SAFE_VELOCITIES,
     SCHEMA_VERSION, command_flags, observation_flags,
 };
 
@@ -33,7 +33,7 @@ use crate::loops::inject::InjectPlan;
 use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
 use crate::loops::standby::StandbyLink;
 use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, spin_until_ns};
-use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, Role};
+use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError};
 pub use crate::plumbing::pacer::Mode;
 use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
 use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
@@ -73,9 +73,9 @@ pub struct SimStep {
     pub done: bool,
 }
 
-/// How an episode ended.
+/// How an episode ended, as the run report counts it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct EpisodeOutcome {
+pub struct EpisodeScore {
     /// The paddle hit the ball.
     pub hit: bool,
     /// The returned ball landed on the opponent's side.
@@ -94,7 +94,7 @@ pub trait SimBackend {
     /// Applies joint velocities for one control period.
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
     /// The outcome of the episode that just ended.
-    fn episode_outcome(&self) -> EpisodeOutcome;
+    fn episode_score(&self) -> EpisodeScore;
     /// One line naming the world's model, for the run report (called once, off the hot
     /// path).
     fn model_description(&self) -> String {
@@ -554,33 +554,15 @@ impl<B: SimBackend> SimLoop<B> {
     pub fn new(config: &SimLoopConfig, mut backend: B) -> Result<Self, SimServeError> {
         config.validate().map_err(SimServeError::InvalidArguments)?;
         let instance = &config.instance;
-        let node = ipc::create_node(Role::Simulator, instance)?;
-        ipc::cleanup_dead_nodes(&node);
-        ipc::ensure_sole(Role::Simulator, instance, &node)?;
-        let observation_service = ipc::observation_service(&node, instance)?;
-        let command_service = ipc::command_service(&node, instance)?;
-        let ready_service = ipc::observation_ready_service(&node, instance)?;
-        let observations = observation_service
-            .publisher_builder()
-            .create()
-            .map_err(|e| {
-                // Two simulators started at the same moment both pass the guard above; the
-                // service's single publisher slot then refuses the second one, which names
-                // the first if it can.
-                ipc::ensure_sole(Role::Simulator, instance, &node)
-                    .err()
-                    .unwrap_or_else(|| {
-                        ipc::port_error(instance, Channel::Observation, "publisher", e)
-                    })
-            })?;
-        let commands = command_service
-            .subscriber_builder()
-            .create()
-            .map_err(|e| ipc::port_error(instance, Channel::Command, "subscriber", e))?;
-        let observation_ready = ready_service
-            .notifier_builder()
-            .create()
-            .map_err(|e| ipc::port_error(instance, Channel::ObservationReady, "notifier", e))?;
+        let ipc::SimulatorPorts {
+            node,
+            observation_service,
+            command_service,
+            ready_service,
+            observations,
+            commands,
+            observation_ready,
+        } = ipc::SimulatorPorts::open(instance)?;
         let standby = config
             .standby_after_us
             .map(|after_us| StandbyLink::open(&node, instance, after_us * 1000))
@@ -1101,9 +1083,9 @@ impl<B: SimBackend> SimLoop<B> {
     /// world for the next one, unless that was the last throw.
     fn end_episode(&mut self, state_nan: bool) -> Result<TickOutcome, SimServeError> {
         let result = if state_nan {
-            EpisodeOutcome::default()
+            EpisodeScore::default()
         } else {
-            self.backend.episode_outcome()
+            self.backend.episode_score()
         };
         self.stats.throws += 1;
         self.stats.hits += u64::from(result.hit);

@@ -6,6 +6,9 @@ use std::fmt;
 use std::path::Path;
 
 use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, ObservationFrame, ParamVerdict};
 
@@ -14,12 +17,13 @@ pub const DEFAULT_CONNECT_TIMEOUT_S: f64 = 30.0;
 
 /// The iceoryx2 service flavour Rally uses: inter-process, one thread per port.
 pub type Ipc = ipc::Service;
+/// A publish-subscribe service of fixed-size frames.
+pub type FrameService<Frame> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, Frame, ()>;
 /// The observation publish-subscribe service.
-pub type ObservationService =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, ObservationFrame, ()>;
+pub type ObservationService = FrameService<ObservationFrame>;
 /// The command publish-subscribe service.
-pub type CommandService =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, CommandFrame, ()>;
+pub type CommandService = FrameService<CommandFrame>;
 /// An event service (observation ready, standby wake, standby answered).
 pub type EventService = iceoryx2::service::port_factory::event::PortFactory<Ipc>;
 /// The "observation ready" event service.
@@ -470,16 +474,7 @@ pub fn observation_service(
     node: &Node<Ipc>,
     instance: &InstanceName,
 ) -> Result<ObservationService, IpcError> {
-    let (text, name) = service_name(instance, Channel::Observation)?;
-    node.service_builder(&name)
-        .publish_subscribe::<ObservationFrame>()
-        .max_publishers(1)
-        .max_subscribers(4)
-        .history_size(0)
-        .subscriber_max_buffer_size(4)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| service_error(&text, e))
+    frame_service::<ObservationFrame>(node, instance, Channel::Observation, 1)
 }
 
 /// The command service: two publishers so that a restarted policy can connect before the
@@ -504,10 +499,21 @@ fn command_channel_service(
     instance: &InstanceName,
     channel: Channel,
 ) -> Result<CommandService, IpcError> {
+    frame_service::<CommandFrame>(node, instance, channel, 2)
+}
+
+/// A frame channel: a few subscribers (the peer and monitors) with small buffers that
+/// overwrite the oldest frame, and no history (a late joiner must not act on a stale frame).
+fn frame_service<Frame: fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<Ipc>,
+    instance: &InstanceName,
+    channel: Channel,
+    max_publishers: usize,
+) -> Result<FrameService<Frame>, IpcError> {
     let (text, name) = service_name(instance, channel)?;
     node.service_builder(&name)
-        .publish_subscribe::<CommandFrame>()
-        .max_publishers(2)
+        .publish_subscribe::<Frame>()
+        .max_publishers(max_publishers)
         .max_subscribers(4)
         .history_size(0)
         .subscriber_max_buffer_size(4)
@@ -555,6 +561,62 @@ pub fn params_service(
         .max_active_requests_per_client(1)
         .open_or_create()
         .map_err(|e| service_error(&text, e))
+}
+
+/// The simulator's side of an instance: its node (what other processes see as the
+/// instance's simulator), the three services it owns and its ports on them. The serve loop
+/// opens it, and so does `rally replay`, which stands in for the simulator.
+pub struct SimulatorPorts {
+    /// Kept alive for the run.
+    pub node: Node<Ipc>,
+    pub observation_service: ObservationService,
+    pub command_service: CommandService,
+    /// Tells whether any policy waits on the observation-ready event.
+    pub ready_service: ObservationReadyService,
+    pub observations: Publisher<Ipc, ObservationFrame, ()>,
+    pub commands: Subscriber<Ipc, CommandFrame, ()>,
+    pub observation_ready: Notifier<Ipc>,
+}
+
+impl SimulatorPorts {
+    /// Creates the simulator's node (after removing dead nodes' leftovers) and its ports,
+    /// refusing to start while another simulator is alive on `instance`.
+    pub fn open(instance: &InstanceName) -> Result<Self, IpcError> {
+        let node = create_node(Role::Simulator, instance)?;
+        cleanup_dead_nodes(&node);
+        ensure_sole(Role::Simulator, instance, &node)?;
+        let observation_service = observation_service(&node, instance)?;
+        let command_service = command_service(&node, instance)?;
+        let ready_service = observation_ready_service(&node, instance)?;
+        let observations = observation_service
+            .publisher_builder()
+            .create()
+            .map_err(|e| {
+                // Two simulators started at the same moment both pass the guard above; the
+                // service's single publisher slot then refuses the second one, which names
+                // the first if it can.
+                ensure_sole(Role::Simulator, instance, &node)
+                    .err()
+                    .unwrap_or_else(|| port_error(instance, Channel::Observation, "publisher", e))
+            })?;
+        let commands = command_service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| port_error(instance, Channel::Command, "subscriber", e))?;
+        let observation_ready = ready_service
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_error(instance, Channel::ObservationReady, "notifier", e))?;
+        Ok(Self {
+            node,
+            observation_service,
+            command_service,
+            ready_service,
+            observations,
+            commands,
+            observation_ready,
+        })
+    }
 }
 
 /// Maps an iceoryx2 port-creation failure to [`IpcError::Port`].

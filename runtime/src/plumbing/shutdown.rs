@@ -5,28 +5,15 @@
 //! dies (`PR_SET_PDEATHSIG`, set between fork and exec), so no run outlives its launcher,
 //! and each child stops through the same flag, with its report written.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+pub use rally_cli::stop::requested;
 
-static REQUESTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    REQUESTED.store(true, Ordering::Relaxed);
-}
-
-/// Installs the handlers for SIGINT and SIGTERM.
+/// Installs the handlers for SIGINT and SIGTERM; a second signal changes nothing, so a
+/// process always ends through its shutdown path.
 pub fn install_handlers() {
-    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, handler);
-        libc::signal(libc::SIGTERM, handler);
-    }
-}
-
-/// Whether a stop was requested.
-#[inline]
-pub fn requested() -> bool {
-    REQUESTED.load(Ordering::Relaxed)
+    rally_cli::stop::install(
+        &[libc::SIGINT, libc::SIGTERM],
+        rally_cli::stop::SecondSignal::Ignored,
+    );
 }
 
 /// The environment variable through which a launcher gives its children its pid, so that a

@@ -348,6 +348,34 @@ impl Experiment {
     /// defaults, with the stage's ball distribution, and paddle-table distances computed
     /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
     /// `paddle_table_distance_cap` itself.
+    /// Whether update `done` (counted from 1) runs the check episodes: every
+    /// `check_every` updates and the last.
+    pub fn is_check_update(&self, done: u64) -> bool {
+        done.is_multiple_of(self.training.check_every) || done == self.training.updates
+    }
+
+    /// Whether stage `stage`, begun after update `stage_start_update`, ends after update
+    /// `done`: its `end.updates` have run, or this update's check (`check_success`, when
+    /// it ran) reached `end.success_at_least`. The last stage never ends.
+    pub fn stage_ends(
+        &self,
+        stage: usize,
+        stage_start_update: u64,
+        done: u64,
+        check_success: Option<f64>,
+    ) -> bool {
+        if stage + 1 >= self.stages.len() {
+            return false;
+        }
+        let end = &self.stages[stage].end;
+        let checked = matches!(
+            (end.success_at_least, check_success),
+            (Some(threshold), Some(success)) if success >= threshold
+        );
+        let ran = end.updates.is_some_and(|n| done - stage_start_update >= n);
+        checked || ran
+    }
+
     /// The action filter cutoff in force in stage `stage` (None: no filter).
     pub fn stage_action_filter_hz(&self, stage: usize) -> Option<f64> {
         self.stages

@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use crate::config::Experiment;
 use crate::es::{EsConfig, EsPipeline};
-use crate::rewards::{RewardTerms, RewardThresholds, RewardWeights};
+use crate::rewards::{REWARD_TERM_COUNT, RewardTerms, RewardThresholds, RewardWeights};
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 use crate::smoothness::{EpisodeSmoothness, JointRange};
@@ -877,69 +877,6 @@ pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
     }))
 }
 
-fn terms_list(t: &RewardTerms) -> [f64; 17] {
-    let RewardTerms {
-        st,
-        ic,
-        bbr,
-        ph,
-        ja,
-        v,
-        a,
-        j,
-        cps,
-        dcps,
-        cpt,
-        dtr,
-        landing_bonus,
-        jw,
-        vm,
-        am,
-        jrm,
-    } = *t;
-    [
-        st,
-        ic,
-        bbr,
-        ph,
-        ja,
-        v,
-        a,
-        j,
-        cps,
-        dcps,
-        cpt,
-        dtr,
-        landing_bonus,
-        jw,
-        vm,
-        am,
-        jrm,
-    ]
-}
-
-fn terms_of(v: &[f64; 17]) -> RewardTerms {
-    RewardTerms {
-        st: v[0],
-        ic: v[1],
-        bbr: v[2],
-        ph: v[3],
-        ja: v[4],
-        v: v[5],
-        a: v[6],
-        j: v[7],
-        cps: v[8],
-        dcps: v[9],
-        cpt: v[10],
-        dtr: v[11],
-        landing_bonus: v[12],
-        jw: v[13],
-        vm: v[14],
-        am: v[15],
-        jrm: v[16],
-    }
-}
-
 /// Bytes of one outcome on the wire.
 pub fn record_bytes(detail: Detail) -> usize {
     let stats = 8 + 16 * OBS_LEN;
@@ -980,7 +917,7 @@ fn write_outcome(w: &mut Writer, o: &EpisodeOutcome, detail: Detail) {
     w.f64(o.landing_x);
     w.f64(o.landing_y);
     w.f64(o.throw_vy);
-    for v in terms_list(&o.terms) {
+    for v in o.terms.to_array() {
         w.f64(v);
     }
     w.f64(o.smoothness.velocity);
@@ -1041,11 +978,11 @@ fn read_outcome(r: &mut Reader<'_>, detail: Detail) -> Result<EpisodeOutcome, St
     outcome.landing_x = r.f64()?;
     outcome.landing_y = r.f64()?;
     outcome.throw_vy = r.f64()?;
-    let mut terms = [0.0; 17];
+    let mut terms = [0.0; REWARD_TERM_COUNT];
     for v in terms.iter_mut() {
         *v = r.f64()?;
     }
-    outcome.terms = terms_of(&terms);
+    outcome.terms = RewardTerms::from_array(terms);
     outcome.smoothness = EpisodeSmoothness {
         velocity: r.f64()?,
         acceleration: r.f64()?,

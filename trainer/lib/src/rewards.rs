@@ -151,7 +151,96 @@ pub struct RewardTerms {
 /// The weight of every term (a curriculum stage's `rewards`); absent terms are off.
 pub type RewardWeights = RewardTerms;
 
+/// How many reward terms there are ([`RewardTerms::to_array`]).
+pub const REWARD_TERM_COUNT: usize = 17;
+
 impl RewardTerms {
+    /// The terms in declaration order (ST first, JRM last), as the MPI wire carries them.
+    /// Spelled out by destructuring, so a new term is a compile error here until it is
+    /// placed.
+    pub fn to_array(&self) -> [f64; REWARD_TERM_COUNT] {
+        let Self {
+            st,
+            ic,
+            bbr,
+            ph,
+            ja,
+            v,
+            a,
+            j,
+            cps,
+            dcps,
+            cpt,
+            dtr,
+            landing_bonus,
+            jw,
+            vm,
+            am,
+            jrm,
+        } = *self;
+        [
+            st,
+            ic,
+            bbr,
+            ph,
+            ja,
+            v,
+            a,
+            j,
+            cps,
+            dcps,
+            cpt,
+            dtr,
+            landing_bonus,
+            jw,
+            vm,
+            am,
+            jrm,
+        ]
+    }
+
+    /// The inverse of [`RewardTerms::to_array`].
+    pub fn from_array(terms: [f64; REWARD_TERM_COUNT]) -> Self {
+        let [
+            st,
+            ic,
+            bbr,
+            ph,
+            ja,
+            v,
+            a,
+            j,
+            cps,
+            dcps,
+            cpt,
+            dtr,
+            landing_bonus,
+            jw,
+            vm,
+            am,
+            jrm,
+        ] = terms;
+        Self {
+            st,
+            ic,
+            bbr,
+            ph,
+            ja,
+            v,
+            a,
+            j,
+            cps,
+            dcps,
+            cpt,
+            dtr,
+            landing_bonus,
+            jw,
+            vm,
+            am,
+            jrm,
+        }
+    }
+
     /// The episode return: `self` as weights applied to the values `t`.
     pub fn total(&self, t: &RewardTerms) -> f64 {
         self.st * t.st
@@ -771,6 +860,24 @@ mod tests {
             ..RewardWeights::default()
         };
         assert_eq!(weights.total(&terms), 2.0 - 0.5 - 1.0 + 0.25);
+    }
+
+    #[test]
+    fn terms_survive_the_array_round_trip_in_declaration_order() {
+        let terms = RewardTerms::from_array(std::array::from_fn(|i| i as f64 + 0.5));
+        assert_eq!(terms.st, 0.5);
+        assert_eq!(terms.ic, 1.5);
+        assert_eq!(terms.jrm, REWARD_TERM_COUNT as f64 - 0.5);
+        assert_eq!(RewardTerms::from_array(terms.to_array()), terms);
+        // Every term is its own slot: weighting one slot at a time picks each value once.
+        for i in 0..REWARD_TERM_COUNT {
+            let mut weights = [0.0; REWARD_TERM_COUNT];
+            weights[i] = 1.0;
+            assert_eq!(
+                RewardTerms::from_array(weights).total(&terms),
+                i as f64 + 0.5
+            );
+        }
     }
 
     #[test]

@@ -1162,29 +1162,19 @@ impl<E: Environment> PpoTrainer<E> {
                 mean_std,
             }),
         };
-        let last_stage = self.progress.stage + 1 == self.experiment.stages.len();
-        let mut next_stage = false;
-        if done.is_multiple_of(self.experiment.training.check_every)
-            || done == self.experiment.training.updates
-        {
+        let mut check_success = None;
+        if self.experiment.is_check_update(done) {
             let check = self.check()?;
             metrics.check_success = Some(check.success);
             metrics.check_hit = Some(check.hit);
-            if let Some(threshold) = self.experiment.stages[self.progress.stage]
-                .end
-                .success_at_least
-                && check.success >= threshold
-                && !last_stage
-            {
-                next_stage = true;
-            }
+            check_success = Some(check.success);
         }
-        if let Some(n) = self.experiment.stages[self.progress.stage].end.updates
-            && done - self.progress.stage_start_update >= n
-            && !last_stage
-        {
-            next_stage = true;
-        }
+        let next_stage = self.experiment.stage_ends(
+            self.progress.stage,
+            self.progress.stage_start_update,
+            done,
+            check_success,
+        );
         if next_stage {
             self.progress.stage += 1;
             self.progress.stage_start_update = done;
