@@ -1084,6 +1084,29 @@ rewards = { st = 1.0 }
     }
 
     #[test]
+    fn a_stage_ends_on_its_length_or_its_check_and_the_last_never() {
+        // GOOD: 10 updates, checks every 5, stage 0 of 5 updates, then stage 1 (the last).
+        let e = parse(GOOD).unwrap();
+        assert!(e.is_check_update(5) && e.is_check_update(10));
+        assert!(!e.is_check_update(4) && !e.is_check_update(7));
+        assert!(!e.stage_ends(0, 0, 4, None));
+        assert!(e.stage_ends(0, 0, 5, None));
+        assert!(
+            !e.stage_ends(0, 2, 6, None),
+            "counted from the stage's start"
+        );
+        assert!(
+            !e.stage_ends(1, 5, 1000, Some(1.0)),
+            "the last stage never ends"
+        );
+        let by_check = GOOD.replace("end = { updates = 5 }", "end = { success_at_least = 0.8 }");
+        let e = parse(&by_check).unwrap();
+        assert!(!e.stage_ends(0, 0, 5, None), "no check, no end");
+        assert!(!e.stage_ends(0, 0, 5, Some(0.79)));
+        assert!(e.stage_ends(0, 0, 5, Some(0.8)));
+    }
+
+    #[test]
     fn a_stage_overrides_thresholds_and_bad_overrides_name_the_stage() {
         let tightened = GOOD.replace(
             "name = \"two\"\nball = \"forehand\"",
