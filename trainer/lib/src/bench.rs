@@ -9,12 +9,18 @@ use crate::eval::run_fixed_policy;
 use crate::rollout::{Environment, EnvironmentError, Job, WorkerPool};
 use crate::seeds;
 
+/// Rollout throughput of a fixed policy over one bench run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct BenchReport {
+    /// Episodes finished per second of wall time.
     pub episodes_per_s: f64,
+    /// Control steps simulated per second of wall time.
     pub control_steps_per_s: f64,
+    /// Worker threads of the pool.
     pub threads: usize,
+    /// Episodes run.
     pub episodes: u64,
+    /// Wall time measured (s); at least the requested time, as batches are not cut.
     pub seconds: f64,
 }
 

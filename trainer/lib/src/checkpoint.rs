@@ -11,34 +11,46 @@ use serde::{Deserialize, Serialize};
 use crate::es::EsState;
 use crate::replay::ReplayBuffer;
 
+/// Version of the checkpoint JSON this trainer writes and reads; `load` rejects any other.
 pub const CHECKPOINT_FORMAT: u32 = 1;
 
 /// The best unperturbed policy of the current stage so far, by the periodic check.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BestPolicy {
+    /// The update at which the check found it.
     pub update: u64,
+    /// The curriculum stage it was found in (0-based).
     pub stage: usize,
+    /// Its check success rate, fraction in [0, 1].
     pub check_success: f64,
+    /// Its check hit rate, fraction in [0, 1].
     pub check_hit: f64,
     /// Content hash (hex) of RUN/best.safetensors.
     pub hash: String,
 }
 
+/// An ES run's resumable state, `RUN/checkpoints/latest.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Checkpoint {
+    /// [`CHECKPOINT_FORMAT`] at writing.
     pub format: u32,
+    /// The experiment's `name` when the checkpoint was written.
     pub experiment_name: String,
+    /// The run seed every random stream derives from.
     pub seed: u64,
+    /// Parameters, optimizer state, update counter and observation statistics.
     pub es: EsState,
     /// Current curriculum stage and the update at which it started.
     pub stage: usize,
+    /// The update at which the current stage started.
     pub stage_start_update: u64,
     /// Training episodes so far.
     pub episodes: u64,
     /// Wall time so far over all sessions, seconds.
     pub wall_s: f64,
+    /// The best policy of the current stage, `None` before the first check.
     pub best: Option<BestPolicy>,
     /// The robot model the run trains on (`SimConfig::robot_model`). Absent in checkpoints
     /// of the first releases, whose robot was kinematic with no ball-arm contact.
@@ -49,14 +61,21 @@ pub struct Checkpoint {
     pub replay: ReplayBuffer,
 }
 
+/// Why a checkpoint could not be written or read; names the file.
 #[derive(Debug)]
 pub enum CheckpointError {
+    /// Reading, writing or renaming failed.
     Io {
+        /// The file.
         path: PathBuf,
+        /// The underlying I/O error.
         error: std::io::Error,
     },
+    /// The file is not a checkpoint of this format (bad JSON or another `format`).
     Format {
+        /// The file.
         path: PathBuf,
+        /// What is wrong with it.
         message: String,
     },
 }
@@ -87,11 +106,13 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError
 }
 
 impl Checkpoint {
+    /// Writes the checkpoint as JSON to `path`, atomically ([`write_atomically`]).
     pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
         let text = serde_json::to_string(self).expect("a checkpoint always serializes");
         write_atomically(path, text.as_bytes())
     }
 
+    /// Reads a checkpoint from `path`, rejecting another [`CHECKPOINT_FORMAT`].
     pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
         let text = std::fs::read_to_string(path).map_err(|error| CheckpointError::Io {
             path: path.to_owned(),

@@ -27,35 +27,52 @@ use rally_contract::robot::CONTROL_DT;
 /// went to that side.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct EvalReport {
+    /// Evaluation throws run.
     pub episodes: usize,
+    /// S: fraction of throws hit with the first bounce after the hit on the opponent's half.
     pub success: f64,
+    /// H: fraction of throws the paddle hit.
     pub hit: f64,
     /// Returns by the rules (`rally_sim::EpisodeRecord::legal_success`).
     pub legal_success: f64,
+    /// J: mean per-step max joint |da| (jerk x control dt, so rad/s^2), the paper's reading.
     pub jerk: f64,
+    /// J in rad/s^3 (mean per-step max joint |da| / dt).
     pub jerk_si: f64,
+    /// A: mean per-step max joint |acceleration| (rad/s^2; m/s^2 for the linear axes).
     pub accel: f64,
+    /// V: mean per-step max joint |velocity| (rad/s; m/s for the linear axes).
     pub vel: f64,
+    /// JR: sum over joints of max - min position over all episodes (m plus rad).
     pub joint_range: f64,
     /// The largest realised |acceleration| / limit over all joints, steps and episodes
     /// (at most 1 with the motor model on).
     pub max_accel_ratio: f64,
     /// Ball-link contacts over all episodes, and the episodes that had one.
     pub arm_contacts: u64,
+    /// Episodes with at least one ball-link contact.
     pub arm_contact_episodes: usize,
+    /// S of the forehand-side throws.
     pub success_forehand: Option<f64>,
+    /// H of the forehand-side throws.
     pub hit_forehand: Option<f64>,
+    /// S of the backhand-side throws.
     pub success_backhand: Option<f64>,
+    /// H of the backhand-side throws.
     pub hit_backhand: Option<f64>,
+    /// Throws that went to the forehand side (by landing x).
     pub forehand_episodes: usize,
+    /// Throws that went to the backhand side (by landing x).
     pub backhand_episodes: usize,
     /// Bimodality: of the returned forehand-side (backhand-side) throws, the fraction
     /// returned with a forehand (backhand) stroke (`crate::stroke`); `None` when that side
     /// returned none.
     pub forehand_strokes_forehand_side: Option<f64>,
+    /// Of the returned backhand-side throws, the fraction returned with a backhand stroke.
     pub backhand_strokes_backhand_side: Option<f64>,
     /// Hits by stroke over all episodes.
     pub forehand_stroke_hits: usize,
+    /// Hits played with a backhand stroke, over all episodes.
     pub backhand_stroke_hits: usize,
     /// Episodes the simulator ended with an invalid ball state (counted as unsuccessful).
     pub invalid_episodes: usize,
@@ -69,10 +86,15 @@ pub struct EvalReport {
 pub struct ThrowBin {
     /// `landing_x`, `landing_y` (m) or `vy` (initial velocity along y, m/s).
     pub parameter: &'static str,
+    /// Lower edge of the bin (unit of `parameter`).
     pub low: f64,
+    /// Upper edge of the bin (included for the last bin).
     pub high: f64,
+    /// Throws in the bin.
     pub episodes: usize,
+    /// Success rate of the bin's throws, fraction in [0, 1].
     pub success: f64,
+    /// Hit rate of the bin's throws, fraction in [0, 1].
     pub hit: f64,
 }
 
@@ -129,6 +151,7 @@ pub fn by_throw(outcomes: &[EpisodeOutcome], bins: usize) -> Vec<ThrowBin> {
     rows
 }
 
+/// The [`EvalReport`] of `outcomes` (all zero rates when there are none).
 pub fn report(outcomes: &[EpisodeOutcome]) -> EvalReport {
     let n = outcomes.len();
     let mean = |f: &dyn Fn(&EpisodeOutcome) -> f64| {

@@ -22,7 +22,9 @@ pub struct UpdateMetrics {
     pub episodes_per_s: f64,
     /// Mean return, success and hit rate over this update's perturbed rollouts.
     pub mean_return: f64,
+    /// Success rate over this update's perturbed rollouts.
     pub success: f64,
+    /// Hit rate over this update's perturbed rollouts.
     pub hit: f64,
     /// Episodes of this update that the simulator ended with an invalid ball state.
     #[serde(default)]
@@ -30,6 +32,7 @@ pub struct UpdateMetrics {
     /// The periodic check of the unperturbed policy, on updates where it ran.
     #[serde(default)]
     pub check_success: Option<f64>,
+    /// Hit rate of the periodic check, on updates where it ran.
     #[serde(default)]
     pub check_hit: Option<f64>,
     /// Content hash (hex) of the best policy saved so far.
@@ -39,6 +42,7 @@ pub struct UpdateMetrics {
     /// above) and the seeds in the buffer after it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replayed: Option<u64>,
+    /// Seeds in the replay buffer after this update.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub replay_seeds: Option<u64>,
     /// PPO runs: losses, throughput and the like of this update.
@@ -46,15 +50,23 @@ pub struct UpdateMetrics {
     pub ppo: Option<crate::ppo::PpoMetrics>,
 }
 
+/// Why the metrics log could not be read or written; names the file.
 #[derive(Debug)]
 pub enum MetricsLogError {
+    /// Opening, reading or writing failed.
     Io {
+        /// The file.
         path: PathBuf,
+        /// The underlying I/O error.
         error: std::io::Error,
     },
+    /// A line is not an [`UpdateMetrics`] object.
     BadLine {
+        /// The file.
         path: PathBuf,
+        /// Its 1-based line number.
         line: usize,
+        /// The parse error.
         message: String,
     },
 }
@@ -111,6 +123,7 @@ impl MetricsLog {
         })
     }
 
+    /// Writes `metrics` as one line and flushes it.
     pub fn append(&mut self, metrics: &UpdateMetrics) -> Result<(), MetricsLogError> {
         let mut line = serde_json::to_string(metrics).expect("metrics serialize");
         line.push('\n');
@@ -124,6 +137,7 @@ impl MetricsLog {
     }
 }
 
+/// Every update's metrics in `path`, in file order; blank lines are skipped.
 pub fn read_metrics(path: &Path) -> Result<Vec<UpdateMetrics>, MetricsLogError> {
     let file = File::open(path).map_err(|error| MetricsLogError::Io {
         path: path.to_owned(),

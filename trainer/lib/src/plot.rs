@@ -8,10 +8,14 @@ use plotters::prelude::*;
 
 use crate::metrics_log::UpdateMetrics;
 
+/// Why a plot could not be drawn.
 #[derive(Debug)]
 pub enum PlotError {
+    /// The metrics log has no updates.
     Empty,
+    /// The output path's extension is not `.svg` (the extension given).
     UnsupportedFormat(String),
+    /// The plotting backend failed (its message).
     Draw(String),
 }
 

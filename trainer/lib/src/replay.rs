@@ -44,25 +44,30 @@ impl ReplayConfig {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReplayBuffer {
+    /// Episode seeds of missed throws, at most `capacity` of them.
     pub seeds: Vec<u64>,
     /// Where the next seed goes once the ring is full.
     pub next: usize,
 }
 
 impl ReplayBuffer {
+    /// Whether no seed is kept.
     pub fn is_empty(&self) -> bool {
         self.seeds.is_empty()
     }
 
+    /// Seeds kept.
     pub fn len(&self) -> usize {
         self.seeds.len()
     }
 
+    /// Drops every seed and restarts the ring.
     pub fn clear(&mut self) {
         self.seeds.clear();
         self.next = 0;
     }
 
+    /// Adds `seed`, overwriting the oldest once `capacity` seeds are kept.
     pub fn push(&mut self, seed: u64, capacity: usize) {
         if self.seeds.len() < capacity {
             self.seeds.push(seed);

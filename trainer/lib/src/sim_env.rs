@@ -6,6 +6,7 @@ use rally_sim::{BallDistribution, SimConfig, Termination, World};
 use crate::rollout::{Environment, EnvironmentError};
 use crate::trace::EpisodeTrace;
 
+/// A `rally_sim::World` behind the [`Environment`] trait, with the per-step collision flags the traces need.
 pub struct SimEnvironment {
     config: SimConfig,
     world: World,
@@ -30,6 +31,7 @@ impl SimEnvironment {
         self.world.record()
     }
 
+    /// The simulator configuration the environment was built with.
     pub fn config(&self) -> &SimConfig {
         &self.config
     }
@@ -49,6 +51,7 @@ impl SimEnvironment {
         flatten(observation)
     }
 
+    /// A fresh world of `config`; `EnvironmentError::Config` when the simulator rejects it.
     pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
         let world =
             World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;

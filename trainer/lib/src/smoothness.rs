@@ -27,11 +27,15 @@ fn max_abs(values: &[f64; JOINT_COUNT]) -> f64 {
 /// v, from the second for a, from the third for j). 0 when there are no such steps.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct EpisodeSmoothness {
+    /// Mean per-step max joint |v| (m/s or rad/s).
     pub velocity: f64,
+    /// Mean per-step max joint |a| (m/s^2 or rad/s^2), from the second step.
     pub acceleration: f64,
+    /// Mean per-step max joint |j| (m/s^3 or rad/s^3), from the third step.
     pub jerk: f64,
 }
 
+/// The [`EpisodeSmoothness`] of one episode's joint velocities (one row per control step).
 pub fn episode_smoothness(velocities: &[[f64; JOINT_COUNT]]) -> EpisodeSmoothness {
     let mean = |sum: f64, count: usize| if count == 0 { 0.0 } else { sum / count as f64 };
     let n = velocities.len();
@@ -73,6 +77,7 @@ impl JointRange {
         (&self.lowest, &self.highest)
     }
 
+    /// Every step's positions of an episode.
     pub fn extend(&mut self, positions: &[[f64; JOINT_COUNT]]) {
         for p in positions {
             self.include(p);
@@ -88,6 +93,7 @@ impl JointRange {
         }
     }
 
+    /// Widens the range to cover `other`'s too (episodes merged in any order give the same range).
     pub fn merge(&mut self, other: &JointRange) {
         for j in 0..JOINT_COUNT {
             self.lowest[j] = self.lowest[j].min(other.lowest[j]);
@@ -95,6 +101,7 @@ impl JointRange {
         }
     }
 
+    /// JR: the sum over joints of highest - lowest position; joints never seen add 0.
     pub fn sum_of_ranges(&self) -> f64 {
         (0..JOINT_COUNT)
             .filter(|&j| self.highest[j] >= self.lowest[j])

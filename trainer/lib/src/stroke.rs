@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use crate::trace::EpisodeTrace;
 
+/// The stroke of a hit, told by which paddle face points toward the opponent.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Stroke {

@@ -32,26 +32,40 @@ pub const PAPER_VALUES: &str = "paper-values.toml";
 pub const RANDOM_ROW: &str = "random";
 /// What the results page evaluates every finished run on.
 pub const EVAL_EPISODES: usize = 2500;
+/// Seed of the evaluation throws of the results page (`seeds::eval_episode`), fixed so cached evaluations stay comparable.
 pub const EVAL_SEED: u64 = 4242;
 
 /// Why a suite could not be planned, run or tabulated; one line naming the file.
 #[derive(Debug)]
 pub enum SuiteError {
+    /// The suite folder or one of its files is unusable (missing, malformed, inconsistent).
     Folder {
+        /// The folder or file at fault.
         path: PathBuf,
+        /// What is wrong with it.
         message: String,
     },
+    /// An experiment file failed to load; the message names the file.
     Experiment(String),
+    /// A run failed to start, train or finish.
     Train {
+        /// The run's label, `NAME/seed-K`.
         run: String,
+        /// The trainer's error.
         message: String,
     },
+    /// Evaluating a finished run (or a random row's initial policy) failed.
     Eval {
+        /// The run's label, `NAME/seed-K` or `random/seed-K`.
         run: String,
+        /// The evaluation's error.
         message: String,
     },
+    /// Reading or writing a file failed.
     Io {
+        /// The file.
         path: PathBuf,
+        /// The underlying I/O error.
         error: std::io::Error,
     },
 }
@@ -75,8 +89,11 @@ impl std::error::Error for SuiteError {}
 pub struct SuiteRun {
     /// The experiment with the run's seed.
     pub experiment: Experiment,
+    /// The experiment file the run comes from.
     pub file: PathBuf,
+    /// K: the run trains with the experiment's seed + K.
     pub seed_index: usize,
+    /// The run directory, `RUNS/NAME/seed-K`.
     pub dir: PathBuf,
 }
 
@@ -86,6 +103,7 @@ impl SuiteRun {
         format!("{}/seed-{}", self.experiment.name, self.seed_index)
     }
 
+    /// Where a finished run leaves its final policy: `final.safetensors` in its directory.
     pub fn final_policy(&self) -> PathBuf {
         self.dir.join("final.safetensors")
     }
@@ -94,8 +112,11 @@ impl SuiteRun {
 /// Where a run stands.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RunState {
+    /// No checkpoint yet.
     NotStarted,
+    /// Checkpointed at `update` (of the experiment's `training.updates`) after `wall_s` seconds of training.
     InProgress { update: u64, wall_s: f64 },
+    /// All updates done and the final policy written, after `wall_s` seconds and `episodes` training episodes.
     Finished { wall_s: f64, episodes: u64 },
 }
 
@@ -253,19 +274,31 @@ fn environment_factory(
 pub enum Progress<'a> {
     /// A run (index, of) starts or resumes at `update`.
     Started {
+        /// Position of the run in the plan (0-based).
         index: usize,
+        /// Number of runs in the plan.
         of: usize,
+        /// The run.
         run: &'a SuiteRun,
+        /// The update the run starts or resumes at (0 for a fresh run).
         update: u64,
     },
+    /// An update of the current run finished.
     Update {
+        /// The run.
         run: &'a SuiteRun,
+        /// The update's metrics.
         metrics: &'a UpdateMetrics,
     },
+    /// A run (index, of) finished after `wall_s` seconds of training in total.
     Finished {
+        /// Position of the run in the plan (0-based).
         index: usize,
+        /// Number of runs in the plan.
         of: usize,
+        /// The run.
         run: &'a SuiteRun,
+        /// Total training wall time of the run over all its sessions (s).
         wall_s: f64,
     },
 }
@@ -401,25 +434,32 @@ pub fn status(plan: &[SuiteRun]) -> Result<String, SuiteError> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PaperTables {
+    /// The tables, in page order.
     pub tables: Vec<PaperTable>,
 }
 
+/// One table of the paper, with the rows a suite experiment reproduces.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PaperTable {
+    /// Short identifier, used in the curve file name `results-table-ID.svg`.
     pub id: String,
+    /// The table's heading on the results page.
     pub title: String,
     /// Column names in `values` order (of [`TABLE_COLUMNS`]).
     pub columns: Vec<String>,
     /// Columns shown for Rally only, after the paper's (the paper has no such figure).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rally_columns: Vec<String>,
+    /// The table's rows, in the paper's order.
     pub rows: Vec<PaperRow>,
 }
 
+/// One row of a paper table: its label, the experiment that reproduces it and the paper's values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PaperRow {
+    /// The row's label as the paper prints it.
     pub row: String,
     /// The suite experiment (its `name`) that reproduces the row, or [`RANDOM_ROW`].
     pub experiment: String,
@@ -427,6 +467,7 @@ pub struct PaperRow {
     /// the row evaluates.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initial_of: Option<String>,
+    /// The paper's figure for each of the table's `columns`, in the same order (rates in %).
     pub values: Vec<f64>,
 }
 
@@ -443,6 +484,7 @@ impl PaperRow {
 }
 
 impl PaperTables {
+    /// Reads `path` and checks that every column is one of [`TABLE_COLUMNS`] and every row has one value per column.
     pub fn load(path: &Path) -> Result<PaperTables, SuiteError> {
         let text = std::fs::read_to_string(path).map_err(|error| SuiteError::Io {
             path: path.to_owned(),
@@ -490,33 +532,53 @@ impl PaperTables {
 /// A finished run's evaluation (clean and disturbed), cached in the run directory.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunResult {
+    /// The run's label, `NAME/seed-K`.
     pub label: String,
+    /// Content hash of the evaluated policy; a cached result is reused only when it matches.
     pub policy_hash: String,
+    /// Training episodes the run took.
     pub episodes_trained: u64,
+    /// Training wall time (s).
     pub wall_s: f64,
+    /// Evaluation throws, clean and disturbed each.
     pub eval_episodes: usize,
+    /// Seed of the evaluation throws ([`EVAL_SEED`]).
     pub eval_seed: u64,
+    /// S: success rate on clean throws, fraction in [0, 1].
     pub success: f64,
+    /// H: hit rate on clean throws, fraction in [0, 1].
     pub hit: f64,
+    /// Success rate by the rules (`EvalReport::legal_success`), fraction in [0, 1].
     pub legal_success: f64,
+    /// J, in the paper's reading ([`EvalReport`]).
     pub jerk: f64,
+    /// A, in the paper's reading ([`EvalReport`]).
     pub accel: f64,
+    /// V, in the paper's reading ([`EvalReport`]).
     pub vel: f64,
+    /// JR: sum over joints of the position range (m plus rad).
     pub joint_range: f64,
+    /// Success rate under the paper's disturbances, fraction in [0, 1].
     pub disturbed_success: f64,
+    /// Hit rate under the paper's disturbances, fraction in [0, 1].
     pub disturbed_hit: f64,
     /// Rates by side and the bimodality fractions (`EvalReport`); absent from evaluations
     /// cached before they were recorded.
     #[serde(default)]
     pub success_forehand: Option<f64>,
+    /// Hit rate of forehand-side throws, fraction; `None` when none went there or not recorded.
     #[serde(default)]
     pub hit_forehand: Option<f64>,
+    /// Success rate of backhand-side throws, fraction; `None` when none went there or not recorded.
     #[serde(default)]
     pub success_backhand: Option<f64>,
+    /// Hit rate of backhand-side throws, fraction; `None` when none went there or not recorded.
     #[serde(default)]
     pub hit_backhand: Option<f64>,
+    /// Of the returned forehand-side throws, the fraction returned with a forehand stroke.
     #[serde(default)]
     pub forehand_strokes_forehand_side: Option<f64>,
+    /// Of the returned backhand-side throws, the fraction returned with a backhand stroke.
     #[serde(default)]
     pub backhand_strokes_backhand_side: Option<f64>,
 }
@@ -688,12 +750,16 @@ pub fn random_results(
 /// Mean and range of one figure over a row's seeds.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Spread {
+    /// Mean over the seeds.
     pub mean: f64,
+    /// Smallest value.
     pub min: f64,
+    /// Largest value.
     pub max: f64,
 }
 
 impl Spread {
+    /// The spread of `values`; `None` when there are none.
     pub fn of(values: &[f64]) -> Option<Spread> {
         if values.is_empty() {
             return None;
@@ -719,26 +785,39 @@ impl Spread {
 /// One table row of the results: the paper's values and Rally's over the finished seeds.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ResultRow {
+    /// The row's label as the paper prints it.
     pub row: String,
+    /// The suite experiment of the row, or [`RANDOM_ROW`].
     pub experiment: String,
+    /// The paper's values, in the table's column order.
     pub paper: Vec<f64>,
     /// Each of the table's columns over the seeds (rates in %); `None` where no finished
     /// seed has the figure.
     pub rally: Vec<Option<Spread>>,
+    /// Legal success rate (%).
     pub legal_success: Option<Spread>,
+    /// Success rate under the paper's disturbances (%).
     pub disturbed_success: Option<Spread>,
+    /// Training episodes (millions).
     pub episodes: Option<Spread>,
+    /// Training wall time (h).
     pub wall_h: Option<Spread>,
+    /// Seeds of the row with a finished result.
     pub seeds_finished: usize,
+    /// Seeds the suite plans for the row.
     pub seeds_planned: usize,
 }
 
+/// One table of the results page: a paper table with Rally's figures beside each row.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ResultTable {
+    /// The paper table's identifier ([`PaperTable::id`]).
     pub id: String,
+    /// The table's heading.
     pub title: String,
     /// The paper's columns, then the Rally-only ones ([`PaperTable::rally_columns`]).
     pub columns: Vec<String>,
+    /// The rows, in the paper's order.
     pub rows: Vec<ResultRow>,
 }
 

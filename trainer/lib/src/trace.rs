@@ -10,10 +10,12 @@ use rally_contract::robot::JOINT_COUNT;
 pub enum Side {
     /// x >= 0 (the forehand distribution's x1 in [-0.2, 0.7] lies mostly here).
     Forehand,
+    /// x < 0.
     Backhand,
 }
 
 impl Side {
+    /// The side of a throw whose target landing point on the robot's half has this x (m).
     pub fn of_landing_x(x: f64) -> Side {
         if x >= 0.0 {
             Side::Forehand
@@ -23,6 +25,7 @@ impl Side {
     }
 }
 
+/// The episode's per-step data and outcome, borrowed from the rollout's buffers.
 #[derive(Clone, Copy, Debug)]
 pub struct EpisodeTrace<'a> {
     /// Joint positions after each control step (m, rad), contract order.
@@ -33,7 +36,10 @@ pub struct EpisodeTrace<'a> {
     pub paddle_table_distance: &'a [f64],
     /// Whether the robot touched itself or the table during each step.
     pub collision: &'a [bool],
+    /// Whether the paddle touched the ball.
     pub hit: bool,
+    /// Hit, and the first bounce after the hit was on the opponent's half (the paper's
+    /// success, looser than `legal_success`).
     pub success: bool,
     /// A return by the rules (one bounce on the robot's half, then the opponent's half
     /// first; `rally_sim::EpisodeRecord::legal_success`).
@@ -59,6 +65,7 @@ pub struct EpisodeTrace<'a> {
 }
 
 impl EpisodeTrace<'_> {
+    /// Control steps in the episode.
     pub fn steps(&self) -> usize {
         self.joint_positions.len()
     }

@@ -156,6 +156,8 @@ impl Perturbations {
         }
     }
 
+    /// Perturbation vector `index` of the current key, `dim` values (debug builds check it was
+    /// generated).
     pub fn direction(&self, index: usize) -> &[f32] {
         debug_assert!(
             self.generated.get(index) == Some(&true),
