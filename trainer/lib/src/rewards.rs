@@ -20,6 +20,7 @@ const J4: usize = 5;
 /// The arm joints J1..J6, which the pose rewards compare (the linear axes do not define a
 /// stroke).
 const ARM: std::ops::Range<usize> = 2..JOINT_COUNT;
+/// Count of the arm joints J1..J6, the length of the reference poses.
 pub const ARM_JOINTS: usize = JOINT_COUNT - 2;
 
 /// Thresholds of the terms (the `[rewards]` table of an experiment).
@@ -43,6 +44,7 @@ pub struct RewardThresholds {
     /// Reference arm poses J1..J6 (rad) for CPS/DCPS; their J1 and J4 signs define the
     /// forehand and backhand halves for CPT.
     pub forehand_pose: [f64; ARM_JOINTS],
+    /// The reference backhand pose J1..J6 (rad); default [`BACKHAND_POSE`].
     pub backhand_pose: [f64; ARM_JOINTS],
     /// JW (Rally's, not the paper's): the centre of the joint window, all 8 joints (m, rad);
     /// the simulator's forehand start pose by default.
@@ -53,7 +55,9 @@ pub struct RewardThresholds {
     /// VM / AM / JRM (Rally's): the episode's V, A and per-episode joint range (the
     /// evaluation's readings) are divided by these before they are penalised.
     pub velocity_metric_scale: f64,
+    /// AM: the divisor of the episode's A (rad/s^2); default 3.
     pub acceleration_metric_scale: f64,
+    /// JRM: the divisor of the episode's joint range (m plus rad); default 10.
     pub joint_range_metric_scale: f64,
 }
 
@@ -126,11 +130,16 @@ pub struct RewardTerms {
     pub ja: f64,
     /// V / A / J: over the velocity, acceleration or jerk limit.
     pub v: f64,
+    /// A: minus the fraction of steps over the acceleration limit.
     pub a: f64,
+    /// J: minus the fraction of steps over the jerk limit.
     pub j: f64,
     /// Pose rewards.
     pub cps: f64,
+    /// DCPS: w (R_side - R_other side), R = 1 - the closest pose distance before contact and w
+    /// the side scale.
     pub dcps: f64,
+    /// CPT: w (t_side - t_other), t the fraction of steps before contact in a side's half of J1 and J4.
     pub cpt: f64,
     /// DTR = max(1 - d, -2), d the returned ball's closest approach to the opponent's table.
     pub dtr: f64,
@@ -144,7 +153,9 @@ pub struct RewardTerms {
     /// max - min position in the episode), each over its scale: the evaluation's style
     /// columns as continuous penalties.
     pub vm: f64,
+    /// AM: minus the episode's A over `acceleration_metric_scale`.
     pub am: f64,
+    /// JRM: minus the episode's joint range over `joint_range_metric_scale`.
     pub jrm: f64,
 }
 
@@ -263,6 +274,7 @@ impl RewardTerms {
     }
 }
 
+/// Every term's unweighted value for one episode (the reference definitions; [`score_episode`] computes the same in one pass).
 pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms {
     RewardTerms {
         st: sparse_task(trace.hit, trace.success),
@@ -291,6 +303,7 @@ pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms 
     }
 }
 
+/// JW: minus the fraction of steps with any joint outside `window_centre` +- `window_half_width`.
 pub fn joint_window_penalty(positions: &[[f64; JOINT_COUNT]], th: &RewardThresholds) -> f64 {
     violation_fraction(positions.len(), |t| {
         (0..JOINT_COUNT)
@@ -301,8 +314,11 @@ pub fn joint_window_penalty(positions: &[[f64; JOINT_COUNT]], th: &RewardThresho
 /// Everything a rollout derives from a finished episode's trace.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EpisodeScores {
+    /// The unweighted reward terms.
     pub terms: RewardTerms,
+    /// The paper's V, A and J figures of the episode.
     pub smoothness: EpisodeSmoothness,
+    /// The joint position extremes of the episode, for JR.
     pub joint_range: JointRange,
 }
 

@@ -6,8 +6,11 @@
 //! estimate of the paper, grad F_sigma(theta) ~ 1/(2 b sigma) sum_k (R+_k - R-_k) g_k over the
 //! kept antithetic pairs, and takes one optimizer step.
 
+/// Perturbation vectors regenerated from (key, index) seeds.
 pub mod noise;
+/// Gradient-ascent steps (SGD, Adam) and their state.
 pub mod optimizer;
+/// Return shaping and top-b direction filtering.
 pub mod shaping;
 
 use serde::{Deserialize, Serialize};
@@ -29,9 +32,12 @@ pub struct EsConfig {
     pub repeats: usize,
     /// b: the directions kept by top-b filtering (b = N keeps all).
     pub top_directions: usize,
+    /// How the returns are transformed before the gradient estimate (TOML `shaping`).
     pub shaping: Shaping,
+    /// Orthogonalize the N directions of an update (Choromanski et al. 2018; needs N <= parameter count); default off.
     #[serde(default)]
     pub orthogonal: bool,
+    /// The gradient-ascent step (TOML `[es.optimizer]`, `kind = "sgd"` or `"adam"`).
     pub optimizer: OptimizerConfig,
     /// L2 coefficient pulling theta towards 0 (0 = off).
     #[serde(default)]
@@ -64,7 +70,9 @@ impl EsConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EsState {
+    /// The policy's flat parameters.
     pub theta: Vec<f32>,
+    /// The optimizer's moments, matching `optimizer` of the config.
     pub optimizer: OptimizerState,
     /// Updates done so far.
     pub update: u64,
@@ -73,6 +81,7 @@ pub struct EsState {
 }
 
 impl EsState {
+    /// The state before the first update: `theta` as given, fresh optimizer state, no observation statistics.
     pub fn new(config: &EsConfig, theta: Vec<f32>) -> Self {
         Self {
             optimizer: config.optimizer.initial_state(theta.len()),
@@ -86,33 +95,46 @@ impl EsState {
 /// Names one perturbation direction: the vector is regenerated from these two numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DirectionSeed {
+    /// The update's perturbation key (`seeds::es_key` of run seed and update).
     pub key: u64,
+    /// The direction's index among the update's N.
     pub index: u32,
 }
 
 /// Mean returns of one direction's positive and negative perturbation.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DirectionReturns {
+    /// Mean return of the episodes run at theta + sigma * direction.
     pub plus: f64,
+    /// Mean return of the episodes run at theta - sigma * direction.
     pub minus: f64,
 }
 
 /// Why `tell` refused an update.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TellError {
+    /// There are not as many returns as direction seeds.
     CountMismatch {
+        /// Direction seeds given.
         seeds: usize,
+        /// Returns given.
         returns: usize,
     },
+    /// The direction seeds do not all share one key.
     MixedKeys,
     /// A seed names a direction index beyond `directions`.
     UnknownDirection {
+        /// The offending direction index.
         direction: u32,
     },
+    /// A direction's plus or minus return is NaN or infinite.
     NonFiniteReturn {
+        /// The offending direction index.
         direction: u32,
     },
+    /// The step made some parameter NaN or infinite.
     NonFiniteParameters,
+    /// The optimizer state's kind or length does not match the configuration.
     OptimizerMismatch,
 }
 

@@ -2,18 +2,26 @@
 
 use serde::{Deserialize, Serialize};
 
+/// ES's gradient-ascent step (TOML `[es.optimizer]`, tagged by `kind`: `sgd` or `adam`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum OptimizerConfig {
+    /// Plain gradient ascent: theta += learning_rate * gradient.
     Sgd {
+        /// Step size per unit of gradient.
         learning_rate: f64,
     },
+    /// Adam (Kingma and Ba 2015), as ascent, with bias correction.
     Adam {
+        /// Step size: a parameter moves by at most about this much per step.
         learning_rate: f64,
+        /// Decay of the first-moment average; default 0.9.
         #[serde(default = "default_beta1")]
         beta1: f64,
+        /// Decay of the second-moment average; default 0.999.
         #[serde(default = "default_beta2")]
         beta2: f64,
+        /// Added to the root of the second moment to avoid division by 0; default 1e-8.
         #[serde(default = "default_epsilon")]
         epsilon: f64,
     },
@@ -30,6 +38,7 @@ fn default_epsilon() -> f64 {
 }
 
 impl OptimizerConfig {
+    /// The step size of either kind.
     pub fn learning_rate(&self) -> f64 {
         match *self {
             OptimizerConfig::Sgd { learning_rate }
@@ -37,6 +46,7 @@ impl OptimizerConfig {
         }
     }
 
+    /// The state of a fresh run with `dim` parameters (Adam: zero moments, step 0).
     pub fn initial_state(&self, dim: usize) -> OptimizerState {
         match self {
             OptimizerConfig::Sgd { .. } => OptimizerState::Sgd,
@@ -49,13 +59,19 @@ impl OptimizerConfig {
     }
 }
 
+/// The optimizer's evolving state, stored in checkpoints.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum OptimizerState {
+    /// SGD keeps nothing.
     Sgd,
+    /// Adam's moment estimates.
     Adam {
+        /// Steps taken, for the bias correction.
         steps: u64,
+        /// Running mean of the gradient, per parameter.
         first_moment: Vec<f64>,
+        /// Running mean of the squared gradient, per parameter.
         second_moment: Vec<f64>,
     },
 }
