@@ -35,7 +35,9 @@ pub trait Environment: Send {
 /// Why an episode could not be run; carries a one-line description from the simulator.
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvironmentError {
+    /// The simulator configuration was refused (its message).
     Config(String),
+    /// The simulator could not start the episode (its message).
     Reset(String),
     /// The policy produced or was given a non-finite value.
     Policy(String),
@@ -56,24 +58,35 @@ impl std::error::Error for EnvironmentError {}
 /// The result of one episode, small and `Copy` so batches move no heap data.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EpisodeOutcome {
+    /// The episode's return: the stage's reward weights applied to `terms`.
     pub episode_return: f64,
+    /// Whether the paddle touched the ball.
     pub hit: bool,
+    /// Hit, and the first bounce after the hit on the opponent's half (the paper's success).
     pub success: bool,
     /// See [`EpisodeTrace`]: the return by the rules, link contacts, the acceleration peak.
     pub legal_success: bool,
+    /// Ball-link contacts in the episode.
     pub arm_contacts: u32,
+    /// Largest realised |acceleration| / limit over joints and steps.
     pub max_acceleration_ratio: f64,
+    /// Control steps the episode lasted.
     pub steps: usize,
+    /// x of the throw's target landing point on the robot's side (m).
     pub landing_x: f64,
     /// See [`EpisodeTrace`]: where the throw lands and how fast it starts along y.
     pub landing_y: f64,
+    /// The throw's initial velocity along y (m/s).
     pub throw_vy: f64,
     /// The simulator reported an invalid ball state (counted as a miss of the return).
     pub invalid_state: bool,
     /// The stroke of the hit (the paddle face at contact); `None` without a hit.
     pub stroke: Option<Stroke>,
+    /// The unweighted reward terms.
     pub terms: RewardTerms,
+    /// The episode's V, A and J figures.
     pub smoothness: EpisodeSmoothness,
+    /// The episode's joint position extremes, for JR.
     pub joint_range: JointRange,
     /// Statistics of the raw observations the policy saw.
     pub obs_stats: ObsStats,
@@ -215,6 +228,7 @@ pub struct Worker<E> {
 }
 
 impl<E: Environment> Worker<E> {
+    /// A worker with one environment, its policy built from `params`.
     pub fn new(env: E, params: &PolicyParams) -> Self {
         Self {
             lanes: vec![Lane::new(env, params)],
@@ -233,6 +247,7 @@ impl<E: Environment> Worker<E> {
         &self.lanes[0].env
     }
 
+    /// Switches every lane's environment to the throw distribution `ball`.
     pub fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError> {
         for lane in &mut self.lanes {
             lane.env.set_ball(ball)?;
@@ -247,6 +262,7 @@ impl<E: Environment> Worker<E> {
         }
     }
 
+    /// Every lane's policy normalizes observations with `normalizer` (frozen until set again).
     pub fn set_normalizer(&mut self, normalizer: Normalizer) {
         for lane in &mut self.lanes {
             lane.policy.set_normalizer(normalizer);
@@ -376,7 +392,9 @@ impl<E: Environment> Worker<E> {
 /// the batch's direction table) and the episode seed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Job {
+    /// `Some((k, scale))`: run theta + scale * direction k (scale is +-sigma for ES); `None`: theta itself.
     pub direction: Option<(usize, f32)>,
+    /// Seed of the episode's throw and perturbations.
     pub episode_seed: u64,
 }
 
@@ -386,15 +404,18 @@ pub struct WorkerPool<E> {
 }
 
 impl<E: Environment> WorkerPool<E> {
+    /// A pool of these workers, one per thread; panics without any.
     pub fn new(workers: Vec<Worker<E>>) -> Self {
         assert!(!workers.is_empty(), "a pool needs at least one worker");
         Self { workers }
     }
 
+    /// Worker threads (one per worker).
     pub fn threads(&self) -> usize {
         self.workers.len()
     }
 
+    /// The workers, to configure them (ball, normalizer, action filter) between batches.
     pub fn workers_mut(&mut self) -> &mut [Worker<E>] {
         &mut self.workers
     }

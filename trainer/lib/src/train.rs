@@ -28,20 +28,31 @@ use std::borrow::Cow;
 /// Why a run could not start or continue.
 #[derive(Debug)]
 pub enum TrainError {
+    /// The experiment file is unusable.
     Experiment(ExperimentError),
+    /// The policy could not be built or saved (its message, naming the field where one is at fault).
     Policy(String),
+    /// An episode could not be run.
     Environment(EnvironmentError),
+    /// The checkpoint could not be read or written.
     Checkpoint(CheckpointError),
+    /// The metrics log could not be read or written.
     Metrics(MetricsLogError),
+    /// Reading or writing a file of the run directory failed.
     Io {
+        /// The file.
         path: PathBuf,
+        /// The underlying I/O error.
         error: std::io::Error,
     },
     /// `--resume` without a checkpoint, or a fresh start over an existing run.
     RunDirectory {
+        /// The run directory.
         path: PathBuf,
+        /// What is wrong with it.
         message: String,
     },
+    /// The ES update refused its inputs or produced non-finite parameters.
     Update(crate::es::TellError),
     /// Another rank failed, or the link to the other ranks did.
     Distributed(crate::distributed::DistributedError),
@@ -170,12 +181,17 @@ pub fn policy_params(
 /// Success and hit rate and mean return of a batch.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct BatchSummary {
+    /// Episodes in the batch.
     pub episodes: usize,
+    /// Mean episode return.
     pub mean_return: f64,
+    /// Success rate, fraction in [0, 1].
     pub success: f64,
+    /// Hit rate, fraction in [0, 1].
     pub hit: f64,
 }
 
+/// The [`BatchSummary`] of `outcomes` (all zero for none).
 pub fn summarize(outcomes: &[EpisodeOutcome]) -> BatchSummary {
     summarize_of(outcomes.iter())
 }
@@ -208,6 +224,7 @@ fn summarize_of<'a>(outcomes: impl Iterator<Item = &'a EpisodeOutcome>) -> Batch
     }
 }
 
+/// An ES training run in its run directory: the experiment, the worker pool, the ES state and curriculum position, and the metrics log.
 pub struct Trainer<E> {
     experiment: Experiment,
     run_dir: PathBuf,
@@ -229,7 +246,9 @@ pub struct Trainer<E> {
 /// How a call to [`Trainer::run`] ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RunEnd {
+    /// The updates asked for are done (all of the experiment's without `max_updates`).
     Finished,
+    /// `stop` was set; the run's checkpoint is written and it can be resumed.
     Interrupted,
 }
 
@@ -377,14 +396,17 @@ impl<E: Environment> Trainer<E> {
         self.distribution.take()
     }
 
+    /// The distribution given to [`Trainer::distribute`], if it still holds it.
     pub fn distribution(&self) -> Option<&Distribution> {
         self.distribution.as_ref()
     }
 
+    /// The ES state (parameters, optimizer, update counter, observation statistics).
     pub fn state(&self) -> &EsState {
         &self.progress.es
     }
 
+    /// The run's checkpoint data as of the last update: ES state, curriculum position, episodes, wall time.
     pub fn progress(&self) -> &Checkpoint {
         &self.progress
     }
@@ -663,6 +685,8 @@ impl<E: Environment> Trainer<E> {
         Ok(summary)
     }
 
+    /// Writes `checkpoints/latest.safetensors` (the current policy), then
+    /// `checkpoints/latest.json`.
     pub fn write_checkpoint(&self) -> Result<(), TrainError> {
         let dir = self.run_dir.join("checkpoints");
         let params = policy_params(&self.experiment, &self.template, &self.progress.es)?;
