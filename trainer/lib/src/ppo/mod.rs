@@ -26,6 +26,7 @@
 //! stream of (seed, update, episode), each epoch's shuffle from (seed, update, epoch).
 //! Episodes are gathered by index, so a run is the same on any number of threads.
 
+/// PPO's policy and value networks on candle, and the loss.
 pub mod model;
 
 use std::path::{Path, PathBuf};
@@ -57,7 +58,9 @@ use model::{Layout, LossCoefficients, LossParts, MinibatchTensors, Model};
 pub const PPO_CHECKPOINT_FORMAT: u32 = 1;
 /// Bounds on the `[ppo]` table, so a typo cannot ask for a run that cannot fit in memory.
 pub const MAX_EPISODES_PER_UPDATE: usize = 20_000;
+/// Most `ppo.epochs`.
 pub const MAX_EPOCHS: usize = 100;
+/// Most `ppo.minibatches`.
 pub const MAX_MINIBATCHES: usize = 4096;
 
 const DOMAIN_NOISE: u64 = 0x5050_4F4E_4F49; // "PPONOI"
@@ -81,17 +84,21 @@ pub struct PpoConfig {
     pub epochs: usize,
     /// Minibatches per epoch (the samples are split evenly, the remainder spread).
     pub minibatches: usize,
+    /// Adam's step size (at the first update when annealed), > 0.
     pub learning_rate: f64,
     /// D9: anneal the learning rate linearly to 0 over `training.updates`.
     #[serde(default = "yes")]
     pub anneal_lr: bool,
+    /// Discount per control step, in [0, 1].
     pub gamma: f64,
+    /// GAE lambda, in [0, 1].
     pub gae_lambda: f64,
     /// Surrogate clip epsilon.
     pub clip: f64,
     /// D8: clip the value change to +-this (absent: unclipped value loss).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub value_clip: Option<f64>,
+    /// Weight of the value loss in the total loss, >= 0.
     pub value_coef: f64,
     /// D8: entropy bonus coefficient (0 = none).
     #[serde(default)]
@@ -111,6 +118,7 @@ pub struct PpoConfig {
     pub state_normalization: bool,
     /// D2: the value network's three channel counts (gating as the policy's).
     pub value_channels: Vec<usize>,
+    /// D9: Adam's epsilon; default 1e-5 (CleanRL's).
     #[serde(default = "default_adam_epsilon")]
     pub adam_epsilon: f64,
 }
@@ -232,12 +240,16 @@ pub fn value_loss(value: f64, old_value: f64, ret: f64, value_clip: Option<f64>)
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReturnScaler {
+    /// Control steps observed.
     pub count: u64,
+    /// Running mean of the discounted return.
     pub mean: f64,
+    /// Running sum of squared deviations (Welford).
     pub m2: f64,
 }
 
 impl ReturnScaler {
+    /// Counts every step's discounted return of one episode's `rewards`.
     pub fn observe_episode(&mut self, rewards: &[f64], gamma: f64) {
         let mut ret = 0.0;
         for &r in rewards {
@@ -249,6 +261,7 @@ impl ReturnScaler {
         }
     }
 
+    /// The factor rewards are multiplied by: 1 / std of the discounted return (1 before two steps).
     pub fn scale(&self) -> f64 {
         let variance = if self.count > 1 {
             self.m2 / (self.count - 1) as f64
@@ -263,15 +276,21 @@ impl ReturnScaler {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Adam {
+    /// First-moment estimate per parameter.
     pub m: Vec<f32>,
+    /// Second-moment estimate per parameter.
     pub v: Vec<f32>,
+    /// Steps taken, for the bias correction.
     pub t: u64,
 }
 
 impl Adam {
+    /// Decay of the first moment (PyTorch's default).
     pub const BETA1: f32 = 0.9;
+    /// Decay of the second moment (PyTorch's default).
     pub const BETA2: f32 = 0.999;
 
+    /// Fresh state for `len` parameters.
     pub fn new(len: usize) -> Self {
         Self {
             m: vec![0.0; len],
@@ -280,6 +299,7 @@ impl Adam {
         }
     }
 
+    /// One descent step on `params` (the loss gradient `grad`, step size `lr`).
     pub fn step(&mut self, params: &mut [f32], grad: &[f32], lr: f32, epsilon: f32) {
         self.t += 1;
         let t = self.t as i32;
@@ -413,10 +433,13 @@ pub fn orthogonal_init(layout: &Layout, init_log_std: f64, seed: u64) -> Vec<f32
 pub struct PpoState {
     /// Policy | log-std | value, see [`Layout`].
     pub params: Vec<f32>,
+    /// The optimizer's moments over the whole flat vector.
     pub adam: Adam,
     /// Updates done so far.
     pub update: u64,
+    /// Observation statistics of all training episodes so far (frozen within an update).
     pub obs_stats: ObsStats,
+    /// D5: the running statistics of the discounted return.
     pub returns: ReturnScaler,
 }
 
@@ -424,19 +447,30 @@ pub struct PpoState {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PpoCheckpoint {
+    /// [`PPO_CHECKPOINT_FORMAT`] at writing.
     pub format: u32,
+    /// Always `"ppo"`: marks the file as a PPO run's checkpoint.
     pub algorithm: String,
+    /// The experiment's `name` when the checkpoint was written.
     pub experiment_name: String,
+    /// The run seed every random stream derives from.
     pub seed: u64,
+    /// Parameters, Adam, update counter and the running statistics.
     pub ppo: PpoState,
+    /// Current curriculum stage (0-based).
     pub stage: usize,
+    /// The update at which the current stage started.
     pub stage_start_update: u64,
+    /// Training episodes so far.
     pub episodes: u64,
+    /// Wall time so far over all sessions (s).
     pub wall_s: f64,
+    /// The best policy of the current stage by the periodic check, `None` before the first.
     pub best: Option<BestPolicy>,
 }
 
 impl PpoCheckpoint {
+    /// Writes the checkpoint as JSON to `path` via a temporary file and a rename.
     pub fn save(&self, path: &Path) -> Result<(), TrainError> {
         let text = serde_json::to_string(self).map_err(|e| TrainError::Policy(e.to_string()))?;
         let tmp = path.with_extension("json.tmp");
@@ -450,6 +484,7 @@ impl PpoCheckpoint {
         })
     }
 
+    /// Reads a PPO checkpoint from `path`, rejecting another [`PPO_CHECKPOINT_FORMAT`].
     pub fn load(path: &Path) -> Result<Self, TrainError> {
         let text = std::fs::read_to_string(path).map_err(|error| TrainError::Io {
             path: path.to_owned(),
@@ -520,12 +555,16 @@ pub fn export_params(
 
 /// One collected episode: per step the normalized window, the sampled action; the return.
 pub struct EpisodeData {
+    /// Per step the normalized observation window (8 x 11 values, oldest first).
     pub windows: Vec<f32>,
+    /// Per step the sampled action (8 values, unclipped: D10).
     pub actions: Vec<f32>,
+    /// The episode's outcome and return.
     pub outcome: EpisodeOutcome,
 }
 
 impl EpisodeData {
+    /// Control steps of the episode.
     pub fn steps(&self) -> usize {
         self.actions.len() / JOINT_COUNT
     }
@@ -539,6 +578,7 @@ pub struct Actor<E> {
 }
 
 impl<E: Environment> Actor<E> {
+    /// An actor on `env` with the policy of `params`.
     pub fn new(env: E, params: &PolicyParams) -> Self {
         Self {
             env,
@@ -676,34 +716,53 @@ pub fn collect<E: Environment>(
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PpoMetrics {
+    /// Samples (control steps) in the update's batch.
     pub samples: u64,
+    /// Samples collected per second of rollout wall time.
     pub rollout_samples_per_s: f64,
+    /// Samples processed per second of optimization (epochs x samples / time).
     pub update_samples_per_s: f64,
+    /// The learning rate of this update (after annealing).
     pub learning_rate: f64,
+    /// Clipped surrogate loss of the last minibatch.
     pub policy_loss: f64,
+    /// Value loss of the last minibatch.
     pub value_loss: f64,
+    /// Policy entropy (nats) at the last minibatch.
     pub entropy: f64,
+    /// k3 estimate of KL(old || new) on the last minibatch.
     pub approx_kl: f64,
+    /// Fraction of clipped ratios on the last minibatch.
     pub clip_fraction: f64,
+    /// Mean gradient norm over the minibatches, before clipping.
     pub grad_norm: f64,
+    /// Mean over joints of the action noise std (after the update).
     pub mean_std: f64,
 }
 
 /// The samples of one update, flattened in episode order.
 pub struct Batch {
+    /// Per sample the normalized observation window (8 x 11 values).
     pub windows: Vec<f32>,
+    /// Per sample the sampled action (8 values).
     pub actions: Vec<f32>,
+    /// Per sample the log-probability of the action under the parameters at the start of the update.
     pub old_log_prob: Vec<f32>,
+    /// Per sample the value under the parameters at the start of the update.
     pub old_value: Vec<f32>,
+    /// Per sample the GAE advantage of the scaled rewards.
     pub advantages: Vec<f32>,
+    /// Per sample the value target (advantage + old value).
     pub returns: Vec<f32>,
 }
 
 impl Batch {
+    /// Samples in the batch.
     pub fn len(&self) -> usize {
         self.old_value.len()
     }
 
+    /// Whether the batch has no samples.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -1020,14 +1079,17 @@ impl<E: Environment> PpoTrainer<E> {
         })
     }
 
+    /// The PPO state (parameters, Adam, update counter, statistics).
     pub fn state(&self) -> &PpoState {
         &self.progress.ppo
     }
 
+    /// The run's checkpoint data as of the last update.
     pub fn progress(&self) -> &PpoCheckpoint {
         &self.progress
     }
 
+    /// Where each network sits in the flat parameter vector.
     pub fn layout(&self) -> &Layout {
         &self.layout
     }
@@ -1242,6 +1304,7 @@ impl<E: Environment> PpoTrainer<E> {
         Ok(summary)
     }
 
+    /// Writes `checkpoints/latest.safetensors` (the current policy blob), then `checkpoints/latest.json`.
     pub fn write_checkpoint(&self) -> Result<(), TrainError> {
         let dir = self.run_dir.join("checkpoints");
         self.policy()?

@@ -31,9 +31,13 @@ pub fn err(e: candle_core::Error) -> String {
 /// Where each network sits in the flat vector.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Layout {
+    /// The policy network's architecture.
     pub policy: CnnSpec,
+    /// The value network's convolutions (its head is replaced by a linear one to one output).
     pub value: CnnSpec,
+    /// The policy network's tensors, offsets from the start of the flat vector.
     pub policy_tensors: Vec<TensorSpec>,
+    /// The value network's tensors, offsets from `value_offset`.
     pub value_tensors: Vec<TensorSpec>,
     /// Length of the policy network (the blob's flat vector).
     pub policy_len: usize,
@@ -41,10 +45,12 @@ pub struct Layout {
     pub log_std_offset: usize,
     /// Offset of the value network.
     pub value_offset: usize,
+    /// Length of the whole flat vector.
     pub total: usize,
 }
 
 impl Layout {
+    /// The layout of a policy network `policy` and a value network `value`.
     pub fn new(policy: CnnSpec, value: CnnSpec) -> Self {
         let policy_tensors = Architecture::Cnn(policy).layout();
         let policy_len: usize = policy_tensors.iter().map(TensorSpec::len).sum();
@@ -81,6 +87,7 @@ impl Layout {
         }
     }
 
+    /// Length of the value network's part.
     pub fn value_len(&self) -> usize {
         self.total - self.value_offset
     }
@@ -179,11 +186,14 @@ pub struct Forward {
 
 /// The flat parameters as a candle variable plus the layout.
 pub struct Model {
+    /// Where each tensor sits in `params`.
     pub layout: Layout,
+    /// The flat parameter vector, `layout.total` values.
     pub params: Var,
 }
 
 impl Model {
+    /// A model with parameters `flat`; panics unless `flat` has `layout.total` values.
     pub fn new(layout: Layout, flat: &[f32]) -> Result<Self, String> {
         assert_eq!(
             flat.len(),
@@ -194,11 +204,13 @@ impl Model {
         Ok(Self { layout, params })
     }
 
+    /// Replaces the parameters by `flat` (of `layout.total` values).
     pub fn set_flat(&self, flat: &[f32]) -> Result<(), String> {
         let t = Tensor::from_slice(flat, self.layout.total, &Device::Cpu).map_err(err)?;
         self.params.set(&t).map_err(err)
     }
 
+    /// The parameters as a flat vector.
     pub fn flat(&self) -> Result<Vec<f32>, String> {
         self.params.as_tensor().to_vec1::<f32>().map_err(err)
     }
@@ -208,6 +220,7 @@ impl Model {
         Tensor::from_slice(windows, (batch, HISTORY_LEN, OBS_LEN), &Device::Cpu).map_err(err)
     }
 
+    /// Both networks on windows `x` [B, 8, 11].
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Forward> {
         let flat = self.params.as_tensor();
         let layout = &self.layout;
@@ -257,31 +270,47 @@ pub fn entropy(log_std: &Tensor) -> candle_core::Result<Tensor> {
 
 /// The minibatch data of one loss evaluation.
 pub struct MinibatchTensors {
+    /// Normalized observation windows [B, 8, 11].
     pub windows: Tensor,
+    /// Actions taken [B, 8], as sampled (before any clamp to [-1, 1]).
     pub actions: Tensor,
+    /// Log-probabilities of `actions` under the parameters at the start of the update [B].
     pub old_log_prob: Tensor,
+    /// Values under the parameters at the start of the update [B].
     pub old_value: Tensor,
+    /// GAE advantages [B] (normalized within the minibatch with `ppo.normalize_advantages`).
     pub advantages: Tensor,
+    /// Value targets [B]: advantages plus old values.
     pub returns: Tensor,
 }
 
 /// The coefficients of the PPO loss.
 #[derive(Clone, Copy, Debug)]
 pub struct LossCoefficients {
+    /// Epsilon of the clipped surrogate: ratios outside [1 - clip, 1 + clip] are clipped.
     pub clip: f64,
+    /// Clip of the value change around the old value; `None` for the plain squared error.
     pub value_clip: Option<f64>,
+    /// Weight of the value loss in the total.
     pub value_coef: f64,
+    /// Weight of the entropy bonus in the total.
     pub entropy_coef: f64,
 }
 
 /// Loss parts as numbers, for the log and the tests.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LossParts {
+    /// policy + value_coef * value - entropy_coef * entropy.
     pub total: f64,
+    /// The clipped surrogate loss.
     pub policy: f64,
+    /// The value loss, 0.5 mean squared error (or its clipped variant).
     pub value: f64,
+    /// Entropy of the Gaussian policy (nats).
     pub entropy: f64,
+    /// k3 estimate of KL(old || new) over the minibatch.
     pub approx_kl: f64,
+    /// Fraction of the minibatch's ratios outside [1 - clip, 1 + clip].
     pub clip_fraction: f64,
 }
 
