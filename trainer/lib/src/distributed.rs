@@ -46,21 +46,35 @@ pub enum JobPlan {
     /// direction (its 2 x repeats episodes). `replays` holds (direction x repeats + repeat,
     /// episode seed), sorted, for the throws that replay a missed one (both signs).
     Train {
+        /// The run seed the episode seeds derive from.
         run_seed: u64,
+        /// The update the rollouts belong to (the count of updates done before it).
         update: u64,
+        /// N: directions of the update.
         directions: u32,
+        /// Rollouts per direction and sign.
         repeats: u32,
+        /// Perturbation scale: job parameters are theta +- sigma x direction.
         sigma: f64,
+        /// (direction x repeats + repeat, episode seed) of the replayed throws, sorted by slot.
         replays: Vec<(u32, u64)>,
     },
     /// The periodic check of the unperturbed policy after update `update`.
     Check {
+        /// The run seed the check seeds derive from.
         run_seed: u64,
+        /// The update after which the check runs.
         update: u64,
+        /// Check episodes.
         episodes: u32,
     },
     /// Evaluation throws (`seeds::eval_episode`).
-    Eval { eval_seed: u64, episodes: u64 },
+    Eval {
+        /// The evaluation seed the throws derive from.
+        eval_seed: u64,
+        /// Evaluation throws.
+        episodes: u64,
+    },
 }
 
 impl JobPlan {
@@ -72,6 +86,7 @@ impl JobPlan {
         }
     }
 
+    /// Groups in the batch (directions of an update, else episodes).
     pub fn groups(&self) -> usize {
         match self {
             JobPlan::Train { directions, .. } => *directions as usize,
@@ -80,10 +95,12 @@ impl JobPlan {
         }
     }
 
+    /// Jobs in the batch.
     pub fn len(&self) -> usize {
         self.group() * self.groups()
     }
 
+    /// Whether the batch has no jobs.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -168,21 +185,36 @@ pub enum Detail {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Context {
     /// Stage `stage` of run `run` (0 for `trainer train`; the plan's index for a suite).
-    Stage { run: u32, stage: u32 },
+    Stage {
+        /// The run's index (0 for `trainer train`, the plan's index in a suite).
+        run: u32,
+        /// The curriculum stage (0-based).
+        stage: u32,
+    },
     /// An evaluation of run `run`'s policy (`trainer eval`: 0), under the paper's
     /// disturbances or not.
-    Eval { run: u32, disturbed: bool },
+    Eval {
+        /// The run's index (0 for `trainer eval`).
+        run: u32,
+        /// Whether the simulator runs with the paper's disturbances.
+        disturbed: bool,
+    },
 }
 
 /// One batch: what every rank needs to run its share.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Order<'a> {
+    /// What the batch belongs to; every rank resolves it to the same [`Setting`].
     pub context: Context,
+    /// How to derive the batch's jobs.
     pub plan: Cow<'a, JobPlan>,
     /// The update's perturbation key (directions of the context's ES settings), if any.
     pub key: Option<u64>,
+    /// The policy's flat parameters, which the jobs perturb or run as they are.
     pub theta: Cow<'a, [f32]>,
+    /// The observation normalizer, frozen for the batch.
     pub normalizer: Normalizer,
+    /// Which outcome fields the other ranks send back.
     pub detail: Detail,
 }
 
@@ -190,6 +222,7 @@ pub struct Order<'a> {
 #[derive(Clone, Debug, PartialEq)]
 #[allow(clippy::large_enum_variant)]
 pub enum Message<'a> {
+    /// Run your share of this batch and answer with its outcomes.
     Batch(Order<'a>),
     /// The run is over: leave the loop.
     Stop,
@@ -200,10 +233,15 @@ pub enum Message<'a> {
 /// and the ES settings whose directions an order's key names.
 #[derive(Clone, Debug)]
 pub struct Setting {
+    /// The simulator configuration of the context (throws, robot model, disturbances).
     pub sim: SimConfig,
+    /// The policy as built for the context: architecture and action filter.
     pub template: PolicyParams,
+    /// Reward weights the returns are computed with.
     pub weights: RewardWeights,
+    /// Reward thresholds the terms are computed with.
     pub thresholds: RewardThresholds,
+    /// The ES settings whose directions an order's key names; `None` for evaluations.
     pub es: Option<EsConfig>,
 }
 
@@ -259,6 +297,7 @@ impl std::error::Error for DistributedError {}
 /// time limit ends the job there (naming the rank): these calls return only with the
 /// answers.
 pub trait Coordinator {
+    /// Ranks in the job, this one included.
     fn ranks(&self) -> usize;
     /// Sends `message` to every other rank.
     fn broadcast(&mut self, message: &[u8]) -> Result<(), DistributedError>;
@@ -268,7 +307,9 @@ pub trait Coordinator {
 
 /// The end of the transport on ranks 1...
 pub trait Follower {
+    /// This process's rank, 1 or more.
     fn rank(&self) -> usize;
+    /// Ranks in the job, rank 0 included.
     fn ranks(&self) -> usize;
     /// The next broadcast of rank 0.
     fn receive(&mut self) -> Result<Vec<u8>, DistributedError>;
@@ -279,6 +320,7 @@ pub trait Follower {
 /// What the batches of a run cost, as rank 0 saw it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Traffic {
+    /// Batches run.
     pub batches: u64,
     /// Bytes rank 0 broadcast (each other rank receives them once).
     pub broadcast_bytes: u64,
@@ -303,6 +345,7 @@ pub struct Distribution {
 }
 
 impl Distribution {
+    /// Rank 0's side of a job over `link`.
     pub fn new(link: Box<dyn Coordinator>) -> Self {
         Self {
             link,
@@ -311,10 +354,12 @@ impl Distribution {
         }
     }
 
+    /// Ranks in the job, rank 0 included.
     pub fn ranks(&self) -> usize {
         self.link.ranks()
     }
 
+    /// What the batches so far cost.
     pub fn traffic(&self) -> Traffic {
         self.traffic
     }
@@ -338,6 +383,7 @@ impl Distribution {
 /// Why a batch failed.
 #[derive(Debug)]
 pub enum BatchError {
+    /// An episode could not be run on this rank.
     Environment(EnvironmentError),
     /// Another rank failed (its message names it) or the transport did.
     Distributed(DistributedError),
@@ -702,6 +748,7 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// The wire form of `message` (little-endian numbers).
 pub fn encode_message(message: &Message<'_>) -> Vec<u8> {
     let mut w = Writer::default();
     let Message::Batch(order) = message else {
@@ -791,6 +838,7 @@ pub fn encode_message(message: &Message<'_>) -> Vec<u8> {
     w.0
 }
 
+/// The inverse of [`encode_message`]; refuses unknown kinds, short messages and trailing bytes.
 pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
     let mut r = Reader { bytes };
     match r.u8()? {
