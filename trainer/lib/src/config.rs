@@ -23,9 +23,11 @@ pub const MAX_INIT_SCALE: f64 = 100.0;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Experiment {
+    /// The experiment's name: names its suite runs (`RUNS/NAME/seed-K`) and is kept in its checkpoints.
     pub name: String,
     /// The run seed every random stream derives from.
     pub seed: u64,
+    /// The `[policy]` table: architecture, initial weights, observation clip, action filter.
     pub policy: PolicyConfig,
     /// The learning algorithm (absent: ES).
     #[serde(default)]
@@ -37,12 +39,15 @@ pub struct Experiment {
     /// PPO settings; required with `algorithm = "ppo"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ppo: Option<PpoConfig>,
+    /// The `[training]` table: updates, threads, checkpoint and check cadence.
     pub training: TrainingConfig,
     /// Passed to the simulator's `SimConfig` (disturbances, noise, delays); absent = defaults.
     #[serde(default)]
     pub simulator: toml::Table,
+    /// The `[rewards]` table: thresholds of the reward terms (absent: the defaults).
     #[serde(default)]
     pub rewards: RewardThresholds,
+    /// The curriculum, `[[stages]]` in order; at least one.
     pub stages: Vec<Stage>,
     /// How `trainer suite` runs this experiment (absent: as the suite's `--seeds` says).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -53,8 +58,10 @@ pub struct Experiment {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Algorithm {
+    /// Evolution strategies (the default; settings in `[es]`).
     #[default]
     Es,
+    /// Proximal policy optimization (settings in `[ppo]`, no `[es]`).
     Ppo,
 }
 
@@ -77,21 +84,29 @@ fn default_suite_order() -> u32 {
     100
 }
 
+/// The policy network of `[policy.architecture]`, tagged by `kind`: `cnn` or `mlp`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ArchitectureConfig {
     /// Gated dilated CNN: 3 layers' channels and gating flags.
     Cnn {
+        /// Channels of the 3 convolution layers.
         channels: Vec<usize>,
+        /// Per layer, whether it is gated (tanh x sigmoid) or plain tanh.
         gated: Vec<bool>,
     },
     /// MLP over the flattened 8-step window.
-    Mlp { hidden: Vec<usize> },
+    Mlp {
+        /// Widths of the hidden layers, input side first.
+        hidden: Vec<usize>,
+    },
 }
 
+/// An experiment's `[policy]` table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
+    /// The network (`[policy.architecture]`).
     pub architecture: ArchitectureConfig,
     /// Standard deviation of the initial weights relative to 1/sqrt(fan-in) (0 = all zero).
     pub init_scale: f64,
@@ -103,6 +118,7 @@ pub struct PolicyConfig {
     pub action_filter_hz: Option<f64>,
 }
 
+/// An experiment's `[training]` table.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainingConfig {
@@ -131,19 +147,24 @@ pub struct EndCondition {
     pub success_at_least: Option<f64>,
 }
 
+/// One curriculum stage (`[[stages]]`): its throws, its end, its reward weights and overrides.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Stage {
+    /// The stage's name, for logs and reports.
     pub name: String,
     /// forehand | full | range:A,B
     pub ball: BallDistribution,
+    /// When the stage ends (absent: never before the run's end, for the last stage).
     #[serde(default)]
     pub end: EndCondition,
+    /// Weights of the reward terms (`[stages.rewards]`); absent terms are off.
     pub rewards: RewardWeights,
     /// Overrides of `es.optimizer.learning_rate` and `es.sigma` in this stage (a later,
     /// finer stage takes smaller steps); the optimizer state carries over.
     #[serde(default)]
     pub learning_rate: Option<f64>,
+    /// Override of `es.sigma` in this stage.
     #[serde(default)]
     pub sigma: Option<f64>,
     /// Override of `es.repeats` in this stage.
@@ -219,18 +240,29 @@ fn architecture_params(architecture: &ArchitectureConfig) -> Result<usize, Strin
 /// Why an experiment file was refused.
 #[derive(Debug)]
 pub enum ExperimentError {
+    /// The file could not be read.
     Read {
+        /// The file.
         path: PathBuf,
+        /// The underlying I/O error.
         error: std::io::Error,
     },
+    /// The file is not valid TOML or does not fit the experiment's tables.
     Parse {
+        /// The file.
         path: PathBuf,
+        /// Where: the line, and the enclosing table and key when known.
         location: String,
+        /// The TOML parser's message, on one line.
         message: String,
     },
+    /// A value is out of range or inconsistent with another.
     Invalid {
+        /// The file.
         path: PathBuf,
+        /// The offending field's path, e.g. `stages[1].replay.fraction`.
         field: String,
+        /// What is wrong with the value.
         message: String,
     },
 }
@@ -292,6 +324,7 @@ pub fn rollout_sim_config(config: SimConfig, thresholds: &RewardThresholds) -> S
 }
 
 impl Experiment {
+    /// Reads, parses and checks the experiment file `path`.
     pub fn load(path: &Path) -> Result<Experiment, ExperimentError> {
         let source = std::fs::read_to_string(path).map_err(|error| ExperimentError::Read {
             path: path.to_owned(),
@@ -300,6 +333,7 @@ impl Experiment {
         Experiment::parse(&source, path)
     }
 
+    /// Parses and checks `source`, the text of `path` (which the errors name).
     pub fn parse(source: &str, path: &Path) -> Result<Experiment, ExperimentError> {
         let experiment: Experiment =
             toml::from_str(source).map_err(|e: toml::de::Error| ExperimentError::Parse {
@@ -344,10 +378,6 @@ impl Experiment {
         Ok(experiment)
     }
 
-    /// The simulator configuration of a stage: the `[simulator]` table over the simulator's
-    /// defaults, with the stage's ball distribution, and paddle-table distances computed
-    /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
-    /// `paddle_table_distance_cap` itself.
     /// Whether update `done` (counted from 1) runs the check episodes: every
     /// `check_every` updates and the last.
     pub fn is_check_update(&self, done: u64) -> bool {
@@ -399,6 +429,10 @@ impl Experiment {
             .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))
     }
 
+    /// The simulator configuration of a stage: the `[simulator]` table over the simulator's
+    /// defaults, with the stage's ball distribution, and paddle-table distances computed
+    /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
+    /// `paddle_table_distance_cap` itself.
     pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, String> {
         let mut config: SimConfig = self
             .simulator
@@ -421,6 +455,7 @@ impl Experiment {
         Ok(config)
     }
 
+    /// The experiment as TOML (`RUN/experiment.toml`); a PPO experiment without its placeholder `[es]`.
     pub fn to_toml(&self) -> String {
         if self.algorithm == Algorithm::Ppo {
             // A PPO experiment has no [es] table (its placeholder is never written).
