@@ -23,7 +23,8 @@ pub const MAX_INIT_SCALE: f64 = 100.0;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Experiment {
-    /// The experiment's name: names its suite runs (`RUNS/NAME/seed-K`) and is kept in its checkpoints.
+    /// The experiment's name: names its suite runs (`RUNS/NAME/seed-K`) and is kept in its
+    /// checkpoints.
     pub name: String,
     /// The run seed every random stream derives from.
     pub seed: u64,
@@ -455,7 +456,8 @@ impl Experiment {
         Ok(config)
     }
 
-    /// The experiment as TOML (`RUN/experiment.toml`); a PPO experiment without its placeholder `[es]`.
+    /// The experiment as TOML (`RUN/experiment.toml`); a PPO experiment without its placeholder
+    /// `[es]`.
     pub fn to_toml(&self) -> String {
         if self.algorithm == Algorithm::Ppo {
             // A PPO experiment has no [es] table (its placeholder is never written).

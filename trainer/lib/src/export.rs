@@ -16,7 +16,9 @@ use crate::sim_env::SimEnvironment;
 /// Why an export failed.
 #[derive(Debug)]
 pub enum ExportError {
+    /// An episode could not be run.
     Environment(EnvironmentError),
+    /// Writing the CSV to its output failed.
     Write(std::io::Error),
 }
 

@@ -139,7 +139,8 @@ pub struct RewardTerms {
     /// DCPS: w (R_side - R_other side), R = 1 - the closest pose distance before contact and w
     /// the side scale.
     pub dcps: f64,
-    /// CPT: w (t_side - t_other), t the fraction of steps before contact in a side's half of J1 and J4.
+    /// CPT: w (t_side - t_other), t the fraction of steps before contact in a side's half of J1
+    /// and J4.
     pub cpt: f64,
     /// DTR = max(1 - d, -2), d the returned ball's closest approach to the opponent's table.
     pub dtr: f64,
@@ -274,7 +275,8 @@ impl RewardTerms {
     }
 }
 
-/// Every term's unweighted value for one episode (the reference definitions; [`score_episode`] computes the same in one pass).
+/// Every term's unweighted value for one episode (the reference definitions; [`score_episode`]
+/// computes the same in one pass).
 pub fn reward_terms(trace: &EpisodeTrace, th: &RewardThresholds) -> RewardTerms {
     RewardTerms {
         st: sparse_task(trace.hit, trace.success),

@@ -392,7 +392,8 @@ impl<E: Environment> Worker<E> {
 /// the batch's direction table) and the episode seed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Job {
-    /// `Some((k, scale))`: run theta + scale * direction k (scale is +-sigma for ES); `None`: theta itself.
+    /// `Some((k, scale))`: run theta + scale * direction k (scale is +-sigma for ES); `None`:
+    /// theta itself.
     pub direction: Option<(usize, f32)>,
     /// Seed of the episode's throw and perturbations.
     pub episode_seed: u64,

@@ -6,7 +6,8 @@ use rally_sim::{BallDistribution, SimConfig, Termination, World};
 use crate::rollout::{Environment, EnvironmentError};
 use crate::trace::EpisodeTrace;
 
-/// A `rally_sim::World` behind the [`Environment`] trait, with the per-step collision flags the traces need.
+/// A `rally_sim::World` behind the [`Environment`] trait, with the per-step collision flags the
+/// traces need.
 pub struct SimEnvironment {
     config: SimConfig,
     world: World,

@@ -32,7 +32,8 @@ pub const PAPER_VALUES: &str = "paper-values.toml";
 pub const RANDOM_ROW: &str = "random";
 /// What the results page evaluates every finished run on.
 pub const EVAL_EPISODES: usize = 2500;
-/// Seed of the evaluation throws of the results page (`seeds::eval_episode`), fixed so cached evaluations stay comparable.
+/// Seed of the evaluation throws of the results page (`seeds::eval_episode`), fixed so cached
+/// evaluations stay comparable.
 pub const EVAL_SEED: u64 = 4242;
 
 /// Why a suite could not be planned, run or tabulated; one line naming the file.
@@ -114,9 +115,11 @@ impl SuiteRun {
 pub enum RunState {
     /// No checkpoint yet.
     NotStarted,
-    /// Checkpointed at `update` (of the experiment's `training.updates`) after `wall_s` seconds of training.
+    /// Checkpointed at `update` (of the experiment's `training.updates`) after `wall_s` seconds
+    /// of training.
     InProgress { update: u64, wall_s: f64 },
-    /// All updates done and the final policy written, after `wall_s` seconds and `episodes` training episodes.
+    /// All updates done and the final policy written, after `wall_s` seconds and `episodes`
+    /// training episodes.
     Finished { wall_s: f64, episodes: u64 },
 }
 
@@ -484,7 +487,8 @@ impl PaperRow {
 }
 
 impl PaperTables {
-    /// Reads `path` and checks that every column is one of [`TABLE_COLUMNS`] and every row has one value per column.
+    /// Reads `path` and checks that every column is one of [`TABLE_COLUMNS`] and every row has
+    /// one value per column.
     pub fn load(path: &Path) -> Result<PaperTables, SuiteError> {
         let text = std::fs::read_to_string(path).map_err(|error| SuiteError::Io {
             path: path.to_owned(),

@@ -30,7 +30,8 @@ use std::borrow::Cow;
 pub enum TrainError {
     /// The experiment file is unusable.
     Experiment(ExperimentError),
-    /// The policy could not be built or saved (its message, naming the field where one is at fault).
+    /// The policy could not be built or saved (its message, naming the field where one is at
+    /// fault).
     Policy(String),
     /// An episode could not be run.
     Environment(EnvironmentError),
@@ -224,7 +225,8 @@ fn summarize_of<'a>(outcomes: impl Iterator<Item = &'a EpisodeOutcome>) -> Batch
     }
 }
 
-/// An ES training run in its run directory: the experiment, the worker pool, the ES state and curriculum position, and the metrics log.
+/// An ES training run in its run directory: the experiment, the worker pool, the ES state and
+/// curriculum position, and the metrics log.
 pub struct Trainer<E> {
     experiment: Experiment,
     run_dir: PathBuf,
@@ -406,7 +408,8 @@ impl<E: Environment> Trainer<E> {
         &self.progress.es
     }
 
-    /// The run's checkpoint data as of the last update: ES state, curriculum position, episodes, wall time.
+    /// The run's checkpoint data as of the last update: ES state, curriculum position,
+    /// episodes, wall time.
     pub fn progress(&self) -> &Checkpoint {
         &self.progress
     }

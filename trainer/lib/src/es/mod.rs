@@ -34,7 +34,8 @@ pub struct EsConfig {
     pub top_directions: usize,
     /// How the returns are transformed before the gradient estimate (TOML `shaping`).
     pub shaping: Shaping,
-    /// Orthogonalize the N directions of an update (Choromanski et al. 2018; needs N <= parameter count); default off.
+    /// Orthogonalize the N directions of an update (Choromanski et al. 2018; needs N <=
+    /// parameter count); default off.
     #[serde(default)]
     pub orthogonal: bool,
     /// The gradient-ascent step (TOML `[es.optimizer]`, `kind = "sgd"` or `"adam"`).
@@ -81,7 +82,8 @@ pub struct EsState {
 }
 
 impl EsState {
-    /// The state before the first update: `theta` as given, fresh optimizer state, no observation statistics.
+    /// The state before the first update: `theta` as given, fresh optimizer state, no
+    /// observation statistics.
     pub fn new(config: &EsConfig, theta: Vec<f32>) -> Self {
         Self {
             optimizer: config.optimizer.initial_state(theta.len()),

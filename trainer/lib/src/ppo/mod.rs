@@ -746,7 +746,8 @@ pub struct Batch {
     pub windows: Vec<f32>,
     /// Per sample the sampled action (8 values).
     pub actions: Vec<f32>,
-    /// Per sample the log-probability of the action under the parameters at the start of the update.
+    /// Per sample the log-probability of the action under the parameters at the start of the
+    /// update.
     pub old_log_prob: Vec<f32>,
     /// Per sample the value under the parameters at the start of the update.
     pub old_value: Vec<f32>,
@@ -1304,7 +1305,8 @@ impl<E: Environment> PpoTrainer<E> {
         Ok(summary)
     }
 
-    /// Writes `checkpoints/latest.safetensors` (the current policy blob), then `checkpoints/latest.json`.
+    /// Writes `checkpoints/latest.safetensors` (the current policy blob), then
+    /// `checkpoints/latest.json`.
     pub fn write_checkpoint(&self) -> Result<(), TrainError> {
         let dir = self.run_dir.join("checkpoints");
         self.policy()?
