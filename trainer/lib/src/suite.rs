@@ -117,10 +117,20 @@ pub enum RunState {
     NotStarted,
     /// Checkpointed at `update` (of the experiment's `training.updates`) after `wall_s` seconds
     /// of training.
-    InProgress { update: u64, wall_s: f64 },
+    InProgress {
+        /// Updates done, of the experiment's `training.updates`.
+        update: u64,
+        /// Training wall time so far over all sessions (s).
+        wall_s: f64,
+    },
     /// All updates done and the final policy written, after `wall_s` seconds and `episodes`
     /// training episodes.
-    Finished { wall_s: f64, episodes: u64 },
+    Finished {
+        /// Training wall time over all sessions (s).
+        wall_s: f64,
+        /// Training episodes the run took.
+        episodes: u64,
+    },
 }
 
 /// Whether `pattern` (`*` matches any run of characters) matches all of `name`.
