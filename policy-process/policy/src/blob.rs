@@ -28,7 +28,10 @@ pub const FORMAT_VERSION: &str = "1";
 /// Largest blob accepted: the contract's limit, the size of the shared-memory slice blobs
 /// travel in.
 pub const MAX_BLOB_BYTES: usize = rally_contract::MAX_PARAM_BLOB_BYTES;
+/// Name of the tensor holding the observation normalizer's per-feature mean, shape [11].
 pub const NORMALIZER_MEAN: &str = "obs_norm.mean";
+/// Name of the tensor holding the observation normalizer's per-feature standard deviation, shape
+/// [11], every value > 0.
 pub const NORMALIZER_STD: &str = "obs_norm.std";
 
 const KEY_FORMAT: &str = "format";
@@ -64,10 +67,12 @@ fn is_known_key(key: &str) -> bool {
 pub struct ContentHash([u8; 32]);
 
 impl ContentHash {
+    /// The hash from its 32 raw SHA-256 bytes.
     pub fn from_bytes(bytes: [u8; 32]) -> Self {
         Self(bytes)
     }
 
+    /// The 32 raw SHA-256 bytes.
     pub fn as_bytes(&self) -> &[u8; 32] {
         &self.0
     }
@@ -106,71 +111,113 @@ impl fmt::Display for ContentHash {
 /// Why a blob was refused.
 #[derive(Clone, Debug, PartialEq)]
 pub enum BlobError {
+    /// The file could not be read or inspected (also a path that is not a regular file).
     Io {
+        /// The file that was read.
         path: PathBuf,
+        /// The operating system's error, or which kind of non-regular file it is.
         message: String,
     },
+    /// The blob is over [`MAX_BLOB_BYTES`].
     TooLarge {
+        /// Size of the blob (bytes).
         size: u64,
+        /// The largest size accepted (bytes).
         limit: usize,
     },
     /// The file ends before the data its header declares.
     Truncated {
+        /// Total size the header declares: 8 length bytes, the header, the data (bytes).
         expected: u64,
+        /// Size of the blob as given (bytes).
         found: usize,
     },
     /// The file goes on after the data its header declares.
     TrailingBytes {
+        /// Total size the header declares: 8 length bytes, the header, the data (bytes).
         expected: u64,
+        /// Size of the blob as given (bytes).
         found: usize,
     },
     /// Not a safetensors file (bad header length, JSON, offsets).
     Malformed {
+        /// What is wrong, in safetensors' words or ours.
         reason: String,
     },
+    /// A required metadata key is absent.
     MissingMetadataKey {
+        /// The missing key.
         key: &'static str,
     },
+    /// The metadata has a key this format does not define.
     UnknownMetadataKey {
+        /// The unknown key.
         key: String,
     },
+    /// The `format` metadata is neither this library's single nor its hierarchical format.
     UnknownFormat {
+        /// The `format` value found.
         found: String,
     },
+    /// The `format_version` metadata is not the one this build reads.
     UnsupportedVersion {
+        /// The `format_version` value found.
         found: String,
     },
+    /// The `arch` metadata is neither `cnn` nor `mlp`.
     UnknownArchitecture {
+        /// The `arch` value found.
         found: String,
     },
+    /// A metadata value does not parse or is out of range.
     InvalidMetadata {
+        /// The key whose value is refused.
         key: &'static str,
+        /// The value as found.
         value: String,
+        /// Why it is refused.
         reason: String,
     },
+    /// A tensor the architecture needs is absent.
     MissingTensor {
+        /// Name of the missing tensor (with its prefix in a hierarchical blob).
         name: String,
     },
+    /// The blob has a tensor the architecture does not have.
     UnexpectedTensor {
+        /// Name of the extra tensor (the first in name order).
         name: String,
     },
+    /// A tensor is not F32.
     WrongDtype {
+        /// Name of the tensor.
         name: String,
+        /// Its dtype, as safetensors names it (e.g. `F16`).
         found: String,
     },
+    /// A tensor's shape is not the one the architecture gives it.
     WrongShape {
+        /// Name of the tensor.
         name: String,
+        /// The shape the architecture gives it.
         expected: Vec<usize>,
+        /// The shape in the blob.
         found: Vec<usize>,
     },
+    /// A tensor holds a NaN or an infinity.
     NonFinite {
+        /// Name of the tensor.
         name: String,
+        /// Index of the first non-finite element in the flattened (row-major) tensor.
         index: usize,
+        /// That element's value.
         value: f32,
     },
     /// `obs_norm.std` has a value <= 0.
     NonPositiveStd {
+        /// Index of the observation feature, 0 to 10.
         feature: usize,
+        /// Its standard deviation as stored.
         value: f32,
     },
     /// Every value is finite but the policy does not run: a probe forward pass gives a
@@ -178,7 +225,9 @@ pub enum BlobError {
     ProbeFailed(ProbeError),
     /// A sub-network of a hierarchical blob (`crate::hierarchical`) is refused.
     SubNetwork {
+        /// The sub-network's prefix: `forehand` or `backhand`.
         name: &'static str,
+        /// Why that sub-network was refused.
         error: Box<BlobError>,
     },
 }
@@ -251,7 +300,13 @@ impl std::error::Error for BlobError {}
 /// Why a blob could not be written.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SaveError {
-    Io { path: PathBuf, message: String },
+    /// The file or its temporary sibling could not be written or renamed.
+    Io {
+        /// The path the blob was to be written to.
+        path: PathBuf,
+        /// The operating system's error.
+        message: String,
+    },
 }
 
 impl fmt::Display for SaveError {
@@ -706,6 +761,7 @@ impl PolicyParams {
         tensors
     }
 
+    /// SHA-256 over the tensors in canonical order (see [`ContentHash`]); metadata is left out.
     pub fn content_hash(&self) -> ContentHash {
         let mut hasher = Sha256::new();
         for (name, shape, values) in self.tensors() {
