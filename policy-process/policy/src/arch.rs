@@ -37,7 +37,9 @@ pub struct MlpSpec {
 /// A policy network's shape.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Architecture {
+    /// A gated dilated CNN over the observation window.
     Cnn(CnnSpec),
+    /// An MLP over the flattened observation window.
     Mlp(MlpSpec),
 }
 
@@ -45,13 +47,31 @@ pub enum Architecture {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum ArchError {
     /// A CNN needs exactly one channel count per layer.
-    WrongLayerCount { expected: usize, found: usize },
+    WrongLayerCount {
+        /// Layers a CNN has (3).
+        expected: usize,
+        /// Channel counts given.
+        found: usize,
+    },
     /// A CNN needs exactly one gating flag per layer.
-    WrongGatingCount { expected: usize, found: usize },
+    WrongGatingCount {
+        /// Layers a CNN has (3).
+        expected: usize,
+        /// Gating flags given.
+        found: usize,
+    },
     /// An MLP needs between 1 and MAX_HIDDEN_LAYERS hidden layers.
-    WrongHiddenLayerCount { found: usize },
+    WrongHiddenLayerCount {
+        /// Hidden layers given.
+        found: usize,
+    },
     /// A channel count or hidden width is 0 or above MAX_WIDTH.
-    WidthOutOfRange { layer: usize, width: usize },
+    WidthOutOfRange {
+        /// The layer, numbered from 1.
+        layer: usize,
+        /// The width given.
+        width: usize,
+    },
 }
 
 impl fmt::Display for ArchError {
@@ -110,10 +130,12 @@ impl CnnSpec {
         Ok(Self { channels, gated })
     }
 
+    /// Output channels of the three convolutions, first layer first.
     pub fn channels(&self) -> [usize; 3] {
         self.channels
     }
 
+    /// Whether each convolution is gated (tanh filter times sigmoid gate) rather than a plain tanh.
     pub fn gated(&self) -> [bool; 3] {
         self.gated
     }
@@ -153,6 +175,7 @@ impl MlpSpec {
         })
     }
 
+    /// Hidden layer widths, input side first; the output layer (one unit per joint) is not listed.
     pub fn hidden(&self) -> &[usize] {
         &self.hidden
     }
@@ -172,16 +195,21 @@ impl MlpSpec {
 /// One tensor of the layout: its state_dict name, PyTorch shape and place in the flat vector.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TensorSpec {
+    /// The state_dict key, e.g. `conv1.filter.weight`.
     pub name: String,
+    /// PyTorch shape, outermost dimension first.
     pub shape: Vec<usize>,
+    /// Index of the tensor's first value in the flat parameter vector.
     pub offset: usize,
 }
 
 impl TensorSpec {
+    /// Number of values: the product of the shape's dimensions.
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
 
+    /// Whether the tensor has no values (a dimension of 0).
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

@@ -9,8 +9,11 @@ use crate::robot::{CONTROL_HZ, JOINT_COUNT};
 /// (a0 = 1), equal to `scipy.signal.butter(2, cutoff, fs=sample_rate)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ButterworthCoefficients {
+    /// Feed-forward coefficients b0, b1, b2.
     pub b: [f64; 3],
+    /// Feedback coefficient a1.
     pub a1: f64,
+    /// Feedback coefficient a2.
     pub a2: f64,
 }
 
@@ -18,7 +21,12 @@ pub struct ButterworthCoefficients {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum FilterError {
     /// The cutoff must lie strictly between 0 and the Nyquist frequency.
-    CutoffOutOfRange { cutoff_hz: f64, nyquist_hz: f64 },
+    CutoffOutOfRange {
+        /// The cutoff given (Hz).
+        cutoff_hz: f64,
+        /// Half the sample rate (Hz): 50 at the 100 Hz control rate.
+        nyquist_hz: f64,
+    },
 }
 
 impl fmt::Display for FilterError {
@@ -112,10 +120,12 @@ impl ActionFilter {
         })
     }
 
+    /// Cutoff frequency (Hz).
     pub fn cutoff_hz(&self) -> f64 {
         self.cutoff_hz
     }
 
+    /// The filter's coefficients at the control rate.
     pub fn coefficients(&self) -> &ButterworthCoefficients {
         &self.coefficients
     }
@@ -125,6 +135,8 @@ impl ActionFilter {
         self.primed = false;
     }
 
+    /// Filters one step's actions; the first call after `new` or `reset` starts each joint in
+    /// steady state at its input, so it is returned unchanged.
     pub fn apply(&mut self, actions: &[f32; JOINT_COUNT]) -> [f32; JOINT_COUNT] {
         if !self.primed {
             for (joint, &action) in self.joints.iter_mut().zip(actions) {

@@ -54,7 +54,10 @@ const TABLE_HALF_WIDTH: f64 = 0.7625;
 /// Which sub-policy acts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SubPolicy {
+    /// The sub-policy for throws predicted to land at x >= the rule's threshold, or with no
+    /// prediction.
     Forehand,
+    /// The sub-policy for throws predicted to land at x < the rule's threshold.
     Backhand,
 }
 
@@ -108,6 +111,8 @@ impl fmt::Display for RuleError {
 impl std::error::Error for RuleError {}
 
 impl SelectionRule {
+    /// Checks that the threshold lies within the table's half width (0.7625 m), that
+    /// `samples` is in [2, `MAX_SAMPLES`] and that the flight model is valid.
     pub fn validate(&self) -> Result<(), RuleError> {
         if !(self.threshold_x.is_finite() && self.threshold_x.abs() <= TABLE_HALF_WIDTH) {
             return Err(RuleError(format!(
@@ -188,12 +193,16 @@ impl SelectionRule {
 /// The parameters of a hierarchical policy: two networks and the rule.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HierarchicalParams {
+    /// The network for throws the rule sends to the forehand side.
     pub forehand: PolicyParams,
+    /// The network for throws the rule sends to the backhand side.
     pub backhand: PolicyParams,
+    /// The rule that picks between them each episode.
     pub rule: SelectionRule,
 }
 
 impl HierarchicalParams {
+    /// The network of `side`.
     pub fn sub_policy(&self, side: SubPolicy) -> &PolicyParams {
         match side {
             SubPolicy::Forehand => &self.forehand,
@@ -220,6 +229,8 @@ impl HierarchicalParams {
         ContentHash::from_bytes(hasher.finalize().into())
     }
 
+    /// [`content_hash`](Self::content_hash)'s first 8 bytes as a u64: the blob's identifier in
+    /// frames.
     pub fn hash_u64(&self) -> u64 {
         self.content_hash().as_u64()
     }
@@ -256,6 +267,8 @@ impl HierarchicalParams {
         safetensors_bytes(self.metadata(), &self.tensors())
     }
 
+    /// Writes the blob next to `path` then renames it into place, so a reader never sees a
+    /// half-written file.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), SaveError> {
         blob::write_atomically(path.as_ref(), &self.to_bytes())
     }
@@ -320,7 +333,9 @@ pub fn parse_hierarchical_blob(bytes: &[u8]) -> Result<HierarchicalParams, BlobE
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum PolicyBlob {
+    /// A single network's blob (`rally-policy` format).
     Single(PolicyParams),
+    /// A hierarchical blob (`rally-hierarchical` format): two networks and the rule.
     Hierarchical(Box<HierarchicalParams>),
 }
 
@@ -340,6 +355,7 @@ impl PolicyBlob {
         PolicyBlob::parse(&blob::read_file(path.as_ref())?)
     }
 
+    /// The content hash of whichever kind it is (a single network's or the hierarchical one).
     pub fn content_hash(&self) -> ContentHash {
         match self {
             PolicyBlob::Single(params) => params.content_hash(),
@@ -347,6 +363,8 @@ impl PolicyBlob {
         }
     }
 
+    /// [`content_hash`](Self::content_hash)'s first 8 bytes as a u64: the blob's identifier in
+    /// frames.
     pub fn hash_u64(&self) -> u64 {
         self.content_hash().as_u64()
     }
@@ -385,6 +403,7 @@ pub struct HierarchicalPolicy {
 }
 
 impl HierarchicalPolicy {
+    /// A policy in its first episode, each sub-policy built as [`Policy::new`] builds it.
     pub fn new(params: &HierarchicalParams) -> Self {
         Self {
             forehand: Policy::new(&params.forehand),
@@ -395,6 +414,8 @@ impl HierarchicalPolicy {
         }
     }
 
+    /// Starts a new episode: both sub-policies' histories, the landing prediction and the choice
+    /// are cleared.
     pub fn reset(&mut self) {
         self.forehand.reset();
         self.backhand.reset();
@@ -475,11 +496,14 @@ impl HierarchicalPolicy {
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum AnyPolicy {
+    /// A single network.
     Single(Policy),
+    /// A forehand and a backhand network with the rule that picks between them.
     Hierarchical(Box<HierarchicalPolicy>),
 }
 
 impl AnyPolicy {
+    /// The policy for `blob`, in its first episode.
     pub fn new(blob: &PolicyBlob) -> Self {
         match blob {
             PolicyBlob::Single(params) => AnyPolicy::Single(Policy::new(params)),
@@ -489,6 +513,7 @@ impl AnyPolicy {
         }
     }
 
+    /// Starts a new episode (see [`Policy::reset`] and [`HierarchicalPolicy::reset`]).
     pub fn reset(&mut self) {
         match self {
             AnyPolicy::Single(policy) => policy.reset(),
@@ -496,6 +521,7 @@ impl AnyPolicy {
         }
     }
 
+    /// One control step: the newest observation in, 8 actions in [-1, 1] out.
     #[inline]
     pub fn act(&mut self, observation: &[f32; OBS_LEN]) -> Result<[f32; JOINT_COUNT], ActError> {
         match self {

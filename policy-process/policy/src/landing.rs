@@ -30,9 +30,12 @@ const MAX_PREDICTION_TIME: f64 = 3.0;
 /// The ball's flight between contacts: a = (0, 0, -gravity) - drag_constant |v| v.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FlightModel {
+    /// Gravitational acceleration (m/s^2), in [0.1, 100].
     pub gravity: f64,
     /// k of the quadratic drag (1/m); 0 for the paper's drag-free flight.
     pub drag_constant: f64,
+    /// Ball radius (m), in [0, 0.5]: the ball lands when its centre is this high above the table
+    /// surface.
     pub ball_radius: f64,
 }
 
@@ -80,7 +83,9 @@ fn axpy(a: f64, x: [f64; 3], y: [f64; 3]) -> [f64; 3] {
 /// Position and velocity at the newest sample.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BallEstimate {
+    /// Ball centre (m, table frame: origin at the table's centre, z up from the surface).
     pub position: [f64; 3],
+    /// Ball velocity (m/s, table frame).
     pub velocity: [f64; 3],
 }
 
@@ -97,6 +102,7 @@ pub struct LandingPredictor {
 }
 
 impl LandingPredictor {
+    /// A predictor with no sample yet.
     pub fn new(model: FlightModel) -> Self {
         Self {
             model,
@@ -107,6 +113,7 @@ impl LandingPredictor {
         }
     }
 
+    /// The flight equations the prediction integrates.
     pub fn model(&self) -> &FlightModel {
         &self.model
     }

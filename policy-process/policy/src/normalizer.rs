@@ -19,21 +19,28 @@ pub struct Normalizer {
 /// Why a normalizer cannot be built.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum NormalizerError {
+    /// A mean is NaN or infinite.
     NonFiniteMean {
+        /// Index of the observation feature, 0 to 10.
         feature: usize,
+        /// The mean given.
         value: f32,
     },
     /// std must be finite and strictly positive.
     InvalidStd {
+        /// Index of the observation feature, 0 to 10.
         feature: usize,
+        /// The std given.
         value: f32,
     },
     /// The clip must be finite and strictly positive.
     InvalidClip {
+        /// The clip given.
         value: f32,
     },
     /// The std floor must be finite and strictly positive.
     InvalidStdFloor {
+        /// The floor given.
         value: f32,
     },
     /// Statistics of zero observations describe nothing.
@@ -64,6 +71,8 @@ impl fmt::Display for NormalizerError {
 impl std::error::Error for NormalizerError {}
 
 impl Normalizer {
+    /// A normalizer from per-feature mean and std (std finite and > 0, its floor already applied)
+    /// and an optional clip (finite and > 0; `None` leaves values unclipped).
     pub fn new(
         mean: [f32; OBS_LEN],
         std: [f32; OBS_LEN],
@@ -96,14 +105,17 @@ impl Normalizer {
         }
     }
 
+    /// Per-feature mean subtracted from each observation.
     pub fn mean(&self) -> &[f32; OBS_LEN] {
         &self.mean
     }
 
+    /// Per-feature standard deviation each observation is divided by; every value is > 0.
     pub fn std(&self) -> &[f32; OBS_LEN] {
         &self.std
     }
 
+    /// Bound of the symmetric clip applied after scaling (`None`: no clip).
     pub fn clip(&self) -> Option<f32> {
         self.clip
     }
@@ -149,7 +161,13 @@ pub struct ObsStats {
 /// Why an observation was not added to the statistics.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ObsStatsError {
-    NonFiniteObservation { feature: usize, value: f64 },
+    /// An observation feature is NaN or infinite.
+    NonFiniteObservation {
+        /// Index of the observation feature, 0 to 10.
+        feature: usize,
+        /// Its value.
+        value: f64,
+    },
 }
 
 impl fmt::Display for ObsStatsError {
@@ -171,6 +189,7 @@ impl Default for ObsStats {
 }
 
 impl ObsStats {
+    /// Statistics of no observation yet.
     pub fn new() -> Self {
         Self {
             count: 0,
@@ -185,10 +204,12 @@ impl ObsStats {
         Self { count, mean, m2 }
     }
 
+    /// Observations added (or merged in) so far.
     pub fn count(&self) -> u64 {
         self.count
     }
 
+    /// Per-feature running mean (0 before any observation).
     pub fn mean(&self) -> &[f64; OBS_LEN] {
         &self.mean
     }
@@ -291,6 +312,7 @@ impl Default for ObsSums {
 }
 
 impl ObsSums {
+    /// Sums of no observation yet.
     pub fn new() -> Self {
         Self {
             count: 0,
@@ -300,6 +322,7 @@ impl ObsSums {
         }
     }
 
+    /// Observations added so far in this episode.
     pub fn count(&self) -> u64 {
         self.count
     }

@@ -23,8 +23,20 @@ pub struct Provenance {
 /// Why a flat parameter vector was refused.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum FlatError {
-    WrongLength { expected: usize, found: usize },
-    NonFinite { index: usize, value: f32 },
+    /// The vector's length is not the architecture's parameter count.
+    WrongLength {
+        /// Parameters the architecture has.
+        expected: usize,
+        /// Values given.
+        found: usize,
+    },
+    /// A value is NaN or infinite.
+    NonFinite {
+        /// Index of the first non-finite value in the flat vector.
+        index: usize,
+        /// Its value.
+        value: f32,
+    },
 }
 
 impl fmt::Display for FlatError {
@@ -119,6 +131,7 @@ impl PolicyParams {
         }
     }
 
+    /// The network's shape; the flat vector's layout follows from it.
     pub fn architecture(&self) -> &Architecture {
         &self.architecture
     }
@@ -140,10 +153,12 @@ impl PolicyParams {
         self.weights.len()
     }
 
+    /// The frozen observation normalizer the blob carries.
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
     }
 
+    /// Replaces the normalizer; the network weights are untouched.
     pub fn set_normalizer(&mut self, normalizer: Normalizer) {
         self.normalizer = normalizer;
     }
@@ -153,6 +168,8 @@ impl PolicyParams {
         self.action_filter.map(|filter| filter.cutoff_hz())
     }
 
+    /// Sets the default action-filter cutoff (Hz), `None` for no filter; refused outside (0, 50)
+    /// Hz, the control rate's Nyquist band.
     pub fn set_action_filter_hz(&mut self, cutoff_hz: Option<f64>) -> Result<(), FilterError> {
         self.action_filter = cutoff_hz.map(ActionFilter::new).transpose()?;
         Ok(())
@@ -163,10 +180,12 @@ impl PolicyParams {
         self.action_filter
     }
 
+    /// Where the parameters came from (written to the blob's metadata).
     pub fn provenance(&self) -> &Provenance {
         &self.provenance
     }
 
+    /// Replaces the provenance.
     pub fn set_provenance(&mut self, provenance: Provenance) {
         self.provenance = provenance;
     }

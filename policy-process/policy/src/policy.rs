@@ -13,16 +13,21 @@ use crate::robot::{JOINT_COUNT, OBS_LEN};
 /// refused observation; after `NonFiniteAction` call `reset` before acting again.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ActError {
+    /// An observation feature is NaN or infinite.
     NonFiniteObservation {
+        /// Index of the observation feature, 0 to 10.
         feature: usize,
+        /// Its value.
         value: f32,
     },
     /// A finite observation overflowed during normalization.
     NonFiniteNormalized {
+        /// Index of the observation feature, 0 to 10.
         feature: usize,
     },
     /// Extreme inputs overflowed inside the network.
     NonFiniteAction {
+        /// Index of the first non-finite action, 0 to 7.
         joint: usize,
     },
 }
@@ -61,7 +66,9 @@ pub enum SwapError {
     /// In-place swaps keep every buffer, so the architecture must be the same;
     /// build a new `Policy` for another one.
     ArchitectureMismatch {
+        /// Architecture of the running policy.
         running: Architecture,
+        /// Architecture of the parameters offered.
         offered: Architecture,
     },
 }
@@ -105,6 +112,7 @@ impl Policy {
         Self::with_evaluation(params, Evaluation::Incremental)
     }
 
+    /// A policy with the given evaluation and the blob's default action filter, its history empty.
     pub fn with_evaluation(params: &PolicyParams, evaluation: Evaluation) -> Self {
         let mut network = Network::new(params.architecture(), evaluation);
         network.load(params.flat());
@@ -120,10 +128,12 @@ impl Policy {
         }
     }
 
+    /// The network's architecture.
     pub fn architecture(&self) -> &Architecture {
         &self.architecture
     }
 
+    /// Network parameters, normalizer excluded.
     pub fn num_params(&self) -> usize {
         self.num_params
     }
@@ -268,6 +278,7 @@ impl Policy {
         }
     }
 
+    /// The normalizer applied to each observation before the network.
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
     }
@@ -280,6 +291,7 @@ impl Policy {
         });
     }
 
+    /// The action filter in use (`None`: the network's actions are returned unfiltered).
     pub fn action_filter(&self) -> Option<&ActionFilter> {
         self.filter.as_ref()
     }

@@ -28,7 +28,9 @@ const BALL_UPPER: [f64; 3] = [1.5, 3.0, 2.0];
 pub struct ProbeError {
     /// Which probe sequence (0-based) and step failed.
     pub sequence: usize,
+    /// Step (0-based) within that sequence.
     pub step: usize,
+    /// What the policy reported at that step.
     pub error: ActError,
 }
 
