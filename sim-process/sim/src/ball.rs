@@ -9,11 +9,14 @@ use serde::{Deserialize, Serialize};
 /// Ball centre position and velocity.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BallState {
+    /// Ball centre (m, table frame).
     pub position: DVec3,
+    /// Ball velocity (m/s, table frame).
     pub velocity: DVec3,
 }
 
 impl BallState {
+    /// Whether every coordinate of position and velocity is finite.
     pub fn is_finite(&self) -> bool {
         self.position.is_finite() && self.velocity.is_finite()
     }
@@ -22,13 +25,27 @@ impl BallState {
 /// How the ball moves between contacts.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Flight {
-    Vacuum { gravity: f64 },
-    Drag { gravity: f64, k: f64, substep: f64 },
+    /// Gravity alone, in closed form.
+    Vacuum {
+        /// Gravitational acceleration (m/s^2, pointing down -z).
+        gravity: f64,
+    },
+    /// Gravity and quadratic drag, a = g - k |v| v, integrated by RK4.
+    Drag {
+        /// Gravitational acceleration (m/s^2, pointing down -z).
+        gravity: f64,
+        /// Drag constant k (1/m), > 0.
+        k: f64,
+        /// RK4 substep (s).
+        substep: f64,
+    },
 }
 
 const BISECTION_ITERATIONS: usize = 48;
 
 impl Flight {
+    /// Drag flight when `drag_constant` > 0 (integrated in `substeps` RK4 substeps per control step
+    /// of `control_dt` s), vacuum flight otherwise.
     pub fn new(gravity: f64, drag_constant: f64, control_dt: f64, substeps: usize) -> Flight {
         if drag_constant > 0.0 {
             Flight::Drag {

@@ -13,8 +13,11 @@ use crate::world::{World, WorldError};
 /// What `sim-process bench` prints.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct BenchReport {
+    /// Control steps simulated per second of wall time, over all threads.
     pub control_steps_per_s: f64,
+    /// Episodes completed per second of wall time, over all threads.
     pub episodes_per_s: f64,
+    /// Worker threads, one world each.
     pub threads: usize,
 }
 
@@ -25,7 +28,9 @@ pub enum BenchError {
     InvalidDuration(f64),
     /// `threads` must be at least 1.
     NoThreads,
+    /// A world could not be built from the configuration.
     World(WorldError),
+    /// A throw could not be sampled.
     Throw(ThrowError),
     /// A worker thread died.
     WorkerPanicked,

@@ -66,13 +66,16 @@ const SELF_COLLISION_PAIRS: [(usize, usize); 8] = [
 /// Collision flags of one step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CollisionFlags {
+    /// Whether the arm or the paddle touches the table.
     pub table: bool,
+    /// Whether two arm links, or a link and the paddle, touch (pairs that share no joint).
     pub self_collision: bool,
 }
 
 /// Collision state of one pose.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CollisionReport {
+    /// The step's collision flags.
     pub flags: CollisionFlags,
     /// Distance between paddle and table top, saturated at the model's cap
     /// ([`PADDLE_TABLE_DISTANCE_CAP`] unless built with another).

@@ -98,6 +98,7 @@ impl Default for SimConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DragConfig {
+    /// Whether the ball feels drag; off, it flies in closed form under gravity alone.
     pub enabled: bool,
     /// Drag coefficient of a sphere (physics.md: 0.47-0.50).
     pub drag_coefficient: f64,
@@ -122,9 +123,12 @@ impl Default for DragConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InitialPose {
+    /// The forehand pose, the arm turned toward +x (`kinematics::FOREHAND_POSE`).
     Forehand,
     /// The forehand pose mirrored (`kinematics::BACKHAND_POSE`).
     Backhand,
+    /// The central pose, the arm toward the table from behind its end line
+    /// (`kinematics::CENTRAL_POSE`).
     Central,
     /// Explicit joint positions (clamped to the limits).
     Joints([f64; rally_contract::robot::JOINT_COUNT]),
@@ -158,9 +162,15 @@ impl Default for PosePerturbation {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Disturbances {
+    /// Half-width of the uniform noise added to each observed ball coordinate every step (m); 0 for
+    /// none.
     pub ball_noise: f64,
+    /// Longest ball-observation delay drawn per episode (control steps, at most `MAX_DELAY_STEPS`).
     pub max_ball_delay_steps: usize,
+    /// Longest joint-observation delay drawn per episode (control steps, at most
+    /// `MAX_DELAY_STEPS`).
     pub max_robot_delay_steps: usize,
+    /// Longest action delay drawn per episode (control steps, at most `MAX_DELAY_STEPS`).
     pub max_action_delay_steps: usize,
 }
 
@@ -179,6 +189,7 @@ impl Disturbances {
         }
     }
 
+    /// Whether any disturbance is on.
     pub fn any(&self) -> bool {
         self.ball_noise > 0.0
             || self.max_ball_delay_steps > 0
@@ -191,37 +202,74 @@ impl Disturbances {
 #[derive(Clone, Debug, PartialEq)]
 pub enum ConfigError {
     /// A value that must be finite and strictly positive is not.
-    NotPositive { field: &'static str, value: f64 },
+    NotPositive {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// A coefficient outside [0, 1].
-    NotAFraction { field: &'static str, value: f64 },
+    NotAFraction {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// A delay longer than the delay lines hold.
-    DelayTooLong { field: &'static str, value: usize },
+    DelayTooLong {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+        /// The delay given (control steps).
+        value: usize,
+    },
     /// A range whose lower bound is not below its upper bound.
     EmptyRange {
+        /// The offending range's path in the config, e.g. `throw_ranges.vz`.
         field: &'static str,
+        /// Lower bound given.
         low: f64,
+        /// Upper bound given.
         high: f64,
     },
     /// A ball range outside the table or empty.
     InvalidDistribution(crate::throws::DistributionError),
     /// A value above its maximum.
     AboveMaximum {
+        /// The offending field's path in the config.
         field: &'static str,
+        /// The value given.
         value: f64,
+        /// Its largest accepted value.
         max: f64,
     },
     /// A count above its maximum.
     TooMany {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
         field: &'static str,
+        /// The count given.
         value: usize,
+        /// Its largest accepted value.
         max: usize,
     },
     /// A count that must be at least one is zero.
-    Zero { field: &'static str },
+    Zero {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+    },
     /// A value that must be finite is not.
-    NotFinite { field: &'static str, value: f64 },
+    NotFinite {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// A value that must be finite and non-negative is not.
-    Negative { field: &'static str, value: f64 },
+    Negative {
+        /// The offending field's path in the config, e.g. `drag.substeps`.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// The motor model's settings (the message names the field).
     Motor(String),
 }

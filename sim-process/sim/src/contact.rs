@@ -34,7 +34,10 @@ const SPHERE_MARGIN: f64 = 1e-9;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RobotPart {
     /// The paddle's blade; `rim` when the contact point is on its edge, not a face.
-    Paddle { rim: bool },
+    Paddle {
+        /// Whether the contact point is on the blade's edge.
+        rim: bool,
+    },
     /// An arm link, by its index in `collision::LINK_NAMES`.
     Link(usize),
 }
@@ -48,9 +51,11 @@ pub struct RobotContact {
     pub ball: BallState,
     /// Closest surface point and the unit normal from it to the ball.
     pub point: DVec3,
+    /// Unit normal from that point toward the ball centre.
     pub normal: DVec3,
     /// Velocity of the touched surface at the contact point.
     pub surface_velocity: DVec3,
+    /// Which part was touched.
     pub part: RobotPart,
 }
 
@@ -72,6 +77,7 @@ impl RobotShape {
         }
     }
 
+    /// The paddle's shape.
     pub fn paddle(&self) -> &Paddle {
         &self.paddle
     }

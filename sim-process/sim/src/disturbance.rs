@@ -18,6 +18,7 @@ pub struct DelayLine<T: Copy> {
 }
 
 impl<T: Copy> DelayLine<T> {
+    /// A line whose every delayed value is `fill`.
     pub fn new(fill: T) -> Self {
         DelayLine {
             values: [fill; RING],
@@ -31,6 +32,7 @@ impl<T: Copy> DelayLine<T> {
         self.newest = 0;
     }
 
+    /// Adds the newest value; the oldest of the ring is dropped.
     pub fn push(&mut self, value: T) {
         self.newest = (self.newest + 1) % RING;
         self.values[self.newest] = value;
@@ -46,12 +48,16 @@ impl<T: Copy> DelayLine<T> {
 /// Delays drawn for one episode.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeDelays {
+    /// Ball-observation delay (control steps).
     pub ball: usize,
+    /// Joint-observation delay (control steps).
     pub robot: usize,
+    /// Action delay (control steps): a command takes effect this many steps late.
     pub action: usize,
 }
 
 impl EpisodeDelays {
+    /// Draws each delay uniformly from 0 to its configured maximum.
     pub fn draw(settings: &Disturbances, rng: &mut ChaCha8Rng) -> EpisodeDelays {
         EpisodeDelays {
             ball: rng.random_range(0..=settings.max_ball_delay_steps),

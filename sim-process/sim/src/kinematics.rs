@@ -16,9 +16,13 @@ pub const MOUNT_HEIGHT: f64 = -0.15;
 pub const MOUNT_YAW: f64 = std::f64::consts::FRAC_PI_2;
 /// Link offsets from robot.md: J1->J2, J2->J3, J3->J4 (z), J4->J5, J5->J6 (x).
 pub const SHOULDER_HEIGHT: f64 = 0.29;
+/// J2 to J3 along z (m): the upper arm.
 pub const UPPER_ARM: f64 = 0.27;
+/// J3 to J4 along z (m).
 pub const ELBOW_OFFSET: f64 = 0.07;
+/// J4 to J5 along x (m): the forearm.
 pub const FOREARM: f64 = 0.302;
+/// J5 to J6 along x (m): the wrist.
 pub const WRIST: f64 = 0.072;
 /// Distance from the flange to the paddle centre along the flange x axis
 /// (a 10 cm handle plus most of the blade radius).
@@ -75,6 +79,7 @@ pub struct ArmPose {
     pub joint_axes: [DVec3; 6],
     /// Flange position (J6 origin) and orientation.
     pub flange_position: DVec3,
+    /// Flange orientation: its columns are the flange's x, y, z axes in the world frame.
     pub flange_rotation: DMat3,
     /// Paddle centre; the paddle frame has the flange's orientation, so its
     /// local y (parry's cylinder axis) is the face normal.

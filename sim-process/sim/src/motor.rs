@@ -55,6 +55,7 @@ pub enum MotorModel {
 }
 
 impl MotorModel {
+    /// The model's snake_case name, as in an experiment file.
     pub fn name(self) -> &'static str {
         match self {
             MotorModel::Servo => "servo",
@@ -67,6 +68,7 @@ impl MotorModel {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MotorConfig {
+    /// Which servo model turns commands into motion.
     pub model: MotorModel,
     /// Multiplies every joint's acceleration limit (1 = the robot contract's limits).
     pub acceleration_scale: f64,
@@ -352,6 +354,7 @@ pub struct Servo {
 }
 
 impl Servo {
+    /// A servo at rest (every velocity 0) with `config`'s limits.
     pub fn new(config: MotorConfig) -> Servo {
         let acceleration_limits = config.acceleration_limits();
         Servo {
@@ -364,6 +367,7 @@ impl Servo {
         }
     }
 
+    /// The settings the servo was built with.
     pub fn config(&self) -> &MotorConfig {
         &self.config
     }

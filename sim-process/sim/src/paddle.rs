@@ -25,10 +25,13 @@ impl Default for Paddle {
 }
 
 impl Paddle {
+    /// The blade as a parry cylinder: radius `PADDLE_RADIUS`, half-height half `PADDLE_THICKNESS`,
+    /// axis along the local y (the face normal).
     pub fn shape(&self) -> &Cylinder {
         &self.shape
     }
 
+    /// Radius of the sphere around the paddle centre that contains the whole paddle (m).
     pub fn bounding_radius(&self) -> f64 {
         self.bounding_radius
     }

@@ -37,7 +37,12 @@ pub enum BallDistribution {
     /// x1 in [-0.7, 0.7].
     Full,
     /// x1 in [-outer, -inner] U [inner, outer].
-    Range { inner: f64, outer: f64 },
+    Range {
+        /// Smallest |x1| (m), >= 0.
+        inner: f64,
+        /// Largest |x1| (m), at most the table's half width (0.7625).
+        outer: f64,
+    },
 }
 
 impl BallDistribution {
@@ -84,11 +89,15 @@ impl BallDistribution {
 /// Why a distribution string was refused.
 #[derive(Clone, Debug, PartialEq)]
 pub enum DistributionError {
+    /// The text is not a distribution's name nor `range:A,B`.
     Unknown(String),
+    /// The text is `range:` but not followed by two comma-separated numbers.
     MalformedRange(String),
     /// Needs 0 <= a < b <= the table's half width.
     RangeOutOfBounds {
+        /// Inner bound given (m).
         inner: f64,
+        /// Outer bound given (m).
         outer: f64,
     },
 }
@@ -166,11 +175,15 @@ impl<'de> Deserialize<'de> for BallDistribution {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ThrowRanges {
+    /// Start x of the ball centre (m, [low, high], uniform).
     pub x0: [f64; 2],
+    /// Start y of the ball centre (m, [low, high], uniform): behind the net on the opponent's side.
     pub y0: [f64; 2],
     /// Start height of the ball centre above the playing surface.
     pub z0: [f64; 2],
+    /// Target landing y on the robot's half (m, [low, high], uniform).
     pub y1: [f64; 2],
+    /// Initial vertical speed (m/s, [low, high], uniform; positive is up).
     pub vz: [f64; 2],
     /// Accepted initial vy (the paper: [-8.5, -3.5]).
     pub vy: [f64; 2],
@@ -193,6 +206,7 @@ impl Default for ThrowRanges {
 }
 
 impl ThrowRanges {
+    /// Checks every range is non-empty with a finite width and `net_margin` is finite and >= 0.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let ranges = [
             ("throw_ranges.x0", self.x0),
@@ -222,21 +236,27 @@ impl ThrowRanges {
 /// the table (z = ball radius).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Throw {
+    /// Initial ball centre (m, table frame).
     pub position: DVec3,
+    /// Initial ball velocity (m/s, table frame).
     pub velocity: DVec3,
+    /// Where the ball centre first comes down to z = ball radius (m, table frame).
     pub target: DVec3,
 }
 
 /// Why no throw could be produced.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ThrowError {
+    /// The configuration was refused.
     InvalidConfig(ConfigError),
     /// A value that must be finite is not.
     NotFinite {
+        /// Which value: `position`, `velocity` or `throw parameter`.
         what: &'static str,
     },
     /// The ball starts at or below the table surface.
     StartsTooLow {
+        /// Start height of the ball centre (m).
         z: f64,
     },
     /// The ball's path never touches the table top.
@@ -246,6 +266,7 @@ pub enum ThrowError {
     Unsolvable,
     /// Every one of MAX_THROW_ATTEMPTS draws was rejected.
     NoAcceptedThrow {
+        /// Draws made before giving up.
         attempts: usize,
     },
 }
@@ -453,6 +474,7 @@ pub struct ThrowSampler {
 }
 
 impl ThrowSampler {
+    /// A sampler of `distribution` throws under `config`, both validated first.
     pub fn new(
         config: &SimConfig,
         distribution: BallDistribution,
@@ -467,6 +489,7 @@ impl ThrowSampler {
         })
     }
 
+    /// The landing-x distribution it draws from.
     pub fn distribution(&self) -> BallDistribution {
         self.distribution
     }

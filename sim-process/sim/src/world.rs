@@ -46,16 +46,22 @@ const NOISE_STREAM: u64 = 3;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BallEvent {
+    /// The ball bounced on the robot's half of the table (y < 0).
     TableRobot,
+    /// The ball bounced on the opponent's half of the table (y > 0).
     TableOpponent,
+    /// The ball touched the net.
     Net,
+    /// The ball touched the paddle: a hit.
     Paddle,
+    /// The ball reached the floor.
     Floor,
     /// The ball touched an arm link (not a hit).
     Arm,
 }
 
 impl BallEvent {
+    /// The event's snake_case name, as serialized and logged.
     pub fn name(self) -> &'static str {
         match self {
             BallEvent::TableRobot => "table_robot",
@@ -85,10 +91,12 @@ impl StepEvents {
         self.first.get_or_insert(event);
     }
 
+    /// Whether `event` happened during the step.
     pub fn contains(&self, event: BallEvent) -> bool {
         self.bits & event.bit() != 0
     }
 
+    /// Whether nothing happened to the ball during the step.
     pub fn is_empty(&self) -> bool {
         self.bits == 0
     }
@@ -122,6 +130,7 @@ impl StepEvents {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Termination {
+    /// The episode goes on.
     Running,
     /// The ball reached the floor.
     Floor,
@@ -129,6 +138,7 @@ pub enum Termination {
     LandedAfterHit,
     /// The ball stopped bouncing on the table without being returned.
     BallSettled,
+    /// The episode reached `SimConfig::time_limit_steps` control steps.
     TimeLimit,
     /// The ball state became non-finite or trapped; reported, not propagated.
     InvalidBallState,
@@ -138,7 +148,9 @@ pub enum Termination {
 /// configured disturbances.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
+    /// Observed joint positions (m for the linear axes, rad for J1..J6), possibly delayed.
     pub joints: [f64; JOINT_COUNT],
+    /// Observed ball centre (m, table frame), possibly delayed and noisy.
     pub ball: [f64; 3],
 }
 
@@ -158,21 +170,28 @@ impl Observation {
 /// Result of one control step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepResult {
+    /// What the policy sees after the step.
     pub observation: Observation,
     /// The true (undisturbed) ball state at the end of the step.
     pub ball: BallState,
+    /// What happened to the ball during the step.
     pub events: StepEvents,
+    /// Whether the arm or paddle touched the table, or two links touched, at the step's end pose.
     pub collisions: CollisionFlags,
     /// The command held a NaN or infinity and was replaced by zero velocity.
     pub invalid_command: bool,
+    /// Whether the episode has ended (see [`EpisodeRecord::termination`]).
     pub done: bool,
 }
 
 /// What training and evaluation need from one episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
+    /// The episode's throw.
     pub throw: Throw,
+    /// The observation and action delays drawn for the episode (control steps).
     pub delays: EpisodeDelays,
+    /// Joint positions at the start of the episode, after any pose perturbation (m, rad).
     pub initial_joints: [f64; JOINT_COUNT],
     /// The paddle touched the ball.
     pub hit: bool,
@@ -202,13 +221,17 @@ pub struct EpisodeRecord {
     pub min_paddle_table_distance: f64,
     /// That cap.
     pub distance_cap: f64,
+    /// Whether the arm or paddle touched the table at any step.
     pub table_collision: bool,
+    /// Whether two links of the arm (or a link and the paddle) touched at any step.
     pub self_collision: bool,
+    /// Whether any step's command held a NaN or infinity (replaced by zero velocity).
     pub invalid_command: bool,
     /// Where the thrown ball first touched the table before any hit.
     pub incoming_bounce: Option<DVec3>,
     /// Where the returned ball first came down (table or floor).
     pub landing_point: Option<DVec3>,
+    /// Why the episode ended, or `Running`.
     pub termination: Termination,
     /// Per control step, after the step.
     pub joint_positions: Vec<[f64; JOINT_COUNT]>,
@@ -217,9 +240,13 @@ pub struct EpisodeRecord {
     /// The commanded velocities of each step, clamped to the velocity limits (a
     /// non-finite command recorded as the zero command that replaced it).
     pub commands: Vec<[f64; JOINT_COUNT]>,
+    /// True ball centre after each control step (m, table frame).
     pub ball_positions: Vec<DVec3>,
+    /// Paddle-table distance after each control step (m, saturated at `distance_cap`).
     pub paddle_table_distances: Vec<f64>,
+    /// Collision flags after each control step.
     pub collisions: Vec<CollisionFlags>,
+    /// Ball events of each control step.
     pub events: Vec<StepEvents>,
 }
 
@@ -317,12 +344,14 @@ pub struct ReturnRules {
     pub robot_bounces_before_hit: u32,
     /// Whether anything but the robot's half of the table touched the ball before the hit.
     pub touched_before_hit: bool,
+    /// Whether the paddle has touched the ball.
     pub hit: bool,
     /// The first contact after the first hit.
     pub first_event_after_hit: Option<BallEvent>,
 }
 
 impl ReturnRules {
+    /// Takes the next ball event into account.
     pub fn note(&mut self, event: BallEvent) {
         if !self.hit {
             match event {
@@ -356,6 +385,7 @@ impl ReturnRules {
 /// Why a world could not be built.
 #[derive(Clone, Debug, PartialEq)]
 pub enum WorldError {
+    /// The configuration was refused.
     InvalidConfig(ConfigError),
 }
 
@@ -405,6 +435,8 @@ fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
 }
 
 impl World {
+    /// A world for `config`, with every buffer sized; the config is validated first. Call `reset`
+    /// before stepping.
     pub fn new(config: SimConfig) -> Result<World, WorldError> {
         config.validate().map_err(WorldError::InvalidConfig)?;
         let sampler =
@@ -449,6 +481,7 @@ impl World {
         })
     }
 
+    /// The configuration the world was built with.
     pub fn config(&self) -> &SimConfig {
         &self.config
     }
@@ -543,14 +576,17 @@ impl World {
         &self.robot
     }
 
+    /// True joint positions now (m for the linear axes, rad for J1..J6).
     pub fn joints(&self) -> &[f64; JOINT_COUNT] {
         &self.joints
     }
 
+    /// True (undisturbed) ball state now.
     pub fn ball(&self) -> BallState {
         self.ball
     }
 
+    /// Whether the current episode has ended.
     pub fn is_done(&self) -> bool {
         self.record.termination != Termination::Running
     }
