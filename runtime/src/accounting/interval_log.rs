@@ -71,12 +71,15 @@ pub struct LoopCounters {
 pub struct IntervalRecord {
     /// End of the interval, seconds after the run started.
     pub end_s: f64,
+    /// Length of the interval (s).
     pub length_s: f64,
     /// Ticks and deadline misses in the interval.
     pub cycles: u64,
+    /// Deadline misses in the interval.
     pub deadline_misses: u64,
     /// p99 of the ticks in the interval (0 if none).
     pub end_to_end_p99_ns: u64,
+    /// p99 of the ticks' lateness (wake-up minus deadline) in the interval (ns, 0 if none).
     pub tick_lateness_p99_ns: u64,
     /// The hypervisor's steal time of each CPU since the previous interval's record.
     pub host_steal: Vec<CpuSteal>,

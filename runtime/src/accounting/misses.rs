@@ -71,8 +71,11 @@ impl MissCause {
 /// send took after the stamp, and the command deadline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct MissedPublish {
+    /// When the simulator stamped the tick's observation (ns, `CLOCK_MONOTONIC`).
     pub published_ns: u64,
+    /// From that stamp to the return of the observation's send (ns).
     pub send_took_ns: u64,
+    /// The tick's command deadline (ns, `CLOCK_MONOTONIC`).
     pub deadline_ns: u64,
 }
 
@@ -101,10 +104,15 @@ pub fn classify_late_answer(publish: &MissedPublish, command: &CommandFrame) -> 
 /// Misses counted by cause (the report's `miss_causes`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MissCauseCounts {
+    /// Misses with no answer ([`MissCause::NoAnswer`]).
     pub no_answer: u64,
+    /// Misses put on the simulator's core ([`MissCause::SimulatorLate`]).
     pub simulator_late: u64,
+    /// Misses put on the policy's core not polling ([`MissCause::PolicyNotPolling`]).
     pub policy_not_polling: u64,
+    /// Misses put on the transport ([`MissCause::ObservationDelivery`]).
     pub observation_delivery: u64,
+    /// Misses put on the policy's computation ([`MissCause::PolicySlow`]).
     pub policy_slow: u64,
 }
 
@@ -169,6 +177,7 @@ impl MissCauseCounts {
 pub struct MissedTick {
     /// The tick's sequence number.
     pub tick: u64,
+    /// Why the tick missed (`NoAnswer` until a late answer re-classifies it).
     pub cause: MissCause,
     /// Realtime: the simulator's wake-up minus the tick's deadline (0 in lockstep).
     pub tick_lateness_ns: u64,
@@ -179,8 +188,12 @@ pub struct MissedTick {
     /// receive -> command send, and command send -> command deadline (negative: sent in
     /// time), and the policy's poll gap before it received the observation.
     pub observation_to_policy_ns: Option<u64>,
+    /// Policy receive to command send of the late answer (ns); `None` without one.
     pub inference_ns: Option<u64>,
+    /// The late answer's command send minus the command deadline (ns); negative when sent in
+    /// time but read late.
     pub sent_after_deadline_ns: Option<i64>,
+    /// How long before receiving the observation the policy had last polled for one (ns).
     pub poll_gap_ns: Option<u32>,
     /// The tick was handed over to the hot standby (in `misses`: it did not answer in time
     /// either; in `standby_covered`: it did).
@@ -196,6 +209,7 @@ pub struct MissedTick {
     /// read late). Says whether the standby was given its core late or was slow.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub standby_observation_to_standby_ns: Option<u64>,
+    /// Standby send minus command deadline (ns); negative when sent in time but read late.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub standby_sent_after_deadline_ns: Option<i64>,
     /// `--inject` put a fault on this tick (a policy delay, stall or dropped command, or a

@@ -139,6 +139,7 @@ pub struct RunReport {
     /// received (an answer that comes after its tick's observation is counted too).
     #[serde(default)]
     pub rehearsals: u64,
+    /// Answers to those rehearsal frames received.
     #[serde(default)]
     pub rehearsal_answers: u64,
     /// Ticks the hot standby answered in time because the policy had not
@@ -159,6 +160,7 @@ pub struct RunReport {
     /// [`crate::accounting::misses::MISSES_KEPT`] of them.
     #[serde(default)]
     pub standby_covered_causes: MissCauseCounts,
+    /// The first [`crate::accounting::misses::MISSES_KEPT`] of those ticks, one by one.
     #[serde(default)]
     pub standby_covered: Vec<MissedTick>,
     /// Commands with non-finite velocities (replaced by the safe command).

@@ -40,6 +40,7 @@ impl StealSnapshot {
             .unwrap_or_default()
     }
 
+    /// Parses `/proc/stat`'s per-CPU lines, whose steal column counts `user_hz` ticks per second.
     pub fn from_proc_stat(proc_stat: &str, user_hz: u64) -> Self {
         Self {
             per_cpu_ns: parse_steal_ns(proc_stat, user_hz),
@@ -72,7 +73,9 @@ impl StealSnapshot {
 /// One CPU's steal time over a stretch of a run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CpuSteal {
+    /// The CPU number, as `/proc/stat` names it (`cpuN`).
     pub cpu: usize,
+    /// Steal time of that CPU over the stretch (ms).
     pub steal_ms: f64,
 }
 

@@ -169,6 +169,8 @@ pub struct SimServeArgs {
     /// by default).
     #[arg(long, requires = "record")]
     pub record_policy: Option<PathBuf>,
+    /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
+    /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }
@@ -243,6 +245,8 @@ pub struct PolicyServeArgs {
     /// The faults' seed (the same as the simulator's).
     #[arg(long, default_value_t = 0)]
     pub inject_seed: u64,
+    /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
+    /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
     pub realtime: RealtimeArgs,
 }

@@ -262,7 +262,9 @@ fn too_large(size: u64, limit: usize) -> std::io::Error {
 /// the instance.
 #[derive(Debug, Clone, Copy)]
 pub struct Published {
+    /// The policy process's verdict.
     pub policy: ParamVerdict,
+    /// The hot standby's verdict, when one serves the instance and the policy accepted the blob.
     pub standby: Option<ParamVerdict>,
 }
 

@@ -359,6 +359,7 @@ pub struct PolicyStats {
     /// `--wait event`: waits on the simulator's event, and those that ended by the timeout
     /// rather than by a notification.
     pub event_waits: u64,
+    /// Of those, waits that ended by the timeout.
     pub event_timeouts: u64,
     /// Rehearsal frames answered (not counted in `answered`).
     pub rehearsals: u64,
@@ -368,6 +369,7 @@ pub struct PolicyStats {
     pub silence_checks: u64,
     /// `--inject`: answers held back (delays and stalls), and answers dropped.
     pub injected_holds: u64,
+    /// Answers dropped by `--inject` (never sent).
     pub injected_drops: u64,
 }
 

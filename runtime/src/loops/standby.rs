@@ -68,6 +68,8 @@ impl StandbyLiveness {
         self.last_answered = Some(self.last_answered.map_or(sequence, |s| s.max(sequence)));
     }
 
+    /// The newest observation sequence the standby has been seen to answer (`None` before its first
+    /// answer).
     pub fn last_answered(&self) -> Option<u64> {
         self.last_answered
     }

@@ -569,12 +569,17 @@ pub fn params_service(
 pub struct SimulatorPorts {
     /// Kept alive for the run.
     pub node: Node<Ipc>,
+    /// The observation publish-subscribe service, owned by the simulator.
     pub observation_service: ObservationService,
+    /// The command publish-subscribe service, owned by the simulator.
     pub command_service: CommandService,
     /// Tells whether any policy waits on the observation-ready event.
     pub ready_service: ObservationReadyService,
+    /// Publishes each tick's observation frame.
     pub observations: Publisher<Ipc, ObservationFrame, ()>,
+    /// Receives the policies' command frames.
     pub commands: Subscriber<Ipc, CommandFrame, ()>,
+    /// Signals the observation-ready event after each publish, for policies that wait on it.
     pub observation_ready: Notifier<Ipc>,
 }
 

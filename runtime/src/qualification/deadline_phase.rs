@@ -142,6 +142,7 @@ fn longest_circular_run(values: &[u64], target: u64) -> (usize, usize) {
 /// How strongly stall starts cluster at one phase of a period.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct PhaseConcentration {
+    /// The period (us).
     pub period_us: f64,
     /// The phase (on CLOCK_MONOTONIC, modulo the period) with the most stall starts within
     /// [`GUARD_NS`].

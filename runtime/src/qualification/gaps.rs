@@ -12,6 +12,7 @@ use crate::plumbing::clock::NANOS_PER_SECOND;
 pub struct Stall {
     /// Start, nanoseconds after the probe started.
     pub start_ns: u64,
+    /// How long the thread did not run (ns).
     pub length_ns: u64,
 }
 
@@ -78,10 +79,12 @@ impl GapRecorder {
         self.last_ns = None;
     }
 
+    /// The kept stalls, in time order (at most the recorder's capacity).
     pub fn stalls(&self) -> &[Stall] {
         &self.stalls
     }
 
+    /// Every stall seen, kept or not.
     pub fn stall_count(&self) -> u64 {
         self.stalls.len() as u64 + self.stalls_not_kept
     }

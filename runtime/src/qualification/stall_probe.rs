@@ -109,9 +109,12 @@ pub struct StealSample {
     pub steal_ms: Vec<f64>,
 }
 
+/// What one probed core saw.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CoreReport {
+    /// The CPU number probed.
     pub core: usize,
+    /// Clock reads the probe thread made.
     pub clock_reads: u64,
     /// Every gap between two clock reads.
     pub gap_ns: Percentiles,
@@ -123,9 +126,11 @@ pub struct CoreReport {
     pub stalls_of_1ms_or_more: Vec<Stall>,
     /// Gaps of at least the threshold.
     pub stalls: u64,
+    /// Total length of the kept stalls (ms).
     pub stalled_ms: f64,
     /// The hypervisor's steal time of this CPU during the run.
     pub steal_ms: f64,
+    /// The 10 longest stalls, longest first.
     pub longest: Vec<Stall>,
     /// How strongly the stalls' starts cluster at one phase of 1, 2, 4 and 10 ms on
     /// CLOCK_MONOTONIC: a timer tick shows as a share near 1 at its period (what the loop's
@@ -139,8 +144,11 @@ pub const PERIODS_CHECKED_NS: [u64; 4] = [1_000_000, 2_000_000, 4_000_000, 10_00
 /// What `rally probe` prints and writes.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ProbeReport {
+    /// How long the probe ran (s).
     pub duration_s: f64,
+    /// Shortest gap counted as a stall (ns).
     pub threshold_ns: u64,
+    /// One report per probed core, in the order given.
     pub cores: Vec<CoreReport>,
     /// Stalls of the first core that overlapped a stall on every other core.
     pub simultaneous_stalls: u64,
@@ -155,11 +163,13 @@ pub struct ProbeReport {
 /// Why the probe could not run.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ProbeError {
+    /// No core was given.
     NoCores,
     /// A core to probe does not exist on this machine.
     UnknownCore(usize),
     /// A core is listed twice.
     DuplicateCore(usize),
+    /// A probe thread or the steal sampler panicked.
     ThreadFailed,
     /// SCHED_FIFO was asked for and refused (needs CAP_SYS_NICE).
     FifoRefused,
