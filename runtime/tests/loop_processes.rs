@@ -679,6 +679,8 @@ fn a_stopped_policy_is_seen_not_polling_and_its_gap_is_on_its_next_command() {
     std::thread::sleep(STOP);
     drain(&mut seen);
     let before = seen.len();
+    // SAFETY: signalling our own child (still unreaped, so its pid names no other
+    // process); kill touches no memory of ours.
     unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
     let watching = std::time::Instant::now();
     while watching.elapsed() < Duration::from_secs(1) {

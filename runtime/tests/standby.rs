@@ -101,6 +101,8 @@ fn a_stopped_policy_is_covered_by_the_hot_standby_and_its_misses_are_still_accou
     unsafe { libc::kill(policy.pid(), libc::SIGSTOP) };
     let stopped_at = monitor();
     std::thread::sleep(STOP);
+    // SAFETY: signalling our own child (still unreaped, so its pid names no other
+    // process); kill touches no memory of ours.
     unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
     let resumed_at = monitor();
     sim.finish_ok();
@@ -329,6 +331,8 @@ fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
     let stopped_at = monitor();
     std::thread::sleep(Duration::from_secs(1));
     let resumed_at = monitor();
+    // SAFETY: signalling our own child (still unreaped, so its pid names no other
+    // process); kill touches no memory of ours.
     unsafe { libc::kill(standby.pid(), libc::SIGCONT) };
     sim.finish_ok();
     policy.finish_ok();
@@ -561,6 +565,8 @@ fn a_policy_stopped_before_the_first_tick_has_it_handed_to_the_standby() {
     );
     // Resumed in the run, so that it sees its simulator and the end of the run.
     let resumed = wait_for(GENEROUS, || monitor() >= 20);
+    // SAFETY: signalling our own child (still unreaped, so its pid names no other
+    // process); kill touches no memory of ours.
     unsafe { libc::kill(policy.pid(), libc::SIGCONT) };
     assert!(resumed, "the loop did not start");
     sim.finish_ok();
