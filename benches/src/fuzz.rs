@@ -24,14 +24,19 @@ use shm_schemas::frames::FRAME_JOINT_COUNT;
 /// What is fuzzed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Target {
+    /// Policy blobs, through `rally_policy::parse_blob`.
     Blob,
+    /// Experiment files, through `rally_trainer::config::Experiment::parse`.
     Experiment,
+    /// Observation, command and verdict frames as a peer could write them.
     Frames,
 }
 
 impl Target {
+    /// Every target, in the order `--target all` runs them.
     pub const ALL: [Target; 3] = [Target::Blob, Target::Experiment, Target::Frames];
 
+    /// The target's command-line name.
     pub fn name(self) -> &'static str {
         match self {
             Target::Blob => "blob",
@@ -40,6 +45,7 @@ impl Target {
         }
     }
 
+    /// The target named `text`, or why there is none.
     pub fn parse(text: &str) -> Result<Target, String> {
         Target::ALL
             .into_iter()
@@ -53,7 +59,9 @@ impl Target {
 /// One input's verdict.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Verdict {
+    /// The parser accepted the input and it survived the uses that follow.
     Accepted,
+    /// The parser refused the input with a one-line reason.
     Refused,
     /// The oracle failed: a panic, a multi-line refusal, or an accepted input that does
     /// not survive its uses. The text says which.
@@ -63,11 +71,15 @@ pub enum Verdict {
 /// The counts of a run.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct FuzzReport {
+    /// Inputs generated and tried.
     pub inputs: u64,
+    /// Inputs the parser accepted (and that survived their uses).
     pub accepted: u64,
+    /// Inputs the parser refused cleanly.
     pub refused: u64,
     /// (input index, what failed), the first few.
     pub failures: Vec<(u64, String)>,
+    /// Inputs on which the oracle failed (all of them; `failures` keeps the first few).
     pub failure_count: u64,
 }
 
@@ -154,10 +166,10 @@ fn files_with_extension(dir: &Path, extension: &str) -> Result<Vec<std::path::Pa
 }
 
 fn frame_bytes<T: Copy>(frame: &T) -> Vec<u8> {
+    let mut bytes = vec![0u8; std::mem::size_of::<T>()];
     // SAFETY: the frames are #[repr(C)] plain data of integers, floats and byte arrays;
     // reading their bytes (padding included, which is initialized by the copy into a
     // zeroed buffer below) is defined.
-    let mut bytes = vec![0u8; std::mem::size_of::<T>()];
     unsafe {
         std::ptr::copy_nonoverlapping(
             (frame as *const T).cast::<u8>(),

@@ -42,11 +42,15 @@ pub fn binary(name: &str) -> PathBuf {
 
 /// A unique instance name and a scratch directory for one test.
 pub struct Scratch {
+    /// `<test>-<pid>`: distinct for each test name and test process, so concurrent tests do
+    /// not share an instance.
     pub instance: String,
+    /// `rally-it-<instance>` under the system's temp dir, removed on drop.
     pub dir: PathBuf,
 }
 
 impl Scratch {
+    /// Creates the scratch directory for test `test`.
     pub fn new(test: &str) -> Self {
         let instance = format!("{test}-{}", std::process::id());
         let dir = std::env::temp_dir().join(format!("rally-it-{instance}"));
@@ -54,10 +58,12 @@ impl Scratch {
         Self { instance, dir }
     }
 
+    /// `name` inside the scratch directory.
     pub fn path(&self, name: &str) -> PathBuf {
         self.dir.join(name)
     }
 
+    /// [`path`](Self::path) as a string, for command-line arguments.
     pub fn path_str(&self, name: &str) -> String {
         self.path(name)
             .to_str()
@@ -65,6 +71,7 @@ impl Scratch {
             .to_owned()
     }
 
+    /// The instance name as the shared-memory layer takes it.
     pub fn instance_name(&self) -> InstanceName {
         InstanceName::new(&self.instance).expect("valid instance")
     }
@@ -106,6 +113,8 @@ pub struct Proc {
 }
 
 impl Proc {
+    /// Starts `binary_name` (from the build's profile directory) with `args`, stdout and stderr
+    /// piped.
     pub fn spawn(binary_name: &str, args: &[&str]) -> Self {
         let child = Command::new(binary(binary_name))
             .args(args)
@@ -150,14 +159,17 @@ impl Proc {
         )
     }
 
+    /// The child's process id.
     pub fn pid(&self) -> i32 {
         self.child.as_ref().expect("running").id() as i32
     }
 
+    /// Whether the child has not exited yet.
     pub fn is_running(&mut self) -> bool {
         matches!(self.child.as_mut().map(Child::try_wait), Some(Ok(None)))
     }
 
+    /// Kills the child with SIGKILL and reaps it.
     pub fn kill9(&mut self) {
         // SAFETY: signalling our own child.
         unsafe { libc::kill(self.pid(), libc::SIGKILL) };
@@ -233,6 +245,7 @@ impl Drop for Proc {
     }
 }
 
+/// Reads a run report written by a serve loop; panics with the reason if it cannot.
 pub fn read_report(path: &str) -> RunReport {
     RunReport::read_json(Path::new(path)).unwrap_or_else(|e| panic!("{e}"))
 }
