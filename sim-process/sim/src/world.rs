@@ -435,8 +435,8 @@ fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
 }
 
 impl World {
-    /// A world for `config`, with every buffer sized; the config is validated first. Call `reset`
-    /// before stepping.
+    /// A world for `config` (validated first), every buffer sized; its first episode starts at
+    /// `reset`.
     pub fn new(config: SimConfig) -> Result<World, WorldError> {
         config.validate().map_err(WorldError::InvalidConfig)?;
         let sampler =
