@@ -392,17 +392,25 @@ fn check_unguarded(target: Target, input: &[u8]) -> Verdict {
 }
 
 fn check_blob(input: &[u8]) -> Verdict {
-    let params = match rally_policy::parse_blob(input) {
-        Ok(params) => params,
+    use rally_policy::hierarchical::PolicyBlob;
+    // The parser the policy process and `rally publish` use: either kind of blob.
+    let blob = match PolicyBlob::parse(input) {
+        Ok(blob) => blob,
         Err(error) => return refused(error.to_string()),
     };
-    // Accepted: it runs (the probe already ran it once; run it again from outside) and
-    // round-trips to the same content.
-    if let Err(error) = rally_policy::probe(&params) {
-        return Verdict::Failed(format!("accepted blob fails the probe: {error}"));
+    // Accepted: every network in it runs (the probe already ran each once; run them again
+    // from outside) and the blob round-trips to the same content.
+    let (networks, bytes) = match &blob {
+        PolicyBlob::Single(params) => (vec![params], params.to_bytes()),
+        PolicyBlob::Hierarchical(pair) => (vec![&pair.forehand, &pair.backhand], pair.to_bytes()),
+    };
+    for params in networks {
+        if let Err(error) = rally_policy::probe(params) {
+            return Verdict::Failed(format!("accepted blob fails the probe: {error}"));
+        }
     }
-    match rally_policy::parse_blob(&params.to_bytes()) {
-        Ok(again) if again.content_hash() == params.content_hash() => Verdict::Accepted,
+    match PolicyBlob::parse(&bytes) {
+        Ok(again) if again.content_hash() == blob.content_hash() => Verdict::Accepted,
         Ok(_) => Verdict::Failed("accepted blob does not round-trip to the same hash".into()),
         Err(error) => Verdict::Failed(format!("accepted blob's bytes are refused: {error}")),
     }
