@@ -166,114 +166,52 @@ pub type RewardWeights = RewardTerms;
 /// How many reward terms there are ([`RewardTerms::to_array`]).
 pub const REWARD_TERM_COUNT: usize = 17;
 
-impl RewardTerms {
-    /// The terms in declaration order (ST first, JRM last), as the MPI wire carries them.
-    /// Spelled out by destructuring, so a new term is a compile error here until it is
-    /// placed.
-    pub fn to_array(&self) -> [f64; REWARD_TERM_COUNT] {
-        let Self {
-            st,
-            ic,
-            bbr,
-            ph,
-            ja,
-            v,
-            a,
-            j,
-            cps,
-            dcps,
-            cpt,
-            dtr,
-            landing_bonus,
-            jw,
-            vm,
-            am,
-            jrm,
-        } = *self;
-        [
-            st,
-            ic,
-            bbr,
-            ph,
-            ja,
-            v,
-            a,
-            j,
-            cps,
-            dcps,
-            cpt,
-            dtr,
-            landing_bonus,
-            jw,
-            vm,
-            am,
-            jrm,
-        ]
-    }
+/// The methods that go over every term, from the one list of the terms in declaration
+/// order (ST first, JRM last); a new term is a compile error in `to_array` until it is
+/// added here.
+macro_rules! reward_term_methods {
+    ($first:ident $(, $term:ident)* $(,)?) => {
+        impl RewardTerms {
+            /// The terms in declaration order, as the MPI wire carries them.
+            pub fn to_array(&self) -> [f64; REWARD_TERM_COUNT] {
+                let Self { $first $(, $term)* } = *self;
+                [$first $(, $term)*]
+            }
 
-    /// The inverse of [`RewardTerms::to_array`].
-    pub fn from_array(terms: [f64; REWARD_TERM_COUNT]) -> Self {
-        let [
-            st,
-            ic,
-            bbr,
-            ph,
-            ja,
-            v,
-            a,
-            j,
-            cps,
-            dcps,
-            cpt,
-            dtr,
-            landing_bonus,
-            jw,
-            vm,
-            am,
-            jrm,
-        ] = terms;
-        Self {
-            st,
-            ic,
-            bbr,
-            ph,
-            ja,
-            v,
-            a,
-            j,
-            cps,
-            dcps,
-            cpt,
-            dtr,
-            landing_bonus,
-            jw,
-            vm,
-            am,
-            jrm,
+            /// The inverse of [`RewardTerms::to_array`].
+            pub fn from_array(terms: [f64; REWARD_TERM_COUNT]) -> Self {
+                let [$first $(, $term)*] = terms;
+                Self { $first $(, $term)* }
+            }
+
+            /// The episode return: `self` as weights applied to the values `t`, summed
+            /// in declaration order.
+            pub fn total(&self, t: &RewardTerms) -> f64 {
+                self.$first * t.$first $(+ self.$term * t.$term)*
+            }
         }
-    }
-
-    /// The episode return: `self` as weights applied to the values `t`.
-    pub fn total(&self, t: &RewardTerms) -> f64 {
-        self.st * t.st
-            + self.ic * t.ic
-            + self.bbr * t.bbr
-            + self.ph * t.ph
-            + self.ja * t.ja
-            + self.v * t.v
-            + self.a * t.a
-            + self.j * t.j
-            + self.cps * t.cps
-            + self.dcps * t.dcps
-            + self.cpt * t.cpt
-            + self.dtr * t.dtr
-            + self.landing_bonus * t.landing_bonus
-            + self.jw * t.jw
-            + self.vm * t.vm
-            + self.am * t.am
-            + self.jrm * t.jrm
-    }
+    };
 }
+
+reward_term_methods!(
+    st,
+    ic,
+    bbr,
+    ph,
+    ja,
+    v,
+    a,
+    j,
+    cps,
+    dcps,
+    cpt,
+    dtr,
+    landing_bonus,
+    jw,
+    vm,
+    am,
+    jrm,
+);
 
 /// Every term's unweighted value for one episode (the reference definitions; [`score_episode`]
 /// computes the same in one pass).
