@@ -7,7 +7,7 @@ use rally_policy::{AnyPolicy, PolicyBlob, actions_to_velocities};
 use rally_runtime::cli::PolicyServeArgs;
 use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use shm_schemas::frames::ObservationFrame;
-use shm_schemas::robot::{JOINT_COUNT, OBS_LEN};
+use shm_schemas::robot::JOINT_COUNT;
 
 /// A running policy and the parsed blob it was built from. The blob travels with it so
 /// that, at a swap, the running policy can adopt it in place ([`AnyPolicy::adopt`]) instead
@@ -94,14 +94,7 @@ fn act_on(
     observation: &ObservationFrame,
     velocities: &mut [f64; JOINT_COUNT],
 ) {
-    let input: [f32; OBS_LEN] = std::array::from_fn(|i| {
-        if i < JOINT_COUNT {
-            observation.joints[i] as f32
-        } else {
-            observation.ball[i - JOINT_COUNT] as f32
-        }
-    });
-    match policy.act(&input) {
+    match policy.act(&observation.observation().to_f32()) {
         Ok(actions) => *velocities = actions_to_velocities(&actions),
         Err(_) => {
             *velocities = [f64::NAN; JOINT_COUNT];

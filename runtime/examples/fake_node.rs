@@ -12,7 +12,7 @@ use clap::{Parser, Subcommand};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs};
 use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use rally_runtime::loops::sim_loop::{
-    EpisodeScore, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
+    EpisodeScore, Observation, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use shm_schemas::frames::{FRAME_JOINT_COUNT, ObservationFrame};
 
@@ -49,15 +49,15 @@ struct FakeWorld {
     episode_ticks: u64,
     nan_at_tick: Option<u64>,
     tick: u64,
-    state: RobotState,
+    state: Observation,
     ball_velocity: [f64; 3],
 }
 
 impl SimBackend for FakeWorld {
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, String> {
         let unit = |shift: u32| ((episode_seed >> shift) & 0xffff) as f64 / 65535.0;
         self.tick = 0;
-        self.state = RobotState {
+        self.state = Observation {
             joints: [0.0; FRAME_JOINT_COUNT],
             ball: [unit(0) - 0.5, 2.0, 1.0],
         };
@@ -161,7 +161,7 @@ fn main() -> ExitCode {
                 episode_ticks,
                 nan_at_tick,
                 tick: 0,
-                state: RobotState {
+                state: Observation {
                     joints: [0.0; FRAME_JOINT_COUNT],
                     ball: [0.0; 3],
                 },

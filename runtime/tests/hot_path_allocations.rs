@@ -20,7 +20,7 @@ use rally_runtime::loops::policy_loop::{
     PolicyBackend, PolicyLoop, PolicyLoopConfig, PollOutcome, ServeRole,
 };
 use rally_runtime::loops::sim_loop::{
-    EpisodeScore, RobotState, SimBackend, SimLoop, SimLoopConfig, SimStep, TickOutcome,
+    EpisodeScore, Observation, SimBackend, SimLoop, SimLoopConfig, SimStep, TickOutcome,
 };
 use rally_runtime::plumbing::ipc::{self, Role};
 use rally_runtime::plumbing::pacer::Mode;
@@ -39,13 +39,13 @@ fn events() -> u64 {
 
 struct LineWorld {
     tick: u64,
-    state: RobotState,
+    state: Observation,
 }
 
 impl SimBackend for LineWorld {
-    fn reset(&mut self, seed: u64) -> Result<RobotState, String> {
+    fn reset(&mut self, seed: u64) -> Result<Observation, String> {
         self.tick = 0;
-        self.state = RobotState {
+        self.state = Observation {
             joints: [0.0; FRAME_JOINT_COUNT],
             ball: [(seed % 7) as f64 * 0.1, 2.0, 1.0],
         };
@@ -377,7 +377,7 @@ fn counted_run(
         &sim_config,
         LineWorld {
             tick: 0,
-            state: RobotState {
+            state: Observation {
                 joints: [0.0; FRAME_JOINT_COUNT],
                 ball: [0.0; 3],
             },

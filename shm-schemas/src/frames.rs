@@ -13,6 +13,7 @@
 //! a [`ParamVerdict`].
 
 use core::fmt;
+use rally_contract::Observation;
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -211,12 +212,17 @@ impl ObservationFrame {
         period_us: 0,
     };
 
+    /// The observation the frame carries.
+    pub fn observation(&self) -> Observation {
+        Observation {
+            joints: self.joints,
+            ball: self.ball,
+        }
+    }
+
     /// Whether every joint and ball value is finite.
     pub fn is_finite(&self) -> bool {
-        self.joints
-            .iter()
-            .chain(self.ball.iter())
-            .all(|v| v.is_finite())
+        self.observation().is_finite()
     }
 }
 

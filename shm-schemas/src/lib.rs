@@ -5,4 +5,4 @@
 pub mod frames;
 pub mod hash;
 /// The robot contract, from `rally-contract` (which depends on nothing).
-pub use rally_contract::{robot, seeds};
+pub use rally_contract::{Observation, robot, seeds};

@@ -4,10 +4,10 @@
 use clap::Args;
 use rally_runtime::cli::SimServeArgs;
 use rally_runtime::loops::sim_loop::{
-    EpisodeScore, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
+    EpisodeScore, Observation, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use rally_runtime::record::recorder::SceneSource;
-use rally_sim::{BallDistribution, Observation, SimConfig, World};
+use rally_sim::{BallDistribution, SimConfig, World};
 use shm_schemas::robot::JOINT_COUNT;
 
 use crate::scene::Scene;
@@ -25,25 +25,15 @@ struct WorldBackend {
     world: World,
 }
 
-fn state_of(observation: &Observation) -> RobotState {
-    RobotState {
-        joints: observation.joints,
-        ball: observation.ball,
-    }
-}
-
 impl SimBackend for WorldBackend {
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
-        self.world
-            .reset(episode_seed)
-            .map(|observation| state_of(&observation))
-            .map_err(|e| e.to_string())
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, String> {
+        self.world.reset(episode_seed).map_err(|e| e.to_string())
     }
 
     fn step(&mut self, velocities: &[f64; JOINT_COUNT]) -> SimStep {
         let result = self.world.step(velocities);
         SimStep {
-            state: state_of(&result.observation),
+            state: result.observation,
             done: result.done,
         }
     }

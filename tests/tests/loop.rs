@@ -114,6 +114,35 @@ fn lockstep_runs_with_the_same_seed_give_the_same_command_stream() {
     assert_ne!(first.command_stream_hash, other.command_stream_hash);
 }
 
+/// The shipped policy's lockstep command streams, pinned: the values `rally play` gave at
+/// commit 21504b1, before the observation types were unified (and unchanged by the runtime
+/// split before that; the throws per seed changed once, deliberately, when `rally` took the
+/// trainer's seed scheme). A refactor of the loop, the frames, the simulator or the policy
+/// that changes one command by one bit changes these hashes.
+#[test]
+fn the_shipped_policy_in_lockstep_gives_the_pinned_command_streams() {
+    let scratch = Scratch::new("play-pinned");
+    let blob = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../policies/default.safetensors"
+    );
+    for (seed, cycles, hash) in [
+        ("11", 776, "a19982bd1fa0d2e4"),
+        ("12", 771, "62a68f88031586de"),
+    ] {
+        let report = play(
+            blob,
+            &scratch.path_str(&format!("{seed}.json")),
+            &[
+                "--mode", "lockstep", "--throws", "6", "--seed", seed, "--wait", "event",
+            ],
+        );
+        assert_eq!(report.throws, 6, "seed {seed}");
+        assert_eq!(report.cycles, cycles, "seed {seed}");
+        assert_eq!(report.command_stream_hash, hash, "seed {seed}");
+    }
+}
+
 #[test]
 fn the_simulator_may_start_before_the_policy() {
     let scratch = Scratch::new("order");

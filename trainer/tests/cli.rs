@@ -3,29 +3,12 @@
 
 #[path = "../lib/tests/common/mod.rs"]
 mod common;
+mod support;
 
-use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Command;
 
 use common::scratch_dir as scratch;
-
-fn trainer(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trainer"))
-        .args(args)
-        .output()
-        .expect("trainer runs")
-}
-
-/// [`trainer`] that must succeed.
-fn trainer_ok(args: &[&str]) -> Output {
-    let output = trainer(args);
-    assert!(
-        output.status.success(),
-        "trainer {args:?}: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    output
-}
+use support::{assert_bad_input, trainer, trainer_ok, write};
 
 const SMALL: &str = r#"
 name = "small"
@@ -56,20 +39,6 @@ name = "only"
 ball = "forehand"
 rewards = { st = 1.0, dtr = 0.3, v = 0.1 }
 "#;
-
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let path = dir.join(name);
-    std::fs::write(&path, text).unwrap();
-    path.to_str().unwrap().to_string()
-}
-
-fn assert_bad_input(output: &Output, needle: &str) {
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
-    assert!(stderr.contains(needle), "{needle:?} not in {stderr:?}");
-    assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr:?}");
-    assert!(!stderr.contains("panicked"));
-}
 
 #[test]
 fn bad_input_exits_2_with_one_line_naming_the_problem() {

@@ -7,12 +7,14 @@
 
 #[path = "../lib/tests/common/mod.rs"]
 mod common;
+mod support;
 
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use common::scratch_dir as scratch;
+use support::write;
 
 const TRAINER: &str = env!("CARGO_BIN_EXE_trainer");
 
@@ -54,12 +56,6 @@ name = "b"
 ball = "forehand"
 rewards = { st = 1.0, dtr = 1.0, v = 0.1 }
 "#;
-
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let path = dir.join(name);
-    std::fs::write(&path, text).unwrap();
-    path.to_str().unwrap().to_owned()
-}
 
 /// `mpirun -n N` as CI runs it: as root it needs --allow-run-as-root, and 3 ranks on 2
 /// cores need --oversubscribe.

@@ -4,35 +4,12 @@
 
 #[path = "../lib/tests/common/mod.rs"]
 mod common;
+mod support;
 
 use std::collections::BTreeMap;
-use std::process::{Command, Output};
 
 use common::scratch_dir as scratch;
-
-fn trainer(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trainer"))
-        .args(args)
-        .output()
-        .expect("trainer runs")
-}
-
-fn ok(args: &[&str]) -> Output {
-    let output = trainer(args);
-    assert!(
-        output.status.success(),
-        "trainer {args:?}: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    output
-}
-
-fn assert_bad_input(output: &Output, needle: &str) {
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
-    assert!(stderr.contains(needle), "{needle:?} not in {stderr:?}");
-    assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr:?}");
-}
+use support::{assert_bad_input, trainer, trainer_ok as ok};
 
 /// A copy of the shipped blob (the one policy every checkout has; on today's robot it
 /// moves, hits now and then and touches the ball with its links).

@@ -48,27 +48,14 @@ use crate::record::recorder::{
 /// recorder does not hang the run.
 const LOCKSTEP_RECORD_PATIENCE: std::time::Duration = std::time::Duration::from_secs(1);
 
-/// The robot and ball state the simulator publishes.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RobotState {
-    /// Joint positions (contract order).
-    pub joints: [f64; FRAME_JOINT_COUNT],
-    /// Ball position.
-    pub ball: [f64; 3],
-}
-
-impl RobotState {
-    /// Whether every value is finite.
-    pub fn is_finite(&self) -> bool {
-        self.joints.iter().chain(&self.ball).all(|v| v.is_finite())
-    }
-}
+/// The robot and ball state the simulator publishes: the contract's observation.
+pub use shm_schemas::Observation;
 
 /// The result of one simulator step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimStep {
     /// State after the step.
-    pub state: RobotState,
+    pub state: Observation,
     /// Whether the episode is over.
     pub done: bool,
 }
@@ -90,7 +77,7 @@ pub struct EpisodeScore {
 pub trait SimBackend {
     /// Starts an episode whose randomness comes from `episode_seed` only; an error ends the
     /// run with its message.
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String>;
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, String>;
     /// Applies joint velocities for one control period.
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
     /// The outcome of the episode that just ended.
@@ -517,7 +504,7 @@ pub struct SimLoop<B: SimBackend> {
     cadence: Cadence,
     intervals: Option<IntervalLogger>,
     counters: Arc<LoopCounters>,
-    state: RobotState,
+    state: Observation,
     next_flags: u32,
     sequence: u64,
     episode: u64,

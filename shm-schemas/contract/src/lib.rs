@@ -2,8 +2,11 @@
 //! enforces, the policy scales its actions by and the frames carry. It depends on nothing,
 //! so every crate can use it without linking the transport.
 
+pub mod observation;
 pub mod robot;
 pub mod seeds;
+
+pub use observation::Observation;
 
 /// Largest policy parameter blob anywhere: the policy library refuses bigger files, and the
 /// parameter service's shared-memory slice is this size (allocated up front, so no blob up

@@ -29,9 +29,9 @@ pub const VELOCITY_LIMITS: [f64; JOINT_COUNT] = [
 ];
 
 /// Acceleration limits (m/s^2, rad/s^2). ABB publishes none for the IRB120:
-/// these are Rally's choices (docs/SIMULATOR.md). The simulator does not
-/// enforce them; they define the acceleration penalty and the reachability
-/// check.
+/// these are Rally's choices (docs/SIMULATOR.md). The simulator's servo motor model (the
+/// default) never exceeds them times its `acceleration_scale` (1 by default); they also
+/// scale the acceleration penalty and the reachability check.
 pub const ACCELERATION_LIMITS: [f64; JOINT_COUNT] =
     [15.0, 10.0, 30.0, 30.0, 30.0, 40.0, 40.0, 50.0];
 

@@ -8,7 +8,7 @@
 //! `reset` and `step` never allocate.
 
 use glam::DVec3;
-use rally_contract::robot::{CONTROL_DT, JOINT_COUNT, OBS_LEN, POSITION_LOWER, POSITION_UPPER};
+use rally_contract::robot::{CONTROL_DT, JOINT_COUNT, POSITION_LOWER, POSITION_UPPER};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -144,28 +144,9 @@ pub enum Termination {
     InvalidBallState,
 }
 
-/// What the policy sees: 8 joint positions and the ball centre, after the
-/// configured disturbances.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Observation {
-    /// Observed joint positions (m for the linear axes, rad for J1..J6), possibly delayed.
-    pub joints: [f64; JOINT_COUNT],
-    /// Observed ball centre (m, table frame), possibly delayed and noisy.
-    pub ball: [f64; 3],
-}
-
-impl Observation {
-    /// The observation vector in contract order.
-    pub fn to_f32(&self) -> [f32; OBS_LEN] {
-        std::array::from_fn(|i| {
-            if i < JOINT_COUNT {
-                self.joints[i] as f32
-            } else {
-                self.ball[i - JOINT_COUNT] as f32
-            }
-        })
-    }
-}
+/// What the policy sees: the contract's observation (8 joint positions and the ball centre),
+/// after the configured disturbances.
+pub use rally_contract::Observation;
 
 /// Result of one control step.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -362,9 +362,9 @@ fn run_policy_episode<E: Environment>(
     let mut obs_sums = ObsSums::new();
     loop {
         obs_sums
-            .push(&observation)
+            .push(&observation.to_array())
             .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
-        let input = observation.map(|v| v as f32);
+        let input = observation.to_f32();
         let actions = policy
             .act(&input)
             .map_err(|e| EnvironmentError::Policy(e.to_string()))?;

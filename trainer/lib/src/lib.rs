@@ -44,4 +44,5 @@ pub mod trace;
 /// The ES training loop of one run: checkpoints, checks, curriculum.
 pub mod train;
 
+pub use rally_contract::Observation;
 pub use rally_contract::robot::OBS_LEN;

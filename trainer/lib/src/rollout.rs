@@ -9,6 +9,7 @@
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use crate::stroke::Stroke;
+use rally_contract::Observation;
 use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{Normalizer, ObsStats, ObsSums, Policy, PolicyParams, actions_to_velocities};
 
@@ -22,12 +23,12 @@ pub trait Environment: Send {
     /// Switches the throw distribution (a curriculum stage change).
     fn set_ball(&mut self, ball: BallDistribution) -> Result<(), EnvironmentError>;
     /// Starts an episode whose throw and perturbations come from `episode_seed`.
-    fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError>;
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, EnvironmentError>;
     /// One 100 Hz control step with joint velocity commands; `None` once the episode is over.
     fn step(
         &mut self,
         velocities: &[f64; JOINT_COUNT],
-    ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError>;
+    ) -> Result<Option<Observation>, EnvironmentError>;
     /// The finished episode's per-step data.
     fn trace(&self) -> EpisodeTrace<'_>;
 }
@@ -134,7 +135,7 @@ struct Lane<E> {
 /// An episode a lane is in the middle of.
 struct Running {
     job: usize,
-    observation: [f64; OBS_LEN],
+    observation: Observation,
     obs_sums: ObsSums,
 }
 
@@ -181,13 +182,9 @@ impl<E: Environment> Lane<E> {
     fn observe(running: &mut Running) -> Result<[f32; OBS_LEN], EnvironmentError> {
         running
             .obs_sums
-            .push(&running.observation)
+            .push(&running.observation.to_array())
             .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
-        let mut input = [0.0f32; OBS_LEN];
-        for (x, &v) in input.iter_mut().zip(&running.observation) {
-            *x = v as f32;
-        }
-        Ok(input)
+        Ok(running.observation.to_f32())
     }
 
     /// Applies the policy's answer; `Ok(false)` once the episode is over.

@@ -1,6 +1,7 @@
 //! The simulator as the trainer's [`Environment`].
 
-use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
+use rally_contract::Observation;
+use rally_contract::robot::JOINT_COUNT;
 use rally_sim::{BallDistribution, SimConfig, Termination, World};
 
 use crate::rollout::{Environment, EnvironmentError};
@@ -14,16 +15,6 @@ pub struct SimEnvironment {
     /// Per-step "touched itself or the table", kept here because the record stores both
     /// flags separately; capacity for a whole episode is reserved once.
     collision: Vec<bool>,
-}
-
-fn flatten(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
-    std::array::from_fn(|i| {
-        if i < JOINT_COUNT {
-            observation.joints[i]
-        } else {
-            observation.ball[i - JOINT_COUNT]
-        }
-    })
 }
 
 impl SimEnvironment {
@@ -45,11 +36,6 @@ impl SimEnvironment {
         self.collision
             .push(result.collisions.table || result.collisions.self_collision);
         result
-    }
-
-    /// The observation as the trait returns it: 8 joint positions, then the ball.
-    pub fn flatten_observation(observation: &rally_sim::Observation) -> [f64; OBS_LEN] {
-        flatten(observation)
     }
 
     /// A fresh world of `config`; `EnvironmentError::Config` when the simulator rejects it.
@@ -74,21 +60,21 @@ impl Environment for SimEnvironment {
         Ok(())
     }
 
-    fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError> {
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, EnvironmentError> {
         let observation = self
             .world
             .reset(episode_seed)
             .map_err(|e| EnvironmentError::Reset(e.to_string()))?;
         self.collision.clear();
-        Ok(flatten(&observation))
+        Ok(observation)
     }
 
     fn step(
         &mut self,
         velocities: &[f64; JOINT_COUNT],
-    ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
+    ) -> Result<Option<Observation>, EnvironmentError> {
         let result = self.step_world(velocities);
-        Ok((!result.done).then(|| flatten(&result.observation)))
+        Ok((!result.done).then_some(result.observation))
     }
 
     fn trace(&self) -> EpisodeTrace<'_> {

@@ -16,7 +16,7 @@ fn run_episode(env: &mut SimEnvironment, policy: &mut Policy, seed: u64) {
     let mut observation = env.reset(seed).unwrap();
     policy.reset();
     loop {
-        let actions = policy.act(&observation.map(|v| v as f32)).unwrap();
+        let actions = policy.act(&observation.to_f32()).unwrap();
         match env.step(&actions_to_velocities(&actions)).unwrap() {
             Some(next) => observation = next,
             None => break,

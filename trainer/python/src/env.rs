@@ -129,7 +129,7 @@ impl Core {
             .reset(self.current_seed)
             .map_err(|e| e.to_string())?;
         self.episode += 1;
-        let first: [f32; OBS_LEN] = std::array::from_fn(|i| observation[i] as f32);
+        let first = observation.to_f32();
         self.window = [first; HISTORY_LEN];
         self.running = true;
         self.steps = 0;
@@ -167,9 +167,8 @@ impl Core {
             std::array::from_fn(|j| action[j] * VELOCITY_LIMITS[j]);
         let result = self.env.step_world(&velocities);
         self.steps += 1;
-        let observation = SimEnvironment::flatten_observation(&result.observation);
         self.window.copy_within(1.., 0);
-        self.window[HISTORY_LEN - 1] = std::array::from_fn(|i| observation[i] as f32);
+        self.window[HISTORY_LEN - 1] = result.observation.to_f32();
         self.write_observation(out);
         let mut events = 0u8;
         for (bit, event) in EVENTS.iter().enumerate() {

@@ -612,9 +612,9 @@ impl<E: Environment> Actor<E> {
         let mut noise = [0f32; JOINT_COUNT];
         let mut first = true;
         loop {
-            sums.push(&observation)
+            sums.push(&observation.to_array())
                 .map_err(|e| policy_error(e.to_string()))?;
-            let raw: [f32; OBS_LEN] = observation.map(|v| v as f32);
+            let raw: [f32; OBS_LEN] = observation.to_f32();
             let normalized = normalizer.apply(&raw);
             if first {
                 window = [normalized; HISTORY_LEN];

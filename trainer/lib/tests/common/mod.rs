@@ -4,7 +4,8 @@
 //! binary shares; each binary uses only some of this module.
 #![allow(dead_code)]
 
-use rally_contract::robot::{CONTROL_DT, JOINT_COUNT, OBS_LEN};
+use rally_contract::Observation;
+use rally_contract::robot::{CONTROL_DT, JOINT_COUNT};
 use rally_sim::BallDistribution;
 use rally_trainer::config::Experiment;
 use rally_trainer::rollout::{Environment, EnvironmentError};
@@ -37,12 +38,11 @@ impl ToyEnv {
         }
     }
 
-    fn observation(&self) -> [f64; OBS_LEN] {
-        let mut o = [0.0; OBS_LEN];
-        o[..JOINT_COUNT].copy_from_slice(&self.joints);
-        o[JOINT_COUNT] = self.target;
-        o[JOINT_COUNT + 1] = 1.0;
-        o
+    fn observation(&self) -> Observation {
+        Observation {
+            joints: self.joints,
+            ball: [self.target, 1.0, 0.0],
+        }
     }
 
     fn error(&self) -> f64 {
@@ -55,7 +55,7 @@ impl Environment for ToyEnv {
         Ok(())
     }
 
-    fn reset(&mut self, episode_seed: u64) -> Result<[f64; OBS_LEN], EnvironmentError> {
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, EnvironmentError> {
         let mut rng = ChaCha8Rng::seed_from_u64(episode_seed);
         self.target = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
         self.step = 0;
@@ -71,7 +71,7 @@ impl Environment for ToyEnv {
     fn step(
         &mut self,
         velocities: &[f64; JOINT_COUNT],
-    ) -> Result<Option<[f64; OBS_LEN]>, EnvironmentError> {
+    ) -> Result<Option<Observation>, EnvironmentError> {
         if velocities.iter().any(|v| !v.is_finite()) {
             return Err(EnvironmentError::Policy("non-finite velocity".into()));
         }
