@@ -19,9 +19,9 @@ use rally_trainer::{bench, eval, plot};
 mod mpi_link;
 mod ranks;
 
-#[cfg(feature = "mpi")]
-use rally_trainer::distributed::Setting;
 use rally_trainer::distributed::{Context, Distribution, digest};
+#[cfg(feature = "mpi")]
+use rally_trainer::distributed::{JobKind, ResolveError, Setting};
 #[cfg(feature = "mpi")]
 use ranks::Part;
 
@@ -235,10 +235,16 @@ fn suite(command: SuiteCommand) -> Result<String, Failure> {
             if let Part::Follow(mpi) = part {
                 return ranks::follow(mpi, threads, &mut |context| match *context {
                     Context::Stage { run, stage } => match plan.get(run as usize) {
-                        Some(r) => Setting::of_stage(&r.experiment, stage as usize),
-                        None => Err(format!("run {run} of a plan of {}", plan.len())),
+                        Some(r) => Ok(Setting::of_stage(&r.experiment, stage as usize)?),
+                        None => Err(ResolveError::NoSuchRun {
+                            run,
+                            runs: plan.len(),
+                        }),
                     },
-                    Context::Eval { .. } => Err("an evaluation order in a suite run".into()),
+                    Context::Eval { .. } => Err(ResolveError::UnexpectedOrder {
+                        context: *context,
+                        job: JobKind::Suite,
+                    }),
                 });
             }
             let mut distribution = part.distribution();
@@ -530,8 +536,11 @@ fn train(
     #[cfg(feature = "mpi")]
     if let Part::Follow(mpi) = part {
         return ranks::follow(mpi, threads, &mut |context| match *context {
-            Context::Stage { stage, .. } => Setting::of_stage(&experiment, stage as usize),
-            Context::Eval { .. } => Err("an evaluation order in a training job".into()),
+            Context::Stage { stage, .. } => Ok(Setting::of_stage(&experiment, stage as usize)?),
+            Context::Eval { .. } => Err(ResolveError::UnexpectedOrder {
+                context: *context,
+                job: JobKind::Training,
+            }),
         });
     }
     let mut distribution = part.distribution();
@@ -555,7 +564,10 @@ fn train_lead(
     let sim = experiment.clone();
     let make = move || {
         let ball = sim.stages[0].ball;
-        SimEnvironment::new(sim.sim_config(ball).map_err(EnvironmentError::Config)?)
+        SimEnvironment::new(
+            sim.sim_config(ball)
+                .map_err(|e| EnvironmentError::Config(e.to_string()))?,
+        )
     };
     let total = experiment.training.updates;
     let check_every = experiment.training.check_every;
@@ -746,7 +758,10 @@ fn evaluate(
             if *c == context {
                 Ok(Setting::evaluation(sim_config.clone(), &policy))
             } else {
-                Err("a training order in an evaluation job".into())
+                Err(ResolveError::UnexpectedOrder {
+                    context: *c,
+                    job: JobKind::Evaluation,
+                })
             }
         });
     }

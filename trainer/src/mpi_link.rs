@@ -39,6 +39,29 @@ pub fn launched() -> bool {
     .any(|name| std::env::var_os(name).is_some())
 }
 
+/// Why [`Mpi::initialize`] could not join the MPI job.
+#[derive(Debug)]
+pub enum InitializeError {
+    /// `RALLY_MPI_TIMEOUT_S` is not seconds in (0, 86400].
+    Timeout(String),
+    /// rsmpi refused to initialize MPI: this process already did.
+    InitializedTwice,
+}
+
+impl std::fmt::Display for InitializeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            InitializeError::Timeout(text) => write!(
+                f,
+                "RALLY_MPI_TIMEOUT_S must be seconds in (0, 86400], got {text:?}"
+            ),
+            InitializeError::InitializedTwice => f.write_str("MPI was initialized twice"),
+        }
+    }
+}
+
+impl std::error::Error for InitializeError {}
+
 pub struct Mpi {
     world: SimpleCommunicator,
     rank: usize,
@@ -50,19 +73,17 @@ pub struct Mpi {
 
 impl Mpi {
     /// MPI_Init (only the main thread calls MPI; the rollout threads never do).
-    pub fn initialize() -> Result<Mpi, String> {
+    pub fn initialize() -> Result<Mpi, InitializeError> {
         let timeout_s = match std::env::var("RALLY_MPI_TIMEOUT_S") {
             Ok(text) => text
                 .parse::<f64>()
                 .ok()
                 .filter(|s| s.is_finite() && *s > 0.0 && *s <= 86_400.0)
-                .ok_or_else(|| {
-                    format!("RALLY_MPI_TIMEOUT_S must be seconds in (0, 86400], got {text:?}")
-                })?,
+                .ok_or_else(|| InitializeError::Timeout(text.clone()))?,
             Err(_) => DEFAULT_TIMEOUT_S,
         };
         let (universe, _) = mpi::initialize_with_threading(mpi::Threading::Funneled)
-            .ok_or("MPI was initialized twice")?;
+            .ok_or(InitializeError::InitializedTwice)?;
         let world = universe.world();
         Ok(Mpi {
             rank: world.rank() as usize,

@@ -149,7 +149,10 @@ pub fn follow(
     threads: usize,
     resolve: &mut dyn FnMut(
         &rally_trainer::distributed::Context,
-    ) -> Result<rally_trainer::distributed::Setting, String>,
+    ) -> Result<
+        rally_trainer::distributed::Setting,
+        rally_trainer::distributed::ResolveError,
+    >,
 ) -> Result<String, Failure> {
     let rank = mpi.rank();
     rally_trainer::distributed::serve(&mut mpi as &mut dyn Follower, threads, resolve, &|s| {

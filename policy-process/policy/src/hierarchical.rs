@@ -25,7 +25,7 @@ use crate::blob::{
     self, BlobError, ContentHash, NETWORK_KEYS, SaveError, check_format, format_of,
     network_tensor_names, open_safetensors, parse_network, safetensors_bytes, unexpected_tensor,
 };
-use crate::landing::{FlightModel, LandingPredictor, MAX_SAMPLES};
+use crate::landing::{FlightError, FlightModel, LandingPredictor, MAX_SAMPLES};
 use crate::params::PolicyParams;
 use crate::policy::{ActError, Policy, SwapError};
 use crate::robot::{JOINT_COUNT, OBS_LEN};
@@ -100,33 +100,50 @@ impl Default for SelectionRule {
 
 /// Why a rule cannot be used.
 #[derive(Clone, Debug, PartialEq)]
-pub struct RuleError(pub String);
+pub enum RuleError {
+    /// `threshold_x` is not within the table's half width.
+    Threshold(f64),
+    /// `samples` is not in [2, `MAX_SAMPLES`].
+    Samples(usize),
+    /// The flight model is not valid.
+    Flight(FlightError),
+}
 
 impl fmt::Display for RuleError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            RuleError::Threshold(x) => write!(
+                f,
+                "threshold x {x} is not within the table's half width {TABLE_HALF_WIDTH}"
+            ),
+            RuleError::Samples(samples) => {
+                write!(f, "samples {samples} is not in [2, {MAX_SAMPLES}]")
+            }
+            RuleError::Flight(e) => write!(f, "{e}"),
+        }
     }
 }
 
-impl std::error::Error for RuleError {}
+impl std::error::Error for RuleError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            RuleError::Flight(e) => Some(e),
+            RuleError::Threshold(_) | RuleError::Samples(_) => None,
+        }
+    }
+}
 
 impl SelectionRule {
     /// Checks that the threshold lies within the table's half width (0.7625 m), that
     /// `samples` is in [2, `MAX_SAMPLES`] and that the flight model is valid.
     pub fn validate(&self) -> Result<(), RuleError> {
         if !(self.threshold_x.is_finite() && self.threshold_x.abs() <= TABLE_HALF_WIDTH) {
-            return Err(RuleError(format!(
-                "threshold x {} is not within the table's half width {TABLE_HALF_WIDTH}",
-                self.threshold_x
-            )));
+            return Err(RuleError::Threshold(self.threshold_x));
         }
         if !(2..=MAX_SAMPLES).contains(&self.samples) {
-            return Err(RuleError(format!(
-                "samples {} is not in [2, {MAX_SAMPLES}]",
-                self.samples
-            )));
+            return Err(RuleError::Samples(self.samples));
         }
-        self.flight.validate().map_err(RuleError)
+        self.flight.validate().map_err(RuleError::Flight)
     }
 
     /// The sub-policy for a predicted landing x (`None`: no prediction, the forehand).
@@ -184,7 +201,7 @@ impl SelectionRule {
         rule.validate().map_err(|e| BlobError::InvalidMetadata {
             key: "rule",
             value: format!("{rule:?}"),
-            reason: e.0,
+            reason: e.to_string(),
         })?;
         Ok(rule)
     }

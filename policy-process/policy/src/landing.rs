@@ -51,26 +51,45 @@ impl FlightModel {
     }
 
     /// Why a model cannot predict, if it cannot.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), FlightError> {
         let ok = |v: f64, low: f64, high: f64| v.is_finite() && (low..=high).contains(&v);
         if !ok(self.gravity, 0.1, 100.0) {
-            return Err(format!("gravity {} is not in [0.1, 100]", self.gravity));
+            return Err(FlightError::Gravity(self.gravity));
         }
         if !ok(self.drag_constant, 0.0, 10.0) {
-            return Err(format!(
-                "drag constant {} is not in [0, 10]",
-                self.drag_constant
-            ));
+            return Err(FlightError::DragConstant(self.drag_constant));
         }
         if !ok(self.ball_radius, 0.0, 0.5) {
-            return Err(format!(
-                "ball radius {} is not in [0, 0.5]",
-                self.ball_radius
-            ));
+            return Err(FlightError::BallRadius(self.ball_radius));
         }
         Ok(())
     }
 }
+
+/// Why a [`FlightModel`] cannot predict: the setting out of range, with its value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FlightError {
+    /// `gravity` is not in [0.1, 100].
+    Gravity(f64),
+    /// `drag_constant` is not in [0, 10].
+    DragConstant(f64),
+    /// `ball_radius` is not in [0, 0.5].
+    BallRadius(f64),
+}
+
+impl std::fmt::Display for FlightError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FlightError::Gravity(value) => write!(f, "gravity {value} is not in [0.1, 100]"),
+            FlightError::DragConstant(value) => {
+                write!(f, "drag constant {value} is not in [0, 10]")
+            }
+            FlightError::BallRadius(value) => write!(f, "ball radius {value} is not in [0, 0.5]"),
+        }
+    }
+}
+
+impl std::error::Error for FlightError {}
 
 fn norm(v: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
@@ -326,12 +345,22 @@ mod tests {
             gravity: f64::NAN,
             ..MODEL
         };
-        assert!(bad.validate().unwrap_err().contains("gravity"));
+        assert!(matches!(bad.validate(), Err(FlightError::Gravity(g)) if g.is_nan()));
+        assert!(bad.validate().unwrap_err().to_string().contains("gravity"));
         let bad = FlightModel {
             drag_constant: -1.0,
             ..MODEL
         };
-        assert!(bad.validate().unwrap_err().contains("drag"));
+        assert_eq!(bad.validate(), Err(FlightError::DragConstant(-1.0)));
+        assert_eq!(
+            bad.validate().unwrap_err().to_string(),
+            "drag constant -1 is not in [0, 10]"
+        );
+        let bad = FlightModel {
+            ball_radius: 0.75,
+            ..MODEL
+        };
+        assert_eq!(bad.validate(), Err(FlightError::BallRadius(0.75)));
         assert!(MODEL.validate().is_ok());
     }
 }

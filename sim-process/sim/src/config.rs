@@ -270,8 +270,8 @@ pub enum ConfigError {
         /// The value given.
         value: f64,
     },
-    /// The motor model's settings (the message names the field).
-    Motor(String),
+    /// The motor model's settings (the error names the field).
+    Motor(crate::motor::MotorConfigError),
 }
 
 impl std::fmt::Display for ConfigError {
@@ -307,12 +307,20 @@ impl std::fmt::Display for ConfigError {
             ConfigError::Negative { field, value } => {
                 write!(f, "config: {field} must be finite and >= 0, got {value}")
             }
-            ConfigError::Motor(message) => write!(f, "config: {message}"),
+            ConfigError::Motor(error) => write!(f, "config: {error}"),
         }
     }
 }
 
-impl std::error::Error for ConfigError {}
+impl std::error::Error for ConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ConfigError::Motor(error) => Some(error),
+            ConfigError::InvalidDistribution(error) => Some(error),
+            _ => None,
+        }
+    }
+}
 
 fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() && value > 0.0 {

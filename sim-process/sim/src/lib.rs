@@ -27,7 +27,7 @@ pub mod world;
 pub use ball::BallState;
 pub use collision::CollisionFlags;
 pub use config::{ConfigError, Disturbances, DragConfig, InitialPose, PosePerturbation, SimConfig};
-pub use motor::{MotorConfig, MotorModel, Servo, StepMotion};
+pub use motor::{MotorConfig, MotorConfigError, MotorModel, Servo, StepMotion};
 pub use throws::{
     BallDistribution, DistributionError, Throw, ThrowError, ThrowRanges, ThrowSampler,
 };

@@ -132,52 +132,95 @@ impl MotorConfig {
     }
 
     /// Why the configuration cannot be used, naming the field.
-    pub fn validate(&self) -> Result<(), String> {
-        let finite_at_least = |name: &str, value: f64, low: f64| {
+    pub fn validate(&self) -> Result<(), MotorConfigError> {
+        let finite_at_least = |field: &'static str, value: f64, low: f64| {
             if value.is_finite() && value >= low {
                 Ok(())
             } else {
-                Err(format!(
-                    "motor.{name} must be a finite number >= {low}, got {value}"
-                ))
+                Err(MotorConfigError::NotAtLeast { field, low, value })
             }
         };
         if !(self.acceleration_scale.is_finite() && self.acceleration_scale > 0.0) {
-            return Err(format!(
-                "motor.acceleration_scale must be a finite number > 0, got {}",
-                self.acceleration_scale
+            return Err(MotorConfigError::AccelerationScaleNotPositive(
+                self.acceleration_scale,
             ));
         }
         if self.acceleration_scale > 1e3 {
-            return Err(format!(
-                "motor.acceleration_scale must be at most 1000, got {}",
-                self.acceleration_scale
+            return Err(MotorConfigError::AccelerationScaleTooLarge(
+                self.acceleration_scale,
             ));
         }
         finite_at_least("time_constant", self.time_constant, 0.0)?;
         finite_at_least("jerk_per_acceleration", self.jerk_per_acceleration, 0.0)?;
         if self.time_constant > 10.0 {
-            return Err(format!(
-                "motor.time_constant must be at most 10 s, got {}",
-                self.time_constant
-            ));
+            return Err(MotorConfigError::TimeConstantTooLong(self.time_constant));
         }
         if self.substeps == 0 || self.substeps > MAX_MOTOR_SUBSTEPS {
-            return Err(format!(
-                "motor.substeps must be in 1..={MAX_MOTOR_SUBSTEPS}, got {}",
-                self.substeps
-            ));
+            return Err(MotorConfigError::Substeps(self.substeps));
         }
         if self.model == MotorModel::Kinematic
             && (self.time_constant > 0.0 || self.jerk_per_acceleration > 0.0)
         {
-            return Err(
-                "motor.time_constant and motor.jerk_per_acceleration need model = \"servo\"".into(),
-            );
+            return Err(MotorConfigError::LagNeedsServo);
         }
         Ok(())
     }
 }
+
+/// Why a [`MotorConfig`] cannot be used; each names the `motor.` field at fault.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum MotorConfigError {
+    /// `motor.acceleration_scale` is not a finite number > 0.
+    AccelerationScaleNotPositive(f64),
+    /// `motor.acceleration_scale` is above 1000.
+    AccelerationScaleTooLarge(f64),
+    /// A field that must be a finite number of at least `low` is not.
+    NotAtLeast {
+        /// The field, without the `motor.` prefix.
+        field: &'static str,
+        /// The least value allowed.
+        low: f64,
+        /// The value given.
+        value: f64,
+    },
+    /// `motor.time_constant` is above 10 s.
+    TimeConstantTooLong(f64),
+    /// `motor.substeps` is not in 1..=[`MAX_MOTOR_SUBSTEPS`].
+    Substeps(usize),
+    /// `motor.time_constant` or `motor.jerk_per_acceleration` is set for the kinematic model.
+    LagNeedsServo,
+}
+
+impl std::fmt::Display for MotorConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            MotorConfigError::AccelerationScaleNotPositive(value) => write!(
+                f,
+                "motor.acceleration_scale must be a finite number > 0, got {value}"
+            ),
+            MotorConfigError::AccelerationScaleTooLarge(value) => write!(
+                f,
+                "motor.acceleration_scale must be at most 1000, got {value}"
+            ),
+            MotorConfigError::NotAtLeast { field, low, value } => write!(
+                f,
+                "motor.{field} must be a finite number >= {low}, got {value}"
+            ),
+            MotorConfigError::TimeConstantTooLong(value) => {
+                write!(f, "motor.time_constant must be at most 10 s, got {value}")
+            }
+            MotorConfigError::Substeps(value) => write!(
+                f,
+                "motor.substeps must be in 1..={MAX_MOTOR_SUBSTEPS}, got {value}"
+            ),
+            MotorConfigError::LagNeedsServo => f.write_str(
+                "motor.time_constant and motor.jerk_per_acceleration need model = \"servo\"",
+            ),
+        }
+    }
+}
+
+impl std::error::Error for MotorConfigError {}
 
 /// A stretch of one joint's motion at constant acceleration.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -931,9 +974,30 @@ mod tests {
             ),
         ];
         for (config, field) in cases {
-            let error = config.validate().unwrap_err();
+            let error = config.validate().unwrap_err().to_string();
             assert!(error.contains(field), "{error}");
         }
+        let kinematic = MotorConfig {
+            time_constant: 0.01,
+            ..MotorConfig::kinematic()
+        };
+        assert_eq!(kinematic.validate(), Err(MotorConfigError::LagNeedsServo));
+        let lagging = MotorConfig {
+            jerk_per_acceleration: f64::INFINITY,
+            ..MotorConfig::default()
+        };
+        assert_eq!(
+            lagging.validate(),
+            Err(MotorConfigError::NotAtLeast {
+                field: "jerk_per_acceleration",
+                low: 0.0,
+                value: f64::INFINITY
+            })
+        );
+        assert_eq!(
+            lagging.validate().unwrap_err().to_string(),
+            "motor.jerk_per_acceleration must be a finite number >= 0, got inf"
+        );
         assert!(MotorConfig::default().validate().is_ok());
     }
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use rally_policy::{Architecture, CnnSpec, MlpSpec};
+use rally_policy::{ArchError, Architecture, CnnSpec, MlpSpec};
 use rally_sim::{BallDistribution, SimConfig};
 
 use crate::es::{EsConfig, OptimizerConfig};
@@ -226,14 +226,12 @@ pub const MAX_CHECK_EPISODES: u32 = 1_000_000;
 pub const MAX_REPLAY_CAPACITY: usize = 10_000_000;
 
 /// The number of network parameters of an architecture table, or why it is not one.
-fn architecture_params(architecture: &ArchitectureConfig) -> Result<usize, String> {
+fn architecture_params(architecture: &ArchitectureConfig) -> Result<usize, ArchError> {
     let architecture = match architecture {
         ArchitectureConfig::Cnn { channels, gated } => {
-            Architecture::Cnn(CnnSpec::new(channels, gated).map_err(|e| e.to_string())?)
+            Architecture::Cnn(CnnSpec::new(channels, gated)?)
         }
-        ArchitectureConfig::Mlp { hidden } => {
-            Architecture::Mlp(MlpSpec::new(hidden).map_err(|e| e.to_string())?)
-        }
+        ArchitectureConfig::Mlp { hidden } => Architecture::Mlp(MlpSpec::new(hidden)?),
     };
     Ok(architecture.num_params())
 }
@@ -288,7 +286,92 @@ impl fmt::Display for ExperimentError {
     }
 }
 
-impl std::error::Error for ExperimentError {}
+impl std::error::Error for ExperimentError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ExperimentError::Read { error, .. } => Some(error),
+            ExperimentError::Parse { .. } | ExperimentError::Invalid { .. } => None,
+        }
+    }
+}
+
+/// A TOML deserialization error as one line (what the experiment's messages quote).
+fn toml_message(e: &toml::de::Error) -> String {
+    e.message().trim().replace('\n', " ")
+}
+
+/// Why [`Experiment::stage_thresholds`] could not merge a stage's `thresholds` over
+/// `[rewards]`.
+#[derive(Debug)]
+pub enum ThresholdsError {
+    /// `[rewards]` could not be written as a table to merge over.
+    Rewards(toml::ser::Error),
+    /// The merged table is not a valid set of thresholds (an unknown key, a wrong type).
+    Merged {
+        /// The stage whose `thresholds` were merged.
+        stage: usize,
+        /// The TOML deserializer's error.
+        error: toml::de::Error,
+    },
+}
+
+impl fmt::Display for ThresholdsError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ThresholdsError::Rewards(e) => write!(f, "{e}"),
+            ThresholdsError::Merged { error, .. } => f.write_str(&toml_message(error)),
+        }
+    }
+}
+
+impl std::error::Error for ThresholdsError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ThresholdsError::Rewards(e) => Some(e),
+            ThresholdsError::Merged { error, .. } => Some(error),
+        }
+    }
+}
+
+/// Why [`Experiment::sim_config`] could not build a stage's simulator configuration.
+#[derive(Debug)]
+pub enum SimConfigError {
+    /// The `[simulator]` table does not fit the simulator's configuration (an unknown key,
+    /// a wrong type).
+    Table(toml::de::Error),
+    /// `simulator.paddle_table_distance_cap` is below `rewards.paddle_table_min_distance`.
+    DistanceCapBelowThreshold {
+        /// The `paddle_table_distance_cap` given.
+        cap: f64,
+        /// `rewards.paddle_table_min_distance`.
+        threshold: f64,
+    },
+    /// The simulator refused the configuration (its error names the field).
+    Invalid(rally_sim::ConfigError),
+}
+
+impl fmt::Display for SimConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SimConfigError::Table(e) => f.write_str(&toml_message(e)),
+            SimConfigError::DistanceCapBelowThreshold { cap, threshold } => write!(
+                f,
+                "paddle_table_distance_cap {cap} is below rewards.paddle_table_min_distance {threshold}: PH would count saturated distances as too close"
+            ),
+            SimConfigError::Invalid(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for SimConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SimConfigError::Table(e) => Some(e),
+            SimConfigError::DistanceCapBelowThreshold { .. } => None,
+            SimConfigError::Invalid(e) => Some(e),
+        }
+    }
+}
 
 /// Where a TOML error is: its line and the table it sits in, so the message names the field.
 fn locate(source: &str, offset: usize) -> String {
@@ -343,7 +426,7 @@ impl Experiment {
                     .span()
                     .map(|s| locate(source, s.start))
                     .unwrap_or_else(|| "top level".into()),
-                message: e.message().trim().replace('\n', " "),
+                message: toml_message(&e),
             })?;
         let has_es = source
             .parse::<toml::Table>()
@@ -417,42 +500,42 @@ impl Experiment {
 
     /// The reward thresholds in force in stage `stage`: the experiment's `[rewards]` with the
     /// stage's `thresholds` over them.
-    pub fn stage_thresholds(&self, stage: usize) -> Result<RewardThresholds, String> {
+    pub fn stage_thresholds(&self, stage: usize) -> Result<RewardThresholds, ThresholdsError> {
         let Some(overrides) = self.stages.get(stage).and_then(|s| s.thresholds.as_ref()) else {
             return Ok(self.rewards.clone());
         };
-        let mut table = toml::Table::try_from(&self.rewards).map_err(|e| e.to_string())?;
+        let mut table = toml::Table::try_from(&self.rewards).map_err(ThresholdsError::Rewards)?;
         for (key, value) in overrides {
             table.insert(key.clone(), value.clone());
         }
         table
             .try_into()
-            .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))
+            .map_err(|error| ThresholdsError::Merged { stage, error })
     }
 
     /// The simulator configuration of a stage: the `[simulator]` table over the simulator's
     /// defaults, with the stage's ball distribution, and paddle-table distances computed
     /// only as far as the PH penalty looks ([`rollout_sim_config`]) unless the table sets
     /// `paddle_table_distance_cap` itself.
-    pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, String> {
+    pub fn sim_config(&self, ball: BallDistribution) -> Result<SimConfig, SimConfigError> {
         let mut config: SimConfig = self
             .simulator
             .clone()
             .try_into()
-            .map_err(|e: toml::de::Error| e.message().trim().replace('\n', " "))?;
+            .map_err(SimConfigError::Table)?;
         config.distribution = ball;
         if self.simulator.contains_key("paddle_table_distance_cap") {
             let threshold = self.rewards.paddle_table_min_distance;
             if config.paddle_table_distance_cap < threshold {
-                return Err(format!(
-                    "paddle_table_distance_cap {} is below rewards.paddle_table_min_distance {threshold}: PH would count saturated distances as too close",
-                    config.paddle_table_distance_cap
-                ));
+                return Err(SimConfigError::DistanceCapBelowThreshold {
+                    cap: config.paddle_table_distance_cap,
+                    threshold,
+                });
             }
         } else {
             config = rollout_sim_config(config, &self.rewards);
         }
-        config.validate().map_err(|e| e.to_string())?;
+        config.validate().map_err(SimConfigError::Invalid)?;
         Ok(config)
     }
 
@@ -583,7 +666,7 @@ impl Experiment {
 
         let p = &self.policy;
         let params = architecture_params(&p.architecture)
-            .map_err(|message| ("policy.architecture".to_string(), message))?;
+            .map_err(|e| ("policy.architecture".to_string(), e.to_string()))?;
         if es.directions.saturating_mul(params) > MAX_PERTURBATION_VALUES {
             return fail(
                 "es.directions",
@@ -678,7 +761,7 @@ impl Experiment {
                 }
                 let merged = self
                     .stage_thresholds(i)
-                    .map_err(|message| (at.clone(), message))?;
+                    .map_err(|e| (at.clone(), e.to_string()))?;
                 validate_thresholds(&merged, &at)?;
             }
         }
@@ -694,7 +777,7 @@ impl Experiment {
                 .first()
                 .map_or(BallDistribution::Full, |s| s.ball),
         )
-        .map_err(|message| ("simulator".to_string(), message))?;
+        .map_err(|e| ("simulator".to_string(), e.to_string()))?;
 
         if self.stages.is_empty() {
             return fail("stages", "at least one [[stages]] is needed".into());
@@ -1234,5 +1317,49 @@ rewards = { st = 1.0 }
                 && message.contains("below rewards.paddle_table_min_distance"),
             "{message}"
         );
+    }
+
+    #[test]
+    fn stage_errors_are_typed_and_keep_their_cause() {
+        use std::error::Error;
+        let good = parse(GOOD).unwrap();
+        let mut e = good.clone();
+        e.simulator.insert(
+            "paddle_table_distance_cap".into(),
+            toml::Value::Float(0.001),
+        );
+        let threshold = e.rewards.paddle_table_min_distance;
+        let error = e.sim_config(BallDistribution::Forehand).unwrap_err();
+        assert!(
+            matches!(
+                error,
+                SimConfigError::DistanceCapBelowThreshold { cap, threshold: t }
+                    if cap == 0.001 && t == threshold
+            ),
+            "{error:?}"
+        );
+        let mut e = good.clone();
+        e.simulator
+            .insert("no_such_setting".into(), toml::Value::Integer(1));
+        let error = e.sim_config(BallDistribution::Forehand).unwrap_err();
+        assert!(matches!(error, SimConfigError::Table(_)), "{error:?}");
+        assert!(error.source().is_some());
+        assert!(!error.to_string().contains('\n'));
+        let mut e = good.clone();
+        e.simulator
+            .insert("gravity".into(), toml::Value::Float(-1.0));
+        let error = e.sim_config(BallDistribution::Forehand).unwrap_err();
+        assert!(matches!(error, SimConfigError::Invalid(_)), "{error:?}");
+        assert!(error.to_string().contains("gravity"), "{error}");
+        let mut e = good;
+        let mut overrides = toml::Table::new();
+        overrides.insert("no_such_threshold".into(), toml::Value::Float(1.0));
+        e.stages[0].thresholds = Some(overrides);
+        let error = e.stage_thresholds(0).unwrap_err();
+        assert!(
+            matches!(error, ThresholdsError::Merged { stage: 0, .. }),
+            "{error:?}"
+        );
+        assert!(error.source().is_some());
     }
 }

@@ -247,23 +247,28 @@ pub struct Setting {
 
 impl Setting {
     /// Stage `stage` of `experiment`, as its `Trainer` runs it.
-    pub fn of_stage(experiment: &Experiment, stage: usize) -> Result<Setting, String> {
+    pub fn of_stage(experiment: &Experiment, stage: usize) -> Result<Setting, SettingError> {
         let Some(s) = experiment.stages.get(stage) else {
-            return Err(format!(
-                "stage {stage} of experiment \"{}\", which has {}",
-                experiment.name,
-                experiment.stages.len()
-            ));
+            return Err(SettingError::NoSuchStage {
+                stage,
+                experiment: experiment.name.clone(),
+                stages: experiment.stages.len(),
+            });
         };
-        let mut template = crate::train::initial_params(experiment).map_err(|e| e.to_string())?;
+        let mut template =
+            crate::train::initial_params(experiment).map_err(SettingError::Policy)?;
         template
             .set_action_filter_hz(experiment.stage_action_filter_hz(stage))
-            .map_err(|e| format!("action_filter_hz: {e}"))?;
+            .map_err(SettingError::ActionFilter)?;
         Ok(Setting {
-            sim: experiment.sim_config(s.ball)?,
+            sim: experiment
+                .sim_config(s.ball)
+                .map_err(SettingError::Simulator)?,
             template,
             weights: s.rewards,
-            thresholds: experiment.stage_thresholds(stage)?,
+            thresholds: experiment
+                .stage_thresholds(stage)
+                .map_err(SettingError::Thresholds)?,
             es: Some(s.es_config(&experiment.es)),
         })
     }
@@ -281,17 +286,174 @@ impl Setting {
     }
 }
 
-/// A transport failure, or what another rank reported; one line.
-#[derive(Debug, Clone, PartialEq)]
-pub struct DistributedError(pub String);
+/// Why [`Setting::of_stage`] could not build a stage's setting.
+#[derive(Debug)]
+pub enum SettingError {
+    /// The experiment has no such stage.
+    NoSuchStage {
+        /// The stage asked for.
+        stage: usize,
+        /// The experiment's name.
+        experiment: String,
+        /// Stages the experiment has.
+        stages: usize,
+    },
+    /// The experiment's initial policy could not be built.
+    Policy(crate::train::TrainError),
+    /// The stage's `action_filter_hz` was refused.
+    ActionFilter(rally_policy::FilterError),
+    /// The stage's simulator configuration was refused.
+    Simulator(crate::config::SimConfigError),
+    /// The stage's reward thresholds were refused.
+    Thresholds(crate::config::ThresholdsError),
+}
 
-impl std::fmt::Display for DistributedError {
+impl std::fmt::Display for SettingError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            SettingError::NoSuchStage {
+                stage,
+                experiment,
+                stages,
+            } => write!(
+                f,
+                "stage {stage} of experiment \"{experiment}\", which has {stages}"
+            ),
+            SettingError::Policy(e) => write!(f, "{e}"),
+            SettingError::ActionFilter(e) => write!(f, "action_filter_hz: {e}"),
+            SettingError::Simulator(e) => write!(f, "{e}"),
+            SettingError::Thresholds(e) => write!(f, "{e}"),
+        }
     }
 }
 
-impl std::error::Error for DistributedError {}
+impl std::error::Error for SettingError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SettingError::NoSuchStage { .. } => None,
+            SettingError::Policy(e) => Some(e),
+            SettingError::ActionFilter(e) => Some(e),
+            SettingError::Simulator(e) => Some(e),
+            SettingError::Thresholds(e) => Some(e),
+        }
+    }
+}
+
+/// The kind of job a follower serves, for [`ResolveError::UnexpectedOrder`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum JobKind {
+    /// `trainer suite run`.
+    Suite,
+    /// `trainer train`.
+    Training,
+    /// `trainer eval`.
+    Evaluation,
+}
+
+/// Why a follower could not resolve an order's [`Context`] to a [`Setting`] (the `resolve`
+/// of [`serve`] in the `trainer` binary).
+#[derive(Debug)]
+pub enum ResolveError {
+    /// The stage's setting could not be built.
+    Stage(SettingError),
+    /// The order names a run the suite's plan does not have.
+    NoSuchRun {
+        /// The run asked for.
+        run: u32,
+        /// Runs in the plan.
+        runs: usize,
+    },
+    /// The order's context is not one the job serves (an evaluation's context other than
+    /// its own counts as a training order, as the message says).
+    UnexpectedOrder {
+        /// The order's context.
+        context: Context,
+        /// The job this rank serves.
+        job: JobKind,
+    },
+}
+
+impl std::fmt::Display for ResolveError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ResolveError::Stage(e) => write!(f, "{e}"),
+            ResolveError::NoSuchRun { run, runs } => write!(f, "run {run} of a plan of {runs}"),
+            // Named by the job: the kind of order it does not serve.
+            ResolveError::UnexpectedOrder { job, .. } => f.write_str(match job {
+                JobKind::Suite => "an evaluation order in a suite run",
+                JobKind::Training => "an evaluation order in a training job",
+                JobKind::Evaluation => "a training order in an evaluation job",
+            }),
+        }
+    }
+}
+
+impl std::error::Error for ResolveError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ResolveError::Stage(e) => Some(e),
+            ResolveError::NoSuchRun { .. } | ResolveError::UnexpectedOrder { .. } => None,
+        }
+    }
+}
+
+impl From<SettingError> for ResolveError {
+    fn from(e: SettingError) -> Self {
+        ResolveError::Stage(e)
+    }
+}
+
+/// A transport failure, or what another rank reported; one line.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DistributedError {
+    /// The transport failed (its own one-line message).
+    Transport(String),
+    /// Rank 0's message could not be read on this rank.
+    Message(WireError),
+    /// Rank `rank` reported an error, or sent bytes that are not a reply.
+    Reply {
+        /// The rank that sent the reply.
+        rank: usize,
+        /// What was wrong.
+        error: ReplyError,
+    },
+    /// Rank `rank` sent outcomes for another number of jobs than its share.
+    ShareSize {
+        /// The rank that sent them.
+        rank: usize,
+        /// Outcomes it sent.
+        sent: usize,
+        /// Jobs of its share.
+        share: usize,
+    },
+    /// The job was refused at the start (rank 0's verdict, which every rank receives as text).
+    Refused(String),
+}
+
+impl std::fmt::Display for DistributedError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DistributedError::Transport(message) | DistributedError::Refused(message) => {
+                f.write_str(message)
+            }
+            DistributedError::Message(e) => write!(f, "a message from rank 0: {e}"),
+            DistributedError::Reply { rank, error } => write!(f, "rank {rank}: {error}"),
+            DistributedError::ShareSize { rank, sent, share } => {
+                write!(f, "rank {rank} sent {sent} outcomes for a share of {share}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for DistributedError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            DistributedError::Message(e) => Some(e),
+            DistributedError::Reply { error, .. } => Some(error),
+            _ => None,
+        }
+    }
+}
 
 /// Rank 0's end of the transport. A rank that does not answer within the transport's
 /// time limit ends the job there (naming the rank): these calls return only with the
@@ -481,13 +643,13 @@ pub fn run_batch<'a, E: Environment>(
             .plan
             .job_range(share(order.plan.groups(), ranks, rank));
         decode_reply(reply, order.detail, &mut distribution.received)
-            .map_err(|e| BatchError::Distributed(DistributedError(format!("rank {rank}: {e}"))))?;
+            .map_err(|error| BatchError::Distributed(DistributedError::Reply { rank, error }))?;
         if distribution.received.len() != expected.len() {
-            return Err(BatchError::Distributed(DistributedError(format!(
-                "rank {rank} sent {} outcomes for a share of {}",
-                distribution.received.len(),
-                expected.len()
-            ))));
+            return Err(BatchError::Distributed(DistributedError::ShareSize {
+                rank,
+                sent: distribution.received.len(),
+                share: expected.len(),
+            }));
         }
         outcomes.extend_from_slice(&distribution.received);
         traffic.gathered_bytes += reply.len() as u64;
@@ -505,11 +667,12 @@ pub fn run_batch<'a, E: Environment>(
 /// The loop of ranks 1..: runs its share of every batch rank 0 sends until it says stop.
 /// `resolve` turns a batch's context into its setting (from the files this rank loaded);
 /// `make_env` builds one environment of a setting. A failure of this rank's episodes or
-/// setting is sent to rank 0, which ends the run with it; a transport failure returns.
-pub fn serve<E: Environment>(
+/// setting is sent to rank 0 (as its one line: the error crosses the wire as text), which
+/// ends the run with it; a transport failure returns.
+pub fn serve<E: Environment, R: std::fmt::Display>(
     follower: &mut dyn Follower,
     threads: usize,
-    resolve: &mut dyn FnMut(&Context) -> Result<Setting, String>,
+    resolve: &mut dyn FnMut(&Context) -> Result<Setting, R>,
     make_env: &dyn Fn(&Setting) -> Result<E, EnvironmentError>,
 ) -> Result<(), DistributedError> {
     let (rank, ranks) = (follower.rank(), follower.ranks());
@@ -519,16 +682,14 @@ pub fn serve<E: Environment>(
     let mut outcomes = Vec::new();
     loop {
         let bytes = follower.receive()?;
-        let order = match decode_message(&bytes)
-            .map_err(|e| DistributedError(format!("a message from rank 0: {e}")))?
-        {
+        let order = match decode_message(&bytes).map_err(DistributedError::Message)? {
             Message::Stop => return Ok(()),
             Message::Batch(order) => order,
         };
-        let result = (|| -> Result<(), String> {
+        let result = (|| -> Result<(), ShareError<R>> {
             if current.as_ref().is_none_or(|(c, _, _)| *c != order.context) {
                 current = None;
-                let setting = resolve(&order.context)?;
+                let setting = resolve(&order.context).map_err(ShareError::Resolve)?;
                 let workers = (0..threads.max(1))
                     .map(|_| {
                         Ok(Worker::paired(
@@ -538,7 +699,7 @@ pub fn serve<E: Environment>(
                         ))
                     })
                     .collect::<Result<Vec<_>, EnvironmentError>>()
-                    .map_err(|e| e.to_string())?;
+                    .map_err(ShareError::Environment)?;
                 current = Some((order.context, setting, WorkerPool::new(workers)));
             }
             let (_, setting, pool) = current.as_mut().expect("resolved above");
@@ -548,10 +709,7 @@ pub fn serve<E: Environment>(
             order.plan.jobs(groups, &mut jobs);
             let perturbations = match order.key {
                 Some(key) => {
-                    let es = setting
-                        .es
-                        .as_ref()
-                        .ok_or("an order with perturbations for a setting without ES")?;
+                    let es = setting.es.as_ref().ok_or(ShareError::NoEs)?;
                     // This rank's directions only (jobs of a training plan name them).
                     Some(pipeline.perturbations_rows(es, key, order.theta.len(), rows))
                 }
@@ -569,13 +727,35 @@ pub fn serve<E: Environment>(
                 &setting.thresholds,
                 &mut outcomes,
             )
-            .map_err(|e| e.to_string())
+            .map_err(ShareError::Environment)
         })();
         let reply = match result {
             Ok(()) => encode_reply(Ok(&outcomes), order.detail),
-            Err(message) => encode_reply(Err(&message), order.detail),
+            // The wire boundary: rank 0 receives the error as its one line.
+            Err(error) => encode_reply(Err(&error.to_string()), order.detail),
         };
         follower.reply(&reply)?;
+    }
+}
+
+/// Why a follower could not run its share of a batch (sent to rank 0 as its one line).
+#[derive(Debug)]
+enum ShareError<R> {
+    /// The order's context could not be resolved to a setting.
+    Resolve(R),
+    /// An environment could not be built or an episode could not be run.
+    Environment(EnvironmentError),
+    /// The order carries a perturbation key for a setting without ES settings.
+    NoEs,
+}
+
+impl<R: std::fmt::Display> std::fmt::Display for ShareError<R> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ShareError::Resolve(e) => write!(f, "{e}"),
+            ShareError::Environment(e) => write!(f, "{e}"),
+            ShareError::NoEs => f.write_str("an order with perturbations for a setting without ES"),
+        }
     }
 }
 
@@ -621,7 +801,7 @@ pub fn handshake_coordinator(
     }
     let message = problems.join("; ");
     link.broadcast(message.as_bytes())?;
-    Err(DistributedError(message))
+    Err(DistributedError::Refused(message))
 }
 
 /// A follower's half of [`handshake_coordinator`]: `Err` with rank 0's verdict when the
@@ -638,7 +818,7 @@ pub fn handshake_follower(
     if verdict == b"ok" {
         Ok(())
     } else {
-        Err(DistributedError(
+        Err(DistributedError::Refused(
             String::from_utf8_lossy(&verdict).into_owned(),
         ))
     }
@@ -700,51 +880,161 @@ struct Reader<'a> {
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], WireError> {
         if self.bytes.len() < n {
-            return Err("message ends early".into());
+            return Err(WireError::Truncated {
+                needed: n,
+                left: self.bytes.len(),
+            });
         }
         let (head, rest) = self.bytes.split_at(n);
         self.bytes = rest;
         Ok(head)
     }
-    fn u8(&mut self) -> Result<u8, String> {
+    fn u8(&mut self) -> Result<u8, WireError> {
         Ok(self.take(1)?[0])
     }
-    fn u32(&mut self) -> Result<u32, String> {
+    fn u32(&mut self) -> Result<u32, WireError> {
         Ok(u32::from_le_bytes(
             self.take(4)?.try_into().expect("4 bytes"),
         ))
     }
-    fn u64(&mut self) -> Result<u64, String> {
+    fn u64(&mut self) -> Result<u64, WireError> {
         Ok(u64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
-    fn f32(&mut self) -> Result<f32, String> {
+    fn f32(&mut self) -> Result<f32, WireError> {
         Ok(f32::from_le_bytes(
             self.take(4)?.try_into().expect("4 bytes"),
         ))
     }
-    fn f64(&mut self) -> Result<f64, String> {
+    fn f64(&mut self) -> Result<f64, WireError> {
         Ok(f64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
     /// A count of items of at least `item` bytes each, refused if the rest cannot hold them.
-    fn count(&mut self, item: usize) -> Result<usize, String> {
+    fn count(&mut self, item: usize) -> Result<usize, WireError> {
         let n = self.u32()? as usize;
         if n.saturating_mul(item) > self.bytes.len() {
-            return Err(format!("a count of {n} that the message cannot hold"));
+            return Err(WireError::CountTooLarge {
+                count: n,
+                item,
+                left: self.bytes.len(),
+            });
         }
         Ok(n)
     }
-    fn end(&self) -> Result<(), String> {
+    fn end(&self) -> Result<(), WireError> {
         if self.bytes.is_empty() {
             Ok(())
         } else {
-            Err(format!("{} bytes after the end", self.bytes.len()))
+            Err(WireError::TrailingBytes {
+                count: self.bytes.len(),
+            })
         }
+    }
+}
+
+/// Why bytes off the wire are not a message or reply of this format.
+#[derive(Clone, Debug, PartialEq)]
+pub enum WireError {
+    /// A field needs more bytes than are left.
+    Truncated {
+        /// Bytes the field needs.
+        needed: usize,
+        /// Bytes left in the message.
+        left: usize,
+    },
+    /// Bytes remain after the last field.
+    TrailingBytes {
+        /// How many.
+        count: usize,
+    },
+    /// A vector's length prefix is more than the rest of the message can hold.
+    CountTooLarge {
+        /// The count read.
+        count: usize,
+        /// The least bytes of one item.
+        item: usize,
+        /// Bytes left in the message after the count.
+        left: usize,
+    },
+    /// The first byte of a message is neither a batch nor a stop.
+    UnknownMessageKind(u8),
+    /// An order's context tag is neither a stage nor an evaluation.
+    UnknownContextKind(u8),
+    /// An order's detail tag is not one of [`Detail`]'s.
+    UnknownDetail(u8),
+    /// An order's job plan tag is not one of [`JobPlan`]'s.
+    UnknownJobPlan(u8),
+    /// An outcome's stroke tag is not none, forehand or backhand.
+    UnknownStroke(u8),
+    /// The first byte of a reply is neither outcomes nor an error.
+    UnknownReplyKind(u8),
+    /// An order's normalizer is not a valid one.
+    Normalizer(rally_policy::NormalizerError),
+}
+
+impl std::fmt::Display for WireError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WireError::Truncated { .. } => f.write_str("message ends early"),
+            WireError::TrailingBytes { count } => write!(f, "{count} bytes after the end"),
+            WireError::CountTooLarge { count, .. } => {
+                write!(f, "a count of {count} that the message cannot hold")
+            }
+            WireError::UnknownMessageKind(kind) => write!(f, "unknown message kind {kind}"),
+            WireError::UnknownContextKind(kind) => write!(f, "unknown context kind {kind}"),
+            WireError::UnknownDetail(detail) => write!(f, "unknown detail {detail}"),
+            WireError::UnknownJobPlan(plan) => write!(f, "unknown job plan {plan}"),
+            WireError::UnknownStroke(stroke) => write!(f, "stroke {stroke} is not 0, 1 or 2"),
+            WireError::UnknownReplyKind(kind) => write!(f, "unknown reply kind {kind}"),
+            WireError::Normalizer(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for WireError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            WireError::Normalizer(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+/// Why a follower's reply gave no outcomes: it reported an error, or it is not a reply.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ReplyError {
+    /// The follower's one-line error, as it sent it (text: it crossed the wire).
+    Reported(String),
+    /// The bytes are not a reply of this format.
+    Wire(WireError),
+}
+
+impl std::fmt::Display for ReplyError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReplyError::Reported(message) => f.write_str(message),
+            ReplyError::Wire(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for ReplyError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ReplyError::Reported(_) => None,
+            ReplyError::Wire(e) => Some(e),
+        }
+    }
+}
+
+impl From<WireError> for ReplyError {
+    fn from(e: WireError) -> Self {
+        ReplyError::Wire(e)
     }
 }
 
@@ -839,7 +1129,7 @@ pub fn encode_message(message: &Message<'_>) -> Vec<u8> {
 }
 
 /// The inverse of [`encode_message`]; refuses unknown kinds, short messages and trailing bytes.
-pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
+pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, WireError> {
     let mut r = Reader { bytes };
     match r.u8()? {
         MESSAGE_STOP => {
@@ -847,7 +1137,7 @@ pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
             return Ok(Message::Stop);
         }
         MESSAGE_BATCH => {}
-        other => return Err(format!("unknown message kind {other}")),
+        other => return Err(WireError::UnknownMessageKind(other)),
     }
     let context = match r.u8()? {
         0 => Context::Stage {
@@ -858,13 +1148,13 @@ pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
             run: r.u32()?,
             disturbed: r.u32()? != 0,
         },
-        other => return Err(format!("unknown context kind {other}")),
+        other => return Err(WireError::UnknownContextKind(other)),
     };
     let detail = match r.u8()? {
         0 => Detail::Summary,
         1 => Detail::Training,
         2 => Detail::Full,
-        other => return Err(format!("unknown detail {other}")),
+        other => return Err(WireError::UnknownDetail(other)),
     };
     let key = match r.u8()? {
         0 => None,
@@ -897,7 +1187,7 @@ pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
             eval_seed: r.u64()?,
             episodes: r.u64()?,
         },
-        other => return Err(format!("unknown job plan {other}")),
+        other => return Err(WireError::UnknownJobPlan(other)),
     };
     let n = r.count(4)?;
     let mut theta = Vec::with_capacity(n);
@@ -914,7 +1204,7 @@ pub fn decode_message(bytes: &[u8]) -> Result<Message<'static>, String> {
         _ => Some(r.f32()?),
     };
     r.end()?;
-    let normalizer = Normalizer::new(mean, std, clip).map_err(|e| e.to_string())?;
+    let normalizer = Normalizer::new(mean, std, clip).map_err(WireError::Normalizer)?;
     Ok(Message::Batch(Order {
         context,
         plan: Cow::Owned(plan),
@@ -982,7 +1272,7 @@ fn write_outcome(w: &mut Writer, o: &EpisodeOutcome, detail: Detail) {
     });
 }
 
-fn read_outcome(r: &mut Reader<'_>, detail: Detail) -> Result<EpisodeOutcome, String> {
+fn read_outcome(r: &mut Reader<'_>, detail: Detail) -> Result<EpisodeOutcome, WireError> {
     let episode_return = r.f64()?;
     let flags = r.u8()?;
     let mut outcome = EpisodeOutcome {
@@ -1046,7 +1336,7 @@ fn read_outcome(r: &mut Reader<'_>, detail: Detail) -> Result<EpisodeOutcome, St
         0 => None,
         1 => Some(Stroke::Forehand),
         2 => Some(Stroke::Backhand),
-        other => return Err(format!("stroke {other} is not 0, 1 or 2")),
+        other => return Err(WireError::UnknownStroke(other)),
     };
     Ok(outcome)
 }
@@ -1076,20 +1366,24 @@ pub fn decode_reply(
     bytes: &[u8],
     detail: Detail,
     out: &mut Vec<EpisodeOutcome>,
-) -> Result<(), String> {
+) -> Result<(), ReplyError> {
     out.clear();
     let mut r = Reader { bytes };
     match r.u8()? {
         0 => {}
-        1 => return Err(String::from_utf8_lossy(r.bytes).into_owned()),
-        other => return Err(format!("unknown reply kind {other}")),
+        1 => {
+            return Err(ReplyError::Reported(
+                String::from_utf8_lossy(r.bytes).into_owned(),
+            ));
+        }
+        other => return Err(WireError::UnknownReplyKind(other).into()),
     }
     let n = r.count(record_bytes(detail))?;
     out.reserve(n);
     for _ in 0..n {
         out.push(read_outcome(&mut r, detail)?);
     }
-    r.end()
+    Ok(r.end()?)
 }
 
 #[cfg(test)]
@@ -1213,8 +1507,103 @@ mod tests {
         let error = encode_reply(Err("episode reset: bad"), Detail::Summary);
         assert_eq!(
             decode_reply(&error, Detail::Summary, &mut back),
-            Err("episode reset: bad".into())
+            Err(ReplyError::Reported("episode reset: bad".into()))
         );
+    }
+
+    #[test]
+    fn wire_errors_name_what_is_wrong() {
+        use std::error::Error;
+        assert_eq!(
+            decode_message(&[]),
+            Err(WireError::Truncated { needed: 1, left: 0 })
+        );
+        // A batch of a stage context whose run id (4 bytes) has only 2.
+        let short = decode_message(&[MESSAGE_BATCH, 0, 7, 0]).unwrap_err();
+        assert_eq!(short, WireError::Truncated { needed: 4, left: 2 });
+        assert_eq!(short.to_string(), "message ends early");
+        assert_eq!(
+            decode_message(&[MESSAGE_STOP, 0, 0, 0]),
+            Err(WireError::TrailingBytes { count: 3 })
+        );
+        assert_eq!(decode_message(&[9]), Err(WireError::UnknownMessageKind(9)));
+        assert_eq!(
+            decode_message(&[MESSAGE_BATCH, 5]),
+            Err(WireError::UnknownContextKind(5))
+        );
+        let mut back = Vec::new();
+        let huge = decode_reply(&[0, 0xff, 0xff, 0xff, 0xff], Detail::Summary, &mut back);
+        assert_eq!(
+            huge,
+            Err(ReplyError::Wire(WireError::CountTooLarge {
+                count: u32::MAX as usize,
+                item: record_bytes(Detail::Summary),
+                left: 0,
+            }))
+        );
+        assert_eq!(
+            huge.unwrap_err().to_string(),
+            format!("a count of {} that the message cannot hold", u32::MAX)
+        );
+        assert_eq!(
+            decode_reply(&[3], Detail::Summary, &mut back),
+            Err(ReplyError::Wire(WireError::UnknownReplyKind(3)))
+        );
+        // An order whose normalizer std is 0 keeps the normalizer's error as its source.
+        let Message::Batch(order) = &orders()[0] else {
+            unreachable!()
+        };
+        let mut bytes = encode_message(&Message::Batch(order.clone()));
+        let std_start = bytes.len() - (OBS_LEN * 4 + 5);
+        bytes[std_start..std_start + 4].copy_from_slice(&0.0f32.to_le_bytes());
+        let refused = decode_message(&bytes).unwrap_err();
+        assert!(matches!(refused, WireError::Normalizer(_)), "{refused:?}");
+        assert!(refused.source().is_some());
+        let reported = DistributedError::Reply {
+            rank: 2,
+            error: ReplyError::Wire(WireError::TrailingBytes { count: 1 }),
+        };
+        assert_eq!(reported.to_string(), "rank 2: 1 bytes after the end");
+        assert!(reported.source().is_some());
+    }
+
+    #[test]
+    fn resolve_errors_read_as_the_messages_ranks_sent_before() {
+        use std::error::Error;
+        let eval = Context::Eval {
+            run: 0,
+            disturbed: false,
+        };
+        let stage = Context::Stage { run: 0, stage: 0 };
+        for (context, job, message) in [
+            (eval, JobKind::Suite, "an evaluation order in a suite run"),
+            (
+                eval,
+                JobKind::Training,
+                "an evaluation order in a training job",
+            ),
+            (
+                stage,
+                JobKind::Evaluation,
+                "a training order in an evaluation job",
+            ),
+        ] {
+            let error = ResolveError::UnexpectedOrder { context, job };
+            assert_eq!(error.to_string(), message);
+        }
+        let missing = ResolveError::NoSuchRun { run: 4, runs: 3 };
+        assert_eq!(missing.to_string(), "run 4 of a plan of 3");
+        assert!(missing.source().is_none());
+        let no_stage = ResolveError::from(SettingError::NoSuchStage {
+            stage: 2,
+            experiment: "toy".into(),
+            stages: 1,
+        });
+        assert_eq!(
+            no_stage.to_string(),
+            "stage 2 of experiment \"toy\", which has 1"
+        );
+        assert!(no_stage.source().is_some());
     }
 
     #[test]

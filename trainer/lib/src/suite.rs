@@ -17,13 +17,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::Checkpoint;
 use crate::config::Algorithm;
-use crate::config::Experiment;
+use crate::config::{Experiment, ExperimentError};
 use crate::eval::{EvalReport, evaluate};
 use crate::metrics_log::{UpdateMetrics, read_metrics};
 use crate::ppo::{PpoCheckpoint, PpoTrainer};
 use crate::rollout::{EnvironmentError, Worker, WorkerPool};
 use crate::sim_env::SimEnvironment;
-use crate::train::{RunEnd, Trainer, initial_params};
+use crate::train::{RunEnd, TrainError, Trainer, initial_params};
 
 /// The file of the paper's tables in a suite folder.
 pub const PAPER_VALUES: &str = "paper-values.toml";
@@ -46,21 +46,21 @@ pub enum SuiteError {
         /// What is wrong with it.
         message: String,
     },
-    /// An experiment file failed to load; the message names the file.
-    Experiment(String),
+    /// An experiment file failed to load; the error names the file.
+    Experiment(ExperimentError),
     /// A run failed to start, train or finish.
     Train {
         /// The run's label, `NAME/seed-K`.
         run: String,
         /// The trainer's error.
-        message: String,
+        error: RunTrainError,
     },
     /// Evaluating a finished run (or a random row's initial policy) failed.
     Eval {
         /// The run's label, `NAME/seed-K` or `random/seed-K`.
         run: String,
         /// The evaluation's error.
-        message: String,
+        error: RunEvalError,
     },
     /// Reading or writing a file failed.
     Io {
@@ -75,15 +75,98 @@ impl std::fmt::Display for SuiteError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             SuiteError::Folder { path, message } => write!(f, "{}: {message}", path.display()),
-            SuiteError::Experiment(message) => write!(f, "{message}"),
-            SuiteError::Train { run, message } => write!(f, "run {run}: {message}"),
-            SuiteError::Eval { run, message } => write!(f, "evaluating {run}: {message}"),
+            SuiteError::Experiment(e) => write!(f, "{e}"),
+            SuiteError::Train { run, error } => write!(f, "run {run}: {error}"),
+            SuiteError::Eval { run, error } => write!(f, "evaluating {run}: {error}"),
             SuiteError::Io { path, error } => write!(f, "{}: {error}", path.display()),
         }
     }
 }
 
-impl std::error::Error for SuiteError {}
+impl std::error::Error for SuiteError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SuiteError::Experiment(e) => Some(e),
+            SuiteError::Train { error, .. } => Some(error),
+            SuiteError::Eval { error, .. } => Some(error),
+            SuiteError::Io { error, .. } => Some(error),
+            SuiteError::Folder { .. } => None,
+        }
+    }
+}
+
+/// Why a run of the suite failed to start, train or finish.
+#[derive(Debug)]
+pub enum RunTrainError {
+    /// The trainer failed (or the run's PPO checkpoint could not be read).
+    Train(TrainError),
+    /// The run's ES checkpoint could not be read.
+    Checkpoint(crate::checkpoint::CheckpointError),
+    /// A PPO run was given several ranks.
+    PpoOverRanks,
+}
+
+impl std::fmt::Display for RunTrainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RunTrainError::Train(e) => write!(f, "{e}"),
+            RunTrainError::Checkpoint(e) => write!(f, "{e}"),
+            RunTrainError::PpoOverRanks => f.write_str(
+                "a PPO run needs one process (run the suite without mpirun, or with -n 1)",
+            ),
+        }
+    }
+}
+
+impl std::error::Error for RunTrainError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            RunTrainError::Train(e) => Some(e),
+            RunTrainError::Checkpoint(e) => Some(e),
+            RunTrainError::PpoOverRanks => None,
+        }
+    }
+}
+
+/// Why evaluating a run of the suite (its final policy, or a random row's initial one)
+/// failed.
+#[derive(Debug)]
+pub enum RunEvalError {
+    /// The run's final policy could not be loaded.
+    Policy(rally_policy::BlobError),
+    /// A random row's initial policy could not be built.
+    Initial(crate::train::TrainError),
+    /// The evaluation's simulator configuration was refused.
+    Simulator(crate::config::SimConfigError),
+    /// An environment could not be built or an episode could not be run.
+    Environment(EnvironmentError),
+    /// The run's metrics log could not be read (for the paper table's curves).
+    Metrics(crate::metrics_log::MetricsLogError),
+}
+
+impl std::fmt::Display for RunEvalError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RunEvalError::Policy(e) => write!(f, "{e}"),
+            RunEvalError::Initial(e) => write!(f, "{e}"),
+            RunEvalError::Simulator(e) => write!(f, "{e}"),
+            RunEvalError::Environment(e) => write!(f, "{e}"),
+            RunEvalError::Metrics(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for RunEvalError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            RunEvalError::Policy(e) => Some(e),
+            RunEvalError::Initial(e) => Some(e),
+            RunEvalError::Simulator(e) => Some(e),
+            RunEvalError::Environment(e) => Some(e),
+            RunEvalError::Metrics(e) => Some(e),
+        }
+    }
+}
 
 /// One run of the suite: an experiment at one of its seeds.
 #[derive(Clone, Debug)]
@@ -198,7 +281,7 @@ pub fn plan(
         .map(|file| {
             Experiment::load(&file)
                 .map(|experiment| (file, experiment))
-                .map_err(|e| SuiteError::Experiment(e.to_string()))
+                .map_err(SuiteError::Experiment)
         })
         .collect::<Result<Vec<_>, _>>()?;
     experiments.sort_by_key(|(file, e)| (e.suite.as_ref().map_or(100, |s| s.order), file.clone()));
@@ -247,19 +330,21 @@ pub fn state(run: &SuiteRun) -> Result<RunState, SuiteError> {
     if !latest.exists() {
         return Ok(RunState::NotStarted);
     }
-    let train_error = |message: String| SuiteError::Train {
+    let train_error = |error: RunTrainError| SuiteError::Train {
         run: run.label(),
-        message,
+        error,
     };
     let (update, wall_s, episodes) = if run.experiment.algorithm == Algorithm::Ppo {
-        let checkpoint = PpoCheckpoint::load(&latest).map_err(|e| train_error(e.to_string()))?;
+        let checkpoint =
+            PpoCheckpoint::load(&latest).map_err(|e| train_error(RunTrainError::Train(e)))?;
         (
             checkpoint.ppo.update,
             checkpoint.wall_s,
             checkpoint.episodes,
         )
     } else {
-        let checkpoint = Checkpoint::load(&latest).map_err(|e| train_error(e.to_string()))?;
+        let checkpoint =
+            Checkpoint::load(&latest).map_err(|e| train_error(RunTrainError::Checkpoint(e)))?;
         (checkpoint.es.update, checkpoint.wall_s, checkpoint.episodes)
     };
     if update >= run.experiment.training.updates && run.final_policy().exists() {
@@ -278,7 +363,7 @@ fn environment_factory(
         SimEnvironment::new(
             experiment
                 .sim_config(ball)
-                .map_err(EnvironmentError::Config)?,
+                .map_err(|e| EnvironmentError::Config(e.to_string()))?,
         )
     }
 }
@@ -334,21 +419,21 @@ pub fn run_suite(
             RunState::NotStarted => false,
             RunState::InProgress { .. } => true,
         };
-        let train = |message: String| SuiteError::Train {
+        let train = |e: TrainError| SuiteError::Train {
             run: run.label(),
-            message,
+            error: RunTrainError::Train(e),
         };
         let make = environment_factory(&run.experiment);
         let (end, wall_s) = if run.experiment.algorithm == Algorithm::Ppo {
             if distribution.as_ref().is_some_and(|d| d.ranks() > 1) {
-                return Err(train(
-                    "a PPO run needs one process (run the suite without mpirun, or with -n 1)"
-                        .into(),
-                ));
+                return Err(SuiteError::Train {
+                    run: run.label(),
+                    error: RunTrainError::PpoOverRanks,
+                });
             }
             let mut trainer =
                 PpoTrainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
-                    .map_err(|e| train(e.to_string()))?;
+                    .map_err(train)?;
             on_progress(Progress::Started {
                 index,
                 of: plan.len(),
@@ -359,12 +444,12 @@ pub fn run_suite(
                 .run(None, stop, &mut |metrics| {
                     on_progress(Progress::Update { run, metrics })
                 })
-                .map_err(|e| train(e.to_string()))?;
+                .map_err(train)?;
             (end, trainer.progress().wall_s)
         } else {
             let mut trainer =
                 Trainer::start(run.experiment.clone(), &run.dir, resume, threads, &make)
-                    .map_err(|e| train(e.to_string()))?;
+                    .map_err(train)?;
             if let Some(d) = distribution.take() {
                 trainer.distribute(d, index as u32);
             }
@@ -378,7 +463,7 @@ pub fn run_suite(
                 on_progress(Progress::Update { run, metrics })
             });
             *distribution = trainer.take_distribution();
-            let end = end.map_err(|e| train(e.to_string()))?;
+            let end = end.map_err(train)?;
             (end, trainer.progress().wall_s)
         };
         if end == RunEnd::Interrupted {
@@ -632,14 +717,16 @@ fn evaluate_policy(
     disturbed: bool,
     threads: usize,
     episodes: usize,
-) -> Result<EvalReport, String> {
+) -> Result<EvalReport, RunEvalError> {
     let last = experiment.stages.len() - 1;
     let ball = experiment
         .suite
         .as_ref()
         .and_then(|s| s.eval_ball)
         .unwrap_or(experiment.stages[last].ball);
-    let mut config: SimConfig = experiment.sim_config(ball)?;
+    let mut config: SimConfig = experiment
+        .sim_config(ball)
+        .map_err(RunEvalError::Simulator)?;
     if disturbed {
         config.disturbances = Disturbances::paper();
     }
@@ -652,9 +739,9 @@ fn evaluate_policy(
             ))
         })
         .collect::<Result<Vec<_>, EnvironmentError>>()
-        .map_err(|e| e.to_string())?;
+        .map_err(RunEvalError::Environment)?;
     let mut pool = WorkerPool::new(workers);
-    evaluate(&mut pool, policy, episodes, EVAL_SEED).map_err(|e| e.to_string())
+    evaluate(&mut pool, policy, episodes, EVAL_SEED).map_err(RunEvalError::Environment)
 }
 
 fn result_of(
@@ -704,11 +791,12 @@ pub fn run_result(
     else {
         return Ok(None);
     };
-    let eval_error = |message: String| SuiteError::Eval {
+    let eval_error = |error: RunEvalError| SuiteError::Eval {
         run: run.label(),
-        message,
+        error,
     };
-    let policy = rally_policy::load(run.final_policy()).map_err(|e| eval_error(e.to_string()))?;
+    let policy =
+        rally_policy::load(run.final_policy()).map_err(|e| eval_error(RunEvalError::Policy(e)))?;
     let cache = run.dir.join("eval.json");
     if let Ok(text) = std::fs::read_to_string(&cache)
         && let Ok(cached) = serde_json::from_str::<RunResult>(&text)
@@ -740,11 +828,12 @@ pub fn random_results(
             let mut seeded = experiment.clone();
             seeded.seed = experiment.seed.wrapping_add(k as u64);
             let label = format!("{RANDOM_ROW}/seed-{k}");
-            let eval_error = |message: String| SuiteError::Eval {
+            let eval_error = |error: RunEvalError| SuiteError::Eval {
                 run: label.clone(),
-                message,
+                error,
             };
-            let policy = initial_params(&seeded).map_err(|e| eval_error(e.to_string()))?;
+            let policy =
+                initial_params(&seeded).map_err(|e| eval_error(RunEvalError::Initial(e)))?;
             let clean =
                 evaluate_policy(&seeded, &policy, false, threads, episodes).map_err(eval_error)?;
             let disturbed =
@@ -974,7 +1063,7 @@ pub fn table_curves(table: &PaperTable, plan: &[SuiteRun]) -> Result<Curves, Sui
             }
             let metrics = read_metrics(&path).map_err(|e| SuiteError::Eval {
                 run: run.label(),
-                message: e.to_string(),
+                error: RunEvalError::Metrics(e),
             })?;
             for m in metrics {
                 if let Some(check) = m.check_success {

@@ -33,6 +33,10 @@ pub enum TrainError {
     /// The policy could not be built or saved (its message, naming the field where one is at
     /// fault).
     Policy(String),
+    /// The PPO model's tensors failed (candle's error is the source).
+    Model(crate::ppo::model::ModelError),
+    /// A stage's reward thresholds were refused.
+    Thresholds(crate::config::ThresholdsError),
     /// An episode could not be run.
     Environment(EnvironmentError),
     /// The checkpoint could not be read or written.
@@ -64,6 +68,8 @@ impl std::fmt::Display for TrainError {
         match self {
             TrainError::Experiment(e) => write!(f, "{e}"),
             TrainError::Policy(m) => write!(f, "policy: {m}"),
+            TrainError::Model(e) => write!(f, "policy: {e}"),
+            TrainError::Thresholds(e) => write!(f, "policy: {e}"),
             TrainError::Environment(e) => write!(f, "{e}"),
             TrainError::Checkpoint(e) => write!(f, "{e}"),
             TrainError::Metrics(e) => write!(f, "{e}"),
@@ -77,7 +83,22 @@ impl std::fmt::Display for TrainError {
     }
 }
 
-impl std::error::Error for TrainError {}
+impl std::error::Error for TrainError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            TrainError::Experiment(e) => Some(e),
+            TrainError::Model(e) => Some(e),
+            TrainError::Thresholds(e) => Some(e),
+            TrainError::Environment(e) => Some(e),
+            TrainError::Checkpoint(e) => Some(e),
+            TrainError::Metrics(e) => Some(e),
+            TrainError::Io { error, .. } => Some(error),
+            TrainError::Update(e) => Some(e),
+            TrainError::Distributed(e) => Some(e),
+            TrainError::Policy(_) | TrainError::RunDirectory { .. } => None,
+        }
+    }
+}
 
 impl From<EnvironmentError> for TrainError {
     fn from(e: EnvironmentError) -> Self {
@@ -513,7 +534,7 @@ impl<E: Environment> Trainer<E> {
         };
         let thresholds = experiment
             .stage_thresholds(self.progress.stage)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Thresholds)?;
         run_batch(
             self.distribution.as_mut(),
             &order,
@@ -646,7 +667,7 @@ impl<E: Environment> Trainer<E> {
         let thresholds = self
             .experiment
             .stage_thresholds(self.progress.stage)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Thresholds)?;
         let order = Order {
             context: Context::Stage {
                 run: self.run_index,

@@ -32,7 +32,7 @@ impl Coordinator for ChannelCoordinator {
     fn broadcast(&mut self, message: &[u8]) -> Result<(), DistributedError> {
         for to in &self.to {
             to.send(message.to_vec())
-                .map_err(|_| DistributedError("a rank is gone".into()))?;
+                .map_err(|_| DistributedError::Transport("a rank is gone".into()))?;
         }
         Ok(())
     }
@@ -42,7 +42,7 @@ impl Coordinator for ChannelCoordinator {
             let (rank, bytes) = self
                 .from
                 .recv_timeout(std::time::Duration::from_secs(60))
-                .map_err(|_| DistributedError("a rank sent nothing for 60 s".into()))?;
+                .map_err(|_| DistributedError::Transport("a rank sent nothing for 60 s".into()))?;
             assert!(
                 got.insert(rank, bytes).is_none(),
                 "rank {rank} answered twice"
@@ -69,12 +69,12 @@ impl Follower for ChannelFollower {
     fn receive(&mut self) -> Result<Vec<u8>, DistributedError> {
         self.from
             .recv()
-            .map_err(|_| DistributedError("rank 0 is gone".into()))
+            .map_err(|_| DistributedError::Transport("rank 0 is gone".into()))
     }
     fn reply(&mut self, message: &[u8]) -> Result<(), DistributedError> {
         self.to
             .send((self.rank, message.to_vec()))
-            .map_err(|_| DistributedError("rank 0 is gone".into()))
+            .map_err(|_| DistributedError::Transport("rank 0 is gone".into()))
     }
 }
 
@@ -117,13 +117,17 @@ fn follow(
             1,
             &mut |context| match *context {
                 Context::Stage { stage, .. } if Some(stage) == fail_at_stage => {
-                    Err("this rank cannot run that stage".into())
+                    Err("this rank cannot run that stage".to_string())
                 }
-                Context::Stage { stage, .. } => Setting::of_stage(&experiment, stage as usize),
+                Context::Stage { stage, .. } => {
+                    Setting::of_stage(&experiment, stage as usize).map_err(|e| e.to_string())
+                }
                 Context::Eval { .. } => {
                     let policy = initial_params(&experiment).map_err(|e| e.to_string())?;
                     Ok(Setting::evaluation(
-                        experiment.sim_config(rally_sim::BallDistribution::Forehand)?,
+                        experiment
+                            .sim_config(rally_sim::BallDistribution::Forehand)
+                            .map_err(|e| e.to_string())?,
                         &policy,
                     ))
                 }
@@ -285,12 +289,13 @@ fn a_failing_rank_ends_the_run_with_its_error() {
                     1,
                     &mut |context| match *context {
                         Context::Stage { stage, .. } if Some(stage) == fail => {
-                            Err("this rank cannot run that stage".into())
+                            Err("this rank cannot run that stage".to_string())
                         }
                         Context::Stage { stage, .. } => {
                             Setting::of_stage(&experiment, stage as usize)
+                                .map_err(|e| e.to_string())
                         }
-                        Context::Eval { .. } => Err("no evaluation here".into()),
+                        Context::Eval { .. } => Err("no evaluation here".to_string()),
                     },
                     &|_| make(),
                 )

@@ -52,7 +52,7 @@ use crate::rewards::{RewardThresholds, RewardWeights};
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
 use crate::train::{RunEnd, TrainError, summarize};
-use model::{Layout, LossCoefficients, LossParts, MinibatchTensors, Model};
+use model::{Layout, LossCoefficients, LossParts, MinibatchTensors, Model, ModelError};
 
 /// The checkpoint format of a PPO run (RUN/checkpoints/latest.json).
 pub const PPO_CHECKPOINT_FORMAT: u32 = 1;
@@ -774,7 +774,7 @@ fn evaluate(
     model: &Model,
     windows: &[f32],
     actions: &[f32],
-) -> Result<(Vec<f32>, Vec<f32>), String> {
+) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
     const CHUNK: usize = 4096;
     let n = actions.len() / JOINT_COUNT;
     let window_len = HISTORY_LEN * OBS_LEN;
@@ -790,12 +790,11 @@ fn evaluate(
             &actions[start * JOINT_COUNT..(start + len) * JOINT_COUNT],
             (len, JOINT_COUNT),
             &candle_core::Device::Cpu,
-        )
-        .map_err(model::err)?;
-        let out = model.forward(&x).map_err(model::err)?;
-        let lp = model::log_prob(&out.mean, &out.log_std, &a).map_err(model::err)?;
-        log_probs.extend(lp.detach().to_vec1::<f32>().map_err(model::err)?);
-        values.extend(out.value.detach().to_vec1::<f32>().map_err(model::err)?);
+        )?;
+        let out = model.forward(&x)?;
+        let lp = model::log_prob(&out.mean, &out.log_std, &a)?;
+        log_probs.extend(lp.detach().to_vec1::<f32>()?);
+        values.extend(out.value.detach().to_vec1::<f32>()?);
         start += len;
     }
     Ok((log_probs, values))
@@ -808,7 +807,7 @@ pub fn build_batch(
     model: &Model,
     episodes: &[EpisodeData],
     scaler: &mut ReturnScaler,
-) -> Result<Batch, String> {
+) -> Result<Batch, ModelError> {
     let mut windows = Vec::new();
     let mut actions = Vec::new();
     for e in episodes {
@@ -875,7 +874,7 @@ pub fn minibatch(
     batch: &Batch,
     indices: &[usize],
     normalize_advantages: bool,
-) -> Result<MinibatchTensors, String> {
+) -> Result<MinibatchTensors, ModelError> {
     let cpu = &candle_core::Device::Cpu;
     let window_len = HISTORY_LEN * OBS_LEN;
     let n = indices.len();
@@ -899,11 +898,10 @@ pub fn minibatch(
             *a = ((f64::from(*a) - mean) / std) as f32;
         }
     }
-    let vec = |v: Vec<f32>| candle_core::Tensor::from_vec(v, n, cpu).map_err(model::err);
+    let vec = |v: Vec<f32>| candle_core::Tensor::from_vec(v, n, cpu);
     Ok(MinibatchTensors {
         windows: Model::windows(&windows, n)?,
-        actions: candle_core::Tensor::from_vec(actions, (n, JOINT_COUNT), cpu)
-            .map_err(model::err)?,
+        actions: candle_core::Tensor::from_vec(actions, (n, JOINT_COUNT), cpu)?,
         old_log_prob: vec(gather(&batch.old_log_prob))?,
         old_value: vec(gather(&batch.old_value))?,
         advantages: vec(advantages)?,
@@ -920,7 +918,7 @@ pub fn optimize(
     batch: &Batch,
     learning_rate: f64,
     shuffle_seed: u64,
-) -> Result<(LossParts, f64), String> {
+) -> Result<(LossParts, f64), ModelError> {
     let coefficients = LossCoefficients {
         clip: config.clip,
         value_clip: config.value_clip,
@@ -1053,7 +1051,7 @@ impl<E: Environment> PpoTrainer<E> {
         let copy = run_dir.join("experiment.toml");
         std::fs::write(&copy, experiment.to_toml()).map_err(io(&copy))?;
         let log = MetricsLog::open(&run_dir.join("metrics.jsonl"), progress.ppo.update)?;
-        let model = Model::new(layout.clone(), &progress.ppo.params).map_err(TrainError::Policy)?;
+        let model = Model::new(layout.clone(), &progress.ppo.params).map_err(TrainError::Model)?;
         let template = export_params(&experiment, &layout, &progress.ppo)?;
         let ball = experiment.stages[progress.stage].ball;
         let mut actors = Vec::new();
@@ -1142,7 +1140,7 @@ impl<E: Environment> PpoTrainer<E> {
         let stage = &experiment.stages[self.progress.stage];
         let thresholds = experiment
             .stage_thresholds(self.progress.stage)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Thresholds)?;
         let update = self.progress.ppo.update;
         let params = export_params(experiment, &self.layout, &self.progress.ppo)?;
         let log_std = &self.progress.ppo.params
@@ -1163,9 +1161,9 @@ impl<E: Environment> PpoTrainer<E> {
         let state = &mut self.progress.ppo;
         self.model
             .set_flat(&state.params)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Model)?;
         let batch = build_batch(config, &self.model, &episodes, &mut state.returns)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Model)?;
         let fraction = if config.anneal_lr {
             1.0 - update as f64 / experiment.training.updates as f64
         } else {
@@ -1181,7 +1179,7 @@ impl<E: Environment> PpoTrainer<E> {
             learning_rate,
             shuffle_seed,
         )
-        .map_err(TrainError::Policy)?;
+        .map_err(TrainError::Model)?;
         let update_s = optimize_started.elapsed().as_secs_f64();
         // D4: the statistics grow in episode order after the update that used them frozen.
         for e in &episodes {
@@ -1275,7 +1273,7 @@ impl<E: Environment> PpoTrainer<E> {
         let stage = &experiment.stages[self.progress.stage];
         let thresholds = experiment
             .stage_thresholds(self.progress.stage)
-            .map_err(TrainError::Policy)?;
+            .map_err(TrainError::Thresholds)?;
         let mut outcomes = Vec::new();
         self.checks.run(
             &jobs,

@@ -19,13 +19,40 @@ use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::arch::{DILATIONS, KERNEL_SIZE, TensorSpec};
 use rally_policy::{Architecture, CnnSpec, HISTORY_LEN};
 
-/// Candle's errors as one-line strings.
-pub fn err(e: candle_core::Error) -> String {
-    e.to_string()
-        .lines()
-        .next()
-        .unwrap_or("candle error")
-        .to_string()
+/// Why a model operation failed.
+#[derive(Debug)]
+pub enum ModelError {
+    /// A candle tensor operation failed (shown as the first line of its message).
+    Candle(candle_core::Error),
+    /// The loss's gradient has no entry for the flat parameters.
+    NoGradient,
+}
+
+impl std::fmt::Display for ModelError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ModelError::Candle(e) => {
+                let text = e.to_string();
+                f.write_str(text.lines().next().unwrap_or("candle error"))
+            }
+            ModelError::NoGradient => f.write_str("the loss does not depend on the parameters"),
+        }
+    }
+}
+
+impl std::error::Error for ModelError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ModelError::Candle(e) => Some(e),
+            ModelError::NoGradient => None,
+        }
+    }
+}
+
+impl From<candle_core::Error> for ModelError {
+    fn from(e: candle_core::Error) -> Self {
+        ModelError::Candle(e)
+    }
 }
 
 /// Where each network sits in the flat vector.
@@ -194,30 +221,34 @@ pub struct Model {
 
 impl Model {
     /// A model with parameters `flat`; panics unless `flat` has `layout.total` values.
-    pub fn new(layout: Layout, flat: &[f32]) -> Result<Self, String> {
+    pub fn new(layout: Layout, flat: &[f32]) -> Result<Self, ModelError> {
         assert_eq!(
             flat.len(),
             layout.total,
             "flat vector of the layout's length"
         );
-        let params = Var::from_slice(flat, layout.total, &Device::Cpu).map_err(err)?;
+        let params = Var::from_slice(flat, layout.total, &Device::Cpu)?;
         Ok(Self { layout, params })
     }
 
     /// Replaces the parameters by `flat` (of `layout.total` values).
-    pub fn set_flat(&self, flat: &[f32]) -> Result<(), String> {
-        let t = Tensor::from_slice(flat, self.layout.total, &Device::Cpu).map_err(err)?;
-        self.params.set(&t).map_err(err)
+    pub fn set_flat(&self, flat: &[f32]) -> Result<(), ModelError> {
+        let t = Tensor::from_slice(flat, self.layout.total, &Device::Cpu)?;
+        Ok(self.params.set(&t)?)
     }
 
     /// The parameters as a flat vector.
-    pub fn flat(&self) -> Result<Vec<f32>, String> {
-        self.params.as_tensor().to_vec1::<f32>().map_err(err)
+    pub fn flat(&self) -> Result<Vec<f32>, ModelError> {
+        Ok(self.params.as_tensor().to_vec1::<f32>()?)
     }
 
     /// Windows [B, 8, 11] (normalized observations, oldest first) as a tensor.
-    pub fn windows(windows: &[f32], batch: usize) -> Result<Tensor, String> {
-        Tensor::from_slice(windows, (batch, HISTORY_LEN, OBS_LEN), &Device::Cpu).map_err(err)
+    pub fn windows(windows: &[f32], batch: usize) -> Result<Tensor, ModelError> {
+        Ok(Tensor::from_slice(
+            windows,
+            (batch, HISTORY_LEN, OBS_LEN),
+            &Device::Cpu,
+        )?)
     }
 
     /// Both networks on windows `x` [B, 8, 11].
@@ -365,13 +396,37 @@ pub fn gradient(
     model: &Model,
     batch: &MinibatchTensors,
     c: LossCoefficients,
-) -> Result<(Vec<f32>, LossParts), String> {
-    let (total, parts) = loss(model, batch, c).map_err(err)?;
-    let grads = total.backward().map_err(err)?;
+) -> Result<(Vec<f32>, LossParts), ModelError> {
+    let (total, parts) = loss(model, batch, c)?;
+    let grads = total.backward()?;
     let grad = grads
         .get(model.params.as_tensor())
-        .ok_or("the loss does not depend on the parameters")?
-        .to_vec1::<f32>()
-        .map_err(err)?;
+        .ok_or(ModelError::NoGradient)?
+        .to_vec1::<f32>()?;
     Ok((grad, parts))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_candle_error_is_kept_as_the_source() {
+        use std::error::Error;
+        // 5 values cannot be one [1, 8, 11] window.
+        let error = Model::windows(&[0.0; 5], 1).unwrap_err();
+        let ModelError::Candle(inner) = &error else {
+            panic!("not a candle error: {error:?}")
+        };
+        let first_line = inner.to_string().lines().next().unwrap().to_string();
+        assert_eq!(error.to_string(), first_line);
+        assert!(!error.to_string().contains('\n'));
+        let source = error.source().expect("the candle error is the source");
+        assert!(source.downcast_ref::<candle_core::Error>().is_some());
+        assert!(ModelError::NoGradient.source().is_none());
+        assert_eq!(
+            ModelError::NoGradient.to_string(),
+            "the loss does not depend on the parameters"
+        );
+    }
 }
