@@ -3,7 +3,7 @@
 //! network or the hierarchical baseline) to its [`PolicyBackend`] and validates blobs with
 //! [`PolicyBlob::parse`].
 
-use rally_policy::{AnyPolicy, PolicyBlob, actions_to_velocities};
+use rally_policy::{ActError, AnyPolicy, BlobError, PolicyBlob, actions_to_velocities};
 use rally_runtime::cli::PolicyServeArgs;
 use rally_runtime::loops::policy_loop::{PolicyBackend, PolicyLoopConfig, serve_policy};
 use shm_schemas::frames::ObservationFrame;
@@ -28,8 +28,8 @@ struct ServedPolicy {
 /// parameter thread, never on the control thread). The complete policy is built even though
 /// a same-architecture swap only uses `blob`: a blob of another kind or architecture
 /// replaces the running policy whole.
-fn build(bytes: &[u8]) -> Result<ServedPolicy, String> {
-    let blob = PolicyBlob::parse(bytes).map_err(|e| e.to_string())?;
+fn build(bytes: &[u8]) -> Result<ServedPolicy, BlobError> {
+    let blob = PolicyBlob::parse(bytes)?;
     let policy = AnyPolicy::new(&blob);
     Ok(ServedPolicy {
         understudy: policy.clone(),
@@ -49,9 +49,15 @@ impl PolicyBackend for ServedPolicy {
         self.policy.reset();
     }
 
-    fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; JOINT_COUNT]) {
-        act_on(&mut self.policy, observation, velocities);
+    type ActError = ActError;
+
+    fn act(
+        &mut self,
+        observation: &ObservationFrame,
+        velocities: &mut [f64; JOINT_COUNT],
+    ) -> Result<(), ActError> {
         self.last_observation = *observation;
+        act_on(&mut self.policy, observation, velocities)
     }
 
     /// Same kind and architecture(s): the running policy takes the new weights,
@@ -77,23 +83,24 @@ impl PolicyBackend for ServedPolicy {
     fn warm(&mut self) {
         let _ = self.policy.adopt(&self.blob);
         let mut velocities = [0.0; JOINT_COUNT];
-        act_on(
+        let acted = act_on(
             &mut self.understudy,
             &self.last_observation,
             &mut velocities,
-        );
-        std::hint::black_box(velocities);
+        )
+        .is_ok();
+        std::hint::black_box((acted, velocities));
     }
 }
 
-/// One step of `policy` on `observation`: NaN velocities (and a reset policy) if the step
-/// was refused, which tells the loop to send the safe command (flagged).
+/// One step of `policy` on `observation`; if the policy refuses the step, its reason (and a
+/// reset policy), which tells the loop to send the safe command (flagged).
 #[inline(never)]
 fn act_on(
     policy: &mut AnyPolicy,
     observation: &ObservationFrame,
     velocities: &mut [f64; JOINT_COUNT],
-) {
+) -> Result<(), ActError> {
     let input: [f32; OBS_LEN] = std::array::from_fn(|i| {
         if i < JOINT_COUNT {
             observation.joints[i] as f32
@@ -102,10 +109,13 @@ fn act_on(
         }
     });
     match policy.act(&input) {
-        Ok(actions) => *velocities = actions_to_velocities(&actions),
-        Err(_) => {
-            *velocities = [f64::NAN; JOINT_COUNT];
+        Ok(actions) => {
+            *velocities = actions_to_velocities(&actions);
+            Ok(())
+        }
+        Err(e) => {
             policy.reset();
+            Err(e)
         }
     }
 }
@@ -159,7 +169,7 @@ mod tests {
         steps
             .map(|step| {
                 let mut velocities = [0.0; JOINT_COUNT];
-                policy.act(&observation(step), &mut velocities);
+                policy.act(&observation(step), &mut velocities).unwrap();
                 velocities
             })
             .collect()
@@ -224,13 +234,13 @@ mod tests {
                     warmed.reset();
                 }
                 let mut expected = [0.0; JOINT_COUNT];
-                plain.act(&observation(step), &mut expected);
+                plain.act(&observation(step), &mut expected).unwrap();
                 warmed.warm();
                 if step % 3 == 0 {
                     warmed.warm();
                 }
                 let mut got = [0.0; JOINT_COUNT];
-                warmed.act(&observation(step), &mut got);
+                warmed.act(&observation(step), &mut got).unwrap();
                 assert_eq!(
                     got.map(f64::to_bits),
                     expected.map(f64::to_bits),
@@ -252,6 +262,31 @@ mod tests {
         // The episode goes on from a history filled with the first observation after the swap.
         let mut fresh = build(&mlp).unwrap();
         assert_eq!(after_swap, run(&mut fresh, 20..40));
+    }
+
+    #[test]
+    fn a_refused_step_returns_the_policy_s_reason_instead_of_nan_velocities() {
+        let mut policy = build(&blob(Architecture::Cnn(CnnSpec::ES), 1)).unwrap();
+        policy.reset();
+        let mut bad = observation(0);
+        bad.ball[1] = f64::NAN;
+        let mut velocities = [0.25; JOINT_COUNT];
+        let refused = policy.act(&bad, &mut velocities).unwrap_err();
+        assert!(
+            matches!(
+                refused,
+                ActError::NonFiniteObservation {
+                    feature,
+                    ..
+                } if feature == JOINT_COUNT + 1
+            ),
+            "{refused:?}"
+        );
+        // Nothing was written: the loop, not the backend, puts the safe command in.
+        assert_eq!(velocities, [0.25; JOINT_COUNT]);
+        // The next finite observation is acted on.
+        policy.act(&observation(1), &mut velocities).unwrap();
+        assert!(velocities.iter().all(|v| v.is_finite()));
     }
 
     fn hierarchical_blob(seed: u64) -> Vec<u8> {

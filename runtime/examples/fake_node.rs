@@ -42,6 +42,10 @@ enum Cmd {
         slow_act_every: Option<u64>,
         #[arg(long, default_value_t = 3)]
         slow_act_ms: u64,
+        /// Refuse to act (`act` returns Err) on every tick whose sequence number is a
+        /// multiple of this.
+        #[arg(long)]
+        refuse_every: Option<u64>,
     },
 }
 
@@ -54,7 +58,9 @@ struct FakeWorld {
 }
 
 impl SimBackend for FakeWorld {
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
+    type Error = std::convert::Infallible;
+
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, Self::Error> {
         let unit = |shift: u32| ((episode_seed >> shift) & 0xffff) as f64 / 65535.0;
         self.tick = 0;
         self.state = RobotState {
@@ -95,30 +101,67 @@ impl SimBackend for FakeWorld {
 
 const MAGIC: &[u8; 8] = b"FAKEPOL1";
 
+/// Why a blob is not a fake policy.
+#[derive(Debug)]
+enum FakeBlobError {
+    BadMagic,
+    Length { len: usize, expected: usize },
+    NonFiniteGain(usize),
+}
+
+impl std::fmt::Display for FakeBlobError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::BadMagic => write!(f, "not a fake policy blob (bad magic)"),
+            Self::Length { len, expected } => {
+                write!(f, "blob is {len} bytes, expected {expected}")
+            }
+            Self::NonFiniteGain(i) => write!(f, "gain {i} is not finite"),
+        }
+    }
+}
+
+impl std::error::Error for FakeBlobError {}
+
+/// Why the fake policy refused a tick (`--refuse-every`).
+#[derive(Debug, Clone, Copy)]
+struct Refused(u64);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "refused tick {}", self.0)
+    }
+}
+
 struct FakePolicy {
     gains: [f64; FRAME_JOINT_COUNT],
     hash: u64,
     slow_act: Option<(u64, std::time::Duration)>,
+    refuse_every: Option<u64>,
 }
 
 impl FakePolicy {
     fn from_blob(
         blob: &[u8],
         slow_act: Option<(u64, std::time::Duration)>,
-    ) -> Result<Self, String> {
+        refuse_every: Option<u64>,
+    ) -> Result<Self, FakeBlobError> {
         let expected = MAGIC.len() + 8 * FRAME_JOINT_COUNT;
         if blob.len() < MAGIC.len() || &blob[..MAGIC.len()] != MAGIC {
-            return Err("not a fake policy blob (bad magic)".into());
+            return Err(FakeBlobError::BadMagic);
         }
         if blob.len() != expected {
-            return Err(format!("blob is {} bytes, expected {expected}", blob.len()));
+            return Err(FakeBlobError::Length {
+                len: blob.len(),
+                expected,
+            });
         }
         let mut gains = [0.0; FRAME_JOINT_COUNT];
         for (i, gain) in gains.iter_mut().enumerate() {
             let at = MAGIC.len() + 8 * i;
             *gain = f64::from_le_bytes(blob[at..at + 8].try_into().expect("8 bytes"));
             if !gain.is_finite() {
-                return Err(format!("gain {i} is not finite"));
+                return Err(FakeBlobError::NonFiniteGain(i));
             }
         }
         let hash = shm_schemas::hash::fnv1a(blob);
@@ -126,6 +169,7 @@ impl FakePolicy {
             gains,
             hash,
             slow_act,
+            refuse_every,
         })
     }
 }
@@ -137,7 +181,20 @@ impl PolicyBackend for FakePolicy {
 
     fn reset(&mut self) {}
 
-    fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+    type ActError = Refused;
+
+    fn act(
+        &mut self,
+        observation: &ObservationFrame,
+        velocities: &mut [f64; FRAME_JOINT_COUNT],
+    ) -> Result<(), Refused> {
+        if let Some(every) = self.refuse_every
+            && observation.sequence.is_multiple_of(every)
+        {
+            // What is left in `velocities` must not reach the robot.
+            *velocities = [f64::NAN; FRAME_JOINT_COUNT];
+            return Err(Refused(observation.sequence));
+        }
         if let Some((every, pause)) = self.slow_act
             && observation.sequence > 0
             && observation.sequence.is_multiple_of(every)
@@ -147,6 +204,7 @@ impl PolicyBackend for FakePolicy {
         for (i, v) in velocities.iter_mut().enumerate() {
             *v = self.gains[i] * (observation.ball[i % 3] - observation.joints[i]);
         }
+        Ok(())
     }
 }
 
@@ -179,12 +237,14 @@ fn main() -> ExitCode {
             serve,
             slow_act_every,
             slow_act_ms,
+            refuse_every,
         } => {
+            let refuse_every = refuse_every.filter(|&every| every > 0);
             let slow_act = slow_act_every
                 .filter(|&every| every > 0)
                 .map(|every| (every, std::time::Duration::from_millis(slow_act_ms)));
             match serve_policy(&PolicyLoopConfig::from(&serve), move |blob: &[u8]| {
-                FakePolicy::from_blob(blob, slow_act)
+                FakePolicy::from_blob(blob, slow_act, refuse_every)
             }) {
                 Ok(_) => ExitCode::SUCCESS,
                 Err(e) => {

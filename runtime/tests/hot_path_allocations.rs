@@ -43,7 +43,8 @@ struct LineWorld {
 }
 
 impl SimBackend for LineWorld {
-    fn reset(&mut self, seed: u64) -> Result<RobotState, String> {
+    type Error = std::convert::Infallible;
+    fn reset(&mut self, seed: u64) -> Result<RobotState, Self::Error> {
         self.tick = 0;
         self.state = RobotState {
             joints: [0.0; FRAME_JOINT_COUNT],
@@ -79,6 +80,20 @@ thread_local! {
 }
 const SLOW_ACT: Duration = Duration::from_millis(3);
 
+/// The policy refuses to act on every tick whose sequence is a multiple of this, so that the
+/// refusal's path (the safe command, flagged and counted) is in every counted window.
+const REFUSE_EVERY: u64 = 97;
+
+/// Why [`GainPolicy`] did not act.
+#[derive(Debug, Clone, Copy)]
+struct Refused;
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "refused")
+    }
+}
+
 /// A gain with episode state; gains of the same sign count as "the same architecture" and are
 /// adopted in place, a change of sign replaces the backend.
 struct GainPolicy {
@@ -93,8 +108,16 @@ impl PolicyBackend for GainPolicy {
     fn reset(&mut self) {
         self.ticks = 0;
     }
-    fn act(&mut self, obs: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]) {
+    type ActError = Refused;
+    fn act(
+        &mut self,
+        obs: &ObservationFrame,
+        velocities: &mut [f64; FRAME_JOINT_COUNT],
+    ) -> Result<(), Refused> {
         self.ticks += 1;
+        if obs.sequence.is_multiple_of(REFUSE_EVERY) {
+            return Err(Refused);
+        }
         let every = SLOW_ACT_EVERY.with(Cell::get);
         if every > 0 && obs.sequence.is_multiple_of(every) {
             std::thread::sleep(SLOW_ACT);
@@ -102,6 +125,7 @@ impl PolicyBackend for GainPolicy {
         for (i, v) in velocities.iter_mut().enumerate() {
             *v = self.gain * (obs.ball[i % 3] - obs.joints[i]);
         }
+        Ok(())
     }
     fn adopt(&mut self, incoming: &mut Self) -> bool {
         if self.gain.is_sign_negative() != incoming.gain.is_sign_negative() {
@@ -112,8 +136,20 @@ impl PolicyBackend for GainPolicy {
     }
 }
 
-fn gain_from_blob(blob: &[u8]) -> Result<GainPolicy, String> {
-    let bytes: [u8; 8] = blob.try_into().map_err(|_| "need 8 bytes".to_string())?;
+/// A blob that is not 8 bytes.
+#[derive(Debug)]
+struct NotEightBytes;
+
+impl std::fmt::Display for NotEightBytes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "need 8 bytes")
+    }
+}
+
+impl std::error::Error for NotEightBytes {}
+
+fn gain_from_blob(blob: &[u8]) -> Result<GainPolicy, NotEightBytes> {
+    let bytes: [u8; 8] = blob.try_into().map_err(|_| NotEightBytes)?;
     Ok(GainPolicy {
         gain: f64::from_le_bytes(bytes),
         ticks: 0,
@@ -177,6 +213,10 @@ struct CountedRun {
     total_ticks: u64,
     /// With a recording: what it holds.
     recording: Option<RecordedCounts>,
+    /// The ticks the policy refused to act on, by its own count and by the report's count
+    /// of replaced outputs.
+    refused: u64,
+    replaced_outputs: u64,
 }
 
 /// What a recording read back holds.
@@ -196,6 +236,9 @@ fn sim_tick_and_policy_poll_allocate_nothing_including_a_parameter_swap() {
     // Lockstep has no wall clock, so a miss would be a bug, not a slow machine.
     assert_eq!(run.deadline_misses, 0);
     assert_allocations_are_only_sends(&run, 4000 - 1);
+    // Every refusal was answered with the flagged safe command, which the report counts.
+    assert!(run.refused >= 4000 / REFUSE_EVERY, "{run:?}");
+    assert_eq!(run.replaced_outputs, run.refused, "{run:?}");
 }
 
 /// The realtime paths lockstep never takes: the simulator's sleep until shortly before each
@@ -480,6 +523,8 @@ fn counted_run(
         standby,
         total_ticks,
         recording,
+        refused: stats.refused_outputs,
+        replaced_outputs: report.replaced_outputs,
     }
 }
 

@@ -375,6 +375,7 @@ fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
 struct EchoPolicy;
 
 impl rally_runtime::loops::policy_loop::PolicyBackend for EchoPolicy {
+    type ActError = std::convert::Infallible;
     fn param_hash(&self) -> u64 {
         7
     }
@@ -383,8 +384,9 @@ impl rally_runtime::loops::policy_loop::PolicyBackend for EchoPolicy {
         &mut self,
         observation: &shm_schemas::frames::ObservationFrame,
         velocities: &mut [f64; shm_schemas::frames::FRAME_JOINT_COUNT],
-    ) {
+    ) -> Result<(), Self::ActError> {
         velocities.fill(observation.sequence as f64);
+        Ok(())
     }
 }
 
@@ -425,7 +427,7 @@ impl InProcessPolicy {
         configure(&mut config);
         let policy =
             rally_runtime::loops::policy_loop::PolicyLoop::new(&config, EchoPolicy, |_| {
-                Err("no blobs here".into())
+                Err(std::io::Error::other("no blobs here"))
             })
             .unwrap();
         let node = ipc::create_node(Role::PingPong, &instance).unwrap();
@@ -767,7 +769,7 @@ fn a_standby_is_pinned_before_the_simulator_can_see_it() {
             tid.store(unsafe { libc::gettid() }, Ordering::Release);
             let policy =
                 rally_runtime::loops::policy_loop::PolicyLoop::new(&config, EchoPolicy, |_| {
-                    Err("no blobs here".into())
+                    Err(std::io::Error::other("no blobs here"))
                 })
                 .unwrap();
             while !done.load(Ordering::Acquire) {

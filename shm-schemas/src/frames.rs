@@ -57,6 +57,10 @@ pub mod command_flags {
     pub const REHEARSAL: u32 = 1 << 4;
     /// Sent by the hot-standby policy (`policy-process serve --standby`), not the primary.
     pub const STANDBY: u32 = 1 << 5;
+    /// The policy backend refused to act on the (finite) observation and said why, rather
+    /// than producing a value; the safe command was sent in its place (with
+    /// [`SAFE_COMMAND`]). Counted with [`OUTPUT_NAN`] as a replaced output.
+    pub const BACKEND_REFUSED: u32 = 1 << 6;
 }
 
 /// What the simulator tells the policy each tick.

@@ -7,7 +7,7 @@ use rally_runtime::loops::sim_loop::{
     EpisodeScore, RobotState, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use rally_runtime::record::recorder::SceneSource;
-use rally_sim::{BallDistribution, Observation, SimConfig, World};
+use rally_sim::{BallDistribution, Observation, SimConfig, ThrowError, World};
 use shm_schemas::robot::JOINT_COUNT;
 
 use crate::scene::Scene;
@@ -33,11 +33,12 @@ fn state_of(observation: &Observation) -> RobotState {
 }
 
 impl SimBackend for WorldBackend {
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String> {
+    type Error = ThrowError;
+
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, ThrowError> {
         self.world
             .reset(episode_seed)
             .map(|observation| state_of(&observation))
-            .map_err(|e| e.to_string())
     }
 
     fn step(&mut self, velocities: &[f64; JOINT_COUNT]) -> SimStep {

@@ -1,6 +1,6 @@
 //! The run report the simulator writes (JSON) and the launcher reads.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
@@ -40,9 +40,10 @@ pub enum Fault {
         /// Nodes removed.
         nodes: u64,
     },
-    /// The policy's output was not finite, so the policy process sent the safe command in
-    /// its place (`command_flags::OUTPUT_NAN`): the robot was held, not driven. One fault
-    /// per run of consecutive replaced outputs; `replaced_outputs` counts every one.
+    /// The policy's output was not finite (`command_flags::OUTPUT_NAN`) or its backend
+    /// refused to act (`command_flags::BACKEND_REFUSED`), so the policy process sent the safe
+    /// command in its place: the robot was held, not driven. One fault per run of
+    /// consecutive replaced outputs; `replaced_outputs` counts every one.
     PolicyOutputReplaced {
         /// First tick of the run.
         tick: u64,
@@ -166,7 +167,7 @@ pub struct RunReport {
     /// Commands with non-finite velocities (replaced by the safe command).
     pub invalid_commands: u64,
     /// Commands the policy process itself replaced by the safe command because the
-    /// policy's output was not finite.
+    /// policy's output was not finite or its backend refused to act.
     #[serde(default)]
     pub replaced_outputs: u64,
     /// Tick deadlines that got no tick because the loop was more than a period behind
@@ -270,11 +271,15 @@ impl RunReport {
     }
 
     /// Reads a report written by [`RunReport::write_json`].
-    pub fn read_json(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read report {}: {e}", path.display()))?;
-        serde_json::from_str(&text)
-            .map_err(|e| format!("report {} is malformed: {e}", path.display()))
+    pub fn read_json(path: &Path) -> Result<Self, ReadReportError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ReadReportError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|source| ReadReportError::Malformed {
+            path: path.to_owned(),
+            source,
+        })
     }
 
     /// "; the hot standby answered 3 ticks ... (3 policy not polling); without it 2 would have
@@ -337,19 +342,101 @@ impl RunReport {
 /// Refuses an output file (`--report`, `--interval-log`) that could not be written at the
 /// end of a run: one in a directory that does not exist, or a path that is a directory.
 /// Checked before the run, so a typing error does not cost the run.
-pub fn check_output_path(flag: &str, path: &Path) -> Result<(), String> {
+pub fn check_output_path(flag: &'static str, path: &Path) -> Result<(), OutputPathError> {
     if path.is_dir() {
-        return Err(format!("{flag} {} is a directory", path.display()));
+        return Err(OutputPathError::IsDirectory {
+            flag,
+            path: path.to_owned(),
+        });
     }
     match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => Err(format!(
-            "{flag} {}: the directory {} does not exist",
-            path.display(),
-            dir.display()
-        )),
+        Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => {
+            Err(OutputPathError::NoDirectory {
+                flag,
+                path: path.to_owned(),
+            })
+        }
         _ => Ok(()),
     }
 }
+
+/// Why [`RunReport::read_json`] could not read a report.
+#[derive(Debug)]
+pub enum ReadReportError {
+    /// The file could not be read.
+    Read {
+        /// The report.
+        path: PathBuf,
+        /// What reading it said.
+        source: std::io::Error,
+    },
+    /// The file is not a report's JSON.
+    Malformed {
+        /// The report.
+        path: PathBuf,
+        /// What parsing it said.
+        source: serde_json::Error,
+    },
+}
+
+impl std::fmt::Display for ReadReportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Read { path, source } => {
+                write!(f, "cannot read report {}: {source}", path.display())
+            }
+            Self::Malformed { path, source } => {
+                write!(f, "report {} is malformed: {source}", path.display())
+            }
+        }
+    }
+}
+
+impl std::error::Error for ReadReportError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Read { source, .. } => Some(source),
+            Self::Malformed { source, .. } => Some(source),
+        }
+    }
+}
+
+/// An output file a run could not write at its end ([`check_output_path`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum OutputPathError {
+    /// The path is a directory.
+    IsDirectory {
+        /// The option.
+        flag: &'static str,
+        /// The path.
+        path: PathBuf,
+    },
+    /// The path's directory does not exist.
+    NoDirectory {
+        /// The option.
+        flag: &'static str,
+        /// The path.
+        path: PathBuf,
+    },
+}
+
+impl std::fmt::Display for OutputPathError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::IsDirectory { flag, path } => {
+                write!(f, "{flag} {} is a directory", path.display())
+            }
+            Self::NoDirectory { flag, path } => write!(
+                f,
+                "{flag} {}: the directory {} does not exist",
+                path.display(),
+                path.parent().map_or(Path::new(""), |dir| dir).display()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for OutputPathError {}
 
 /// A 64-bit hash as 16 hex digits.
 pub fn hex_hash(hash: u64) -> String {

@@ -286,17 +286,17 @@ struct Failure {
     message: String,
 }
 
-fn bad_input(message: impl Into<String>) -> Failure {
+fn bad_input(message: impl std::fmt::Display) -> Failure {
     Failure {
         code: 2,
-        message: message.into(),
+        message: message.to_string(),
     }
 }
 
-fn failed(message: impl Into<String>) -> Failure {
+fn failed(message: impl std::fmt::Display) -> Failure {
     Failure {
         code: 1,
-        message: message.into(),
+        message: message.to_string(),
     }
 }
 

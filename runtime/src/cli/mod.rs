@@ -54,41 +54,88 @@ impl From<&RealtimeArgs> for RealtimeRequest {
 
 /// Parses durations like `10m`, `30s`, `1.5h`, `250ms` or a plain number of seconds, from
 /// [`MIN_RUN_DURATION`] to [`MAX_RUN_DURATION`].
-pub fn parse_duration(text: &str) -> Result<Duration, String> {
+pub fn parse_duration(text: &str) -> Result<Duration, DurationError> {
     let text = text.trim();
     let split = text
         .find(|c: char| !(c.is_ascii_digit() || c == '.'))
         .unwrap_or(text.len());
     let (number, unit) = text.split_at(split);
+    let refused = |problem| DurationError {
+        text: text.to_owned(),
+        problem,
+    };
     let value: f64 = number
         .parse()
-        .map_err(|_| format!("{text:?} is not a duration (examples: 90s, 10m, 1.5h, 250ms)"))?;
+        .map_err(|_| refused(DurationProblem::NotANumber))?;
     let seconds = match unit {
         "" | "s" => value,
         "ms" => value / 1e3,
         "m" | "min" => value * 60.0,
         "h" => value * 3600.0,
-        other => {
-            return Err(format!(
-                "unknown duration unit {other:?} in {text:?} (use ms, s, m or h)"
-            ));
-        }
+        other => return Err(refused(DurationProblem::UnknownUnit(other.to_owned()))),
     };
     if !seconds.is_finite() || seconds <= 0.0 {
-        return Err(format!("the duration {text:?} must be positive"));
+        return Err(refused(DurationProblem::NotPositive));
     }
     if seconds > MAX_RUN_DURATION.as_secs_f64() {
-        return Err(format!(
-            "the duration {text:?} is longer than 30 days, the longest run this takes"
-        ));
+        return Err(refused(DurationProblem::TooLong));
     }
     if seconds < MIN_RUN_DURATION.as_secs_f64() {
-        return Err(format!(
-            "the duration {text:?} is shorter than 1 ms, the shortest run this takes"
-        ));
+        return Err(refused(DurationProblem::TooShort));
     }
     Ok(Duration::from_secs_f64(seconds))
 }
+
+/// A duration [`parse_duration`] refused: the text and what is wrong with it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DurationError {
+    /// The text given (trimmed).
+    pub text: String,
+    /// What is wrong with it.
+    pub problem: DurationProblem,
+}
+
+/// What is wrong with a [`DurationError`]'s text.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DurationProblem {
+    /// It does not start with a number.
+    NotANumber,
+    /// Its unit is none of ms, s, m (min) or h.
+    UnknownUnit(String),
+    /// It is zero, negative or not finite.
+    NotPositive,
+    /// It is longer than [`MAX_RUN_DURATION`].
+    TooLong,
+    /// It is shorter than [`MIN_RUN_DURATION`].
+    TooShort,
+}
+
+impl std::fmt::Display for DurationError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let text = &self.text;
+        match &self.problem {
+            DurationProblem::NotANumber => write!(
+                f,
+                "{text:?} is not a duration (examples: 90s, 10m, 1.5h, 250ms)"
+            ),
+            DurationProblem::UnknownUnit(unit) => write!(
+                f,
+                "unknown duration unit {unit:?} in {text:?} (use ms, s, m or h)"
+            ),
+            DurationProblem::NotPositive => write!(f, "the duration {text:?} must be positive"),
+            DurationProblem::TooLong => write!(
+                f,
+                "the duration {text:?} is longer than 30 days, the longest run this takes"
+            ),
+            DurationProblem::TooShort => write!(
+                f,
+                "the duration {text:?} is shorter than 1 ms, the shortest run this takes"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for DurationError {}
 
 /// `sim-process serve` options.
 #[derive(Debug, Clone, Args)]
@@ -287,23 +334,29 @@ mod tests {
         assert!(
             parse_duration("ten")
                 .unwrap_err()
+                .to_string()
                 .contains("not a duration")
         );
         assert!(
             parse_duration("5y")
                 .unwrap_err()
+                .to_string()
                 .contains("unknown duration unit")
         );
-        assert!(parse_duration("0s").unwrap_err().contains("positive"));
+        assert_eq!(
+            parse_duration("0s").unwrap_err().to_string(),
+            "the duration \"0s\" must be positive"
+        );
         assert_eq!(parse_duration("720h"), Ok(MAX_RUN_DURATION));
         assert_eq!(parse_duration("1ms"), Ok(MIN_RUN_DURATION));
         for huge in ["720.001h", "99999999999999999999999h", "3000000s"] {
-            let message = parse_duration(huge).unwrap_err();
+            let message = parse_duration(huge).unwrap_err().to_string();
             assert!(message.contains("longer than 30 days"), "{huge}: {message}");
         }
         assert!(
             parse_duration("0.0000000001s")
                 .unwrap_err()
+                .to_string()
                 .contains("shorter than 1 ms")
         );
     }

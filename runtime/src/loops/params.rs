@@ -7,7 +7,7 @@ use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, InstanceName, MAX_PARAM_BLOB_BYTES, ParamVerdict};
 
 use crate::plumbing::clock::monotonic_ns;
-use crate::plumbing::ipc::{self, IpcError, Role};
+use crate::plumbing::ipc::{self, IpcError, Role, TransportError};
 
 /// Why a blob could not be delivered (a delivered but rejected blob is not an error: it is a
 /// [`ParamVerdict`] with the policy's reason).
@@ -33,7 +33,7 @@ pub enum PublishError {
         waited_s: f64,
     },
     /// Sending or receiving failed.
-    Transport(String),
+    Transport(TransportError),
 }
 
 impl fmt::Display for PublishError {
@@ -59,7 +59,15 @@ impl fmt::Display for PublishError {
     }
 }
 
-impl std::error::Error for PublishError {}
+impl std::error::Error for PublishError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Ipc(e) => Some(e),
+            Self::Transport(e) => Some(e),
+            Self::TooLarge { .. } | Self::NoPolicy { .. } | Self::NoAnswer { .. } => None,
+        }
+    }
+}
 
 impl From<IpcError> for PublishError {
     fn from(e: IpcError) -> Self {
@@ -113,19 +121,24 @@ pub fn publish_params_on(
         .client_builder()
         .initial_max_slice_len(MAX_PARAM_BLOB_BYTES)
         .create()
-        .map_err(|e| ipc::port_error(instance, channel, "client", e))?;
+        .map_err(|e| ipc::port_error(instance, channel, e))?;
     let request = client
         .loan_slice_uninit(blob.len())
-        .map_err(|e| PublishError::Transport(format!("loan request: {e:?}")))?;
+        .map_err(|e| PublishError::Transport(TransportError::new("loan request", e)))?;
     let pending = request
         .write_from_slice(blob)
         .send()
-        .map_err(|e| PublishError::Transport(format!("send request: {e:?}")))?;
+        .map_err(|e| PublishError::Transport(TransportError::new("send request", e)))?;
     loop {
         match pending.receive() {
             Ok(Some(response)) => return Ok(*response.payload()),
             Ok(None) => {}
-            Err(e) => return Err(PublishError::Transport(format!("receive answer: {e:?}"))),
+            Err(e) => {
+                return Err(PublishError::Transport(TransportError::new(
+                    "receive answer",
+                    e,
+                )));
+            }
         }
         if monotonic_ns().saturating_sub(started) > timeout_ns {
             return Err(PublishError::NoAnswer { waited_s: waited() });
@@ -196,7 +209,15 @@ impl fmt::Display for PublishFileError {
     }
 }
 
-impl std::error::Error for PublishFileError {}
+impl std::error::Error for PublishFileError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Unreadable { error, .. } => Some(error),
+            Self::Publish(e) => Some(e),
+            Self::Rejected(_) | Self::StandbyRejected { .. } => None,
+        }
+    }
+}
 
 /// Reads the parameter blob file at `path`, of at most `limit` bytes. What is not a regular
 /// file (a FIFO, a device such as /dev/zero, a directory) is refused before it is read, and

@@ -33,10 +33,13 @@ use shm_schemas::frames::{
 use crate::loops::inject::{InjectPlan, PolicyFault};
 use crate::loops::params::read_blob_file;
 use crate::loops::standby::HAND_OVER_EVENT_ID;
-use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, sleep_until_ns};
-use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError};
+use crate::plumbing::clock::{
+    RangeOptionError, SecondsOptionError, monotonic_ns, range_option, seconds_option,
+    sleep_until_ns,
+};
+use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, TransportError};
 use crate::plumbing::pacer::SPIN_WINDOW_US_RANGE;
-use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeRequestError, RealtimeSetup};
 use crate::plumbing::shutdown;
 use crate::plumbing::swap_slot::SwapSlot;
 
@@ -48,8 +51,20 @@ pub trait PolicyBackend: Send + 'static {
     fn param_hash(&self) -> u64;
     /// Forgets the history of the previous episode.
     fn reset(&mut self);
-    /// Computes joint velocities for a finite observation.
-    fn act(&mut self, observation: &ObservationFrame, velocities: &mut [f64; FRAME_JOINT_COUNT]);
+    /// Why the backend refused to act on an observation. Returned on the control thread, so
+    /// it must not own heap memory (no `Box`, no `String`).
+    type ActError: Copy + std::fmt::Debug + std::fmt::Display + Send;
+
+    /// Computes joint velocities for a finite observation. On `Err` the loop sends the safe
+    /// command instead, flagged [`command_flags::SAFE_COMMAND`] and
+    /// [`command_flags::BACKEND_REFUSED`] (whatever `velocities` holds). An `Ok` whose
+    /// velocities are not all finite is replaced the same way, flagged
+    /// [`command_flags::OUTPUT_NAN`].
+    fn act(
+        &mut self,
+        observation: &ObservationFrame,
+        velocities: &mut [f64; FRAME_JOINT_COUNT],
+    ) -> Result<(), Self::ActError>;
 
     /// Parameter swap, on the control thread between two ticks: `incoming` was built from a
     /// new blob on the parameter thread and is about to replace `self`. Returning `true`
@@ -176,7 +191,7 @@ impl PolicyLoopConfig {
     /// Every check of the config that needs no blob and no shared memory, as the message
     /// of [`PolicyServeError::InvalidArguments`]. [`serve_policy`] runs it first; `rally`
     /// runs it on the config it passes on, before it starts anything.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), PolicyConfigError> {
         seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
         range_option(
             "--silence-check-ms",
@@ -188,8 +203,8 @@ impl PolicyLoopConfig {
             self.spin_window_us,
             &SPIN_WINDOW_US_RANGE,
         )?;
-        InjectPlan::parse(self.inject_seed, &self.inject)?;
-        self.realtime.validate()
+        InjectPlan::parse(self.inject_seed, &self.inject).map_err(PolicyConfigError::Inject)?;
+        Ok(self.realtime.validate()?)
     }
 
     /// How the loop waits: the standby always on its event.
@@ -198,6 +213,60 @@ impl PolicyLoopConfig {
             ServeRole::Primary => self.wait,
             ServeRole::Standby => WaitMode::Event,
         }
+    }
+}
+
+/// Why a [`PolicyLoopConfig`] is refused ([`PolicyLoopConfig::validate`]): each names the
+/// offending option.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicyConfigError {
+    /// An integer option is out of its range.
+    Range(RangeOptionError),
+    /// An option in seconds is out of its range.
+    Seconds(SecondsOptionError),
+    /// The scheduling request is refused.
+    Realtime(RealtimeRequestError),
+    /// An `--inject` option is malformed (the parser's message).
+    Inject(String),
+}
+
+impl std::fmt::Display for PolicyConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Range(e) => e.fmt(f),
+            Self::Seconds(e) => e.fmt(f),
+            Self::Realtime(e) => e.fmt(f),
+            Self::Inject(e) => f.write_str(e),
+        }
+    }
+}
+
+impl std::error::Error for PolicyConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Range(e) => Some(e),
+            Self::Seconds(e) => Some(e),
+            Self::Realtime(e) => Some(e),
+            Self::Inject(_) => None,
+        }
+    }
+}
+
+impl From<RangeOptionError> for PolicyConfigError {
+    fn from(e: RangeOptionError) -> Self {
+        Self::Range(e)
+    }
+}
+
+impl From<SecondsOptionError> for PolicyConfigError {
+    fn from(e: SecondsOptionError) -> Self {
+        Self::Seconds(e)
+    }
+}
+
+impl From<RealtimeRequestError> for PolicyConfigError {
+    fn from(e: RealtimeRequestError) -> Self {
+        Self::Realtime(e)
     }
 }
 
@@ -246,11 +315,11 @@ pub fn next_observation_due(frame: &ObservationFrame) -> Option<u64> {
 #[derive(Debug)]
 pub enum PolicyServeError {
     /// Options out of range or contradicting each other.
-    InvalidArguments(String),
+    InvalidArguments(PolicyConfigError),
     /// The initial parameter blob could not be read.
     ReadPolicy(PathBuf, std::io::Error),
-    /// The initial parameter blob was rejected.
-    InvalidPolicy(PathBuf, String),
+    /// The initial parameter blob was rejected (the validator's error).
+    InvalidPolicy(PathBuf, Box<dyn std::error::Error + Send + Sync + 'static>),
     /// iceoryx2 set-up failed (including "a policy process already runs on this instance").
     Ipc(IpcError),
     /// No simulator appeared within the connect timeout.
@@ -259,7 +328,11 @@ pub enum PolicyServeError {
         timeout_s: f64,
     },
     /// Sending or receiving a frame failed.
-    Transport(String),
+    Transport(TransportError),
+    /// The parameter thread could not be started.
+    ParamsThread(std::io::Error),
+    /// The parameter thread stopped before it had opened its ports.
+    ParamsThreadStopped,
 }
 
 impl std::fmt::Display for PolicyServeError {
@@ -278,11 +351,31 @@ impl std::fmt::Display for PolicyServeError {
                 "no simulator appeared within {timeout_s} s (start `sim-process serve` with the same --instance)"
             ),
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+            Self::ParamsThread(e) => write!(
+                f,
+                "shared-memory transport failed: cannot start the parameter thread: {e}"
+            ),
+            Self::ParamsThreadStopped => write!(
+                f,
+                "shared-memory transport failed: the parameter thread stopped during set-up"
+            ),
         }
     }
 }
 
-impl std::error::Error for PolicyServeError {}
+impl std::error::Error for PolicyServeError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::InvalidArguments(e) => Some(e),
+            Self::ReadPolicy(_, e) => Some(e),
+            Self::InvalidPolicy(_, e) => Some(e.as_ref()),
+            Self::Ipc(e) => Some(e),
+            Self::SimulatorNeverConnected { .. } | Self::ParamsThreadStopped => None,
+            Self::Transport(e) => Some(e),
+            Self::ParamsThread(e) => Some(e),
+        }
+    }
+}
 
 impl From<IpcError> for PolicyServeError {
     fn from(e: IpcError) -> Self {
@@ -343,6 +436,9 @@ pub struct PolicyStats {
     pub rejected_nan_inputs: u64,
     /// Non-finite policy outputs (replaced by the safe command).
     pub nan_outputs: u64,
+    /// Observations the backend refused to act on ([`PolicyBackend::act`] returned `Err`;
+    /// answered with the safe command).
+    pub refused_outputs: u64,
     /// Parameter swaps installed.
     pub swaps: u64,
     /// Of these, swaps adopted in place (episode state kept; the others started afresh).
@@ -509,13 +605,14 @@ impl<B: PolicyBackend> PolicyLoop<B> {
     /// Creates the node and ports (refusing to start if another policy process is alive on
     /// the instance), starts the parameter thread, which validates blobs with `validate`, and
     /// applies `config.realtime` to the calling thread, which is to run the loop.
-    pub fn new<V>(
+    pub fn new<V, E>(
         config: &PolicyLoopConfig,
         initial: B,
         validate: V,
     ) -> Result<Self, PolicyServeError>
     where
-        V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+        V: FnMut(&[u8]) -> Result<B, E> + Send + 'static,
+        E: std::error::Error + Send + Sync + 'static,
     {
         let instance = &config.instance;
         let (node_role, params_role, command_channel, wake_channel, params_channel) =
@@ -546,7 +643,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         let observations = observation_service
             .subscriber_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::Observation, "subscriber", e))?;
+            .map_err(|e| ipc::port_error(instance, Channel::Observation, e))?;
         let wait = config.effective_wait();
         let role = match config.role {
             ServeRole::Primary => Role::Primary,
@@ -554,9 +651,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 answered: ipc::event_service(&node, instance, Channel::StandbyAnswered)?
                     .notifier_builder()
                     .create()
-                    .map_err(|e| {
-                        ipc::port_error(instance, Channel::StandbyAnswered, "notifier", e)
-                    })?,
+                    .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, e))?,
                 handed_over: false,
             },
         };
@@ -585,13 +680,13 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 ipc::event_service(&node, instance, wake_channel)?
                     .listener_builder()
                     .create()
-                    .map_err(|e| ipc::port_error(instance, wake_channel, "listener", e))?,
+                    .map_err(|e| ipc::port_error(instance, wake_channel, e))?,
             ),
         };
         let commands = command_service
             .publisher_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, command_channel, "publisher", e))?;
+            .map_err(|e| ipc::port_error(instance, command_channel, e))?;
         let mut policy = Self {
             node,
             observation_service,
@@ -618,7 +713,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             next_due_ns: 0,
             poll_watch: PollWatch::default(),
             inject: InjectPlan::parse(config.inject_seed, &config.inject)
-                .map_err(PolicyServeError::InvalidArguments)?,
+                .map_err(|e| PolicyServeError::InvalidArguments(PolicyConfigError::Inject(e)))?,
             realtime,
         };
         policy.loan_ahead()?;
@@ -722,8 +817,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 }
                 Ok(None) => break,
                 Err(e) => {
-                    return Err(PolicyServeError::Transport(format!(
-                        "receive observation: {e:?}"
+                    return Err(PolicyServeError::Transport(TransportError::new(
+                        "receive observation",
+                        e,
                     )));
                 }
             }
@@ -763,11 +859,19 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             flags |= command_flags::SAFE_COMMAND | command_flags::INPUT_REJECTED_NAN;
             self.stats.rejected_nan_inputs += 1;
         } else {
-            self.active.act(&frame, &mut velocities);
-            if !velocities.iter().all(|v| v.is_finite()) {
-                velocities = SAFE_VELOCITIES;
-                flags |= command_flags::SAFE_COMMAND | command_flags::OUTPUT_NAN;
-                self.stats.nan_outputs += 1;
+            match self.active.act(&frame, &mut velocities) {
+                Err(_) => {
+                    velocities = SAFE_VELOCITIES;
+                    flags |= command_flags::SAFE_COMMAND | command_flags::BACKEND_REFUSED;
+                    self.stats.refused_outputs += 1;
+                }
+                // Checked even when the backend says it acted.
+                Ok(()) if !velocities.iter().all(|v| v.is_finite()) => {
+                    velocities = SAFE_VELOCITIES;
+                    flags |= command_flags::SAFE_COMMAND | command_flags::OUTPUT_NAN;
+                    self.stats.nan_outputs += 1;
+                }
+                Ok(()) => {}
             }
         }
         // An injected fault: the answer held until its delay after the receive (a sleep: the
@@ -819,7 +923,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         sample
             .write_payload(command)
             .send()
-            .map_err(|e| PolicyServeError::Transport(format!("send command: {e:?}")))?;
+            .map_err(|e| PolicyServeError::Transport(TransportError::new("send command", e)))?;
         self.loan_ahead()
     }
 
@@ -868,11 +972,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
 
     fn loan_ahead(&mut self) -> Result<(), PolicyServeError> {
         if self.next_command.is_none() {
-            self.next_command = Some(
-                self.commands
-                    .loan_uninit()
-                    .map_err(|e| PolicyServeError::Transport(format!("loan command: {e:?}")))?,
-            );
+            self.next_command = Some(self.commands.loan_uninit().map_err(|e| {
+                PolicyServeError::Transport(TransportError::new("loan command", e))
+            })?);
         }
         Ok(())
     }
@@ -894,8 +996,9 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             if let Err(e) = waited
                 && e != ListenerWaitError::InterruptSignal
             {
-                return Err(PolicyServeError::Transport(format!(
-                    "wait for event: {e:?}"
+                return Err(PolicyServeError::Transport(TransportError::new(
+                    "wait for event",
+                    e,
                 )));
             }
             if let Role::Standby {
@@ -960,8 +1063,9 @@ fn pending_hand_over(listener: Option<&Listener<Ipc>>) -> Result<bool, PolicySer
     if let Err(e) = tried
         && e != ListenerWaitError::InterruptSignal
     {
-        return Err(PolicyServeError::Transport(format!(
-            "look for a hand-over: {e:?}"
+        return Err(PolicyServeError::Transport(TransportError::new(
+            "look for a hand-over",
+            e,
         )));
     }
     Ok(handed_over)
@@ -976,7 +1080,7 @@ impl<B: PolicyBackend> Drop for PolicyLoop<B> {
     }
 }
 
-fn spawn_params_thread<B, V>(
+fn spawn_params_thread<B, V, E>(
     instance: InstanceName,
     role: ipc::Role,
     channel: Channel,
@@ -985,7 +1089,8 @@ fn spawn_params_thread<B, V>(
 ) -> Result<JoinHandle<()>, PolicyServeError>
 where
     B: PolicyBackend,
-    V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+    V: FnMut(&[u8]) -> Result<B, E> + Send + 'static,
+    E: std::error::Error + Send + Sync + 'static,
 {
     // The thread opens its own node: iceoryx2's ipc ports are single-threaded by design.
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
@@ -998,7 +1103,7 @@ where
                 let server = service
                     .server_builder()
                     .create()
-                    .map_err(|e| ipc::port_error(&instance, channel, "server", e))?;
+                    .map_err(|e| ipc::port_error(&instance, channel, e))?;
                 Ok((node, service, server))
             })();
             let (_node, _service, server) = match setup {
@@ -1048,7 +1153,7 @@ where
                     }
                     Err(reason) => ParamVerdict::rejected(
                         exchange.active_hash.load(Ordering::Acquire),
-                        &reason,
+                        &reason.to_string(),
                     ),
                 };
                 let answer = request
@@ -1059,18 +1164,14 @@ where
                 }
             }
         })
-        .map_err(|e| {
-            PolicyServeError::Transport(format!("cannot start the parameter thread: {e}"))
-        })?;
+        .map_err(PolicyServeError::ParamsThread)?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(handle),
         Ok(Err(e)) => {
             let _ = handle.join();
             Err(e.into())
         }
-        Err(_) => Err(PolicyServeError::Transport(
-            "the parameter thread stopped during set-up".into(),
-        )),
+        Err(_) => Err(PolicyServeError::ParamsThreadStopped),
     }
 }
 
@@ -1099,13 +1200,14 @@ pub enum PolicyExit {
 
 /// `policy-process serve`: reads and validates the initial blob with `validate`, then answers
 /// observations until the simulator shuts down or vanishes, or a stop signal arrives.
-pub fn serve_policy<B, V>(
+pub fn serve_policy<B, V, E>(
     config: &PolicyLoopConfig,
     mut validate: V,
 ) -> Result<(PolicyExit, PolicyStats, RealtimeSetup), PolicyServeError>
 where
     B: PolicyBackend,
-    V: FnMut(&[u8]) -> Result<B, String> + Send + 'static,
+    V: FnMut(&[u8]) -> Result<B, E> + Send + 'static,
+    E: std::error::Error + Send + Sync + 'static,
 {
     shutdown::install_handlers();
     config
@@ -1113,8 +1215,8 @@ where
         .map_err(PolicyServeError::InvalidArguments)?;
     let blob = read_blob_file(&config.policy, MAX_PARAM_BLOB_BYTES)
         .map_err(|e| PolicyServeError::ReadPolicy(config.policy.clone(), e))?;
-    let initial =
-        validate(&blob).map_err(|e| PolicyServeError::InvalidPolicy(config.policy.clone(), e))?;
+    let initial = validate(&blob)
+        .map_err(|e| PolicyServeError::InvalidPolicy(config.policy.clone(), Box::new(e)))?;
     drop(blob);
     let mut policy = PolicyLoop::new(config, initial, validate)?;
     let setup = policy.realtime_setup().clone();
@@ -1152,7 +1254,7 @@ where
     };
     let stats = policy.stats();
     eprintln!(
-        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us; {} event waits, {} timed out; {} rehearsals answered)",
+        "policy-process: {} ({} answered, {} stale observations skipped, {} NaN inputs rejected, {} NaN outputs replaced, {} refused actions replaced, {} parameter swaps, {} of them in place; {} sleeps between ticks, {} woke after the observation was due, longest wake-up delay {:.1} us; {} event waits, {} timed out; {} rehearsals answered)",
         match exit {
             PolicyExit::SimulatorShutdown => "simulator finished",
             PolicyExit::SimulatorGone => "simulator vanished; exiting",
@@ -1162,6 +1264,7 @@ where
         stats.skipped_observations,
         stats.rejected_nan_inputs,
         stats.nan_outputs,
+        stats.refused_outputs,
         stats.swaps,
         stats.swaps_in_place,
         stats.sleeps,

@@ -43,20 +43,18 @@ impl RehearsalLeads {
 
     /// Parses `--rehearsal-lead-us`: comma-separated microseconds, in any order; `0` alone
     /// (or zeros only) turns rehearsals off.
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, RehearsalLeadsError> {
         let mut leads = Self::NONE;
         for part in text.split(',') {
             let part = part.trim();
-            let lead: u64 = part.parse().map_err(|_| {
-                format!("`{part}` is not a lead in microseconds (e.g. 200,20, or 0 for none)")
-            })?;
+            let lead: u64 = part
+                .parse()
+                .map_err(|_| RehearsalLeadsError::NotALead(part.to_owned()))?;
             if lead == 0 || leads.as_slice().contains(&lead) {
                 continue;
             }
             if leads.len == MAX_REHEARSALS {
-                return Err(format!(
-                    "at most {MAX_REHEARSALS} rehearsals per tick, got `{text}`"
-                ));
+                return Err(RehearsalLeadsError::TooMany(text.to_owned()));
             }
             leads.leads_us[leads.len] = lead;
             leads.len += 1;
@@ -67,17 +65,73 @@ impl RehearsalLeads {
 
     /// A rehearsal is sent while the simulator spins, so every lead must be shorter than the
     /// spin window. `spin_flag` names the window's option in the message.
-    pub fn check_fits(&self, spin_window_us: u64, spin_flag: &str) -> Result<(), String> {
+    pub fn check_fits(
+        &self,
+        spin_window_us: u64,
+        spin_flag: &'static str,
+    ) -> Result<(), RehearsalFitError> {
         let longest = self.longest_us();
         if longest >= spin_window_us && longest > 0 {
-            return Err(format!(
-                "--rehearsal-lead-us {longest} must be shorter than {spin_flag} {spin_window_us} \
-                 (the rehearsal is sent while spinning) or 0"
-            ));
+            return Err(RehearsalFitError {
+                lead_us: longest,
+                spin_flag,
+                spin_window_us,
+            });
         }
         Ok(())
     }
 }
+
+/// Why `--rehearsal-lead-us` was refused ([`RehearsalLeads::parse`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RehearsalLeadsError {
+    /// This part is not a number of microseconds.
+    NotALead(String),
+    /// The text (given whole) asks for more than [`MAX_REHEARSALS`] leads.
+    TooMany(String),
+}
+
+impl fmt::Display for RehearsalLeadsError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NotALead(part) => write!(
+                f,
+                "`{part}` is not a lead in microseconds (e.g. 200,20, or 0 for none)"
+            ),
+            Self::TooMany(text) => {
+                write!(
+                    f,
+                    "at most {MAX_REHEARSALS} rehearsals per tick, got `{text}`"
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for RehearsalLeadsError {}
+
+/// A rehearsal lead that does not fit in the spin window ([`RehearsalLeads::check_fits`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RehearsalFitError {
+    /// The longest lead, microseconds.
+    pub lead_us: u64,
+    /// The spin window's option.
+    pub spin_flag: &'static str,
+    /// The spin window, microseconds.
+    pub spin_window_us: u64,
+}
+
+impl fmt::Display for RehearsalFitError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "--rehearsal-lead-us {} must be shorter than {} {} (the rehearsal is sent while spinning) or 0",
+            self.lead_us, self.spin_flag, self.spin_window_us
+        )
+    }
+}
+
+impl std::error::Error for RehearsalFitError {}
 
 impl Default for RehearsalLeads {
     fn default() -> Self {
@@ -120,15 +174,18 @@ mod tests {
 
     #[test]
     fn bad_leads_are_refused_with_the_reason() {
-        let err = RehearsalLeads::parse("200,x").unwrap_err();
+        let err = RehearsalLeads::parse("200,x").unwrap_err().to_string();
         assert!(err.contains("`x` is not a lead"), "{err}");
         assert!(
             RehearsalLeads::parse("")
                 .unwrap_err()
+                .to_string()
                 .contains("`` is not a lead")
         );
         assert!(RehearsalLeads::parse("-5").is_err());
         let err = RehearsalLeads::parse("1,2,3,4,5").unwrap_err();
+        assert_eq!(err, RehearsalLeadsError::TooMany("1,2,3,4,5".into()));
+        let err = err.to_string();
         assert!(err.contains("at most 4 rehearsals"), "{err}");
         assert!(RehearsalLeads::parse("1,2,3,4,4,0").is_ok());
     }
@@ -137,9 +194,9 @@ mod tests {
     fn every_lead_must_fit_in_the_spin_window() {
         let leads = RehearsalLeads::parse("300,20").unwrap();
         let err = leads.check_fits(300, "--sim-spin-window-us").unwrap_err();
-        assert!(
-            err.contains("--rehearsal-lead-us 300 must be shorter than --sim-spin-window-us 300"),
-            "{err}"
+        assert_eq!(
+            err.to_string(),
+            "--rehearsal-lead-us 300 must be shorter than --sim-spin-window-us 300 (the rehearsal is sent while spinning) or 0"
         );
         assert!(leads.check_fits(301, "--spin-window-us").is_ok());
         assert!(

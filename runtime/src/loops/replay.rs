@@ -18,7 +18,7 @@ use shm_schemas::frames::{
 };
 
 use crate::plumbing::clock::monotonic_ns;
-use crate::plumbing::ipc::{self, IpcError};
+use crate::plumbing::ipc::{self, IpcError, TransportError};
 use crate::record::reader::Recording;
 
 /// One step of a replay: the observation to send and the command recorded for it.
@@ -32,7 +32,7 @@ pub struct ReplayStep {
 
 /// The steps of replaying `recording`: every recorded policy command (not the standby's)
 /// with its observation, in the order the simulator read them. Err names what is missing.
-pub fn replay_steps(recording: &Recording) -> Result<Vec<ReplayStep>, String> {
+pub fn replay_steps(recording: &Recording) -> Result<Vec<ReplayStep>, ReplayStepsError> {
     let observations: HashMap<u64, &ObservationFrame> = recording
         .observations
         .iter()
@@ -49,23 +49,50 @@ pub fn replay_steps(recording: &Recording) -> Result<Vec<ReplayStep>, String> {
             continue;
         }
         last = Some(command.answers_sequence);
-        let observation = observations.get(&command.answers_sequence).ok_or_else(|| {
-            format!(
-                "the command for tick {} has no recorded observation (the recorder dropped {} records)",
-                command.answers_sequence,
-                recording.dropped()
-            )
-        })?;
+        let observation = observations.get(&command.answers_sequence).ok_or(
+            ReplayStepsError::MissingObservation {
+                tick: command.answers_sequence,
+                dropped: recording.dropped(),
+            },
+        )?;
         steps.push(ReplayStep {
             observation: **observation,
             recorded: *command,
         });
     }
     if steps.is_empty() {
-        return Err("it holds no policy command to compare".into());
+        return Err(ReplayStepsError::NoPolicyCommand);
     }
     Ok(steps)
 }
+
+/// Why a recording cannot be replayed ([`replay_steps`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReplayStepsError {
+    /// A recorded policy command's observation is not in the recording.
+    MissingObservation {
+        /// The command's tick.
+        tick: u64,
+        /// How many records the recorder dropped.
+        dropped: u64,
+    },
+    /// The recording holds no policy command.
+    NoPolicyCommand,
+}
+
+impl std::fmt::Display for ReplayStepsError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::MissingObservation { tick, dropped } => write!(
+                f,
+                "the command for tick {tick} has no recorded observation (the recorder dropped {dropped} records)"
+            ),
+            Self::NoPolicyCommand => write!(f, "it holds no policy command to compare"),
+        }
+    }
+}
+
+impl std::error::Error for ReplayStepsError {}
 
 /// The first command that differs from the recorded one.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -117,7 +144,7 @@ pub enum ReplayError {
         waited: Duration,
     },
     /// Sending or receiving failed.
-    Transport(String),
+    Transport(TransportError),
 }
 
 impl std::fmt::Display for ReplayError {
@@ -141,7 +168,15 @@ impl std::fmt::Display for ReplayError {
     }
 }
 
-impl std::error::Error for ReplayError {}
+impl std::error::Error for ReplayError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Ipc(e) => Some(e),
+            Self::Transport(e) => Some(e),
+            Self::PolicyNeverConnected(_) | Self::NoAnswer { .. } => None,
+        }
+    }
+}
 
 impl From<IpcError> for ReplayError {
     fn from(e: IpcError) -> Self {
@@ -191,11 +226,11 @@ pub fn drive(
     let send = |frame: ObservationFrame| -> Result<(), ReplayError> {
         let sample = observations
             .loan_uninit()
-            .map_err(|e| ReplayError::Transport(format!("loan observation: {e:?}")))?;
+            .map_err(|e| ReplayError::Transport(TransportError::new("loan observation", e)))?;
         sample
             .write_payload(frame)
             .send()
-            .map_err(|e| ReplayError::Transport(format!("send observation: {e:?}")))?;
+            .map_err(|e| ReplayError::Transport(TransportError::new("send observation", e)))?;
         if ready_service.dynamic_config().number_of_listeners() > 0 {
             let _ = ready.notify();
         }
@@ -237,7 +272,12 @@ pub fn drive(
                     }
                     std::hint::spin_loop();
                 }
-                Err(e) => return Err(ReplayError::Transport(format!("receive command: {e:?}"))),
+                Err(e) => {
+                    return Err(ReplayError::Transport(TransportError::new(
+                        "receive command",
+                        e,
+                    )));
+                }
             }
         };
         if outcome.compared == 0 {

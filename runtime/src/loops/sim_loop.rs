@@ -24,19 +24,21 @@ use crate::accounting::interval_log::{IntervalLogError, IntervalLogger, LoopCoun
 use crate::accounting::latency::{LatencySet, Metric, format_table};
 use crate::accounting::misses::MissLog;
 use crate::accounting::report::{
-    DeadlinePhaseReport, Fault, InjectionReport, RealtimeReport, RunReport, StreamHash,
-    check_output_path, hex_hash,
+    DeadlinePhaseReport, Fault, InjectionReport, OutputPathError, RealtimeReport, RunReport,
+    StreamHash, check_output_path, hex_hash,
 };
 use crate::accounting::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::accounting::steal::StealSnapshot;
 use crate::loops::inject::InjectPlan;
-use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalLeads};
+use crate::loops::rehearsal::{MAX_REHEARSALS, RehearsalFitError, RehearsalLeads};
 use crate::loops::standby::StandbyLink;
-use crate::plumbing::clock::{monotonic_ns, range_option, seconds_option, spin_until_ns};
-use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError};
+use crate::plumbing::clock::{
+    RangeOptionError, SecondsOptionError, monotonic_ns, range_option, seconds_option, spin_until_ns,
+};
+use crate::plumbing::ipc::{self, DEFAULT_CONNECT_TIMEOUT_S, Ipc, IpcError, TransportError};
 pub use crate::plumbing::pacer::Mode;
 use crate::plumbing::pacer::{Pacer, SPIN_WINDOW_US_RANGE, Wakeup};
-use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeSetup};
+use crate::plumbing::realtime::{self, RealtimeRequest, RealtimeRequestError, RealtimeSetup};
 use crate::plumbing::shutdown;
 use crate::qualification::deadline_phase;
 use crate::record::recorder::{
@@ -88,9 +90,11 @@ pub struct EpisodeScore {
 /// A world the serve loop can drive. `step` is called once per tick and must not allocate,
 /// lock or make syscalls.
 pub trait SimBackend {
+    /// Why the world could not start an episode.
+    type Error: std::error::Error + Send + Sync + 'static;
     /// Starts an episode whose randomness comes from `episode_seed` only; an error ends the
-    /// run with its message.
-    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, String>;
+    /// run ([`SimServeError::Backend`] holds it).
+    fn reset(&mut self, episode_seed: u64) -> Result<RobotState, Self::Error>;
     /// Applies joint velocities for one control period.
     fn step(&mut self, velocities: &[f64; FRAME_JOINT_COUNT]) -> SimStep;
     /// The outcome of the episode that just ended.
@@ -246,13 +250,13 @@ impl SimLoopConfig {
     /// of [`SimServeError::InvalidArguments`], naming `sim-process serve`'s options.
     /// [`SimLoop::new`] runs it first; `rally` runs it ([`SimLoopConfig::validate_naming`])
     /// on the config it passes on, before it starts anything.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), SimConfigError> {
         self.validate_naming(&SimFlagNames::SIM_PROCESS)
     }
 
     /// [`SimLoopConfig::validate`], naming the options a launcher spells differently as
     /// `flags` does.
-    pub fn validate_naming(&self, flags: &SimFlagNames) -> Result<(), String> {
+    pub fn validate_naming(&self, flags: &SimFlagNames) -> Result<(), SimConfigError> {
         range_option("--period-us", self.period_us, &PERIOD_US_RANGE)?;
         range_option(
             "--command-deadline-us",
@@ -278,46 +282,41 @@ impl SimLoopConfig {
         if let Some(duration) = self.duration
             && !(MIN_RUN_DURATION..=MAX_RUN_DURATION).contains(&duration)
         {
-            return Err(format!(
-                "--duration {duration:?} is outside 1 ms to 30 days, the runs this takes"
-            ));
+            return Err(SimConfigError::Duration(duration));
         }
         if self.throws == 0 && self.duration.is_none() {
-            return Err(
-                "--throws 0 needs --duration: a run with neither limit would never end".into(),
-            );
+            return Err(SimConfigError::EndlessRun);
         }
         let interval = seconds_option(flags.interval, self.interval_s)?;
         if interval < Duration::from_micros(self.period_us) {
-            return Err(format!(
-                "{} {:?} is shorter than the period ({} us)",
-                flags.interval, self.interval_s, self.period_us
-            ));
+            return Err(SimConfigError::IntervalShorterThanPeriod {
+                flag: flags.interval,
+                interval_s: self.interval_s,
+                period_us: self.period_us,
+            });
         }
         seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
         self.rehearsal_lead_us
             .check_fits(self.spin_window_us, flags.spin_window)?;
         if let Some(after) = self.standby_after_us {
             if after == 0 {
-                return Err("--standby-after-us must be at least 1".into());
+                return Err(SimConfigError::StandbyAfterZero);
             }
             if self.mode == Mode::Lockstep {
-                return Err(
-                    "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer".into(),
-                );
+                return Err(SimConfigError::StandbyInLockstep);
             }
             if after >= self.command_deadline_us {
-                return Err(format!(
-                    "--standby-after-us {after} must be shorter than --command-deadline-us {}",
-                    self.command_deadline_us
-                ));
+                return Err(SimConfigError::StandbyAfterPastDeadline {
+                    standby_after_us: after,
+                    command_deadline_us: self.command_deadline_us,
+                });
             }
         }
         if self.command_deadline_us >= self.period_us {
-            return Err(format!(
-                "--command-deadline-us {} must be shorter than the period ({} us)",
-                self.command_deadline_us, self.period_us
-            ));
+            return Err(SimConfigError::DeadlinePastPeriod {
+                command_deadline_us: self.command_deadline_us,
+                period_us: self.period_us,
+            });
         }
         if let Some(path) = &self.report {
             check_output_path("--report", path)?;
@@ -328,11 +327,154 @@ impl SimLoopConfig {
         if let Some(path) = &self.record {
             check_output_path("--record", path)?;
         }
-        InjectPlan::parse(self.inject_seed, &self.inject)?;
+        InjectPlan::parse(self.inject_seed, &self.inject).map_err(SimConfigError::Inject)?;
         if self.record_policy.is_some() && self.record.is_none() {
-            return Err("--record-policy needs --record".into());
+            return Err(SimConfigError::RecordPolicyWithoutRecord);
         }
         Ok(())
+    }
+}
+
+/// Why a [`SimLoopConfig`] is refused ([`SimLoopConfig::validate`]): each names the
+/// offending option.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SimConfigError {
+    /// An integer option is out of its range.
+    Range(RangeOptionError),
+    /// An option in seconds is out of its range.
+    Seconds(SecondsOptionError),
+    /// The scheduling request is refused.
+    Realtime(RealtimeRequestError),
+    /// A rehearsal lead does not fit in the spin window.
+    Rehearsal(RehearsalFitError),
+    /// An output file could not be written at the end of the run.
+    OutputPath(OutputPathError),
+    /// An `--inject` option is malformed (the parser's message).
+    Inject(String),
+    /// `--duration` is outside [`MIN_RUN_DURATION`] to [`MAX_RUN_DURATION`].
+    Duration(Duration),
+    /// `--throws 0` without `--duration`.
+    EndlessRun,
+    /// The interval is shorter than the period.
+    IntervalShorterThanPeriod {
+        /// The interval's option.
+        flag: &'static str,
+        /// The interval, seconds.
+        interval_s: f64,
+        /// The period, microseconds.
+        period_us: u64,
+    },
+    /// `--standby-after-us 0`.
+    StandbyAfterZero,
+    /// `--standby-after-us` in a lockstep run.
+    StandbyInLockstep,
+    /// `--standby-after-us` is not shorter than `--command-deadline-us`.
+    StandbyAfterPastDeadline {
+        /// `--standby-after-us`.
+        standby_after_us: u64,
+        /// `--command-deadline-us`.
+        command_deadline_us: u64,
+    },
+    /// `--command-deadline-us` is not shorter than the period.
+    DeadlinePastPeriod {
+        /// `--command-deadline-us`.
+        command_deadline_us: u64,
+        /// The period, microseconds.
+        period_us: u64,
+    },
+    /// `--record-policy` without `--record`.
+    RecordPolicyWithoutRecord,
+}
+
+impl std::fmt::Display for SimConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Range(e) => e.fmt(f),
+            Self::Seconds(e) => e.fmt(f),
+            Self::Realtime(e) => e.fmt(f),
+            Self::Rehearsal(e) => e.fmt(f),
+            Self::OutputPath(e) => e.fmt(f),
+            Self::Inject(e) => f.write_str(e),
+            Self::Duration(duration) => write!(
+                f,
+                "--duration {duration:?} is outside 1 ms to 30 days, the runs this takes"
+            ),
+            Self::EndlessRun => write!(
+                f,
+                "--throws 0 needs --duration: a run with neither limit would never end"
+            ),
+            Self::IntervalShorterThanPeriod {
+                flag,
+                interval_s,
+                period_us,
+            } => write!(
+                f,
+                "{flag} {interval_s:?} is shorter than the period ({period_us} us)"
+            ),
+            Self::StandbyAfterZero => write!(f, "--standby-after-us must be at least 1"),
+            Self::StandbyInLockstep => write!(
+                f,
+                "--standby-after-us is for realtime runs: lockstep waits for the policy's every answer"
+            ),
+            Self::StandbyAfterPastDeadline {
+                standby_after_us,
+                command_deadline_us,
+            } => write!(
+                f,
+                "--standby-after-us {standby_after_us} must be shorter than --command-deadline-us {command_deadline_us}"
+            ),
+            Self::DeadlinePastPeriod {
+                command_deadline_us,
+                period_us,
+            } => write!(
+                f,
+                "--command-deadline-us {command_deadline_us} must be shorter than the period ({period_us} us)"
+            ),
+            Self::RecordPolicyWithoutRecord => write!(f, "--record-policy needs --record"),
+        }
+    }
+}
+
+impl std::error::Error for SimConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Range(e) => Some(e),
+            Self::Seconds(e) => Some(e),
+            Self::Realtime(e) => Some(e),
+            Self::Rehearsal(e) => Some(e),
+            Self::OutputPath(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<RangeOptionError> for SimConfigError {
+    fn from(e: RangeOptionError) -> Self {
+        Self::Range(e)
+    }
+}
+
+impl From<SecondsOptionError> for SimConfigError {
+    fn from(e: SecondsOptionError) -> Self {
+        Self::Seconds(e)
+    }
+}
+
+impl From<RealtimeRequestError> for SimConfigError {
+    fn from(e: RealtimeRequestError) -> Self {
+        Self::Realtime(e)
+    }
+}
+
+impl From<RehearsalFitError> for SimConfigError {
+    fn from(e: RehearsalFitError) -> Self {
+        Self::Rehearsal(e)
+    }
+}
+
+impl From<OutputPathError> for SimConfigError {
+    fn from(e: OutputPathError) -> Self {
+        Self::OutputPath(e)
     }
 }
 
@@ -345,7 +487,9 @@ pub const RUNNING_LINE: &str = "sim-process: running";
 #[derive(Debug)]
 pub enum SimServeError {
     /// Options that contradict each other.
-    InvalidArguments(String),
+    InvalidArguments(SimConfigError),
+    /// `--record-policy`'s blob could not be read.
+    RecordPolicy(PathBuf, std::io::Error),
     /// iceoryx2 set-up failed (including "a simulator already runs on this instance").
     Ipc(IpcError),
     /// No policy process connected within the connect timeout.
@@ -359,10 +503,13 @@ pub enum SimServeError {
         /// The timeout, seconds.
         timeout_s: f64,
     },
-    /// The simulator's world produced an error.
-    Backend(String),
+    /// The simulator's world produced an error (the backend's own error,
+    /// [`SimBackend::Error`]).
+    Backend(Box<dyn std::error::Error + Send + Sync + 'static>),
     /// Sending or receiving a frame failed.
-    Transport(String),
+    Transport(TransportError),
+    /// The dead-node cleaner's thread could not be started.
+    Cleaner(std::io::Error),
     /// The interval log failed.
     IntervalLog(IntervalLogError),
     /// The report could not be written.
@@ -375,6 +522,13 @@ impl std::fmt::Display for SimServeError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::InvalidArguments(e) => write!(f, "invalid arguments: {e}"),
+            Self::RecordPolicy(path, e) => {
+                write!(
+                    f,
+                    "invalid arguments: --record-policy {}: {e}",
+                    path.display()
+                )
+            }
             Self::Ipc(e) => e.fmt(f),
             Self::PolicyNeverConnected { timeout_s } => write!(
                 f,
@@ -386,6 +540,10 @@ impl std::fmt::Display for SimServeError {
             ),
             Self::Backend(e) => write!(f, "simulator error: {e}"),
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+            Self::Cleaner(e) => write!(
+                f,
+                "shared-memory transport failed: start the dead-node cleaner: {e}"
+            ),
             Self::IntervalLog(e) => e.fmt(f),
             Self::Report(path, e) => write!(f, "cannot write the report {}: {e}", path.display()),
             Self::Record(e) => e.fmt(f),
@@ -393,7 +551,22 @@ impl std::fmt::Display for SimServeError {
     }
 }
 
-impl std::error::Error for SimServeError {}
+impl std::error::Error for SimServeError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::InvalidArguments(e) => Some(e),
+            Self::RecordPolicy(_, e) => Some(e),
+            Self::Ipc(e) => Some(e),
+            Self::PolicyNeverConnected { .. } | Self::StandbyNeverConnected { .. } => None,
+            Self::Backend(e) => Some(e.as_ref()),
+            Self::Transport(e) => Some(e),
+            Self::Cleaner(e) => Some(e),
+            Self::IntervalLog(e) => Some(e),
+            Self::Report(_, e) => Some(e),
+            Self::Record(e) => Some(e),
+        }
+    }
+}
 
 impl From<IpcError> for SimServeError {
     fn from(e: IpcError) -> Self {
@@ -406,7 +579,9 @@ impl SimServeError {
     pub fn is_bad_input(&self) -> bool {
         matches!(
             self,
-            Self::InvalidArguments(_) | Self::Ipc(IpcError::AlreadyRunning { .. })
+            Self::InvalidArguments(_)
+                | Self::RecordPolicy(..)
+                | Self::Ipc(IpcError::AlreadyRunning { .. })
         )
     }
 }
@@ -569,9 +744,8 @@ impl<B: SimBackend> SimLoop<B> {
             .transpose()?;
         let state = backend
             .reset(episode_seed(config.seed, 0))
-            .map_err(SimServeError::Backend)?;
-        let cleaner = ipc::DeadNodeCleaner::spawn()
-            .map_err(|e| SimServeError::Transport(format!("start the dead-node cleaner: {e}")))?;
+            .map_err(|e| SimServeError::Backend(Box::new(e)))?;
+        let cleaner = ipc::DeadNodeCleaner::spawn().map_err(SimServeError::Cleaner)?;
         let mut faults = Vec::with_capacity(FAULT_CAPACITY);
         if !state.is_finite() {
             faults.push(Fault::StateNan {
@@ -627,7 +801,7 @@ impl<B: SimBackend> SimLoop<B> {
             recorder: None,
             tap: None,
             inject: InjectPlan::parse(config.inject_seed, &config.inject)
-                .map_err(SimServeError::InvalidArguments)?,
+                .map_err(|e| SimServeError::InvalidArguments(SimConfigError::Inject(e)))?,
             injected: InjectedCounts::default(),
         })
     }
@@ -730,12 +904,7 @@ impl<B: SimBackend> SimLoop<B> {
                     path,
                     shm_schemas::frames::MAX_PARAM_BLOB_BYTES,
                 )
-                .map_err(|e| {
-                    SimServeError::InvalidArguments(format!(
-                        "--record-policy {}: {e}",
-                        path.display()
-                    ))
-                })?;
+                .map_err(|e| SimServeError::RecordPolicy(path.clone(), e))?;
                 let name = path.file_name().map_or("policy.safetensors".into(), |n| {
                     n.to_string_lossy().into_owned()
                 });
@@ -959,9 +1128,11 @@ impl<B: SimBackend> SimLoop<B> {
     }
 
     /// Counts a command the policy process replaced by the safe command (its output was not
-    /// finite), and opens a fault at the first of each run of them.
+    /// finite, or its backend refused to act), and opens a fault at the first of each run of
+    /// them.
     fn count_replaced_output(&mut self, command: &CommandFrame) {
-        let replaced = command.flags & command_flags::OUTPUT_NAN != 0;
+        let replaced =
+            command.flags & (command_flags::OUTPUT_NAN | command_flags::BACKEND_REFUSED) != 0;
         if replaced {
             self.stats.replaced_outputs += 1;
             if !self.stats.replacing_outputs {
@@ -1099,7 +1270,7 @@ impl<B: SimBackend> SimLoop<B> {
         self.state = self
             .backend
             .reset(episode_seed(self.config.seed, self.episode))
-            .map_err(SimServeError::Backend)?;
+            .map_err(|e| SimServeError::Backend(Box::new(e)))?;
         self.next_flags = observation_flags::EPISODE_START;
         Ok(TickOutcome::Continue)
     }
@@ -1190,10 +1361,9 @@ impl<B: SimBackend> SimLoop<B> {
         match self.next_observation.as_mut() {
             Some(sample) => *sample.payload_mut() = frame,
             None => {
-                let sample = self
-                    .observations
-                    .loan_uninit()
-                    .map_err(|e| SimServeError::Transport(format!("loan observation: {e:?}")))?;
+                let sample = self.observations.loan_uninit().map_err(|e| {
+                    SimServeError::Transport(TransportError::new("loan observation", e))
+                })?;
                 self.next_observation = Some(sample.write_payload(frame));
             }
         }
@@ -1222,7 +1392,7 @@ impl<B: SimBackend> SimLoop<B> {
         let frame = *payload;
         sample
             .send()
-            .map_err(|e| SimServeError::Transport(format!("send observation: {e:?}")))?;
+            .map_err(|e| SimServeError::Transport(TransportError::new("send observation", e)))?;
         let send_returned_ns = monotonic_ns();
         // Wakes a policy waiting with `--wait event`; a failure only slows such a policy down
         // to its wait timeout, so it is not an error of the tick. Without a listener it is
@@ -1310,7 +1480,12 @@ impl<B: SimBackend> SimLoop<B> {
                     }
                 }
                 Ok(None) => return Ok(None),
-                Err(e) => return Err(SimServeError::Transport(format!("receive command: {e:?}"))),
+                Err(e) => {
+                    return Err(SimServeError::Transport(TransportError::new(
+                        "receive command",
+                        e,
+                    )));
+                }
             }
         }
     }

@@ -24,7 +24,7 @@ use iceoryx2::prelude::*;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, command_flags};
 
 use crate::accounting::misses::MissLog;
-use crate::plumbing::ipc::{self, Ipc, IpcError};
+use crate::plumbing::ipc::{self, Ipc, IpcError, TransportError};
 
 /// The event id of a `standby-wake` that hands the tick over: the standby raises
 /// `standby-answered` only after such a wake. Were it to raise it after every answer, the
@@ -129,16 +129,16 @@ impl StandbyLink {
         let commands = command_service
             .subscriber_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::StandbyCommand, "subscriber", e))?;
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyCommand, e))?;
         let wake_service = ipc::event_service(node, instance, Channel::StandbyWake)?;
         let wake = wake_service
             .notifier_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::StandbyWake, "notifier", e))?;
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyWake, e))?;
         let answered = ipc::event_service(node, instance, Channel::StandbyAnswered)?
             .listener_builder()
             .create()
-            .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, "listener", e))?;
+            .map_err(|e| ipc::port_error(instance, Channel::StandbyAnswered, e))?;
         Ok(Self {
             commands,
             command_service,
@@ -249,7 +249,7 @@ impl StandbyLink {
         &mut self,
         sequence: u64,
         misses: &mut MissLog,
-    ) -> Result<Option<CommandFrame>, String> {
+    ) -> Result<Option<CommandFrame>, TransportError> {
         if let Some(command) = self
             .early_answer
             .take()
@@ -266,7 +266,7 @@ impl StandbyLink {
                     }
                 }
                 Ok(None) => return Ok(None),
-                Err(e) => return Err(format!("receive standby command: {e:?}")),
+                Err(e) => return Err(TransportError::new("receive standby command", e)),
             }
         }
     }
@@ -274,14 +274,14 @@ impl StandbyLink {
     /// Blocks until the standby says it answered, for at most `remaining` (and at most a
     /// slice, see [`STANDBY_WAIT_SLICE`]). Notifications of earlier answers are consumed
     /// with it: the caller looks at the commands themselves.
-    pub fn wait_answered(&self, remaining: Duration) -> Result<(), String> {
+    pub fn wait_answered(&self, remaining: Duration) -> Result<(), TransportError> {
         match self
             .answered
             .timed_wait(|_| {}, remaining.min(STANDBY_WAIT_SLICE))
         {
             // A signal during the wait only ends it early.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(format!("wait for the standby: {e:?}")),
+            Err(e) => Err(TransportError::new("wait for the standby", e)),
         }
     }
 }

@@ -64,33 +64,81 @@ pub const MAX_SECONDS_OPTION: f64 = 3600.0;
 /// `seconds` of the option `flag` as a [`std::time::Duration`], refused (naming the flag, the
 /// value and the bound) unless it is a number in (0, [`MAX_SECONDS_OPTION`]]: NaN, infinite
 /// and huge values would otherwise panic in `Duration::from_secs_f64` or overflow a deadline.
-pub fn seconds_option(flag: &str, seconds: f64) -> Result<std::time::Duration, String> {
+pub fn seconds_option(
+    flag: &'static str,
+    seconds: f64,
+) -> Result<std::time::Duration, SecondsOptionError> {
     if seconds.is_finite() && seconds > 0.0 && seconds <= MAX_SECONDS_OPTION {
         Ok(std::time::Duration::from_secs_f64(seconds))
     } else {
-        Err(format!(
-            "{flag} must be positive and at most {MAX_SECONDS_OPTION} seconds, got {seconds:?}"
-        ))
+        Err(SecondsOptionError { flag, seconds })
     }
 }
+
+/// An option in seconds outside (0, [`MAX_SECONDS_OPTION`]] ([`seconds_option`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SecondsOptionError {
+    /// The option.
+    pub flag: &'static str,
+    /// The value it was given.
+    pub seconds: f64,
+}
+
+impl std::fmt::Display for SecondsOptionError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} must be positive and at most {MAX_SECONDS_OPTION} seconds, got {:?}",
+            self.flag, self.seconds
+        )
+    }
+}
+
+impl std::error::Error for SecondsOptionError {}
 
 /// `value` of the option `flag`, refused (naming the flag, the value and the range) unless
 /// it is in `range`.
 pub fn range_option(
-    flag: &str,
+    flag: &'static str,
     value: u64,
     range: &std::ops::RangeInclusive<u64>,
-) -> Result<(), String> {
+) -> Result<(), RangeOptionError> {
     if range.contains(&value) {
         Ok(())
     } else {
-        Err(format!(
-            "{flag} {value} is not in {}..={}",
-            range.start(),
-            range.end()
-        ))
+        Err(RangeOptionError {
+            flag,
+            value,
+            range: range.clone(),
+        })
     }
 }
+
+/// An integer option outside its range ([`range_option`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RangeOptionError {
+    /// The option.
+    pub flag: &'static str,
+    /// The value it was given.
+    pub value: u64,
+    /// The values it takes.
+    pub range: std::ops::RangeInclusive<u64>,
+}
+
+impl std::fmt::Display for RangeOptionError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} {} is not in {}..={}",
+            self.flag,
+            self.value,
+            self.range.start(),
+            self.range.end()
+        )
+    }
+}
+
+impl std::error::Error for RangeOptionError {}
 
 #[cfg(test)]
 mod tests {
@@ -104,7 +152,7 @@ mod tests {
         );
         assert!(seconds_option("--timeout-s", 3600.0).is_ok());
         for bad in [0.0, -1.0, 3600.5, 1e300, f64::NAN, f64::INFINITY] {
-            let message = seconds_option("--timeout-s", bad).unwrap_err();
+            let message = seconds_option("--timeout-s", bad).unwrap_err().to_string();
             assert!(
                 message.starts_with("--timeout-s must be positive and at most 3600 seconds, got"),
                 "{message}"

@@ -5,11 +5,20 @@
 use std::fmt;
 use std::path::Path;
 
-use iceoryx2::node::{NodeState, NodeView};
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::{NodeCreationFailure, NodeListFailure, NodeState, NodeView};
+use iceoryx2::port::client::RequestSendError;
+use iceoryx2::port::listener::{ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError, NotifierNotifyError};
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::builder::request_response::RequestResponseOpenOrCreateError;
+use iceoryx2::service::port_factory::client::ClientCreateError;
+use iceoryx2::service::port_factory::server::ServerCreateError;
+use iceoryx2::service::service_name::ServiceNameError;
 use shm_schemas::frames::{Channel, CommandFrame, InstanceName, ObservationFrame, ParamVerdict};
 
 /// How long either loop waits for its peer to connect unless told otherwise, seconds.
@@ -71,17 +80,31 @@ impl Role {
     }
 }
 
-/// Why iceoryx2 set-up failed.
+/// Why iceoryx2 set-up failed. Every variant that iceoryx2 refused keeps iceoryx2's own error
+/// value ([`std::error::Error::source`] returns it).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum IpcError {
+    /// iceoryx2 refused the node's name.
+    NodeName {
+        /// The name.
+        name: String,
+        /// iceoryx2's error.
+        source: SemanticStringError,
+    },
     /// The node could not be created.
-    Node(String),
+    Node {
+        /// iceoryx2's error.
+        source: NodeCreationFailure,
+        /// What Rally found out about the likely cause (empty, or a `; ...` clause naming
+        /// files of another user).
+        hint: String,
+    },
     /// A service could not be opened or created.
     Service {
         /// Service name.
         service: String,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: ServiceFailure,
     },
     /// A port (publisher, subscriber, ...) could not be created.
     Port {
@@ -89,8 +112,8 @@ pub enum IpcError {
         service: String,
         /// Which port.
         port: &'static str,
-        /// iceoryx2's reason.
-        reason: String,
+        /// iceoryx2's error.
+        source: PortFailure,
     },
     /// Another live process already plays this role on the instance.
     AlreadyRunning {
@@ -102,21 +125,30 @@ pub enum IpcError {
         pid: i32,
     },
     /// The node list could not be read.
-    NodeList(String),
+    NodeList(NodeListFailure),
 }
 
 impl fmt::Display for IpcError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Self::Node(reason) => write!(f, "cannot create the iceoryx2 node: {reason}"),
-            Self::Service { service, reason } => {
-                write!(f, "cannot open service {service}: {reason}")
+            Self::NodeName { source, .. } => {
+                write!(f, "cannot create the iceoryx2 node: {source:?}")
+            }
+            Self::Node { source, hint } => {
+                write!(f, "cannot create the iceoryx2 node: {source}{hint}")
+            }
+            Self::Service { service, source } => {
+                write!(f, "cannot open service {service}: {:?}", source.error())
             }
             Self::Port {
                 service,
                 port,
-                reason,
-            } => write!(f, "cannot create the {port} on {service}: {reason}"),
+                source,
+            } => write!(
+                f,
+                "cannot create the {port} on {service}: {:?}",
+                source.error()
+            ),
             Self::AlreadyRunning {
                 role,
                 instance,
@@ -131,12 +163,256 @@ impl fmt::Display for IpcError {
                     other => other.label(),
                 }
             ),
-            Self::NodeList(reason) => write!(f, "cannot list iceoryx2 nodes: {reason}"),
+            Self::NodeList(source) => write!(f, "cannot list iceoryx2 nodes: {source}"),
         }
     }
 }
 
-impl std::error::Error for IpcError {}
+impl std::error::Error for IpcError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::NodeName { source, .. } => Some(source),
+            Self::Node { source, .. } => Some(source),
+            Self::Service { source, .. } => Some(source.error()),
+            Self::Port { source, .. } => Some(source.error()),
+            Self::AlreadyRunning { .. } => None,
+            Self::NodeList(source) => Some(source),
+        }
+    }
+}
+
+/// iceoryx2's error for a service it could not open or create: one variant per messaging
+/// pattern (each has its own error type), and the refused service name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceFailure {
+    /// The service name was refused.
+    Name(ServiceNameError),
+    /// A publish-subscribe service.
+    PublishSubscribe(PublishSubscribeOpenOrCreateError),
+    /// An event service.
+    Event(EventOpenOrCreateError),
+    /// A request-response service.
+    RequestResponse(RequestResponseOpenOrCreateError),
+}
+
+impl ServiceFailure {
+    /// The iceoryx2 error itself.
+    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+        match self {
+            Self::Name(e) => e,
+            Self::PublishSubscribe(e) => e,
+            Self::Event(e) => e,
+            Self::RequestResponse(e) => e,
+        }
+    }
+}
+
+impl fmt::Display for ServiceFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Display::fmt(self.error(), f)
+    }
+}
+
+impl std::error::Error for ServiceFailure {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.error())
+    }
+}
+
+impl From<ServiceNameError> for ServiceFailure {
+    fn from(e: ServiceNameError) -> Self {
+        Self::Name(e)
+    }
+}
+
+impl From<PublishSubscribeOpenOrCreateError> for ServiceFailure {
+    fn from(e: PublishSubscribeOpenOrCreateError) -> Self {
+        Self::PublishSubscribe(e)
+    }
+}
+
+impl From<EventOpenOrCreateError> for ServiceFailure {
+    fn from(e: EventOpenOrCreateError) -> Self {
+        Self::Event(e)
+    }
+}
+
+impl From<RequestResponseOpenOrCreateError> for ServiceFailure {
+    fn from(e: RequestResponseOpenOrCreateError) -> Self {
+        Self::RequestResponse(e)
+    }
+}
+
+/// iceoryx2's error for a port it could not create: one variant per kind of port (each has
+/// its own error type).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PortFailure {
+    /// A publisher.
+    Publisher(PublisherCreateError),
+    /// A subscriber.
+    Subscriber(SubscriberCreateError),
+    /// A notifier.
+    Notifier(NotifierCreateError),
+    /// A listener.
+    Listener(ListenerCreateError),
+    /// A request-response server.
+    Server(ServerCreateError),
+    /// A request-response client.
+    Client(ClientCreateError),
+}
+
+impl PortFailure {
+    /// The iceoryx2 error itself.
+    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+        match self {
+            Self::Publisher(e) => e,
+            Self::Subscriber(e) => e,
+            Self::Notifier(e) => e,
+            Self::Listener(e) => e,
+            Self::Server(e) => e,
+            Self::Client(e) => e,
+        }
+    }
+
+    /// The kind of port, as [`IpcError::Port`]'s message names it.
+    pub fn port(&self) -> &'static str {
+        match self {
+            Self::Publisher(_) => "publisher",
+            Self::Subscriber(_) => "subscriber",
+            Self::Notifier(_) => "notifier",
+            Self::Listener(_) => "listener",
+            Self::Server(_) => "server",
+            Self::Client(_) => "client",
+        }
+    }
+}
+
+impl fmt::Display for PortFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Display::fmt(self.error(), f)
+    }
+}
+
+impl std::error::Error for PortFailure {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.error())
+    }
+}
+
+macro_rules! port_failure_from {
+    ($($variant:ident($error:ty)),* $(,)?) => {
+        $(impl From<$error> for PortFailure {
+            fn from(e: $error) -> Self {
+                Self::$variant(e)
+            }
+        })*
+    };
+}
+
+port_failure_from!(
+    Publisher(PublisherCreateError),
+    Subscriber(SubscriberCreateError),
+    Notifier(NotifierCreateError),
+    Listener(ListenerCreateError),
+    Server(ServerCreateError),
+    Client(ClientCreateError),
+);
+
+/// A send, receive, loan, wait or notify on an open port that iceoryx2 refused: what Rally
+/// was doing, and iceoryx2's error. Copy and allocation-free, so that the hot path can
+/// return it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TransportError {
+    /// What was being done ("send observation", "receive command", ...).
+    pub operation: &'static str,
+    /// iceoryx2's error.
+    pub source: TransportFailure,
+}
+
+impl TransportError {
+    /// `operation` failed with iceoryx2's `error`.
+    pub fn new(operation: &'static str, error: impl Into<TransportFailure>) -> Self {
+        Self {
+            operation,
+            source: error.into(),
+        }
+    }
+}
+
+impl fmt::Display for TransportError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {:?}", self.operation, self.source.error())
+    }
+}
+
+impl std::error::Error for TransportError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.source.error())
+    }
+}
+
+/// iceoryx2's error of a [`TransportError`]: one variant per operation (each has its own
+/// error type).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TransportFailure {
+    /// Loaning a sample.
+    Loan(LoanError),
+    /// Sending a sample.
+    Send(SendError),
+    /// Sending a request.
+    RequestSend(RequestSendError),
+    /// Receiving a sample.
+    Receive(ReceiveError),
+    /// Waiting on a listener.
+    Wait(ListenerWaitError),
+    /// Notifying listeners.
+    Notify(NotifierNotifyError),
+}
+
+impl TransportFailure {
+    /// The iceoryx2 error itself.
+    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+        match self {
+            Self::Loan(e) => e,
+            Self::Send(e) => e,
+            Self::RequestSend(e) => e,
+            Self::Receive(e) => e,
+            Self::Wait(e) => e,
+            Self::Notify(e) => e,
+        }
+    }
+}
+
+impl fmt::Display for TransportFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Display::fmt(self.error(), f)
+    }
+}
+
+impl std::error::Error for TransportFailure {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.error())
+    }
+}
+
+macro_rules! transport_failure_from {
+    ($($variant:ident($error:ty)),* $(,)?) => {
+        $(impl From<$error> for TransportFailure {
+            fn from(e: $error) -> Self {
+                Self::$variant(e)
+            }
+        })*
+    };
+}
+
+transport_failure_from!(
+    Loan(LoanError),
+    Send(SendError),
+    RequestSend(RequestSendError),
+    Receive(ReceiveError),
+    Wait(ListenerWaitError),
+    Notify(NotifierNotifyError),
+);
 
 /// Creates the node of `role` on `instance`. Signal handling is left to Rally (see
 /// [`crate::plumbing::shutdown`]) so that iceoryx2 installs no handlers of its own.
@@ -148,12 +424,18 @@ pub fn create_node(role: Role, instance: &InstanceName) -> Result<Node<Ipc>, Ipc
     // orphaned segment.
     remove_orphans();
     let name = role.node_name(instance);
-    let node_name = NodeName::new(&name).map_err(|e| IpcError::Node(format!("{e:?}")))?;
+    let node_name = NodeName::new(&name).map_err(|source| IpcError::NodeName {
+        name: name.clone(),
+        source,
+    })?;
     NodeBuilder::new()
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| IpcError::Node(format!("{e}{}", permission_hint())))
+        .map_err(|source| IpcError::Node {
+            source,
+            hint: permission_hint(),
+        })
 }
 
 /// Best effort, after a failed node creation (iceoryx2 says only `InternalError`): if
@@ -417,7 +699,7 @@ pub fn ensure_sole(role: Role, instance: &InstanceName, node: &Node<Ipc>) -> Res
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::NodeList(e.to_string()))?;
+    .map_err(IpcError::NodeList)?;
     match other {
         Some(pid) => Err(IpcError::AlreadyRunning {
             role,
@@ -445,7 +727,7 @@ pub fn is_role_alive(role: Role, instance: &InstanceName) -> Result<bool, IpcErr
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::NodeList(e.to_string()))?;
+    .map_err(IpcError::NodeList)?;
     Ok(alive)
 }
 
@@ -454,17 +736,14 @@ fn service_name(
     channel: Channel,
 ) -> Result<(String, ServiceName), IpcError> {
     let text = instance.service_name(channel);
-    let name = ServiceName::new(&text).map_err(|e| IpcError::Service {
-        service: text.clone(),
-        reason: format!("{e:?}"),
-    })?;
+    let name = ServiceName::new(&text).map_err(|e| service_error(&text, e))?;
     Ok((text, name))
 }
 
-fn service_error(service: &str, e: impl fmt::Debug) -> IpcError {
+fn service_error(service: &str, e: impl Into<ServiceFailure>) -> IpcError {
     IpcError::Service {
         service: service.to_owned(),
-        reason: format!("{e:?}"),
+        source: e.into(),
     }
 }
 
@@ -602,16 +881,16 @@ impl SimulatorPorts {
                 // the first if it can.
                 ensure_sole(Role::Simulator, instance, &node)
                     .err()
-                    .unwrap_or_else(|| port_error(instance, Channel::Observation, "publisher", e))
+                    .unwrap_or_else(|| port_error(instance, Channel::Observation, e))
             })?;
         let commands = command_service
             .subscriber_builder()
             .create()
-            .map_err(|e| port_error(instance, Channel::Command, "subscriber", e))?;
+            .map_err(|e| port_error(instance, Channel::Command, e))?;
         let observation_ready = ready_service
             .notifier_builder()
             .create()
-            .map_err(|e| port_error(instance, Channel::ObservationReady, "notifier", e))?;
+            .map_err(|e| port_error(instance, Channel::ObservationReady, e))?;
         Ok(Self {
             node,
             observation_service,
@@ -624,17 +903,17 @@ impl SimulatorPorts {
     }
 }
 
-/// Maps an iceoryx2 port-creation failure to [`IpcError::Port`].
+/// Maps an iceoryx2 port-creation failure on `instance`'s `channel` to [`IpcError::Port`].
 pub fn port_error(
     instance: &InstanceName,
     channel: Channel,
-    port: &'static str,
-    e: impl fmt::Debug,
+    e: impl Into<PortFailure>,
 ) -> IpcError {
+    let source = e.into();
     IpcError::Port {
         service: instance.service_name(channel),
-        port,
-        reason: format!("{e:?}"),
+        port: source.port(),
+        source,
     }
 }
 

@@ -36,17 +36,37 @@ impl Default for RealtimeRequest {
 
 impl RealtimeRequest {
     /// Refuses a priority SCHED_FIFO does not have.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), RealtimeRequestError> {
         match self.fifo_priority {
-            Some(priority) if !FIFO_PRIORITY_RANGE.contains(&i64::from(priority)) => Err(format!(
-                "--fifo-priority {priority} is not in {}..={}",
-                FIFO_PRIORITY_RANGE.start(),
-                FIFO_PRIORITY_RANGE.end()
-            )),
+            Some(priority) if !FIFO_PRIORITY_RANGE.contains(&i64::from(priority)) => {
+                Err(RealtimeRequestError::FifoPriority(priority))
+            }
             _ => Ok(()),
         }
     }
 }
+
+/// Why a [`RealtimeRequest`] is refused ([`RealtimeRequest::validate`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RealtimeRequestError {
+    /// `--fifo-priority` is outside [`FIFO_PRIORITY_RANGE`].
+    FifoPriority(i32),
+}
+
+impl fmt::Display for RealtimeRequestError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::FifoPriority(priority) => write!(
+                f,
+                "--fifo-priority {priority} is not in {}..={}",
+                FIFO_PRIORITY_RANGE.start(),
+                FIFO_PRIORITY_RANGE.end()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for RealtimeRequestError {}
 
 /// What was actually granted; `warnings` lists what was asked for but refused.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]

@@ -12,7 +12,9 @@ use shm_schemas::frames::{CommandFrame, InstanceName, ObservationFrame};
 
 use crate::accounting::latency::new_histogram;
 use crate::plumbing::clock::monotonic_ns;
-use crate::plumbing::ipc::{self, Ipc, IpcError, Role};
+use crate::plumbing::ipc::{
+    self, Ipc, IpcError, PortFailure, Role, TransportError, TransportFailure,
+};
 use crate::plumbing::shutdown;
 
 /// Why the ping-pong failed.
@@ -22,8 +24,20 @@ pub enum PingPongError {
     Ipc(IpcError),
     /// The echo process did not connect.
     NoEcho,
+    /// A port could not be created.
+    Port {
+        /// Which port ("ping subscriber", ...).
+        port: &'static str,
+        /// iceoryx2's error.
+        source: PortFailure,
+    },
     /// Sending or receiving failed.
-    Transport(String),
+    Transport(TransportError),
+    /// The echo process stopped answering.
+    NoPong {
+        /// The ping it did not answer within 1 s.
+        sequence: u64,
+    },
 }
 
 impl fmt::Display for PingPongError {
@@ -31,12 +45,30 @@ impl fmt::Display for PingPongError {
         match self {
             Self::Ipc(e) => e.fmt(f),
             Self::NoEcho => write!(f, "the echo process did not connect within 10 s"),
+            Self::Port { port, source } => write!(
+                f,
+                "shared-memory transport failed: {port}: {:?}",
+                source.error()
+            ),
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+            Self::NoPong { sequence } => write!(
+                f,
+                "shared-memory transport failed: no pong for ping {sequence} within 1 s"
+            ),
         }
     }
 }
 
-impl std::error::Error for PingPongError {}
+impl std::error::Error for PingPongError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Ipc(e) => Some(e),
+            Self::NoEcho | Self::NoPong { .. } => None,
+            Self::Port { source, .. } => Some(source.error()),
+            Self::Transport(e) => Some(e),
+        }
+    }
+}
 
 impl From<IpcError> for PingPongError {
     fn from(e: IpcError) -> Self {
@@ -44,8 +76,15 @@ impl From<IpcError> for PingPongError {
     }
 }
 
-fn transport(what: &str, e: impl fmt::Debug) -> PingPongError {
-    PingPongError::Transport(format!("{what}: {e:?}"))
+fn transport(operation: &'static str, e: impl Into<TransportFailure>) -> PingPongError {
+    PingPongError::Transport(TransportError::new(operation, e))
+}
+
+fn port(port: &'static str, e: impl Into<PortFailure>) -> PingPongError {
+    PingPongError::Port {
+        port,
+        source: e.into(),
+    }
 }
 
 // The ping-pong runs on the instance's observation/command services, with the same settings
@@ -75,12 +114,12 @@ pub fn run_echo(instance: &InstanceName) -> Result<u64, PingPongError> {
         .observation_service
         .subscriber_builder()
         .create()
-        .map_err(|e| transport("ping subscriber", e))?;
+        .map_err(|e| port("ping subscriber", e))?;
     let pongs: Publisher<Ipc, CommandFrame, ()> = ports
         .command_service
         .publisher_builder()
         .create()
-        .map_err(|e| transport("pong publisher", e))?;
+        .map_err(|e| port("pong publisher", e))?;
     let mut echoed = 0;
     while !shutdown::requested() {
         let Some(ping) = pings.receive().map_err(|e| transport("receive ping", e))? else {
@@ -115,12 +154,12 @@ pub fn run_pinger(
         .observation_service
         .publisher_builder()
         .create()
-        .map_err(|e| transport("ping publisher", e))?;
+        .map_err(|e| port("ping publisher", e))?;
     let pongs: Subscriber<Ipc, CommandFrame, ()> = ports
         .command_service
         .subscriber_builder()
         .create()
-        .map_err(|e| transport("pong subscriber", e))?;
+        .map_err(|e| port("pong subscriber", e))?;
     let connected_by = monotonic_ns() + 10_000_000_000;
     while ports
         .command_service
@@ -155,9 +194,7 @@ pub fn run_pinger(
                 Some(_) => {}
                 None => {
                     if monotonic_ns() - start > 1_000_000_000 {
-                        return Err(PingPongError::Transport(format!(
-                            "no pong for ping {sequence} within 1 s"
-                        )));
+                        return Err(PingPongError::NoPong { sequence });
                     }
                     core::hint::spin_loop();
                 }

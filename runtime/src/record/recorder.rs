@@ -158,8 +158,10 @@ pub enum RecordError {
     Create(PathBuf, std::io::Error),
     /// The MCAP writer failed.
     Write(PathBuf, mcap::McapError),
-    /// The recorder thread could not be started, or died.
-    Thread(String),
+    /// The recorder thread could not be started.
+    Spawn(std::io::Error),
+    /// The recorder thread panicked.
+    Panicked,
 }
 
 impl std::fmt::Display for RecordError {
@@ -169,12 +171,21 @@ impl std::fmt::Display for RecordError {
                 write!(f, "cannot create the recording {}: {e}", path.display())
             }
             Self::Write(path, e) => write!(f, "cannot write the recording {}: {e}", path.display()),
-            Self::Thread(e) => write!(f, "the recorder thread failed: {e}"),
+            Self::Spawn(e) => write!(f, "the recorder thread failed: {e}"),
+            Self::Panicked => write!(f, "the recorder thread failed: it panicked"),
         }
     }
 }
 
-impl std::error::Error for RecordError {}
+impl std::error::Error for RecordError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Create(_, e) | Self::Spawn(e) => Some(e),
+            Self::Write(_, e) => Some(e),
+            Self::Panicked => None,
+        }
+    }
+}
 
 /// What a finished recording holds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -245,7 +256,7 @@ impl Recorder {
                         }
                     }
                 })
-                .map_err(|e| RecordError::Thread(e.to_string()))?
+                .map_err(RecordError::Spawn)?
         };
         Ok((
             Recorder {
@@ -269,9 +280,7 @@ impl Recorder {
     ) -> Result<RecordingSummary, RecordError> {
         self.stop.store(true, Ordering::Release);
         let thread = self.thread.take().expect("finish is called once");
-        let state = thread
-            .join()
-            .map_err(|_| RecordError::Thread("it panicked".into()))??;
+        let state = thread.join().map_err(|_| RecordError::Panicked)??;
         state.finish(report, tap.pushed, tap.dropped)
     }
 }
