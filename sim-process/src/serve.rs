@@ -7,7 +7,7 @@ use rally_runtime::loops::sim_loop::{
     EpisodeScore, Observation, SimBackend, SimLoopConfig, SimStep, serve_simulator,
 };
 use rally_runtime::record::recorder::SceneSource;
-use rally_sim::{BallDistribution, SimConfig, World};
+use rally_sim::{BallDistribution, SimConfig, ThrowError, World};
 use shm_schemas::robot::JOINT_COUNT;
 
 use crate::scene::Scene;
@@ -26,8 +26,10 @@ struct WorldBackend {
 }
 
 impl SimBackend for WorldBackend {
-    fn reset(&mut self, episode_seed: u64) -> Result<Observation, String> {
-        self.world.reset(episode_seed).map_err(|e| e.to_string())
+    type Error = ThrowError;
+
+    fn reset(&mut self, episode_seed: u64) -> Result<Observation, ThrowError> {
+        self.world.reset(episode_seed)
     }
 
     fn step(&mut self, velocities: &[f64; JOINT_COUNT]) -> SimStep {
