@@ -58,15 +58,10 @@ fn bad_input_is_one_line_and_exit_code_2() {
 #[test]
 fn probe_reports_the_probed_core_as_json() {
     let path = std::env::temp_dir().join(format!("rally-probe-{}.json", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_rally"))
-        .args(["probe", "--cores", "0", "--duration", "200ms", "--report"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = rally_test_kit::output_ok(
+        Command::new(env!("CARGO_BIN_EXE_rally"))
+            .args(["probe", "--cores", "0", "--duration", "200ms", "--report"])
+            .arg(&path),
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("core 0 clock-read gap"), "{stdout}");

@@ -18,15 +18,10 @@ fn single_and_hierarchical_blobs_swap_in_a_running_loop_without_a_miss() {
     );
     let combine = |name: &str, threshold: &str| {
         let path = scratch.path_str(name);
-        let out = Command::new(binary("policy-process"))
-            .args(["combine", "--forehand", &forehand, "--backhand", &backhand])
-            .args(["--threshold-x", threshold, "--output", &path])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        rally_test_kit::output_ok(
+            Command::new(binary("policy-process"))
+                .args(["combine", "--forehand", &forehand, "--backhand", &backhand])
+                .args(["--threshold-x", threshold, "--output", &path]),
         );
         std::fs::read(path).unwrap()
     };

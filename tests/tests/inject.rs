@@ -170,32 +170,24 @@ fn a_sweep_runs_each_delay_and_every_tick_past_the_deadline_misses() {
         scratch.path_str("sweep.svg"),
     );
     let policies = format!("{first},{second}");
-    let out = Command::new(binary("rally"))
-        .args([
-            "sweep",
-            "--inject",
-            "policy-delay=0ms..4ms",
-            "--steps",
-            "2",
-            "--throws",
-            "1",
-            "--policies",
-            &policies,
-            "--json",
-            &json,
-            "--svg",
-            &svg,
-            "--no-fifo",
-            "--wait",
-            "event",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = rally_test_kit::output_ok(Command::new(binary("rally")).args([
+        "sweep",
+        "--inject",
+        "policy-delay=0ms..4ms",
+        "--steps",
+        "2",
+        "--throws",
+        "1",
+        "--policies",
+        &policies,
+        "--json",
+        &json,
+        "--svg",
+        &svg,
+        "--no-fifo",
+        "--wait",
+        "event",
+    ]));
     let rows: Vec<serde_json::Value> =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(rows.len(), 4, "two policies at two delays");

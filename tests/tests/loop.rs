@@ -371,15 +371,10 @@ fn rally_play_and_trainer_eval_with_the_same_seed_play_the_same_throws() {
         )
     };
     let evaluated = |seed: &str, dist: &str| -> serde_json::Value {
-        let out = Command::new(binary("trainer"))
-            .args(["eval", "--params", blob, "--dist", dist, "--seed", seed])
-            .args(["--episodes", &THROWS.to_string(), "--json"])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        let out = rally_test_kit::output_ok(
+            Command::new(binary("trainer"))
+                .args(["eval", "--params", blob, "--dist", dist, "--seed", seed])
+                .args(["--episodes", &THROWS.to_string(), "--json"]),
         );
         serde_json::from_slice(&out.stdout).expect("trainer eval --json")
     };

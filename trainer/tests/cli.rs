@@ -8,37 +8,7 @@ mod support;
 use std::process::Command;
 
 use common::scratch_dir as scratch;
-use support::{assert_bad_input, trainer, trainer_ok, write};
-
-const SMALL: &str = r#"
-name = "small"
-seed = 5
-
-[policy]
-architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
-init_scale = 0.5
-
-[es]
-directions = 4
-sigma = 0.03
-repeats = 1
-top_directions = 2
-shaping = "centered_rank"
-state_normalization = true
-optimizer = { kind = "adam", learning_rate = 0.02 }
-
-[training]
-updates = 4
-threads = 2
-checkpoint_every = 1
-check_every = 2
-check_episodes = 8
-
-[[stages]]
-name = "only"
-ball = "forehand"
-rewards = { st = 1.0, dtr = 0.3, v = 0.1 }
-"#;
+use support::{SMALL, assert_bad_input, trainer, trainer_ok, write};
 
 #[test]
 fn bad_input_exits_2_with_one_line_naming_the_problem() {

@@ -9,7 +9,7 @@ mod support;
 use std::collections::BTreeMap;
 
 use common::scratch_dir as scratch;
-use support::{assert_bad_input, trainer, trainer_ok as ok};
+use support::{SMALL, assert_bad_input, trainer, trainer_ok as ok};
 
 /// A copy of the shipped blob (the one policy every checkout has; on today's robot it
 /// moves, hits now and then and touches the ball with its links).
@@ -183,45 +183,15 @@ fn bad_rollout_arguments_exit_2_with_one_line() {
     assert_eq!(missing.status.code(), Some(2));
 }
 
-const TINY: &str = r#"
-name = "tiny"
-seed = 5
-
-[policy]
-architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
-init_scale = 0.5
-
-[es]
-directions = 2
-sigma = 0.03
-repeats = 1
-top_directions = 2
-shaping = "centered_rank"
-state_normalization = true
-optimizer = { kind = "adam", learning_rate = 0.02 }
-
-[training]
-updates = 2
-threads = 1
-checkpoint_every = 1
-check_every = 2
-check_episodes = 4
-
-[[stages]]
-name = "only"
-ball = "forehand"
-rewards = { st = 1.0 }
-"#;
-
 #[test]
 fn a_checkpoint_refuses_to_resume_under_another_robot_model() {
     let dir = scratch("robot-model");
     let servo = dir.join("servo.toml");
-    std::fs::write(&servo, TINY).unwrap();
+    std::fs::write(&servo, SMALL).unwrap();
     let kinematic = dir.join("kinematic.toml");
     std::fs::write(
         &kinematic,
-        TINY.replace(
+        SMALL.replace(
             "[policy]",
             "[simulator]\nmotor = { model = \"kinematic\" }\nball_arm_contact = false\n\n[policy]",
         ),

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -653,21 +652,15 @@ struct Published {
 pub struct SimLoop<B: SimBackend> {
     config: SimLoopConfig,
     backend: B,
-    /// Kept alive for the run: it is what other processes see as this instance's simulator.
-    _node: Node<Ipc>,
+    /// The simulator's node (kept alive for the run: it is what other processes see as this
+    /// instance's simulator), its services and its ports.
+    ports: ipc::SimulatorPorts,
     /// Cleans a lost peer's resources off the control thread.
     cleaner: ipc::DeadNodeCleaner,
-    observations: Publisher<Ipc, ObservationFrame, ()>,
-    commands: Subscriber<Ipc, CommandFrame, ()>,
-    observation_ready: Notifier<Ipc>,
-    /// Tells whether any policy waits on `observation_ready` (`--wait event`).
-    ready_service: ipc::ObservationReadyService,
     /// The next tick's observation, loaned and written ahead of its deadline (lockstep: at
     /// the end of the previous tick; realtime: while spinning, after the rehearsal): at the
     /// deadline only the send time is written before it goes out.
     next_observation: Option<SampleMut<Ipc, ObservationFrame, ()>>,
-    observation_service: ipc::ObservationService,
-    command_service: ipc::CommandService,
     pacer: Option<Pacer>,
     latency: LatencySet,
     slowest: SlowestTicks,
@@ -716,18 +709,10 @@ impl<B: SimBackend> SimLoop<B> {
     pub fn new(config: &SimLoopConfig, mut backend: B) -> Result<Self, SimServeError> {
         config.validate().map_err(SimServeError::InvalidArguments)?;
         let instance = &config.instance;
-        let ipc::SimulatorPorts {
-            node,
-            observation_service,
-            command_service,
-            ready_service,
-            observations,
-            commands,
-            observation_ready,
-        } = ipc::SimulatorPorts::open(instance)?;
+        let ports = ipc::SimulatorPorts::open(instance)?;
         let standby = config
             .standby_after_us
-            .map(|after_us| StandbyLink::open(&node, instance, after_us * 1000))
+            .map(|after_us| StandbyLink::open(&ports.node, instance, after_us * 1000))
             .transpose()?;
         let state = backend
             .reset(episode_seed(config.seed, 0))
@@ -743,15 +728,9 @@ impl<B: SimBackend> SimLoop<B> {
         Ok(Self {
             config: config.clone(),
             backend,
-            _node: node,
+            ports,
             cleaner,
-            observations,
-            commands,
-            observation_ready,
-            ready_service,
             next_observation: None,
-            observation_service,
-            command_service,
             pacer: None,
             latency: LatencySet::default(),
             slowest: SlowestTicks::default(),
@@ -800,11 +779,17 @@ impl<B: SimBackend> SimLoop<B> {
         let give_up = monotonic_ns() + (self.config.connect_timeout_s.max(0.0) * 1e9) as u64;
         loop {
             let subscribed = self
+                .ports
                 .observation_service
                 .dynamic_config()
                 .number_of_subscribers()
                 > 0;
-            let publishing = self.command_service.dynamic_config().number_of_publishers() > 0;
+            let publishing = self
+                .ports
+                .command_service
+                .dynamic_config()
+                .number_of_publishers()
+                > 0;
             let standby = self.standby.as_ref().is_none_or(StandbyLink::is_connected);
             if subscribed && publishing && standby {
                 return Ok(());
@@ -982,10 +967,10 @@ impl<B: SimBackend> SimLoop<B> {
         let pacer = self.pacer.as_mut()?;
         // Once per tick, before the spin: a subscriber that connected since the last tick (a
         // restarted policy) is mapped now, not inside the spin or the send.
-        let _ = self.observations.update_connections();
+        let _ = self.ports.observations.update_connections();
         let mut warm = WarmUp {
-            commands: &self.commands,
-            observations: &self.observations,
+            commands: &self.ports.commands,
+            observations: &self.ports.observations,
             prepared: &mut self.next_observation,
             frame,
             loan_pending: true,
@@ -1348,7 +1333,7 @@ impl<B: SimBackend> SimLoop<B> {
         match self.next_observation.as_mut() {
             Some(sample) => *sample.payload_mut() = frame,
             None => {
-                let sample = self.observations.loan_uninit().map_err(|e| {
+                let sample = self.ports.observations.loan_uninit().map_err(|e| {
                     SimServeError::Transport(TransportError::new("loan observation", e))
                 })?;
                 self.next_observation = Some(sample.write_payload(frame));
@@ -1387,8 +1372,14 @@ impl<B: SimBackend> SimLoop<B> {
         // slot on each call (about 1.5 us on the project's VM), during which the command
         // cannot be received (a listener that connects later is picked up by the first
         // notify after it is counted).
-        if self.ready_service.dynamic_config().number_of_listeners() > 0 {
-            let _ = self.observation_ready.notify();
+        if self
+            .ports
+            .ready_service
+            .dynamic_config()
+            .number_of_listeners()
+            > 0
+        {
+            let _ = self.ports.observation_ready.notify();
         }
         Ok((send_ns, send_returned_ns, frame))
     }
@@ -1448,7 +1439,7 @@ impl<B: SimBackend> SimLoop<B> {
         sequence: u64,
     ) -> Result<Option<(CommandFrame, u64)>, SimServeError> {
         loop {
-            match self.commands.receive() {
+            match self.ports.commands.receive() {
                 Ok(Some(sample)) => {
                     let receive_ns = monotonic_ns();
                     let command = *sample.payload();

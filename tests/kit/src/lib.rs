@@ -10,6 +10,8 @@
 //! that asked for it: the test harness's own threads, and other tests running in
 //! parallel, allocate at will. It depends on nothing, so any crate can take it as a
 //! dev-dependency without a cycle.
+//!
+//! Also the one way a test runs a program that must succeed: [`output_ok`].
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -97,6 +99,20 @@ pub fn during<T>(work: impl FnOnce() -> T) -> (T, Counts) {
     let result = work();
     set_counting(was);
     (result, counts() - before)
+}
+
+/// Runs `command` to its end and returns its output; panics with its stderr unless it
+/// exited successfully.
+pub fn output_ok(command: &mut std::process::Command) -> std::process::Output {
+    let out = command.output().expect("the program starts");
+    assert!(
+        out.status.success(),
+        "{:?} failed ({}): {}",
+        command,
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
 }
 
 #[cfg(test)]

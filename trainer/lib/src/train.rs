@@ -246,6 +246,72 @@ fn summarize_of<'a>(outcomes: impl Iterator<Item = &'a EpisodeOutcome>) -> Batch
     }
 }
 
+/// One training algorithm as its run loop sees it: ES ([`Trainer`]) and PPO
+/// ([`crate::ppo::PpoTrainer`]) share [`run_updates`].
+pub(crate) trait UpdateSteps {
+    /// The experiment being trained.
+    fn experiment(&self) -> &Experiment;
+    /// Updates done so far.
+    fn updates_done(&self) -> u64;
+    /// One update.
+    fn step(&mut self) -> Result<UpdateMetrics, TrainError>;
+    /// Appends an update's metrics to the run's log.
+    fn log_update(&mut self, metrics: &UpdateMetrics) -> Result<(), TrainError>;
+    /// Writes the run's checkpoint.
+    fn checkpoint(&self) -> Result<(), TrainError>;
+}
+
+/// Runs updates until the experiment's total, `max_updates` more, or `stop` is set (checked
+/// between updates); checkpoints every `checkpoint_every` updates and whenever it returns.
+pub(crate) fn run_updates(
+    trainer: &mut impl UpdateSteps,
+    max_updates: Option<u64>,
+    stop: &AtomicBool,
+    on_update: &mut dyn FnMut(&UpdateMetrics),
+) -> Result<RunEnd, TrainError> {
+    let total = trainer.experiment().training.updates;
+    let target = match max_updates {
+        Some(n) => (trainer.updates_done() + n).min(total),
+        None => total,
+    };
+    let mut end = RunEnd::Finished;
+    while trainer.updates_done() < target {
+        if stop.load(Ordering::Relaxed) {
+            end = RunEnd::Interrupted;
+            break;
+        }
+        let metrics = trainer.step()?;
+        trainer.log_update(&metrics)?;
+        on_update(&metrics);
+        if trainer
+            .updates_done()
+            .is_multiple_of(trainer.experiment().training.checkpoint_every)
+        {
+            trainer.checkpoint()?;
+        }
+    }
+    trainer.checkpoint()?;
+    Ok(end)
+}
+
+impl<E: Environment> UpdateSteps for Trainer<E> {
+    fn experiment(&self) -> &Experiment {
+        &self.experiment
+    }
+    fn updates_done(&self) -> u64 {
+        self.progress.es.update
+    }
+    fn step(&mut self) -> Result<UpdateMetrics, TrainError> {
+        self.update()
+    }
+    fn log_update(&mut self, metrics: &UpdateMetrics) -> Result<(), TrainError> {
+        Ok(self.log.append(metrics)?)
+    }
+    fn checkpoint(&self) -> Result<(), TrainError> {
+        self.write_checkpoint()
+    }
+}
+
 /// An ES training run in its run directory: the experiment, the worker pool, the ES state and
 /// curriculum position, and the metrics log.
 pub struct Trainer<E> {
@@ -444,30 +510,7 @@ impl<E: Environment> Trainer<E> {
         stop: &AtomicBool,
         on_update: &mut dyn FnMut(&UpdateMetrics),
     ) -> Result<RunEnd, TrainError> {
-        let target = match max_updates {
-            Some(n) => (self.progress.es.update + n).min(self.experiment.training.updates),
-            None => self.experiment.training.updates,
-        };
-        let mut end = RunEnd::Finished;
-        while self.progress.es.update < target {
-            if stop.load(Ordering::Relaxed) {
-                end = RunEnd::Interrupted;
-                break;
-            }
-            let metrics = self.update()?;
-            self.log.append(&metrics)?;
-            on_update(&metrics);
-            if self
-                .progress
-                .es
-                .update
-                .is_multiple_of(self.experiment.training.checkpoint_every)
-            {
-                self.write_checkpoint()?;
-            }
-        }
-        self.write_checkpoint()?;
-        Ok(end)
+        run_updates(self, max_updates, stop, on_update)
     }
 
     /// One ES update (plus the periodic check and a stage change when due).

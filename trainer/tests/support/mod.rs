@@ -39,3 +39,34 @@ pub fn write(dir: &Path, name: &str, text: &str) -> String {
     std::fs::write(&path, text).unwrap();
     path.to_str().unwrap().to_string()
 }
+
+/// A small experiment that trains in well under a second (4 updates of 4 directions).
+pub const SMALL: &str = r#"
+name = "small"
+seed = 5
+
+[policy]
+architecture = { kind = "cnn", channels = [8, 12, 8], gated = [true, true, false] }
+init_scale = 0.5
+
+[es]
+directions = 4
+sigma = 0.03
+repeats = 1
+top_directions = 2
+shaping = "centered_rank"
+state_normalization = true
+optimizer = { kind = "adam", learning_rate = 0.02 }
+
+[training]
+updates = 4
+threads = 2
+checkpoint_every = 1
+check_every = 2
+check_episodes = 8
+
+[[stages]]
+name = "only"
+ball = "forehand"
+rewards = { st = 1.0, dtr = 0.3, v = 0.1 }
+"#;

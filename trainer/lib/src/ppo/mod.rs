@@ -971,6 +971,24 @@ pub struct PpoTrainer<E> {
     log: MetricsLog,
 }
 
+impl<E: Environment> crate::train::UpdateSteps for PpoTrainer<E> {
+    fn experiment(&self) -> &Experiment {
+        &self.experiment
+    }
+    fn updates_done(&self) -> u64 {
+        self.progress.ppo.update
+    }
+    fn step(&mut self) -> Result<UpdateMetrics, TrainError> {
+        self.update()
+    }
+    fn log_update(&mut self, metrics: &UpdateMetrics) -> Result<(), TrainError> {
+        Ok(self.log.append(metrics)?)
+    }
+    fn checkpoint(&self) -> Result<(), TrainError> {
+        self.write_checkpoint()
+    }
+}
+
 impl<E: Environment> PpoTrainer<E> {
     /// Starts a fresh run in `run_dir` or, with `resume`, continues the one there.
     pub fn start(
@@ -1105,31 +1123,7 @@ impl<E: Environment> PpoTrainer<E> {
         stop: &AtomicBool,
         on_update: &mut dyn FnMut(&UpdateMetrics),
     ) -> Result<RunEnd, TrainError> {
-        let total = self.experiment.training.updates;
-        let target = match max_updates {
-            Some(n) => (self.progress.ppo.update + n).min(total),
-            None => total,
-        };
-        let mut end = RunEnd::Finished;
-        while self.progress.ppo.update < target {
-            if stop.load(Ordering::Relaxed) {
-                end = RunEnd::Interrupted;
-                break;
-            }
-            let metrics = self.update()?;
-            self.log.append(&metrics)?;
-            on_update(&metrics);
-            if self
-                .progress
-                .ppo
-                .update
-                .is_multiple_of(self.experiment.training.checkpoint_every)
-            {
-                self.write_checkpoint()?;
-            }
-        }
-        self.write_checkpoint()?;
-        Ok(end)
+        crate::train::run_updates(self, max_updates, stop, on_update)
     }
 
     /// One PPO update: collect, build the batch, optimize, and the periodic check.
