@@ -217,6 +217,7 @@ impl ObservationFrame {
     };
 
     /// The observation the frame carries.
+    #[inline]
     pub fn observation(&self) -> Observation {
         Observation {
             joints: self.joints,

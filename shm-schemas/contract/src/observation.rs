@@ -23,12 +23,14 @@ impl Observation {
     };
 
     /// Whether every value is finite.
+    #[inline]
     pub fn is_finite(&self) -> bool {
         self.joints.iter().chain(&self.ball).all(|v| v.is_finite())
     }
 
     /// The observation vector: the joint positions in contract order, then the ball's
     /// x, y, z.
+    #[inline]
     pub fn to_array(&self) -> [f64; OBS_LEN] {
         std::array::from_fn(|i| {
             if i < JOINT_COUNT {
@@ -40,11 +42,13 @@ impl Observation {
     }
 
     /// [`Self::to_array`] in single precision, the policy network's input.
+    #[inline]
     pub fn to_f32(&self) -> [f32; OBS_LEN] {
         self.to_array().map(|v| v as f32)
     }
 
     /// The inverse of [`Self::to_array`].
+    #[inline]
     pub fn from_array(values: &[f64; OBS_LEN]) -> Self {
         Self {
             joints: std::array::from_fn(|i| values[i]),
