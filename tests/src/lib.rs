@@ -1,8 +1,9 @@
 //! Helpers for tests that start Rally's processes from the same target directory as the test
 //! executable: the real binaries (`sim-process`, `policy-process`, `rally`; this crate's
-//! tests) and the runtime's fake backends (`examples/fake_node`; `rally-runtime`'s process
-//! tests use this library as a dev-dependency). Also the checks both kinds of process tests
-//! share.
+//! tests) and the runtime's serve loops over fake backends (this crate's `examples/fake_node`,
+//! driven through [`fake`]). Also the checks both kinds of process tests share.
+
+pub mod fake;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
@@ -34,7 +35,7 @@ pub fn binary(name: &str) -> PathBuf {
     let path = profile_dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build the workspace first (cargo build --release --workspace; `cargo test -p rally-runtime` builds its examples)",
+        "{} is missing: build the workspace first (cargo build --release --workspace; `cargo test -p rally-tests` builds its examples)",
         path.display()
     );
     path

@@ -1,15 +1,14 @@
 //! The serve loops in real processes over real iceoryx2 (the fake backends of
 //! `examples/fake_node.rs`): determinism, start orders, every fault of the issue.
 
-mod support;
-
 use std::time::Duration;
 
 use rally_runtime::accounting::report::{Fault, RunReport};
 use rally_runtime::accounting::slowest_ticks::SLOWEST_KEPT;
 use rally_runtime::loops::params::{PublishError, publish_params};
+use rally_tests::fake::*;
+use rally_tests::*;
 use shm_schemas::frames::{InstanceName, ObservationFrame, command_flags, observation_flags};
-use support::*;
 
 fn lockstep_run(
     scratch: &Scratch,
@@ -299,7 +298,7 @@ fn bad_blobs_are_rejected_with_a_reason_and_a_good_one_swaps_without_a_miss() {
         matches!(send(&oversized), Err(PublishError::TooLarge { len }) if len == oversized.len())
     );
 
-    let rally = env!("CARGO_BIN_EXE_rally");
+    let rally = binary("rally");
     let corrupt = scratch.path_str("corrupt.bin");
     std::fs::write(&corrupt, b"garbage").unwrap();
     let out = std::process::Command::new(rally)

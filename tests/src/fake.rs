@@ -1,7 +1,7 @@
-//! The fake simulator/policy processes (`examples/fake_node.rs`) on top of the process helpers
-//! of the `rally-tests` library (scratch directories, child processes, shared checks).
+//! The fake simulator/policy processes (this crate's `examples/fake_node.rs`: the runtime's
+//! serve loops over trivial backends) on top of this library's process helpers.
 
-pub use rally_tests::*;
+use crate::{Proc, Scratch};
 
 /// The fake backends' executable, `target/<profile>/examples/fake_node`.
 pub const FAKE_NODE: &str = "examples/fake_node";

@@ -3,8 +3,6 @@
 //! answers the ticks of a stopped policy, its answers are accounted apart from the policy's,
 //! it follows the policy's parameters, and the options that cannot work are refused.
 
-mod support;
-
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
@@ -12,8 +10,9 @@ use rally_runtime::accounting::misses::MissCause;
 use rally_runtime::accounting::report::Fault;
 use rally_runtime::loops::policy_loop::{PolicyLoopConfig, ServeRole};
 use rally_runtime::plumbing::realtime::RealtimeRequest;
+use rally_tests::fake::*;
+use rally_tests::*;
 use shm_schemas::frames::{CommandFrame, command_flags};
-use support::*;
 
 type CommandSubscriber = iceoryx2::port::subscriber::Subscriber<ipc::Service, CommandFrame, ()>;
 
@@ -223,7 +222,7 @@ fn a_blob_reaches_the_standby_only_once_the_policy_accepted_it() {
     let original = standby_hash(&mut seen).expect("the standby answers");
 
     let publish = |path: &str| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_rally"))
+        std::process::Command::new(binary("rally"))
             .args(["publish", "--instance", &scratch.instance, "--params", path])
             .output()
             .unwrap()
@@ -291,7 +290,7 @@ fn a_standby_that_cannot_work_is_refused_with_one_line() {
         assert!(err.contains(expected), "{extra:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{err}");
 
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_rally"))
+        let out = std::process::Command::new(binary("rally"))
             .arg("play")
             .args(extra)
             .output()
