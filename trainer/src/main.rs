@@ -564,10 +564,7 @@ fn train_lead(
     let sim = experiment.clone();
     let make = move || {
         let ball = sim.stages[0].ball;
-        SimEnvironment::new(
-            sim.sim_config(ball)
-                .map_err(|e| EnvironmentError::Config(e.to_string()))?,
-        )
+        SimEnvironment::new(sim.sim_config(ball).map_err(EnvironmentError::Settings)?)
     };
     let total = experiment.training.updates;
     let check_every = experiment.training.check_every;

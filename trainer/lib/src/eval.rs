@@ -363,11 +363,9 @@ fn run_policy_episode<E: Environment>(
     loop {
         obs_sums
             .push(&observation.to_array())
-            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+            .map_err(EnvironmentError::Statistics)?;
         let input = observation.to_f32();
-        let actions = policy
-            .act(&input)
-            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        let actions = policy.act(&input).map_err(EnvironmentError::Act)?;
         match env.step(&actions_to_velocities(&actions))? {
             Some(next) => observation = next,
             None => break,

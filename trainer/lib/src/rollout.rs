@@ -33,28 +33,60 @@ pub trait Environment: Send {
     fn trace(&self) -> EpisodeTrace<'_>;
 }
 
-/// Why an episode could not be run; carries a one-line description from the simulator.
-#[derive(Clone, Debug, PartialEq)]
+/// Why an episode could not be run: the simulator's or the policy's own error.
+#[derive(Debug)]
 pub enum EnvironmentError {
-    /// The simulator configuration was refused (its message).
-    Config(String),
-    /// The simulator could not start the episode (its message).
-    Reset(String),
-    /// The policy produced or was given a non-finite value.
-    Policy(String),
+    /// The experiment's simulator settings were refused.
+    Settings(crate::config::SimConfigError),
+    /// The simulator refused its configuration.
+    World(rally_sim::WorldError),
+    /// The simulator could not start the episode.
+    Reset(rally_sim::ThrowError),
+    /// The policy refused to act (a non-finite observation or normalization).
+    Act(rally_policy::ActError),
+    /// The episode's observation statistics refused an observation.
+    Statistics(rally_policy::ObsStatsError),
+    /// The policy could not take the parameters it was given.
+    Swap(rally_policy::SwapError),
+    /// A joint velocity command was not finite.
+    NonFiniteCommand {
+        /// The joint, in contract order.
+        joint: usize,
+    },
 }
 
 impl std::fmt::Display for EnvironmentError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            EnvironmentError::Config(m) => write!(f, "simulator configuration: {m}"),
-            EnvironmentError::Reset(m) => write!(f, "episode reset: {m}"),
-            EnvironmentError::Policy(m) => write!(f, "policy: {m}"),
+            EnvironmentError::Settings(e) => write!(f, "simulator configuration: {e}"),
+            EnvironmentError::World(e) => write!(f, "simulator configuration: {e}"),
+            EnvironmentError::Reset(e) => write!(f, "episode reset: {e}"),
+            EnvironmentError::Act(e) => write!(f, "policy: {e}"),
+            EnvironmentError::Statistics(e) => write!(f, "policy: {e}"),
+            EnvironmentError::Swap(e) => write!(f, "policy: {e}"),
+            EnvironmentError::NonFiniteCommand { joint } => {
+                write!(
+                    f,
+                    "policy: the velocity command of joint {joint} is not finite"
+                )
+            }
         }
     }
 }
 
-impl std::error::Error for EnvironmentError {}
+impl std::error::Error for EnvironmentError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            EnvironmentError::Settings(e) => Some(e),
+            EnvironmentError::World(e) => Some(e),
+            EnvironmentError::Reset(e) => Some(e),
+            EnvironmentError::Act(e) => Some(e),
+            EnvironmentError::Statistics(e) => Some(e),
+            EnvironmentError::Swap(e) => Some(e),
+            EnvironmentError::NonFiniteCommand { .. } => None,
+        }
+    }
+}
 
 /// The result of one episode, small and `Copy` so batches move no heap data.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -183,7 +215,7 @@ impl<E: Environment> Lane<E> {
         running
             .obs_sums
             .push(&running.observation.to_array())
-            .map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+            .map_err(EnvironmentError::Statistics)?;
         Ok(running.observation.to_f32())
     }
 
@@ -194,7 +226,7 @@ impl<E: Environment> Lane<E> {
         running: &mut Running,
         actions: Result<[f32; JOINT_COUNT], rally_policy::ActError>,
     ) -> Result<bool, EnvironmentError> {
-        let actions = actions.map_err(|e| EnvironmentError::Policy(e.to_string()))?;
+        let actions = actions.map_err(EnvironmentError::Act)?;
         match self.env.step(&actions_to_velocities(&actions))? {
             Some(next) => {
                 running.observation = next;

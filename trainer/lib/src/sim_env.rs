@@ -40,8 +40,7 @@ impl SimEnvironment {
 
     /// A fresh world of `config`; `EnvironmentError::Config` when the simulator rejects it.
     pub fn new(config: SimConfig) -> Result<Self, EnvironmentError> {
-        let world =
-            World::new(config.clone()).map_err(|e| EnvironmentError::Config(e.to_string()))?;
+        let world = World::new(config.clone()).map_err(EnvironmentError::World)?;
         Ok(Self {
             collision: Vec::with_capacity(config.time_limit_steps + 1),
             config,
@@ -64,7 +63,7 @@ impl Environment for SimEnvironment {
         let observation = self
             .world
             .reset(episode_seed)
-            .map_err(|e| EnvironmentError::Reset(e.to_string()))?;
+            .map_err(EnvironmentError::Reset)?;
         self.collision.clear();
         Ok(observation)
     }
@@ -98,5 +97,35 @@ impl Environment for SimEnvironment {
             throw_vy: record.throw.velocity.y,
             invalid_state,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error;
+
+    #[test]
+    fn a_refused_configuration_keeps_the_simulator_s_error() {
+        let config = SimConfig {
+            ball_radius: -1.0,
+            ..SimConfig::default()
+        };
+        let Err(error) = SimEnvironment::new(config) else {
+            panic!("a negative ball radius was accepted");
+        };
+        assert!(
+            matches!(
+                error,
+                EnvironmentError::World(rally_sim::WorldError::InvalidConfig(_))
+            ),
+            "{error:?}"
+        );
+        let source = error.source().expect("the simulator's error is kept");
+        assert!(source.to_string().contains("ball_radius"), "{source}");
+        assert!(
+            error.to_string().starts_with("simulator configuration: "),
+            "{error}"
+        );
     }
 }

@@ -363,7 +363,7 @@ fn environment_factory(
         SimEnvironment::new(
             experiment
                 .sim_config(ball)
-                .map_err(|e| EnvironmentError::Config(e.to_string()))?,
+                .map_err(EnvironmentError::Settings)?,
         )
     }
 }

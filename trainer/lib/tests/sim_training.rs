@@ -60,7 +60,7 @@ fn train(dir: &Path, threads: usize, run_for: Option<u64>, resume: bool) -> Chec
     let make = move || {
         SimEnvironment::new(
             sim.sim_config(sim.stages[0].ball)
-                .map_err(|e| EnvironmentError::Config(e.to_string()))?,
+                .map_err(EnvironmentError::Settings)?,
         )
     };
     let mut trainer = Trainer::start(experiment, dir, resume, threads, &make).unwrap();

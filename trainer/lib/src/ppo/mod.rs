@@ -597,10 +597,9 @@ impl<E: Environment> Actor<E> {
         weights: &RewardWeights,
         thresholds: &RewardThresholds,
     ) -> Result<EpisodeData, EnvironmentError> {
-        let policy_error = |e: String| EnvironmentError::Policy(e);
         self.policy
             .set_params(params)
-            .map_err(|e| policy_error(e.to_string()))?;
+            .map_err(EnvironmentError::Swap)?;
         self.policy.reset();
         let normalizer = *params.normalizer();
         let mut rng = ChaCha8Rng::seed_from_u64(noise_seed);
@@ -613,7 +612,7 @@ impl<E: Environment> Actor<E> {
         let mut first = true;
         loop {
             sums.push(&observation.to_array())
-                .map_err(|e| policy_error(e.to_string()))?;
+                .map_err(EnvironmentError::Statistics)?;
             let raw: [f32; OBS_LEN] = observation.to_f32();
             let normalized = normalizer.apply(&raw);
             if first {
@@ -624,10 +623,7 @@ impl<E: Environment> Actor<E> {
                 window[HISTORY_LEN - 1] = normalized;
             }
             windows.extend(window.as_flattened());
-            let mean = self
-                .policy
-                .act(&raw)
-                .map_err(|e| policy_error(e.to_string()))?;
+            let mean = self.policy.act(&raw).map_err(EnvironmentError::Act)?;
             fill_standard_normal(&mut rng, &mut noise);
             let mut sent = [0f32; JOINT_COUNT];
             for j in 0..JOINT_COUNT {
@@ -704,11 +700,13 @@ pub fn collect<E: Environment>(
             None => {}
         }
     }
-    if episodes.len() != count {
-        return Err(EnvironmentError::Policy(
-            "an episode failed (see the first error)".into(),
-        ));
-    }
+    // A slot stays empty only when a failed episode stopped the threads, and that episode's
+    // error was returned above.
+    assert_eq!(
+        episodes.len(),
+        count,
+        "an episode slot left empty without an error"
+    );
     Ok(episodes)
 }
 

@@ -72,8 +72,8 @@ impl Environment for ToyEnv {
         &mut self,
         velocities: &[f64; JOINT_COUNT],
     ) -> Result<Option<Observation>, EnvironmentError> {
-        if velocities.iter().any(|v| !v.is_finite()) {
-            return Err(EnvironmentError::Policy("non-finite velocity".into()));
+        if let Some(joint) = velocities.iter().position(|v| !v.is_finite()) {
+            return Err(EnvironmentError::NonFiniteCommand { joint });
         }
         for (j, v) in self.joints.iter_mut().zip(velocities) {
             *j += v * CONTROL_DT * 4.0;
