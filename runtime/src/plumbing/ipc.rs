@@ -181,99 +181,81 @@ impl std::error::Error for IpcError {
     }
 }
 
-/// iceoryx2's error for a service it could not open or create: one variant per messaging
-/// pattern (each has its own error type), and the refused service name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ServiceFailure {
-    /// The service name was refused.
-    Name(ServiceNameError),
-    /// A publish-subscribe service.
-    PublishSubscribe(PublishSubscribeOpenOrCreateError),
-    /// An event service.
-    Event(EventOpenOrCreateError),
-    /// A request-response service.
-    RequestResponse(RequestResponseOpenOrCreateError),
-}
-
-impl ServiceFailure {
-    /// The iceoryx2 error itself.
-    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
-        match self {
-            Self::Name(e) => e,
-            Self::PublishSubscribe(e) => e,
-            Self::Event(e) => e,
-            Self::RequestResponse(e) => e,
+/// Declares an enum over iceoryx2 error types, one variant per type, with `error()` (the
+/// iceoryx2 value itself), a Display that is iceoryx2's, `source()` and a `From` for each
+/// type: the one shape of [`ServiceFailure`], [`PortFailure`] and [`TransportFailure`].
+macro_rules! iceoryx2_failure {
+    ($(#[$meta:meta])* $name:ident { $($(#[$variant_meta:meta])* $variant:ident($error:ty)),* $(,)? }) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub enum $name {
+            $($(#[$variant_meta])* $variant($error)),*
         }
+
+        impl $name {
+            /// The iceoryx2 error itself.
+            pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
+                match self {
+                    $(Self::$variant(e) => e),*
+                }
+            }
+        }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                fmt::Display::fmt(self.error(), f)
+            }
+        }
+
+        impl std::error::Error for $name {
+            fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+                Some(self.error())
+            }
+        }
+
+        $(impl From<$error> for $name {
+            fn from(e: $error) -> Self {
+                Self::$variant(e)
+            }
+        })*
+    };
+}
+
+iceoryx2_failure! {
+    /// iceoryx2's error for a service it could not open or create: one variant per messaging
+    /// pattern (each has its own error type), and the refused service name.
+    ServiceFailure {
+        /// The service name was refused.
+        Name(ServiceNameError),
+        /// A publish-subscribe service.
+        PublishSubscribe(PublishSubscribeOpenOrCreateError),
+        /// An event service.
+        Event(EventOpenOrCreateError),
+        /// A request-response service.
+        RequestResponse(RequestResponseOpenOrCreateError),
     }
 }
 
-impl fmt::Display for ServiceFailure {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        fmt::Display::fmt(self.error(), f)
+iceoryx2_failure! {
+    /// iceoryx2's error for a port it could not create: one variant per kind of port (each
+    /// has its own error type).
+    PortFailure {
+        /// A publisher.
+        Publisher(PublisherCreateError),
+        /// A subscriber.
+        Subscriber(SubscriberCreateError),
+        /// A notifier.
+        Notifier(NotifierCreateError),
+        /// A listener.
+        Listener(ListenerCreateError),
+        /// A request-response server.
+        Server(ServerCreateError),
+        /// A request-response client.
+        Client(ClientCreateError),
     }
-}
-
-impl std::error::Error for ServiceFailure {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        Some(self.error())
-    }
-}
-
-impl From<ServiceNameError> for ServiceFailure {
-    fn from(e: ServiceNameError) -> Self {
-        Self::Name(e)
-    }
-}
-
-impl From<PublishSubscribeOpenOrCreateError> for ServiceFailure {
-    fn from(e: PublishSubscribeOpenOrCreateError) -> Self {
-        Self::PublishSubscribe(e)
-    }
-}
-
-impl From<EventOpenOrCreateError> for ServiceFailure {
-    fn from(e: EventOpenOrCreateError) -> Self {
-        Self::Event(e)
-    }
-}
-
-impl From<RequestResponseOpenOrCreateError> for ServiceFailure {
-    fn from(e: RequestResponseOpenOrCreateError) -> Self {
-        Self::RequestResponse(e)
-    }
-}
-
-/// iceoryx2's error for a port it could not create: one variant per kind of port (each has
-/// its own error type).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PortFailure {
-    /// A publisher.
-    Publisher(PublisherCreateError),
-    /// A subscriber.
-    Subscriber(SubscriberCreateError),
-    /// A notifier.
-    Notifier(NotifierCreateError),
-    /// A listener.
-    Listener(ListenerCreateError),
-    /// A request-response server.
-    Server(ServerCreateError),
-    /// A request-response client.
-    Client(ClientCreateError),
 }
 
 impl PortFailure {
-    /// The iceoryx2 error itself.
-    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
-        match self {
-            Self::Publisher(e) => e,
-            Self::Subscriber(e) => e,
-            Self::Notifier(e) => e,
-            Self::Listener(e) => e,
-            Self::Server(e) => e,
-            Self::Client(e) => e,
-        }
-    }
-
     /// The kind of port, as [`IpcError::Port`]'s message names it.
     pub fn port(&self) -> &'static str {
         match self {
@@ -286,37 +268,6 @@ impl PortFailure {
         }
     }
 }
-
-impl fmt::Display for PortFailure {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        fmt::Display::fmt(self.error(), f)
-    }
-}
-
-impl std::error::Error for PortFailure {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        Some(self.error())
-    }
-}
-
-macro_rules! port_failure_from {
-    ($($variant:ident($error:ty)),* $(,)?) => {
-        $(impl From<$error> for PortFailure {
-            fn from(e: $error) -> Self {
-                Self::$variant(e)
-            }
-        })*
-    };
-}
-
-port_failure_from!(
-    Publisher(PublisherCreateError),
-    Subscriber(SubscriberCreateError),
-    Notifier(NotifierCreateError),
-    Listener(ListenerCreateError),
-    Server(ServerCreateError),
-    Client(ClientCreateError),
-);
 
 /// A send, receive, loan, wait or notify on an open port that iceoryx2 refused: what Rally
 /// was doing, and iceoryx2's error. Copy and allocation-free, so that the hot path can
@@ -351,68 +302,24 @@ impl std::error::Error for TransportError {
     }
 }
 
-/// iceoryx2's error of a [`TransportError`]: one variant per operation (each has its own
-/// error type).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TransportFailure {
-    /// Loaning a sample.
-    Loan(LoanError),
-    /// Sending a sample.
-    Send(SendError),
-    /// Sending a request.
-    RequestSend(RequestSendError),
-    /// Receiving a sample.
-    Receive(ReceiveError),
-    /// Waiting on a listener.
-    Wait(ListenerWaitError),
-    /// Notifying listeners.
-    Notify(NotifierNotifyError),
-}
-
-impl TransportFailure {
-    /// The iceoryx2 error itself.
-    pub fn error(&self) -> &(dyn std::error::Error + Send + Sync + 'static) {
-        match self {
-            Self::Loan(e) => e,
-            Self::Send(e) => e,
-            Self::RequestSend(e) => e,
-            Self::Receive(e) => e,
-            Self::Wait(e) => e,
-            Self::Notify(e) => e,
-        }
+iceoryx2_failure! {
+    /// iceoryx2's error of a [`TransportError`]: one variant per operation (each has its own
+    /// error type).
+    TransportFailure {
+        /// Loaning a sample.
+        Loan(LoanError),
+        /// Sending a sample.
+        Send(SendError),
+        /// Sending a request.
+        RequestSend(RequestSendError),
+        /// Receiving a sample.
+        Receive(ReceiveError),
+        /// Waiting on a listener.
+        Wait(ListenerWaitError),
+        /// Notifying listeners.
+        Notify(NotifierNotifyError),
     }
 }
-
-impl fmt::Display for TransportFailure {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        fmt::Display::fmt(self.error(), f)
-    }
-}
-
-impl std::error::Error for TransportFailure {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        Some(self.error())
-    }
-}
-
-macro_rules! transport_failure_from {
-    ($($variant:ident($error:ty)),* $(,)?) => {
-        $(impl From<$error> for TransportFailure {
-            fn from(e: $error) -> Self {
-                Self::$variant(e)
-            }
-        })*
-    };
-}
-
-transport_failure_from!(
-    Loan(LoanError),
-    Send(SendError),
-    RequestSend(RequestSendError),
-    Receive(ReceiveError),
-    Wait(ListenerWaitError),
-    Notify(NotifierNotifyError),
-);
 
 /// Creates the node of `role` on `instance`. Signal handling is left to Rally (see
 /// [`crate::plumbing::shutdown`]) so that iceoryx2 installs no handlers of its own.
