@@ -122,9 +122,10 @@ fn lockstep_runs_with_the_same_seed_give_the_same_command_stream() {
 #[test]
 fn the_shipped_policy_in_lockstep_gives_the_pinned_command_streams() {
     let scratch = Scratch::new("play-pinned");
+    // The copy pinned with the trainer's golden outputs: a new default policy must not move these.
     let blob = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../policies/default.safetensors"
+        "/../trainer/tests/golden/policy.safetensors"
     );
     for (seed, cycles, hash) in [
         ("11", 776, "a19982bd1fa0d2e4"),

@@ -19,12 +19,10 @@ fn golden(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn shipped_policy() -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../policies/default.safetensors")
-        .to_str()
-        .unwrap()
-        .to_string()
+/// A copy of the policy shipped when the outputs were pinned, so that shipping a new
+/// default policy does not move them.
+fn pinned_policy() -> String {
+    golden("policy.safetensors").to_str().unwrap().to_string()
 }
 
 fn json(text: &str) -> Value {
@@ -94,7 +92,7 @@ fn training_gives_the_pinned_checkpoint_policy_and_metrics_bit_for_bit() {
 
 #[test]
 fn evaluation_gives_the_pinned_report_on_both_distributions() {
-    let policy = shipped_policy();
+    let policy = pinned_policy();
     for (args, pinned) in [
         (
             vec![
