@@ -30,9 +30,8 @@ use std::borrow::Cow;
 pub enum TrainError {
     /// The experiment file is unusable.
     Experiment(ExperimentError),
-    /// The policy could not be built or saved (its message, naming the field where one is at
-    /// fault).
-    Policy(String),
+    /// The policy could not be built or saved.
+    Policy(PolicyError),
     /// The PPO model's tensors failed (candle's error is the source).
     Model(crate::ppo::model::ModelError),
     /// A stage's reward thresholds were refused.
@@ -67,7 +66,7 @@ impl std::fmt::Display for TrainError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             TrainError::Experiment(e) => write!(f, "{e}"),
-            TrainError::Policy(m) => write!(f, "policy: {m}"),
+            TrainError::Policy(e) => write!(f, "policy: {e}"),
             TrainError::Model(e) => write!(f, "policy: {e}"),
             TrainError::Thresholds(e) => write!(f, "policy: {e}"),
             TrainError::Environment(e) => write!(f, "{e}"),
@@ -95,8 +94,81 @@ impl std::error::Error for TrainError {
             TrainError::Io { error, .. } => Some(error),
             TrainError::Update(e) => Some(e),
             TrainError::Distributed(e) => Some(e),
-            TrainError::Policy(_) | TrainError::RunDirectory { .. } => None,
+            TrainError::Policy(e) => Some(e),
+            TrainError::RunDirectory { .. } => None,
         }
+    }
+}
+
+/// Why the run's policy could not be built, filtered or saved.
+#[derive(Debug)]
+pub enum PolicyError {
+    /// An architecture field (`field`) was refused.
+    Architecture {
+        /// The experiment's field: `policy.architecture` or `ppo.value_channels`.
+        field: &'static str,
+        /// The policy library's reason.
+        error: rally_policy::ArchError,
+    },
+    /// An action-filter cutoff (`field`) was refused.
+    ActionFilter {
+        /// The experiment's field.
+        field: &'static str,
+        /// The policy library's reason.
+        error: rally_policy::FilterError,
+    },
+    /// A flat parameter vector did not fit the architecture.
+    Weights(rally_policy::FlatError),
+    /// A blob could not be written.
+    Save(rally_policy::SaveError),
+    /// `algorithm = "ppo"` without a `[ppo]` table.
+    NoPpoTable,
+    /// PPO was asked to train an architecture other than the gated CNN.
+    PpoNeedsCnn,
+}
+
+impl std::fmt::Display for PolicyError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PolicyError::Architecture { field, error } => write!(f, "{field}: {error}"),
+            PolicyError::ActionFilter { field, error } => write!(f, "{field}: {error}"),
+            PolicyError::Weights(e) => write!(f, "{e}"),
+            PolicyError::Save(e) => write!(f, "{e}"),
+            PolicyError::NoPpoTable => write!(f, "ppo: the experiment has no [ppo] table"),
+            PolicyError::PpoNeedsCnn => {
+                write!(f, "policy.architecture: PPO trains the gated CNN only")
+            }
+        }
+    }
+}
+
+impl std::error::Error for PolicyError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            PolicyError::Architecture { error, .. } => Some(error),
+            PolicyError::ActionFilter { error, .. } => Some(error),
+            PolicyError::Weights(e) => Some(e),
+            PolicyError::Save(e) => Some(e),
+            PolicyError::NoPpoTable | PolicyError::PpoNeedsCnn => None,
+        }
+    }
+}
+
+impl From<PolicyError> for TrainError {
+    fn from(e: PolicyError) -> Self {
+        TrainError::Policy(e)
+    }
+}
+
+impl From<rally_policy::FlatError> for TrainError {
+    fn from(e: rally_policy::FlatError) -> Self {
+        TrainError::Policy(PolicyError::Weights(e))
+    }
+}
+
+impl From<rally_policy::SaveError> for TrainError {
+    fn from(e: rally_policy::SaveError) -> Self {
+        TrainError::Policy(PolicyError::Save(e))
     }
 }
 
@@ -126,8 +198,12 @@ impl From<MetricsLogError> for TrainError {
 
 /// The architecture an experiment asks for.
 pub fn architecture(experiment: &Experiment) -> Result<Architecture, TrainError> {
-    let invalid =
-        |e: rally_policy::ArchError| TrainError::Policy(format!("policy.architecture: {e}"));
+    let invalid = |error| {
+        TrainError::Policy(PolicyError::Architecture {
+            field: "policy.architecture",
+            error,
+        })
+    };
     Ok(match &experiment.policy.architecture {
         ArchitectureConfig::Cnn { channels, gated } => {
             Architecture::Cnn(CnnSpec::new(channels, gated).map_err(invalid)?)
@@ -150,12 +226,15 @@ pub fn initial_params(experiment: &Experiment) -> Result<PolicyParams, TrainErro
         .iter()
         .map(|&w| (f64::from(w) * experiment.policy.init_scale) as f32)
         .collect();
-    params
-        .set_flat(&scaled)
-        .map_err(|e| TrainError::Policy(e.to_string()))?;
+    params.set_flat(&scaled)?;
     params
         .set_action_filter_hz(experiment.policy.action_filter_hz)
-        .map_err(|e| TrainError::Policy(format!("policy.action_filter_hz: {e}")))?;
+        .map_err(|error| {
+            TrainError::Policy(PolicyError::ActionFilter {
+                field: "policy.action_filter_hz",
+                error,
+            })
+        })?;
     Ok(params)
 }
 
@@ -189,9 +268,7 @@ pub fn policy_params(
     state: &EsState,
 ) -> Result<PolicyParams, TrainError> {
     let mut params = template.clone();
-    params
-        .set_flat(&state.theta)
-        .map_err(|e| TrainError::Policy(e.to_string()))?;
+    params.set_flat(&state.theta)?;
     params.set_normalizer(normalizer(experiment, &state.obs_stats));
     params.set_provenance(Provenance {
         training_step: Some(state.update),
@@ -448,7 +525,12 @@ impl<E: Environment> Trainer<E> {
         let ball = experiment.stages[progress.stage].ball;
         template
             .set_action_filter_hz(experiment.stage_action_filter_hz(progress.stage))
-            .map_err(|e| TrainError::Policy(format!("action_filter_hz: {e}")))?;
+            .map_err(|error| {
+                TrainError::Policy(PolicyError::ActionFilter {
+                    field: "action_filter_hz",
+                    error,
+                })
+            })?;
         let mut workers = Vec::with_capacity(threads.max(1));
         for _ in 0..threads.max(1) {
             let (mut first, mut second) = (make_env()?, make_env()?);
@@ -659,7 +741,12 @@ impl<E: Environment> Trainer<E> {
             let ball = self.experiment.stages[self.progress.stage].ball;
             self.template
                 .set_action_filter_hz(self.experiment.stage_action_filter_hz(self.progress.stage))
-                .map_err(|e| TrainError::Policy(format!("action_filter_hz: {e}")))?;
+                .map_err(|error| {
+                    TrainError::Policy(PolicyError::ActionFilter {
+                        field: "action_filter_hz",
+                        error,
+                    })
+                })?;
             let filter = self.template.action_filter();
             for worker in self.pool.workers_mut() {
                 worker.set_ball(ball)?;
@@ -738,9 +825,7 @@ impl<E: Environment> Trainer<E> {
         });
         if better {
             let path = self.run_dir.join("best.safetensors");
-            params
-                .save(&path)
-                .map_err(|e| TrainError::Policy(e.to_string()))?;
+            params.save(&path)?;
             self.progress.best = Some(BestPolicy {
                 update: done,
                 stage: self.progress.stage,
@@ -757,9 +842,7 @@ impl<E: Environment> Trainer<E> {
     pub fn write_checkpoint(&self) -> Result<(), TrainError> {
         let dir = self.run_dir.join("checkpoints");
         let params = policy_params(&self.experiment, &self.template, &self.progress.es)?;
-        params
-            .save(dir.join("latest.safetensors"))
-            .map_err(|e| TrainError::Policy(e.to_string()))?;
+        params.save(dir.join("latest.safetensors"))?;
         self.progress.save(&dir.join("latest.json"))?;
         Ok(())
     }

@@ -222,3 +222,63 @@ fn a_stage_with_an_action_filter_trains_and_writes_blobs_with_it_across_a_resume
     assert_eq!(plain.stage, 1);
     assert_ne!(plain.es.theta, whole.es.theta);
 }
+
+#[test]
+fn policy_errors_name_the_field_and_keep_the_policy_librarys_cause() {
+    use rally_trainer::config::ArchitectureConfig;
+    use rally_trainer::train::{PolicyError, TrainError, architecture, initial_params};
+    use std::error::Error;
+
+    let mut experiment = toy_experiment(1);
+    experiment.policy.architecture = ArchitectureConfig::Cnn {
+        channels: vec![8, 12],
+        gated: vec![true, true, true],
+    };
+    let error = architecture(&experiment).unwrap_err();
+    assert!(
+        matches!(
+            error,
+            TrainError::Policy(PolicyError::Architecture {
+                field: "policy.architecture",
+                ..
+            })
+        ),
+        "{error:?}"
+    );
+    assert!(
+        error
+            .to_string()
+            .starts_with("policy: policy.architecture: ")
+    );
+    let cause = error.source().expect("the policy error");
+    assert!(
+        cause
+            .source()
+            .expect("the policy library's error")
+            .is::<rally_policy::ArchError>()
+    );
+
+    let mut experiment = toy_experiment(1);
+    experiment.policy.action_filter_hz = Some(-3.0);
+    let error = initial_params(&experiment).unwrap_err();
+    assert!(
+        matches!(
+            error,
+            TrainError::Policy(PolicyError::ActionFilter {
+                field: "policy.action_filter_hz",
+                ..
+            })
+        ),
+        "{error:?}"
+    );
+
+    let error = rally_trainer::ppo::layout(&toy_experiment(1)).unwrap_err();
+    assert!(
+        matches!(error, TrainError::Policy(PolicyError::NoPpoTable)),
+        "{error:?}"
+    );
+    assert_eq!(
+        error.to_string(),
+        "policy: ppo: the experiment has no [ppo] table"
+    );
+}

@@ -51,7 +51,7 @@ use crate::metrics_log::{MetricsLog, UpdateMetrics};
 use crate::rewards::{RewardThresholds, RewardWeights};
 use crate::rollout::{Environment, EnvironmentError, EpisodeOutcome, Job, Worker, WorkerPool};
 use crate::seeds;
-use crate::train::{RunEnd, TrainError, summarize};
+use crate::train::{PolicyError, RunEnd, TrainError, summarize};
 use model::{Layout, LossCoefficients, LossParts, MinibatchTensors, Model, ModelError};
 
 /// The checkpoint format of a PPO run (RUN/checkpoints/latest.json).
@@ -472,16 +472,8 @@ pub struct PpoCheckpoint {
 impl PpoCheckpoint {
     /// Writes the checkpoint as JSON to `path` via a temporary file and a rename.
     pub fn save(&self, path: &Path) -> Result<(), TrainError> {
-        let text = serde_json::to_string(self).map_err(|e| TrainError::Policy(e.to_string()))?;
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, text).map_err(|error| TrainError::Io {
-            path: tmp.clone(),
-            error,
-        })?;
-        std::fs::rename(&tmp, path).map_err(|error| TrainError::Io {
-            path: path.to_owned(),
-            error,
-        })
+        let text = serde_json::to_string(self).expect("a PPO checkpoint always serializes");
+        Ok(crate::checkpoint::write_atomically(path, text.as_bytes())?)
     }
 
     /// Reads a PPO checkpoint from `path`, rejecting another [`PPO_CHECKPOINT_FORMAT`].
@@ -513,14 +505,16 @@ pub fn layout(experiment: &Experiment) -> Result<Layout, TrainError> {
     let ppo = experiment
         .ppo
         .as_ref()
-        .ok_or_else(|| TrainError::Policy("ppo: the experiment has no [ppo] table".into()))?;
+        .ok_or(TrainError::Policy(PolicyError::NoPpoTable))?;
     let Architecture::Cnn(policy) = crate::train::architecture(experiment)? else {
-        return Err(TrainError::Policy(
-            "policy.architecture: PPO trains the gated CNN only".into(),
-        ));
+        return Err(TrainError::Policy(PolicyError::PpoNeedsCnn));
     };
-    let value = CnnSpec::new(&ppo.value_channels, &policy.gated())
-        .map_err(|e| TrainError::Policy(format!("ppo.value_channels: {e}")))?;
+    let value = CnnSpec::new(&ppo.value_channels, &policy.gated()).map_err(|error| {
+        TrainError::Policy(PolicyError::Architecture {
+            field: "ppo.value_channels",
+            error,
+        })
+    })?;
     Ok(Layout::new(policy, value))
 }
 
@@ -542,9 +536,7 @@ pub fn export_params(
     state: &PpoState,
 ) -> Result<PolicyParams, TrainError> {
     let mut params = PolicyParams::initialize(Architecture::Cnn(layout.policy), 0);
-    params
-        .set_flat(&state.params[..layout.policy_len])
-        .map_err(|e| TrainError::Policy(e.to_string()))?;
+    params.set_flat(&state.params[..layout.policy_len])?;
     params.set_normalizer(normalizer(experiment, &state.obs_stats));
     params.set_provenance(Provenance {
         training_step: Some(state.update),
@@ -999,7 +991,7 @@ impl<E: Environment> PpoTrainer<E> {
         let config = experiment
             .ppo
             .clone()
-            .ok_or_else(|| TrainError::Policy("ppo: the experiment has no [ppo] table".into()))?;
+            .ok_or(TrainError::Policy(PolicyError::NoPpoTable))?;
         let layout = layout(&experiment)?;
         let checkpoints = run_dir.join("checkpoints");
         let latest = checkpoints.join("latest.json");
@@ -1281,9 +1273,7 @@ impl<E: Environment> PpoTrainer<E> {
         });
         if better {
             let path = self.run_dir.join("best.safetensors");
-            params
-                .save(&path)
-                .map_err(|e| TrainError::Policy(e.to_string()))?;
+            params.save(&path)?;
             self.progress.best = Some(BestPolicy {
                 update: done,
                 stage: self.progress.stage,
@@ -1299,9 +1289,7 @@ impl<E: Environment> PpoTrainer<E> {
     /// `checkpoints/latest.json`.
     pub fn write_checkpoint(&self) -> Result<(), TrainError> {
         let dir = self.run_dir.join("checkpoints");
-        self.policy()?
-            .save(dir.join("latest.safetensors"))
-            .map_err(|e| TrainError::Policy(e.to_string()))?;
+        self.policy()?.save(dir.join("latest.safetensors"))?;
         self.progress.save(&dir.join("latest.json"))
     }
 }
