@@ -34,6 +34,7 @@ use rally_runtime::plumbing::shutdown;
 use rally_runtime::qualification::gaps::Stall;
 use rally_runtime::qualification::{pingpong, stall_probe};
 use rally_runtime::record::reader::Recording;
+use rally_runtime::record::view::{DEFAULT_MAX_TICKS, view_recording};
 use shm_schemas::frames::{InstanceName, MAX_PARAM_BLOB_BYTES};
 
 #[derive(Parser)]
@@ -65,6 +66,9 @@ enum Cmd {
     /// Play K throws at each of N injected policy delays (realtime), for one policy or
     /// several, and tabulate success, hits and misses per delay (and plot them as SVG).
     Sweep(SweepArgs),
+    /// Write a recording as one self-contained HTML page that replays it in 3-D, with a
+    /// timeline of each tick's latency and misses (docs/RECORDING.md, "Watch").
+    View(ViewArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
     PingpongEcho(EchoArgs),
@@ -271,6 +275,22 @@ struct ReplayArgs {
 }
 
 #[derive(Args)]
+struct ViewArgs {
+    /// The recording (`rally play|soak --record RUN.mcap`).
+    recording: PathBuf,
+    /// The page to write.
+    #[arg(long)]
+    output: PathBuf,
+    /// Show at most the first N ticks (the page holds about 300 bytes a tick).
+    #[arg(long, default_value_t = DEFAULT_MAX_TICKS as u64, value_parser = clap::value_parser!(u64).range(1..=MAX_VIEW_TICKS as u64))]
+    max_ticks: u64,
+}
+
+/// The most ticks a page holds: a day of the loop, about 2.6 GB of page (a browser needs
+/// several times that); anything more is a typing error.
+const MAX_VIEW_TICKS: usize = 8_640_000;
+
+#[derive(Args)]
 struct EchoArgs {
     #[arg(long)]
     instance: InstanceName,
@@ -313,6 +333,7 @@ fn main() -> ExitCode {
         Cmd::Probe(args) => probe(args),
         Cmd::Replay(args) => replay(args),
         Cmd::Sweep(args) => sweep(args),
+        Cmd::View(args) => view(args),
         Cmd::PingpongEcho(args) => echo(args),
     };
     match result {
@@ -1320,6 +1341,29 @@ fn sweep_svg(rows: &[SweepRow], policies: &[PathBuf]) -> String {
         );
     }
     svg + "</svg>\n"
+}
+
+/// `rally view`: the output's directory checked first, then the recording read (refused in
+/// one line as `rally replay` refuses it) and its first `--max-ticks` ticks written as one
+/// page.
+fn view(args: ViewArgs) -> Result<(), Failure> {
+    check_output_path("--output", &args.output).map_err(bad_input)?;
+    let viewed = view_recording(&args.recording, args.max_ticks as usize).map_err(bad_input)?;
+    let write = || -> std::io::Result<u64> {
+        let mut out = std::io::BufWriter::new(std::fs::File::create(&args.output)?);
+        viewed.view.write_html(&mut out)?;
+        drop(out);
+        Ok(std::fs::metadata(&args.output)?.len())
+    };
+    let bytes = write().map_err(|e| failed(format!("writing {}: {e}", args.output.display())))?;
+    println!(
+        "rally view: wrote {} ({} of {} ticks, {} marks, {bytes} bytes)",
+        args.output.display(),
+        viewed.view.ticks().len(),
+        viewed.observations,
+        viewed.view.marks().len(),
+    );
+    Ok(())
 }
 
 /// `rally replay`: read the recording (refused in one line if it is not a whole Rally

@@ -9,6 +9,7 @@
 pub mod reader;
 pub mod recorder;
 pub mod schemas;
+pub mod view;
 pub mod wire;
 
 /// The MCAP profile of a Rally recording (the header's `profile`): a reader refuses a file

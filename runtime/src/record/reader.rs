@@ -34,6 +34,17 @@ pub struct Recording {
     pub message_counts: std::collections::BTreeMap<String, u64>,
 }
 
+/// One message of a recording, as [`Recording::open_visiting`] shows it.
+#[derive(Debug, Clone, Copy)]
+pub struct RecordedMessage<'a> {
+    /// Its channel's topic.
+    pub topic: &'a str,
+    /// Its log time (CLOCK_MONOTONIC ns).
+    pub log_time: u64,
+    /// Its payload.
+    pub data: &'a [u8],
+}
+
 /// Why a file is not a recording `rally replay` can use.
 #[derive(Debug)]
 pub enum ReadRecordingError {
@@ -83,11 +94,25 @@ impl Recording {
     /// chunk (CRCs checked), every frame of the frame channels, the configuration and the
     /// report.
     pub fn open(path: &Path) -> Result<Recording, ReadRecordingError> {
-        let bytes = read_bounded(path)?;
-        Self::parse(path, &bytes)
+        Self::open_visiting(path, &mut |_| Ok(()))
     }
 
-    fn parse(path: &Path, bytes: &[u8]) -> Result<Recording, ReadRecordingError> {
+    /// [`Recording::open`] that also shows `visit` every message, in the file's order (the
+    /// order it was recorded in), e.g. the scene's (`rally view`). An `Err` of `visit`
+    /// refuses the file as corrupt with its message.
+    pub fn open_visiting(
+        path: &Path,
+        visit: &mut dyn FnMut(RecordedMessage<'_>) -> Result<(), String>,
+    ) -> Result<Recording, ReadRecordingError> {
+        let bytes = read_bounded(path)?;
+        Self::parse(path, &bytes, visit)
+    }
+
+    fn parse(
+        path: &Path,
+        bytes: &[u8],
+        visit: &mut dyn FnMut(RecordedMessage<'_>) -> Result<(), String>,
+    ) -> Result<Recording, ReadRecordingError> {
         let owned = || path.to_path_buf();
         let corrupt = |e: mcap::McapError| ReadRecordingError::Corrupt(owned(), one_line(&e));
         if !bytes.starts_with(mcap::MAGIC) {
@@ -118,6 +143,12 @@ impl Recording {
         for message in stream {
             let message = message.map_err(corrupt)?;
             let topic = message.channel.topic.as_str();
+            visit(RecordedMessage {
+                topic,
+                log_time: message.log_time,
+                data: &message.data,
+            })
+            .map_err(|e| ReadRecordingError::Corrupt(owned(), e))?;
             *recording
                 .message_counts
                 .entry(topic.to_string())
