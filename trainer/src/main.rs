@@ -91,8 +91,13 @@ enum Command {
         episodes: usize,
         #[arg(long)]
         seed: u64,
+        /// The CSV, one row per control step.
+        #[arg(long, required_unless_present = "view_html")]
+        output: Option<PathBuf>,
+        /// Also (or only) write the episodes as one HTML page that replays them in 3-D
+        /// (the page of `rally view`; at most 1,000 episodes).
         #[arg(long)]
-        output: PathBuf,
+        view_html: Option<PathBuf>,
         /// Take the simulator settings from this experiment file.
         #[arg(long)]
         config: Option<PathBuf>,
@@ -857,6 +862,107 @@ fn evaluate_hierarchical(
     ))
 }
 
+/// The most episodes `trainer rollout --view-html` puts in a page (about 50 MB of page).
+const MAX_VIEW_EPISODES: usize = 1_000;
+
+/// `trainer rollout`: the episodes of `trainer eval` as CSV rows and/or a page to watch.
+/// Both outputs are created before the first episode runs, so a path that cannot be written
+/// costs nothing.
+#[allow(clippy::too_many_arguments)]
+fn rollout(
+    params: &Path,
+    dist: BallDistribution,
+    episodes: usize,
+    seed: u64,
+    output: Option<&Path>,
+    view_html: Option<&Path>,
+    config: Option<&Path>,
+    disturbed: bool,
+) -> Result<String, Failure> {
+    check_episodes(episodes)?;
+    if view_html.is_some() && episodes > MAX_VIEW_EPISODES {
+        return Err(bad_input(format!(
+            "--view-html holds at most {MAX_VIEW_EPISODES} episodes, got --episodes {episodes}"
+        )));
+    }
+    let policy = load_policy(params)?;
+    let sim_config = evaluation_sim_config(dist, config, disturbed)?;
+    let ball_radius = sim_config.ball_radius;
+    let env = SimEnvironment::new(sim_config).map_err(bad_input)?;
+    let mut worker = Worker::new(env, &policy);
+    let create = |flag: &str, path: &Path| {
+        std::fs::File::create(path)
+            .map(std::io::BufWriter::new)
+            .map_err(|e| bad_input(format!("{flag} {}: {e}", path.display())))
+    };
+    let mut csv = output.map(|path| create("--output", path)).transpose()?;
+    let mut page = view_html
+        .map(|path| create("--view-html", path))
+        .transpose()?;
+    let mut viewer = page.is_some().then(|| {
+        let mut viewer = rally_trainer::view::EpisodeView::new(
+            format!(
+                "Rally: {}",
+                params.file_name().map_or_else(
+                    || params.display().to_string(),
+                    |n| n.to_string_lossy().into_owned()
+                )
+            ),
+            ball_radius,
+        );
+        viewer.set_source(format!(
+            "trainer rollout, policy {}, {dist}, seed {seed}, {episodes} episodes{}",
+            policy.content_hash(),
+            if disturbed { ", disturbed" } else { "" }
+        ));
+        viewer
+    });
+    if let Some(csv) = csv.as_mut() {
+        use std::io::Write;
+        writeln!(csv, "{}", rally_trainer::export::header())
+            .map_err(|e| failed(format!("writing the CSV: {e}")))?;
+    }
+    let outcomes = rally_trainer::export::run_episodes(
+        &mut worker,
+        &policy,
+        episodes,
+        seed,
+        &mut |episode, record| {
+            if let Some(csv) = csv.as_mut() {
+                rally_trainer::export::write_rows(episode, record, csv)?;
+            }
+            if let Some(viewer) = viewer.as_mut() {
+                viewer.add_episode(episode as u64, record);
+            }
+            Ok(())
+        },
+    )
+    .map_err(failed)?;
+    let rows: usize = outcomes.iter().map(|o| o.steps).sum();
+    let mut wrote = Vec::new();
+    if let (Some(mut csv), Some(path)) = (csv, output) {
+        use std::io::Write;
+        csv.flush()
+            .map_err(|e| failed(format!("writing the CSV: {e}")))?;
+        wrote.push(format!(
+            "{} ({episodes} episodes, {rows} rows)",
+            path.display()
+        ));
+    }
+    if let (Some(page), Some(viewer), Some(path)) = (page.as_mut(), viewer, view_html) {
+        let view = viewer.into_view();
+        view.write_html(page)
+            .map_err(|e| failed(format!("writing {}: {e}", path.display())))?;
+        wrote.push(format!(
+            "{} ({episodes} episodes, {} ticks, {} marks)",
+            path.display(),
+            view.ticks().len(),
+            view.marks().len()
+        ));
+    }
+    Ok(format!("wrote {}", wrote.join(" and ")))
+}
+
 fn run(cli: Cli) -> Result<String, Failure> {
     let distributed = matches!(
         cli.command,
@@ -907,31 +1013,19 @@ fn run(cli: Cli) -> Result<String, Failure> {
             episodes,
             seed,
             output,
+            view_html,
             config,
             disturbed,
-        } => {
-            check_episodes(episodes)?;
-            let policy = load_policy(&params)?;
-            let sim_config = evaluation_sim_config(dist, config.as_deref(), disturbed)?;
-            let env = SimEnvironment::new(sim_config).map_err(bad_input)?;
-            let mut worker = Worker::new(env, &policy);
-            let file = std::fs::File::create(&output)
-                .map_err(|e| bad_input(format!("--output {}: {e}", output.display())))?;
-            let mut writer = std::io::BufWriter::new(file);
-            let outcomes = rally_trainer::export::export_episodes(
-                &mut worker,
-                &policy,
-                episodes,
-                seed,
-                &mut writer,
-            )
-            .map_err(failed)?;
-            let rows: usize = outcomes.iter().map(|o| o.steps).sum();
-            Ok(format!(
-                "wrote {} ({episodes} episodes, {rows} rows)",
-                output.display()
-            ))
-        }
+        } => rollout(
+            &params,
+            dist,
+            episodes,
+            seed,
+            output.as_deref(),
+            view_html.as_deref(),
+            config.as_deref(),
+            disturbed,
+        ),
         Command::Suite { command } => suite(command),
         Command::Plot { run, output } => {
             let metrics = read_metrics(&run.join("metrics.jsonl")).map_err(bad_input)?;

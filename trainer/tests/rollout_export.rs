@@ -1,6 +1,8 @@
 //! `trainer rollout`: the CSV holds the episodes `trainer eval` runs for the same seed (its
-//! figures recomputed from the rows equal the evaluation's), bad arguments exit 2 with one
-//! line, and checkpoints refuse a robot model other than their own.
+//! figures recomputed from the rows equal the evaluation's), the `--view-html` page holds the
+//! same steps and draws in headless Chromium (which the test needs: `.ci/run` installs it),
+//! bad arguments exit 2 with one line, and checkpoints refuse a robot model other than
+//! their own.
 
 #[path = "../lib/tests/common/mod.rs"]
 mod common;
@@ -27,6 +29,7 @@ struct Row {
     episode: usize,
     v: [f64; 8],
     q: [f64; 8],
+    ball: [f64; 3],
     events: String,
 }
 
@@ -45,6 +48,7 @@ fn rows(csv: &str) -> Vec<Row> {
                 episode: cells[0].parse().unwrap(),
                 q: std::array::from_fn(|j| number(3 + j)),
                 v: std::array::from_fn(|j| number(11 + j)),
+                ball: std::array::from_fn(|k| number(27 + k)),
                 events: cells[30].to_string(),
             }
         })
@@ -136,6 +140,95 @@ fn the_exported_episodes_are_the_evaluations_episodes() {
 }
 
 #[test]
+fn the_view_page_holds_the_csvs_steps_and_draws_in_headless_chromium() {
+    let dir = scratch("export-view");
+    let params = shipped_policy(&dir);
+    let (csv, page) = (dir.join("episodes.csv"), dir.join("episodes.html"));
+    let common = ["--episodes", "4", "--seed", "5"];
+    let mut args = vec!["rollout", "--params", &params];
+    args.extend(common);
+    args.extend([
+        "--output",
+        csv.to_str().unwrap(),
+        "--view-html",
+        page.to_str().unwrap(),
+    ]);
+    let out = ok(&args);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        said.contains(" ticks, ") && said.contains(" and "),
+        "{said}"
+    );
+    let rows = rows(&std::fs::read_to_string(&csv).unwrap());
+    let html = std::fs::read_to_string(&page).unwrap();
+    let data = rally_view::embedded_data(&html).unwrap();
+    // One tick per row: the same episodes, the same ball.
+    assert_eq!(data["ticks"], rows.len());
+    let episodes = rally_view::decode_f64s(&data, "episode").unwrap();
+    assert!(
+        rows.iter()
+            .zip(&episodes)
+            .all(|(r, &e)| r.episode as f64 == e)
+    );
+    let tracks = data["tracks"].as_array().unwrap().len();
+    assert_eq!(tracks, 7, "the ball, five links, the paddle");
+    let samples = rally_view::decode_f32s(&data, "samples").unwrap();
+    for (index, row) in rows.iter().enumerate() {
+        let ball = &samples[index * tracks * 6..][..3];
+        assert!(
+            (0..3).all(|k| ball[k] == row.ball[k] as f32),
+            "step {index}: {ball:?} {:?}",
+            row.ball
+        );
+    }
+    // A hit mark where a row has the paddle event, a ball mark for each other event, and no
+    // latency: a rollout has none.
+    let marks = data["marks"].as_array().unwrap();
+    let hits: Vec<u64> = marks
+        .iter()
+        .filter(|m| m[1] == "hit")
+        .map(|m| m[0].as_u64().unwrap())
+        .collect();
+    let paddle_rows: Vec<u64> = (0..rows.len() as u64)
+        .filter(|&i| rows[i as usize].events.contains("paddle"))
+        .collect();
+    assert_eq!(hits, paddle_rows);
+    let events: usize = rows
+        .iter()
+        .filter(|r| !r.events.is_empty())
+        .map(|r| r.events.split('|').count())
+        .sum();
+    assert_eq!(marks.len(), events);
+    assert!(
+        rally_view::decode_f32s(&data, "latency_us")
+            .unwrap()
+            .iter()
+            .all(|v| v.is_nan())
+    );
+    // The page alone (no CSV) is the same page.
+    let alone = dir.join("alone.html");
+    let mut args = vec!["rollout", "--params", &params];
+    args.extend(common);
+    args.extend(["--view-html", alone.to_str().unwrap()]);
+    ok(&args);
+    assert_eq!(std::fs::read(&alone).unwrap(), html.as_bytes());
+
+    let result: serde_json::Value = serde_json::from_str(&rally_test_kit::chromium_selftest(
+        &page,
+        &dir.join("chromium"),
+    ))
+    .unwrap();
+    assert_eq!(result["errors"], serde_json::json!([]), "{result}");
+    assert_eq!(result["ticks"], rows.len(), "{result}");
+    let pixels = result["first"]["pixels"].as_f64().unwrap();
+    assert!(
+        result["first"]["drawn"].as_f64().unwrap() > 0.01 * pixels,
+        "{result}"
+    );
+    assert_eq!(result["changed"], true, "{result}");
+}
+
+#[test]
 fn bad_rollout_arguments_exit_2_with_one_line() {
     let dir = scratch("export-bad");
     let params = shipped_policy(&dir);
@@ -181,6 +274,23 @@ fn bad_rollout_arguments_exit_2_with_one_line() {
     );
     let missing = trainer(&["rollout", "--params", &params, "--seed", "1"]);
     assert_eq!(missing.status.code(), Some(2));
+    let page = |path: &str, episodes: &str| {
+        trainer(&[
+            "rollout",
+            "--params",
+            &params,
+            "--seed",
+            "1",
+            "--episodes",
+            episodes,
+            "--view-html",
+            path,
+        ])
+    };
+    assert_bad_input(&page("/nonexistent-dir/x.html", "1"), "--view-html");
+    let html = dir.join("x.html");
+    assert_bad_input(&page(html.to_str().unwrap(), "1001"), "--view-html");
+    assert!(!html.exists(), "a refused page is not written");
 }
 
 #[test]

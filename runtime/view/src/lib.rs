@@ -290,6 +290,46 @@ impl View {
     }
 }
 
+/// The data embedded in a page [`View::write_html`] wrote (for tests and tools that check
+/// a page): the JSON of [`View::to_json`].
+pub fn embedded_data(page: &str) -> Result<Value, String> {
+    let opening = "<script id=\"rally-view-data\" type=\"application/json\">";
+    let start = page
+        .find(opening)
+        .ok_or("the page has no rally-view-data element")?
+        + opening.len();
+    let length = page[start..]
+        .find("</script>")
+        .ok_or("the page's data element is not closed")?;
+    serde_json::from_str(&page[start..start + length]).map_err(|e| format!("the page's data: {e}"))
+}
+
+/// One of the data's base64 arrays of little-endian `Float32` (`samples`, `time_s`,
+/// `latency_us`).
+pub fn decode_f32s(data: &Value, key: &str) -> Result<Vec<f32>, String> {
+    Ok(decode(data, key)?
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+        .collect())
+}
+
+/// One of the data's base64 arrays of little-endian `Float64` (`tick`, `episode`).
+pub fn decode_f64s(data: &Value, key: &str) -> Result<Vec<f64>, String> {
+    Ok(decode(data, key)?
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect())
+}
+
+fn decode(data: &Value, key: &str) -> Result<Vec<u8>, String> {
+    let text = data[key]
+        .as_str()
+        .ok_or_else(|| format!("the data has no array {key}"))?;
+    base64::engine::general_purpose::STANDARD
+        .decode(text)
+        .map_err(|e| format!("the data's {key}: {e}"))
+}
+
 /// Rotates `v` by the unit quaternion `q` (x, y, z, w).
 pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
     let [x, y, z, w] = q;
@@ -314,19 +354,6 @@ pub fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn decode(data: &Value, key: &str) -> Vec<u8> {
-        base64::engine::general_purpose::STANDARD
-            .decode(data[key].as_str().expect("a base64 string"))
-            .expect("valid base64")
-    }
-
-    fn f32s(bytes: &[u8]) -> Vec<f32> {
-        bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
 
     fn two_track_view() -> View {
         let tracks = vec![
@@ -373,20 +400,17 @@ mod tests {
         let data = view.to_json();
         assert_eq!(data["format"], DATA_FORMAT);
         assert_eq!(data["ticks"], 2);
-        let samples = f32s(&decode(&data, "samples"));
+        let samples = decode_f32s(&data, "samples").unwrap();
         assert_eq!(samples.len(), 2 * 2 * SAMPLE_WIDTH);
         assert_eq!(&samples[..3], &[0.1, 0.2, 0.3]);
         assert_eq!(&samples[6..12], &[0.0, 0.0, 0.0, 0.0, 0.0, 0.29]);
         assert!(samples[12..18].iter().all(|v| v.is_nan()));
         assert_eq!(&samples[18..24], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
-        let latency = f32s(&decode(&data, "latency_us"));
+        let latency = decode_f32s(&data, "latency_us").unwrap();
         assert_eq!(latency[0], 123.5);
         assert!(latency[1].is_nan());
-        let ticks: Vec<f64> = decode(&data, "tick")
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect();
-        assert_eq!(ticks, [7.0, 8.0]);
+        assert_eq!(decode_f64s(&data, "tick").unwrap(), [7.0, 8.0]);
+        assert_eq!(decode_f64s(&data, "episode").unwrap(), [0.0, 1.0]);
         assert_eq!(data["marks"][1], json!([1, "miss", "policy_late"]));
         assert_eq!(data["tracks"][1]["shape"], "cylinder");
     }
@@ -403,10 +427,7 @@ mod tests {
             page.matches("</script>").count(),
             TEMPLATE.matches("</script>").count()
         );
-        let start = page.find("type=\"application/json\">").unwrap() + 24;
-        let end = start + page[start..].find("</script>").unwrap();
-        let data: Value = serde_json::from_str(&page[start..end]).unwrap();
-        assert_eq!(data, view.to_json());
+        assert_eq!(embedded_data(&page).unwrap(), view.to_json());
         // Self-contained: no script, style or image fetched from anywhere.
         for needle in ["http:", "https:", "src=", "href=", "url(", "import "] {
             assert!(!page.contains(needle), "the page contains {needle:?}");

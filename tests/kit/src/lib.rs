@@ -11,7 +11,8 @@
 //! parallel, allocate at will. It depends on nothing, so any crate can take it as a
 //! dev-dependency without a cycle.
 //!
-//! Also the one way a test runs a program that must succeed: [`output_ok`].
+//! Also the one way a test runs a program that must succeed: [`output_ok`]; and the one way
+//! a test opens a `rally view` page in headless Chromium: [`chromium_selftest`].
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -113,6 +114,64 @@ pub fn output_ok(command: &mut std::process::Command) -> std::process::Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
+}
+
+/// The Chromium the page tests drive: `RALLY_CHROMIUM`, else `chromium` or
+/// `chromium-browser` on the PATH. Panics, saying that Chromium is needed, when none runs:
+/// a page test fails without it, it does not skip (`.ci/run` installs Debian's).
+pub fn chromium() -> String {
+    let candidates = match std::env::var("RALLY_CHROMIUM") {
+        Ok(path) => vec![path],
+        Err(_) => vec!["chromium".into(), "chromium-browser".into()],
+    };
+    for candidate in &candidates {
+        let runs = std::process::Command::new(candidate)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if runs {
+            return candidate.clone();
+        }
+    }
+    panic!(
+        "the page test needs Chromium: none of {candidates:?} runs (apt-get install chromium, as .ci/run does, or set RALLY_CHROMIUM)"
+    );
+}
+
+/// Opens the `rally view` page `page` at `#selftest` in headless Chromium (its profile in
+/// `profile_dir`) and returns the text its self-test hook wrote into `<pre id="selftest">`
+/// (JSON: docs/RECORDING.md, "Watch"); panics if the browser failed or the page wrote none.
+pub fn chromium_selftest(page: &std::path::Path, profile_dir: &std::path::Path) -> String {
+    // Virtual time: the page's load and its hook run before the budget is spent however
+    // slowly the machine goes; `timeout` only keeps a hung browser from hanging the test.
+    let out = output_ok(
+        std::process::Command::new("timeout")
+            .arg("300")
+            .arg(chromium())
+            .args([
+                "--headless=new",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--no-first-run",
+                "--window-size=1000,700",
+                "--virtual-time-budget=10000",
+            ])
+            .arg(format!("--user-data-dir={}", profile_dir.display()))
+            .arg("--dump-dom")
+            .arg(format!("file://{}#selftest", page.display())),
+    );
+    let dom = String::from_utf8_lossy(&out.stdout);
+    let opening = "<pre id=\"selftest\">";
+    let start = dom
+        .find(opening)
+        .unwrap_or_else(|| panic!("the page wrote no #selftest result; its DOM: {dom}"))
+        + opening.len();
+    let length = dom[start..].find("</pre>").expect("the result's end");
+    // The DOM dump escapes only &, < and > in text; the JSON has none but in strings.
+    dom[start..start + length]
+        .replace("&lt;", "<")
+        .replace("&gt;", ">")
+        .replace("&amp;", "&")
 }
 
 #[cfg(test)]

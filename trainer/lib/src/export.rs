@@ -7,6 +7,7 @@ use std::io::Write;
 
 use rally_contract::robot::{CONTROL_DT, JOINT_COUNT, JOINT_NAMES};
 use rally_policy::PolicyParams;
+use rally_sim::EpisodeRecord;
 
 use crate::rewards::{RewardThresholds, RewardWeights};
 use crate::rollout::{EnvironmentError, EpisodeOutcome, Worker};
@@ -59,11 +60,30 @@ pub fn export_episodes(
     eval_seed: u64,
     out: &mut dyn Write,
 ) -> Result<Vec<EpisodeOutcome>, ExportError> {
+    writeln!(out, "{}", header()).map_err(ExportError::Write)?;
+    let outcomes = run_episodes(
+        worker,
+        params,
+        episodes,
+        eval_seed,
+        &mut |episode, record| write_rows(episode, record, out),
+    )?;
+    out.flush().map_err(ExportError::Write)?;
+    Ok(outcomes)
+}
+
+/// Runs the episodes of [`export_episodes`] and shows each one's record to `each` (with
+/// its number, from 0) as it ends; returns each episode's outcome.
+pub fn run_episodes(
+    worker: &mut Worker<SimEnvironment>,
+    params: &PolicyParams,
+    episodes: usize,
+    eval_seed: u64,
+    each: &mut dyn FnMut(usize, &EpisodeRecord) -> Result<(), ExportError>,
+) -> Result<Vec<EpisodeOutcome>, ExportError> {
     worker.set_normalizer(*params.normalizer());
     worker.load_parameters(params.flat(), None);
-    writeln!(out, "{}", header()).map_err(ExportError::Write)?;
     let mut outcomes = Vec::with_capacity(episodes);
-    let mut line = String::new();
     for episode in 0..episodes {
         let seed = seeds::eval_episode(eval_seed, episode as u64);
         let outcome = worker
@@ -73,33 +93,42 @@ pub fn export_episodes(
                 &RewardThresholds::default(),
             )
             .map_err(ExportError::Environment)?;
-        let record = worker.environment().record();
-        for step in 0..record.steps() {
-            use std::fmt::Write as _;
-            line.clear();
-            let t = (step + 1) as f64 * CONTROL_DT;
-            let _ = write!(line, "{episode},{},{t}", step + 1);
-            for values in [
-                &record.joint_positions[step],
-                &record.joint_velocities[step],
-                &record.commands[step],
-            ] {
-                for value in values.iter().take(JOINT_COUNT) {
-                    let _ = write!(line, ",{value}");
-                }
-            }
-            let ball = record.ball_positions[step];
-            let _ = write!(line, ",{},{},{},", ball.x, ball.y, ball.z);
-            for (index, event) in record.events[step].all().enumerate() {
-                if index > 0 {
-                    line.push('|');
-                }
-                line.push_str(event.name());
-            }
-            writeln!(out, "{line}").map_err(ExportError::Write)?;
-        }
+        each(episode, worker.environment().record())?;
         outcomes.push(outcome);
     }
-    out.flush().map_err(ExportError::Write)?;
     Ok(outcomes)
+}
+
+/// The CSV rows of episode `episode` (after [`header`]), one per control step.
+pub fn write_rows(
+    episode: usize,
+    record: &EpisodeRecord,
+    out: &mut dyn Write,
+) -> Result<(), ExportError> {
+    let mut line = String::new();
+    for step in 0..record.steps() {
+        use std::fmt::Write as _;
+        line.clear();
+        let t = (step + 1) as f64 * CONTROL_DT;
+        let _ = write!(line, "{episode},{},{t}", step + 1);
+        for values in [
+            &record.joint_positions[step],
+            &record.joint_velocities[step],
+            &record.commands[step],
+        ] {
+            for value in values.iter().take(JOINT_COUNT) {
+                let _ = write!(line, ",{value}");
+            }
+        }
+        let ball = record.ball_positions[step];
+        let _ = write!(line, ",{},{},{},", ball.x, ball.y, ball.z);
+        for (index, event) in record.events[step].all().enumerate() {
+            if index > 0 {
+                line.push('|');
+            }
+            line.push_str(event.name());
+        }
+        writeln!(out, "{line}").map_err(ExportError::Write)?;
+    }
+    Ok(())
 }

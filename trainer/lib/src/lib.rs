@@ -43,6 +43,8 @@ pub mod suite;
 pub mod trace;
 /// The ES training loop of one run: checkpoints, checks, curriculum.
 pub mod train;
+/// Rollout episodes as a page to watch in 3-D (`trainer rollout --view-html`).
+pub mod view;
 
 pub use rally_contract::Observation;
 pub use rally_contract::robot::OBS_LEN;
