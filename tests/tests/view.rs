@@ -219,6 +219,10 @@ fn bad_input_is_refused_in_one_line_with_exit_2_and_nothing_written() {
             "--max-ticks".into(),
         ),
         (vec!["view", &recording], "--output".into()),
+        (
+            vec!["view", &recording, "--output", &recording],
+            "is the recording itself".into(),
+        ),
     ] {
         let out = rally(&args);
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -230,4 +234,9 @@ fn bad_input_is_refused_in_one_line_with_exit_2_and_nothing_written() {
         );
         assert!(!Path::new(&page).exists(), "{args:?} wrote a page");
     }
+    assert_eq!(
+        std::fs::read(&recording).unwrap(),
+        bytes,
+        "the recording is intact"
+    );
 }

@@ -885,6 +885,33 @@ fn rollout(
             "--view-html holds at most {MAX_VIEW_EPISODES} episodes, got --episodes {episodes}"
         )));
     }
+    // Neither output may be an input or the other output: creating it would empty it.
+    let same_file = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    for (flag, path) in [("--output", output), ("--view-html", view_html)] {
+        let Some(path) = path else { continue };
+        let inputs = [Some(("--params", params)), config.map(|c| ("--config", c))];
+        if let Some((input, _)) = inputs
+            .into_iter()
+            .flatten()
+            .find(|(_, p)| same_file(path, p))
+        {
+            return Err(bad_input(format!(
+                "{flag} {} is the {input} file",
+                path.display()
+            )));
+        }
+    }
+    if let (Some(csv), Some(page)) = (output, view_html)
+        && same_file(csv, page)
+    {
+        return Err(bad_input(format!(
+            "--output and --view-html are both {}",
+            csv.display()
+        )));
+    }
     let policy = load_policy(params)?;
     let sim_config = evaluation_sim_config(dist, config, disturbed)?;
     let ball_radius = sim_config.ball_radius;

@@ -291,6 +291,24 @@ fn bad_rollout_arguments_exit_2_with_one_line() {
     let html = dir.join("x.html");
     assert_bad_input(&page(html.to_str().unwrap(), "1001"), "--view-html");
     assert!(!html.exists(), "a refused page is not written");
+    // An output that is an input, or both outputs one file, is refused before it is emptied.
+    let before = std::fs::read(&params).unwrap();
+    assert_bad_input(&page(&params, "1"), "is the --params file");
+    assert_eq!(std::fs::read(&params).unwrap(), before);
+    let both = trainer(&[
+        "rollout",
+        "--params",
+        &params,
+        "--seed",
+        "1",
+        "--episodes",
+        "1",
+        "--output",
+        out,
+        "--view-html",
+        out,
+    ]);
+    assert_bad_input(&both, "are both");
 }
 
 #[test]

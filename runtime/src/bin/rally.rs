@@ -1348,6 +1348,12 @@ fn sweep_svg(rows: &[SweepRow], policies: &[PathBuf]) -> String {
 /// page.
 fn view(args: ViewArgs) -> Result<(), Failure> {
     check_output_path("--output", &args.output).map_err(bad_input)?;
+    if same_file(&args.output, &args.recording) {
+        return Err(bad_input(format!(
+            "--output {} is the recording itself",
+            args.output.display()
+        )));
+    }
     let viewed = view_recording(&args.recording, args.max_ticks as usize).map_err(bad_input)?;
     let write = || -> std::io::Result<u64> {
         let mut out = std::io::BufWriter::new(std::fs::File::create(&args.output)?);
@@ -1364,6 +1370,14 @@ fn view(args: ViewArgs) -> Result<(), Failure> {
         viewed.view.marks().len(),
     );
     Ok(())
+}
+
+/// Whether `a` and `b` name one existing file.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
 }
 
 /// `rally replay`: read the recording (refused in one line if it is not a whole Rally
