@@ -122,6 +122,8 @@ fn a_recording_views_in_headless_chromium_and_scrubbing_changes_the_picture() {
     );
     assert!(result["later"]["drawn"].as_f64().unwrap() > 0.01 * pixels);
     assert_eq!(result["changed"], true, "{result}");
+    // Play, pressed at the first tick, moves the picture on.
+    assert!(result["played_to"].as_u64().unwrap() > 0, "{result}");
 }
 
 #[test]

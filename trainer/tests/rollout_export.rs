@@ -226,6 +226,8 @@ fn the_view_page_holds_the_csvs_steps_and_draws_in_headless_chromium() {
         "{result}"
     );
     assert_eq!(result["changed"], true, "{result}");
+    // Play, pressed at the first tick, moves the picture on.
+    assert!(result["played_to"].as_u64().unwrap() > 0, "{result}");
 }
 
 #[test]
