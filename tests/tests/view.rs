@@ -78,6 +78,14 @@ fn a_recording_views_in_headless_chromium_and_scrubbing_changes_the_picture() {
     let data = view(&recording, &page, &[]);
     // Every observation is a tick of the page, with both throws' episodes.
     assert_eq!(data["ticks"], report.cycles, "{}", data["source"]);
+    assert!(
+        data["source"]
+            .as_str()
+            .unwrap()
+            .starts_with("lockstep recording, seed 0, 2 throws"),
+        "{}",
+        data["source"]
+    );
     let ticks = rally_view::decode_f64s(&data, "tick").unwrap();
     assert_eq!(ticks.len() as u64, report.cycles);
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "ticks in order");

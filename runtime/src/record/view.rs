@@ -137,10 +137,18 @@ pub fn view_recording(path: &Path, max_ticks: usize) -> Result<RecordingView, Re
         view.deadline_us = recording.config["command_deadline_us"].as_f64();
     }
     let observations = recording.observations.len();
+    // A soak runs for a duration and records throws as 0.
+    let length = match (
+        recording.config["throws"].as_u64(),
+        recording.config["duration_s"].as_f64(),
+    ) {
+        (Some(throws), _) if throws > 0 => format!("{throws} throws"),
+        (_, Some(seconds)) => format!("{seconds} s"),
+        _ => "?".into(),
+    };
     view.source = format!(
-        "{mode} recording, seed {}, {} throws, {observations} ticks, {} misses",
+        "{mode} recording, seed {}, {length}, {observations} ticks, {} misses",
         recording.config["seed"],
-        recording.config["throws"],
         misses.len()
     );
     if sampled.len() < observations {
