@@ -1,8 +1,8 @@
 //! `rally view` (docs/RECORDING.md, "Watch") with the real binaries: a lockstep recording
 //! becomes a page whose embedded data holds every tick, and the page, opened in headless
 //! Chromium with its `#selftest` hook, loads without an error, draws a non-empty frame and
-//! draws another picture after the scrub bar moves; a realtime recording's misses are
-//! marked at their ticks; bad input is refused in one line with exit 2 before anything is
+//! draws another picture after the scrub bar moves; a realtime recording's misses and the
+//! hot standby's answers are marked at their ticks; bad input is refused in one line with exit 2 before anything is
 //! written.
 //!
 //! Needs Chromium (`chromium` on the PATH, or `RALLY_CHROMIUM`): `.ci/run` installs
@@ -188,6 +188,52 @@ fn a_realtime_recordings_misses_and_deadline_are_on_the_timeline() {
         short["note"].as_str().unwrap().contains("the first 50 of"),
         "{short}"
     );
+}
+
+#[test]
+fn the_hot_standbys_answers_are_marked_on_the_timeline() {
+    let scratch = Scratch::new("view-standby");
+    // The policy holds ticks 100-104 for 5 ms; the standby answers them 500 us after their
+    // observations went out, so they are not misses but the standby's.
+    let (report, recording) = record(
+        &scratch,
+        4,
+        &[
+            "--throws",
+            "2",
+            "--wait",
+            "event",
+            "--standby-after-us",
+            "500",
+            "--inject",
+            "policy-delay=5ms,ticks=100..104",
+        ],
+    );
+    let data = view(&recording, &scratch.path_str("view.html"), &[]);
+    assert_eq!(data["ticks"], report.cycles);
+    let ticks = rally_view::decode_f64s(&data, "tick").unwrap();
+    let marked = |kind: &str| -> Vec<u64> {
+        data["marks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|m| m[1] == kind)
+            .map(|m| ticks[m[0].as_u64().unwrap() as usize] as u64)
+            .collect()
+    };
+    let (standby, missed) = (marked("standby"), marked("miss"));
+    // As many standby marks as the ticks the report says the standby answered in time, as
+    // many miss marks as misses; on a loaded machine the standby can be late too, so each
+    // held tick is the standby's or a miss.
+    assert_eq!(standby.len() as u64, report.standby_answers, "{standby:?}");
+    assert_eq!(missed.len() as u64, report.deadline_misses, "{missed:?}");
+    assert!(report.standby_answers > 0);
+    for tick in 100..=104 {
+        assert!(
+            standby.contains(&tick) || missed.contains(&tick),
+            "tick {tick} is neither the standby's nor a miss: {standby:?} {missed:?}"
+        );
+    }
 }
 
 #[test]

@@ -2,7 +2,8 @@
 //! `/scene` (its cubes, the table and the net, as in its first message; its spheres and
 //! cylinders, the ball, the arm's links and the paddle, at every tick), the ticks from the
 //! observation frames, each tick's end-to-end latency from `/rally/command`, and marks
-//! from `/rally/miss`, the standby's answers and `/rally/param_swap`. The runtime reads
+//! from `/rally/miss`, the standby's answers in time (the report's `standby_answers`) and
+//! `/rally/param_swap`. The runtime reads
 //! the scene as primitives, so it draws the arm without knowing its kinematics.
 
 use std::collections::HashMap;
@@ -71,9 +72,11 @@ pub fn view_recording(path: &Path, max_ticks: usize) -> Result<RecordingView, Re
                     .as_u64()
                     .ok_or_else(|| format!("a {} message has no tick", topics::COMMAND))?;
                 // The first command read for a tick is its answer (a late one comes later).
+                // A standby answer read after the deadline is a miss, not the standby's tick.
                 commands.entry(tick).or_insert((
                     command["end_to_end_us"].as_f64(),
-                    command["standby"].as_bool().unwrap_or(false),
+                    command["standby"].as_bool().unwrap_or(false)
+                        && command["on_time"].as_bool().unwrap_or(false),
                 ));
             }
             topics::MISS => {
