@@ -1,20 +1,22 @@
 #!/usr/bin/env python3
 """A `rally soak` under injected faults (issue 24): seeded random kill -9 of the policy
 process and of the hot standby (each restarted at once with its own command line, as a
-supervisor would), bad live parameter swaps, and the resident memory of every process
-sampled over the run. It then checks what the issue asks of such a run and prints one
-line per check and a JSON summary:
+supervisor would) and bad live parameter swaps. It then checks what the issue asks of such
+a run and prints one line per check and a JSON summary:
 
 - the soak completes (exit 0) within its duration plus a minute, no process hangs;
 - every bad swap is refused (`rally publish` exit 2, "rejected");
-- the report lists every injected fault: a `policy_lost` per policy kill, a standby fault
-  per standby kill;
-- no shared memory of the instance is left in /dev/shm;
-- every process's memory is flat (the last tenth of its samples within 10% of the first
-  tenth's median, at most 1 MiB more).
+- the report lists every injected fault: for each kill of the policy a `policy_lost`, for
+  each kill of the standby a `standby_lost`, at a tick between the cycles the report (kept
+  current on disk, `--report-every-s`) gave when the kill was sent and 30 s after;
+- no shared memory of the instance is left: no iceoryx2 service of the instance
+  (/tmp/iceoryx2/services names it) and no /dev/shm segment of those services;
+- every process's memory is flat, from the report's `memory` (which `rally` samples for
+  every process of the instance, restarted ones too): for each process sampled over at
+  least a tenth of the run, its last sample at most 10% and 1 MiB above its first.
 
     python3 benches/soak_faults.py --duration 3600 --kills 20 --bad-swaps 10 \
-        --json docs/measurements/soak-faults.json
+        --wait event --json docs/measurements/soak-faults.json
 
 Standard library only; Linux (/proc). Run after `cargo build --release --workspace`.
 """
@@ -25,10 +27,10 @@ import os
 import pathlib
 import random
 import signal
-import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -60,14 +62,36 @@ def role(argv):
     return None
 
 
-def rss_kib(pid):
+def alive(pid):
     try:
-        for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
+        state = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state not in ("Z", "X")
+    except (OSError, IndexError):
+        return False
+
+
+def instance_services(instance):
+    """The hashes of the iceoryx2 services of `instance` (their static configs name it)."""
+    hashes = set()
+    folder = pathlib.Path("/tmp/iceoryx2/services")
+    if not folder.is_dir():
+        return hashes
+    for path in folder.iterdir():
+        try:
+            text = path.read_text(errors="replace")
+        except OSError:
+            continue
+        if f'/{instance}/' in text:
+            hashes.add(path.name.split("_", 1)[-1].split(".")[0])
+    return hashes
+
+
+def report_cycles(path):
+    """The cycles of the report kept current on disk (0 before it is written)."""
+    try:
+        return json.loads(path.read_text()).get("cycles", 0)
+    except (OSError, ValueError):
+        return 0
 
 
 def bad_blobs(folder, good):
@@ -92,8 +116,9 @@ def bad_blobs(folder, good):
     return paths
 
 
-def shm_entries(instance):
-    return sorted(p.name for p in pathlib.Path("/dev/shm").iterdir() if instance in p.name)
+def shm_entries(hashes):
+    return sorted(p.name for p in pathlib.Path("/dev/shm").iterdir()
+                  if any(h in p.name for h in hashes))
 
 
 def main():
@@ -102,23 +127,33 @@ def main():
     parser.add_argument("--kills", type=int, default=20, help="kill -9 of policy or standby")
     parser.add_argument("--bad-swaps", type=int, default=10)
     parser.add_argument("--seed", type=int, default=20261222)
-    parser.add_argument("--sample-every-s", type=float, default=10.0)
+    parser.add_argument("--wait", choices=["spin", "event"], default="event",
+                        help="the policy's --wait (event: it does not spin a core)")
+    parser.add_argument("--bin-dir", type=pathlib.Path,
+                        help="where rally and its processes are (default: the build's)")
     parser.add_argument("--no-fifo", action="store_true", help="pass --no-fifo to rally soak")
+    parser.add_argument("--policy", type=pathlib.Path,
+                        default=REPO / "policies" / "default.safetensors",
+                        help="the policy, and the good blob the bad ones are made from")
     parser.add_argument("--json", type=pathlib.Path, help="write the summary here")
     args = parser.parse_args()
     if args.duration < 30 or args.kills < 0 or args.bad_swaps < 0:
         sys.exit("soak_faults: --duration must be at least 30 s, counts at least 0")
 
     rng = random.Random(args.seed)
-    bin_dir = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release"
+    bin_dir = args.bin_dir or \
+        pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release"
     rally = bin_dir / "rally"
+    if not args.policy.is_file():
+        sys.exit(f"soak_faults: the policy {args.policy} does not exist (pass --policy)")
     if not rally.exists():
         sys.exit(f"soak_faults: {rally} not built (cargo build --release --workspace)")
     scratch = pathlib.Path(tempfile.mkdtemp(prefix="rally-soak-faults-"))
     instance = f"soakfaults-{os.getpid()}"
     report_path = scratch / "report.json"
     command = [str(rally), "soak", "--duration", f"{args.duration}s", "--report",
-               str(report_path), "--instance", instance]
+               str(report_path), "--report-every-s", "5", "--instance", instance,
+               "--seed", str(args.seed), "--wait", args.wait, "--policy", str(args.policy)]
     if args.no_fifo:
         command.append("--no-fifo")
     started = time.monotonic()
@@ -127,37 +162,39 @@ def main():
 
     # The faults' times: spread over the middle of the run, seeded.
     span = (0.1 * args.duration, 0.85 * args.duration)
-    kills = sorted((rng.uniform(*span), rng.choice(["policy", "standby"]))
-                   for _ in range(args.kills))
+    # Half the kills for each (the odd one for the policy), in a seeded order.
+    victims = ["policy", "standby"] * (args.kills // 2) + ["policy"] * (args.kills % 2)
+    rng.shuffle(victims)
+    kills = sorted((rng.uniform(*span), who) for who in victims)
     swaps = sorted(rng.uniform(*span) for _ in range(args.bad_swaps))
-    blobs = bad_blobs(scratch, REPO / "policies" / "default.safetensors")
+    blobs = bad_blobs(scratch, args.policy)
     events = sorted([(t, "kill", who) for t, who in kills] + [(t, "swap", i)
                     for i, t in enumerate(swaps)])
 
     restarted = []  # processes this script started again
-    memory = {}  # (role, pid) -> [kib]
     done_kills = {"policy": 0, "standby": 0}
+    kill_log = []  # {"who", "at_s", "report_cycles"}
     swap_results = []
-    next_sample = 0.0
+    services = set()
+    next_scan = 0.0
+    output_lines = []
+    reader = threading.Thread(target=lambda: output_lines.extend(launcher.stdout), daemon=True)
+    reader.start()
     while launcher.poll() is None:
         now = time.monotonic() - started
-        if now >= next_sample:
-            processes = [(launcher.pid, ["rally"])] + children(launcher.pid) + \
-                [(p.pid, argv) for p, argv in restarted if p.poll() is None]
-            for pid, argv in processes:
-                name = "launcher" if argv == ["rally"] else role(argv)
-                kib = rss_kib(pid)
-                if name and kib is not None:
-                    memory.setdefault(f"{name}:{pid}", []).append(kib)
-            next_sample = now + args.sample_every_s
+        if now >= next_scan:
+            services |= instance_services(instance)
+            next_scan = now + 30.0
         if events and now >= events[0][0]:
             _, kind, what = events.pop(0)
             if kind == "kill":
                 targets = [(pid, argv) for pid, argv in children(launcher.pid)
                            + [(p.pid, argv) for p, argv in restarted if p.poll() is None]
-                           if role(argv) == what]
+                           if role(argv) == what and alive(pid)]
                 if targets:
                     pid, argv = targets[0]
+                    kill_log.append({"who": what, "at_s": round(now, 1),
+                                     "report_cycles": report_cycles(report_path)})
                     os.kill(pid, signal.SIGKILL)
                     done_kills[what] += 1
                     time.sleep(1.0)
@@ -173,7 +210,9 @@ def main():
         if time.monotonic() - started > args.duration + 60:
             launcher.kill()
             break
-    output = launcher.communicate()[0]
+    launcher.wait()
+    reader.join(timeout=10)
+    output = "".join(output_lines)
     wall = time.monotonic() - started
     # Restarted processes end with the simulator; give them a few seconds.
     deadline = time.monotonic() + 10
@@ -185,18 +224,34 @@ def main():
             hung.append(" ".join(argv))
             process.kill()
 
+    time.sleep(5)  # the simulator's dead-node cleaner and the last nodes' exits
     report = json.loads(report_path.read_text()) if report_path.exists() else {}
-    faults = report.get("faults", [])
-    kinds = [f.get("kind", "") if isinstance(f, dict) else str(f) for f in faults]
-    lost = sum(1 for k in kinds if k == "policy_lost")
-    standby_faults = sum(1 for k in kinds if "standby" in k)
+    faults = [f for f in report.get("faults", []) if isinstance(f, dict)]
+    lost = sum(1 for f in faults if f.get("kind") == "policy_lost")
+    standby_faults = sum(1 for f in faults if f.get("kind") == "standby_lost")
+    fault_kind = {"policy": "policy_lost", "standby": "standby_lost"}
+    # Each kill is matched to a fault of its kind within 30 s of ticks after the cycles the
+    # report gave when it was sent (that report is at most a few seconds old); each fault
+    # answers one kill.
+    used = set()
+    unmatched = []
+    for kill in kill_log:
+        low, high = kill["report_cycles"], kill["report_cycles"] + 3000 + 1000
+        match = next((i for i, f in enumerate(faults) if i not in used
+                      and f.get("kind") == fault_kind[kill["who"]]
+                      and low <= f.get("tick", -1) <= high), None)
+        if match is None:
+            unmatched.append(kill)
+        else:
+            used.add(match)
+            kill["fault_tick"] = faults[match]["tick"]
+    memory = report.get("memory", [])
+    long_enough = [m for m in memory if m["last_s"] - m["first_s"] >= 0.1 * args.duration]
 
-    def flat(series):
-        if len(series) < 10:
-            return True
-        tenth = max(1, len(series) // 10)
-        first, last = statistics.median(series[:tenth]), statistics.median(series[-tenth:])
-        return last <= max(first * 1.1, first + 1024)
+    def flat(m):
+        return m["last_kib"] <= max(m["first_kib"] * 1.1, m["first_kib"] + 1024)
+    services |= instance_services(instance)
+    left_services = sorted(instance_services(instance))
 
     checks = {
         "completed": launcher.returncode == 0 and wall <= args.duration + 60,
@@ -204,19 +259,25 @@ def main():
         "every bad swap refused": all(s["exit"] == 2 and "rejected" in s["line"]
                                       for s in swap_results)
                                   and len(swap_results) == args.bad_swaps,
-        "a policy_lost per policy kill": lost >= done_kills["policy"],
-        "a standby fault per standby kill": standby_faults >= done_kills["standby"],
-        "no shared memory left": not shm_entries(instance),
-        "flat memory in every process": all(flat(s) for s in memory.values()),
+        "every kill listed (policy_lost / standby_lost)": not unmatched
+                                                           and sum(done_kills.values()) == args.kills,
+        "no shared memory left": not left_services and not shm_entries(services),
+        "the report has every process's memory": {"simulator", "policy", "standby", "launcher"}
+                                                 <= {m["role"] for m in memory},
+        "flat memory in every process": bool(long_enough) and all(flat(m) for m in long_enough),
     }
     summary = {
         "duration_s": args.duration, "wall_s": round(wall, 1), "seed": args.seed,
-        "kills": done_kills, "bad_swaps": swap_results, "exit": launcher.returncode,
-        "policy_lost_faults": lost, "standby_faults": standby_faults,
+        "wait": args.wait, "kills": done_kills, "kill_log": kill_log, "unmatched": unmatched,
+        "bad_swaps": swap_results, "exit": launcher.returncode,
+        "policy_lost_faults": lost, "standby_lost_faults": standby_faults,
+        "faults": len(faults), "faults_dropped": report.get("faults_dropped"),
+        "report_state": report.get("state"), "cycles": report.get("cycles"),
         "deadline_misses": report.get("deadline_misses"),
-        "memory_kib": {k: {"first": v[0], "max": max(v), "last": v[-1], "samples": len(v)}
-                       for k, v in memory.items()},
-        "leftover_shm": shm_entries(instance), "hung": hung, "checks": checks,
+        "standby_answers": report.get("standby_answers"),
+        "memory": memory, "services_seen": len(services),
+        "leftover_services": left_services, "leftover_shm": shm_entries(services),
+        "hung": hung, "checks": checks,
         "launcher_tail": output.strip().splitlines()[-3:],
     }
     for name, ok in checks.items():

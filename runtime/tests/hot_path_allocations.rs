@@ -217,6 +217,9 @@ struct CountedRun {
     /// of replaced outputs.
     refused: u64,
     replaced_outputs: u64,
+    /// The cycles of the report the writer thread kept current, read before the run ended
+    /// (None if it had not been written).
+    progress_cycles: Option<u64>,
 }
 
 /// What a recording read back holds.
@@ -253,6 +256,8 @@ fn realtime_ticks_with_sleeps_and_spins_allocate_nothing() {
     assert_allocations_are_only_sends(&run, 60);
     // The rehearsals before the deadlines (and the policy's answers) were in the window.
     assert!(run.rehearsals > 0, "no rehearsal in {} ticks", run.ticks);
+    // The report was kept current while the counted ticks ran.
+    assert!(run.progress_cycles.is_some_and(|c| c > 0), "{run:?}");
 }
 
 /// A miss, and its late answer matched to it and classified (`rally_runtime::accounting::misses`), are on
@@ -383,6 +388,11 @@ fn counted_run(
         standby_after_us: with_standby.then_some(500),
         realtime: UNPRIVILEGED,
         record: record.then(|| dir.join("run.mcap")),
+        // Every run keeps its report current on disk: the counters the writer thread reads,
+        // the intervals handed to it and the faults sent to it are on the tick's path.
+        report: Some(dir.join("report.json")),
+        report_every_s: 0.05,
+        interval_s: 0.05,
         ..SimLoopConfig::new(instance_name.clone())
     };
     let policy_config = PolicyLoopConfig {
@@ -478,6 +488,10 @@ fn counted_run(
     let rehearsals = sim.rehearsals_sent() - rehearsals_before;
     counting_window.store(false, Ordering::Release);
     let verdicts = publisher.join().unwrap();
+    let progress_cycles =
+        rally_runtime::accounting::report::RunReport::read_json(&dir.join("report.json"))
+            .ok()
+            .map(|report| report.cycles);
 
     let report = sim.finish().unwrap();
     let total_ticks = report.cycles;
@@ -525,6 +539,7 @@ fn counted_run(
         recording,
         refused: stats.refused_outputs,
         replaced_outputs: report.replaced_outputs,
+        progress_cycles,
     }
 }
 

@@ -367,6 +367,18 @@ fn a_stopped_standby_is_not_handed_ticks_and_a_resumed_one_is_again() {
             >= report.standby_answers
                 + report.misses.iter().filter(|m| m.handed_over).count() as u64
     );
+    // The stop is on record: the standby's loss during it and its return after it.
+    let lost = report.faults.iter().position(
+        |f| matches!(f, Fault::StandbyLost { tick, .. } if *tick > stopped_at && *tick < resumed_at),
+    );
+    let lost = lost.unwrap_or_else(|| panic!("no standby_lost in {:?}", report.faults));
+    assert!(
+        report.faults[lost..].iter().any(
+            |f| matches!(f, Fault::StandbyResumed { tick, lost_ticks } if *tick >= resumed_at && *lost_ticks >= 50)
+        ),
+        "{:?}",
+        report.faults
+    );
 }
 
 /// A standby backend that answers with its sequence number, so each answer says which

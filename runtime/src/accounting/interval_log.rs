@@ -10,12 +10,19 @@
 //! [`IntervalRecord`] of every interval for the run's report: counters come from
 //! [`LoopCounters`], which the loop updates with relaxed atomic stores, and the host's steal
 //! time from /proc/stat, read here rather than on the loop's thread.
+//!
+//! With a [`ProgressReport`] the same thread also keeps the run's JSON report current on
+//! disk: every `--report-every-s` (at the end of the first interval past it) it rewrites
+//! the report, marked in progress, from the counters, the faults the loop sent it, the
+//! interval records and the latency of the intervals so far, atomically (a temporary file
+//! renamed over it). A simulator killed mid-run loses at most that long of its report.
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::Receiver;
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime};
 
@@ -25,6 +32,7 @@ use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 use serde::{Deserialize, Serialize};
 
 use crate::accounting::latency::{LatencySet, Metric};
+use crate::accounting::report::{Fault, ReportState, RunReport, unix_now_s};
 use crate::accounting::steal::{CpuSteal, StealSnapshot, steal_summary};
 use crate::plumbing::swap_slot::SwapSlot;
 
@@ -63,6 +71,167 @@ pub struct LoopCounters {
     pub throws: AtomicU64,
     /// Ticks the hot standby answered for the policy.
     pub standby_answers: AtomicU64,
+    /// Ticks handed over to the standby.
+    pub standby_hand_overs: AtomicU64,
+    /// Episodes in which the paddle hit the ball.
+    pub hits: AtomicU64,
+    /// Episodes returned onto the opponent's side.
+    pub successes: AtomicU64,
+    /// Episodes returned by the rules.
+    pub legal_successes: AtomicU64,
+    /// Commands that came after their deadline.
+    pub late_commands: AtomicU64,
+    /// Commands with non-finite velocities.
+    pub invalid_commands: AtomicU64,
+    /// Commands the policy process replaced by the safe command.
+    pub replaced_outputs: AtomicU64,
+    /// Parameter swaps seen.
+    pub param_swaps: AtomicU64,
+    /// Rehearsal frames sent.
+    pub rehearsals: AtomicU64,
+    /// Answers to them.
+    pub rehearsal_answers: AtomicU64,
+    /// Wake-ups at least the command budget late.
+    pub late_wakeups: AtomicU64,
+    /// Ticks whose work ran past the next deadline.
+    pub overrun_ticks: AtomicU64,
+    /// Deadlines that got no tick.
+    pub skipped_periods: AtomicU64,
+    /// Faults beyond the report's capacity.
+    pub faults_dropped: AtomicU64,
+}
+
+/// What the writer thread needs to keep the run's report current on disk.
+pub struct ProgressReport {
+    /// The report's path (`--report`).
+    pub path: PathBuf,
+    /// How often to rewrite it (`--report-every-s`); it is rewritten at the end of the first
+    /// interval at least this long after the last write.
+    pub every: Duration,
+    /// The report's fixed part (instance, mode, scheduling...), set once the run has
+    /// started (the scheduling is known only then); nothing is written before.
+    pub template: Arc<OnceLock<RunReport>>,
+    /// The faults, in order, as the control thread records them (a bounded channel that
+    /// holds every fault the report keeps, so that the loop's send never waits).
+    pub faults: Receiver<Fault>,
+}
+
+/// The report in progress: the template with what the writer thread knows of the run now.
+fn progress_report(
+    template: &RunReport,
+    counters: &LoopCounters,
+    faults: &[Fault],
+    latency: &LatencySet,
+    records: &[IntervalRecord],
+    run_start_ns: u64,
+    steal_at_start: &StealSnapshot,
+) -> RunReport {
+    let load = |counter: &AtomicU64| counter.load(Ordering::Relaxed);
+    let throws = load(&counters.throws);
+    let rate = |n: u64| {
+        if throws == 0 {
+            0.0
+        } else {
+            n as f64 / throws as f64
+        }
+    };
+    let mut report = template.clone();
+    report.state = ReportState::InProgress;
+    report.written_unix_s = unix_now_s();
+    report.cycles = load(&counters.cycles);
+    report.throws = throws;
+    report.hits = load(&counters.hits);
+    report.successes = load(&counters.successes);
+    report.legal_successes = load(&counters.legal_successes);
+    report.success_rate = rate(report.successes);
+    report.legal_success_rate = rate(report.legal_successes);
+    report.hit_rate = rate(report.hits);
+    report.deadline_misses = load(&counters.misses);
+    report.miss_causes = crate::accounting::misses::MissCauseCounts::from_array(
+        counters.miss_causes.each_ref().map(load),
+    );
+    report.late_commands = load(&counters.late_commands);
+    report.rehearsals = load(&counters.rehearsals);
+    report.rehearsal_answers = load(&counters.rehearsal_answers);
+    report.standby_answers = load(&counters.standby_answers);
+    report.standby_hand_overs = load(&counters.standby_hand_overs);
+    report.invalid_commands = load(&counters.invalid_commands);
+    report.replaced_outputs = load(&counters.replaced_outputs);
+    report.skipped_periods = load(&counters.skipped_periods);
+    report.overrun_ticks = load(&counters.overrun_ticks);
+    report.late_wakeups = load(&counters.late_wakeups);
+    report.param_swaps = load(&counters.param_swaps);
+    report.faults = faults.to_vec();
+    report.faults_dropped = load(&counters.faults_dropped);
+    report.latency_ns = latency.summary();
+    report.duration_s =
+        crate::plumbing::clock::monotonic_ns().saturating_sub(run_start_ns) as f64 / 1e9;
+    report.host_steal = StealSnapshot::read().since(steal_at_start);
+    report.intervals = records.to_vec();
+    report
+}
+
+/// The writer thread's side of a [`ProgressReport`].
+struct ProgressWriter {
+    progress: ProgressReport,
+    faults: Vec<Fault>,
+    latency: LatencySet,
+    last_written: std::time::Instant,
+    steal_at_start: StealSnapshot,
+    warned: bool,
+}
+
+impl ProgressWriter {
+    fn new(progress: ProgressReport) -> Self {
+        Self {
+            progress,
+            faults: Vec::new(),
+            latency: LatencySet::default(),
+            last_written: std::time::Instant::now(),
+            steal_at_start: StealSnapshot::read(),
+            warned: false,
+        }
+    }
+
+    /// Takes in an interval, and rewrites the report if it is due (`slack`: the writer's
+    /// poll, so that a due time falling between two intervals is not put off by one).
+    fn absorb(
+        &mut self,
+        set: &LatencySet,
+        counters: &LoopCounters,
+        records: &[IntervalRecord],
+        run_start_ns: u64,
+        slack: Duration,
+    ) {
+        self.latency.add(set);
+        self.faults.extend(self.progress.faults.try_iter());
+        if self.last_written.elapsed() + slack < self.progress.every {
+            return;
+        }
+        let Some(template) = self.progress.template.get() else {
+            return;
+        };
+        self.last_written = std::time::Instant::now();
+        let report = progress_report(
+            template,
+            counters,
+            &self.faults,
+            &self.latency,
+            records,
+            run_start_ns,
+            &self.steal_at_start,
+        );
+        if let Err(e) = report.write_json(&self.progress.path)
+            && !self.warned
+        {
+            // The run goes on; the final report is written (or refused) at the end.
+            self.warned = true;
+            eprintln!(
+                "sim-process: warning: cannot keep the report {} current: {e}",
+                self.progress.path.display()
+            );
+        }
+    }
 }
 
 /// One interval of a run, as the report's `intervals` gives it: where in a long run the misses
@@ -112,6 +281,7 @@ impl IntervalLogger {
         run_start_ns: u64,
         counters: Arc<LoopCounters>,
         print_status: bool,
+        progress: Option<ProgressReport>,
     ) -> Result<Self, IntervalLogError> {
         let file = path
             .map(|p| File::create(p).map_err(|e| IntervalLogError::Create(p.into(), e)))
@@ -138,6 +308,7 @@ impl IntervalLogger {
                         counters,
                         print_status,
                         run_start_ns,
+                        progress: progress.map(ProgressWriter::new),
                     };
                     write_intervals(sink, &to_writer, &from_writer, &stop, writer_poll(interval))
                 })
@@ -226,6 +397,7 @@ struct Sink<'p> {
     counters: Arc<LoopCounters>,
     print_status: bool,
     run_start_ns: u64,
+    progress: Option<ProgressWriter>,
 }
 
 fn resident_memory_mib() -> f64 {
@@ -321,6 +493,7 @@ fn write_intervals(
     poll: Duration,
 ) -> Result<Vec<IntervalRecord>, IntervalLogError> {
     let write_err = |e: String| IntervalLogError::Write(sink.path.to_path_buf(), e);
+    let mut progress = sink.progress;
     let mut out = sink.file.map(BufWriter::new);
     let mut serializer = V2DeflateSerializer::new();
     let wall_start = SystemTime::now()
@@ -352,6 +525,15 @@ fn write_intervals(
                     print_status(&sink.counters, &record);
                 }
                 records.push(record);
+                if let Some(progress) = progress.as_mut() {
+                    progress.absorb(
+                        &batch.set,
+                        &sink.counters,
+                        &records,
+                        sink.run_start_ns,
+                        poll,
+                    );
+                }
             }
             if let Some(log) = log.as_mut() {
                 let start = Duration::from_nanos(batch.start_ns.saturating_sub(sink.run_start_ns));
@@ -400,6 +582,7 @@ mod tests {
             start,
             counters.clone(),
             false,
+            None,
         )
         .unwrap();
         let mut expected_total = 0u64;

@@ -99,6 +99,14 @@ impl LatencySet {
         self.histograms.iter_mut().for_each(Histogram::reset);
     }
 
+    /// Adds every histogram of `other` into this set's (same bounds, so it cannot fail; off
+    /// the control thread: it may grow nothing, but it walks every bucket).
+    pub fn add(&mut self, other: &LatencySet) {
+        for (mine, theirs) in self.histograms.iter_mut().zip(&other.histograms) {
+            let _ = mine.add(theirs);
+        }
+    }
+
     /// The percentile summary of every metric.
     pub fn summary(&self) -> LatencySummary {
         let of = |m| Percentiles::of(self.histogram(m));

@@ -5,6 +5,7 @@
 pub mod cadence;
 pub mod interval_log;
 pub mod latency;
+pub mod memory;
 pub mod misses;
 pub mod report;
 pub mod slowest_ticks;

@@ -48,6 +48,22 @@ pub enum Fault {
         /// First tick of the run.
         tick: u64,
     },
+    /// The hot standby stopped answering: [`crate::loops::standby::StandbyLink::answering`]
+    /// turned false (more ticks that gave it its chance went unanswered than it ever leaves
+    /// when alive), so it was killed or stopped. Ticks are no longer handed over to it.
+    StandbyLost {
+        /// Tick at which it was declared lost.
+        tick: u64,
+        /// The newest observation it had answered (None if it never answered).
+        last_answered_tick: Option<u64>,
+    },
+    /// A lost standby (or one restarted in its place) answered again.
+    StandbyResumed {
+        /// Tick at which it counted as answering again.
+        tick: u64,
+        /// Ticks between loss and resumption.
+        lost_ticks: u64,
+    },
     /// The world's state became non-finite; the episode was ended as a failure.
     StateNan {
         /// Tick at which it was detected.
@@ -95,9 +111,54 @@ pub struct DeadlinePhaseReport {
     pub stalls_near_phase: u64,
 }
 
+/// Whether a report is a run's final account or one kept current while it ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReportState {
+    /// Written at the end of the run.
+    #[default]
+    Complete,
+    /// Rewritten every `--report-every-s` while the run goes on: a run whose simulator was
+    /// killed leaves this one. It holds the counts, the faults, the intervals and the latency
+    /// of the intervals written so far; the slowest ticks, the misses one by one, the
+    /// hashes and the injection's account are filled only at the end.
+    InProgress,
+}
+
+/// The resident memory of one process of a run over time (`rally` samples
+/// /proc/PID/status's VmRSS of every process of the instance, off the control threads).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProcessMemory {
+    /// simulator, policy, standby or launcher.
+    pub role: String,
+    /// The process (a restarted policy or standby is another process).
+    pub pid: u32,
+    /// Samples taken.
+    pub samples: u64,
+    /// Seconds after the launcher started sampling of the first and the last sample.
+    pub first_s: f64,
+    /// Of the last.
+    pub last_s: f64,
+    /// Resident memory at the first sample, KiB.
+    pub first_kib: u64,
+    /// The most of any sample, KiB.
+    pub peak_kib: u64,
+    /// At the last sample, KiB.
+    pub last_kib: u64,
+    /// Least-squares slope of the samples, KiB per hour (0 with fewer than two samples): a
+    /// flat process has one near 0.
+    pub slope_kib_per_h: f64,
+}
+
 /// The simulator's account of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunReport {
+    /// Whether the run had ended when this was written ([`ReportState`]).
+    #[serde(default)]
+    pub state: ReportState,
+    /// When this was written, seconds since the Unix epoch.
+    #[serde(default)]
+    pub written_unix_s: f64,
     /// Frame schema version.
     pub schema_version: u32,
     /// Instance name.
@@ -227,6 +288,10 @@ pub struct RunReport {
     /// (null otherwise).
     #[serde(default)]
     pub injection: Option<InjectionReport>,
+    /// Resident memory of every process of the run over time, added by `rally` (empty for
+    /// a `sim-process serve` run on its own).
+    #[serde(default)]
+    pub memory: Vec<ProcessMemory>,
 }
 
 /// What `--inject` did to a run (docs/RUNTIME.md, "Injected faults").
@@ -264,10 +329,12 @@ pub struct RecordingReport {
 }
 
 impl RunReport {
-    /// Writes the report as pretty JSON.
+    /// Writes the report as pretty JSON, atomically: into a temporary file in the same
+    /// directory, then renamed over `path`, so that a reader (or a kill) never finds half a
+    /// report.
     pub fn write_json(&self, path: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
-        std::fs::write(path, text + "\n")
+        write_atomically(path, (text + "\n").as_bytes())
     }
 
     /// Reads a report written by [`RunReport::write_json`].
@@ -337,6 +404,27 @@ impl RunReport {
             self.command_stream_hash,
         )
     }
+}
+
+/// Writes `bytes` to a temporary file next to `path` and renames it over `path`.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::other(format!("{} names no file", path.display())))?;
+    let mut temporary = name.to_os_string();
+    temporary.push(format!(".tmp-{}", std::process::id()));
+    let temporary = path.with_file_name(temporary);
+    std::fs::write(&temporary, bytes)?;
+    std::fs::rename(&temporary, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&temporary);
+    })
+}
+
+/// Seconds since the Unix epoch, now.
+pub fn unix_now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// Refuses an output file (`--report`, `--interval-log`) that could not be written at the

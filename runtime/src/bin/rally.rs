@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use clap::{Args, Parser, Subcommand};
 use rally_runtime::accounting::latency::{Percentiles, format_table, micros};
+use rally_runtime::accounting::memory::{MemoryLog, instance_processes, resident_kib};
 use rally_runtime::accounting::report::{RunReport, check_output_path, hex_hash};
 use rally_runtime::accounting::steal::{StealSnapshot, steal_summary};
 use rally_runtime::cli::{PolicyServeArgs, SimServeArgs, parse_duration};
@@ -24,8 +25,8 @@ use rally_runtime::loops::rehearsal::RehearsalLeads;
 use rally_runtime::loops::replay::{ReplayOutcome, ReplayStep, drive, replay_steps};
 use rally_runtime::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
-    DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE, SimFlagNames,
-    SimLoopConfig,
+    DEFAULT_REPORT_EVERY_S, DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE,
+    SimFlagNames, SimLoopConfig,
 };
 use rally_runtime::plumbing::clock::seconds_option;
 use rally_runtime::plumbing::pacer::{MAX_SPIN_WINDOW_US, Mode};
@@ -145,6 +146,11 @@ struct SetupArgs {
     /// The faults' seed [default: the run's --seed].
     #[arg(long)]
     inject_seed: Option<u64>,
+    /// Rewrite the report, marked in progress, this often while the run goes on (the
+    /// simulator does, off its control thread), so that a killed simulator leaves its
+    /// report up to then.
+    #[arg(long, default_value_t = DEFAULT_REPORT_EVERY_S)]
+    report_every_s: f64,
 }
 
 #[derive(Args)]
@@ -407,6 +413,17 @@ impl Launched {
         command: &mut Command,
         running: Option<Arc<AtomicBool>>,
     ) -> Result<Self, Failure> {
+        Self::spawn_with_memory(name, command, running, None)
+    }
+
+    /// [`Launched::spawn`], and with `memory` the resident memory of every process of the
+    /// run in place of the simulator's own in its status lines.
+    fn spawn_with_memory(
+        name: &'static str,
+        command: &mut Command,
+        running: Option<Arc<AtomicBool>>,
+        memory: Option<Arc<Mutex<String>>>,
+    ) -> Result<Self, Failure> {
         let mut child = tie_to_launcher(command)
             .stderr(Stdio::piped())
             .spawn()
@@ -414,7 +431,9 @@ impl Launched {
         let last_line = Arc::new(Mutex::new(String::new()));
         let tee = child.stderr.take().map(|stderr| {
             let last_line = last_line.clone();
-            std::thread::spawn(move || pass_on(stderr, &last_line, running.as_deref()))
+            std::thread::spawn(move || {
+                pass_on(stderr, &last_line, running.as_deref(), memory.as_deref())
+            })
         });
         Ok(Self {
             name,
@@ -471,9 +490,18 @@ impl Launched {
     }
 }
 
+/// The part of the simulator's status line that gives its own resident memory.
+const STATUS_RSS: &str = "| rss ";
+
 /// Copies `stderr` to the launcher's standard error line by line, keeping the last non-empty
-/// line in `last_line` and setting `running` at the simulator's [`RUNNING_LINE`].
-fn pass_on(stderr: ChildStderr, last_line: &Mutex<String>, running: Option<&AtomicBool>) {
+/// line in `last_line` and setting `running` at the simulator's [`RUNNING_LINE`]; with
+/// `memory`, a status line's resident memory (the simulator's own) becomes every process's.
+fn pass_on(
+    stderr: ChildStderr,
+    last_line: &Mutex<String>,
+    running: Option<&AtomicBool>,
+    memory: Option<&Mutex<String>>,
+) {
     let mut reader = BufReader::new(stderr);
     let mut line = Vec::new();
     loop {
@@ -481,6 +509,18 @@ fn pass_on(stderr: ChildStderr, last_line: &Mutex<String>, running: Option<&Atom
         match reader.read_until(b'\n', &mut line) {
             Ok(0) | Err(_) => return,
             Ok(_) => {}
+        }
+        if let Some(memory) = memory
+            && line.starts_with(b"[")
+            && let Some(at) = line
+                .windows(STATUS_RSS.len())
+                .position(|w| w == STATUS_RSS.as_bytes())
+            && let Ok(memory) = memory.lock()
+            && !memory.is_empty()
+        {
+            line.truncate(at + STATUS_RSS.len());
+            line.extend_from_slice(memory.as_bytes());
+            line.push(b'\n');
         }
         let _ = std::io::stderr().lock().write_all(&line);
         let text = String::from_utf8_lossy(&line);
@@ -689,7 +729,8 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
             "--phase-calibration-ms",
             setup.phase_calibration_ms.to_string(),
         )
-        .value("--report", &plan.report);
+        .value("--report", &plan.report)
+        .value("--report-every-s", setup.report_every_s.to_string());
     if let Some(duration) = plan.duration {
         sim_args.value("--duration", format!("{}s", duration.as_secs_f64()));
     }
@@ -780,10 +821,12 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
         Command::new(policy_bin).arg("serve").args(&policy_args.0),
         None,
     )?);
-    children.0.push(Launched::spawn(
+    let memory = MemorySampler::start(instance, running.clone());
+    children.0.push(Launched::spawn_with_memory(
         "sim-process",
         Command::new(sim_bin).arg("serve").args(&sim_args.0),
         Some(running.clone()),
+        Some(memory.status.clone()),
     )?);
     if let Some(args) = standby_args {
         children.0.push(Launched::spawn(
@@ -815,8 +858,13 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
         std::thread::sleep(CHILD_POLL);
     };
     if !sim_status.success() {
-        // The policy processes are killed on the way out rather than left to wait for a
-        // simulator that has gone.
+        // The report the simulator kept current says how far the run got; the memory is
+        // added to it. The policy processes are killed on the way out rather than left to
+        // wait for a simulator that has gone.
+        if let Ok(mut report) = RunReport::read_json(&plan.report) {
+            report.memory = memory.finish();
+            let _ = report.write_json(&plan.report);
+        }
         return Err(sim.failure(sim_status, "failed"));
     }
     for launched in policies.iter_mut().chain(standby.iter_mut()) {
@@ -829,7 +877,91 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
             ),
         }
     }
-    RunReport::read_json(&plan.report).map_err(failed)
+    let mut report = RunReport::read_json(&plan.report).map_err(failed)?;
+    report.memory = memory.finish();
+    report
+        .write_json(&plan.report)
+        .map_err(|e| failed(format!("cannot write {}: {e}", plan.report.display())))?;
+    Ok(report)
+}
+
+/// How often the launcher samples the resident memory of the run's processes.
+const MEMORY_SAMPLE_EVERY: Duration = Duration::from_secs(2);
+
+/// The launcher's thread that samples the resident memory of every process of a run (the
+/// launcher's own and those /proc shows on the instance, restarted ones too) every
+/// [`MEMORY_SAMPLE_EVERY`] from when the simulator's loop runs (before, the processes are
+/// still loading), for the report and the soak's status line.
+struct MemorySampler {
+    log: Arc<Mutex<MemoryLog>>,
+    /// The newest round, for the status line.
+    status: Arc<Mutex<String>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl MemorySampler {
+    fn start(instance: &InstanceName, running: Arc<AtomicBool>) -> Self {
+        let log = Arc::new(Mutex::new(MemoryLog::default()));
+        let status = Arc::new(Mutex::new(String::new()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (log, status, stop) = (log.clone(), status.clone(), stop.clone());
+            let instance = instance.as_str().to_owned();
+            std::thread::Builder::new()
+                .name("memory-sampler".into())
+                .spawn(move || {
+                    while !running.load(Ordering::Relaxed) && !stop.load(Ordering::Relaxed) {
+                        std::thread::sleep(CHILD_POLL);
+                    }
+                    let started = Instant::now();
+                    while !stop.load(Ordering::Relaxed) {
+                        Self::sample(&instance, started, &log, &status);
+                        let next = Instant::now() + MEMORY_SAMPLE_EVERY;
+                        while Instant::now() < next && !stop.load(Ordering::Relaxed) {
+                            std::thread::sleep(CHILD_POLL);
+                        }
+                    }
+                })
+                .ok()
+        };
+        Self {
+            log,
+            status,
+            stop,
+            thread,
+        }
+    }
+
+    fn sample(instance: &str, started: Instant, log: &Mutex<MemoryLog>, status: &Mutex<String>) {
+        let launcher = std::process::id();
+        let round: Vec<(&'static str, u32, u64)> = instance_processes(instance)
+            .into_iter()
+            .chain([(launcher, "launcher")])
+            .filter_map(|(pid, role)| Some((role, pid, resident_kib(pid)?)))
+            .collect();
+        if let Ok(mut log) = log.lock() {
+            log.record(started.elapsed().as_secs_f64(), round);
+            if let Ok(mut status) = status.lock() {
+                *status = log.status();
+            }
+        }
+    }
+
+    /// Stops the thread and gives every process's account.
+    fn finish(mut self) -> Vec<rally_runtime::accounting::report::ProcessMemory> {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+        self.log.lock().map(|log| log.summary()).unwrap_or_default()
+    }
+}
+
+impl Drop for MemorySampler {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
 }
 
 /// Where the run's report goes: `--report` (checked now, so that a report that could not be

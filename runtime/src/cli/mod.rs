@@ -17,9 +17,9 @@ use crate::loops::policy_loop::{
 use crate::loops::rehearsal::RehearsalLeads;
 use crate::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_INTERVAL_S, DEFAULT_LOCKSTEP_TIMEOUT_MS,
-    DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_SIM_SPIN_WINDOW_US, DEFAULT_THROWS,
-    LOCKSTEP_TIMEOUT_MS_RANGE, MAX_PHASE_CALIBRATION_MS, MAX_RUN_DURATION, MIN_RUN_DURATION,
-    PERIOD_US_RANGE, SimLoopConfig,
+    DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS, DEFAULT_REPORT_EVERY_S,
+    DEFAULT_SIM_SPIN_WINDOW_US, DEFAULT_THROWS, LOCKSTEP_TIMEOUT_MS_RANGE,
+    MAX_PHASE_CALIBRATION_MS, MAX_RUN_DURATION, MIN_RUN_DURATION, PERIOD_US_RANGE, SimLoopConfig,
 };
 use crate::plumbing::ipc::DEFAULT_CONNECT_TIMEOUT_S;
 use crate::plumbing::pacer::{Mode, SPIN_WINDOW_US_RANGE};
@@ -193,6 +193,11 @@ pub struct SimServeArgs {
     /// Write the JSON run report here.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// With --report: rewrite the report, marked in progress, this often while the run goes
+    /// on (at the end of the first --interval-s interval past it), so that a killed
+    /// simulator leaves its report up to then.
+    #[arg(long, default_value_t = DEFAULT_REPORT_EVERY_S)]
+    pub report_every_s: f64,
     /// Write an HdrHistogram interval log here (one interval per --interval-s).
     #[arg(long)]
     pub interval_log: Option<PathBuf>,
@@ -239,6 +244,7 @@ impl From<&SimServeArgs> for SimLoopConfig {
             lockstep_timeout_ms: args.lockstep_timeout_ms,
             connect_timeout_s: args.connect_timeout_s,
             report: args.report.clone(),
+            report_every_s: args.report_every_s,
             interval_log: args.interval_log.clone(),
             interval_s: args.interval_s,
             status: args.status,

@@ -4,8 +4,9 @@
 
 use std::ops::RangeInclusive;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::sync::mpsc::SyncSender;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use iceoryx2::port::publisher::Publisher;
@@ -19,12 +20,14 @@ use shm_schemas::frames::{
 };
 
 use crate::accounting::cadence::{Cadence, TickTimes};
-use crate::accounting::interval_log::{IntervalLogError, IntervalLogger, LoopCounters};
+use crate::accounting::interval_log::{
+    IntervalLogError, IntervalLogger, LoopCounters, ProgressReport,
+};
 use crate::accounting::latency::{LatencySet, Metric, format_table};
 use crate::accounting::misses::MissLog;
 use crate::accounting::report::{
-    DeadlinePhaseReport, Fault, InjectionReport, OutputPathError, RealtimeReport, RunReport,
-    StreamHash, check_output_path, hex_hash,
+    DeadlinePhaseReport, Fault, InjectionReport, OutputPathError, RealtimeReport, ReportState,
+    RunReport, StreamHash, check_output_path, hex_hash, unix_now_s,
 };
 use crate::accounting::slowest_ticks::{SlowTick, SlowestTicks, slowest_ticks_table};
 use crate::accounting::steal::StealSnapshot;
@@ -127,6 +130,9 @@ pub const DEFAULT_LOCKSTEP_TIMEOUT_MS: u64 = 1_000;
 /// The default length of one interval of the interval log and the status line, seconds.
 pub const DEFAULT_INTERVAL_S: f64 = 1.0;
 
+/// How often the report is rewritten while the run goes on, seconds (`--report-every-s`).
+pub const DEFAULT_REPORT_EVERY_S: f64 = 5.0;
+
 /// The default number of throws (episodes) of a run.
 pub const DEFAULT_THROWS: u64 = 10;
 
@@ -184,6 +190,9 @@ pub struct SimLoopConfig {
     pub connect_timeout_s: f64,
     /// Write the JSON run report here.
     pub report: Option<PathBuf>,
+    /// Rewrite the report, marked in progress, this often while the run goes on, seconds
+    /// (at the end of the first interval past it, off the control thread).
+    pub report_every_s: f64,
     /// Write an HdrHistogram interval log here.
     pub interval_log: Option<PathBuf>,
     /// Length of one interval of the interval log and the status line, seconds.
@@ -221,6 +230,7 @@ impl SimLoopConfig {
             lockstep_timeout_ms: DEFAULT_LOCKSTEP_TIMEOUT_MS,
             connect_timeout_s: DEFAULT_CONNECT_TIMEOUT_S,
             report: None,
+            report_every_s: DEFAULT_REPORT_EVERY_S,
             interval_log: None,
             interval_s: DEFAULT_INTERVAL_S,
             status: false,
@@ -282,6 +292,7 @@ impl SimLoopConfig {
             });
         }
         seconds_option("--connect-timeout-s", self.connect_timeout_s)?;
+        seconds_option("--report-every-s", self.report_every_s)?;
         self.rehearsal_lead_us
             .check_fits(self.spin_window_us, flags.spin_window)?;
         if let Some(after) = self.standby_after_us {
@@ -630,6 +641,8 @@ struct RunStats {
     consecutive_misses: u64,
     last_answered_tick: Option<u64>,
     lost_since: Option<u64>,
+    /// The tick at which the standby was declared lost, while it is.
+    standby_lost_since: Option<u64>,
     active_hash: Option<u64>,
     faults_dropped: u64,
 }
@@ -679,6 +692,10 @@ pub struct SimLoop<B: SimBackend> {
     tick_in_episode: u64,
     stats: RunStats,
     faults: Vec<Fault>,
+    /// With `--report`: the faults' way to the thread that keeps the report current, and
+    /// the report's fixed part, set once the run has started.
+    fault_sender: Option<SyncSender<Fault>>,
+    progress_template: Arc<OnceLock<RunReport>>,
     command_stream: StreamHash,
     realtime: RealtimeSetup,
     started_ns: u64,
@@ -758,6 +775,8 @@ impl<B: SimBackend> SimLoop<B> {
             tick_in_episode: 0,
             stats: RunStats::default(),
             faults,
+            fault_sender: None,
+            progress_template: Arc::new(OnceLock::new()),
             command_stream: StreamHash::new(),
             realtime: RealtimeSetup::default(),
             started_ns: 0,
@@ -813,7 +832,21 @@ impl<B: SimBackend> SimLoop<B> {
     /// the clock. Call once, on the thread that runs the ticks.
     pub fn start(&mut self) -> Result<(), SimServeError> {
         let now = monotonic_ns();
-        if self.config.interval_log.is_some() || self.config.status {
+        let progress = self.config.report.clone().map(|path| {
+            // Room for every fault the report keeps, so that a send never finds it full.
+            let (sender, faults) = std::sync::mpsc::sync_channel(FAULT_CAPACITY);
+            for fault in &self.faults {
+                let _ = sender.try_send(fault.clone());
+            }
+            self.fault_sender = Some(sender);
+            ProgressReport {
+                path,
+                every: Duration::from_secs_f64(self.config.report_every_s),
+                template: self.progress_template.clone(),
+                faults,
+            }
+        });
+        if self.config.interval_log.is_some() || self.config.status || progress.is_some() {
             self.intervals = Some(
                 IntervalLogger::create(
                     self.config.interval_log.as_deref(),
@@ -821,6 +854,7 @@ impl<B: SimBackend> SimLoop<B> {
                     now,
                     self.counters.clone(),
                     self.config.status,
+                    progress,
                 )
                 .map_err(SimServeError::IntervalLog)?,
             );
@@ -863,7 +897,63 @@ impl<B: SimBackend> SimLoop<B> {
                 }
             });
         }
+        let _ = self.progress_template.set(self.report_template());
         Ok(())
+    }
+
+    /// The report's fixed part, as known once the run has started: what the thread that
+    /// keeps the report current fills in.
+    fn report_template(&self) -> RunReport {
+        RunReport {
+            state: ReportState::InProgress,
+            written_unix_s: 0.0,
+            schema_version: SCHEMA_VERSION,
+            instance: self.config.instance.to_string(),
+            mode: self.config.mode,
+            seed: self.config.seed,
+            robot_model: self.backend.model_description(),
+            cycles: 0,
+            throws: 0,
+            hits: 0,
+            successes: 0,
+            success_rate: 0.0,
+            legal_successes: 0,
+            legal_success_rate: 0.0,
+            hit_rate: 0.0,
+            deadline_misses: 0,
+            late_commands: 0,
+            deadline_phase: self.deadline_phase,
+            rehearsals: 0,
+            rehearsal_answers: 0,
+            standby_answers: 0,
+            standby_hand_overs: 0,
+            standby_rescued: 0,
+            standby_covered_causes: Default::default(),
+            standby_covered: Vec::new(),
+            invalid_commands: 0,
+            replaced_outputs: 0,
+            skipped_periods: 0,
+            overrun_ticks: 0,
+            late_wakeups: 0,
+            param_swaps: 0,
+            policy_hash: None,
+            command_stream_hash: String::new(),
+            faults: Vec::new(),
+            faults_dropped: 0,
+            latency_ns: Default::default(),
+            slowest_ticks: Vec::new(),
+            miss_causes: Default::default(),
+            misses: Vec::new(),
+            duration_s: 0.0,
+            period_us: self.config.period_us,
+            command_deadline_us: self.config.command_deadline_us,
+            realtime: RealtimeReport::from(&self.realtime),
+            host_steal: Vec::new(),
+            intervals: Vec::new(),
+            recording: None,
+            injection: None,
+            memory: Vec::new(),
+        }
     }
 
     /// What the recording starts with: the configuration, the policy blob and the world's
@@ -1057,8 +1147,36 @@ impl<B: SimBackend> SimLoop<B> {
         if let Some(standby) = self.standby.as_mut() {
             standby.wake();
         }
+        self.watch_standby(sequence);
         self.tend_lost_policy(sequence);
         velocities
+    }
+
+    /// Opens a [`Fault::StandbyLost`] when the standby stops answering (killed or stopped),
+    /// and a [`Fault::StandbyResumed`] when it (or one restarted in its place) answers again.
+    fn watch_standby(&mut self, sequence: u64) {
+        let Some(standby) = self.standby.as_ref() else {
+            return;
+        };
+        let answering = standby.answering(sequence);
+        let last_answered_tick = standby.last_answered();
+        match (answering, self.stats.standby_lost_since) {
+            (false, None) => {
+                self.stats.standby_lost_since = Some(sequence);
+                self.push_fault(Fault::StandbyLost {
+                    tick: sequence,
+                    last_answered_tick,
+                });
+            }
+            (true, Some(lost_at)) => {
+                self.stats.standby_lost_since = None;
+                self.push_fault(Fault::StandbyResumed {
+                    tick: sequence,
+                    lost_ticks: sequence - lost_at,
+                });
+            }
+            _ => {}
+        }
     }
 
     /// The standby answered in time for a policy that did not: its command is the robot's.
@@ -1306,6 +1424,32 @@ impl<B: SimBackend> SimLoop<B> {
         self.counters
             .standby_answers
             .store(self.stats.standby_answers, Ordering::Relaxed);
+        let counters = &self.counters;
+        let stats = &self.stats;
+        let cadence = &self.cadence;
+        for (counter, value) in [
+            (&counters.hits, stats.hits),
+            (&counters.successes, stats.successes),
+            (&counters.legal_successes, stats.legal_successes),
+            (&counters.late_commands, stats.late_commands),
+            (&counters.invalid_commands, stats.invalid_commands),
+            (&counters.replaced_outputs, stats.replaced_outputs),
+            (&counters.param_swaps, stats.param_swaps),
+            (&counters.rehearsals, stats.rehearsals),
+            (&counters.rehearsal_answers, stats.rehearsal_answers),
+            (&counters.faults_dropped, stats.faults_dropped),
+            (&counters.late_wakeups, cadence.late_wakeups),
+            (&counters.overrun_ticks, cadence.overrun_ticks),
+            (&counters.skipped_periods, cadence.skipped_periods),
+            (
+                &counters.standby_hand_overs,
+                self.standby
+                    .as_ref()
+                    .map_or(0, |standby| standby.hand_overs),
+            ),
+        ] {
+            counter.store(value, Ordering::Relaxed);
+        }
     }
 
     /// The observation of the coming tick, as far as it is known before its deadline (all
@@ -1582,6 +1726,11 @@ impl<B: SimBackend> SimLoop<B> {
 
     fn push_fault(&mut self, fault: Fault) {
         if self.faults.len() < FAULT_CAPACITY {
+            if let Some(sender) = self.fault_sender.as_ref() {
+                // A bounded channel with room for every kept fault: the send neither waits
+                // nor allocates, and takes no lock while the writer polls rather than blocks.
+                let _ = sender.try_send(fault.clone());
+            }
             self.faults.push(fault);
         } else {
             self.stats.faults_dropped += 1;
@@ -1614,6 +1763,8 @@ impl<B: SimBackend> SimLoop<B> {
             }
         };
         let mut report = RunReport {
+            state: ReportState::Complete,
+            written_unix_s: unix_now_s(),
             schema_version: SCHEMA_VERSION,
             instance: self.config.instance.to_string(),
             mode: self.config.mode,
@@ -1670,6 +1821,7 @@ impl<B: SimBackend> SimLoop<B> {
                 injected_misses: self.injected.misses,
                 other_misses: self.cadence.deadline_misses - self.injected.misses,
             }),
+            memory: Vec::new(),
         };
         if let (Some(recorder), Some(tap), Some(path)) = (recorder, tap, &self.config.record) {
             let value = serde_json::to_value(&report).expect("a report serializes");
