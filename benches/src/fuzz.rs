@@ -56,6 +56,45 @@ impl Target {
     }
 }
 
+/// How a run makes its inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Generator {
+    /// Byte and text mutations of corpus entries ([`input`]).
+    Mutation,
+    /// Structured, property-based inputs built with `arbitrary` from the corpus entries'
+    /// structure ([`crate::fuzz_structured`]).
+    Structured,
+}
+
+impl Generator {
+    /// Both, in the order `--generator all` runs them.
+    pub const ALL: [Generator; 2] = [Generator::Mutation, Generator::Structured];
+
+    /// The generator's command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Generator::Mutation => "mutation",
+            Generator::Structured => "structured",
+        }
+    }
+
+    /// The generator named `text`, or why there is none.
+    pub fn parse(text: &str) -> Result<Generator, String> {
+        Generator::ALL
+            .into_iter()
+            .find(|g| g.name() == text)
+            .ok_or_else(|| format!("unknown generator `{text}`, expected mutation or structured"))
+    }
+
+    /// Input `index` of a run seeded `seed`.
+    pub fn input(self, target: Target, corpus: &[Vec<u8>], seed: u64, index: u64) -> Vec<u8> {
+        match self {
+            Generator::Mutation => input(target, corpus, seed, index),
+            Generator::Structured => crate::fuzz_structured::input(target, corpus, seed, index),
+        }
+    }
+}
+
 /// One input's verdict.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Verdict {
@@ -549,6 +588,18 @@ pub fn run(
     seed: u64,
     threads: usize,
 ) -> FuzzReport {
+    run_with(Generator::Mutation, target, corpus, inputs, seed, threads)
+}
+
+/// [`run`] with the inputs of `generator`.
+pub fn run_with(
+    generator: Generator,
+    target: Target,
+    corpus: &[Vec<u8>],
+    inputs: u64,
+    seed: u64,
+    threads: usize,
+) -> FuzzReport {
     let threads = threads.max(1) as u64;
     let parts: Vec<FuzzReport> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
@@ -557,7 +608,7 @@ pub fn run(
                     let mut report = FuzzReport::default();
                     let mut index = thread;
                     while index < inputs {
-                        let bytes = input(target, corpus, seed, index);
+                        let bytes = generator.input(target, corpus, seed, index);
                         report.inputs += 1;
                         match check(target, &bytes) {
                             Verdict::Accepted => report.accepted += 1,

@@ -26,3 +26,4 @@ pub fn default_world() -> World {
 }
 
 pub mod fuzz;
+pub mod fuzz_structured;

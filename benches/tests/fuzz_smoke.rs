@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use rally_benches::fuzz::{self, Target, Verdict};
+use rally_benches::fuzz::{self, Generator, Target, Verdict};
 
 const SMOKE_INPUTS: u64 = 20_000;
 
@@ -76,4 +76,40 @@ fn a_panicking_parser_is_a_failure_not_a_crash() {
     let verdict = fuzz::guarded(|| panic!("boom"));
     fuzz::restore_panic_output();
     assert_eq!(verdict, Verdict::Failed("panic: boom".into()));
+}
+
+#[test]
+fn no_structured_input_of_a_short_run_fails_the_oracle() {
+    for target in Target::ALL {
+        let corpus = fuzz::corpus(target, root()).expect("corpus");
+        let report = fuzz::run_with(
+            Generator::Structured,
+            target,
+            &corpus,
+            SMOKE_INPUTS,
+            2026,
+            2,
+        );
+        assert_eq!(report.inputs, SMOKE_INPUTS, "{}", target.name());
+        assert_eq!(
+            report.failure_count,
+            0,
+            "{}: {:?}",
+            target.name(),
+            report.failures
+        );
+        assert!(report.accepted > 0, "{}: nothing accepted", target.name());
+        assert!(report.refused > 0, "{}: nothing refused", target.name());
+    }
+    // Each structured input regenerates alone, and differs from the mutation input.
+    let corpus = fuzz::corpus(Target::Blob, root()).expect("corpus");
+    let again = Generator::Structured.input(Target::Blob, &corpus, 9, 77);
+    assert_eq!(
+        again,
+        Generator::Structured.input(Target::Blob, &corpus, 9, 77)
+    );
+    assert_ne!(
+        again,
+        Generator::Mutation.input(Target::Blob, &corpus, 9, 77)
+    );
 }

@@ -1,20 +1,22 @@
 //! Fuzzes Rally's parsers (policy blobs, experiment files, shared-memory frames) with
-//! seeded mutations of a corpus of real inputs and prints the counts; any failure (a
+//! seeded mutations of a corpus of real inputs, or with structured inputs built from the
+//! corpus by `arbitrary` (`--generator structured`), and prints the counts; any failure (a
 //! panic, a refusal of more than one line, an accepted input that does not survive its
 //! uses) is listed with the input's index, which `--show INDEX` regenerates.
 //!
 //! cargo run --release -p rally-benches --bin fuzz -- [--target blob|experiment|frames|all]
-//!     [--inputs N] [--seed S] [--threads T] [--show INDEX]
+//!     [--generator mutation|structured] [--inputs N] [--seed S] [--threads T] [--show INDEX]
 //!
 //! Exit 0 when no input failed, 1 when some did, 2 on bad arguments.
 
 use std::path::Path;
 use std::time::Instant;
 
-use rally_benches::fuzz::{self, Target};
+use rally_benches::fuzz::{self, Generator, Target};
 
 struct Args {
     targets: Vec<Target>,
+    generator: Generator,
     inputs: u64,
     seed: u64,
     threads: usize,
@@ -24,6 +26,7 @@ struct Args {
 fn parse_args() -> Result<Args, String> {
     let mut args = Args {
         targets: Target::ALL.to_vec(),
+        generator: Generator::Mutation,
         inputs: 100_000,
         seed: 1,
         threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -45,6 +48,7 @@ fn parse_args() -> Result<Args, String> {
                     vec![Target::parse(&text)?]
                 };
             }
+            "--generator" => args.generator = Generator::parse(&value()?)?,
             "--inputs" => args.inputs = number(value()?, "--inputs")?,
             "--seed" => args.seed = number(value()?, "--seed")?,
             "--threads" => {
@@ -74,7 +78,7 @@ fn main() {
             std::process::exit(2);
         });
         if let Some(index) = args.show {
-            let bytes = fuzz::input(*target, &corpus, args.seed, index);
+            let bytes = args.generator.input(*target, &corpus, args.seed, index);
             println!(
                 "{} input {index} (seed {}), {} bytes: {:?}\nverdict: {:?}",
                 target.name(),
@@ -87,13 +91,21 @@ fn main() {
         }
         fuzz::silence_panics();
         let start = Instant::now();
-        let report = fuzz::run(*target, &corpus, args.inputs, args.seed, args.threads);
+        let report = fuzz::run_with(
+            args.generator,
+            *target,
+            &corpus,
+            args.inputs,
+            args.seed,
+            args.threads,
+        );
         let seconds = start.elapsed().as_secs_f64();
         fuzz::restore_panic_output();
         println!(
-            "{:<10} {} inputs (corpus {}, seed {}, {} threads) in {seconds:.1} s ({:.0}/s): {} accepted, {} refused, {} failed",
+            "{:<10} {} {} inputs (corpus {}, seed {}, {} threads) in {seconds:.1} s ({:.0}/s): {} accepted, {} refused, {} failed",
             target.name(),
             report.inputs,
+            args.generator.name(),
             corpus.len(),
             args.seed,
             args.threads,

@@ -233,6 +233,8 @@ pub enum BlobError {
 }
 
 impl fmt::Display for BlobError {
+    /// One line whatever the blob holds: the names, keys and values it supplies are shown
+    /// with their control characters (a newline, a NUL) escaped.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Io { path, message } => write!(f, "cannot read {}: {message}", path.display()),
@@ -247,42 +249,66 @@ impl fmt::Display for BlobError {
                 f,
                 "blob has trailing bytes: {found} bytes, its header declares {expected}"
             ),
-            Self::Malformed { reason } => write!(f, "not a safetensors blob: {reason}"),
-            Self::MissingMetadataKey { key } => write!(f, "metadata key `{key}` is missing"),
-            Self::UnknownMetadataKey { key } => write!(f, "unknown metadata key `{key}`"),
+            Self::Malformed { reason } => {
+                write!(f, "not a safetensors blob: {}", reason.escape_debug())
+            }
+            Self::MissingMetadataKey { key } => {
+                write!(f, "metadata key `{}` is missing", key.escape_debug())
+            }
+            Self::UnknownMetadataKey { key } => {
+                write!(f, "unknown metadata key `{}`", key.escape_debug())
+            }
             Self::UnknownFormat { found } => write!(
                 f,
-                "metadata format is `{found}`, expected `{FORMAT_NAME}` or `{}`",
+                "metadata format is `{}`, expected `{FORMAT_NAME}` or `{}`",
+                found.escape_debug(),
                 crate::hierarchical::FORMAT_NAME
             ),
             Self::UnsupportedVersion { found } => write!(
                 f,
-                "format version `{found}` is not supported (this build reads {FORMAT_VERSION})"
+                "format version `{}` is not supported (this build reads {FORMAT_VERSION})",
+                found.escape_debug()
             ),
-            Self::UnknownArchitecture { found } => {
-                write!(f, "unknown architecture `{found}`, expected cnn or mlp")
+            Self::UnknownArchitecture { found } => write!(
+                f,
+                "unknown architecture `{}`, expected cnn or mlp",
+                found.escape_debug()
+            ),
+            Self::InvalidMetadata { key, value, reason } => write!(
+                f,
+                "metadata `{}` = `{}`: {}",
+                key.escape_debug(),
+                value.escape_debug(),
+                reason.escape_debug()
+            ),
+            Self::MissingTensor { name } => {
+                write!(f, "tensor `{}` is missing", name.escape_debug())
             }
-            Self::InvalidMetadata { key, value, reason } => {
-                write!(f, "metadata `{key}` = `{value}`: {reason}")
-            }
-            Self::MissingTensor { name } => write!(f, "tensor `{name}` is missing"),
-            Self::UnexpectedTensor { name } => {
-                write!(f, "tensor `{name}` does not belong to this architecture")
-            }
-            Self::WrongDtype { name, found } => {
-                write!(f, "tensor `{name}` has dtype {found}, expected F32")
-            }
+            Self::UnexpectedTensor { name } => write!(
+                f,
+                "tensor `{}` does not belong to this architecture",
+                name.escape_debug()
+            ),
+            Self::WrongDtype { name, found } => write!(
+                f,
+                "tensor `{}` has dtype {}, expected F32",
+                name.escape_debug(),
+                found.escape_debug()
+            ),
             Self::WrongShape {
                 name,
                 expected,
                 found,
             } => write!(
                 f,
-                "tensor `{name}` has shape {found:?}, expected {expected:?}"
+                "tensor `{}` has shape {found:?}, expected {expected:?}",
+                name.escape_debug()
             ),
-            Self::NonFinite { name, index, value } => {
-                write!(f, "tensor `{name}` element {index} is {value}")
-            }
+            Self::NonFinite { name, index, value } => write!(
+                f,
+                "tensor `{}` element {index} is {value}",
+                name.escape_debug()
+            ),
             Self::NonPositiveStd { feature, value } => {
                 write!(
                     f,
