@@ -13,7 +13,8 @@ a run and prints one line per check and a JSON summary:
   (/tmp/iceoryx2/services names it) and no /dev/shm segment of those services;
 - every process's memory is flat, from the report's `memory` (which `rally` samples for
   every process of the instance, restarted ones too): for each process sampled over at
-  least a tenth of the run, its last sample at most 10% and 1 MiB above its first.
+  least a tenth of the run, its last sample at most 10% or 1 MiB (whichever is more)
+  above its first.
 
     python3 benches/soak_faults.py --duration 3600 --kills 20 --bad-swaps 10 \
         --wait event --json docs/measurements/soak-faults.json

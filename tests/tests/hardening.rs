@@ -167,3 +167,35 @@ fn the_report_gives_the_resident_memory_of_every_process() {
         assert!(memory.contains(role), "{status}");
     }
 }
+
+#[test]
+fn a_stopped_standby_is_lost_then_resumed_in_the_report() {
+    let scratch = Scratch::new("stop-standby");
+    let blob = scratch.new_blob("p.safetensors", 5);
+    let report = scratch.path_str("r.json");
+    let mut rally = soak(&scratch, &blob, &report, "8s");
+    let before = wait_for_report(&report, |r| r.cycles > 50).expect("the run did not start");
+    let standby = child_of(rally.pid(), "policy-process", true).expect("the standby runs");
+    // SAFETY: kill touches no memory of ours.
+    unsafe { libc::kill(standby, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(1));
+    // SAFETY: as above; the standby is rally's child, alive (stopped) until the run ends.
+    unsafe { libc::kill(standby, libc::SIGCONT) };
+    let (status, _, err) = rally.finish(GENEROUS);
+    assert!(status.success(), "{err}");
+    let report = rally_tests::read_report(&report);
+    // Lost during the stop (after the report seen before it), then answering again: 1 s is
+    // 100 ticks, of which the loss is declared within a few.
+    let lost = report
+        .faults
+        .iter()
+        .position(|f| matches!(f, Fault::StandbyLost { tick, .. } if *tick >= before.cycles))
+        .unwrap_or_else(|| panic!("no standby_lost in {:?}", report.faults));
+    assert!(
+        report.faults[lost..]
+            .iter()
+            .any(|f| matches!(f, Fault::StandbyResumed { lost_ticks, .. } if *lost_ticks >= 50)),
+        "{:?}",
+        report.faults
+    );
+}
