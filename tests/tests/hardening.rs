@@ -199,3 +199,34 @@ fn a_stopped_standby_is_lost_then_resumed_in_the_report() {
         report.faults
     );
 }
+
+#[test]
+fn a_bad_report_interval_is_refused_in_one_line_before_anything_starts() {
+    let scratch = Scratch::new("bad-report-every");
+    let blob = scratch.new_blob("p.safetensors", 5);
+    let report = scratch.path_str("r.json");
+    for bad in ["0", "-1", "nan", "inf", "1e300"] {
+        let mut rally = Proc::spawn(
+            "rally",
+            &[
+                "play",
+                "--policy",
+                &blob,
+                "--report",
+                &report,
+                "--report-every-s",
+                bad,
+                "--instance",
+                scratch.instance_name().as_str(),
+            ],
+        );
+        let (status, _, err) = rally.finish(GENEROUS);
+        assert_eq!(status.code(), Some(2), "--report-every-s {bad}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains("--report-every-s"), "{err}");
+        assert!(
+            !std::path::Path::new(&report).exists(),
+            "a run started: {err}"
+        );
+    }
+}

@@ -149,7 +149,7 @@ struct SetupArgs {
     /// Rewrite the report, marked in progress, this often while the run goes on (the
     /// simulator does, off its control thread), so that a killed simulator leaves its
     /// report up to then.
-    #[arg(long, default_value_t = DEFAULT_REPORT_EVERY_S)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_REPORT_EVERY_S)]
     report_every_s: f64,
 }
 

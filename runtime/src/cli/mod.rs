@@ -196,7 +196,7 @@ pub struct SimServeArgs {
     /// With --report: rewrite the report, marked in progress, this often while the run goes
     /// on (at the end of the first --interval-s interval past it), so that a killed
     /// simulator leaves its report up to then.
-    #[arg(long, default_value_t = DEFAULT_REPORT_EVERY_S)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_REPORT_EVERY_S)]
     pub report_every_s: f64,
     /// Write an HdrHistogram interval log here (one interval per --interval-s).
     #[arg(long)]
