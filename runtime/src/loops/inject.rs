@@ -11,6 +11,7 @@
 use std::ops::RangeInclusive;
 
 use crate::plumbing::clock::NANOS_PER_SECOND;
+use shm_schemas::seeds::mix64;
 
 /// The period the plan counts ticks in: the contract's 10 ms (a stall "every Y s" falls on
 /// every Y / 10 ms-th tick).
@@ -92,17 +93,9 @@ pub struct InjectPlan {
     pub faults: Vec<FaultSpec>,
 }
 
-fn splitmix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    x ^ (x >> 31)
-}
-
 /// A uniform draw in [0, 1) for (seed, fault, tick, stream).
 fn unit(seed: u64, fault: usize, tick: u64, stream: u64) -> f64 {
-    let h =
-        splitmix(splitmix(splitmix(seed ^ stream.wrapping_mul(0x5851_f42d)) ^ fault as u64) ^ tick);
+    let h = mix64(mix64(mix64(seed ^ stream.wrapping_mul(0x5851_f42d)) ^ fault as u64) ^ tick);
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 

@@ -30,7 +30,7 @@ use shm_schemas::frames::{
     ParamVerdict, SAFE_VELOCITIES, command_flags, observation_flags,
 };
 
-use crate::loops::inject::{InjectPlan, PolicyFault};
+use crate::loops::inject::InjectPlan;
 use crate::loops::params::read_blob_file;
 use crate::loops::standby::HAND_OVER_EVENT_ID;
 use crate::plumbing::clock::{
@@ -584,6 +584,8 @@ pub struct PolicyLoop<B: PolicyBackend> {
     poll_watch: PollWatch,
     /// `--inject`: the faults of the policy's answers (empty: none).
     inject: InjectPlan,
+    /// Whether this loop injects faults: the policy with a plan (the standby never does).
+    injects: bool,
 }
 
 const EVENT_WAIT: Duration = Duration::from_millis(10);
@@ -714,8 +716,10 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             poll_watch: PollWatch::default(),
             inject: InjectPlan::parse(config.inject_seed, &config.inject)
                 .map_err(|e| PolicyServeError::InvalidArguments(PolicyConfigError::Inject(e)))?,
+            injects: false,
             realtime,
         };
+        policy.injects = matches!(policy.role, Role::Primary) && !policy.inject.is_empty();
         policy.loan_ahead()?;
         // The first act of a run otherwise runs its code and touches its pages for the first
         // time with the first observation waiting (hundreds of microseconds, cold).
@@ -851,10 +855,6 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             self.swapped_since_last_command = false;
         }
         let mut velocities = SAFE_VELOCITIES;
-        let fault = match self.role {
-            Role::Primary if !self.inject.is_empty() => self.inject.policy_fault(frame.sequence),
-            _ => PolicyFault::default(),
-        };
         if !frame.is_finite() {
             flags |= command_flags::SAFE_COMMAND | command_flags::INPUT_REJECTED_NAN;
             self.stats.rejected_nan_inputs += 1;
@@ -874,16 +874,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
                 Ok(()) => {}
             }
         }
-        // An injected fault: the answer held until its delay after the receive (a sleep: the
-        // injection is a test of the loop, and the hold is its point), or not sent at all.
-        if fault.hold_ns > 0 {
-            self.stats.injected_holds += 1;
-            sleep_until_ns(receive_ns + fault.hold_ns);
-        }
-        if fault.drop {
-            self.stats.injected_drops += 1;
-            self.stats.answered += 1;
-            self.plan_next_poll(&frame);
+        if self.injects && self.inject_fault(&frame, receive_ns) {
             return Ok(PollOutcome::Answered);
         }
         self.send_command(CommandFrame {
@@ -908,6 +899,26 @@ impl<B: PolicyBackend> PolicyLoop<B> {
         self.stats.answered += 1;
         self.plan_next_poll(&frame);
         Ok(PollOutcome::Answered)
+    }
+
+    /// An injected fault on this answer: held until its delay after the receive (a sleep: the
+    /// injection is a test of the loop, and the hold is its point), or dropped (`true`: not
+    /// sent, counted as answered). Out of line and cold: a run without `--inject` pays one
+    /// predictable branch on the tick path, not this code's place in it.
+    #[cold]
+    #[inline(never)]
+    fn inject_fault(&mut self, frame: &ObservationFrame, receive_ns: u64) -> bool {
+        let fault = self.inject.policy_fault(frame.sequence);
+        if fault.hold_ns > 0 {
+            self.stats.injected_holds += 1;
+            sleep_until_ns(receive_ns + fault.hold_ns);
+        }
+        if fault.drop {
+            self.stats.injected_drops += 1;
+            self.stats.answered += 1;
+            self.plan_next_poll(frame);
+        }
+        fault.drop
     }
 
     /// Stamps `command` with the send time and sends it in the loaned sample, then loans the
