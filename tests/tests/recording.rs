@@ -148,6 +148,113 @@ fn a_realtime_recording_replays_bit_identical() {
     );
 }
 
+/// A lockstep `rally play --record` on `instance` that runs until `during` returns, then is
+/// stopped (SIGINT: the simulator finishes its report and the recording); its report.
+fn play_recorded_until(
+    blob: &str,
+    report: &str,
+    recording: &str,
+    instance: &str,
+    during: impl FnOnce(),
+) -> rally_runtime::accounting::report::RunReport {
+    let mut play = Proc::spawn(
+        "rally",
+        &[
+            "play",
+            "--policy",
+            blob,
+            "--report",
+            report,
+            "--record",
+            recording,
+            "--no-fifo",
+            "--mode",
+            "lockstep",
+            "--throws",
+            "1000000",
+            "--wait",
+            "event",
+            "--instance",
+            instance,
+        ],
+    );
+    during();
+    // SAFETY: kill with the pid of a child this test started and has not reaped.
+    unsafe { libc::kill(play.pid(), libc::SIGINT) };
+    play.finish_ok();
+    read_report(report)
+}
+
+#[test]
+fn a_lockstep_recording_with_two_parameter_swaps_replays_bit_identical() {
+    let scratch = Scratch::new("rec-swaps");
+    let start = scratch.new_blob("start.safetensors", 11);
+    let swapped = [
+        scratch.new_blob("second.safetensors", 12),
+        scratch.new_blob("third.safetensors", 13),
+    ];
+    let recording = scratch.path_str("run.mcap");
+    let instance = scratch.instance_name();
+    let mut monitor = observation_monitor(&instance);
+    let mut hashes = Vec::new();
+    let report = play_recorded_until(
+        &start,
+        &scratch.path_str("r.json"),
+        &recording,
+        instance.as_str(),
+        || {
+            assert!(
+                wait_for(GENEROUS, || monitor() >= 300),
+                "the loop did not start"
+            );
+            for blob in &swapped {
+                let before = monitor();
+                let out = rally(&["publish", "--instance", instance.as_str(), "--params", blob]);
+                assert!(out.status.success(), "{out:?}");
+                hashes.push(stdout(&out));
+                // A few hundred ticks under each blob.
+                assert!(
+                    wait_for(GENEROUS, || monitor() >= before + 300),
+                    "the loop stopped"
+                );
+            }
+        },
+    );
+    assert_eq!(report.param_swaps, 2, "{hashes:?}");
+    let summary = check_in_python(Path::new(&recording));
+    assert_eq!(summary["swaps"], 2, "{summary}");
+    assert_eq!(summary["dropped"], 0);
+    // Every accepted blob is in the file, by its hash, byte for byte.
+    let read = Recording::open(Path::new(&recording)).unwrap();
+    assert_eq!(read.swapped_blobs.len(), 2);
+    for blob in &swapped {
+        let bytes = std::fs::read(blob).unwrap();
+        assert!(read.swapped_blobs.values().any(|b| *b == bytes), "{blob}");
+    }
+    assert_eq!(
+        read.policy_blob.as_ref().map(|(name, _)| name.as_str()),
+        Some("start.safetensors")
+    );
+    // The commands after each swap carry the new hash: without the swaps replayed they
+    // would diverge from the first of them on.
+    let out = rally(&["replay", &recording]);
+    assert!(out.status.success(), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains("2 recorded parameter swaps replayed") && text.contains("all bit-identical"),
+        "{text}"
+    );
+    // The run's own copies are gone with it.
+    let leftover = std::fs::read_dir(std::env::temp_dir())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("rally-swaps-") && name.ends_with(&format!("-{}", instance.as_str()))
+        });
+    assert!(!leftover, "the swap archive of {instance} was not removed");
+}
+
 #[test]
 fn a_changed_policy_is_reported_at_its_first_divergent_tick() {
     let scratch = Scratch::new("rec-diverge");

@@ -21,7 +21,9 @@ use rally_runtime::loops::policy_loop::{
     DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
 };
 use rally_runtime::loops::rehearsal::RehearsalLeads;
-use rally_runtime::loops::replay::{ReplayOutcome, ReplayStep, drive, replay_steps};
+use rally_runtime::loops::replay::{
+    ReplayOutcome, ReplayStep, drive, missing_swap_blob, replay_steps,
+};
 use rally_runtime::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
     DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE, SimFlagNames,
@@ -625,6 +627,20 @@ struct Prepared {
     sim_args: Argv,
     policy_args: Argv,
     standby_args: Option<Argv>,
+    /// With --record: the directory of the blobs the policy accepts (made at launch,
+    /// removed after it).
+    swap_archive: Option<PathBuf>,
+}
+
+/// Removes a run's swap archive when the launch ends, however it ends.
+struct RemoveDirOnDrop(Option<PathBuf>);
+
+impl Drop for RemoveDirOnDrop {
+    fn drop(&mut self) {
+        if let Some(dir) = &self.0 {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
 }
 
 /// Runs the loop of `plan`: [`prepare`], then [`launch`].
@@ -713,10 +729,21 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
             sim_args.value("--inject", fault);
         }
     }
-    if let Some(record) = &setup.record {
+    // A recorded run keeps every blob the policy accepts in a directory of its own, from
+    // which the simulator's recorder attaches each swap's blob (docs/RECORDING.md).
+    let swap_archive = setup.record.as_ref().map(|_| {
+        std::env::temp_dir().join(format!(
+            "rally-swaps-{}-{}",
+            std::process::id(),
+            instance.as_str()
+        ))
+    });
+    if let (Some(record), Some(archive)) = (&setup.record, &swap_archive) {
         sim_args
             .value("--record", record)
-            .value("--record-policy", &policy);
+            .value("--record-policy", &policy)
+            .value("--record-swaps-from", archive);
+        policy_args.value("--archive-accepted", archive);
     }
 
     // Every value as the children will check it, before any of them starts: parsed as they
@@ -745,6 +772,7 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         sim_args,
         policy_args,
         standby_args,
+        swap_archive,
     })
 }
 
@@ -760,7 +788,17 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
         sim_args,
         policy_args,
         standby_args,
+        swap_archive,
     } = prepared;
+    if let Some(dir) = swap_archive {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            failed(format!(
+                "cannot make the directory {} for the swapped blobs of the recording: {e}",
+                dir.display()
+            ))
+        })?;
+    }
+    let _remove_archive = RemoveDirOnDrop(swap_archive.clone());
     let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
 
     if policy_fifo
@@ -1330,6 +1368,13 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
     let recording = Recording::open(&args.recording).map_err(|e| bad_input(e.to_string()))?;
     let steps = replay_steps(&recording)
         .map_err(|e| bad_input(format!("cannot replay {}: {e}", args.recording.display())))?;
+    if let Some((tick, hash)) = missing_swap_blob(&steps, &recording.swapped_blobs) {
+        return Err(bad_input(format!(
+            "cannot replay {}: the commands swap to parameters {} at tick {tick}, and the recording holds no blob of that hash (recorded without the policy's --archive-accepted)",
+            args.recording.display(),
+            hex_hash(hash)
+        )));
+    }
     let instance = args.instance.clone().unwrap_or_else(|| {
         InstanceName::new(&format!("replay-{}", std::process::id()))
             .expect("prefix and pid form a valid instance name")
@@ -1361,10 +1406,17 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
             attached.clone()
         }
     };
-    let result = replay_with(&args, &instance, &policy, &steps, timeout);
+    let result = replay_with(
+        &args,
+        &instance,
+        &policy,
+        &steps,
+        &recording.swapped_blobs,
+        timeout,
+    );
     let _ = std::fs::remove_file(&attached);
     let outcome = result?;
-    let hash_note = if outcome.recorded_hash == outcome.replayed_hash {
+    let mut hash_note = if outcome.recorded_hash == outcome.replayed_hash {
         format!("policy {}", hex_hash(outcome.replayed_hash))
     } else {
         format!(
@@ -1373,6 +1425,13 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
             hex_hash(outcome.recorded_hash)
         )
     };
+    if outcome.swaps > 0 {
+        hash_note += &format!(
+            ", {} recorded parameter swap{} replayed",
+            outcome.swaps,
+            if outcome.swaps == 1 { "" } else { "s" }
+        );
+    }
     match outcome.first {
         None => {
             println!(
@@ -1412,6 +1471,7 @@ fn replay_with(
     instance: &InstanceName,
     policy: &Path,
     steps: &[ReplayStep],
+    swapped_blobs: &std::collections::BTreeMap<u64, Vec<u8>>,
     timeout: Duration,
 ) -> Result<ReplayOutcome, Failure> {
     shutdown::install_handlers();
@@ -1433,7 +1493,13 @@ fn replay_with(
         Command::new(policy_bin).arg("serve").args(&policy_args.0),
         None,
     )?]);
-    let outcome = drive(instance, steps, Duration::from_secs(30), timeout);
+    let outcome = drive(
+        instance,
+        steps,
+        swapped_blobs,
+        Duration::from_secs(30),
+        timeout,
+    );
     let launched = &mut children.0[0];
     let outcome = match outcome {
         Ok(outcome) => outcome,

@@ -216,6 +216,11 @@ pub struct SimServeArgs {
     /// by default).
     #[arg(long, requires = "record")]
     pub record_policy: Option<PathBuf>,
+    /// With --record: attach every swapped-in parameter blob the commands show, read from
+    /// this directory (the policy's `--archive-accepted`), so that `rally replay` swaps as
+    /// the run did.
+    #[arg(long, requires = "record")]
+    pub record_swaps_from: Option<PathBuf>,
     /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
     /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
@@ -244,6 +249,7 @@ impl From<&SimServeArgs> for SimLoopConfig {
             status: args.status,
             record: args.record.clone(),
             record_policy: args.record_policy.clone(),
+            record_swaps_from: args.record_swaps_from.clone(),
             inject: args.inject.clone(),
             inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
@@ -292,6 +298,11 @@ pub struct PolicyServeArgs {
     /// The faults' seed (the same as the simulator's).
     #[arg(long, default_value_t = 0)]
     pub inject_seed: u64,
+    /// Write every accepted parameter blob to this directory (named by its hash) before it
+    /// is swapped in, for the simulator's recorder (`sim-process serve --record-swaps-from`;
+    /// `rally --record` passes both). A blob that cannot be written is refused.
+    #[arg(long)]
+    pub archive_accepted: Option<PathBuf>,
     /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
     /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
@@ -314,6 +325,7 @@ impl From<&PolicyServeArgs> for PolicyLoopConfig {
             },
             inject: args.inject.clone(),
             inject_seed: args.inject_seed,
+            archive_accepted: args.archive_accepted.clone(),
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }

@@ -12,7 +12,7 @@
 //! untouched.
 
 use std::mem::MaybeUninit;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
@@ -166,8 +166,21 @@ pub struct PolicyLoopConfig {
     pub inject: Vec<String>,
     /// Their seed.
     pub inject_seed: u64,
+    /// `--archive-accepted`: write every blob the parameter thread accepts to this
+    /// directory, as [`crate::record::archived_blob_path`], before it is swapped in, so that the
+    /// simulator's recorder can attach it (docs/RECORDING.md). None: keep no copy.
+    pub archive_accepted: Option<PathBuf>,
     /// Scheduling of the control thread.
     pub realtime: RealtimeRequest,
+}
+
+/// Writes `blob` as the archived blob of `hash` in `dir`: to a temporary name first and
+/// renamed, so that a reader finds the whole blob or none.
+fn archive_blob(dir: &Path, hash: u64, blob: &[u8]) -> std::io::Result<()> {
+    let path = crate::record::archived_blob_path(dir, hash);
+    let partial = path.with_extension("partial");
+    std::fs::write(&partial, blob)?;
+    std::fs::rename(&partial, &path)
 }
 
 impl PolicyLoopConfig {
@@ -184,6 +197,7 @@ impl PolicyLoopConfig {
             role: ServeRole::Primary,
             inject: Vec::new(),
             inject_seed: 0,
+            archive_accepted: None,
             realtime: RealtimeRequest::default(),
         }
     }
@@ -666,6 +680,7 @@ impl<B: PolicyBackend> PolicyLoop<B> {
             params_role,
             params_channel,
             exchange.clone(),
+            config.archive_accepted.clone(),
             validate,
         )?;
         // After spawning the parameter thread, so that it keeps the default scheduling; and
@@ -1085,6 +1100,7 @@ fn spawn_params_thread<B, V, E>(
     role: ipc::Role,
     channel: Channel,
     exchange: Arc<ParamExchange<B>>,
+    archive: Option<PathBuf>,
     mut validate: V,
 ) -> Result<JoinHandle<()>, PolicyServeError>
 where
@@ -1130,27 +1146,39 @@ where
                     }
                 };
                 let received_ns = monotonic_ns();
+                let archived = |hash: u64| match &archive {
+                    Some(dir) => archive_blob(dir, hash, request.payload()),
+                    None => Ok(()),
+                };
                 let verdict = match validate(request.payload()) {
-                    Ok(backend) => {
-                        let hash = backend.param_hash();
-                        let _ = exchange.ready.put(Box::new(PendingSwap {
-                            backend,
-                            hash,
-                            swap_ns: 0,
-                            installed_ns: 0,
-                        }));
-                        match wait_until_installed(&exchange) {
-                            Some(done) => ParamVerdict::accepted(
+                    Ok(backend) => match archived(backend.param_hash()) {
+                        // A swap the recording could not hold would make the recording
+                        // unreplayable past it: refused, with the reason, before it is live.
+                        Err(e) => ParamVerdict::rejected(
+                            exchange.active_hash.load(Ordering::Acquire),
+                            &format!("cannot keep a copy of the blob for the recording: {e}"),
+                        ),
+                        Ok(()) => {
+                            let hash = backend.param_hash();
+                            let _ = exchange.ready.put(Box::new(PendingSwap {
+                                backend,
                                 hash,
-                                done.swap_ns,
-                                done.installed_ns.saturating_sub(received_ns),
-                            ),
-                            None => ParamVerdict::rejected(
-                                exchange.active_hash.load(Ordering::Acquire),
-                                "the policy process is shutting down",
-                            ),
+                                swap_ns: 0,
+                                installed_ns: 0,
+                            }));
+                            match wait_until_installed(&exchange) {
+                                Some(done) => ParamVerdict::accepted(
+                                    hash,
+                                    done.swap_ns,
+                                    done.installed_ns.saturating_sub(received_ns),
+                                ),
+                                None => ParamVerdict::rejected(
+                                    exchange.active_hash.load(Ordering::Acquire),
+                                    "the policy process is shutting down",
+                                ),
+                            }
                         }
-                    }
+                    },
                     Err(reason) => ParamVerdict::rejected(
                         exchange.active_hash.load(Ordering::Acquire),
                         &reason.to_string(),

@@ -7,7 +7,7 @@
 //! not, the standby's left out). A policy takes the newest observation and never sees one it
 //! skipped, so feeding the answered ones in order gives it the history it had.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::time::Duration;
 
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -17,6 +17,7 @@ use shm_schemas::frames::{
     observation_flags,
 };
 
+use crate::loops::params::publish_params;
 use crate::plumbing::clock::monotonic_ns;
 use crate::plumbing::ipc::{self, IpcError, TransportError};
 use crate::record::reader::Recording;
@@ -120,6 +121,9 @@ pub struct ReplayOutcome {
     pub recorded_hash: u64,
     /// The parameter hash of the first replayed command.
     pub replayed_hash: u64,
+    /// The recorded swaps replayed (each blob published to the policy before the first
+    /// observation its recorded answer had the blob's hash for).
+    pub swaps: u64,
 }
 
 impl ReplayOutcome {
@@ -145,6 +149,15 @@ pub enum ReplayError {
     },
     /// Sending or receiving failed.
     Transport(TransportError),
+    /// Publishing a recorded swap's blob to the policy failed.
+    Swap {
+        /// The tick whose recorded command first has the blob's hash.
+        tick: u64,
+        /// The blob's hash.
+        hash: u64,
+        /// Why: the transport's error or the policy's refusal.
+        reason: String,
+    },
 }
 
 impl std::fmt::Display for ReplayError {
@@ -164,6 +177,10 @@ impl std::fmt::Display for ReplayError {
                 waited.as_secs_f64()
             ),
             Self::Transport(e) => write!(f, "shared-memory transport failed: {e}"),
+            Self::Swap { tick, hash, reason } => write!(
+                f,
+                "the swap to parameters {hash:016x} at tick {tick} failed: {reason}"
+            ),
         }
     }
 }
@@ -173,7 +190,7 @@ impl std::error::Error for ReplayError {
         match self {
             Self::Ipc(e) => Some(e),
             Self::Transport(e) => Some(e),
-            Self::PolicyNeverConnected(_) | Self::NoAnswer { .. } => None,
+            Self::PolicyNeverConnected(_) | Self::NoAnswer { .. } | Self::Swap { .. } => None,
         }
     }
 }
@@ -182,6 +199,26 @@ impl From<IpcError> for ReplayError {
     fn from(e: IpcError) -> Self {
         Self::Ipc(e)
     }
+}
+
+/// The recorded swaps of `steps`: (tick, new hash) at each step whose recorded command's
+/// parameter hash differs from the previous step's.
+pub fn recorded_swaps(steps: &[ReplayStep]) -> Vec<(u64, u64)> {
+    steps
+        .windows(2)
+        .filter(|pair| pair[0].recorded.param_hash != pair[1].recorded.param_hash)
+        .map(|pair| (pair[1].observation.sequence, pair[1].recorded.param_hash))
+        .collect()
+}
+
+/// The first recorded swap whose blob `blobs` lacks: (tick, hash).
+pub fn missing_swap_blob(
+    steps: &[ReplayStep],
+    blobs: &BTreeMap<u64, Vec<u8>>,
+) -> Option<(u64, u64)> {
+    recorded_swaps(steps)
+        .into_iter()
+        .find(|(_, hash)| !blobs.contains_key(hash))
 }
 
 /// The first joint whose velocity differs in any bit, with both values.
@@ -196,9 +233,14 @@ pub fn first_difference(
 
 /// Plays `steps` to the policy process on `instance` in lockstep (each observation sent
 /// once the previous one is answered), compares every answer, and sends the shutdown frame.
+/// Where the recorded hash changes, the blob of the new hash (from `blobs`) is published to
+/// the policy first and its verdict awaited (it comes once the policy's control thread has
+/// installed it), so that the policy swaps between the same two observations it swapped
+/// between in the run.
 pub fn drive(
     instance: &InstanceName,
     steps: &[ReplayStep],
+    blobs: &BTreeMap<u64, Vec<u8>>,
     connect_timeout: Duration,
     answer_timeout: Duration,
 ) -> Result<ReplayOutcome, ReplayError> {
@@ -243,9 +285,28 @@ pub fn drive(
         first: None,
         recorded_hash: steps.first().map_or(0, |s| s.recorded.param_hash),
         replayed_hash: 0,
+        swaps: 0,
     };
+    let mut active_recorded_hash = outcome.recorded_hash;
     for step in steps {
         let tick = step.observation.sequence;
+        let hash = step.recorded.param_hash;
+        if hash != active_recorded_hash {
+            let swap_failed = |reason: String| ReplayError::Swap { tick, hash, reason };
+            let blob = blobs
+                .get(&hash)
+                .ok_or_else(|| swap_failed("the recording holds no blob of that hash".into()))?;
+            let verdict = publish_params(instance, blob, answer_timeout)
+                .map_err(|e| swap_failed(e.to_string()))?;
+            if !verdict.is_accepted() {
+                return Err(swap_failed(format!(
+                    "the policy refused it: {}",
+                    verdict.reason()
+                )));
+            }
+            active_recorded_hash = hash;
+            outcome.swaps += 1;
+        }
         // As a lockstep simulator sends it: no deadline, no period (the policy polls), the
         // send stamped now.
         send(ObservationFrame {

@@ -194,6 +194,9 @@ pub struct SimLoopConfig {
     pub record: Option<PathBuf>,
     /// The policy blob to attach to the recording.
     pub record_policy: Option<PathBuf>,
+    /// Where the swapped-in blobs are to be found for the recording (the policy's
+    /// `--archive-accepted`).
+    pub record_swaps_from: Option<PathBuf>,
     /// `--inject`: the run's timing faults ([`crate::loops::inject`]); the simulator applies
     /// `sim-late` and marks the ticks every fault falls on.
     pub inject: Vec<String>,
@@ -226,6 +229,7 @@ impl SimLoopConfig {
             status: false,
             record: None,
             record_policy: None,
+            record_swaps_from: None,
             inject: Vec::new(),
             inject_seed: 0,
             realtime: RealtimeRequest::default(),
@@ -908,6 +912,7 @@ impl<B: SimBackend> SimLoop<B> {
             config: run_config,
             policy_blob,
             scene: self.backend.recording_scene(),
+            swapped_blobs: config.record_swaps_from.clone(),
             core: config.realtime.core,
         })
     }

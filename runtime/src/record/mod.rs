@@ -21,6 +21,13 @@ pub const FRAME_ENCODING: &str = "rally.frame.v3";
 /// The media type of the attached policy blob.
 pub const POLICY_MEDIA_TYPE: &str = "application/x-safetensors";
 
+/// Where a policy's `--archive-accepted DIR` keeps the blob of parameter hash `hash`: the
+/// policy process writes it there before the swap, and the simulator's recorder reads it
+/// from there once the commands show the hash.
+pub fn archived_blob_path(dir: &std::path::Path, hash: u64) -> std::path::PathBuf {
+    dir.join(format!("{hash:016x}.safetensors"))
+}
+
 /// The recording's topics.
 pub mod topics {
     /// Raw observation frames, as sent (log time: the send stamp).

@@ -11,6 +11,7 @@ use shm_schemas::frames::{CommandFrame, ObservationFrame};
 use crate::record::FRAME_ENCODING;
 use crate::record::POLICY_MEDIA_TYPE;
 use crate::record::PROFILE;
+use crate::record::recorder::SWAP_ATTACHMENT_PREFIX;
 use crate::record::topics;
 use crate::record::wire::{decode_command, decode_observation};
 
@@ -30,6 +31,9 @@ pub struct Recording {
     pub commands: Vec<CommandFrame>,
     /// The policy blob the run started with: (name, bytes).
     pub policy_blob: Option<(String, Vec<u8>)>,
+    /// The blobs swapped in during the run, by parameter hash (attachments named
+    /// [`crate::record::recorder::swap_attachment_name`]).
+    pub swapped_blobs: std::collections::BTreeMap<u64, Vec<u8>>,
     /// Messages per topic.
     pub message_counts: std::collections::BTreeMap<String, u64>,
 }
@@ -108,6 +112,7 @@ impl Recording {
             observations: Vec::new(),
             commands: Vec::new(),
             policy_blob: None,
+            swapped_blobs: Default::default(),
             message_counts: Default::default(),
         };
         let stream = mcap::MessageStream::new_with_options(
@@ -172,8 +177,32 @@ impl Recording {
         }
         for index in &summary.attachment_indexes {
             let attachment = mcap::read::attachment(bytes, index).map_err(corrupt)?;
-            if attachment.media_type == POLICY_MEDIA_TYPE {
-                recording.policy_blob = Some((attachment.name, attachment.data.into_owned()));
+            if attachment.media_type != POLICY_MEDIA_TYPE {
+                continue;
+            }
+            let swapped = attachment
+                .name
+                .strip_prefix(SWAP_ATTACHMENT_PREFIX)
+                .and_then(|rest| rest.strip_suffix(".safetensors"))
+                .map(|hex| u64::from_str_radix(hex, 16));
+            match swapped {
+                Some(Ok(hash)) => {
+                    recording
+                        .swapped_blobs
+                        .insert(hash, attachment.data.into_owned());
+                }
+                Some(Err(_)) => {
+                    return Err(ReadRecordingError::Corrupt(
+                        owned(),
+                        format!(
+                            "its attachment {:?} does not name a parameter hash",
+                            attachment.name
+                        ),
+                    ));
+                }
+                None => {
+                    recording.policy_blob = Some((attachment.name, attachment.data.into_owned()))
+                }
             }
         }
         Ok(recording)

@@ -207,6 +207,9 @@ pub struct RecordingSetup {
     pub policy_blob: Option<(String, Vec<u8>)>,
     /// The world's scene channels.
     pub scene: Option<Box<dyn SceneSource>>,
+    /// Where the policy keeps the blobs it accepted (`--archive-accepted`): each swap's blob
+    /// is attached from there ([`swap_attachment_name`]) when the commands first show it.
+    pub swapped_blobs: Option<PathBuf>,
     /// The core to run the recorder thread on (the simulator's: see [`Recorder::start`]).
     pub core: Option<usize>,
 }
@@ -329,7 +332,18 @@ struct McapState {
     scene: Option<Box<dyn SceneSource>>,
     scene_channels: Vec<u16>,
     scene_out: Vec<(usize, Vec<u8>)>,
+    swapped_blobs: Option<PathBuf>,
+    /// The swapped-in blobs attached so far, by hash.
+    attached: std::collections::BTreeSet<u64>,
 }
+
+/// The attachment name of the swapped-in blob of parameter hash `hash`.
+pub fn swap_attachment_name(hash: u64) -> String {
+    format!("{SWAP_ATTACHMENT_PREFIX}{hash:016x}.safetensors")
+}
+
+/// The prefix of [`swap_attachment_name`].
+pub const SWAP_ATTACHMENT_PREFIX: &str = "params/";
 
 struct Channels {
     observation: u16,
@@ -481,6 +495,8 @@ impl McapState {
             scene: setup.scene,
             scene_channels,
             scene_out: Vec::new(),
+            swapped_blobs: setup.swapped_blobs,
+            attached: Default::default(),
         };
         let config = state.channels.config;
         state.json(config, now, &setup.config)?;
@@ -549,6 +565,7 @@ impl McapState {
                 swap_ns,
             } => {
                 let at = self.sent_of(tick).unwrap_or(0);
+                let attachment = self.attach_swapped(hash, at)?;
                 let value = json!({
                     "timestamp": timestamp(at),
                     "tick": tick,
@@ -556,10 +573,39 @@ impl McapState {
                     "hash": hex_hash(hash),
                     "accepted": true,
                     "swap_ns": swap_ns,
+                    "attachment": attachment,
                 });
                 self.json(self.channels.swap, at, &value)
             }
         }
+    }
+
+    /// Attaches the blob of `hash` from the policy's archive, once per hash; its name, or
+    /// None when the run keeps no archive or the archive has no such blob (the swap is
+    /// recorded all the same, and `rally replay` says which blob it lacks).
+    fn attach_swapped(&mut self, hash: u64, at: u64) -> Result<Option<String>, RecordError> {
+        let Some(dir) = &self.swapped_blobs else {
+            return Ok(None);
+        };
+        let name = swap_attachment_name(hash);
+        if self.attached.contains(&hash) {
+            return Ok(Some(name));
+        }
+        let path = crate::record::archived_blob_path(dir, hash);
+        let Ok(data) = std::fs::read(&path) else {
+            return Ok(None);
+        };
+        self.writer
+            .attach(&mcap::Attachment {
+                log_time: at,
+                create_time: at,
+                name: name.clone(),
+                media_type: crate::record::POLICY_MEDIA_TYPE.into(),
+                data: std::borrow::Cow::Owned(data),
+            })
+            .map_err(|e| RecordError::Write(self.path.clone(), e))?;
+        self.attached.insert(hash);
+        Ok(Some(name))
     }
 
     fn sent_of(&self, tick: u64) -> Option<u64> {

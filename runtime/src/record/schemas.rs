@@ -97,7 +97,8 @@ pub const PARAM_SWAP: &str = r##"{
     "previous_hash": {"type": "string", "pattern": "^[0-9a-f]{16}$"},
     "hash": {"type": "string", "pattern": "^[0-9a-f]{16}$"},
     "accepted": {"const": true},
-    "swap_ns": {"type": "integer", "minimum": 0}
+    "swap_ns": {"type": "integer", "minimum": 0},
+    "attachment": {"description": "the attachment holding the new blob, or null when the run kept no copy of it", "type": ["string", "null"]}
   },
   "required": ["timestamp", "tick", "previous_hash", "hash", "accepted", "swap_ns"],
   "additionalProperties": false,
