@@ -38,6 +38,16 @@ enum Command {
     Bench(BenchArgs),
     /// Serve the 100 Hz loop over shared memory (owns the clock).
     Serve(Box<serve::ServeArgs>),
+    /// Re-simulate a recording's world (`rally replay --world`): the world of the recorded
+    /// command line, stepped with the recorded commands, every observation compared bit for
+    /// bit with the recorded one (exit 0 only when all are identical).
+    ReplayWorld(ReplayWorldArgs),
+}
+
+#[derive(Args)]
+struct ReplayWorldArgs {
+    /// The recording (`rally play|soak --record RUN.mcap`).
+    recording: std::path::PathBuf,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -287,6 +297,91 @@ fn bench(args: &BenchArgs) -> Result<String, Failure> {
     Ok(format!("{report}\n"))
 }
 
+/// `replay-world`: the simulator's options are those of the recorded command line (parsed
+/// as `serve` parses them, so the same distribution, seed and throws), the world this
+/// binary's, the comparison the runtime's.
+fn replay_world(args: &ReplayWorldArgs) -> ExitCode {
+    use rally_runtime::loops::replay_world::{WorldRun, resimulate};
+    let path = args.recording.display();
+    let bad = |message: String| rally_cli::fail("sim-process", message, rally_cli::BAD_INPUT);
+    let recording = match rally_runtime::record::reader::Recording::open(&args.recording) {
+        Ok(recording) => recording,
+        Err(e) => return bad(e.to_string()),
+    };
+    let argv: Vec<String> = recording.config["argv"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default();
+    let serve = match Cli::try_parse_from(&argv) {
+        Ok(Cli {
+            command: Command::Serve(serve),
+        }) => serve,
+        Ok(_) => {
+            return bad(format!(
+                "cannot re-simulate {path}: its recorded command line is not a sim-process serve"
+            ));
+        }
+        Err(e) => {
+            return bad(format!(
+                "cannot re-simulate {path}: its recorded command line does not parse: {}",
+                rally_cli::one_line("sim-process", &e)
+            ));
+        }
+    };
+    let run = WorldRun {
+        seed: serve.serve.seed,
+        throws: serve.serve.throws,
+        period_us: serve.serve.period_us,
+        mode: serve.serve.mode,
+    };
+    let mut world = match serve::world_backend(serve.dist) {
+        Ok(world) => world,
+        Err(e) => return bad(format!("cannot re-simulate {path}: {e}")),
+    };
+    let outcome = match resimulate(&recording, &run, &mut world) {
+        Ok(outcome) => outcome,
+        Err(e) => return bad(format!("cannot re-simulate {path}: {e}")),
+    };
+    let mode = recording.mode();
+    if outcome.identical() {
+        println!(
+            "world replay: {} observations of {path} ({mode} run, {} episodes re-simulated): all bit-identical",
+            outcome.compared, outcome.episodes
+        );
+        return ExitCode::SUCCESS;
+    }
+    match &outcome.first {
+        Some(first) => println!(
+            "world replay: {} of {} observations differ ({mode} run); first at tick {}, {}: recorded {}, re-simulated {}",
+            outcome.differing,
+            outcome.compared,
+            first.tick,
+            first.field,
+            first.recorded,
+            first.resimulated
+        ),
+        None => println!(
+            "world replay: {} observations of {path} come after the re-simulated run's end",
+            outcome.past_the_end
+        ),
+    }
+    rally_cli::fail(
+        "sim-process",
+        format!(
+            "the re-simulated world diverged from {path}{}",
+            outcome
+                .first
+                .as_ref()
+                .map_or(String::new(), |first| format!(" at tick {}", first.tick))
+        ),
+        rally_cli::RUN_FAILED,
+    )
+}
+
 fn main() -> ExitCode {
     let cli = match rally_cli::parse::<Cli>("sim-process") {
         Ok(cli) => cli,
@@ -297,6 +392,7 @@ fn main() -> ExitCode {
         Command::Throws(args) => throws(args),
         Command::Bench(args) => bench(args),
         Command::Serve(args) => return serve::run(args),
+        Command::ReplayWorld(args) => return replay_world(args),
     };
     match result {
         Ok(text) => {

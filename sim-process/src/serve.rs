@@ -21,8 +21,19 @@ pub struct ServeArgs {
     pub dist: BallDistribution,
 }
 
-struct WorldBackend {
+pub struct WorldBackend {
     world: World,
+}
+
+/// The world `serve` steps, of ball distribution `dist` (`replay-world` re-simulates it).
+pub fn world_backend(dist: BallDistribution) -> Result<WorldBackend, rally_sim::WorldError> {
+    let config = SimConfig {
+        distribution: dist,
+        ..SimConfig::default()
+    };
+    Ok(WorldBackend {
+        world: World::new(config)?,
+    })
 }
 
 impl SimBackend for WorldBackend {
@@ -60,12 +71,8 @@ impl SimBackend for WorldBackend {
 
 /// Runs the loop; the error is the one-line message and whether it was bad input.
 fn serve(args: &ServeArgs) -> Result<(), (String, bool)> {
-    let config = SimConfig {
-        distribution: args.dist,
-        ..SimConfig::default()
-    };
-    let world = World::new(config).map_err(|e| (e.to_string(), true))?;
-    serve_simulator(&SimLoopConfig::from(&args.serve), WorldBackend { world })
+    let world = world_backend(args.dist).map_err(|e| (e.to_string(), true))?;
+    serve_simulator(&SimLoopConfig::from(&args.serve), world)
         .map(|_| ())
         .map_err(|e| (e.to_string(), e.is_bad_input()))
 }

@@ -115,6 +115,83 @@ fn a_lockstep_recording_reads_back_in_python_and_replays_bit_identical() {
     // Replayed with the recorded policy, found by its hash.
     let hash = report.policy_hash.as_deref().expect("a policy hash");
     assert!(text.contains(&format!("policy {hash}:")), "{text}");
+
+    // The world re-simulated from the recorded seed and commands gives every observation.
+    let out = rally(&["replay", "--world", &recording]);
+    assert!(out.status.success(), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!("world replay: {} observations", report.cycles))
+            && text.contains("(lockstep run, 2 episodes re-simulated): all bit-identical"),
+        "{text}"
+    );
+
+    // One observation changed by one bit (ball z of tick 40, in the frame and its JSON): the
+    // re-simulation finds it there, with both values, and only it.
+    let doctored = scratch.path_str("doctored.mcap");
+    let out = Command::new(python())
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/python/doctor_recording.py"
+        ))
+        .args([&recording, &doctored, "40"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let change: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (old, new) = (
+        change["old"].as_f64().unwrap(),
+        change["new"].as_f64().unwrap(),
+    );
+    assert_ne!(old.to_bits(), new.to_bits());
+    let out = rally(&["replay", "--world", &doctored]);
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!(
+            "1 of {} observations differ (lockstep run); first at tick 40, ball[2]: recorded {new:e}, re-simulated {old:e}",
+            report.cycles
+        )),
+        "{text}"
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("diverged") && stderr.contains("at tick 40"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_realtime_recording_with_misses_re_simulates_bit_identical() {
+    let scratch = Scratch::new("rec-world-rt");
+    let blob = scratch.new_blob("p.safetensors", 8);
+    let recording = scratch.path_str("run.mcap");
+    // No standby, and a 4 ms delay past the 2 ms deadline on ticks 30 to 60: at least those
+    // ticks step the world with the safe command, which the recording shows as misses.
+    let report = play_recorded(
+        &blob,
+        &scratch.path_str("r.json"),
+        &recording,
+        &[
+            "--throws",
+            "2",
+            "--wait",
+            "event",
+            "--standby-after-us",
+            "0",
+            "--inject",
+            "policy-delay=4ms,ticks=30..60",
+        ],
+    );
+    assert!(report.deadline_misses >= 31, "{:?}", report.deadline_misses);
+    let out = rally(&["replay", "--world", &recording]);
+    assert!(out.status.success(), "{out:?}");
+    let text = stdout(&out);
+    assert!(
+        text.contains(&format!("world replay: {} observations", report.cycles))
+            && text.contains("(realtime run, 2 episodes re-simulated): all bit-identical"),
+        "{text}"
+    );
 }
 
 #[test]

@@ -259,8 +259,13 @@ struct ReplayArgs {
     /// The recording (`rally play|soak --record RUN.mcap`).
     recording: PathBuf,
     /// Replay with this blob instead of the one attached to the recording.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "world")]
     policy: Option<PathBuf>,
+    /// Re-simulate the world instead: from the recorded seed and simulator options, stepped
+    /// with the commands the simulator applied (`sim-process replay-world`), every recorded
+    /// observation compared bit for bit with the re-simulated one.
+    #[arg(long)]
+    world: bool,
     /// Instance name (default: unique per run).
     #[arg(long)]
     instance: Option<InstanceName>,
@@ -1364,6 +1369,9 @@ fn sweep_svg(rows: &[SweepRow], policies: &[PathBuf]) -> String {
 /// recording), start the policy process on the recorded or given blob, feed it the recorded
 /// observations in lockstep and compare.
 fn replay(args: ReplayArgs) -> Result<(), Failure> {
+    if args.world {
+        return replay_world(&args.recording);
+    }
     let timeout = seconds_option("--timeout-s", args.timeout_s).map_err(bad_input)?;
     let recording = Recording::open(&args.recording).map_err(|e| bad_input(e.to_string()))?;
     let steps = replay_steps(&recording)
@@ -1462,6 +1470,25 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
                 ),
             })
         }
+    }
+}
+
+/// `rally replay --world`: the simulator's binary re-simulates its own world (the runtime
+/// links no physics); its lines and exit code are the launcher's.
+fn replay_world(recording: &Path) -> Result<(), Failure> {
+    let sim_bin = sibling_binary("sim-process")?;
+    let status = Command::new(sim_bin)
+        .arg("replay-world")
+        .arg(recording)
+        .status()
+        .map_err(|e| failed(format!("cannot start sim-process: {e}")))?;
+    match status.code() {
+        Some(0) => Ok(()),
+        // sim-process said why, in its one line.
+        Some(code) => std::process::exit(code),
+        None => Err(failed(format!(
+            "sim-process replay-world ended with {status}"
+        ))),
     }
 }
 

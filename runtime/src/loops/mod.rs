@@ -8,5 +8,6 @@ pub mod params;
 pub mod policy_loop;
 pub mod rehearsal;
 pub mod replay;
+pub mod replay_world;
 pub mod sim_loop;
 pub mod standby;

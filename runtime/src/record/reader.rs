@@ -29,6 +29,10 @@ pub struct Recording {
     pub observations: Vec<ObservationFrame>,
     /// Every command the simulator read, in the order it read them.
     pub commands: Vec<CommandFrame>,
+    /// For each of [`Recording::commands`], whether it was its tick's answer in time (the
+    /// command the world was stepped with): `/rally/command`'s `on_time`, written with
+    /// each frame.
+    pub commands_on_time: Vec<bool>,
     /// The policy blob the run started with: (name, bytes).
     pub policy_blob: Option<(String, Vec<u8>)>,
     /// The blobs swapped in during the run, by parameter hash (attachments named
@@ -111,6 +115,7 @@ impl Recording {
             report: Value::Null,
             observations: Vec::new(),
             commands: Vec::new(),
+            commands_on_time: Vec::new(),
             policy_blob: None,
             swapped_blobs: Default::default(),
             message_counts: Default::default(),
@@ -161,6 +166,16 @@ impl Recording {
                     })?;
                     recording.commands.push(frame);
                 }
+                topics::COMMAND => {
+                    let value = json_message(path, topic, &message.data)?;
+                    let on_time = value["on_time"].as_bool().ok_or_else(|| {
+                        ReadRecordingError::Corrupt(
+                            owned(),
+                            format!("a {topic} message has no on_time"),
+                        )
+                    })?;
+                    recording.commands_on_time.push(on_time);
+                }
                 topics::CONFIG => recording.config = json_message(path, topic, &message.data)?,
                 topics::REPORT => recording.report = json_message(path, topic, &message.data)?,
                 _ => {}
@@ -174,6 +189,17 @@ impl Recording {
         }
         if recording.report.is_null() {
             return Err(ReadRecordingError::Truncated(owned()));
+        }
+        if recording.commands_on_time.len() != recording.commands.len() {
+            return Err(ReadRecordingError::Corrupt(
+                owned(),
+                format!(
+                    "it has {} command frames and {} {} messages",
+                    recording.commands.len(),
+                    recording.commands_on_time.len(),
+                    topics::COMMAND
+                ),
+            ));
         }
         for index in &summary.attachment_indexes {
             let attachment = mcap::read::attachment(bytes, index).map_err(corrupt)?;
