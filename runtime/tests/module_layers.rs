@@ -353,9 +353,12 @@ fn the_policy_loop_does_not_use_the_simulator_loop() {
     let imports = library_imports();
     let used = imports_of_module(&imports, "loops::policy_loop");
     assert!(!used.iter().any(|m| m == "loops::sim_loop"), "{used:?}");
-    // Nor does anything the simulator's loop is built on use the loop back.
+    // Nor does anything the simulator's loop is built on use the loop back. Its users are
+    // the command line and the world's re-simulation (`rally replay --world`), which steps a
+    // `SimBackend` by the loop's rule; the loop uses neither.
+    let users = ["loops::sim_loop", "loops::replay_world"];
     for (module, used) in &imports {
-        if module.to_string() != "loops::sim_loop" && module.layer != "cli" {
+        if !users.contains(&module.to_string().as_str()) && module.layer != "cli" {
             assert!(
                 !used.iter().any(|m| m.to_string() == "loops::sim_loop"),
                 "{module} imports loops::sim_loop"

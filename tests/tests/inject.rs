@@ -237,3 +237,61 @@ fn a_sweep_runs_each_delay_and_every_tick_past_the_deadline_misses() {
         String::from_utf8_lossy(&out.stderr).contains("exactly one --inject policy-delay=A..B")
     );
 }
+
+/// `rally sweep --mode lockstep`: the simulator emulates the delay (the policy sleeps for
+/// none), so a delay that reaches the 2 ms deadline misses every tick, deterministically.
+fn lockstep_sweep(scratch: &Scratch, name: &str, seed: &str) -> Vec<serde_json::Value> {
+    let json = scratch.path_str(name);
+    rally_test_kit::output_ok(Command::new(binary("rally")).args([
+        "sweep",
+        "--mode",
+        "lockstep",
+        "--inject",
+        "policy-delay=0ms..4ms",
+        "--steps",
+        "3",
+        "--throws",
+        "5",
+        "--seed",
+        seed,
+        "--json",
+        &json,
+        "--no-fifo",
+        "--wait",
+        "event",
+    ]));
+    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+}
+
+#[test]
+fn a_lockstep_sweep_is_deterministic_and_success_falls_once_the_delay_reaches_the_deadline() {
+    let scratch = Scratch::new("inject-sweep-lockstep");
+    // The shipped default policy (no --policy), which returns most throws at no delay.
+    let rows = lockstep_sweep(&scratch, "a.json", "3");
+    assert_eq!(rows.len(), 3);
+    let delays: Vec<f64> = rows
+        .iter()
+        .map(|r| r["delay_ms"].as_f64().unwrap())
+        .collect();
+    assert_eq!(delays, vec![0.0, 2.0, 4.0]);
+    // No delay: lockstep has no other miss, and the policy returns balls.
+    assert_eq!(rows[0]["deadline_misses"], 0, "{}", rows[0]);
+    assert!(
+        rows[0]["success_rate"].as_f64().unwrap() > 0.5,
+        "{}",
+        rows[0]
+    );
+    for row in &rows[1..] {
+        // At the deadline and past it every tick is an injected miss: the robot holds
+        // still and returns nothing.
+        let cycles = row["cycles"].as_u64().unwrap();
+        assert!(cycles > 50, "{row}");
+        assert_eq!(row["deadline_misses"].as_u64(), Some(cycles), "{row}");
+        assert_eq!(row["injected_misses"].as_u64(), Some(cycles), "{row}");
+        assert_eq!(row["success_rate"], 0.0, "{row}");
+    }
+    // The same seed, the same table, to the last field.
+    assert_eq!(lockstep_sweep(&scratch, "b.json", "3"), rows);
+    // Another seed throws other balls.
+    assert_ne!(lockstep_sweep(&scratch, "c.json", "4"), rows);
+}

@@ -64,8 +64,9 @@ enum Cmd {
     /// Feed a recording's observations to a policy in lockstep and compare every command
     /// with the recorded one, bit for bit (exit 0 only when all are identical).
     Replay(ReplayArgs),
-    /// Play K throws at each of N injected policy delays (realtime), for one policy or
-    /// several, and tabulate success, hits and misses per delay (and plot them as SVG).
+    /// Play K throws at each of N injected policy delays (realtime, or lockstep with the
+    /// delay emulated), for one policy or several, and tabulate success, hits and misses
+    /// per delay (and plot them as SVG).
     Sweep(SweepArgs),
     /// The echo side of `rally bench`'s ping-pong (started by `rally bench`).
     #[command(hide = true)]
@@ -243,6 +244,11 @@ struct SweepArgs {
     /// Throws at each delay.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     throws: u64,
+    /// Pacing mode. Lockstep emulates the delay: a tick whose delay reaches
+    /// --command-deadline-us is a miss and the world gets the safe command, as in realtime,
+    /// with nobody sleeping, so the same seed gives the same table.
+    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
+    mode: Mode,
     /// Compare these policies (comma-separated) instead of --policy.
     #[arg(long, value_delimiter = ',')]
     policies: Vec<PathBuf>,
@@ -387,6 +393,9 @@ struct RunPlan {
     duration: Option<Duration>,
     status_every_s: Option<f64>,
     report: PathBuf,
+    /// Lockstep: the simulator emulates the policy's faults (`--emulate-policy-faults`) and
+    /// the policy process is given none.
+    emulate_policy_faults: bool,
 }
 
 /// `command`, set to end when this launcher dies (and to know its pid, to say why).
@@ -672,7 +681,7 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         policy_args.flag("--no-fifo");
     }
     let inject_seed = setup.inject_seed.unwrap_or(setup.seed).to_string();
-    if !setup.inject.is_empty() {
+    if !setup.inject.is_empty() && !plan.emulate_policy_faults {
         policy_args.value("--inject-seed", &inject_seed);
         for fault in &setup.inject {
             policy_args.value("--inject", fault);
@@ -732,6 +741,9 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         sim_args.value("--inject-seed", &inject_seed);
         for fault in &setup.inject {
             sim_args.value("--inject", fault);
+        }
+        if plan.emulate_policy_faults {
+            sim_args.flag("--emulate-policy-faults");
         }
     }
     // A recorded run keeps every blob the policy accepts in a directory of its own, from
@@ -897,6 +909,7 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         duration: None,
         status_every_s: None,
         report: report_path(&args.report, "play")?,
+        emulate_policy_faults: false,
     };
     let report = run_loop(&args.setup, &plan, "play")?;
     if args.report.is_some() {
@@ -926,6 +939,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
         duration: Some(args.duration),
         status_every_s: Some(args.status_every_s),
         report: report_path(&args.report, "soak")?,
+        emulate_policy_faults: false,
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
@@ -957,6 +971,7 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         duration: Some(args.loop_duration),
         status_every_s: None,
         report: report_path(&args.report, "bench")?,
+        emulate_policy_faults: false,
     };
     let prepared = prepare(&args.setup, &plan, "bench")?;
     let instance = &prepared.instance;
@@ -1212,8 +1227,9 @@ struct SweepRow {
     standby_answers: u64,
 }
 
-/// `rally sweep`: the swept delay range out of the --inject list, then one realtime run per
-/// policy and delay (the other faults at every step), then the table, JSON and SVG.
+/// `rally sweep`: the swept delay range out of the --inject list, then one run per policy
+/// and delay (the other faults at every step; realtime, or lockstep with the faults
+/// emulated by the simulator), then the table, JSON and SVG.
 fn sweep(args: SweepArgs) -> Result<(), Failure> {
     let (range, others): (Vec<&String>, Vec<&String>) = args
         .setup
@@ -1256,13 +1272,14 @@ fn sweep(args: SweepArgs) -> Result<(), Failure> {
             setup.inject = others.iter().map(|f| f.to_string()).collect();
             setup.inject.push(format!("policy-delay={delay_ns}ns"));
             let plan = RunPlan {
-                mode: Mode::Realtime,
+                mode: args.mode,
                 // The misses are the policy's: no standby unless asked for.
-                standby_after_us: standby_after_us(&setup, Mode::Realtime, 0),
+                standby_after_us: standby_after_us(&setup, args.mode, 0),
                 throws: args.throws,
                 duration: None,
                 status_every_s: None,
                 report: report_path(&None, &format!("sweep-{p}-{step}"))?,
+                emulate_policy_faults: args.mode == Mode::Lockstep,
             };
             let report = run_loop(&setup, &plan, "sweep")?;
             let _ = std::fs::remove_file(&plan.report);

@@ -221,6 +221,12 @@ pub struct SimServeArgs {
     /// the run did.
     #[arg(long, requires = "record")]
     pub record_swaps_from: Option<PathBuf>,
+    /// Lockstep: emulate the policy's --inject faults here, the policy process being given
+    /// none: a tick whose planned delay reaches --command-deadline-us, or whose answer is to
+    /// be dropped, is a miss and the world gets the safe command, as in realtime; nobody
+    /// sleeps, and the run is deterministic (`rally sweep --mode lockstep`).
+    #[arg(long)]
+    pub emulate_policy_faults: bool,
     /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
     /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
@@ -250,6 +256,7 @@ impl From<&SimServeArgs> for SimLoopConfig {
             record: args.record.clone(),
             record_policy: args.record_policy.clone(),
             record_swaps_from: args.record_swaps_from.clone(),
+            emulate_policy_faults: args.emulate_policy_faults,
             inject: args.inject.clone(),
             inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),

@@ -197,6 +197,11 @@ pub struct SimLoopConfig {
     /// Where the swapped-in blobs are to be found for the recording (the policy's
     /// `--archive-accepted`).
     pub record_swaps_from: Option<PathBuf>,
+    /// Lockstep: emulate the policy's `--inject` faults here (the policy process is given
+    /// none): a tick whose planned hold reaches the command deadline, or whose answer is to
+    /// be dropped, is a miss and the world gets the safe command, as in realtime, without
+    /// anyone sleeping, so that the run is deterministic.
+    pub emulate_policy_faults: bool,
     /// `--inject`: the run's timing faults ([`crate::loops::inject`]); the simulator applies
     /// `sim-late` and marks the ticks every fault falls on.
     pub inject: Vec<String>,
@@ -230,6 +235,7 @@ impl SimLoopConfig {
             record: None,
             record_policy: None,
             record_swaps_from: None,
+            emulate_policy_faults: false,
             inject: Vec::new(),
             inject_seed: 0,
             realtime: RealtimeRequest::default(),
@@ -321,6 +327,9 @@ impl SimLoopConfig {
         if self.record_policy.is_some() && self.record.is_none() {
             return Err(SimConfigError::RecordPolicyWithoutRecord);
         }
+        if self.emulate_policy_faults && self.mode != Mode::Lockstep {
+            return Err(SimConfigError::EmulationInRealtime);
+        }
         Ok(())
     }
 }
@@ -358,6 +367,8 @@ pub enum SimConfigError {
     StandbyAfterZero,
     /// `--standby-after-us` in a lockstep run.
     StandbyInLockstep,
+    /// `--emulate-policy-faults` in a realtime run (where the policy injects them itself).
+    EmulationInRealtime,
     /// `--standby-after-us` is not shorter than `--command-deadline-us`.
     StandbyAfterPastDeadline {
         /// `--standby-after-us`.
@@ -421,6 +432,10 @@ impl std::fmt::Display for SimConfigError {
                 "--command-deadline-us {command_deadline_us} must be shorter than the period ({period_us} us)"
             ),
             Self::RecordPolicyWithoutRecord => write!(f, "--record-policy needs --record"),
+            Self::EmulationInRealtime => write!(
+                f,
+                "--emulate-policy-faults needs --mode lockstep (a realtime policy injects its faults itself)"
+            ),
         }
     }
 }
@@ -957,8 +972,12 @@ impl<B: SimBackend> SimLoop<B> {
         let published = self.publish(wake)?;
         let answer =
             self.await_command(sequence, published.sent_ns, published.command_deadline_ns)?;
-        let received_ns = answer.map(|(_, received_ns)| received_ns);
-        let velocities = self.judge(sequence, &published, answer);
+        let emulated_miss = self.emulated_miss(sequence);
+        // An emulated miss is a miss of the cadence as well: no command in time.
+        let received_ns = answer
+            .filter(|_| !emulated_miss)
+            .map(|(_, received_ns)| received_ns);
+        let velocities = self.judge(sequence, &published, answer, emulated_miss);
         let outcome = self.step(sequence, &velocities)?;
         Ok(self.account(wake, &published, received_ns, outcome))
     }
@@ -1028,6 +1047,7 @@ impl<B: SimBackend> SimLoop<B> {
         sequence: u64,
         published: &Published,
         answer: Option<(CommandFrame, u64)>,
+        emulated_miss: bool,
     ) -> [f64; FRAME_JOINT_COUNT] {
         if !self.inject.is_empty() {
             let fault = self.inject.policy_fault(sequence);
@@ -1038,7 +1058,7 @@ impl<B: SimBackend> SimLoop<B> {
         }
         let velocities = match answer {
             Some((command, received_ns))
-                if self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
+                if !emulated_miss && self.cadence.on_time(published.sent_ns, Some(received_ns)) =>
             {
                 self.note(LoopRecord::Command {
                     frame: command,
@@ -1056,7 +1076,21 @@ impl<B: SimBackend> SimLoop<B> {
                     )
                 }
             }
-            late_or_none => self.miss(sequence, published, late_or_none.as_ref()),
+            late_or_none => {
+                if emulated_miss {
+                    // Judged against the command deadline a realtime tick has, not the
+                    // lockstep timeout.
+                    let late = self.emulated_late_answer(sequence, late_or_none);
+                    let due = Published {
+                        command_deadline_ns: published.sent_ns
+                            + self.config.command_deadline_us * 1000,
+                        ..*published
+                    };
+                    self.miss(sequence, &due, late.as_ref())
+                } else {
+                    self.miss(sequence, published, late_or_none.as_ref())
+                }
+            }
         };
         // The standby reads every observation, the answered ones while this core sleeps.
         if let Some(standby) = self.standby.as_mut() {
@@ -1167,6 +1201,40 @@ impl<B: SimBackend> SimLoop<B> {
         }
         self.count_miss(sequence);
         SAFE_VELOCITIES
+    }
+
+    /// `--emulate-policy-faults`: whether the policy's planned fault on `tick` makes it a
+    /// miss (a hold that reaches the command deadline, or a dropped answer). A pure function
+    /// of the plan and the tick, as on the policy's side.
+    #[inline]
+    fn emulated_miss(&self, tick: u64) -> bool {
+        if !self.config.emulate_policy_faults || self.inject.is_empty() {
+            return false;
+        }
+        let fault = self.inject.policy_fault(tick);
+        fault.drop || fault.hold_ns >= self.config.command_deadline_us * 1000
+    }
+
+    /// The answer a realtime policy would have given on an emulated miss: none for a dropped
+    /// one; for a held one the command as it came, stamped as sent its hold after the policy
+    /// received the observation and read then (so the miss's cause is the policy's, as it
+    /// would be in realtime).
+    fn emulated_late_answer(
+        &self,
+        tick: u64,
+        answer: Option<(CommandFrame, u64)>,
+    ) -> Option<(CommandFrame, u64)> {
+        let fault = self.inject.policy_fault(tick);
+        if fault.drop {
+            return None;
+        }
+        answer.map(|(command, received_ns)| {
+            let send_ns = command.receive_ns + fault.hold_ns;
+            (
+                CommandFrame { send_ns, ..command },
+                received_ns.max(send_ns),
+            )
+        })
     }
 
     /// Whether `--inject` put a fault on `tick` (the policy's, or a late wake-up in realtime).
