@@ -295,3 +295,54 @@ fn a_lockstep_sweep_is_deterministic_and_success_falls_once_the_delay_reaches_th
     // Another seed throws other balls.
     assert_ne!(lockstep_sweep(&scratch, "c.json", "4"), rows);
 }
+
+#[test]
+fn bench_takes_injected_faults_and_marks_them_in_its_output_and_report() {
+    let scratch = Scratch::new("inject-bench");
+    let blob = scratch.new_blob("p.safetensors", 2);
+    let report = scratch.path_str("bench.json");
+    // A short floor and loop: the floor is not what is tested. A 5 ms hold on ticks 50..59
+    // misses each of them (bench runs no standby).
+    let out = rally_test_kit::output_ok(Command::new(binary("rally")).args([
+        "bench",
+        "--policy",
+        &blob,
+        "--rounds",
+        "2000",
+        "--warmup",
+        "200",
+        "--loop-duration",
+        "3s",
+        "--no-fifo",
+        "--inject",
+        "policy-delay=5ms,ticks=50..59",
+        "--report",
+        &report,
+    ]));
+    let report = read_report(&report);
+    assert!(report.cycles > 60, "{}", report.cycles);
+    let injection = report
+        .injection
+        .as_ref()
+        .expect("the report says what was injected");
+    assert_eq!(injection.faults, vec!["policy-delay=5ms,ticks=50..59"]);
+    assert_eq!(injection.policy_held_ticks, 10);
+    assert_eq!(injection.injected_misses, 10);
+    assert_eq!(
+        injection.other_misses,
+        report.deadline_misses - 10,
+        "the machine's own misses are told apart"
+    );
+    if report.misses.len() < MISSES_KEPT {
+        assert_eq!(injected_ticks(&report), (50..=59).collect::<Vec<u64>>());
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("deadline misses: "))
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(
+        line.contains("; 10 of them injected (--inject policy-delay=5ms,ticks=50..59)"),
+        "{line}"
+    );
+}

@@ -301,6 +301,19 @@ impl RunReport {
         )
     }
 
+    /// "; 10 of them injected (--inject policy-delay=5ms,ticks=50..59)", or nothing in a run
+    /// without `--inject`: which misses the run was given on purpose.
+    pub fn injection_note(&self) -> String {
+        match &self.injection {
+            Some(injection) => format!(
+                "; {} of them injected (--inject {})",
+                injection.injected_misses,
+                injection.faults.join(" --inject ")
+            ),
+            None => String::new(),
+        }
+    }
+
     /// A few human-readable lines.
     pub fn summary_text(&self) -> String {
         format!(

@@ -918,13 +918,14 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         let _ = std::fs::remove_file(&plan.report);
     }
     eprintln!(
-        "rally: {} throws, success rate {:.3} (legal {:.3}), hit rate {:.3}, {} deadline misses ({}){}",
+        "rally: {} throws, success rate {:.3} (legal {:.3}), hit rate {:.3}, {} deadline misses ({}{}){}",
         report.throws,
         report.success_rate,
         report.legal_success_rate,
         report.hit_rate,
         report.deadline_misses,
         report.miss_causes.summary(),
+        report.injection_note(),
         report.standby_note()
     );
     Ok(())
@@ -1058,10 +1059,11 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         }
     );
     println!(
-        "deadline misses: {} in {} ticks ({}{}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "deadline misses: {} in {} ticks ({}{}{}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.deadline_misses,
         report.cycles,
         report.miss_causes.summary(),
+        report.injection_note(),
         report.standby_note(),
         report.late_wakeups,
         report.overrun_ticks,
