@@ -9,7 +9,9 @@ decode to the values of the JSON channels, and every tick of the run is there on
 Exits 1 with the first failed check.
 """
 
+import copy
 import json
+import os
 import struct
 import sys
 
@@ -30,6 +32,52 @@ JSON_TOPICS = {
     "/scene": "foxglove.SceneUpdate",
 }
 FRAME_TOPICS = {"/rally/frames/observation": OBSERVATION, "/rally/frames/command": COMMAND}
+
+
+# Foxglove's own published schema of the message its 3-D panel draws (foxglove/README.md).
+FOXGLOVE_SCENE_UPDATE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "foxglove", "SceneUpdate.json")
+
+
+def closed(schema):
+    """`schema` with every object that names its properties closed to them: a field Foxglove
+    does not name is then an error, not ignored (its published schemas leave objects open)."""
+    schema = copy.deepcopy(schema)
+
+    def close(node):
+        if isinstance(node, dict):
+            if node.get("type") == "object" and "properties" in node:
+                node.setdefault("additionalProperties", False)
+            for value in node.values():
+                close(value)
+        elif isinstance(node, list):
+            for value in node:
+                close(value)
+
+    close(schema)
+    return schema
+
+
+def foxglove_scene_validator():
+    with open(FOXGLOVE_SCENE_UPDATE) as stream:
+        schema = json.load(stream)
+    if schema.get("title") != "foxglove.SceneUpdate":
+        fail(f"{FOXGLOVE_SCENE_UPDATE} is not foxglove.SceneUpdate's schema")
+    schema = closed(schema)
+    jsonschema.Draft7Validator.check_schema(schema)
+    return jsonschema.Draft7Validator(schema)
+
+
+def scene_mutants(message):
+    """Copies of a valid /scene message that Foxglove would not read: a misspelt field, a
+    number given as a string, a colour given as a list."""
+    misspelt = copy.deepcopy(message)
+    misspelt["entities"][0]["cube"] = misspelt["entities"][0].pop("cubes")
+    as_string = copy.deepcopy(message)
+    as_string["entities"][2]["spheres"][0]["size"]["x"] = "0.04"
+    as_list = copy.deepcopy(message)
+    colour = as_list["entities"][0]["cubes"][0]["color"]
+    as_list["entities"][0]["cubes"][0]["color"] = [colour["r"], colour["g"], colour["b"], colour["a"]]
+    return {"misspelt field": misspelt, "number as string": as_string, "colour as list": as_list}
 
 
 def fail(message):
@@ -61,6 +109,8 @@ def check(path):
                 jsonschema.Draft202012Validator.check_schema(schema)
                 validators[channel.id] = jsonschema.Draft202012Validator(schema)
 
+        foxglove = foxglove_scene_validator()
+        foxglove_checked, first_scene = 0, None
         counts = {}
         observations, joint_states, balls, scene_ticks = {}, {}, {}, []
         command_frames, commands, misses, swaps = [], [], [], []
@@ -95,6 +145,11 @@ def check(path):
                 if ids != ["table", "net", "ball", "arm"] or len(data["entities"][3]["cylinders"]) != 6:
                     fail(f"scene entities {ids}")
                 scene_ticks.append(message.log_time)
+                errors = sorted(foxglove.iter_errors(data), key=str)
+                if errors:
+                    fail(f"/scene against Foxglove's SceneUpdate schema: {errors[0].message} at {list(errors[0].absolute_path)}")
+                foxglove_checked += 1
+                first_scene = first_scene or data
             elif channel.topic == "/rally/command":
                 commands.append(data)
             elif channel.topic == "/rally/miss":
@@ -139,6 +194,13 @@ def check(path):
         for frame, command in zip(command_frames, commands):
             if frame[0] != command["tick"] or list(frame[4:12]) != command["velocity"]:
                 fail(f"command frame {frame[:1]} against {command['tick']}")
+        # The check can fail: each mutant of a real message is refused.
+        mutants_refused = []
+        if first_scene is not None:
+            for name, mutant in scene_mutants(first_scene).items():
+                if foxglove.is_valid(mutant):
+                    fail(f"Foxglove's schema accepted a /scene message with a {name}")
+                mutants_refused.append(name)
         attachments = [(a.name, a.media_type) for a in reader.iter_attachments()]
         print(json.dumps({
             "cycles": cycles,
@@ -152,6 +214,8 @@ def check(path):
             "counts": counts,
             "attachments": attachments,
             "mode": config["mode"],
+            "foxglove_scene_messages": foxglove_checked,
+            "foxglove_mutants_refused": mutants_refused,
         }))
 
 

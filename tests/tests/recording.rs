@@ -97,6 +97,19 @@ fn a_lockstep_recording_reads_back_in_python_and_replays_bit_identical() {
     assert_eq!(summary["dropped"], 0);
     assert_eq!(summary["mode"], "lockstep");
     assert_eq!(summary["attachments"][0][0], "p.safetensors");
+    // "Opens in Foxglove": every /scene message is valid against Foxglove's published
+    // SceneUpdate schema (tests/python/foxglove/), its objects closed to the fields Foxglove
+    // names, and the check refuses a misspelt field, a string for a number and a list for a
+    // colour.
+    assert_eq!(
+        summary["foxglove_scene_messages"], report.cycles,
+        "{summary}"
+    );
+    assert_eq!(
+        summary["foxglove_mutants_refused"].as_array().map(Vec::len),
+        Some(3),
+        "{summary}"
+    );
     let recorded = report
         .recording
         .as_ref()
