@@ -346,6 +346,66 @@ fn a_lockstep_recording_with_two_parameter_swaps_replays_bit_identical() {
 }
 
 #[test]
+fn a_recording_without_its_swapped_blob_is_refused_in_one_line_with_exit_2() {
+    // The processes started by hand, the simulator recording without --record-swaps-from
+    // and the policy keeping no copies: the swap is recorded, its blob is not.
+    let scratch = Scratch::new("rec-swap-missing");
+    let start = scratch.new_blob("start.safetensors", 21);
+    let swapped = scratch.new_blob("swapped.safetensors", 22);
+    let recording = scratch.path_str("run.mcap");
+    let report = scratch.path_str("r.json");
+    let instance = scratch.instance_name();
+    let mut monitor = observation_monitor(&instance);
+    let mut policy = Proc::policy(&scratch, &start, &["--wait", "event"]);
+    let mut sim = Proc::sim(
+        &scratch,
+        &report,
+        &[
+            "--mode",
+            "lockstep",
+            "--throws",
+            "0",
+            "--duration",
+            "3s",
+            "--record",
+            &recording,
+            "--record-policy",
+            &start,
+        ],
+    );
+    assert!(
+        wait_for(GENEROUS, || monitor() >= 200),
+        "the loop did not start"
+    );
+    let out = rally(&[
+        "publish",
+        "--instance",
+        instance.as_str(),
+        "--params",
+        &swapped,
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    sim.finish_ok();
+    policy.finish_ok();
+    assert_eq!(read_report(&report).param_swaps, 1);
+    assert!(
+        Recording::open(Path::new(&recording))
+            .unwrap()
+            .swapped_blobs
+            .is_empty()
+    );
+    let out = rally(&["replay", &recording]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("the commands swap to parameters")
+            && stderr.contains("holds no blob of that hash"),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn a_changed_policy_is_reported_at_its_first_divergent_tick() {
     let scratch = Scratch::new("rec-diverge");
     let first = scratch.new_blob("a.safetensors", 5);

@@ -408,6 +408,54 @@ mod tests {
     }
 
     #[test]
+    fn the_recording_and_emulation_options_reach_the_configs_and_are_checked() {
+        let sim = SimCli::parse_from([
+            "sim",
+            "--instance",
+            "x",
+            "--mode",
+            "lockstep",
+            "--record",
+            "run.mcap",
+            "--record-swaps-from",
+            "swaps",
+            "--emulate-policy-faults",
+        ])
+        .args;
+        let config = SimLoopConfig::from(&sim);
+        assert_eq!(config.record_swaps_from, Some(PathBuf::from("swaps")));
+        assert!(config.emulate_policy_faults);
+        assert_eq!(config.validate(), Ok(()));
+        // A realtime policy injects its faults itself: emulating them too is refused.
+        let realtime = SimLoopConfig {
+            mode: Mode::Realtime,
+            ..config
+        };
+        assert_eq!(
+            realtime.validate().unwrap_err().to_string(),
+            "--emulate-policy-faults needs --mode lockstep (a realtime policy injects its faults itself)"
+        );
+        // The swapped blobs are read for a recording only.
+        assert!(
+            SimCli::try_parse_from(["sim", "--instance", "x", "--record-swaps-from", "d"]).is_err()
+        );
+        let policy = PolicyCli::parse_from([
+            "policy",
+            "--instance",
+            "x",
+            "--policy",
+            "p",
+            "--archive-accepted",
+            "swaps",
+        ])
+        .args;
+        assert_eq!(
+            PolicyLoopConfig::from(&policy).archive_accepted,
+            Some(PathBuf::from("swaps"))
+        );
+    }
+
+    #[test]
     fn the_scheduling_flags_make_the_request() {
         let sim = SimCli::parse_from([
             "sim",
