@@ -243,3 +243,22 @@ fn serve_refuses_a_report_it_could_not_write_before_it_waits_for_a_policy() {
     );
     assert!(started.elapsed() < std::time::Duration::from_secs(10));
 }
+
+#[test]
+fn replay_world_refuses_what_is_not_a_whole_recording() {
+    let dir = std::env::temp_dir().join(format!("sim-replay-world-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = dir.join("text.mcap");
+    std::fs::write(&text, "not an mcap file\n").unwrap();
+    let missing = dir.join("missing.mcap");
+    assert_bad_input(
+        &["replay-world", missing.to_str().unwrap()],
+        "cannot read the recording",
+    );
+    assert_bad_input(
+        &["replay-world", text.to_str().unwrap()],
+        "is not an MCAP file",
+    );
+    assert_bad_input(&["replay-world"], "RECORDING");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
