@@ -237,3 +237,112 @@ fn a_sweep_runs_each_delay_and_every_tick_past_the_deadline_misses() {
         String::from_utf8_lossy(&out.stderr).contains("exactly one --inject policy-delay=A..B")
     );
 }
+
+/// `rally sweep --mode lockstep`: the simulator emulates the delay (the policy sleeps for
+/// none), so a delay that reaches the 2 ms deadline misses every tick, deterministically.
+fn lockstep_sweep(scratch: &Scratch, name: &str, seed: &str) -> Vec<serde_json::Value> {
+    let json = scratch.path_str(name);
+    rally_test_kit::output_ok(Command::new(binary("rally")).args([
+        "sweep",
+        "--mode",
+        "lockstep",
+        "--inject",
+        "policy-delay=0ms..4ms",
+        "--steps",
+        "3",
+        "--throws",
+        "5",
+        "--seed",
+        seed,
+        "--json",
+        &json,
+        "--no-fifo",
+        "--wait",
+        "event",
+    ]));
+    serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+}
+
+#[test]
+fn a_lockstep_sweep_is_deterministic_and_success_falls_once_the_delay_reaches_the_deadline() {
+    let scratch = Scratch::new("inject-sweep-lockstep");
+    // The shipped default policy (no --policy), which returns most throws at no delay.
+    let rows = lockstep_sweep(&scratch, "a.json", "3");
+    assert_eq!(rows.len(), 3);
+    let delays: Vec<f64> = rows
+        .iter()
+        .map(|r| r["delay_ms"].as_f64().unwrap())
+        .collect();
+    assert_eq!(delays, vec![0.0, 2.0, 4.0]);
+    // No delay: lockstep has no other miss, and the policy returns balls.
+    assert_eq!(rows[0]["deadline_misses"], 0, "{}", rows[0]);
+    assert!(
+        rows[0]["success_rate"].as_f64().unwrap() > 0.5,
+        "{}",
+        rows[0]
+    );
+    for row in &rows[1..] {
+        // At the deadline and past it every tick is an injected miss: the robot holds
+        // still and returns nothing.
+        let cycles = row["cycles"].as_u64().unwrap();
+        assert!(cycles > 50, "{row}");
+        assert_eq!(row["deadline_misses"].as_u64(), Some(cycles), "{row}");
+        assert_eq!(row["injected_misses"].as_u64(), Some(cycles), "{row}");
+        assert_eq!(row["success_rate"], 0.0, "{row}");
+    }
+    // The same seed, the same table, to the last field.
+    assert_eq!(lockstep_sweep(&scratch, "b.json", "3"), rows);
+    // Another seed throws other balls.
+    assert_ne!(lockstep_sweep(&scratch, "c.json", "4"), rows);
+}
+
+#[test]
+fn bench_takes_injected_faults_and_marks_them_in_its_output_and_report() {
+    let scratch = Scratch::new("inject-bench");
+    let blob = scratch.new_blob("p.safetensors", 2);
+    let report = scratch.path_str("bench.json");
+    // A short floor and loop: the floor is not what is tested. A 5 ms hold on ticks 50..59
+    // misses each of them (bench runs no standby).
+    let out = rally_test_kit::output_ok(Command::new(binary("rally")).args([
+        "bench",
+        "--policy",
+        &blob,
+        "--rounds",
+        "2000",
+        "--warmup",
+        "200",
+        "--loop-duration",
+        "3s",
+        "--no-fifo",
+        "--inject",
+        "policy-delay=5ms,ticks=50..59",
+        "--report",
+        &report,
+    ]));
+    let report = read_report(&report);
+    assert!(report.cycles > 60, "{}", report.cycles);
+    let injection = report
+        .injection
+        .as_ref()
+        .expect("the report says what was injected");
+    assert_eq!(injection.faults, vec!["policy-delay=5ms,ticks=50..59"]);
+    assert_eq!(injection.policy_held_ticks, 10);
+    assert_eq!(injection.injected_misses, 10);
+    assert_eq!(
+        injection.other_misses,
+        report.deadline_misses - 10,
+        "the machine's own misses are told apart"
+    );
+    if report.misses.len() < MISSES_KEPT {
+        assert_eq!(injected_ticks(&report), (50..=59).collect::<Vec<u64>>());
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("deadline misses: "))
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(
+        line.contains("; 10 of them injected (--inject policy-delay=5ms,ticks=50..59)"),
+        "{line}"
+    );
+}

@@ -22,7 +22,9 @@ use rally_runtime::loops::policy_loop::{
     DEFAULT_POLICY_SPIN_WINDOW_US, PolicyLoopConfig, WaitMode, spins_continuously,
 };
 use rally_runtime::loops::rehearsal::RehearsalLeads;
-use rally_runtime::loops::replay::{ReplayOutcome, ReplayStep, drive, replay_steps};
+use rally_runtime::loops::replay::{
+    ReplayOutcome, ReplayStep, drive, missing_swap_blob, replay_steps,
+};
 use rally_runtime::loops::sim_loop::{
     DEFAULT_COMMAND_DEADLINE_US, DEFAULT_PERIOD_US, DEFAULT_PHASE_CALIBRATION_MS,
     DEFAULT_REPORT_EVERY_S, DEFAULT_SIM_SPIN_WINDOW_US, MAX_PHASE_CALIBRATION_MS, RUNNING_LINE,
@@ -64,8 +66,9 @@ enum Cmd {
     /// Feed a recording's observations to a policy in lockstep and compare every command
     /// with the recorded one, bit for bit (exit 0 only when all are identical).
     Replay(ReplayArgs),
-    /// Play K throws at each of N injected policy delays (realtime), for one policy or
-    /// several, and tabulate success, hits and misses per delay (and plot them as SVG).
+    /// Play K throws at each of N injected policy delays (realtime, or lockstep with the
+    /// delay emulated), for one policy or several, and tabulate success, hits and misses
+    /// per delay (and plot them as SVG).
     Sweep(SweepArgs),
     /// Write a recording as one self-contained HTML page that replays it in 3-D, with a
     /// timeline of each tick's latency and misses (docs/RECORDING.md, "Watch").
@@ -251,6 +254,11 @@ struct SweepArgs {
     /// Throws at each delay.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     throws: u64,
+    /// Pacing mode. Lockstep emulates the delay: a tick whose delay reaches
+    /// --command-deadline-us is a miss and the world gets the safe command, as in realtime,
+    /// with nobody sleeping, so the same seed gives the same table.
+    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
+    mode: Mode,
     /// Compare these policies (comma-separated) instead of --policy.
     #[arg(long, value_delimiter = ',')]
     policies: Vec<PathBuf>,
@@ -267,8 +275,13 @@ struct ReplayArgs {
     /// The recording (`rally play|soak --record RUN.mcap`).
     recording: PathBuf,
     /// Replay with this blob instead of the one attached to the recording.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "world")]
     policy: Option<PathBuf>,
+    /// Re-simulate the world instead: from the recorded seed and simulator options, stepped
+    /// with the commands the simulator applied (`sim-process replay-world`), every recorded
+    /// observation compared bit for bit with the re-simulated one.
+    #[arg(long)]
+    world: bool,
     /// Instance name (default: unique per run).
     #[arg(long)]
     instance: Option<InstanceName>,
@@ -407,6 +420,9 @@ struct RunPlan {
     duration: Option<Duration>,
     status_every_s: Option<f64>,
     report: PathBuf,
+    /// Lockstep: the simulator emulates the policy's faults (`--emulate-policy-faults`) and
+    /// the policy process is given none.
+    emulate_policy_faults: bool,
 }
 
 /// `command`, set to end when this launcher dies (and to know its pid, to say why).
@@ -686,6 +702,20 @@ struct Prepared {
     sim_args: Argv,
     policy_args: Argv,
     standby_args: Option<Argv>,
+    /// With --record: the directory of the blobs the policy accepts (made at launch,
+    /// removed after it).
+    swap_archive: Option<PathBuf>,
+}
+
+/// Removes a run's swap archive when the launch ends, however it ends.
+struct RemoveDirOnDrop(Option<PathBuf>);
+
+impl Drop for RemoveDirOnDrop {
+    fn drop(&mut self) {
+        if let Some(dir) = &self.0 {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
 }
 
 /// Runs the loop of `plan`: [`prepare`], then [`launch`].
@@ -712,7 +742,7 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         policy_args.flag("--no-fifo");
     }
     let inject_seed = setup.inject_seed.unwrap_or(setup.seed).to_string();
-    if !setup.inject.is_empty() {
+    if !setup.inject.is_empty() && !plan.emulate_policy_faults {
         policy_args.value("--inject-seed", &inject_seed);
         for fault in &setup.inject {
             policy_args.value("--inject", fault);
@@ -774,11 +804,25 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         for fault in &setup.inject {
             sim_args.value("--inject", fault);
         }
+        if plan.emulate_policy_faults {
+            sim_args.flag("--emulate-policy-faults");
+        }
     }
-    if let Some(record) = &setup.record {
+    // A recorded run keeps every blob the policy accepts in a directory of its own, from
+    // which the simulator's recorder attaches each swap's blob (docs/RECORDING.md).
+    let swap_archive = setup.record.as_ref().map(|_| {
+        std::env::temp_dir().join(format!(
+            "rally-swaps-{}-{}",
+            std::process::id(),
+            instance.as_str()
+        ))
+    });
+    if let (Some(record), Some(archive)) = (&setup.record, &swap_archive) {
         sim_args
             .value("--record", record)
-            .value("--record-policy", &policy);
+            .value("--record-policy", &policy)
+            .value("--record-swaps-from", archive);
+        policy_args.value("--archive-accepted", archive);
     }
 
     // Every value as the children will check it, before any of them starts: parsed as they
@@ -807,6 +851,7 @@ fn prepare(setup: &SetupArgs, plan: &RunPlan, prefix: &str) -> Result<Prepared, 
         sim_args,
         policy_args,
         standby_args,
+        swap_archive,
     })
 }
 
@@ -822,7 +867,17 @@ fn launch(setup: &SetupArgs, plan: &RunPlan, prepared: &Prepared) -> Result<RunR
         sim_args,
         policy_args,
         standby_args,
+        swap_archive,
     } = prepared;
+    if let Some(dir) = swap_archive {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            failed(format!(
+                "cannot make the directory {} for the swapped blobs of the recording: {e}",
+                dir.display()
+            ))
+        })?;
+    }
+    let _remove_archive = RemoveDirOnDrop(swap_archive.clone());
     let policy_fifo = !(setup.no_fifo || setup.policy_no_fifo);
 
     if policy_fifo
@@ -1007,6 +1062,7 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         duration: None,
         status_every_s: None,
         report: report_path(&args.report, "play")?,
+        emulate_policy_faults: false,
     };
     let report = run_loop(&args.setup, &plan, "play")?;
     if args.report.is_some() {
@@ -1015,13 +1071,14 @@ fn play(args: PlayArgs) -> Result<(), Failure> {
         let _ = std::fs::remove_file(&plan.report);
     }
     eprintln!(
-        "rally: {} throws, success rate {:.3} (legal {:.3}), hit rate {:.3}, {} deadline misses ({}){}",
+        "rally: {} throws, success rate {:.3} (legal {:.3}), hit rate {:.3}, {} deadline misses ({}{}){}",
         report.throws,
         report.success_rate,
         report.legal_success_rate,
         report.hit_rate,
         report.deadline_misses,
         report.miss_causes.summary(),
+        report.injection_note(),
         report.standby_note()
     );
     Ok(())
@@ -1036,6 +1093,7 @@ fn soak(args: SoakArgs) -> Result<(), Failure> {
         duration: Some(args.duration),
         status_every_s: Some(args.status_every_s),
         report: report_path(&args.report, "soak")?,
+        emulate_policy_faults: false,
     };
     let report = run_loop(&args.setup, &plan, "soak")?;
     eprintln!(
@@ -1067,6 +1125,7 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         duration: Some(args.loop_duration),
         status_every_s: None,
         report: report_path(&args.report, "bench")?,
+        emulate_policy_faults: false,
     };
     let prepared = prepare(&args.setup, &plan, "bench")?;
     let instance = &prepared.instance;
@@ -1153,10 +1212,11 @@ fn bench(args: BenchArgs) -> Result<(), Failure> {
         }
     );
     println!(
-        "deadline misses: {} in {} ticks ({}{}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
+        "deadline misses: {} in {} ticks ({}{}{}); cadence: {} late wake-ups, {} overrun ticks, {} skipped periods",
         report.deadline_misses,
         report.cycles,
         report.miss_causes.summary(),
+        report.injection_note(),
         report.standby_note(),
         report.late_wakeups,
         report.overrun_ticks,
@@ -1322,8 +1382,9 @@ struct SweepRow {
     standby_answers: u64,
 }
 
-/// `rally sweep`: the swept delay range out of the --inject list, then one realtime run per
-/// policy and delay (the other faults at every step), then the table, JSON and SVG.
+/// `rally sweep`: the swept delay range out of the --inject list, then one run per policy
+/// and delay (the other faults at every step; realtime, or lockstep with the faults
+/// emulated by the simulator), then the table, JSON and SVG.
 fn sweep(args: SweepArgs) -> Result<(), Failure> {
     let (range, others): (Vec<&String>, Vec<&String>) = args
         .setup
@@ -1366,13 +1427,14 @@ fn sweep(args: SweepArgs) -> Result<(), Failure> {
             setup.inject = others.iter().map(|f| f.to_string()).collect();
             setup.inject.push(format!("policy-delay={delay_ns}ns"));
             let plan = RunPlan {
-                mode: Mode::Realtime,
+                mode: args.mode,
                 // The misses are the policy's: no standby unless asked for.
-                standby_after_us: standby_after_us(&setup, Mode::Realtime, 0),
+                standby_after_us: standby_after_us(&setup, args.mode, 0),
                 throws: args.throws,
                 duration: None,
                 status_every_s: None,
                 report: report_path(&None, &format!("sweep-{p}-{step}"))?,
+                emulate_policy_faults: args.mode == Mode::Lockstep,
             };
             let report = run_loop(&setup, &plan, "sweep")?;
             let _ = std::fs::remove_file(&plan.report);
@@ -1516,10 +1578,20 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// recording), start the policy process on the recorded or given blob, feed it the recorded
 /// observations in lockstep and compare.
 fn replay(args: ReplayArgs) -> Result<(), Failure> {
+    if args.world {
+        return replay_world(&args.recording);
+    }
     let timeout = seconds_option("--timeout-s", args.timeout_s).map_err(bad_input)?;
     let recording = Recording::open(&args.recording).map_err(|e| bad_input(e.to_string()))?;
     let steps = replay_steps(&recording)
         .map_err(|e| bad_input(format!("cannot replay {}: {e}", args.recording.display())))?;
+    if let Some((tick, hash)) = missing_swap_blob(&steps, &recording.swapped_blobs) {
+        return Err(bad_input(format!(
+            "cannot replay {}: the commands swap to parameters {} at tick {tick}, and the recording holds no blob of that hash (recorded without the policy's --archive-accepted)",
+            args.recording.display(),
+            hex_hash(hash)
+        )));
+    }
     let instance = args.instance.clone().unwrap_or_else(|| {
         InstanceName::new(&format!("replay-{}", std::process::id()))
             .expect("prefix and pid form a valid instance name")
@@ -1551,10 +1623,17 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
             attached.clone()
         }
     };
-    let result = replay_with(&args, &instance, &policy, &steps, timeout);
+    let result = replay_with(
+        &args,
+        &instance,
+        &policy,
+        &steps,
+        &recording.swapped_blobs,
+        timeout,
+    );
     let _ = std::fs::remove_file(&attached);
     let outcome = result?;
-    let hash_note = if outcome.recorded_hash == outcome.replayed_hash {
+    let mut hash_note = if outcome.recorded_hash == outcome.replayed_hash {
         format!("policy {}", hex_hash(outcome.replayed_hash))
     } else {
         format!(
@@ -1563,6 +1642,13 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
             hex_hash(outcome.recorded_hash)
         )
     };
+    if outcome.swaps > 0 {
+        hash_note += &format!(
+            ", {} recorded parameter swap{} replayed",
+            outcome.swaps,
+            if outcome.swaps == 1 { "" } else { "s" }
+        );
+    }
     match outcome.first {
         None => {
             println!(
@@ -1596,12 +1682,32 @@ fn replay(args: ReplayArgs) -> Result<(), Failure> {
     }
 }
 
+/// `rally replay --world`: the simulator's binary re-simulates its own world (the runtime
+/// links no physics); its lines and exit code are the launcher's.
+fn replay_world(recording: &Path) -> Result<(), Failure> {
+    let sim_bin = sibling_binary("sim-process")?;
+    let status = Command::new(sim_bin)
+        .arg("replay-world")
+        .arg(recording)
+        .status()
+        .map_err(|e| failed(format!("cannot start sim-process: {e}")))?;
+    match status.code() {
+        Some(0) => Ok(()),
+        // sim-process said why, in its one line.
+        Some(code) => std::process::exit(code),
+        None => Err(failed(format!(
+            "sim-process replay-world ended with {status}"
+        ))),
+    }
+}
+
 /// Starts the policy process for a replay, drives it and waits for it to exit.
 fn replay_with(
     args: &ReplayArgs,
     instance: &InstanceName,
     policy: &Path,
     steps: &[ReplayStep],
+    swapped_blobs: &std::collections::BTreeMap<u64, Vec<u8>>,
     timeout: Duration,
 ) -> Result<ReplayOutcome, Failure> {
     shutdown::install_handlers();
@@ -1623,7 +1729,13 @@ fn replay_with(
         Command::new(policy_bin).arg("serve").args(&policy_args.0),
         None,
     )?]);
-    let outcome = drive(instance, steps, Duration::from_secs(30), timeout);
+    let outcome = drive(
+        instance,
+        steps,
+        swapped_blobs,
+        Duration::from_secs(30),
+        timeout,
+    );
     let launched = &mut children.0[0];
     let outcome = match outcome {
         Ok(outcome) => outcome,

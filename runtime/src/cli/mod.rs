@@ -221,6 +221,17 @@ pub struct SimServeArgs {
     /// by default).
     #[arg(long, requires = "record")]
     pub record_policy: Option<PathBuf>,
+    /// With --record: attach every swapped-in parameter blob the commands show, read from
+    /// this directory (the policy's `--archive-accepted`), so that `rally replay` swaps as
+    /// the run did.
+    #[arg(long, requires = "record")]
+    pub record_swaps_from: Option<PathBuf>,
+    /// Lockstep: emulate the policy's --inject faults here, the policy process being given
+    /// none: a tick whose planned delay reaches --command-deadline-us, or whose answer is to
+    /// be dropped, is a miss and the world gets the safe command, as in realtime; nobody
+    /// sleeps, and the run is deterministic (`rally sweep --mode lockstep`).
+    #[arg(long)]
+    pub emulate_policy_faults: bool,
     /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
     /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
@@ -250,6 +261,8 @@ impl From<&SimServeArgs> for SimLoopConfig {
             status: args.status,
             record: args.record.clone(),
             record_policy: args.record_policy.clone(),
+            record_swaps_from: args.record_swaps_from.clone(),
+            emulate_policy_faults: args.emulate_policy_faults,
             inject: args.inject.clone(),
             inject_seed: args.inject_seed,
             realtime: RealtimeRequest::from(&args.realtime),
@@ -298,6 +311,11 @@ pub struct PolicyServeArgs {
     /// The faults' seed (the same as the simulator's).
     #[arg(long, default_value_t = 0)]
     pub inject_seed: u64,
+    /// Write every accepted parameter blob to this directory (named by its hash) before it
+    /// is swapped in, for the simulator's recorder (`sim-process serve --record-swaps-from`;
+    /// `rally --record` passes both). A blob that cannot be written is refused.
+    #[arg(long)]
+    pub archive_accepted: Option<PathBuf>,
     /// Scheduling of the control thread: its core, SCHED_FIFO priority and mlockall (`--core`,
     /// `--fifo-priority`, `--no-fifo`, `--no-mlock`).
     #[command(flatten)]
@@ -320,6 +338,7 @@ impl From<&PolicyServeArgs> for PolicyLoopConfig {
             },
             inject: args.inject.clone(),
             inject_seed: args.inject_seed,
+            archive_accepted: args.archive_accepted.clone(),
             realtime: RealtimeRequest::from(&args.realtime),
         }
     }
@@ -391,6 +410,54 @@ mod tests {
         assert_eq!(
             PolicyLoopConfig::from(&policy),
             PolicyLoopConfig::new(instance, PathBuf::from("p"))
+        );
+    }
+
+    #[test]
+    fn the_recording_and_emulation_options_reach_the_configs_and_are_checked() {
+        let sim = SimCli::parse_from([
+            "sim",
+            "--instance",
+            "x",
+            "--mode",
+            "lockstep",
+            "--record",
+            "run.mcap",
+            "--record-swaps-from",
+            "swaps",
+            "--emulate-policy-faults",
+        ])
+        .args;
+        let config = SimLoopConfig::from(&sim);
+        assert_eq!(config.record_swaps_from, Some(PathBuf::from("swaps")));
+        assert!(config.emulate_policy_faults);
+        assert_eq!(config.validate(), Ok(()));
+        // A realtime policy injects its faults itself: emulating them too is refused.
+        let realtime = SimLoopConfig {
+            mode: Mode::Realtime,
+            ..config
+        };
+        assert_eq!(
+            realtime.validate().unwrap_err().to_string(),
+            "--emulate-policy-faults needs --mode lockstep (a realtime policy injects its faults itself)"
+        );
+        // The swapped blobs are read for a recording only.
+        assert!(
+            SimCli::try_parse_from(["sim", "--instance", "x", "--record-swaps-from", "d"]).is_err()
+        );
+        let policy = PolicyCli::parse_from([
+            "policy",
+            "--instance",
+            "x",
+            "--policy",
+            "p",
+            "--archive-accepted",
+            "swaps",
+        ])
+        .args;
+        assert_eq!(
+            PolicyLoopConfig::from(&policy).archive_accepted,
+            Some(PathBuf::from("swaps"))
         );
     }
 

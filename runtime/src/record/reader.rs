@@ -11,6 +11,7 @@ use shm_schemas::frames::{CommandFrame, ObservationFrame};
 use crate::record::FRAME_ENCODING;
 use crate::record::POLICY_MEDIA_TYPE;
 use crate::record::PROFILE;
+use crate::record::recorder::SWAP_ATTACHMENT_PREFIX;
 use crate::record::topics;
 use crate::record::wire::{decode_command, decode_observation};
 
@@ -28,8 +29,15 @@ pub struct Recording {
     pub observations: Vec<ObservationFrame>,
     /// Every command the simulator read, in the order it read them.
     pub commands: Vec<CommandFrame>,
+    /// For each of [`Recording::commands`], whether it was its tick's answer in time (the
+    /// command the world was stepped with): `/rally/command`'s `on_time`, written with
+    /// each frame.
+    pub commands_on_time: Vec<bool>,
     /// The policy blob the run started with: (name, bytes).
     pub policy_blob: Option<(String, Vec<u8>)>,
+    /// The blobs swapped in during the run, by parameter hash (attachments named
+    /// [`crate::record::recorder::swap_attachment_name`]).
+    pub swapped_blobs: std::collections::BTreeMap<u64, Vec<u8>>,
     /// Messages per topic.
     pub message_counts: std::collections::BTreeMap<String, u64>,
 }
@@ -132,7 +140,9 @@ impl Recording {
             report: Value::Null,
             observations: Vec::new(),
             commands: Vec::new(),
+            commands_on_time: Vec::new(),
             policy_blob: None,
+            swapped_blobs: Default::default(),
             message_counts: Default::default(),
         };
         let stream = mcap::MessageStream::new_with_options(
@@ -187,6 +197,16 @@ impl Recording {
                     })?;
                     recording.commands.push(frame);
                 }
+                topics::COMMAND => {
+                    let value = json_message(path, topic, &message.data)?;
+                    let on_time = value["on_time"].as_bool().ok_or_else(|| {
+                        ReadRecordingError::Corrupt(
+                            owned(),
+                            format!("a {topic} message has no on_time"),
+                        )
+                    })?;
+                    recording.commands_on_time.push(on_time);
+                }
                 topics::CONFIG => recording.config = json_message(path, topic, &message.data)?,
                 topics::REPORT => recording.report = json_message(path, topic, &message.data)?,
                 _ => {}
@@ -201,10 +221,45 @@ impl Recording {
         if recording.report.is_null() {
             return Err(ReadRecordingError::Truncated(owned()));
         }
+        if recording.commands_on_time.len() != recording.commands.len() {
+            return Err(ReadRecordingError::Corrupt(
+                owned(),
+                format!(
+                    "it has {} command frames and {} {} messages",
+                    recording.commands.len(),
+                    recording.commands_on_time.len(),
+                    topics::COMMAND
+                ),
+            ));
+        }
         for index in &summary.attachment_indexes {
             let attachment = mcap::read::attachment(bytes, index).map_err(corrupt)?;
-            if attachment.media_type == POLICY_MEDIA_TYPE {
-                recording.policy_blob = Some((attachment.name, attachment.data.into_owned()));
+            if attachment.media_type != POLICY_MEDIA_TYPE {
+                continue;
+            }
+            let swapped = attachment
+                .name
+                .strip_prefix(SWAP_ATTACHMENT_PREFIX)
+                .and_then(|rest| rest.strip_suffix(".safetensors"))
+                .map(|hex| u64::from_str_radix(hex, 16));
+            match swapped {
+                Some(Ok(hash)) => {
+                    recording
+                        .swapped_blobs
+                        .insert(hash, attachment.data.into_owned());
+                }
+                Some(Err(_)) => {
+                    return Err(ReadRecordingError::Corrupt(
+                        owned(),
+                        format!(
+                            "its attachment {:?} does not name a parameter hash",
+                            attachment.name
+                        ),
+                    ));
+                }
+                None => {
+                    recording.policy_blob = Some((attachment.name, attachment.data.into_owned()))
+                }
             }
         }
         Ok(recording)
