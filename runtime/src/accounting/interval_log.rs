@@ -29,11 +29,9 @@ use std::time::{Duration, SystemTime};
 use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 
-use serde::{Deserialize, Serialize};
-
 use crate::accounting::latency::{LatencySet, Metric};
-use crate::accounting::report::{Fault, ReportState, RunReport, unix_now_s};
-use crate::accounting::steal::{CpuSteal, StealSnapshot, steal_summary};
+use crate::accounting::report::{Fault, IntervalRecord, ReportState, RunReport, unix_now_s};
+use crate::accounting::steal::{StealSnapshot, steal_summary};
 use crate::plumbing::swap_slot::SwapSlot;
 
 /// Why an interval log could not be written.
@@ -232,26 +230,6 @@ impl ProgressWriter {
             );
         }
     }
-}
-
-/// One interval of a run, as the report's `intervals` gives it: where in a long run the misses
-/// came, and what the host took from each CPU at the same time.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct IntervalRecord {
-    /// End of the interval, seconds after the run started.
-    pub end_s: f64,
-    /// Length of the interval (s).
-    pub length_s: f64,
-    /// Ticks and deadline misses in the interval.
-    pub cycles: u64,
-    /// Deadline misses in the interval.
-    pub deadline_misses: u64,
-    /// p99 of the ticks in the interval (0 if none).
-    pub end_to_end_p99_ns: u64,
-    /// p99 of the ticks' lateness (wake-up minus deadline) in the interval (ns, 0 if none).
-    pub tick_lateness_p99_ns: u64,
-    /// The hypervisor's steal time of each CPU since the previous interval's record.
-    pub host_steal: Vec<CpuSteal>,
 }
 
 struct IntervalBatch {

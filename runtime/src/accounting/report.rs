@@ -6,7 +6,6 @@ use serde::{Deserialize, Serialize};
 use shm_schemas::frames::FRAME_JOINT_COUNT;
 use shm_schemas::hash::Fnv1a;
 
-use crate::accounting::interval_log::IntervalRecord;
 use crate::accounting::latency::LatencySummary;
 use crate::accounting::misses::{MissCauseCounts, MissedTick};
 use crate::accounting::slowest_ticks::SlowTick;
@@ -148,6 +147,26 @@ pub struct ProcessMemory {
     /// Least-squares slope of the samples, KiB per hour (0 with fewer than two samples): a
     /// flat process has one near 0.
     pub slope_kib_per_h: f64,
+}
+
+/// One interval of a run, as the report's `intervals` gives it: where in a long run the misses
+/// came, and what the host took from each CPU at the same time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IntervalRecord {
+    /// End of the interval, seconds after the run started.
+    pub end_s: f64,
+    /// Length of the interval (s).
+    pub length_s: f64,
+    /// Ticks and deadline misses in the interval.
+    pub cycles: u64,
+    /// Deadline misses in the interval.
+    pub deadline_misses: u64,
+    /// p99 of the ticks in the interval (0 if none).
+    pub end_to_end_p99_ns: u64,
+    /// p99 of the ticks' lateness (wake-up minus deadline) in the interval (ns, 0 if none).
+    pub tick_lateness_p99_ns: u64,
+    /// The hypervisor's steal time of each CPU since the previous interval's record.
+    pub host_steal: Vec<CpuSteal>,
 }
 
 /// The simulator's account of a run.
