@@ -3,6 +3,5 @@
 //! This crate depends on nothing of ours: it is the only place where the
 //! simulator and the policy meet.
 pub mod frames;
-pub mod hash;
 /// The robot contract, from `rally-contract` (which depends on nothing).
-pub use rally_contract::{Observation, robot, seeds};
+pub use rally_contract::{Observation, hash, robot, seeds};

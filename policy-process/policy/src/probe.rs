@@ -81,17 +81,15 @@ pub fn probe_observation(sequence: usize, step: usize) -> [f32; OBS_LEN] {
     std::array::from_fn(|i| (lower[i] + (upper[i] - lower[i]) * fraction(i)) as f32)
 }
 
-/// A fixed value in [0, 1) for (sequence, index): a 64-bit finalizer of the pair, so
-/// the probe needs no generator state.
+/// A fixed value in [0, 1) for (sequence, index), from the one seed scheme, so the probe
+/// needs no generator state.
 fn unit_interval(sequence: u64, index: u64) -> f64 {
-    let mut z = sequence
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(index.wrapping_mul(0xD1B5_4A32_D192_ED03));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^= z >> 31;
+    let z = rally_contract::seeds::derive(&[PROBE_DOMAIN, sequence, index]);
     (z >> 11) as f64 / (1u64 << 53) as f64
 }
+
+/// The probe's domain word ("PROBE").
+const PROBE_DOMAIN: u64 = 0x50_524F_4245;
 
 /// Runs the parameters (their normalizer, network and action filter) over the probe's
 /// sequences, each from a fresh episode; the first step that gives no finite action is

@@ -2,6 +2,7 @@
 //! enforces, the policy scales its actions by and the frames carry. It depends on nothing,
 //! so every crate can use it without linking the transport.
 
+pub mod hash;
 pub mod observation;
 pub mod robot;
 pub mod seeds;

@@ -18,6 +18,7 @@ use std::borrow::Cow;
 use std::ops::Range;
 use std::time::Instant;
 
+use rally_contract::hash::Fnv1a;
 use rally_contract::robot::{JOINT_COUNT, OBS_LEN};
 use rally_policy::{Normalizer, ObsStats, PolicyParams};
 use rally_sim::SimConfig;
@@ -824,24 +825,17 @@ pub fn handshake_follower(
     }
 }
 
-/// A hex digest of `text` (what a rank loaded, in a canonical form).
+/// A hex digest of `text` (what a rank loaded, in a canonical form): four FNV-1a hashes of
+/// the text, each behind its own lane byte, finalized: a 256-bit mismatch detector, not a
+/// security measure.
 pub fn digest(text: &str) -> String {
-    // FNV-1a over 4 lanes: a mismatch detector, not a security measure.
-    let mut lanes = [
-        0xcbf2_9ce4_8422_2325u64,
-        0x8422_2325_cbf2_9ce4,
-        0x9e37_79b9_7f4a_7c15,
-        0x7f4a_7c15_9e37_79b9,
-    ];
-    for (i, byte) in text.bytes().enumerate() {
-        let lane = &mut lanes[i % 4];
-        *lane ^= u64::from(byte);
-        *lane = lane.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    lanes
-        .map(seeds::mix64)
-        .iter()
-        .map(|l| format!("{l:016x}"))
+    (0u8..4)
+        .map(|lane| {
+            let mut hash = Fnv1a::new();
+            hash.write(&[lane]);
+            hash.write(text.as_bytes());
+            format!("{:016x}", seeds::mix64(hash.value()))
+        })
         .collect()
 }
 

@@ -1,5 +1,5 @@
-//! The one 64-bit FNV-1a hash: the report's command-stream hash and the test policies'
-//! parameter hashes. Allocation-free, for the hot path.
+//! The one 64-bit FNV-1a hash: the report's command-stream hash, the test policies'
+//! parameter hashes and the trainer's cross-rank digests. Allocation-free, for the hot path.
 
 /// FNV-1a, 64 bits, fed bytes in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
