@@ -251,6 +251,24 @@ pub fn read_report(path: &str) -> RunReport {
     RunReport::read_json(Path::new(path)).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// `rally play --policy BLOB --report REPORT --record RECORDING --no-fifo EXTRA...`, which must
+/// succeed; its report.
+pub fn play_recorded(blob: &str, report: &str, recording: &str, extra: &[&str]) -> RunReport {
+    let mut args = vec![
+        "play",
+        "--policy",
+        blob,
+        "--report",
+        report,
+        "--record",
+        recording,
+        "--no-fifo",
+    ];
+    args.extend(extra);
+    Proc::spawn("rally", &args).finish_ok();
+    read_report(report)
+}
+
 /// Polls `condition` every 10 ms for up to `timeout`.
 pub fn wait_for(timeout: Duration, mut condition: impl FnMut() -> bool) -> bool {
     let started = Instant::now();

@@ -11,23 +11,11 @@ use rally_runtime::accounting::misses::{MISSES_KEPT, MissCause};
 use rally_runtime::accounting::report::RunReport;
 use rally_tests::*;
 
+/// A recorded `rally play` in `scratch`: its report and the recording's path.
 fn play(blob: &str, scratch: &Scratch, extra: &[&str]) -> (RunReport, String) {
-    let report = scratch.path_str("r.json");
     let recording = scratch.path_str("run.mcap");
-    let mut args = vec![
-        "play",
-        "--policy",
-        blob,
-        "--report",
-        &report,
-        "--record",
-        &recording,
-        "--no-fifo",
-    ];
-    args.extend(extra);
-    let mut play = Proc::spawn("rally", &args);
-    play.finish_ok();
-    (read_report(&report), recording)
+    let report = play_recorded(blob, &scratch.path_str("r.json"), &recording, extra);
+    (report, recording)
 }
 
 /// The ticks of the recording's misses marked injected, read by the Python reader.

@@ -52,28 +52,6 @@ fn rally(args: &[&str]) -> Output {
 }
 
 /// `rally play` with `--record`, its report.
-fn play_recorded(
-    blob: &str,
-    report: &str,
-    recording: &str,
-    extra: &[&str],
-) -> rally_runtime::accounting::report::RunReport {
-    let mut args = vec![
-        "play",
-        "--policy",
-        blob,
-        "--report",
-        report,
-        "--record",
-        recording,
-        "--no-fifo",
-    ];
-    args.extend(extra);
-    let mut play = Proc::spawn("rally", &args);
-    play.finish_ok();
-    read_report(report)
-}
-
 fn stdout(out: &Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }

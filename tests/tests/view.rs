@@ -29,20 +29,8 @@ fn record(
 ) -> (rally_runtime::accounting::report::RunReport, String) {
     let blob = scratch.new_blob("p.safetensors", seed);
     let recording = scratch.path_str("run.mcap");
-    let report = scratch.path_str("r.json");
-    let mut args = vec![
-        "play",
-        "--policy",
-        &blob,
-        "--report",
-        &report,
-        "--record",
-        &recording,
-        "--no-fifo",
-    ];
-    args.extend(extra);
-    Proc::spawn("rally", &args).finish_ok();
-    (read_report(&report), recording)
+    let report = play_recorded(&blob, &scratch.path_str("r.json"), &recording, extra);
+    (report, recording)
 }
 
 /// `rally view`, which must succeed; the page's embedded data.
